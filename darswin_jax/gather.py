@@ -1,0 +1,86 @@
+"""Bilinear sampling of one image at arbitrary pixel coordinates (SPEC §3).
+
+Convention: an image (H, W, C) has its pixel centres at integer coordinates (row, col), row 0..H-1 going
+down and col 0..W-1 going right. A coordinate between centres is interpolated bilinearly from its four
+surrounding pixels; every tap that falls outside the image contributes zero. This is PyTorch's
+``grid_sample(mode="bilinear", padding_mode="zeros", align_corners=True)`` once the caller has mapped
+normalised coordinates u in [-1, 1] to pixels with ``(u + 1) / 2 * (size - 1)``.
+
+The functions handle one image; batch them with ``jax.vmap``.
+
+Speed notes (XLA:CPU, jax 0.10): the four taps are four separate gathers of whole C-channel rows of a
+(H*W, C) view on clipped indices, weighted by a validity mask and added. Written as one gather of the 4
+taps followed by a reduction over the tap axis, XLA:CPU routes the reduction to a YNNPACK fusion that is
+10-50x slower (jax issue 37465; ``shared/jax_notes.md`` §0, §4).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["bilinear"]
+
+
+def _check(image: jax.Array, coords: jax.Array) -> None:
+    if image.ndim != 3:
+        raise ValueError(f"bilinear: image must have shape (H, W, C), got shape {tuple(image.shape)}")
+    if coords.ndim < 1 or coords.shape[-1] != 2:
+        raise ValueError(
+            f"bilinear: coords must have shape (..., 2) holding (row, col), got shape {tuple(coords.shape)}"
+        )
+    if not jnp.issubdtype(image.dtype, jnp.floating):
+        raise ValueError(f"bilinear: image must be a floating-point array, got dtype {image.dtype}")
+    if not jnp.issubdtype(coords.dtype, jnp.floating):
+        raise ValueError(f"bilinear: coords must be a floating-point array, got dtype {coords.dtype}")
+
+
+def _row_gather(flat: jax.Array, index: jax.Array) -> jax.Array:
+    """flat (N, C), index (...) int32 known to lie in [0, N) → (..., C)."""
+    return flat.at[index].get(mode="promise_in_bounds", unique_indices=False)
+
+
+def bilinear(image: jax.Array, coords: jax.Array) -> jax.Array:
+    """Sample ``image`` (H, W, C) bilinearly at ``coords`` (..., 2) = (row, col) px → (..., C).
+
+    Pixel centres are at integers; taps outside the image count as zero (so a coordinate one pixel or more
+    outside the image gives exactly zero, and one on the border row gives half the border value at the
+    half-way point). Differentiable in ``image`` (and, almost everywhere, in ``coords``).
+    """
+    image = jnp.asarray(image)
+    coords = jnp.asarray(coords)
+    _check(image, coords)
+    height, width, channels = image.shape
+    dtype = jnp.result_type(image.dtype, coords.dtype)
+    coords = coords.astype(dtype)
+    # Clamping to [-1, size] changes no value: beyond it both taps of that axis are outside the image
+    # (weight zero either way), and it keeps the int32 conversion below safe for huge or infinite inputs.
+    row = jnp.clip(coords[..., 0], -1.0, float(height))
+    col = jnp.clip(coords[..., 1], -1.0, float(width))
+    row0f = jnp.floor(row)
+    col0f = jnp.floor(col)
+    frac_row = row - row0f
+    frac_col = col - col0f
+    row0 = row0f.astype(jnp.int32)
+    col0 = col0f.astype(jnp.int32)
+    row1 = row0 + 1
+    col1 = col0 + 1
+
+    # Per-axis weights with the validity of each tap folded in.
+    # After the clamp row0 lies in [-1, H] and row1 = row0 + 1 in [0, H + 1] (likewise for columns).
+    w_row0 = jnp.where((row0 >= 0) & (row0 <= height - 1), 1.0 - frac_row, 0.0).astype(dtype)
+    w_row1 = jnp.where(row1 <= height - 1, frac_row, 0.0).astype(dtype)
+    w_col0 = jnp.where((col0 >= 0) & (col0 <= width - 1), 1.0 - frac_col, 0.0).astype(dtype)
+    w_col1 = jnp.where(col1 <= width - 1, frac_col, 0.0).astype(dtype)
+    # Clipped indices: an invalid tap reads some in-bounds pixel and is multiplied by a zero weight.
+    base0 = jnp.clip(row0, 0, height - 1) * width
+    base1 = jnp.clip(row1, 0, height - 1) * width
+    c0 = jnp.clip(col0, 0, width - 1)
+    c1 = jnp.clip(col1, 0, width - 1)
+
+    flat = image.reshape(height * width, channels).astype(dtype)
+    out = _row_gather(flat, base0 + c0) * (w_row0 * w_col0)[..., None]
+    out = out + _row_gather(flat, base0 + c1) * (w_row0 * w_col1)[..., None]
+    out = out + _row_gather(flat, base1 + c0) * (w_row1 * w_col0)[..., None]
+    out = out + _row_gather(flat, base1 + c1) * (w_row1 * w_col1)[..., None]
+    return out
