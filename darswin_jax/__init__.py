@@ -1,0 +1,67 @@
+"""darswin-jax: DarSwin-Unet (WACV 2025) in JAX / Flax NNX.
+
+The geometric core is importable on its own: lens curves, g(θ) sample rings, the polar sample grid, the bilinear
+image gather and the exact k-NN unprojection tables. All are pure, jit-compiled and vmap over a batch of lenses.
+
+    >>> import jax, darswin_jax as dj
+    >>> grid = dj.polar_grid(0.5)                       # (400, 256, 2) px offsets (row, col)
+    >>> polar = jax.vmap(dj.sample_polar)(images, xis)  # (B, 400, 256, 3)
+    >>> tables = jax.vmap(dj.knn_table)(xis)            # (B, 4096, 4) int32
+
+The network lives in `darswin_jax.models`, the data pipeline in `darswin_jax.data`, training and evaluation in
+`darswin_jax.train`.
+"""
+
+from darswin_jax.lens import (
+    RadialLens,
+    UnifiedLens,
+    check_lens,
+    focal_for_fov,
+    unified_angle,
+    unified_radius,
+)
+from darswin_jax.sampling import (
+    G_PAPER,
+    G_PUBLISHED,
+    GParams,
+    g_function,
+    g_objective,
+    polar_grid,
+    ring_angles,
+    ring_radii,
+    sample_gaps,
+    sample_polar,
+    search_g_params,
+    sparsity,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "G_PAPER",
+    "G_PUBLISHED",
+    "GParams",
+    "RadialLens",
+    "UnifiedLens",
+    "check_lens",
+    "focal_for_fov",
+    "g_function",
+    "g_objective",
+    "polar_grid",
+    "ring_angles",
+    "ring_radii",
+    "sample_gaps",
+    "sample_polar",
+    "search_g_params",
+    "sparsity",
+    "unified_angle",
+    "unified_radius",
+]
+
+try:  # The k-NN module and the gather are re-exported once present (the package is built up issue by issue).
+    from darswin_jax.gather import bilinear  # noqa: F401
+    from darswin_jax.knn import knn_table, unproject  # noqa: F401
+
+    __all__ += ["bilinear", "knn_table", "unproject"]
+except ImportError:  # pragma: no cover
+    pass
