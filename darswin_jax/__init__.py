@@ -12,7 +12,13 @@ The network lives in `darswin_jax.models`, the data pipeline in `darswin_jax.dat
 `darswin_jax.train`.
 """
 
-from darswin_jax.lens import (
+import warnings
+
+# `python -m darswin_jax.sampling search` (and the other module commands) run a module that this package has already
+# imported; runpy's warning about that is harmless here.
+warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modules", category=RuntimeWarning)
+
+from darswin_jax.lens import (  # noqa: E402
     RadialLens,
     UnifiedLens,
     check_lens,
@@ -20,7 +26,7 @@ from darswin_jax.lens import (
     unified_angle,
     unified_radius,
 )
-from darswin_jax.sampling import (
+from darswin_jax.sampling import (  # noqa: E402
     G_PAPER,
     G_PUBLISHED,
     GParams,

@@ -40,9 +40,7 @@ def _check_xi(xi) -> None:
         if not np.all(np.isfinite(xi_v)):
             raise ValueError(f"lens parameter xi must be finite, got {xi_v!r}")
         if np.any(xi_v < 0):
-            raise ValueError(
-                f"lens parameter xi must be >= 0 (unified camera model), got {float(np.min(xi_v))}"
-            )
+            raise ValueError(f"lens parameter xi must be >= 0 (unified camera model), got {float(np.min(xi_v))}")
 
 
 def check_lens(xi, fov_deg=DEFAULT_FOV_DEG) -> None:
@@ -59,7 +57,7 @@ def check_lens(xi, fov_deg=DEFAULT_FOV_DEG) -> None:
             raise ValueError(f"field of view must lie in (0, 360) degrees, got {fov_v!r}")
     if xi_v is not None and fov_v is not None:
         margin = np.cos(np.deg2rad(fov_v) / 2) + xi_v
-        if np.any(margin <= 0):
+        if np.any(margin <= 1e-12):  # cos(90°) is 6e-17 in floating point: 180° at ξ = 0 is invalid
             bad = np.argmin(margin)
             raise ValueError(
                 f"a {float(np.broadcast_to(fov_v, margin.shape).flat[bad]):g} deg field of view is beyond the unified "

@@ -48,9 +48,7 @@ G_PARAMS = {"published": G_PUBLISHED, "paper": G_PAPER}
 def _resolve_params(params: GParams | str) -> GParams:
     if isinstance(params, str):
         if params not in G_PARAMS:
-            raise ValueError(
-                f"unknown g constant set {params!r}; choose one of {sorted(G_PARAMS)} or pass GParams"
-            )
+            raise ValueError(f"unknown g constant set {params!r}; choose one of {sorted(G_PARAMS)} or pass GParams")
         return G_PARAMS[params]
     return GParams(*params)
 
@@ -85,9 +83,7 @@ def _torch_linspace_f32(start: float, end: float, steps: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def _ring_angles_np(
-    spacing: str, num_rings: int, fov_deg: float, inverse: str, params: GParams
-) -> np.ndarray:
+def _ring_angles_np(spacing: str, num_rings: int, fov_deg: float, inverse: str, params: GParams) -> np.ndarray:
     theta_max = lens.max_angle(fov_deg)
     # "theta" and "tan": evenly spaced, both ends included; the published code forms the quotient i/(N-1) in float32.
     quotient = (np.arange(num_rings, dtype=np.float32) / np.float32(max(num_rings - 1, 1))).astype(np.float64)
@@ -158,9 +154,7 @@ def ring_angles(
     inverse: for "g", "reference" reproduces the published float32 floor look-up (default); "exact" inverts g exactly.
     params: the g constants (G_PUBLISHED by default, "paper" for the paper's printed set, or any GParams).
     """
-    return jnp.asarray(
-        ring_angles_np(spacing, num_rings=num_rings, fov_deg=fov_deg, inverse=inverse, params=params)
-    )
+    return jnp.asarray(ring_angles_np(spacing, num_rings=num_rings, fov_deg=fov_deg, inverse=inverse, params=params))
 
 
 def ring_radii(
@@ -201,9 +195,7 @@ def _grid_sizes(radius_cuts: int, azimuth_cuts: int, samples_per_patch) -> tuple
     if len(tuple(samples_per_patch)) != 2:
         raise ValueError(f"samples_per_patch must be (radial, azimuthal), got {samples_per_patch!r}")
     n_r, n_a = samples_per_patch
-    _check_counts(
-        radius_cuts=radius_cuts, azimuth_cuts=azimuth_cuts, samples_radial=n_r, samples_azimuthal=n_a
-    )
+    _check_counts(radius_cuts=radius_cuts, azimuth_cuts=azimuth_cuts, samples_radial=n_r, samples_azimuthal=n_a)
     return radius_cuts * n_r, azimuth_cuts * n_a
 
 
@@ -256,9 +248,7 @@ def sample_polar(image, xi, **grid_options) -> jax.Array:
     """
     image = jnp.asarray(image)
     if image.ndim != 3:
-        raise ValueError(
-            f"sample_polar takes one image (H, W, C), got shape {image.shape}; vmap over a batch"
-        )
+        raise ValueError(f"sample_polar takes one image (H, W, C), got shape {image.shape}; vmap over a batch")
     height, width = image.shape[:2]
     if height != width:
         raise ValueError(f"sample_polar needs a square image, got {height}x{width}")
@@ -306,7 +296,9 @@ def g_objective(
     theta_max = lens.max_angle(fov_deg)
     theta, dp_lens = _objective_terms(theta_max, num_theta)
     dp, dq = _g_derivative_parts(theta, theta_max, m, n)
-    dg = lam * b * dp + (1 - lam) * dq
+    # 0 · ∞ (λ = 0 with n < 1 at θ = 0, or λ = 1 with m < 1 at θ_max) is a term that is absent, not NaN.
+    with np.errstate(invalid="ignore"):
+        dg = np.where(lam * b == 0, 0.0, lam * b * dp) + np.where(lam == 1, 0.0, (1 - lam) * dq)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(dg > 0, dp_lens / dg, np.inf)
     return float(ratio[0].max() + ratio[1].max())
@@ -336,9 +328,11 @@ def g_search_grid(b_steps: int = 20) -> dict[str, np.ndarray]:
 def _search_kernel(lam, b, dp, dq, dp_lens):
     # lam [L], b [B], dp [N, T], dq [M, T], dp_lens [2, T] → objective [L, M, N, B].
     def per_lambda(lam_i):
-        dg = (
-            lam_i * b[None, None, :, None] * dp[None, :, None, :] + (1 - lam_i) * dq[:, None, None, :]
-        )  # [M,N,B,T]
+        lam_b = lam_i * b[None, None, :, None]
+        # 0 · ∞ is an absent term, not NaN (see g_objective)
+        p_term = jnp.where(lam_b == 0, 0.0, lam_b * dp[None, :, None, :])
+        q_term = jnp.where(lam_i == 1, 0.0, (1 - lam_i) * dq[:, None, None, :])
+        dg = p_term + q_term  # [M, N, B, T]
         inv = jnp.where(dg > 0, 1.0 / dg, jnp.inf)
         return (inv * dp_lens[0]).max(-1) + (inv * dp_lens[1]).max(-1)
 
@@ -377,9 +371,7 @@ def search_g_params(
         np.float64,
     )
     i = np.unravel_index(np.argmin(obj), obj.shape)
-    best = GParams(
-        float(axes["lam"][i[0]]), float(axes["m"][i[1]]), float(axes["n"][i[2]]), float(axes["b"][i[3]])
-    )
+    best = GParams(float(axes["lam"][i[0]]), float(axes["m"][i[1]]), float(axes["n"][i[2]]), float(axes["b"][i[3]]))
     # Re-score the winner in float64 on a finer θ grid so the reported figure is comparable with g_objective.
     return GSearchResult(best, g_objective(best, fov_deg=fov_deg), obj.shape, obj)
 
@@ -431,9 +423,7 @@ def sparsity(xi, **options) -> jax.Array:
 
 
 def _main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m darswin_jax.sampling", description=__doc__.split("\n")[0]
-    )
+    parser = argparse.ArgumentParser(prog="python -m darswin_jax.sampling", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     search = sub.add_parser("search", help="the paper's exhaustive search for the g constants (eq. 6)")
     search.add_argument(
