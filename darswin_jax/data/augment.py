@@ -1,0 +1,66 @@
+"""Training augmentation on the size² fisheye (SPEC §6), applied identically to image, depth and mask.
+
+The published loader's scheme: with p = 1/2 a rot90 by k ∈ {0..3} followed by a flip along a random axis; else with
+p = 1/2 (1/4 overall) a rotation by an integer angle in [−20°, 19°] (bilinear for RGB, nearest for depth, zero fill);
+else nothing. The unified lens is radially symmetric about the image centre, so every one of these maps the FOV
+circle onto itself and keeps ξ (and the polar grid, hence the k-NN table) valid. A rotation about the optical axis is
+an exact cyclic shift of the azimuth: on the polar grid, rotating by 360°·s/256 is `np.roll(polar, s, axis=1)`
+(`roll_polar`); on the pixel grid only multiples of 90° are exact, other angles resample.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from darswin_jax.data.common import valid_depth
+
+__all__ = ["AUGMENTATIONS", "augment_sample", "rotate_sample", "roll_polar"]
+
+AUGMENTATIONS = ("none", "flip", "published")
+
+
+def rotate_sample(rgb: np.ndarray, depth: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate about the image centre ((S−1)/2, (S−1)/2) by angle_deg (counter-clockwise): RGB bilinear, depth
+    nearest, zero outside."""
+    s = rgb.shape[0]
+    m = cv2.getRotationMatrix2D(((s - 1) / 2.0, (s - 1) / 2.0), float(angle_deg), 1.0)
+    flags = dict(borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    rgb_r = cv2.warpAffine(rgb, m, (s, s), flags=cv2.INTER_LINEAR, **flags)
+    depth_r = cv2.warpAffine(depth, m, (s, s), flags=cv2.INTER_NEAREST, **flags)
+    return rgb_r, depth_r
+
+
+def augment_sample(
+    rng: np.random.Generator, rgb: np.ndarray, depth: np.ndarray, *, mode: str = "published"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Randomly augment one fisheye: rgb (S, S, 3), depth (S, S) (0 where invalid) → (rgb, depth, mask).
+
+    mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring). The mask is
+    recomputed from the augmented depth, like the published loader.
+    """
+    if mode not in AUGMENTATIONS:
+        raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {mode!r}")
+    if mode == "flip":
+        if rng.random() < 0.5:
+            rgb, depth = rgb[:, ::-1], depth[:, ::-1]
+    elif mode == "published":
+        p = rng.random()
+        if p < 0.5:
+            k = int(rng.integers(0, 4))
+            axis = int(rng.integers(0, 2))
+            rgb = np.flip(np.rot90(rgb, k, axes=(0, 1)), axis=axis)
+            depth = np.flip(np.rot90(depth, k, axes=(0, 1)), axis=axis)
+        elif p < 0.75:
+            rgb, depth = rotate_sample(
+                np.ascontiguousarray(rgb), np.ascontiguousarray(depth), float(rng.integers(-20, 20))
+            )
+    rgb = np.ascontiguousarray(rgb)
+    depth = np.ascontiguousarray(depth)
+    mask = valid_depth(depth)
+    return rgb, np.where(mask, depth, 0.0).astype(np.float32), mask
+
+
+def roll_polar(polar: np.ndarray, shift: int) -> np.ndarray:
+    """Rotate a polar image (rings, azimuths, ...) about the optical axis by shift azimuth steps (exact)."""
+    return np.roll(polar, shift, axis=1)

@@ -1,0 +1,303 @@
+"""The training and evaluation loader: panoramas → fisheye batches, deterministic, exactly resumable, prefetched.
+
+Batch b of epoch e holds positions b·B .. b·B + B − 1 of that epoch's order (a seeded permutation of the split when
+shuffling). Every random choice of a sample (ξ, yaw, augmentation) comes from a generator seeded by
+(seed, epoch, position), so the batches do not depend on thread timing, and resuming from `get_state()` replays
+exactly the batches an uninterrupted run would have produced.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import math
+import queue
+import threading
+from typing import Any
+
+import numpy as np
+
+from darswin_jax.data.augment import AUGMENTATIONS, augment_sample
+from darswin_jax.data.bands import draw_xi, resolve_xi_range
+from darswin_jax.data.common import MAX_DEPTH, normalize_rgb
+from darswin_jax.data.fisheye import fisheye_from_panorama
+
+__all__ = ["Loader", "XI_MODES", "render_sample"]
+
+XI_MODES = ("sample", "panorama")
+_STATE_VERSION = 1
+# Salts that keep the per-sample and per-panorama random streams apart.
+_SALT_SAMPLE, _SALT_PANORAMA, _SALT_ORDER = 1, 2, 3
+
+
+def render_sample(
+    source,
+    index: int,
+    xi: float,
+    *,
+    yaw_deg: float = 0.0,
+    rng: np.random.Generator | None = None,
+    augment: str = "none",
+    size: int = 64,
+    render_size: int = 512,
+    fov_deg: float = 175.0,
+    max_depth: float = MAX_DEPTH,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One fisheye sample of panorama `index` of `source`: rgb (S, S, 3) in [0, 1], depth (S, S), mask (S, S)."""
+    rgb, depth = source.load(int(index))
+    try:
+        fish = fisheye_from_panorama(
+            rgb,
+            depth,
+            xi,
+            yaw_deg=yaw_deg,
+            fov_deg=fov_deg,
+            size=size,
+            render_size=render_size,
+            max_depth=max_depth,
+        )
+    except ValueError as err:
+        name = source.names[int(index)] if hasattr(source, "names") else index
+        raise ValueError(f"panorama {name}: {err}") from err
+    if augment != "none":
+        if rng is None:
+            raise ValueError("augmentation needs a random generator")
+        fish = augment_sample(rng, fish[0], fish[1], mode=augment)
+    return fish
+
+
+class Loader:
+    """Iterator of fisheye batches from a panorama source (see `open_source`).
+
+    Each batch is a dict of numpy arrays: image (B, S, S, 3) float32 normalised with the published RGB statistics,
+    depth (B, S, S) float32 metres (0 where invalid), mask (B, S, S) bool, xi (B,) float32.
+
+    Options: split "train" | "test" | "all"; xi_range (lo, hi) or a band name (or band=); xi_mode "sample" (ξ drawn
+    for every sample, the paper) or "panorama" (once per panorama, the published code); random_yaw (uniform in
+    [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published" for train);
+    shuffle (default on for train); drop_last (default True); epochs (None = endless); size / render_size / fov_deg
+    of the fisheye; prefetch (batches queued ahead), workers (threads rendering samples).
+    """
+
+    def __init__(
+        self,
+        source,
+        *,
+        split: str = "train",
+        batch_size: int = 8,
+        xi_range: tuple[float, float] | str | None = None,
+        band: str | None = None,
+        seed: int = 0,
+        xi_mode: str = "sample",
+        random_yaw: bool | None = None,
+        augment: str | None = None,
+        shuffle: bool | None = None,
+        drop_last: bool = True,
+        epochs: int | None = None,
+        size: int = 64,
+        render_size: int = 512,
+        fov_deg: float = 175.0,
+        max_depth: float = MAX_DEPTH,
+        prefetch: int = 4,
+        workers: int = 2,
+    ):
+        if isinstance(xi_range, str):
+            band, xi_range = xi_range, None
+        self.xi_range = resolve_xi_range(band, xi_range)
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        if xi_mode not in XI_MODES:
+            raise ValueError(f"xi_mode must be one of {XI_MODES}, got {xi_mode!r}")
+        train = split == "train"
+        augment = ("published" if train else "none") if augment is None else augment
+        if augment not in AUGMENTATIONS:
+            raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {augment!r}")
+        if epochs is not None and (not isinstance(epochs, (int, np.integer)) or epochs < 1):
+            raise ValueError(f"epochs must be None (endless) or a positive integer, got {epochs!r}")
+        if prefetch < 1 or workers < 1:
+            raise ValueError(f"prefetch and workers must be >= 1, got {prefetch} and {workers}")
+        self.source = source
+        self.split = split
+        self.indices = source.split_indices(split)
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.xi_mode = xi_mode
+        self.random_yaw = train if random_yaw is None else bool(random_yaw)
+        self.augment = augment
+        self.shuffle = train if shuffle is None else bool(shuffle)
+        self.drop_last = bool(drop_last)
+        self.epochs = epochs
+        self.render = dict(
+            size=int(size), render_size=int(render_size), fov_deg=float(fov_deg), max_depth=float(max_depth)
+        )
+        n = len(self.indices)
+        self.steps_per_epoch = n // self.batch_size if self.drop_last else math.ceil(n / self.batch_size)
+        if self.steps_per_epoch == 0:
+            raise ValueError(
+                f"split {split!r} has {n} panoramas, fewer than one batch of {self.batch_size} (drop_last=True)"
+            )
+        self._prefetch = int(prefetch)
+        self._workers = int(workers)
+        self._epoch, self._batch = 0, 0  # position of the next batch handed out
+        self._thread: threading.Thread | None = None
+        self._queue: queue.Queue | None = None
+        self._stop: threading.Event | None = None
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+
+    # --- the deterministic plan ------------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        """Batches per epoch."""
+        return self.steps_per_epoch
+
+    def epoch_order(self, epoch: int) -> np.ndarray:
+        """Panorama indices of `epoch` in visiting order."""
+        if not self.shuffle:
+            return self.indices
+        return np.random.default_rng([self.seed, _SALT_ORDER, epoch]).permutation(self.indices)
+
+    def _panorama_xi(self, index: int) -> float:
+        return float(draw_xi(np.random.default_rng([self.seed, _SALT_PANORAMA, int(index)]), self.xi_range))
+
+    def make_batch(
+        self, epoch: int, batch: int, pool: concurrent.futures.Executor | None = None
+    ) -> dict[str, Any]:
+        """Batch `batch` of epoch `epoch` (pure function of the loader's settings; what iteration yields)."""
+        order = self.epoch_order(epoch)
+        positions = range(batch * self.batch_size, min((batch + 1) * self.batch_size, len(order)))
+        jobs = [self._sample_job(epoch, p, int(order[p])) for p in positions]
+        results = list(pool.map(lambda job: job(), jobs)) if pool is not None else [job() for job in jobs]
+        rgb = np.stack([r[0] for r in results])
+        return {
+            "image": normalize_rgb(rgb),
+            "depth": np.stack([r[1] for r in results]).astype(np.float32),
+            "mask": np.stack([r[2] for r in results]),
+            "xi": np.array([r[3] for r in results], dtype=np.float32),
+        }
+
+    def _sample_job(self, epoch: int, position: int, index: int):
+        rng = np.random.default_rng([self.seed, _SALT_SAMPLE, epoch, position])
+        xi = float(draw_xi(rng, self.xi_range)) if self.xi_mode == "sample" else self._panorama_xi(index)
+        xi = float(np.float32(xi))  # the batch reports float32; render with exactly that value
+        yaw = float(rng.uniform(0.0, 360.0)) if self.random_yaw else 0.0
+
+        def job():
+            out = render_sample(
+                self.source, index, xi, yaw_deg=yaw, rng=rng, augment=self.augment, **self.render
+            )
+            return out + (xi,)
+
+        return job
+
+    # --- state -----------------------------------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """JSON-able position of the next batch (plus the settings it is only valid with)."""
+        return {
+            "version": _STATE_VERSION,
+            "epoch": self._epoch,
+            "batch": self._batch,
+            "seed": self.seed,
+            "batch_size": self.batch_size,
+            "split": self.split,
+            "source": getattr(self.source, "key", None),
+            "xi_range": list(self.xi_range),
+            "xi_mode": self.xi_mode,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Resume at a position from `get_state()`; ValueError when it was saved with other settings."""
+        try:
+            epoch, batch = int(state["epoch"]), int(state["batch"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"not a Loader state (needs integer 'epoch' and 'batch'): {state!r}") from None
+        mine = self.get_state()
+        for key in ("version", "seed", "batch_size", "split", "source", "xi_range", "xi_mode"):
+            if key in state and state[key] != mine[key]:
+                raise ValueError(
+                    f"Loader state was saved with {key}={state[key]!r}, this loader has {key}={mine[key]!r}; "
+                    "resuming would not replay the same batches"
+                )
+        if epoch < 0 or not 0 <= batch <= self.steps_per_epoch:
+            raise ValueError(f"Loader state position out of range: epoch {epoch}, batch {batch}")
+        self._shutdown()
+        self._epoch, self._batch = epoch, batch
+        self._normalise_position()
+
+    def _normalise_position(self) -> None:
+        if self._batch >= self.steps_per_epoch:
+            self._epoch, self._batch = self._epoch + 1, 0
+
+    # --- iteration with a prefetch thread ----------------------------------------------------------------------------
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict[str, Any]:
+        if self.epochs is not None and self._epoch >= self.epochs:
+            raise StopIteration
+        if self._thread is None:
+            self._start()
+        item = self._queue.get()
+        if isinstance(item, BaseException):
+            self._shutdown()
+            raise item
+        epoch, batch, data = item
+        assert (epoch, batch) == (self._epoch, self._batch), "prefetch out of order"
+        self._batch += 1
+        self._normalise_position()
+        return data
+
+    def _start(self) -> None:
+        self._queue = queue.Queue(maxsize=self._prefetch)
+        self._stop = threading.Event()
+        self._pool = concurrent.futures.ThreadPoolExecutor(self._workers, thread_name_prefix="darswin-data")
+        start = (self._epoch, self._batch)
+        self._thread = threading.Thread(
+            target=self._produce,
+            args=(start, self._queue, self._stop, self._pool),
+            daemon=True,
+            name="darswin-prefetch",
+        )
+        self._thread.start()
+
+    def _produce(self, start, out: queue.Queue, stop: threading.Event, pool) -> None:
+        epoch, batch = start
+        try:
+            while not stop.is_set() and (self.epochs is None or epoch < self.epochs):
+                item = (epoch, batch, self.make_batch(epoch, batch, pool))
+                while not stop.is_set():
+                    try:
+                        out.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                batch += 1
+                if batch >= self.steps_per_epoch:
+                    epoch, batch = epoch + 1, 0
+        except BaseException as err:  # handed to the consumer, which re-raises it
+            while not stop.is_set():
+                try:
+                    out.put(err, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+    def _shutdown(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._pool.shutdown(wait=True)
+        self._thread = self._queue = self._stop = self._pool = None
+
+    def close(self) -> None:
+        """Stop the prefetch thread (iteration can restart later from the current position)."""
+        self._shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self._shutdown()
+        except Exception:  # interpreter shutdown
+            pass
