@@ -1,0 +1,186 @@
+"""Model configurations: the published DarSwin-Unet ("paper", SPEC §5) and small variants for CPU work.
+
+Every field can be overridden: ``get_config("small", embed_dim=48, depths=(2, 2, 4, 2))``. The stage geometry
+(token grid, window, shift, relative-bias table sizes) is derived here once, so that the modules, the weight
+converter and the tests share one definition.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+__all__ = ["CONFIGS", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Hyper-parameters of DarSwin-Unet (defaults: the published model "exp1_64", SPEC §5)."""
+
+    embed_dim: int = 96
+    depths: tuple[int, ...] = (2, 2, 18, 2)
+    num_heads: tuple[int, ...] = (3, 6, 12, 24)
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = True
+    # Stochastic depth, linearly from 0 over the encoder blocks; the decoder reuses the encoder's per-stage rates.
+    drop_path_rate: float = 0.2
+    layernorm_eps: float = 1e-5
+    # Configured attention window (radial, azimuth) tokens; rewritten per stage to hold the same token count.
+    window_size: tuple[int, int] = (1, 16)
+    # Polar tokenisation: radius_cuts x azimuth_cuts tokens, each from two strided convs (kernel = stride = patch_kernel).
+    radius_cuts: int = 16
+    azimuth_cuts: int = 64
+    patch_kernel: tuple[int, int] = (5, 2)
+    # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
+    merge_factor: int = 4
+    image_size: int = 64
+    in_chans: int = 3
+    fov_deg: float = 175.0
+    spacing: str = "g"
+    # Output depth = max_depth * sigmoid(logits).
+    max_depth: float = 8.0
+    # The published head BatchNorms use eps = embed_dim and weight init 1.25·sqrt(C) (a bug its checkpoints depend
+    # on; the converter sets them). Our own default is the usual eps with unit weight init.
+    head_bn_eps: float = 1e-5
+    head_bn_init_scale: float = 1.0
+    head_bn_momentum: float = 0.1  # PyTorch convention: running = (1 - m)·running + m·batch
+    # Compute the final expansion only at the samples the k-NN gathers (exactly equal to the full expansion).
+    fused_expansion: bool = True
+    # Rows per tile of the fused expansion's grouped matmul (a speed knob, no effect on the result).
+    fused_tile: int = 64
+    # Classification variant only.
+    num_classes: int = 200
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.depths)
+
+    @property
+    def samples_per_patch(self) -> tuple[int, int]:
+        return (self.patch_kernel[0] ** 2, self.patch_kernel[1] ** 2)
+
+    @property
+    def theta_max(self) -> float:
+        return math.radians(self.fov_deg) / 2
+
+    def stage_dims(self) -> tuple[int, ...]:
+        return tuple(self.embed_dim * 2**i for i in range(self.num_stages))
+
+    def drop_path_rates(self) -> tuple[tuple[float, ...], ...]:
+        """Per-stage tuples of per-block rates: linspace(0, rate, sum(depths)) split by stage (timm convention)."""
+        total = sum(self.depths)
+        rates = [self.drop_path_rate * i / (total - 1) if total > 1 else 0.0 for i in range(total)]
+        out, start = [], 0
+        for d in self.depths:
+            out.append(tuple(rates[start : start + d]))
+            start += d
+        return tuple(out)
+
+    def grid_options(self) -> dict:
+        """Keyword options of `darswin_jax.sampling.polar_grid` / `sample_polar` for this model."""
+        return dict(
+            spacing=self.spacing,
+            radius_cuts=self.radius_cuts,
+            azimuth_cuts=self.azimuth_cuts,
+            samples_per_patch=self.samples_per_patch,
+            fov_deg=self.fov_deg,
+        )
+
+    def validate(self) -> ModelConfig:
+        n = self.num_stages
+        if n < 1:
+            raise ValueError("ModelConfig.depths must name at least one stage")
+        if len(self.num_heads) != n:
+            raise ValueError(f"ModelConfig: depths has {n} stages but num_heads has {len(self.num_heads)}")
+        for i, d in enumerate(self.depths):
+            if d < 2 or d % 2:
+                raise ValueError(
+                    f"ModelConfig.depths[{i}] = {d}: every stage needs an even number of blocks "
+                    "(unshifted/shifted pairs)"
+                )
+        for i, (c, h) in enumerate(zip(self.stage_dims(), self.num_heads, strict=True)):
+            if h < 1 or c % h:
+                raise ValueError(f"ModelConfig: stage {i} has {c} channels, not divisible by num_heads[{i}] = {h}")
+        if self.embed_dim < 2 or self.embed_dim % 2:
+            raise ValueError(f"ModelConfig.embed_dim must be even and >= 2, got {self.embed_dim}")
+        if self.azimuth_cuts % (self.merge_factor ** (n - 1)):
+            raise ValueError(
+                f"ModelConfig: azimuth_cuts={self.azimuth_cuts} must be divisible by "
+                f"merge_factor**(stages-1) = {self.merge_factor ** (n - 1)}"
+            )
+        wr, wa = self.window_size
+        if wr < 1 or wa < 1 or self.radius_cuts % wr or self.azimuth_cuts % wa:
+            raise ValueError(
+                f"ModelConfig.window_size={self.window_size} must divide the token grid "
+                f"({self.radius_cuts}, {self.azimuth_cuts})"
+            )
+        for geo in (stage_geometry(self, i) for i in range(n)):
+            if self.radius_cuts % geo.window[0] or geo.grid[1] % geo.window[1]:
+                raise ValueError(f"ModelConfig: window {geo.window} does not tile the stage grid {geo.grid}")
+        if not 0.0 <= self.drop_path_rate < 1.0:
+            raise ValueError(f"ModelConfig.drop_path_rate must be in [0, 1), got {self.drop_path_rate}")
+        if self.fused_tile < 1:
+            raise ValueError(f"ModelConfig.fused_tile must be >= 1, got {self.fused_tile}")
+        return self
+
+
+class StageGeometry(NamedTuple):
+    """Static layout of one Swin stage (the same for the encoder stage and its mirrored decoder stage)."""
+
+    grid: tuple[int, int]  # token grid (radial, azimuth)
+    dim: int
+    heads: int
+    window: tuple[int, int]  # effective window (radial, azimuth); always window_size[0]*window_size[1] tokens
+    shift: tuple[int, int]  # cyclic shift of the odd blocks
+    rows_azimuth: int  # rows of the azimuth bias tables a_p, b_p
+    rows_radial: int  # rows of the radial bias tables a_r, b_r
+
+
+def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
+    """Token grid, window, shift and bias-table sizes of encoder stage `stage` (published rules, SPEC §5)."""
+    height = config.radius_cuts
+    width = config.azimuth_cuts // config.merge_factor**stage
+    wr, wa = config.window_size
+    if width < wa:  # the window keeps its token count: (wr·s, wa/s) with s = wa / width
+        scale = wa // width
+        window = (wr * scale, wa // scale)
+    else:
+        window = (wr, wa)
+    # The published shift rule reads the configured (unadjusted) window.
+    shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
+    rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1
+    rows_radial = 2 * window[0] - 1
+    return StageGeometry(
+        grid=(height, width),
+        dim=config.embed_dim * 2**stage,
+        heads=config.num_heads[stage],
+        window=window,
+        shift=shift,
+        rows_azimuth=rows_azimuth,
+        rows_radial=rows_radial,
+    )
+
+
+CONFIGS: dict[str, ModelConfig] = {
+    # SPEC §5, the published exp1_64 model: 84,406,272 parameters.
+    "paper": ModelConfig(),
+    # The golden model_small.npz sizes (C = 32, 2 blocks per stage, head dim 32).
+    "small": ModelConfig(embed_dim=32, depths=(2, 2, 2, 2), num_heads=(1, 2, 4, 8), drop_path_rate=0.1),
+    # Smallest useful network for tests and smoke runs.
+    "tiny": ModelConfig(embed_dim=16, depths=(2, 2, 2, 2), num_heads=(1, 1, 2, 4), drop_path_rate=0.1),
+}
+
+
+def get_config(name: str = "tiny", **overrides) -> ModelConfig:
+    """The named configuration ("paper", "small", "tiny") with any field overridden; validated."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown model config {name!r}; choose one of {sorted(CONFIGS)}")
+    fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown ModelConfig field(s) {unknown}; known fields: {sorted(fields)}")
+    for key in ("depths", "num_heads", "window_size", "patch_kernel"):
+        if key in overrides:
+            overrides[key] = tuple(int(v) for v in overrides[key])
+    return dataclasses.replace(CONFIGS[name], **overrides).validate()

@@ -1,0 +1,390 @@
+"""DarSwin-Unet (SPEC §5): polar patch embedding, Swin encoder/decoder, final expansion, k-NN unprojection, head.
+
+    model = DarSwinUnet(get_config("paper"), rngs=nnx.Rngs(params=0, dropout=1))
+    depth = model(image, xi, knn_idx)   # (B, 64, 64, 3) normalised, (B,), (B, 4096, k) int32 → (B, 64, 64) m
+
+ξ and the k-NN table are call inputs (never Python constants), so one compile serves every lens. The lens
+enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) and the k-NN table.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from darswin_jax import sampling
+from darswin_jax.models.config import ModelConfig, stage_geometry
+from darswin_jax.models.layers import BatchNorm, conv_uniform, kaiming_normal, layer_norm, trunc_normal
+from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
+
+__all__ = [
+    "DarSwinEncoder",
+    "DarSwinUnet",
+    "FinalExpansion",
+    "PatchEmbed",
+    "ResidualHead",
+    "unproject",
+]
+
+
+class _Dense(nnx.Module):
+    """Linear layer, kernel (in, out), trunc-normal(0.02) init and zero bias (the published `_init_weights`)."""
+
+    def __init__(self, din: int, dout: int, *, use_bias: bool, rngs: nnx.Rngs):
+        self.kernel = nnx.Param(trunc_normal(rngs.params(), (din, dout)))
+        self.bias = nnx.Param(jnp.zeros((dout,), jnp.float32)) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = x @ self.kernel[...]
+        return y if self.bias is None else y + self.bias[...]
+
+
+class _LayerNorm(nnx.Module):
+    def __init__(self, dim: int, *, eps: float):
+        self.eps = eps
+        self.scale = nnx.Param(jnp.ones((dim,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return layer_norm(x, self.scale[...], self.bias[...], self.eps)
+
+
+def _strided_patch_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """Conv, kernel = stride: x (B, H, W, Cin), kernel (kh, kw, Cin, Cout) → (B, H/kh, W/kw, Cout)."""
+    b, h, w, cin = x.shape
+    kh, kw = kernel.shape[:2]
+    x = x.reshape(b, h // kh, kh, w // kw, kw, cin)
+    return jnp.einsum("bpaqci,acio->bpqo", x, kernel) + bias
+
+
+def _strided_patch_conv_transpose(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """Transposed conv with kernel = stride: x (B, H, W, Cin), kernel (kh, kw, Cin, Cout) → (B, H·kh, W·kw, Cout)."""
+    b, h, w, _ = x.shape
+    kh, kw, _, cout = kernel.shape
+    y = jnp.einsum("bpqi,acio->bpaqco", x, kernel) + bias
+    return y.reshape(b, h * kh, w * kw, cout)
+
+
+class PatchEmbed(nnx.Module):
+    """Radial patch embedding: two convs kernel = stride = patch_kernel on the polar sample image, then LayerNorm.
+
+    polar (B, rings, azimuths, Cin) → tokens (B, radius_cuts · azimuth_cuts, C), token index p · azimuth_cuts + q.
+    """
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        kh, kw = config.patch_kernel
+        c, cin = config.embed_dim, config.in_chans
+        self.proj1_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, cin, c), cin * kh * kw))
+        self.proj1_bias = nnx.Param(conv_uniform(rngs.params(), (c,), cin * kh * kw))
+        self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), c * kh * kw))
+        self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
+        self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+
+    def __call__(self, polar: jax.Array) -> jax.Array:
+        x = _strided_patch_conv(polar, self.proj1_kernel[...], self.proj1_bias[...])
+        x = _strided_patch_conv(x, self.proj2_kernel[...], self.proj2_bias[...])
+        b, h, w, c = x.shape
+        return self.norm(x.reshape(b, h * w, c))
+
+
+class DarSwinEncoder(nnx.Module):
+    """Polar sampling + patch embedding + the Swin encoder stages with azimuth patch merging between them.
+
+    Call (image (B, S, S, Cin), xi (B,)) → (final tokens (B, H·W_last, C_last), skips), where skips[i] is the
+    input of encoder stage i (skips[0] = the patch embedding).
+    """
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        config.validate()
+        self.config = config
+        self.patch_embed = PatchEmbed(config, rngs=rngs)
+        rates = config.drop_path_rates()
+        self.stages = nnx.List(
+            [
+                SwinStage(
+                    stage_geometry(config, i),
+                    config.depths[i],
+                    mlp_ratio=config.mlp_ratio,
+                    qkv_bias=config.qkv_bias,
+                    drop_rates=rates[i],
+                    layernorm_eps=config.layernorm_eps,
+                    radius_cuts=config.radius_cuts,
+                    theta_max=config.theta_max,
+                    rngs=rngs,
+                )
+                for i in range(config.num_stages)
+            ]
+        )
+        self.merges = nnx.List(
+            [
+                PatchMerging(
+                    stage_geometry(config, i).dim,
+                    factor=config.merge_factor,
+                    layernorm_eps=config.layernorm_eps,
+                    rngs=rngs,
+                )
+                for i in range(config.num_stages - 1)
+            ]
+        )
+
+    def sample(self, image: jax.Array, xi: jax.Array) -> jax.Array:
+        """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens ξ."""
+        opts = self.config.grid_options()
+        return jax.vmap(lambda im, x: sampling.sample_polar(im, x, **opts))(image, xi)
+
+    def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
+        x = self.patch_embed(self.sample(image, xi))
+        if intermediates is not None:
+            intermediates["after_patch_embed"] = x
+        skips = []
+        for i, stage in enumerate(self.stages):
+            skips.append(x)
+            x = stage(x)
+            if i < len(self.merges):
+                x = self.merges[i](x)
+            if intermediates is not None:
+                intermediates[f"encoder_stage{i}"] = x
+        return x, skips
+
+
+def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
+    """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
+
+    Written as k separate gathers added together (a gather + small-axis mean is very slow on XLA:CPU).
+    Out-of-range indices are clipped (the model validates the table shape, not its values, under jit).
+    """
+    k = table.shape[-1]
+
+    def one(f, t):
+        out = f.at[t[:, 0]].get(mode="clip")
+        for j in range(1, k):
+            out = out + f.at[t[:, j]].get(mode="clip")
+        return out * (1.0 / k)
+
+    return jax.vmap(one)(features, table)
+
+
+class FinalExpansion(nnx.Module):
+    """Two transposed convs kernel = stride = patch_kernel (tokens → polar samples), then LayerNorm, then the k-NN.
+
+    Each sample (i, k) is an affine function of its token (i // 25, k // 4): W_s·x + c_s with sub-position
+    s = (i % 25)·4 + k % 4 and W_s = W_n[(i//5)%5, (k//2)%2] @ W_m[i%5, k%2]. `fused` computes only the samples
+    the k-NN table gathers (grouped by s into tiles, one matmul per tile); `full` builds the whole
+    (B, 400, 256, C) tensor as the published model does. Both give the same (B, P, C) result.
+    """
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        kh, kw = config.patch_kernel
+        c = config.embed_dim
+        self.config = config
+        fan_in = c * kh * kw
+        self.n_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), fan_in))
+        self.n_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
+        self.m_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), fan_in))
+        self.m_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
+        self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+
+    def full_samples(self, tokens: jax.Array) -> jax.Array:
+        """tokens (B, H·W, C) → every sample after the LayerNorm, (B, rings · azimuths, C)."""
+        cfg = self.config
+        b, _, c = tokens.shape
+        x = tokens.reshape(b, cfg.radius_cuts, cfg.azimuth_cuts, c)
+        x = _strided_patch_conv_transpose(x, self.n_kernel[...], self.n_bias[...])
+        x = _strided_patch_conv_transpose(x, self.m_kernel[...], self.m_bias[...])
+        return self.norm(x.reshape(b, -1, c))
+
+    def full(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
+        return unproject(self.full_samples(tokens), table)
+
+    def composite(self) -> tuple[jax.Array, jax.Array]:
+        """Per sub-position affine maps: weights (S, C, C) and offsets (S, C), S = 25 · 4 sub-positions."""
+        (kh, kw), c = self.config.patch_kernel, self.config.embed_dim
+        wn, wm = self.n_kernel[...], self.m_kernel[...]
+        # sub-position (a, a2, b, b2): radial sub-index 5a + a2, azimuth sub-index 2b + b2.
+        weights = jnp.einsum("abio,cdoj->acbdij", wn, wm).reshape(kh * kh * kw * kw, c, c)
+        offsets = jnp.einsum("o,cdoj->cdj", self.n_bias[...], wm) + self.m_bias[...]  # [a2, b2, C]
+        offsets = jnp.broadcast_to(offsets[None, :, None], (kh, kh, kw, kw, c)).reshape(-1, c)
+        return weights, offsets
+
+    def fused(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
+        """Only the gathered samples: tokens (B, H·W, C), table (B, P, k) → (B, P, C)."""
+        cfg = self.config
+        b, length, c = tokens.shape
+        _, pixels, k = table.shape
+        sub_r, sub_a = cfg.samples_per_patch
+        num_az = cfg.azimuth_cuts * sub_a
+        num_sub = sub_r * sub_a
+        tile = cfg.fused_tile
+
+        n = jnp.clip(table.reshape(-1), 0, cfg.radius_cuts * sub_r * num_az - 1)
+        ring, az = n // num_az, n % num_az
+        token = (ring // sub_r) * cfg.azimuth_cuts + az // sub_a
+        token = token + (jnp.arange(b, dtype=n.dtype) * length).repeat(pixels * k)
+        sub = (ring % sub_r) * sub_a + az % sub_a
+        count = sub.shape[0]
+
+        # Group the (pixel, neighbour) pairs by sub-position; each group is padded to whole tiles.
+        order = jnp.argsort(sub, stable=True)
+        sub_sorted = sub[order]
+        sizes = jnp.bincount(sub, length=num_sub)
+        group_tiles = (sizes + tile - 1) // tile
+        tile_end = jnp.cumsum(group_tiles)
+        first_row = (tile_end - group_tiles) * tile
+        first_pair = jnp.cumsum(sizes) - sizes
+        row_sorted = first_row[sub_sorted] + (jnp.arange(count) - first_pair[sub_sorted])
+        num_tiles = -(-count // tile) + num_sub  # static bound on sum(ceil(size / tile))
+        tile_sub = jnp.minimum(jnp.searchsorted(tile_end, jnp.arange(num_tiles), side="right"), num_sub - 1)
+        row_token = jnp.zeros((num_tiles * tile,), token.dtype).at[row_sorted].set(token[order])
+        row_of_pair = jnp.zeros((count,), row_sorted.dtype).at[order].set(row_sorted)
+
+        weights, offsets = self.composite()
+        x = tokens.reshape(b * length, c).at[row_token].get(mode="promise_in_bounds")
+        x = x.reshape(num_tiles, tile, c)
+        y = jnp.einsum("ntc,ncd->ntd", x, weights[tile_sub]) + offsets[tile_sub][:, None, :]
+        y = self.norm(y).reshape(num_tiles * tile, c)
+        rows = row_of_pair.reshape(b * pixels, k)
+        out = y.at[rows[:, 0]].get(mode="promise_in_bounds")
+        for j in range(1, k):
+            out = out + y.at[rows[:, j]].get(mode="promise_in_bounds")
+        return (out * (1.0 / k)).reshape(b, pixels, c)
+
+    def __call__(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
+        return self.fused(tokens, table) if self.config.fused_expansion else self.full(tokens, table)
+
+
+def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    y = jax.lax.conv_general_dilated(
+        x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    return y + bias
+
+
+class ResidualHead(nnx.Module):
+    """The published head (UDnCNN, D = 2): h = ReLU(conv0 x); h = ReLU(BN0(conv1 h)); h = ReLU(BN1(conv2 h));
+    y = x + conv3 h; logits = conv1x1(y) (no bias). x (B, S, S, C) → logits (B, S, S)."""
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        c = config.embed_dim
+        fan_in = 9 * c
+        for i in range(4):
+            init = kaiming_normal if i < 3 else conv_uniform
+            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (3, 3, c, c), fan_in)))
+            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), fan_in)))
+        bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
+        self.bn0 = BatchNorm(c, **bn)
+        self.bn1 = BatchNorm(c, **bn)
+        self.final = nnx.Param(conv_uniform(rngs.params(), (c, 1), c))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        h = jax.nn.relu(_conv3x3(x, self.conv0_kernel[...], self.conv0_bias[...]))
+        h = jax.nn.relu(self.bn0(_conv3x3(h, self.conv1_kernel[...], self.conv1_bias[...])))
+        h = jax.nn.relu(self.bn1(_conv3x3(h, self.conv2_kernel[...], self.conv2_bias[...])))
+        y = x + _conv3x3(h, self.conv3_kernel[...], self.conv3_bias[...])
+        return (y @ self.final[...])[..., 0]
+
+
+class DarSwinUnet(nnx.Module):
+    """The published DarSwin-Unet. Call (image, xi, knn_idx) → depth (B, S, S) in (0, max_depth) metres.
+
+    image (B, S, S, Cin) float32 normalised, xi (B,) float, knn_idx (B, S², k) int32 flat sample indices
+    (ring · azimuths + azimuth). `.train()` / `.eval()` switch drop path and BatchNorm.
+    """
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        config.validate()
+        self.config = config
+        self.encoder = DarSwinEncoder(config, rngs=rngs)
+        n = config.num_stages
+        geos = [stage_geometry(config, i) for i in range(n)]
+        rates = config.drop_path_rates()
+        eps = config.layernorm_eps
+        self.norm = _LayerNorm(geos[-1].dim, eps=eps)
+        # Decoder step j = 1..n-1 works at the resolution of encoder stage s = n-1-j.
+        self.expands = nnx.List(
+            [PatchExpanding(geos[n - 1 - j].dim, factor=config.merge_factor, layernorm_eps=eps, rngs=rngs)
+             for j in range(n - 1)]
+        )  # fmt: skip
+        self.concat_linears = nnx.List(
+            [_Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
+        )
+        self.decoder_stages = nnx.List(
+            [
+                SwinStage(
+                    geos[n - 1 - j],
+                    config.depths[n - 1 - j],
+                    mlp_ratio=config.mlp_ratio,
+                    qkv_bias=config.qkv_bias,
+                    drop_rates=rates[n - 1 - j],
+                    layernorm_eps=eps,
+                    radius_cuts=config.radius_cuts,
+                    theta_max=config.theta_max,
+                    rngs=rngs,
+                )
+                for j in range(1, n)
+            ]
+        )
+        self.norm_up = _LayerNorm(config.embed_dim, eps=eps)
+        self.expansion = FinalExpansion(config, rngs=rngs)
+        self.head = ResidualHead(config, rngs=rngs)
+
+    def _check_inputs(self, image, xi, knn_idx) -> None:
+        cfg = self.config
+        size = cfg.image_size
+        if image.ndim != 4 or image.shape[1:] != (size, size, cfg.in_chans):
+            raise ValueError(
+                f"DarSwinUnet: image must have shape (B, {size}, {size}, {cfg.in_chans}), got {tuple(image.shape)}"
+            )
+        batch = image.shape[0]
+        if xi.shape != (batch,):
+            raise ValueError(f"DarSwinUnet: xi must have shape ({batch},), got {tuple(xi.shape)}")
+        if knn_idx.ndim != 3 or knn_idx.shape[:2] != (batch, size * size) or knn_idx.shape[2] < 1:
+            raise ValueError(
+                f"DarSwinUnet: knn_idx must have shape ({batch}, {size * size}, k), got {tuple(knn_idx.shape)}"
+            )
+        if not jnp.issubdtype(knn_idx.dtype, jnp.integer):
+            raise ValueError(f"DarSwinUnet: knn_idx must be an integer array, got dtype {knn_idx.dtype}")
+
+    def decode(self, x: jax.Array, skips: list[jax.Array], *, intermediates: dict | None = None) -> jax.Array:
+        """Bottleneck tokens (B, H·W_last, C_last) and encoder skips → decoder tokens (B, H·W_0, C) after norm_up."""
+        n = self.config.num_stages
+        x = self.expands[0](x)
+        if intermediates is not None:
+            intermediates["decoder_stage0"] = x
+        for j in range(1, n):
+            x = self.concat_linears[j - 1](jnp.concatenate([x, skips[n - 1 - j]], axis=-1))
+            if intermediates is not None:
+                intermediates[f"decoder_concat_linear{j}"] = x
+            x = self.decoder_stages[j - 1](x)
+            if j < n - 1:
+                x = self.expands[j](x)
+            if intermediates is not None:
+                intermediates[f"decoder_stage{j}"] = x
+        return self.norm_up(x)
+
+    def __call__(
+        self, image: jax.Array, xi: jax.Array, knn_idx: jax.Array, *, intermediates: dict | None = None
+    ) -> jax.Array:
+        image, xi, knn_idx = jnp.asarray(image), jnp.asarray(xi), jnp.asarray(knn_idx)
+        self._check_inputs(image, xi, knn_idx)
+        x, skips = self.encoder(image, xi, intermediates=intermediates)
+        x = self.norm(x)
+        if intermediates is not None:
+            intermediates["bottleneck"] = x
+        x = self.decode(x, skips, intermediates=intermediates)
+        feats = self.expansion(x, knn_idx)  # [B, S², C]
+        size = self.config.image_size
+        feats = feats.reshape(feats.shape[0], size, size, -1)
+        if intermediates is not None:
+            intermediates["after_knn"] = feats
+        logits = self.head(feats)
+        if intermediates is not None:
+            intermediates["logits"] = logits
+        return self.config.max_depth * jax.nn.sigmoid(logits)
+
+
+def count_params(model: nnx.Module) -> int:
+    """Number of trainable scalars (nnx.Param) of a model."""
+    return sum(math.prod(v.shape) for v in jax.tree.leaves(nnx.state(model, nnx.Param)))
