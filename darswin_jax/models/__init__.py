@@ -1,7 +1,13 @@
 """The DarSwin-Unet network (SPEC §5), its classification variant, configurations and weight conversion."""
 
 from darswin_jax.models.config import CONFIGS, ModelConfig, StageGeometry, get_config, stage_geometry
-from darswin_jax.models.darswin_unet import DarSwinEncoder, DarSwinUnet, FinalExpansion, count_params, unproject
+from darswin_jax.models.darswin_unet import (
+    DarSwinEncoder,
+    DarSwinUnet,
+    FinalExpansion,
+    count_params,
+    unproject,
+)
 
 __all__ = [
     "CONFIGS",

@@ -28,7 +28,7 @@ class ModelConfig:
     layernorm_eps: float = 1e-5
     # Configured attention window (radial, azimuth) tokens; rewritten per stage to hold the same token count.
     window_size: tuple[int, int] = (1, 16)
-    # Polar tokenisation: radius_cuts x azimuth_cuts tokens, each from two strided convs (kernel = stride = patch_kernel).
+    # Polar tokens: radius_cuts x azimuth_cuts, each from two strided convs (kernel = stride = patch_kernel).
     radius_cuts: int = 16
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
@@ -101,7 +101,9 @@ class ModelConfig:
                 )
         for i, (c, h) in enumerate(zip(self.stage_dims(), self.num_heads, strict=True)):
             if h < 1 or c % h:
-                raise ValueError(f"ModelConfig: stage {i} has {c} channels, not divisible by num_heads[{i}] = {h}")
+                raise ValueError(
+                    f"ModelConfig: stage {i} has {c} channels, not divisible by num_heads[{i}] = {h}"
+                )
         if self.embed_dim < 2 or self.embed_dim % 2:
             raise ValueError(f"ModelConfig.embed_dim must be even and >= 2, got {self.embed_dim}")
         if self.azimuth_cuts % (self.merge_factor ** (n - 1)):

@@ -273,7 +273,9 @@ class ResidualHead(nnx.Module):
             init = kaiming_normal if i < 3 else conv_uniform
             setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (3, 3, c, c), fan_in)))
             setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), fan_in)))
-        bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
+        bn = dict(
+            eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale
+        )
         self.bn0 = BatchNorm(c, **bn)
         self.bn1 = BatchNorm(c, **bn)
         self.final = nnx.Param(conv_uniform(rngs.params(), (c, 1), c))
@@ -308,7 +310,10 @@ class DarSwinUnet(nnx.Module):
              for j in range(n - 1)]
         )  # fmt: skip
         self.concat_linears = nnx.List(
-            [_Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
+            [
+                _Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs)
+                for j in range(1, n)
+            ]
         )
         self.decoder_stages = nnx.List(
             [
@@ -362,7 +367,10 @@ class DarSwinUnet(nnx.Module):
                 x = self.expands[j](x)
             if intermediates is not None:
                 intermediates[f"decoder_stage{j}"] = x
-        return self.norm_up(x)
+        x = self.norm_up(x)
+        if intermediates is not None:
+            intermediates["decoder_output"] = x
+        return x
 
     def __call__(
         self, image: jax.Array, xi: jax.Array, knn_idx: jax.Array, *, intermediates: dict | None = None

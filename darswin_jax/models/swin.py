@@ -85,7 +85,12 @@ def _offset_tables(geo: StageGeometry, radius_cuts: int, theta_max: float):
 
 
 def relative_bias_tables(
-    tables: dict[str, jax.Array], geo: StageGeometry, *, radius_cuts: int, theta_max: float, dead: bool = False
+    tables: dict[str, jax.Array],
+    geo: StageGeometry,
+    *,
+    radius_cuts: int,
+    theta_max: float,
+    dead: bool = False,
 ) -> jax.Array:
     """Angular relative position bias (heads, T, T) from one block's tables a_p, b_p (azimuth), a_r, b_r (radial).
 
@@ -237,6 +242,11 @@ class SwinStage(nnx.Module):
             h = drop_path(h, rate, jax.random.fold_in(key, 1))
         return x + h
 
+    def block(self, x: jax.Array, index: int) -> jax.Array:
+        """Block `index` alone (no drop path): x (B, H·W, C) → (B, H·W, C). For inspection and tests."""
+        p = jax.tree.map(lambda a: a[index], self.block_params())
+        return self._block(x, p, shifted=bool(index % 2), rate=0.0, key=None)
+
     def __call__(self, x: jax.Array) -> jax.Array:
         params = self.block_params()
         pairs = jax.tree.map(lambda a: a.reshape(self.depth // 2, 2, *a.shape[1:]), params)
@@ -294,4 +304,3 @@ class PatchExpanding(nnx.Module):
         b, length, c = x.shape
         x = (x @ self.expand[...]).reshape(b, length * self.factor, 2 * c // self.factor)
         return layer_norm(x, self.norm_scale[...], self.norm_bias[...], self.eps)
-
