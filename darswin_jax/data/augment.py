@@ -4,8 +4,8 @@ The published loader's scheme: with p = 1/2 a rot90 by k ∈ {0..3} followed by 
 p = 1/2 (1/4 overall) a rotation by an integer angle in [−20°, 19°] (bilinear for RGB, nearest for depth, zero fill);
 else nothing. The unified lens is radially symmetric about the image centre, so every one of these maps the FOV
 circle onto itself and keeps ξ (and the polar grid, hence the k-NN table) valid. A rotation about the optical axis is
-an exact cyclic shift of the azimuth: on the polar grid, rotating by 360°·s/256 is `np.roll(polar, s, axis=1)`
-(`roll_polar`); on the pixel grid only multiples of 90° are exact, other angles resample.
+an exact cyclic shift of the azimuth: on the polar grid, a counter-clockwise turn by 360°·s/256 is
+`np.roll(polar, s, axis=1)` (`roll_polar`); on the pixel grid only multiples of 90° are exact, other angles resample.
 """
 
 from __future__ import annotations
@@ -32,12 +32,18 @@ def rotate_sample(rgb: np.ndarray, depth: np.ndarray, angle_deg: float) -> tuple
 
 
 def augment_sample(
-    rng: np.random.Generator, rgb: np.ndarray, depth: np.ndarray, *, mode: str = "published"
+    rng: np.random.Generator,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    *,
+    mode: str = "published",
+    inside: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Randomly augment one fisheye: rgb (S, S, 3), depth (S, S) (0 where invalid) → (rgb, depth, mask).
 
     mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring). The mask is
-    recomputed from the augmented depth, like the published loader.
+    recomputed from the augmented depth, like the published loader. `inside` (S, S) bool, the FOV circle (see
+    `fisheye.fov_mask`), zeroes what a small rotation resamples into the pixels outside it (a rim of about one pixel).
     """
     if mode not in AUGMENTATIONS:
         raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {mode!r}")
@@ -57,10 +63,17 @@ def augment_sample(
             )
     rgb = np.ascontiguousarray(rgb)
     depth = np.ascontiguousarray(depth)
+    if inside is not None:
+        rgb = np.where(inside[..., None], rgb, 0).astype(rgb.dtype)
+        depth = np.where(inside, depth, 0).astype(depth.dtype)
     mask = valid_depth(depth)
     return rgb, np.where(mask, depth, 0.0).astype(np.float32), mask
 
 
 def roll_polar(polar: np.ndarray, shift: int) -> np.ndarray:
-    """Rotate a polar image (rings, azimuths, ...) about the optical axis by shift azimuth steps (exact)."""
+    """Rotate a polar image (rings, azimuths, ...) about the optical axis by `shift` azimuth steps (exact).
+
+    With the sample grid of SPEC §3 (φ = 0 down, φ = 90° right), roll_polar(polar(img), s) is the polar image of img
+    turned counter-clockwise (as displayed) by 360°·s/N_φ: s = 64 of 256 is np.rot90(img).
+    """
     return np.roll(polar, shift, axis=1)

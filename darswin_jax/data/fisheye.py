@@ -24,7 +24,14 @@ import numpy as np
 from darswin_jax import lens
 from darswin_jax.data.common import MAX_DEPTH, valid_depth
 
-__all__ = ["fisheye_from_panorama", "fisheye_rays", "panorama_rays", "panorama_lookup", "unified_angle_np"]
+__all__ = [
+    "fisheye_from_panorama",
+    "fisheye_rays",
+    "fov_mask",
+    "panorama_rays",
+    "panorama_lookup",
+    "unified_angle_np",
+]
 
 
 def unified_angle_np(radius: np.ndarray, xi: float, focal: float) -> np.ndarray:
@@ -101,6 +108,17 @@ def fisheye_rays(
     rays, inside = _camera_rays(float(xi), float(fov_deg), int(size), "closed")
     rot = _rotation(yaw_deg, pitch_deg, roll_deg)
     return rays @ rot.T, inside.copy()
+
+
+def fov_mask(size: int = 64, render_size: int = 512) -> np.ndarray:
+    """(size, size) bool: the output pixels whose depth comes from inside the FOV circle (ξ-independent).
+
+    Depth is read at the render pixel under each output pixel's centre (see `fisheye_from_panorama`), so this is that
+    render pixel's r <= 1 on the render's linspace(−1, 1, render_size) grid.
+    """
+    idx = np.minimum(np.floor((np.arange(size) + 0.5) * render_size / size).astype(np.int64), render_size - 1)
+    t = np.linspace(-1.0, 1.0, render_size)[idx] if render_size != size else np.linspace(-1.0, 1.0, size)
+    return np.hypot(t[:, None], t[None, :]) <= 1.0
 
 
 def panorama_rays(height: int, width: int) -> np.ndarray:

@@ -19,7 +19,7 @@ import numpy as np
 from darswin_jax.data.augment import AUGMENTATIONS, augment_sample
 from darswin_jax.data.bands import draw_xi, resolve_xi_range
 from darswin_jax.data.common import MAX_DEPTH, normalize_rgb
-from darswin_jax.data.fisheye import fisheye_from_panorama
+from darswin_jax.data.fisheye import fisheye_from_panorama, fov_mask
 
 __all__ = ["Loader", "XI_MODES", "render_sample"]
 
@@ -61,7 +61,7 @@ def render_sample(
     if augment != "none":
         if rng is None:
             raise ValueError("augmentation needs a random generator")
-        fish = augment_sample(rng, fish[0], fish[1], mode=augment)
+        fish = augment_sample(rng, fish[0], fish[1], mode=augment, inside=fov_mask(size, render_size))
     return fish
 
 

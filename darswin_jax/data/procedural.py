@@ -127,6 +127,8 @@ def scene_from_seed(seed: int | tuple[int, ...]) -> Scene:
 
     def free_spot(half_x: float, half_z: float, margin: float = 0.35) -> tuple[float, float] | None:
         # A floor position inside the room whose footprint keeps `margin` from the camera.
+        if lo[0] + half_x >= hi[0] - half_x or lo[2] + half_z >= hi[2] - half_z:
+            return None  # does not fit in this room
         for _ in range(20):
             x = rng.uniform(lo[0] + half_x, hi[0] - half_x)
             z = rng.uniform(lo[2] + half_z, hi[2] - half_z)

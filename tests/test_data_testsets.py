@@ -1,0 +1,63 @@
+"""Fixed-ξ test sets: contents equal the plain warp at yaw 0, cached on disk and identical on reload."""
+
+import numpy as np
+import pytest
+
+from darswin_jax.data import RGB_MEAN, RGB_STD, ProceduralSource, fisheye_from_panorama
+from darswin_jax.data import test_set as build_test_set
+from darswin_jax.data import test_sets as build_test_sets
+from darswin_jax.data.floor import depth_metrics, image_blind_floor
+
+OPTS = dict(size=16, render_size=32)
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    return ProceduralSource(14, height=16, cache=tmp_path_factory.mktemp("cache"), progress=False)
+
+
+def test_contents_and_cache(source, tmp_path):
+    ts = build_test_set(source, 0.45, cache=tmp_path, **OPTS)
+    idx = source.split_indices("test")
+    np.testing.assert_array_equal(ts["index"], idx)
+    assert set(ts) == {"image", "depth", "mask", "xi", "index"}
+    assert ts["image"].shape == (len(idx), 16, 16, 3) and np.all(ts["xi"] == np.float32(0.45))
+    for j, i in enumerate(idx):
+        rgb, depth, mask = fisheye_from_panorama(*source.load(int(i)), float(np.float32(0.45)), **OPTS)
+        np.testing.assert_allclose(ts["image"][j], (rgb - RGB_MEAN) / RGB_STD, atol=1e-6)
+        np.testing.assert_array_equal(ts["depth"][j], depth)
+        np.testing.assert_array_equal(ts["mask"][j], mask)
+    files = list((tmp_path / "testsets").iterdir())
+    assert len(files) == 1
+    files[0].write_bytes(files[0].read_bytes())  # reload path: same bytes, same arrays
+    again = build_test_set(source, 0.45, cache=tmp_path, **OPTS)
+    for k in ts:
+        np.testing.assert_array_equal(again[k], ts[k])
+    # the cache key includes the settings: another size is a new file
+    build_test_set(source, 0.45, cache=tmp_path, size=8, render_size=32)
+    assert len(list((tmp_path / "testsets").iterdir())) == 2
+
+
+def test_all_sets(source, tmp_path):
+    sets = build_test_sets(source, (0.0, 0.5, 1.0), cache=tmp_path, progress=False, **OPTS)
+    assert sorted(sets) == [0.0, 0.5, 1.0]
+    assert not np.array_equal(sets[0.0]["image"], sets[1.0]["image"])
+    with pytest.raises(ValueError, match="xi"):
+        build_test_set(source, -0.2, cache=tmp_path, **OPTS)
+
+
+def test_local_metrics_on_known_values():
+    t = np.array([[[1.0, 2.0], [4.0, 8.0]]])
+    p = np.array([[[1.2, 2.6], [4.0, 1.0]]])
+    m = np.ones_like(t, dtype=bool)
+    out = depth_metrics(p, t, m)
+    assert out["d1"] == pytest.approx(0.5)  # 1.2 and 4.0 within 1.25; 2.6/2 = 1.3 and 8 are not
+    assert out["abs_rel"] == pytest.approx(np.mean([0.2, 0.3, 0.0, 0.875]))
+    with pytest.raises(ValueError, match="no image"):
+        depth_metrics(p, t, ~m)
+
+
+def test_floor_runs_and_constant_is_optimal_on_train(source, tmp_path):
+    floor = image_blind_floor(source, xi=0.6, yaws_per_panorama=1, cache=tmp_path, **OPTS)
+    assert 0 < floor["constant"]["d1"] < 1 and floor["constant_m"] > 0
+    assert floor["test_images"] == len(source.split_indices("test"))
