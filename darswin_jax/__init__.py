@@ -18,6 +18,8 @@ import warnings
 # imported; runpy's warning about that is harmless here.
 warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modules", category=RuntimeWarning)
 
+from darswin_jax.gather import bilinear  # noqa: E402
+from darswin_jax.knn import knn_table, unproject  # noqa: E402
 from darswin_jax.lens import (  # noqa: E402
     RadialLens,
     UnifiedLens,
@@ -49,10 +51,12 @@ __all__ = [
     "GParams",
     "RadialLens",
     "UnifiedLens",
+    "bilinear",
     "check_lens",
     "focal_for_fov",
     "g_function",
     "g_objective",
+    "knn_table",
     "polar_grid",
     "ring_angles",
     "ring_radii",
@@ -62,12 +66,5 @@ __all__ = [
     "sparsity",
     "unified_angle",
     "unified_radius",
+    "unproject",
 ]
-
-try:  # The k-NN module and the gather are re-exported once present (the package is built up issue by issue).
-    from darswin_jax.gather import bilinear  # noqa: F401
-    from darswin_jax.knn import knn_table, unproject  # noqa: F401
-
-    __all__ += ["bilinear", "knn_table", "unproject"]
-except ImportError:  # pragma: no cover
-    pass
