@@ -223,3 +223,20 @@ def test_bad_input(kwargs, match):
     rgb, depth, xi = args.pop("rgb"), args.pop("depth"), args.pop("xi")
     with pytest.raises(ValueError, match=match):
         fisheye_from_panorama(rgb, depth, xi, **args)
+
+
+@pytest.mark.parametrize("size", [7, 8, 64])
+def test_fast_grid_matches_the_float64_rays(size):
+    """The loader's float32 quadrant-mirrored lookup grid equals the direct float64 rays' (u, v)."""
+    from darswin_jax.data.fisheye import _fast_uv
+
+    for xi in (0.0, 0.55, 1.0):
+        u, v, inside = _fast_uv(xi, 175.0, size, 0.0, 0.0)
+        rays, inside64 = _camera_rays(xi, 175.0, size, "closed")
+        u64, v64 = _directions_to_uv(rays)
+        np.testing.assert_array_equal(inside, inside64)
+        np.testing.assert_allclose(u, u64, atol=2e-6)
+        np.testing.assert_allclose(v, v64, atol=2e-6)
+        u_r, v_r, _ = _fast_uv(xi, 175.0, size, 1e-9, 0.0)  # the unmirrored path
+        np.testing.assert_allclose(u_r, u64, atol=2e-6)
+        np.testing.assert_allclose(v_r, v64, atol=2e-6)

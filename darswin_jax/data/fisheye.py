@@ -257,16 +257,22 @@ def fisheye_from_panorama(
         fish_depth = fish_depth.astype(np.float32)
     else:
         u, v, inside = _fast_uv(xi, float(fov_deg), int(render_size), pitch_deg, roll_deg)
-        u = u + np.float32(yaw_deg / 360.0)
         h, w = depth.shape
-        # cv2.remap: bilinear with 1/32-px fixed-point weights; BORDER_WRAP joins the seam, and rows are clamped
-        # first so that the wrap never reaches across the poles (edge replication in latitude).
-        map_col = np.mod(u, np.float32(1.0)) * np.float32(w) - np.float32(0.5)
-        map_row = np.clip(v * np.float32(h) - np.float32(0.5), 0, h - 1)
+        # cv2.remap: bilinear with 1/32-px fixed-point weights; BORDER_WRAP joins the seam (columns taken mod W),
+        # and rows are clamped so that the wrap never reaches across the poles (edge replication in latitude).
+        # u in [0, 1] plus the yaw offset in [0, W): one conditional subtraction brings columns into [−0.5, W − 0.5)
+        # (np.mod is ~30x slower here)
+        map_col = u * np.float32(w)
+        map_col += np.float32((yaw_deg % 360.0) / 360.0 * w - 0.5)
+        np.subtract(map_col, np.float32(w), out=map_col, where=map_col >= w - 0.5)
+        map_row = v * np.float32(h)
+        map_row -= np.float32(0.5)
+        np.clip(map_row, 0, h - 1, out=map_row)
         src = rgb if rgb.dtype == np.uint8 else rgb.astype(np.float32, copy=False)
         fish_rgb = cv2.remap(src, map_col, map_row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        fish_rgb = fish_rgb.astype(np.float32) / np.float32(255.0) if src.dtype == np.uint8 else fish_rgb
-        fish_rgb[~inside] = 0.0
+        np.multiply(fish_rgb, _inside3(int(render_size), fish_rgb.dtype.str), out=fish_rgb)  # black outside
+        fish_rgb = fish_rgb.astype(np.float32)
+        scale = np.float32(1 / 255.0) if src.dtype == np.uint8 else np.float32(1.0)
         if render_size != size:
             fish_rgb = cv2.resize(fish_rgb, (size, size), interpolation=cv2.INTER_AREA)
             # cv2 INTER_NEAREST_EXACT's choice: source pixel floor((j + 0.5) · render_size / size), the one under
@@ -276,6 +282,8 @@ def fisheye_from_panorama(
             )
             sel = np.ix_(idx, idx)
             u, v, inside = u[sel], v[sel], inside[sel]
+        fish_rgb *= scale
+        u = u + np.float32(yaw_deg / 360.0)
         fish_depth = panorama_lookup(depth, u, v, order=0).astype(np.float32)
         fish_depth[~inside] = 0.0
     mask = valid_depth(fish_depth, max_depth)
@@ -301,21 +309,42 @@ def _fast_base(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _inside3(size: int, dtype: str) -> np.ndarray:
+    """The FOV-circle mask as a (size, size, 3) array of 0/1 in `dtype` (in-place multiplies need no broadcast)."""
+    out = np.repeat(_fast_base(size)[3][..., None], 3, axis=2).astype(np.dtype(dtype))
+    out.setflags(write=False)
+    return out
+
+
 def _fast_uv(
     xi: float, fov_deg: float, size: int, pitch_deg: float, roll_deg: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Panorama (u, v) of every fisheye pixel, float32, yaw 0 (the hot path of the loader: ~2 ms at 512²)."""
     r, cos_phi, sin_phi, inside = _fast_base(size)
+    mirror = not (pitch_deg or roll_deg)
+    if mirror:
+        # Without pitch and roll the grid is mirror-symmetric: a left-right flip maps u to 1 − u, an up-down flip
+        # maps v to 1 − v. Compute one quadrant (a quarter of the trigonometry) and mirror it.
+        q = (size + 1) // 2
+        r, cos_phi, sin_phi = r[:q, :q], cos_phi[:q, :q], sin_phi[:q, :q]
     theta_max = math.radians(fov_deg) / 2
     focal = np.float32((xi + math.cos(theta_max)) / math.sin(theta_max))
     theta = unified_angle_np(r, np.float32(xi), focal)
     st = np.sin(theta)
     x, y, z = st * cos_phi, -st * sin_phi, -np.cos(theta)
-    if pitch_deg or roll_deg:
+    if not mirror:
         rot = _rotation(0.0, pitch_deg, roll_deg).astype(np.float32)
         x, y, z = (rot[i, 0] * x + rot[i, 1] * y + rot[i, 2] * z for i in range(3))
     u = np.float32(0.5) * (np.float32(1.0) + np.arctan2(x, -z) / np.float32(np.pi))
     v = np.arccos(np.clip(y, -1.0, 1.0)) / np.float32(np.pi)
+    if mirror:
+        rest = size - q  # columns (rows) mirrored from the first `rest` ones
+        one = np.float32(1.0)
+        u = np.concatenate([u, one - u[:, :rest][:, ::-1]], axis=1)
+        v = np.concatenate([v, v[:, :rest][:, ::-1]], axis=1)
+        u = np.concatenate([u, u[:rest][::-1]], axis=0)
+        v = np.concatenate([v, one - v[:rest][::-1]], axis=0)
     return u, v, inside
 
 

@@ -241,7 +241,7 @@ def _shade_texture(material: Material, p: np.ndarray) -> np.ndarray:
     return c1 * (1 - t) + c2 * t
 
 
-def render_rays(scene: Scene, rays: np.ndarray, *, chunk: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
+def render_rays(scene: Scene, rays: np.ndarray, *, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast unit rays (..., 3) from the origin: RGB (..., 3) float32 in [0, 1] and depth (...) float32, metres."""
     rays = np.asarray(rays, dtype=np.float64)
     shape = rays.shape[:-1]
