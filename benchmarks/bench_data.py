@@ -1,6 +1,7 @@
 """Data pipeline speed: prints one JSON object of medians.
 
-- loader: batches/s of training batches (batch 8, ξ drawn per sample, random yaw, augmentation, render 512 → 64) with
+- loader: batches/s of training batches (batch 8, ξ drawn per sample, random yaw, augmentation, render 512 →
+  64) with
   the prefetch thread, measured at the consumer; the bar is 10x the training step rate of the paper-size model
   (its batch-8 step takes ~2-3 s on the 2-core CPU, so >= ~5 batches/s);
 - fisheye: seconds per fisheye sample (512² render, one thread);
@@ -29,13 +30,21 @@ from darswin_jax.data import Loader, open_source, render_panorama, render_sample
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--count", type=int, default=300, help="procedural panoramas of the source (default 300)")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--count", type=int, default=300, help="procedural panoramas of the source (default 300)"
+    )
     parser.add_argument("--batches", type=int, default=40, help="loader batches timed per run")
     parser.add_argument("--runs", type=int, default=3, help="loader runs (the median is reported)")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--paper-step-s", type=float, default=2.5,
-                        help="the paper-size model's batch-8 train step on this machine (s), for the 10x bar")
+    parser.add_argument(
+        "--paper-step-s",
+        type=float,
+        default=2.5,
+        help="the paper-size model's batch-8 train step on this machine (s), for the 10x bar",
+    )
     args = parser.parse_args()
 
     source = open_source(None, count=args.count)
@@ -54,8 +63,14 @@ def main() -> None:
     sample_s = []
     for i in range(30):
         t = time.perf_counter()
-        render_sample(source, i % len(source), float(rng.uniform(0, 1)), yaw_deg=float(rng.uniform(0, 360)),
-                      rng=rng, augment="published")
+        render_sample(
+            source,
+            i % len(source),
+            float(rng.uniform(0, 1)),
+            yaw_deg=float(rng.uniform(0, 360)),
+            rng=rng,
+            augment="published",
+        )
         sample_s.append(time.perf_counter() - t)
     # Panorama generation, afresh.
     gen_s = []
@@ -70,20 +85,24 @@ def main() -> None:
         testset_s = time.perf_counter() - t
     loader_rate = statistics.median(rates)
     bar = 10.0 / args.paper_step_s
-    print(json.dumps({
-        "loader_batches_per_s_median": round(loader_rate, 2),
-        "loader_batches_per_s_runs": [round(r, 2) for r in rates],
-        "loader_batch_size": 8,
-        "loader_workers": args.workers,
-        "target_batches_per_s": round(bar, 2),
-        "target_basis": f"10x the paper-size model's batch-8 step of {args.paper_step_s} s",
-        "meets_target": bool(loader_rate >= bar),
-        "fisheye_sample_s_median": round(statistics.median(sample_s), 4),
-        "panorama_512x1024_generation_s_median": round(statistics.median(gen_s), 3),
-        "testsets_21_build_s": round(testset_s, 2),
-        "testset_images_per_set": int(len(next(iter(sets.values()))["xi"])),
-        "source_panoramas": len(source),
-    }))
+    print(
+        json.dumps(
+            {
+                "loader_batches_per_s_median": round(loader_rate, 2),
+                "loader_batches_per_s_runs": [round(r, 2) for r in rates],
+                "loader_batch_size": 8,
+                "loader_workers": args.workers,
+                "target_batches_per_s": round(bar, 2),
+                "target_basis": f"10x the paper-size model's batch-8 step of {args.paper_step_s} s",
+                "meets_target": bool(loader_rate >= bar),
+                "fisheye_sample_s_median": round(statistics.median(sample_s), 4),
+                "panorama_512x1024_generation_s_median": round(statistics.median(gen_s), 3),
+                "testsets_21_build_s": round(testset_s, 2),
+                "testset_images_per_set": int(len(next(iter(sets.values()))["xi"])),
+                "source_panoramas": len(source),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
-"""Augmentation: identical transforms of image, depth and mask; the FOV circle maps onto itself; a rotation about the
-optical axis is an exact roll of the polar grid."""
+"""Augmentation: identical transforms of image, depth and mask; the FOV circle maps onto itself; a rotation
+about the optical axis is an exact roll of the polar grid."""
 
 import numpy as np
 import pytest
@@ -25,8 +25,9 @@ def _dihedral(x, k, f):
 
 
 def test_same_transform_on_image_depth_and_mask():
-    """rot90 + flip (and identity) are found exactly in the depth, and the image got the same map; the other draws
-    (small rotations) take depth values by nearest copy; the mask is always recomputed from the depth."""
+    """rot90 + flip (and identity) are found exactly in the depth, and the image got the same map; the other
+    draws (small rotations) take depth values by nearest copy; the mask is always recomputed from the
+    depth."""
     rgb, depth, inside = _sample()
     n_grid = 0
     for seed in range(40):
@@ -42,8 +43,8 @@ def test_same_transform_on_image_depth_and_mask():
 
 
 def test_circle_maps_onto_itself():
-    """Grid maps keep the FOV circle exactly; a small rotation resamples a ~1-px rim outside it, which `inside`
-    clears."""
+    """Grid maps keep the FOV circle exactly; a small rotation resamples a ~1-px rim outside it, which
+    `inside` clears."""
     rgb, depth, inside = _sample()
     moved = 0
     for seed in range(30):

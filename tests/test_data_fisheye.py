@@ -1,5 +1,5 @@
-"""Fisheye synthesis: the golden published warp, the closed-form lens, the mask rules, and an independent check by
-ray casting a procedural scene straight through the lens."""
+"""Fisheye synthesis: the golden published warp, the closed-form lens, the mask rules, and an independent
+check by ray casting a procedural scene straight through the lens."""
 
 import math
 
@@ -56,9 +56,10 @@ def test_reference_lookup_coordinates_match_golden(warp):
 
 
 def test_default_mode_against_golden(warp):
-    """Default: one bilinear lookup with the yaw as a longitude shift (the reference resamples twice), closed-form
-    inverse, nearest depth from the unrotated panorama. RGB agrees to the double-interpolation difference; every depth
-    is a copy of the panorama pixel nearest to the golden lookup point (up to ties at the table-vs-closed-form θ)."""
+    """Default: one bilinear lookup with the yaw as a longitude shift (the reference resamples twice),
+    closed-form inverse, nearest depth from the unrotated panorama. RGB agrees to the double-interpolation
+    difference; every depth is a copy of the panorama pixel nearest to the golden lookup point (up to ties at
+    the table-vs-closed-form θ)."""
     xi, yaw = float(warp["xi"]), float(warp["yaw_deg"])
     rgb, depth, mask = fisheye_from_panorama(
         warp["pano_rgb"], warp["pano_depth"], xi, yaw_deg=yaw, size=64, render_size=64
@@ -72,7 +73,7 @@ def test_default_mode_against_golden(warp):
     col = np.mod(np.floor((warp["src_u"] + yaw / 360) % 1 * w - 0.5 + 0.5), w).astype(int)
     expected = warp["pano_depth"][row, col]
     same = depth[gm] == expected[gm]
-    assert same.mean() > 0.97
+    assert same.mean() > 0.99
 
 
 def test_closed_form_inverse_matches_lens_module():
@@ -85,8 +86,8 @@ def test_closed_form_inverse_matches_lens_module():
 
 
 def test_rays_follow_the_lens():
-    """Each ray's incidence angle from −z equals θ(r) of the lens (u = column, v = row on linspace(−1, 1)), the FOV
-    circle is r <= 1, the right column looks to +x and the bottom row down."""
+    """Each ray's incidence angle from −z equals θ(r) of the lens (u = column, v = row on linspace(−1, 1)),
+    the FOV circle is r <= 1, the right column looks to +x and the bottom row down."""
     xi, size = 0.4, 33
     rays, inside = fisheye_rays(xi, size=size)
     t = np.linspace(-1, 1, size)
@@ -102,13 +103,14 @@ def test_rays_follow_the_lens():
 
 
 def test_mask_rules():
-    """0 outside the circle, invalid for depth 0, > 8 m, inf; a uniform 3 m sphere gives 3 m everywhere inside."""
+    """0 outside the circle, invalid for depth 0, > 8 m, inf; a uniform 3 m sphere gives 3 m everywhere
+    inside."""
     h = 32
     rgb = np.full((h, 2 * h, 3), 0.5, np.float32)
     depth = np.full((h, 2 * h), 3.0, np.float32)
     out_rgb, out_d, mask = fisheye_from_panorama(rgb, depth, 0.5, size=16, render_size=64)
-    # depth comes from the render pixel under each output pixel's centre: 64-px pixel floor((j + 0.5) · 4), whose
-    # position on the render's linspace(−1, 1, 64) decides inside / outside
+    # depth comes from the render pixel under each output pixel's centre: 64-px pixel floor((j + 0.5) · 4),
+    # whose position on the render's linspace(−1, 1, 64) decides inside / outside
     t = -1 + 2 * np.floor((np.arange(16) + 0.5) * 4) / 63
     inside = np.hypot(t[:, None], t[None, :]) <= 1
     np.testing.assert_array_equal(mask, inside)
@@ -137,8 +139,8 @@ def test_nearest_pick_is_cv2_nearest_exact():
 
 
 def test_seam_is_continuous():
-    """A panorama whose colour is a smooth periodic function of longitude: looking at the seam (yaw 180°) gives the
-    same image as a panorama rolled by half a turn seen at yaw 0."""
+    """A panorama whose colour is a smooth periodic function of longitude: looking at the seam (yaw 180°)
+    gives the same image as a panorama rolled by half a turn seen at yaw 0."""
     h = 64
     lon = (np.arange(2 * h) + 0.5) / (2 * h) * 2 * np.pi
     base = 0.5 + 0.4 * np.sin(lon)[None, :, None] * np.ones((h, 1, 3))
@@ -162,8 +164,9 @@ def test_uint8_and_float_input_agree():
 
 @pytest.mark.parametrize("xi,yaw", [(0.0, 0.0), (0.6, 40.0), (1.0, 250.0)])
 def test_warp_matches_direct_ray_casting(xi, yaw):
-    """Independent check: a procedural scene rendered straight through the lens (no panorama) against the warp of
-    its 256x512 panorama. Differences come only from the panorama's pixel grid (occlusion edges, texture edges)."""
+    """Independent check: a procedural scene rendered straight through the lens (no panorama) against the warp
+    of its 256x512 panorama. Differences come only from the panorama's pixel grid (occlusion edges, texture
+    edges)."""
     scene = scene_from_seed((7, 3))
     pano_rgb, pano_depth = render_panorama(scene, 256)
     d_rgb, d_depth, inside = render_fisheye(scene, xi, size=64, yaw_deg=yaw)
@@ -177,7 +180,8 @@ def test_warp_matches_direct_ray_casting(xi, yaw):
     assert np.mean(rel < 0.05) > 0.95
     err = np.abs(w_rgb - d_rgb)[inside]
     assert np.median(err) < 0.02 and err.mean() < 0.05
-    # the mask follows the exact depth: pixels valid in one and not the other lie at the 8 m boundary or on edges
+    # the mask follows the exact depth: pixels valid in one and not the other lie at the 8 m boundary or on
+    # edges
     disagree = (w_mask != ((d_depth > 0) & (d_depth <= 8))) & inside
     assert disagree.mean() < 0.02
 

@@ -1,5 +1,5 @@
-"""Real panorama folders on small folders the tests write: both layouts, depth formats, the split manifest, and
-every bad-input error (naming the file), or skipping with a warning and a count."""
+"""Real panorama folders on small folders the tests write: both layouts, depth formats, the split manifest,
+and every bad-input error (naming the file), or skipping with a warning and a count."""
 
 import json
 

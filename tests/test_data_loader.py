@@ -1,4 +1,5 @@
-"""Loader: the batch contract, determinism for a seed, exact resume, ξ modes, finite epochs and error hand-over."""
+"""Loader: the batch contract, determinism for a seed, exact resume, ξ modes, finite epochs and error
+hand-over."""
 
 import json
 

@@ -1,4 +1,5 @@
-"""Procedural scenes: determinism, exact depth on analytic scenes, the on-disk cache, and the generator's range."""
+"""Procedural scenes: determinism, exact depth on analytic scenes, the on-disk cache, and the generator's
+range."""
 
 import numpy as np
 import pytest
@@ -23,8 +24,9 @@ def test_deterministic_for_a_seed():
 
 
 def test_box_room_depth_is_exact():
-    """Camera inside an empty box room: every hit point lies on a wall (one coordinate on the boundary, the others
-    inside), and the distance is the smallest positive wall-plane distance (brute force over the 6 planes)."""
+    """Camera inside an empty box room: every hit point lies on a wall (one coordinate on the boundary, the
+    others inside), and the distance is the smallest positive wall-plane distance (brute force over the 6
+    planes)."""
     lo, hi = np.array([-1.5, -1.2, -2.0]), np.array([2.5, 1.4, 3.0])
     rays = panorama_rays(24, 48)
     _, depth = render_rays(_empty_room(tuple(lo), tuple(hi)), rays)

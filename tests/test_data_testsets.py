@@ -60,4 +60,18 @@ def test_local_metrics_on_known_values():
 def test_floor_runs_and_constant_is_optimal_on_train(source, tmp_path):
     floor = image_blind_floor(source, xi=0.6, yaws_per_panorama=1, cache=tmp_path, **OPTS)
     assert 0 < floor["constant"]["d1"] < 1 and floor["constant_m"] > 0
+    assert floor["constant_absrel_m"] > 0 and floor["constant_absrel"]["abs_rel"] > 0
     assert floor["test_images"] == len(source.split_indices("test"))
+
+
+def test_cli_generate_and_info(tmp_path, capsys):
+    import json
+
+    from darswin_jax.data.__main__ import main
+
+    assert main(["generate", "--count", "4", "--height", "8", "--cache", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["panoramas"] == 4 and len(list((tmp_path / "procedural").rglob("*.npy"))) == 8
+    assert main(["info", "--count", "4", "--height", "8", "--cache", str(tmp_path)]) == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert info["train"] + info["test"] == 4

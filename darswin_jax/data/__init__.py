@@ -1,7 +1,7 @@
 """Data for DarSwin-Unet: panorama sources, fisheye synthesis, ξ bands, test sets and the batch loader.
 
-A batch is a dict of numpy arrays: image (B, 64, 64, 3) float32 normalised with the published RGB statistics, depth
-(B, 64, 64) float32 metres (0 where invalid), mask (B, 64, 64) bool, xi (B,) float32. See docs/data.md.
+A batch is a dict of numpy arrays: image (B, 64, 64, 3) float32 normalised with the published RGB statistics,
+depth (B, 64, 64) float32 metres (0 where invalid), mask (B, 64, 64) bool, xi (B,) float32. See docs/data.md.
 """
 
 from darswin_jax.data.augment import augment_sample, roll_polar, rotate_sample

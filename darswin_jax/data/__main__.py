@@ -21,23 +21,39 @@ def _source(args, *, progress: bool = True):
     if args.data:
         return open_source(args.data, split_seed=args.split_seed, cache=args.cache, progress=progress)
     return open_source(
-        None, count=args.count, height=args.height, seed=args.seed, split_seed=args.split_seed, cache=args.cache,
+        None,
+        count=args.count,
+        height=args.height,
+        seed=args.seed,
+        split_seed=args.split_seed,
+        cache=args.cache,
         progress=progress,
     )
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m darswin_jax.data", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m darswin_jax.data",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("command", choices=["generate", "testsets", "floor", "info"])
-    parser.add_argument("--data", default=None, help="a real panorama folder (default: built-in procedural scenes)")
+    parser.add_argument(
+        "--data", default=None, help="a real panorama folder (default: built-in procedural scenes)"
+    )
     parser.add_argument("--count", type=int, default=300, help="procedural panoramas (default 300)")
-    parser.add_argument("--height", type=int, default=512, help="procedural panorama height; width = 2 x height")
+    parser.add_argument(
+        "--height", type=int, default=512, help="procedural panorama height; width = 2 x height"
+    )
     parser.add_argument("--seed", type=int, default=0, help="procedural scene seed")
     parser.add_argument("--split-seed", type=int, default=0, help="seed of the 85/15 train/test split")
-    parser.add_argument("--cache", default=None, help="cache dir (default $DARSWIN_CACHE or ~/.cache/darswin_jax)")
+    parser.add_argument(
+        "--cache", default=None, help="cache dir (default $DARSWIN_CACHE or ~/.cache/darswin_jax)"
+    )
     parser.add_argument("--xi", type=float, default=0.6, help="test ξ of the floor (default 0.6)")
-    parser.add_argument("--render-size", type=int, default=512, help="fisheye render resolution before the resize")
+    parser.add_argument(
+        "--render-size", type=int, default=512, help="fisheye render resolution before the resize"
+    )
     parser.add_argument("--size", type=int, default=64, help="fisheye output size")
     args = parser.parse_args(argv)
 
@@ -46,26 +62,51 @@ def main(argv: list[str] | None = None) -> int:
         src = _source(args)
         seconds = src.generation_seconds if hasattr(src, "generation_seconds") else 0.0
         new = "cached already" if not seconds else f"{seconds:.1f} s"
-        print(json.dumps({"panoramas": len(src), "directory": str(getattr(src, "directory", "")),
-                          "generation": new, "seconds_per_panorama": (seconds or 0) / max(len(src), 1)}))
+        print(
+            json.dumps(
+                {
+                    "panoramas": len(src),
+                    "directory": str(getattr(src, "directory", "")),
+                    "generation": new,
+                    "seconds_per_panorama": (seconds or 0) / max(len(src), 1),
+                }
+            )
+        )
     elif args.command == "testsets":
         from darswin_jax.data import test_sets
 
         src = _source(args)
         sets = test_sets(src, size=args.size, render_size=args.render_size, cache=args.cache)
-        print(json.dumps({"sets": len(sets), "images_per_set": len(next(iter(sets.values()))["xi"]),
-                          "seconds": round(time.perf_counter() - start, 2)}))
+        print(
+            json.dumps(
+                {
+                    "sets": len(sets),
+                    "images_per_set": len(next(iter(sets.values()))["xi"]),
+                    "seconds": round(time.perf_counter() - start, 2),
+                }
+            )
+        )
     elif args.command == "floor":
         from darswin_jax.data.floor import image_blind_floor
 
         src = _source(args)
-        out = image_blind_floor(src, xi=args.xi, size=args.size, render_size=args.render_size, cache=args.cache)
+        out = image_blind_floor(
+            src, xi=args.xi, size=args.size, render_size=args.render_size, cache=args.cache
+        )
         out["source"] = src.key
         print(json.dumps(out, indent=1))
     else:
         src = _source(args)
-        print(json.dumps({"key": src.key, "panoramas": len(src), "train": len(src.split_indices("train")),
-                          "test": len(src.split_indices("test"))}))
+        print(
+            json.dumps(
+                {
+                    "key": src.key,
+                    "panoramas": len(src),
+                    "train": len(src.split_indices("train")),
+                    "test": len(src.split_indices("test")),
+                }
+            )
+        )
     return 0
 
 

@@ -1,11 +1,12 @@
 """Training augmentation on the size² fisheye (SPEC §6), applied identically to image, depth and mask.
 
-The published loader's scheme: with p = 1/2 a rot90 by k ∈ {0..3} followed by a flip along a random axis; else with
-p = 1/2 (1/4 overall) a rotation by an integer angle in [−20°, 19°] (bilinear for RGB, nearest for depth, zero fill);
-else nothing. The unified lens is radially symmetric about the image centre, so every one of these maps the FOV
-circle onto itself and keeps ξ (and the polar grid, hence the k-NN table) valid. A rotation about the optical axis is
-an exact cyclic shift of the azimuth: on the polar grid, a counter-clockwise turn by 360°·s/256 is
-`np.roll(polar, s, axis=1)` (`roll_polar`); on the pixel grid only multiples of 90° are exact, other angles resample.
+The published loader's scheme: with p = 1/2 a rot90 by k ∈ {0..3} followed by a flip along a random axis; else
+with p = 1/2 (1/4 overall) a rotation by an integer angle in [−20°, 19°] (bilinear for RGB, nearest for depth,
+zero fill); else nothing. The unified lens is radially symmetric about the image centre, so every one of these
+maps the FOV circle onto itself and keeps ξ (and the polar grid, hence the k-NN table) valid. A rotation about
+the optical axis is an exact cyclic shift of the azimuth: on the polar grid, a counter-clockwise turn by
+360°·s/256 is `np.roll(polar, s, axis=1)` (`roll_polar`); on the pixel grid only multiples of 90° are exact,
+other angles resample.
 """
 
 from __future__ import annotations
@@ -21,8 +22,7 @@ AUGMENTATIONS = ("none", "flip", "published")
 
 
 def rotate_sample(rgb: np.ndarray, depth: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rotate about the image centre ((S−1)/2, (S−1)/2) by angle_deg (counter-clockwise): RGB bilinear, depth
-    nearest, zero outside."""
+    """Turn about the image centre by angle_deg counter-clockwise: RGB bilinear, depth nearest, 0 outside."""
     s = rgb.shape[0]
     m = cv2.getRotationMatrix2D(((s - 1) / 2.0, (s - 1) / 2.0), float(angle_deg), 1.0)
     flags = dict(borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -41,9 +41,10 @@ def augment_sample(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Randomly augment one fisheye: rgb (S, S, 3), depth (S, S) (0 where invalid) → (rgb, depth, mask).
 
-    mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring). The mask is
-    recomputed from the augmented depth, like the published loader. `inside` (S, S) bool, the FOV circle (see
-    `fisheye.fov_mask`), zeroes what a small rotation resamples into the pixels outside it (a rim of about one pixel).
+    mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring).
+    The mask is recomputed from the augmented depth, like the published loader. `inside` (S, S) bool, the FOV
+    circle (see `fisheye.fov_mask`), zeroes what a small rotation resamples into the pixels outside it (a rim
+    of about one pixel).
     """
     if mode not in AUGMENTATIONS:
         raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {mode!r}")
@@ -73,7 +74,7 @@ def augment_sample(
 def roll_polar(polar: np.ndarray, shift: int) -> np.ndarray:
     """Rotate a polar image (rings, azimuths, ...) about the optical axis by `shift` azimuth steps (exact).
 
-    With the sample grid of SPEC §3 (φ = 0 down, φ = 90° right), roll_polar(polar(img), s) is the polar image of img
-    turned counter-clockwise (as displayed) by 360°·s/N_φ: s = 64 of 256 is np.rot90(img).
+    With the sample grid of SPEC §3 (φ = 0 down, φ = 90° right), roll_polar(polar(img), s) is the polar image
+    of img turned counter-clockwise (as displayed) by 360°·s/N_φ: s = 64 of 256 is np.rot90(img).
     """
     return np.roll(polar, shift, axis=1)

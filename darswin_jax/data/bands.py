@@ -16,14 +16,16 @@ XI_BANDS: dict[str, tuple[float, float]] = {
     "high": (0.85, 1.0),
 }
 
-# The fixed-ξ test sets: 0, 0.05, ..., 1.0 (21 values; the paper says 20 sets, the published scripts ran 0..0.90).
+# The fixed-ξ test sets: 0, 0.05, ..., 1.0 (21 values; the paper says 20 sets, the published scripts ran
+# 0..0.90).
 TEST_XIS: tuple[float, ...] = tuple(round(0.05 * i, 2) for i in range(21))
 
 
 def resolve_xi_range(band: str | None = None, xi_range=None) -> tuple[float, float]:
     """The (lo, hi) ξ range of a named band or a custom (lo, hi) pair; exactly one of the two must be given.
 
-    A band name may use "-" or "_" ("very_low"). A custom range needs finite 0 <= lo <= hi <= 1 (lo == hi is a fixed ξ).
+    A band name may use "-" or "_" ("very_low"). A custom range needs finite 0 <= lo <= hi <= 1 (lo == hi is a
+    fixed ξ).
     """
     if band is not None and xi_range is not None:
         raise ValueError(f"give either band ({band!r}) or xi_range ({xi_range!r}), not both")

@@ -1,16 +1,18 @@
 """Fisheye synthesis: an equirectangular RGB-D panorama seen through the unified lens (SPEC §6).
 
-Panorama convention (the published code's, via skylibs): latitude-longitude, row 0 = straight up, the centre column
-looks forward along −z, y is up and x right. A direction d maps to u = (1 + atan2(x, −z)/π)/2 and v = arccos(y)/π in
-[0, 1], read at pixel coordinate (row, col) = (v·H − 0.5, u·W − 0.5) (pixel centres at integers).
+Panorama convention (the published code's, via skylibs): latitude-longitude, row 0 = straight up, the centre
+column looks forward along −z, y is up and x right. A direction d maps to u = (1 + atan2(x, −z)/π)/2 and v =
+arccos(y)/π in [0, 1], read at pixel coordinate (row, col) = (v·H − 0.5, u·W − 0.5) (pixel centres at
+integers).
 
-Fisheye convention (also the published code's): output pixel (row, col) has u = col, v = row on linspace(−1, 1, S), so
-the corner pixels' centres sit at ±1; r = √(u² + v²), φ = atan2(v, u); the FOV circle is r <= 1, where θ = θ_max. The
-ray of a pixel is (sin θ cos φ, −sin θ sin φ, −cos θ): the camera looks along −z with the image upright.
+Fisheye convention (also the published code's): output pixel (row, col) has u = col, v = row on linspace(−1,
+1, S), so the corner pixels' centres sit at ±1; r = √(u² + v²), φ = atan2(v, u); the FOV circle is r <= 1,
+where θ = θ_max. The ray of a pixel is (sin θ cos φ, −sin θ sin φ, −cos θ): the camera looks along −z with the
+image upright.
 
-Camera rotation: d_world = R_yaw · R_pitch · R_roll · d, yaw about +y (a yaw adds yaw/360 to u), pitch about +x
-(positive looks up), roll about the optical axis. The published code rotates the panorama itself; the yaw convention
-here reproduces it (see `tests/test_data_fisheye.py` against shared/golden/warp.npz).
+Camera rotation: d_world = R_yaw · R_pitch · R_roll · d, yaw about +y (a yaw adds yaw/360 to u), pitch about
++x (positive looks up), roll about the optical axis. The published code rotates the panorama itself; the yaw
+convention here reproduces it (see `tests/test_data_fisheye.py` against shared/golden/warp.npz).
 """
 
 from __future__ import annotations
@@ -35,9 +37,10 @@ __all__ = [
 
 
 def unified_angle_np(radius: np.ndarray, xi: float, focal: float) -> np.ndarray:
-    """Numpy twin of `lens.unified_angle` for the host data path (same closed form; the tests check they agree).
+    """Numpy twin of `lens.unified_angle` for the host data path (same closed form; tests check they agree).
 
-    θ = atan(m) + asin(ξ · m / sqrt(1 + m²)), m = radius / focal. jnp would add a device round trip per sample.
+    θ = atan(m) + asin(ξ · m / sqrt(1 + m²)), m = radius / focal. jnp would add a device round trip per
+    sample.
     """
     m = radius / focal
     return np.arctan(m) + np.arcsin(xi * m / np.sqrt(1.0 + m * m))
@@ -100,7 +103,7 @@ def fisheye_rays(
     pitch_deg: float = 0.0,
     roll_deg: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame unit rays of a size x size fisheye: (size, size, 3) float64 and the inside mask (size, size) bool.
+    """World-frame unit rays (size, size, 3) float64 of a size² fisheye, and its inside mask (size, size)."""
 
     Uses the closed-form inverse of the unified lens; pixels outside the FOV circle get the rim ray.
     """
@@ -113,8 +116,8 @@ def fisheye_rays(
 def fov_mask(size: int = 64, render_size: int = 512) -> np.ndarray:
     """(size, size) bool: the output pixels whose depth comes from inside the FOV circle (ξ-independent).
 
-    Depth is read at the render pixel under each output pixel's centre (see `fisheye_from_panorama`), so this is that
-    render pixel's r <= 1 on the render's linspace(−1, 1, render_size) grid.
+    Depth is read at the render pixel under each output pixel's centre (see `fisheye_from_panorama`), so this
+    is that render pixel's r <= 1 on the render's linspace(−1, 1, render_size) grid.
     """
     idx = np.minimum(np.floor((np.arange(size) + 0.5) * render_size / size).astype(np.int64), render_size - 1)
     t = np.linspace(-1.0, 1.0, render_size)[idx] if render_size != size else np.linspace(-1.0, 1.0, size)
@@ -122,7 +125,7 @@ def fov_mask(size: int = 64, render_size: int = 512) -> np.ndarray:
 
 
 def panorama_rays(height: int, width: int) -> np.ndarray:
-    """Unit rays (height, width, 3) float64 of an equirectangular panorama's pixel centres (module convention)."""
+    """Unit rays (height, width, 3) float64 of an equirectangular panorama's pixel centres."""
     if height < 1 or width < 1:
         raise ValueError(f"panorama size must be positive, got {height}x{width}")
     v = (np.arange(height) + 0.5) / height
@@ -145,8 +148,9 @@ def panorama_lookup(
 ) -> np.ndarray:
     """Sample a panorama (H, W) or (H, W, C) at (u, v) in [0, 1]: order 1 bilinear or 0 nearest.
 
-    Longitude wraps around the seam (wrap=True), or u is wrapped into [0, 1) and the column then clamped at the
-    borders (wrap=False, the published code's edge replication). Latitude always clamps (edge replication).
+    Longitude wraps around the seam (wrap=True), or u is wrapped into [0, 1) and the column then clamped at
+    the borders (wrap=False, the published code's edge replication). Latitude always clamps (edge
+    replication).
     """
     h, w = pano.shape[:2]
     flat = pano.reshape(h * w, -1)
@@ -226,15 +230,17 @@ def fisheye_from_panorama(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render a fisheye of an equirectangular RGB-D panorama through the unified lens ξ (SPEC §6).
 
-    rgb (H, W, 3) uint8 or float in [0, 1], depth (H, W) metres (inf = far), W = 2H. Each pixel of a render_size²
-    fisheye takes its ray's panorama value, bilinear for RGB and nearest for depth, seam-aware in longitude; outside
-    the FOV circle is 0. The render is then resized to size² (RGB with area averaging, depth nearest at the pixel
-    centres: only those depth pixels are computed). Returns rgb (size, size, 3) float32 in [0, 1], depth (size, size)
-    float32 metres with 0 where invalid, and mask (size, size) bool = inside & finite & 0 < depth <= max_depth.
+    rgb (H, W, 3) uint8 or float in [0, 1], depth (H, W) metres (inf = far), W = 2H. Each pixel of a
+    render_size² fisheye takes its ray's panorama value, bilinear for RGB and nearest for depth, seam-aware in
+    longitude; outside the FOV circle is 0. The render is then resized to size² (RGB with area averaging,
+    depth nearest at the pixel centres: only those depth pixels are computed). Returns rgb (size, size, 3)
+    float32 in [0, 1], depth (size, size) float32 metres with 0 where invalid, and mask (size, size) bool =
+    inside & finite & 0 < depth <= max_depth.
 
     reference=True follows the published generator step by step instead (pitch and roll must be 0): rotate the
-    panorama by the yaw bilinearly (depth too), invert the lens from a 100-point table, clamp at the seam, resize RGB
-    with cv2 INTER_LINEAR and depth with cv2 INTER_NEAREST (whose label grid is offset by 0.44 px at 64).
+    panorama by the yaw bilinearly (depth too), invert the lens from a 100-point table, clamp at the seam,
+    resize RGB with cv2 INTER_LINEAR and depth with cv2 INTER_NEAREST (whose label grid is offset by 0.44 px
+    at 64).
     """
     rgb, depth = _check_panorama(rgb, depth)
     _check_common(xi, fov_deg, size)
@@ -258,10 +264,10 @@ def fisheye_from_panorama(
     else:
         u, v, inside = _fast_uv(xi, float(fov_deg), int(render_size), pitch_deg, roll_deg)
         h, w = depth.shape
-        # cv2.remap: bilinear with 1/32-px fixed-point weights; BORDER_WRAP joins the seam (columns taken mod W),
-        # and rows are clamped so that the wrap never reaches across the poles (edge replication in latitude).
-        # u in [0, 1] plus the yaw offset in [0, W): one conditional subtraction brings columns into [−0.5, W − 0.5)
-        # (np.mod is ~30x slower here)
+        # cv2.remap: bilinear with 1/32-px fixed-point weights; BORDER_WRAP joins the seam (columns taken mod
+        # W), and rows are clamped so that the wrap never reaches across the poles (edge replication in
+        # latitude). u in [0, 1] plus the yaw offset in [0, W): one conditional subtraction brings columns
+        # into [−0.5, W − 0.5) (np.mod is ~30x slower here)
         map_col = u * np.float32(w)
         map_col += np.float32((yaw_deg % 360.0) / 360.0 * w - 0.5)
         np.subtract(map_col, np.float32(w), out=map_col, where=map_col >= w - 0.5)
@@ -275,8 +281,8 @@ def fisheye_from_panorama(
         scale = np.float32(1 / 255.0) if src.dtype == np.uint8 else np.float32(1.0)
         if render_size != size:
             fish_rgb = cv2.resize(fish_rgb, (size, size), interpolation=cv2.INTER_AREA)
-            # cv2 INTER_NEAREST_EXACT's choice: source pixel floor((j + 0.5) · render_size / size), the one under
-            # the output pixel's centre; only those rays are looked up.
+            # cv2 INTER_NEAREST_EXACT's choice: source pixel floor((j + 0.5) · render_size / size), the one
+            # under the output pixel's centre; only those rays are looked up.
             idx = np.minimum(
                 np.floor((np.arange(size) + 0.5) * render_size / size).astype(np.int64), render_size - 1
             )
@@ -293,7 +299,7 @@ def fisheye_from_panorama(
 
 @functools.lru_cache(maxsize=4)
 def _fast_base(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """ξ-free float32 parts of the fisheye grid: clamped radius, cos φ, sin φ, inside mask (read-only, cached)."""
+    """ξ-free float32 parts of the fisheye grid: clamped radius, cos φ, sin φ, inside mask (cached)."""
     t = np.linspace(-1.0, 1.0, size)
     v, u = np.meshgrid(t, t, indexing="ij")
     r = np.hypot(u, v)
@@ -311,7 +317,7 @@ def _fast_base(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 
 @functools.lru_cache(maxsize=8)
 def _inside3(size: int, dtype: str) -> np.ndarray:
-    """The FOV-circle mask as a (size, size, 3) array of 0/1 in `dtype` (in-place multiplies need no broadcast)."""
+    """The FOV-circle mask as (size, size, 3) 0/1 of `dtype` (an in-place multiply needs no broadcast)."""
     out = np.repeat(_fast_base(size)[3][..., None], 3, axis=2).astype(np.dtype(dtype))
     out.setflags(write=False)
     return out
@@ -324,8 +330,8 @@ def _fast_uv(
     r, cos_phi, sin_phi, inside = _fast_base(size)
     mirror = not (pitch_deg or roll_deg)
     if mirror:
-        # Without pitch and roll the grid is mirror-symmetric: a left-right flip maps u to 1 − u, an up-down flip
-        # maps v to 1 − v. Compute one quadrant (a quarter of the trigonometry) and mirror it.
+        # Without pitch and roll the grid is mirror-symmetric: a left-right flip maps u to 1 − u, an up-down
+        # flip maps v to 1 − v. Compute one quadrant (a quarter of the trigonometry) and mirror it.
         q = (size + 1) // 2
         r, cos_phi, sin_phi = r[:q, :q], cos_phi[:q, :q], sin_phi[:q, :q]
     theta_max = math.radians(fov_deg) / 2

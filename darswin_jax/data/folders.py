@@ -1,17 +1,20 @@
 """Real panorama folders: the published code's layout and a plain rgb/ + depth/ layout.
 
 Layouts:
-- "published" (the Matterport3D-derived data of the published code): RGB PNGs anywhere below the root whose name
-  contains "emission", e.g. `1LXtFkjw3qL/85_spherical_1_emission_center_0.png`, with the metric depth as EXR beside
-  each one, at the same path with "emission" → "depth" and ".png" → ".exr".
-- "plain": `rgb/NAME.png|.jpg|.jpeg` and `depth/NAME.exr|.png|.npy`; a depth PNG is 16-bit millimetres (0 = missing),
+- "published" (the Matterport3D-derived data of the published code): RGB PNGs anywhere below the root whose
+  name
+  contains "emission", e.g. `1LXtFkjw3qL/85_spherical_1_emission_center_0.png`, with the metric depth as EXR
+  beside each one, at the same path with "emission" → "depth" and ".png" → ".exr".
+- "plain": `rgb/NAME.png|.jpg|.jpeg` and `depth/NAME.exr|.png|.npy`; a depth PNG is 16-bit millimetres (0 =
+  missing),
   an EXR or .npy holds metres.
-Panoramas are equirectangular, W = 2H. Depth > 8 m is kept and made invalid by the fisheye mask; NaN is an error, and
-so is inf unless `allow_inf=True` (then inf counts as far, i.e. invalid).
+Panoramas are equirectangular, W = 2H. Depth > 8 m is kept and made invalid by the fisheye mask; NaN is an
+error, and so is inf unless `allow_inf=True` (then inf counts as far, i.e. invalid).
 
-Every problem (a missing partner file, an unreadable or corrupt file, mismatched or non-2:1 sizes, NaN/inf depth)
-raises an error naming the file, or with `on_error="skip"` the panorama is left out with a warning and counted in
-`skipped`. The seeded 85/15 split is written to a JSON manifest (default under the cache dir) and reused from it.
+Every problem (a missing partner file, an unreadable or corrupt file, mismatched or non-2:1 sizes, NaN/inf
+depth) raises an error naming the file, or with `on_error="skip"` the panorama is left out with a warning and
+counted in `skipped`. The seeded 85/15 split is written to a JSON manifest (default under the cache dir) and
+reused from it.
 """
 
 from __future__ import annotations
@@ -76,10 +79,10 @@ def _read_exr(path: Path) -> np.ndarray:
 
 
 def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarray:
-    """A depth file → (H, W) float32 metres: EXR (metres), 16-bit PNG (millimetres, 0 = missing) or .npy (metres).
+    """A depth file → (H, W) float32 m: EXR (m), 16-bit PNG (millimetres, 0 = missing) or .npy (m).
 
-    Raises FileNotFoundError or ValueError (naming the file) when it is missing, corrupt, not 2-D, NaN, negative or
-    (unless allow_inf) inf.
+    Raises FileNotFoundError or ValueError (naming the file) when it is missing, corrupt, not 2-D, NaN,
+    negative or (unless allow_inf) inf.
     """
     path = Path(path)
     if not path.is_file():
@@ -93,7 +96,8 @@ def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarra
             raise PanoramaFileError(f"cannot decode depth PNG {path} (unreadable or corrupt)")
         if raw.dtype != np.uint16 or raw.ndim != 2:
             raise PanoramaFileError(
-                f"depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} with shape {raw.shape}"
+                f"depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} with shape "
+                f"{raw.shape}"
             )
         depth = raw.astype(np.float32) / 1000.0
     elif ext == ".npy":
@@ -112,7 +116,8 @@ def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarra
         raise PanoramaFileError(f"depth {path} contains {int(np.isnan(depth).sum())} NaN values")
     if not allow_inf and np.isinf(depth).any():
         raise PanoramaFileError(
-            f"depth {path} contains {int(np.isinf(depth).sum())} inf values (allow_inf=True treats them as far)"
+            f"depth {path} contains {int(np.isinf(depth).sum())} inf values (allow_inf=True treats them as "
+            "far)"
         )
     if (depth < 0).any():
         raise PanoramaFileError(f"depth {path} has negative values (min {float(depth.min()):.4g})")
@@ -170,8 +175,9 @@ def _find_pairs(root: Path, layout: str) -> tuple[str, dict[str, tuple[Path, Pat
 class FolderSource:
     """Panoramas from a folder (see the module doc for layouts, checks and the manifest).
 
-    on_error "raise" (default) or "skip"; validate decodes every pair once when opening (sizes, NaN/inf), so that bad
-    files are found before training; manifest: the split file (default: <cache>/folders/<hash of the root>.json).
+    on_error "raise" (default) or "skip"; validate decodes every pair once when opening (sizes, NaN/inf), so
+    that bad files are found before training; manifest: the split file (default: <cache>/folders/<hash of the
+    root>.json).
     """
 
     def __init__(
@@ -268,13 +274,14 @@ class FolderSource:
             missing = sorted(known - present - set(self.skipped))
             if missing:
                 raise FileNotFoundError(
-                    f"manifest {self.manifest} lists {len(missing)} panoramas that are not in {self.root}, e.g. "
+                    f"manifest {self.manifest} lists {len(missing)} panoramas that are not in {self.root}, "
+                    "e.g. "
                     f"{missing[0]!r}"
                 )
             new = sorted(present - known)
             if new:
                 warnings.warn(
-                    f"{len(new)} panoramas of {self.root} are not in the manifest {self.manifest} and are left out "
+                    f"{len(new)} panoramas of {self.root} are not in the manifest {self.manifest}: left out "
                     f"(delete the manifest to re-split), e.g. {new[0]!r}",
                     stacklevel=3,
                 )

@@ -1,9 +1,9 @@
-"""The training and evaluation loader: panoramas → fisheye batches, deterministic, exactly resumable, prefetched.
+"""The loader: panoramas → fisheye batches, deterministic, exactly resumable, prefetched on threads.
 
-Batch b of epoch e holds positions b·B .. b·B + B − 1 of that epoch's order (a seeded permutation of the split when
-shuffling). Every random choice of a sample (ξ, yaw, augmentation) comes from a generator seeded by
-(seed, epoch, position), so the batches do not depend on thread timing, and resuming from `get_state()` replays
-exactly the batches an uninterrupted run would have produced.
+Batch b of epoch e holds positions b·B .. b·B + B − 1 of that epoch's order (a seeded permutation of the split
+when shuffling). Every random choice of a sample (ξ, yaw, augmentation) comes from a generator seeded by
+(seed, epoch, position), so the batches do not depend on thread timing, and resuming from `get_state()`
+replays exactly the batches an uninterrupted run would have produced.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def render_sample(
     fov_deg: float = 175.0,
     max_depth: float = MAX_DEPTH,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One fisheye sample of panorama `index` of `source`: rgb (S, S, 3) in [0, 1], depth (S, S), mask (S, S)."""
+    """One fisheye of panorama `index`: rgb (S, S, 3) in [0, 1], depth (S, S) m, mask (S, S) bool."""
     rgb, depth = source.load(int(index))
     try:
         fish = fisheye_from_panorama(
@@ -68,14 +68,15 @@ def render_sample(
 class Loader:
     """Iterator of fisheye batches from a panorama source (see `open_source`).
 
-    Each batch is a dict of numpy arrays: image (B, S, S, 3) float32 normalised with the published RGB statistics,
-    depth (B, S, S) float32 metres (0 where invalid), mask (B, S, S) bool, xi (B,) float32.
+    Each batch is a dict of numpy arrays: image (B, S, S, 3) float32 normalised with the published RGB
+    statistics, depth (B, S, S) float32 metres (0 where invalid), mask (B, S, S) bool, xi (B,) float32.
 
-    Options: split "train" | "test" | "all"; xi_range (lo, hi) or a band name (or band=); xi_mode "sample" (ξ drawn
-    for every sample, the paper) or "panorama" (once per panorama, the published code); random_yaw (uniform in
-    [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published" for train);
-    shuffle (default on for train); drop_last (default True); epochs (None = endless); size / render_size / fov_deg
-    of the fisheye; prefetch (batches queued ahead), workers (threads rendering samples).
+    Options: split "train" | "test" | "all"; xi_range (lo, hi) or a band name (or band=); xi_mode "sample" (ξ
+    drawn for every sample, the paper) or "panorama" (once per panorama, the published code); random_yaw
+    (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published"
+    for train); shuffle (default on for train); drop_last (default True); epochs (None = endless); size /
+    render_size / fov_deg of the fisheye; prefetch (batches queued ahead), workers (threads rendering
+    samples).
     """
 
     def __init__(
@@ -133,7 +134,8 @@ class Loader:
         self.steps_per_epoch = n // self.batch_size if self.drop_last else math.ceil(n / self.batch_size)
         if self.steps_per_epoch == 0:
             raise ValueError(
-                f"split {split!r} has {n} panoramas, fewer than one batch of {self.batch_size} (drop_last=True)"
+                f"split {split!r} has {n} panoramas, fewer than one batch of {self.batch_size} "
+                "(drop_last=True)"
             )
         self._prefetch = int(prefetch)
         self._workers = int(workers)
@@ -143,7 +145,7 @@ class Loader:
         self._stop: threading.Event | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
 
-    # --- the deterministic plan ------------------------------------------------------------------------------------
+    # --- the deterministic plan -----------------------------------------------------------------------------
     def __len__(self) -> int:
         """Batches per epoch."""
         return self.steps_per_epoch
@@ -187,7 +189,7 @@ class Loader:
 
         return job
 
-    # --- state -----------------------------------------------------------------------------------------------------
+    # --- state ----------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         """JSON-able position of the next batch (plus the settings it is only valid with)."""
         return {
@@ -225,7 +227,7 @@ class Loader:
         if self._batch >= self.steps_per_epoch:
             self._epoch, self._batch = self._epoch + 1, 0
 
-    # --- iteration with a prefetch thread ----------------------------------------------------------------------------
+    # --- iteration with a prefetch thread -------------------------------------------------------------------
     def __iter__(self):
         return self
 

@@ -1,10 +1,11 @@
 """Procedural indoor scenes, the built-in default data: seed → equirectangular RGB + exact metric depth.
 
-A scene is a box room around the camera (floor, ceiling, four walls) with furniture-like boxes (some rotated about
-the vertical), tables (a top on four legs), pillars (vertical cylinders) and spheres, each with a procedural solid
-texture of known metric scale (checkers, planks, stripes, smooth noise) and Lambertian shading from a point light.
-Rays are cast from the camera at the origin, vectorised over all pixels (one numpy pass per primitive); the depth is
-the exact ray distance to the first hit, in metres (rooms reach beyond 8 m, which the fisheye mask calls invalid).
+A scene is a box room around the camera (floor, ceiling, four walls) with furniture-like boxes (some rotated
+about the vertical), tables (a top on four legs), pillars (vertical cylinders) and spheres, each with a
+procedural solid texture of known metric scale (checkers, planks, stripes, smooth noise) and Lambertian
+shading from a point light. Rays are cast from the camera at the origin, vectorised over all pixels (one numpy
+pass per primitive); the depth is the exact ray distance to the first hit, in metres (rooms reach beyond 8 m,
+which the fisheye mask calls invalid).
 
 Geometry uses the panorama convention of `fisheye.py`: y up, −z forward, x right.
 """
@@ -106,7 +107,7 @@ def _random_material(rng: np.random.Generator, *, kinds=(0, 1, 2, 3, 4)) -> Mate
 
 
 def scene_from_seed(seed: int | tuple[int, ...]) -> Scene:
-    """A random indoor scene, deterministic for `seed` (an int or a tuple of ints, numpy SeedSequence entropy)."""
+    """A random indoor scene, deterministic for `seed` (an int or a tuple of ints, as numpy seeds take)."""
     rng = np.random.default_rng(seed)
     # Room size (m) and camera position inside it: rooms from a small bedroom to a large hall.
     size = np.array([rng.uniform(2.5, 12.0), rng.uniform(2.3, 3.8), rng.uniform(2.5, 12.0)])
@@ -242,7 +243,7 @@ def _shade_texture(material: Material, p: np.ndarray) -> np.ndarray:
 
 
 def render_rays(scene: Scene, rays: np.ndarray, *, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
-    """Ray-cast unit rays (..., 3) from the origin: RGB (..., 3) float32 in [0, 1] and depth (...) float32, metres."""
+    """Ray-cast unit rays (..., 3) from the origin: RGB (..., 3) float32 in [0, 1], depth (...) float32 m."""
     rays = np.asarray(rays, dtype=np.float64)
     shape = rays.shape[:-1]
     flat = rays.reshape(-1, 3)
@@ -370,7 +371,7 @@ def _render_chunk(scene: Scene, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def render_panorama(
     scene: Scene, height: int = 512, width: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The scene's equirectangular panorama: RGB (H, W, 3) uint8 and depth (H, W) float32 metres; W defaults to 2H."""
+    """The scene's equirectangular panorama (W = 2H): RGB (H, W, 3) uint8 and depth (H, W) float32 m."""
     width = 2 * height if width is None else width
     if height < 2 or width != 2 * height:
         raise ValueError(f"panorama size must be H x 2H with H >= 2, got {height} x {width}")
@@ -402,8 +403,8 @@ def _atomic_save(path: Path, array: np.ndarray) -> None:
 class ProceduralSource:
     """`count` procedural panoramas (height x 2·height), generated once and cached on disk as .npy files.
 
-    Panorama i depends only on (seed, i, height), so a larger count reuses a smaller one's cache. The train/test split
-    is the seeded 85/15 split of `split_names`.
+    Panorama i depends only on (seed, i, height), so a larger count reuses a smaller one's cache. The
+    train/test split is the seeded 85/15 split of `split_names`.
     """
 
     def __init__(
@@ -428,7 +429,8 @@ class ProceduralSource:
             _cache_dir(cache) / "procedural" / f"v{GENERATOR_VERSION}_{self.height}x{self.width}_seed{seed}"
         )
         self.names = [f"scene_{i:05d}" for i in range(self.count)]
-        self.key = f"procedural-v{GENERATOR_VERSION}-{self.height}x{self.width}-seed{seed}-n{count}-split{split_seed}"
+        size = f"{self.height}x{self.width}"
+        self.key = f"procedural-v{GENERATOR_VERSION}-{size}-seed{seed}-n{count}-split{split_seed}"
         self.splits = split_names(self.names, seed=split_seed, test_fraction=test_fraction)
         self.generation_seconds: float | None = None
         self.generate(progress=progress)
@@ -476,7 +478,7 @@ class ProceduralSource:
         return indices_of_split(self.names, self.splits, split)
 
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """Panorama `index`: RGB (H, W, 3) uint8 and depth (H, W) float32 metres (memory-mapped, read-only)."""
+        """Panorama `index`: RGB (H, W, 3) uint8 and depth (H, W) float32 m (read-only memory maps)."""
         if not 0 <= index < self.count:
             raise IndexError(f"panorama index {index} out of range [0, {self.count})")
         rgb_path, depth_path = self._paths(index)

@@ -1,4 +1,4 @@
-"""Panorama sources: the seeded train/test split and `open_source` (built-in procedural scenes or a real folder)."""
+"""Panorama sources: the seeded train/test split, and `open_source` (procedural scenes or a real folder)."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ SPLITS = ("train", "test", "all")
 def split_names(names: list[str], *, seed: int = 0, test_fraction: float = 0.15) -> dict[str, list[str]]:
     """Seeded train/test split of `names` (order-independent): {"train": [...], "test": [...]}, each sorted.
 
-    The names are sorted, permuted with numpy's default_rng(seed), and the first round(test_fraction · n) (at least
-    one, at most n − 1) become the test set, like the published 85/15 split.
+    The names are sorted, permuted with numpy's default_rng(seed), and the first round(test_fraction · n) (at
+    least one, at most n − 1) become the test set, like the published 85/15 split.
     """
     if not 0 < test_fraction < 1:
         raise ValueError(f"test_fraction must lie in (0, 1), got {test_fraction}")
@@ -47,8 +47,8 @@ def open_source(path: str | os.PathLike | None = None, **options):
     Procedural options: count (300), height (512; width 2·height), seed, cache, split_seed, progress.
     Folder options: see `folders.FolderSource` (layout "auto" | "published" | "plain", split_seed, on_error
     "raise" | "skip", manifest).
-    Every source has `names`, `key` (a string naming its content, for caches), `split_indices(split)`, `load(i)` →
-    (rgb (H, W, 3) uint8, depth (H, W) float32 metres) and `len()`.
+    Every source has `names`, `key` (a string naming its content, for caches), `split_indices(split)`,
+    `load(i)` → (rgb (H, W, 3) uint8, depth (H, W) float32 metres) and `len()`.
     """
     if path is None:
         from darswin_jax.data.procedural import ProceduralSource

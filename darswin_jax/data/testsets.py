@@ -43,9 +43,9 @@ def test_set(
     use_cache: bool = True,
     progress: bool = False,
 ) -> dict[str, np.ndarray]:
-    """The split's panoramas as fisheyes at fixed ξ, yaw 0, no augmentation: a dict of stacked arrays with the batch
-    keys (image (N, S, S, 3) normalised, depth (N, S, S) metres, mask (N, S, S) bool, xi (N,) float32) plus index
-    (N,) int64, the panorama indices. Cached on disk (npz) by source key, ξ and settings."""
+    """The split's panoramas as fisheyes at fixed ξ, yaw 0, no augmentation: a dict of stacked arrays with the
+    batch keys (image (N, S, S, 3) normalised, depth (N, S, S) metres, mask (N, S, S) bool, xi (N,) float32)
+    plus index (N,) int64, the panorama indices. Cached on disk (npz) by source key, ξ and settings."""
     from darswin_jax._progress import Progress
     from darswin_jax.lens import check_lens
 
@@ -95,7 +95,7 @@ def test_set(
 def test_sets(
     source, xis=TEST_XIS, *, progress: bool = True, **options
 ) -> dict[float, dict[str, np.ndarray]]:
-    """All fixed-ξ test sets (default the 21 values 0, 0.05, ..., 1.0) → {ξ: test_set(...)}; shows progress."""
+    """All fixed-ξ test sets (default the 21 ξ = 0, 0.05, ..., 1.0) → {ξ: test_set(...)}, with progress."""
     from darswin_jax._progress import Progress
 
     bar = Progress(len(xis), desc="test sets", unit="set", disable=not progress)
