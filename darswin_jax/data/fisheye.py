@@ -103,7 +103,7 @@ def fisheye_rays(
     pitch_deg: float = 0.0,
     roll_deg: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame unit rays (size, size, 3) float64 of a size² fisheye, and its inside mask (size, size)."""
+    """World-frame unit rays (size, size, 3) float64 of a size² fisheye, and its inside mask (size, size).
 
     Uses the closed-form inverse of the unified lens; pixels outside the FOV circle get the rim ray.
     """
