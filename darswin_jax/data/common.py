@@ -1,4 +1,4 @@
-"""Constants and helpers shared by the data modules: RGB statistics, the depth validity rule, the cache dir."""
+"""Constants and helpers shared by the data modules: RGB statistics, the depth validity rule, cache dir."""
 
 from __future__ import annotations
 
