@@ -143,3 +143,22 @@ def test_bad_state(source):
         loader.set_state({"epoch": 0, "batch": 99})
     with pytest.raises(ValueError, match="not a Loader state"):
         loader.set_state({"step": 3})
+
+
+def test_dropped_loader_stops_its_thread(source):
+    import gc
+    import threading
+    import time
+
+    before = {t for t in threading.enumerate() if t.name == "darswin-prefetch"}
+    loader = Loader(source, batch_size=2, xi_range="low", prefetch=1, **OPTS)
+    next(loader)
+    del loader
+    gc.collect()
+    deadline = time.time() + 5
+    while time.time() < deadline:
+        alive = {t for t in threading.enumerate() if t.name == "darswin-prefetch" and t.is_alive()} - before
+        if not alive:
+            break
+        time.sleep(0.05)
+    assert not alive

@@ -12,6 +12,7 @@ import concurrent.futures
 import math
 import queue
 import threading
+import weakref
 from typing import Any
 
 import numpy as np
@@ -251,41 +252,52 @@ class Loader:
         self._stop = threading.Event()
         self._pool = concurrent.futures.ThreadPoolExecutor(self._workers, thread_name_prefix="darswin-data")
         start = (self._epoch, self._batch)
+        # The thread holds only a weak reference, so a loader dropped without close() is collected and its
+        # thread ends.
         self._thread = threading.Thread(
-            target=self._produce,
-            args=(start, self._queue, self._stop, self._pool),
+            target=Loader._produce,
+            args=(weakref.ref(self), start, self._queue, self._stop, self._pool),
             daemon=True,
             name="darswin-prefetch",
         )
         self._thread.start()
 
-    def _produce(self, start, out: queue.Queue, stop: threading.Event, pool) -> None:
-        epoch, batch = start
-        try:
-            while not stop.is_set() and (self.epochs is None or epoch < self.epochs):
-                item = (epoch, batch, self.make_batch(epoch, batch, pool))
-                while not stop.is_set():
-                    try:
-                        out.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                batch += 1
-                if batch >= self.steps_per_epoch:
-                    epoch, batch = epoch + 1, 0
-        except BaseException as err:  # handed to the consumer, which re-raises it
+    @staticmethod
+    def _produce(ref, start, out: queue.Queue, stop: threading.Event, pool) -> None:
+        def put(item) -> bool:
             while not stop.is_set():
+                if ref() is None:
+                    return False
                 try:
-                    out.put(err, timeout=0.1)
-                    break
+                    out.put(item, timeout=0.1)
+                    return True
                 except queue.Full:
                     continue
+            return False
+
+        epoch, batch = start
+        try:
+            while not stop.is_set():
+                loader = ref()
+                if loader is None or (loader.epochs is not None and epoch >= loader.epochs):
+                    return
+                item = (epoch, batch, loader.make_batch(epoch, batch, pool))
+                steps = loader.steps_per_epoch
+                del loader
+                if not put(item):
+                    return
+                batch += 1
+                if batch >= steps:
+                    epoch, batch = epoch + 1, 0
+        except BaseException as err:  # handed to the consumer, which re-raises it
+            put(err)
 
     def _shutdown(self) -> None:
         if self._thread is not None:
             self._stop.set()
-            self._thread.join()
-            self._pool.shutdown(wait=True)
+            if threading.current_thread() is not self._thread:  # __del__ may run on the producer thread
+                self._thread.join()
+            self._pool.shutdown(wait=False)
         self._thread = self._queue = self._stop = self._pool = None
 
     def close(self) -> None:
