@@ -114,8 +114,8 @@ def test_bad_arguments(tmp_path, kwargs, match):
 
 
 def test_image_blind_floor_stays_low(tmp_path):
-    """The scenes vary enough that no constant depth gets half of the pixels within 25 % (δ1 < 0.5), on a small
-    sample of the default generator (60 panoramas, rendered at low resolution)."""
+    """The scenes vary enough that no constant depth gets half of the pixels within 25 % (δ1 < 0.5), on a
+    small sample of the default generator (60 panoramas, rendered at low resolution)."""
     from darswin_jax.data.floor import image_blind_floor
 
     src = ProceduralSource(60, height=32, cache=tmp_path, progress=False)
