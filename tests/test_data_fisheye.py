@@ -244,3 +244,19 @@ def test_fast_grid_matches_the_float64_rays(size):
         u_r, v_r, _ = _fast_uv(xi, 175.0, size, 1e-9, 0.0)  # the unmirrored path
         np.testing.assert_allclose(u_r, u64, atol=2e-6)
         np.testing.assert_allclose(v_r, v64, atol=2e-6)
+
+
+def test_reference_resize_is_the_published_one(warp):
+    """reference=True resizes like the published loader: depth by cv2 INTER_NEAREST (source pixel 8j, the 0.44-px
+    label offset), RGB by INTER_LINEAR (the mean of the 2 x 2 pixels around 8j + 3.5)."""
+    args = (warp["pano_rgb"], warp["pano_depth"], 0.6)
+    full_rgb, full_d, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=64, render_size=64, reference=True)
+    small_rgb, small_d, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=8, render_size=64, reference=True)
+    np.testing.assert_array_equal(small_d, full_d[::8, ::8])
+    quad = full_rgb.reshape(8, 8, 8, 8, 3)[:, 3:5, :, 3:5].mean(axis=(1, 3))
+    np.testing.assert_allclose(small_rgb, quad, atol=1e-5)
+    # the default picks the centre pixel and averages the whole 8 x 8 block instead
+    d_rgb, d_depth, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=8, render_size=64)
+    f_rgb, f_depth, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=64, render_size=64)
+    np.testing.assert_array_equal(d_depth, f_depth[4::8, 4::8])
+    np.testing.assert_allclose(d_rgb, f_rgb.reshape(8, 8, 8, 8, 3).mean(axis=(1, 3)), atol=1e-5)
