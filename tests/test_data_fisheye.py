@@ -247,8 +247,8 @@ def test_fast_grid_matches_the_float64_rays(size):
 
 
 def test_reference_resize_is_the_published_one(warp):
-    """reference=True resizes like the published loader: depth by cv2 INTER_NEAREST (source pixel 8j, the 0.44-px
-    label offset), RGB by INTER_LINEAR (the mean of the 2 x 2 pixels around 8j + 3.5)."""
+    """reference=True resizes like the published loader: depth by cv2 INTER_NEAREST (source pixel 8j, the
+    0.44-px label offset), RGB by INTER_LINEAR (the mean of the 2 x 2 pixels around 8j + 3.5)."""
     args = (warp["pano_rgb"], warp["pano_depth"], 0.6)
     full_rgb, full_d, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=64, render_size=64, reference=True)
     small_rgb, small_d, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=8, render_size=64, reference=True)
