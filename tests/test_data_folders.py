@@ -199,3 +199,17 @@ def test_split_names_rules():
         split_names(["a"])
     with pytest.raises(ValueError, match="test_fraction"):
         split_names(["a", "b"], test_fraction=1.0)
+
+
+def test_key_changes_when_a_file_changes(tmp_path):
+    import os
+
+    root = _plain(tmp_path / "data")
+    a = open_source(root, cache=tmp_path / "cache", progress=False)
+    b = open_source(root, cache=tmp_path / "cache", progress=False)
+    assert a.key == b.key
+    path = root / "depth" / "pano02.npy"
+    np.save(path, _depth(2) * 0.5)
+    os.utime(path, ns=(1, 10**18))
+    c = open_source(root, cache=tmp_path / "cache", progress=False)
+    assert c.key != a.key

@@ -233,8 +233,12 @@ class FolderSource:
         self.names = sorted(good)
         self._files = [good[n] for n in self.names]
         self.splits = self._load_or_write_manifest(manifest, cache, split_seed, test_fraction)
+        # The key names the content (test-set caches depend on it): file sizes and modification times make an
+        # edited or replaced file a new key, so a cached test set is never stale.
+        stamps = [[f.stat().st_size, f.stat().st_mtime_ns] for pair in self._files for f in pair]
         blob = json.dumps(
-            {"root": str(self.root), "names": self.names, "splits": self.splits}, sort_keys=True
+            {"root": str(self.root), "names": self.names, "splits": self.splits, "files": stamps},
+            sort_keys=True,
         )
         self.key = f"folder-{self.root.name}-{hashlib.sha1(blob.encode()).hexdigest()[:16]}"
 
