@@ -1,27 +1,34 @@
 """Exact k-nearest-neighbour tables from image pixels to polar samples, and the unprojection (SPEC §4).
 
-Pixel (row, col) of an S x S image sits at ((row − c), (col − c)) px from the centre, c = (S − 1)/2; sample
-(i, k) of the polar grid at r_i · (cos φ_k, sin φ_k) px (``sampling.polar_grid``). The published model
-normalises both by S/2, which changes no distance order. Each pixel takes its k nearest samples (Euclidean);
-the flat sample index is i · N_φ + k and the pixel index row · S + col.
+Pixel (row, col) of an S x S image sits at (row − c, col − c) px from the centre, c = (S − 1)/2; sample (i, j)
+of the polar grid at r_i · (cos φ_j, sin φ_j) px, φ_j = 2πj/N_φ (``sampling.polar_grid``). The published model
+divides both by S/2, which changes no distance order. Each pixel takes its k nearest samples (Euclidean); the
+flat sample index is i · N_φ + j and the pixel index row · S + col.
 
-The search is analytic, not brute force. For a pixel at polar coordinates (ρ, α):
+The search is analytic and exact. For a pixel P at polar coordinates (ρ, α):
 
-1. a *window* of candidate samples: 2R consecutive rings around ρ (found by ``searchsorted`` over the ring
-   radii) times 2A + 1 consecutive azimuths around α (rounded to the azimuth step); the k nearest
-   candidates by ``top_k``;
-2. a *certificate* that no sample outside the window is closer than the k-th candidate. A sample on a ring
-   outside the window is at least |r_j − ρ| away (the nearest such ring bounds it). A sample whose azimuth
-   lies outside the window is off by at least Δ = (A + ½)·Δφ in angle, so it lies in the closed set of
-   points t·u(β), 0 ≤ t ≤ r_max, |β − α| ≥ Δ, whose nearest point to the pixel lies on one of the two
-   boundary segments t·u(α ± Δ); that distance is a lower bound. The certificate holds when the k-th
-   candidate distance is at most both bounds (less a slack for float32 rounding);
-3. a *fallback* for the pixels whose certificate fails (few or none for the shipped grids; e.g. the
-   pixels next to the centre, where the window spans a tiny angle): an exact brute-force search over all
-   samples, for a fixed number of such pixels at a time, looping until none is left.
+* Azimuths. On any one ring the distance to P grows with the angle between φ_j and α (|P − r·u(φ)|² =
+  ρ² + r² − 2ρr·cos(φ − α)). With j0 the azimuth nearest to α and s the side α lies on, the azimuths in
+  order of growing angle are j0, j0 + s, j0 − s, j0 + 2s, ... (the same order on every ring), so only the
+  first k of them can be among the k nearest: every later sample of a ring has k samples of that ring at
+  least as close.
+* Outer rings. At a fixed azimuth the distance grows with r once r >= ρ·cos(φ − α), in particular for
+  every ring with r >= ρ. So only the first k rings with r_i >= ρ (from ``searchsorted``) can contribute:
+  every farther ring has k rings at the same azimuth at least as close.
+* Inner rings. The window takes the R rings below ρ. A sample on any ring further in has radius <= r_b,
+  the largest radius below the window, and an angle to α of at least δ0 = |α − φ_j0|; it is therefore at
+  least as far as the nearest point of the segment {t·u(α + δ0): 0 <= t <= r_b}. When the k-th candidate
+  is no farther than that bound (less a slack for float32 rounding), the window result is certified exact.
 
-Every step is exact, so the table is exact whatever the grid (ties may resolve either way). Everything is
-jnp: it runs under ``jax.jit`` with ξ traced and maps over a batch of ξ with ``jax.vmap``.
+The window is (R + k) rings x k azimuths (32 candidates for k = 4), and since every ring's candidates come
+sorted, the k nearest are found by a merge network (no sort, no top_k). The few pixels whose certificate
+fails (next to the centre, where the inner rings are sparse, or none at all) are then searched over every
+ring (N_r x k candidates, still exact by the first two points), a fixed number of pixels at a time in a
+``lax.while_loop`` that runs zero times when every pixel is certified.
+
+Positions are formed as the float32 products r_i · cos φ_j exactly as ``sampling.polar_grid`` forms them,
+so the distances are those of the grid's own float32 samples. Everything is jnp: jit with ξ traced, and
+``jax.vmap`` over a batch of ξ.
 """
 
 from __future__ import annotations
@@ -37,131 +44,202 @@ from darswin_jax import sampling
 
 __all__ = ["knn_table", "knn_search", "unproject"]
 
-# Window half-sizes: 2R rings (R below ρ and R from ρ outwards) and 2A + 1 azimuths. R must be >= k so that
-# k consecutive rings on either side are in the window (4 samples can lie on 4 rings at one azimuth where
-# the rings are dense, e.g. the rim at ξ = 1).
-_RING_HALF = 4
-_AZ_HALF = 3
-# Pixels whose certificate fails are searched exhaustively this many at a time.
-_FALLBACK_CHUNK = 16
-# Slack (px) taken off the lower bounds: covers the float32 rounding of the sample positions and distances.
+# Rings taken below ρ in the first pass (the k rings from ρ outwards are always taken).
+_INNER_RINGS = 4
+# Uncertified pixels are searched over every ring this many at a time.
+_FALLBACK_CHUNK = 32
+# Slacks for float32 rounding (px, rad): the bound must not exceed the true distance of any sample.
 _SLACK_PX = 1e-4
-_SLACK_RAD = 1e-6  # rad, the float32 rounding of atan2 and of the azimuth products
+_SLACK_RAD = 1e-6
 
 
-def _pixel_offsets(image_size: int) -> np.ndarray:
+def pixel_offsets(image_size: int) -> np.ndarray:
     """(S², 2) float32 px offsets (row, col) of the pixel centres from the image centre, row-major."""
     c = (image_size - 1) / 2
     rows, cols = np.meshgrid(np.arange(image_size) - c, np.arange(image_size) - c, indexing="ij")
     return np.stack([rows.ravel(), cols.ravel()], axis=-1).astype(np.float32)
 
 
-def _sq_dist(points: jax.Array, samples: jax.Array) -> jax.Array:
-    """points (P, 2), samples (P, Q, 2) → (P, Q) squared distances."""
-    d = samples - points[:, None, :]
-    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+def azimuth_table(num_azimuths: int) -> np.ndarray:
+    """(N_φ, 2) float32 (cos φ_j, sin φ_j), the factors ``sampling.polar_grid`` multiplies the radii by."""
+    phi = sampling.azimuths(num_azimuths)
+    return np.stack([np.cos(phi), np.sin(phi)], axis=-1).astype(np.float32)
 
 
-def _brute_force(points: jax.Array, flat_grid: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
-    """points (P, 2), flat_grid (N, 2) → (P, k) squared distances and indices of the k nearest."""
-    d = points[:, None, :] - flat_grid[None, :, :]
-    d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
-    neg, idx = lax.top_k(-d2, k)
-    return -neg, idx.astype(jnp.int32)
+# ---------------------------------------------------------------------------------------------------------
+# Selection of the k smallest (value, index) pairs from rows that are each sorted ascending.
 
 
-def _window_search(grid, radii, points, k):
-    """Window candidates + top_k + certificate: (P, k) d2, (P, k) idx, (P,) certified."""
-    num_rings, num_az, _ = grid.shape
-    ring_half = min(max(_RING_HALF, k), num_rings // 2) if num_rings >= 2 else 0
-    ring_count = min(2 * ring_half, num_rings) if num_rings >= 2 else 1
-    az_half = min(_AZ_HALF, (num_az - 1) // 2)
-    az_count = 2 * az_half + 1
-    if ring_count * az_count < k:
-        ring_count, az_count, az_half = num_rings, num_az, 0  # degenerate tiny grid: window = everything
-    flat_grid = grid.reshape(num_rings * num_az, 2)
-    dtype = grid.dtype
-    points = points.astype(dtype)
-    radii = radii.astype(dtype)
+def _compare_exchange(d, i, a, b):
+    """Order positions a < b of the lists d, i (of (P,) arrays) so that d[a] <= d[b]."""
+    swap = d[b] < d[a]
+    d[a], d[b] = jnp.where(swap, d[b], d[a]), jnp.where(swap, d[a], d[b])
+    i[a], i[b] = jnp.where(swap, i[b], i[a]), jnp.where(swap, i[a], i[b])
 
-    rho = jnp.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2)  # [P]
-    alpha = jnp.arctan2(points[:, 1], points[:, 0])  # [P], φ = 0 points along +row
-    step = 2 * math.pi / num_az
-    k0 = jnp.round(alpha / step).astype(jnp.int32)  # nearest azimuth (mod N_φ)
-    i0 = jnp.searchsorted(radii, rho, side="left").astype(jnp.int32)  # first ring with r >= ρ
-    start = jnp.clip(i0 - ring_half, 0, num_rings - ring_count)  # [P]
 
-    rings = start[:, None] + jnp.arange(ring_count, dtype=jnp.int32)[None, :]  # [P, R2]
-    az = jnp.mod(k0[:, None] + jnp.arange(-az_half, az_half + 1, dtype=jnp.int32)[None, :], num_az)  # [P, A2]
-    cand = (rings[:, :, None] * num_az + az[:, None, :]).reshape(points.shape[0], -1)  # [P, Q]
-    pos = flat_grid.at[cand].get(mode="promise_in_bounds")  # [P, Q, 2]
-    d2 = _sq_dist(points, pos)
-    neg, sel = lax.top_k(-d2, k)
-    best_d2 = -neg
-    best_idx = jnp.take_along_axis(cand, sel, axis=1)
+def _merge_sorted(da, ia, db, ib):
+    """The k smallest of two ascending k-lists, ascending (k a power of two): a bitonic half-merge."""
+    k = len(da)
+    d, i = [], []
+    for t in range(k):
+        take_a = da[t] <= db[k - 1 - t]
+        d.append(jnp.where(take_a, da[t], db[k - 1 - t]))
+        i.append(jnp.where(take_a, ia[t], ib[k - 1 - t]))
+    # d is bitonic; a bitonic sorter of width k sorts it.
+    half = k // 2
+    while half >= 1:
+        for start in range(0, k, 2 * half):
+            for t in range(start, start + half):
+                _compare_exchange(d, i, t, t + half)
+        half //= 2
+    return d, i
 
-    # Certificate: lower bounds on the distance of every sample outside the window.
-    # f(t, c) = |P − t·u|² for a point at radius t on a ray at angle offset arccos(c) from the pixel.
-    def seg2(lo, hi, cos_d):
-        t = jnp.clip(rho * cos_d, lo, hi)  # nearest point of the radial segment [lo, hi]
-        return jnp.maximum(rho * rho + t * t - 2.0 * rho * t * cos_d, 0.0)
 
-    inf = jnp.asarray(jnp.inf, dtype)
-    r_max = radii[-1]
-    # (a) Azimuth inside the window, ring outside it: the angle offset is at least that of the nearest
-    # window azimuth k0, and the radius lies in [0, r_{start-1}] or [r_stop, r_max].
-    offset0 = jnp.abs(alpha - k0.astype(dtype) * step)  # |α − φ_k0| <= Δφ/2 (no wrap: both in [-π, π])
-    cos0 = jnp.cos(jnp.maximum(offset0 - _SLACK_RAD, 0.0))
-    stop = start + ring_count
-    below = jnp.where(start > 0, seg2(0.0, radii[jnp.maximum(start - 1, 0)], cos0), inf)
-    above = jnp.where(stop < num_rings, seg2(radii[jnp.minimum(stop, num_rings - 1)], r_max, cos0), inf)
-    bound2 = jnp.minimum(below, above)
-    # (b) Azimuth outside the window: the angle offset is at least (A + 1/2)·Δφ, any radius in [0, r_max].
-    delta = (az_half + 0.5) * step - _SLACK_RAD
-    if az_count < num_az and delta < math.pi:
-        bound2 = jnp.minimum(bound2, seg2(0.0, r_max, math.cos(delta)))
-    bound = jnp.sqrt(bound2) - _SLACK_PX
-    ok = (bound > 0) & (best_d2[:, -1] <= bound * bound)
-    return best_d2, best_idx.astype(jnp.int32), ok
+def _smallest_of_sorted_lists(rows, k: int):
+    """rows: W pairs (d, i) of k-lists of (...) arrays, each ascending in d → the k smallest, as k-lists."""
+    while len(rows) > 1:
+        merged = [_merge_sorted(*rows[w], *rows[w + 1]) for w in range(0, len(rows) - 1, 2)]
+        if len(rows) % 2:
+            merged.append(rows[-1])
+        rows = merged
+    return rows[0]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The search.
+
+
+def _azimuth_order(points: jax.Array, num_az: int, k: int):
+    """Per point: ρ, the k azimuth indices in order of growing angle to the point (P, k), and that order's
+    smallest angle δ0 (rad)."""
+    rho = jnp.sqrt(points[:, 0] * points[:, 0] + points[:, 1] * points[:, 1])
+    alpha = jnp.arctan2(points[:, 1], points[:, 0])  # φ = 0 points along +row, φ = 90° along +col
+    t = alpha * (num_az / (2 * math.pi))
+    j0 = jnp.round(t)
+    frac = t - j0  # in [-1/2, 1/2]
+    side = jnp.where(frac >= 0, 1, -1).astype(jnp.int32)
+    order = np.array([0] + [m for n in range(1, k) for m in (n, -n)][: k - 1], np.int32)  # 0, 1, -1, 2, ...
+    az = jnp.mod(j0.astype(jnp.int32)[:, None] + side[:, None] * order[None, :], num_az)
+    delta0 = jnp.abs(frac) * (2 * math.pi / num_az)
+    return rho, az, delta0
+
+
+def _candidates(radii, cos_sin, points, rings, az):
+    """Squared distances (P, W, k) and flat indices of the samples rings (P, W) x az (P, k)."""
+    r = radii.at[rings].get(mode="promise_in_bounds")[:, :, None]  # [P, W, 1]
+    cs = cos_sin.at[az].get(mode="promise_in_bounds")  # [P, k, 2]
+    dx = points[:, None, None, 0] - r * cs[:, None, :, 0]
+    dy = points[:, None, None, 1] - r * cs[:, None, :, 1]
+    d2 = dx * dx + dy * dy
+    idx = rings[:, :, None] * cos_sin.shape[0] + az[:, None, :]
+    return d2, idx
+
+
+def _window_network(radii, cos_sin, points, start, az, width, k):
+    """The k nearest of the window rings start .. start + width − 1 x azimuths az (P, k), by the merge
+    network on per-ring sorted lists. Works on (P,) rows throughout so that XLA:CPU fuses and vectorises
+    it over the points; returns k-lists of (P,) d2 and idx (stacking them here would let XLA fuse the whole
+    network into the stack and re-evaluate it for every output column: 10x slower)."""
+    num_az = cos_sin.shape[0]
+    px, py = points[:, 0], points[:, 1]
+    cos = [cos_sin.at[az[:, t], 0].get(mode="promise_in_bounds") for t in range(k)]
+    sin = [cos_sin.at[az[:, t], 1].get(mode="promise_in_bounds") for t in range(k)]
+    rows = []
+    for w in range(width):
+        ring = start + w
+        r = radii.at[ring].get(mode="promise_in_bounds")
+        d2 = []
+        for t in range(k):
+            dx = px - r * cos[t]  # the float32 product r_i · cos φ_j, as in sampling.polar_grid
+            dy = py - r * sin[t]
+            d2.append(dx * dx + dy * dy)
+        rows.append((d2, [ring * num_az + az[:, t] for t in range(k)]))
+    return _smallest_of_sorted_lists(rows, k)
 
 
 def knn_search(
-    grid: jax.Array, radii: jax.Array, points: jax.Array, *, k: int = 4
+    radii: jax.Array,
+    cos_sin: jax.Array,
+    points: jax.Array,
+    *,
+    k: int = 4,
+    inner_rings: int = _INNER_RINGS,
 ) -> tuple[jax.Array, jax.Array]:
-    """Exact k nearest polar samples of each point.
+    """Exact k nearest samples of a polar grid for each point.
 
-    grid (N_r, N_φ, 2): sample offsets r_i · (cos φ_k, sin φ_k) (row, col), azimuths φ_k = 2πk/N_φ;
-    radii (N_r,): r_i, non-decreasing, r_0 >= 0; points (P, 2) in the same units.
-    Returns (d2, idx): (P, k) squared distances (ascending) and int32 flat sample indices i · N_φ + k.
+    radii (N_r,): ring radii r_i, non-decreasing, >= 0. cos_sin (N_φ, 2): (cos φ_j, sin φ_j) of the evenly
+    spaced azimuths φ_j = 2πj/N_φ (``azimuth_table``). points (P, 2): (row, col) in the units of the radii.
+    The samples are r_i · cos_sin[j], formed as float32 products like ``sampling.polar_grid``.
+    Returns (d2, idx): (P, k) squared distances, ascending, and int32 flat sample indices i · N_φ + j.
     """
-    num_rings, num_az, _ = grid.shape
+    radii = jnp.asarray(radii)
+    cos_sin = jnp.asarray(cos_sin)
+    points = jnp.asarray(points)
+    if radii.ndim != 1 or cos_sin.ndim != 2 or cos_sin.shape[1] != 2 or points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(
+            f"knn_search: need radii (N_r,), cos_sin (N_phi, 2), points (P, 2); got shapes {radii.shape}, "
+            f"{cos_sin.shape}, {points.shape}"
+        )
+    num_rings, num_az = radii.shape[0], cos_sin.shape[0]
     if k > num_rings * num_az:
-        raise ValueError(f"k={k} exceeds the number of samples {num_rings * num_az}")
-    points = points.astype(grid.dtype)
-    flat_grid = grid.reshape(num_rings * num_az, 2)
-    best_d2, best_idx, ok = _window_search(grid, radii, points, k)
-
-    # Fallback: exhaustive search for the uncertified points, _FALLBACK_CHUNK at a time.
+        raise ValueError(f"k={k} exceeds the number of samples ({num_rings} x {num_az})")
+    dtype = jnp.result_type(radii.dtype, cos_sin.dtype, points.dtype, jnp.float32)
+    radii, cos_sin, points = radii.astype(dtype), cos_sin.astype(dtype), points.astype(dtype)
     num_points = points.shape[0]
-    chunk = min(_FALLBACK_CHUNK, num_points)
+    k_az = min(k, num_az)  # azimuths per ring that can matter
+    k_out = min(k, num_rings)  # rings from ρ outwards that can matter
+    width = min(inner_rings + k_out, num_rings)
 
-    def cond(state):
+    rho, az, delta0 = _azimuth_order(points, num_az, k_az)
+    i0 = jnp.searchsorted(radii, rho, side="left").astype(jnp.int32)  # first ring with r >= ρ
+    start = jnp.clip(i0 - (width - k_out), 0, num_rings - width)  # window holds i0 .. i0 + k_out - 1
+    if k_az == k and not k & (k - 1):
+        best_d2, best_idx = _window_network(radii, cos_sin, points, start, az, width, k)
+    else:  # fewer azimuths than k, or k not a power of two: top_k over the window
+        rings = start[:, None] + jnp.arange(width, dtype=jnp.int32)[None, :]
+        d2, idx = _top_k(*_candidates(radii, cos_sin, points, rings, az), k)
+        best_d2, best_idx = [d2[:, t] for t in range(k)], [idx[:, t] for t in range(k)]
+
+    # Certificate: every sample on a ring inside the window's inner edge is at least `bound` away.
+    # |P − t·u(α + δ)|² = (ρ − t)² + 4ρt·sin²(δ/2): no cancellation (ρ² + t² − 2ρt·cos δ loses ~1e-4 px²
+    # in float32 near the rim, where the bound can be as small as 1e-4 px²).
+    delta = jnp.maximum(delta0 - _SLACK_RAD, 0.0)
+    r_b = radii.at[jnp.maximum(start - 1, 0)].get(mode="promise_in_bounds")
+    t = jnp.clip(rho * jnp.cos(delta), 0.0, r_b)
+    half_sin = jnp.sin(0.5 * delta)
+    bound2 = (rho - t) * (rho - t) + 4.0 * rho * t * half_sin * half_sin
+    bound = jnp.sqrt(bound2) - _SLACK_PX
+    certified = (start == 0) | ((bound > 0) & (best_d2[-1] <= bound * bound))
+
+    # Fallback: every ring (x the k azimuths) for the uncertified points, _FALLBACK_CHUNK at a time.
+    # The results stay k-lists of (P,) arrays through the loop (its carry is where XLA materialises the
+    # network's outputs) and are stacked only after it.
+    chunk = min(_FALLBACK_CHUNK, num_points)
+    all_rings = jnp.broadcast_to(jnp.arange(num_rings, dtype=jnp.int32), (chunk, num_rings))
+
+    def pending(state):
         return jnp.any(~state[0])
 
-    def body(state):
+    def search_all_rings(state):
         done, out_d2, out_idx = state
         (todo,) = jnp.nonzero(~done, size=chunk, fill_value=num_points)
-        valid = todo < num_points
         safe = jnp.minimum(todo, num_points - 1)
-        bd2, bidx = _brute_force(points[safe], flat_grid, k)
-        target = jnp.where(valid, todo, num_points)  # out-of-range rows are dropped by the scatter
-        out_d2 = out_d2.at[target].set(bd2, mode="drop")
-        out_idx = out_idx.at[target].set(bidx, mode="drop")
-        done = done.at[target].set(True, mode="drop")
+        cd2, cidx = _candidates(radii, cos_sin, points[safe], all_rings, az[safe])
+        fd2, fidx = _top_k(cd2, cidx, k)
+        # Rows of the fill value fall out of range and are dropped.
+        out_d2 = [o.at[todo].set(fd2[:, t], mode="drop") for t, o in enumerate(out_d2)]
+        out_idx = [o.at[todo].set(fidx[:, t], mode="drop") for t, o in enumerate(out_idx)]
+        done = done.at[todo].set(True, mode="drop")
         return done, out_d2, out_idx
 
-    _, best_d2, best_idx = lax.while_loop(cond, body, (ok, best_d2, best_idx))
-    return best_d2, best_idx
+    best_idx = [i.astype(jnp.int32) for i in best_idx]
+    _, best_d2, best_idx = lax.while_loop(pending, search_all_rings, (certified, best_d2, best_idx))
+    return jnp.stack(best_d2, axis=1), jnp.stack(best_idx, axis=1)
+
+
+def _top_k(d2, idx, k):
+    neg, sel = lax.top_k(-d2.reshape(d2.shape[0], -1), k)
+    return -neg, jnp.take_along_axis(idx.reshape(idx.shape[0], -1), sel, axis=1).astype(jnp.int32)
 
 
 def knn_table(
@@ -175,41 +253,27 @@ def knn_table(
     samples_per_patch: tuple[int, int] = (25, 4),
     fov_deg: float = 175.0,
     return_distances: bool = False,
-    **grid_options,
+    **ring_options,
 ):
-    """Exact k-NN table of lens ξ: (image_size², k) int32 flat sample indices i · N_φ + k, nearest first.
+    """Exact k-NN table of lens ξ: (image_size², k) int32 flat sample indices i · N_φ + j, nearest first.
 
-    Pixel row · S + col takes the k samples of ``sampling.polar_grid(xi, ...)`` nearest to its centre (every
-    pixel, also those outside the fisheye circle). With ``return_distances=True`` it also returns their
-    squared distances in the published model's normalised units ((px / (S/2))²), shape (S², k) float32.
-    Pure jnp: jit with ξ traced, ``jax.vmap`` over a batch of ξ.
+    Pixel row · S + col takes the k samples of ``sampling.polar_grid(xi, ...)`` (same options) nearest to its
+    centre; every pixel gets neighbours, also those outside the fisheye circle. ``ring_options`` go to
+    ``sampling.ring_radii`` (``inverse``, ``params``). With ``return_distances=True`` it returns
+    (table, d2), d2 (S², k) float32 the squared distances in the published model's normalised units
+    ((px / (S/2))²). Pure jnp: jit with ξ traced, ``jax.vmap`` over a batch of ξ.
     """
-    if not isinstance(k, (int, np.integer)) or k < 1:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
-    if not isinstance(image_size, (int, np.integer)) or image_size < 1:
+    if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 1:
         raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
-    xi = jnp.asarray(xi)
-    if xi.ndim != 0:
-        raise ValueError(f"knn_table takes one lens: xi must be a scalar, got shape {xi.shape}; vmap over a batch")
-    options = dict(
-        spacing=spacing,
-        radius_cuts=radius_cuts,
-        azimuth_cuts=azimuth_cuts,
-        samples_per_patch=samples_per_patch,
-        fov_deg=fov_deg,
-        **grid_options,
-    )
-    grid = sampling.polar_grid(xi, image_size=image_size, **options)
+    if jnp.ndim(xi) != 0:
+        raise ValueError(f"knn_table takes one lens: xi must be a scalar, got shape {jnp.shape(xi)}; vmap over a batch")
+    num_rings, num_az = sampling._grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     radii = sampling.ring_radii(
-        xi,
-        spacing=spacing,
-        num_rings=grid.shape[0],
-        fov_deg=fov_deg,
-        image_size=image_size,
-        **{key: v for key, v in grid_options.items() if key in ("inverse", "params")},
+        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **ring_options
     )
-    points = jnp.asarray(_pixel_offsets(image_size))
-    d2, idx = knn_search(grid, radii, points, k=k)
+    d2, idx = knn_search(radii, jnp.asarray(azimuth_table(num_az)), jnp.asarray(pixel_offsets(image_size)), k=k)
     if return_distances:
         return idx, d2 / (image_size / 2) ** 2
     return idx
@@ -219,7 +283,8 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
     """Mean of the k tabled samples per pixel: features (N_samples, C), table (P, k) int → (P, C).
 
     Differentiable in ``features``. The k taps are k separate row gathers added up (a gather followed by a
-    reduction over the tap axis hits a slow XLA:CPU fusion, jax issue 37465). Batch it with ``jax.vmap``.
+    reduction over the tap axis hits a slow XLA:CPU fusion, jax issue 37465). Indices must lie in
+    [0, N_samples). Batch it with ``jax.vmap``.
     """
     features = jnp.asarray(features)
     table = jnp.asarray(table)
