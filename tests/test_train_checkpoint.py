@@ -58,7 +58,7 @@ def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path):
     for _ in range(3):
         state, _ = step(state, x)
     with Checkpointer(tmp_path / "ckpt") as ck:
-        ck.save(3, state, {"step": 3, "loader": {"epoch": 1, "position": 17}})
+        ck.save(3, {"state": state}, {"step": 3, "loader": {"epoch": 1, "position": 17}})
     continued = []
     s = state
     for _ in range(3):
@@ -68,7 +68,8 @@ def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path):
     _, _, fresh = make_state(7)  # a different init: everything must come from the checkpoint
     assert not leaves_equal(fresh["params"], state["params"])
     with Checkpointer(tmp_path / "ckpt") as ck:
-        restored, meta = ck.restore(fresh)
+        restored, meta = ck.restore({"state": fresh})
+        restored = restored["state"]
     assert meta == {"step": 3, "loader": {"epoch": 1, "position": 17}}
     assert leaves_equal(restored, state)  # params, BatchNorm stats, dropout key and count, momentum, step count
     resumed = []
@@ -81,10 +82,10 @@ def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path):
 def test_keeps_last_k_and_save_every(tmp_path):
     _, _, state = make_state(0)
     with Checkpointer(tmp_path, max_to_keep=2, save_every=5) as ck:
-        saved = [s for s in range(1, 21) if ck.maybe_save(s, state, {"step": s})]
+        saved = [s for s in range(1, 21) if ck.maybe_save(s, {"state": state}, {"step": s})]
         assert saved == [5, 10, 15, 20]
         assert ck.all_steps() == [15, 20]
-        ck.save(20, state, {"step": 20, "again": True})  # re-saving a step replaces it
+        ck.save(20, {"state": state}, {"step": 20, "again": True})  # re-saving a step replaces it
         assert ck.restore_meta() == {"step": 20, "again": True}
     assert latest_checkpoint_step(tmp_path) == 20
 
@@ -92,7 +93,7 @@ def test_keeps_last_k_and_save_every(tmp_path):
 def test_interrupted_save_leaves_previous_checkpoint_usable(tmp_path):
     _, _, state = make_state(0)
     with Checkpointer(tmp_path) as ck:
-        ck.save(4, state, {"step": 4})
+        ck.save(4, {"state": state}, {"step": 4})
     # What a kill in the middle of saving step 8 leaves behind: orbax's partial temporary folder.
     shutil.copytree(tmp_path / "4", tmp_path / "8.orbax-checkpoint-tmp-1234")
     for partial in (tmp_path / "8.orbax-checkpoint-tmp-1234").rglob("*"):
@@ -100,7 +101,8 @@ def test_interrupted_save_leaves_previous_checkpoint_usable(tmp_path):
             partial.write_bytes(partial.read_bytes()[: partial.stat().st_size // 2])
     with Checkpointer(tmp_path) as ck:
         assert ck.latest_step() == 4
-        restored, meta = ck.restore(make_state(3)[2])
+        restored, meta = ck.restore({"state": make_state(3)[2]})
+        restored = restored["state"]
     assert meta["step"] == 4 and leaves_equal(restored, state)
 
 
@@ -108,13 +110,24 @@ def test_errors_are_clear(tmp_path):
     _, _, state = make_state(0)
     with Checkpointer(tmp_path / "empty") as ck:
         with pytest.raises(FileNotFoundError, match="no checkpoint"):
-            ck.restore(state)
-        ck.save(1, state, {"step": 1})
+            ck.restore({"state": state})
+        ck.save(1, {"state": state}, {"step": 1})
         with pytest.raises(FileNotFoundError, match="step 2"):
-            ck.restore(state, step=2)
+            ck.restore({"state": state}, step=2)
         other = {"params": {"w": jnp.zeros((5, 5))}}
         with pytest.raises(ValueError, match="does not match"):
-            ck.restore(other)
+            ck.restore({"state": other})
     with pytest.raises(ValueError, match="max_to_keep"):
         Checkpointer(tmp_path / "x", max_to_keep=0)
     assert latest_checkpoint_step(tmp_path / "missing") is None
+
+
+def test_items_restore_independently(tmp_path):
+    _, _, state = make_state(0)
+    with Checkpointer(tmp_path) as ck:
+        ck.save(2, {"model": {"params": state["params"]}, "opt": state["opt"]}, {"step": 2})
+        restored, meta = ck.restore({"model": {"params": make_state(5)[2]["params"]}})
+        with pytest.raises(ValueError, match="reserved"):
+            ck.save(3, {"meta": state["opt"]}, {})
+    assert set(restored) == {"model"} and meta == {"step": 2}
+    assert leaves_equal(restored["model"]["params"], state["params"])

@@ -1,7 +1,8 @@
 """Checkpoints of a training run with orbax: every N steps and at the end, the last K kept, atomic, exact resume.
 
-A checkpoint holds one pytree of arrays (model parameters and statistics, optimiser state, RNG keys: whatever the
-caller passes) and one JSON document (step, data-loader position, configuration). Orbax writes each step into
+A checkpoint holds named pytrees of arrays ("items", e.g. "model": parameters, BatchNorm statistics and RNG keys;
+"opt": the optimiser state) and one JSON document "meta" (step, data-loader position, configuration). Items restore
+independently, so evaluation reads the model without the optimiser. Orbax writes each step into
 ``<dir>/<step>.orbax-checkpoint-tmp-*`` and renames it to ``<dir>/<step>`` only when complete, so a kill during a save
 leaves the previous checkpoint the latest usable one (shared/jax_notes.md §3).
 """
@@ -47,7 +48,7 @@ def _from_storable(restored: Any, template: Any) -> Any:
 
 
 class Checkpointer:
-    """Saves and restores (state pytree, JSON metadata) pairs under ``directory``, keeping the last ``max_to_keep``.
+    """Saves and restores ({name: pytree}, JSON metadata) pairs under ``directory``, keeping the last ``max_to_keep``.
 
     ``save_every``: `maybe_save(step, ...)` saves when step % save_every == 0; `save(...)` always saves.
     Saves are synchronous: when `save` returns, the checkpoint is complete on disk (and the caller may donate or
@@ -76,24 +77,23 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def save(self, step: int, state: Any, meta: dict[str, Any]) -> None:
-        """Write the checkpoint of `step` (overwriting one of the same step) and prune to the last K."""
+    def save(self, step: int, items: dict[str, Any], meta: dict[str, Any]) -> None:
+        """Write the checkpoint of `step` (overwriting one of the same step) and prune to the last K.
+
+        items: {name: pytree of arrays}; meta: a JSON-able dict."""
+        if "meta" in items:
+            raise ValueError("'meta' is reserved for the JSON metadata; rename that item")
         if step in self._manager.all_steps():
             self._manager.delete(step)
-        self._manager.save(
-            int(step),
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_to_storable(state)), meta=ocp.args.JsonSave(dict(meta))
-            ),
-            force=True,
-        )
+        args = {name: ocp.args.StandardSave(_to_storable(tree)) for name, tree in items.items()}
+        self._manager.save(int(step), args=ocp.args.Composite(**args, meta=ocp.args.JsonSave(dict(meta))), force=True)
         self._manager.wait_until_finished()
 
-    def maybe_save(self, step: int, state: Any, meta: dict[str, Any]) -> bool:
+    def maybe_save(self, step: int, items: dict[str, Any], meta: dict[str, Any]) -> bool:
         """Save when `step` is a multiple of save_every; returns whether it saved."""
         if self.save_every is None or step % self.save_every != 0:
             return False
-        self.save(step, state, meta)
+        self.save(step, items, meta)
         return True
 
     def restore_meta(self, step: int | None = None) -> dict[str, Any]:
@@ -102,25 +102,23 @@ class Checkpointer:
         restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         return dict(restored["meta"])
 
-    def restore(self, template: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
-        """Restore (state, meta) of checkpoint `step` (default: the latest).
+    def restore(self, templates: dict[str, Any], step: int | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Restore ({name: pytree}, meta) of checkpoint `step` (default: the latest), only the items named.
 
-        `template` is a pytree with the structure, shapes, dtypes and shardings of the saved state (e.g. a freshly
-        initialised one); a mismatch raises ValueError naming the checkpoint.
+        `templates` maps item names to pytrees with the structure, shapes, dtypes and shardings of the saved ones
+        (e.g. freshly initialised); a mismatch raises ValueError naming the checkpoint.
         """
         step = self._resolve(step)
-        target = jax.tree.map(_abstract, template)
+        args = {name: ocp.args.StandardRestore(jax.tree.map(_abstract, t)) for name, t in templates.items()}
         try:
-            restored = self._manager.restore(
-                step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()),
-            )
+            restored = self._manager.restore(step, args=ocp.args.Composite(**args, meta=ocp.args.JsonRestore()))
         except (ValueError, KeyError, TypeError) as err:
             raise ValueError(
                 f"checkpoint {self.directory / str(step)} does not match the model/optimiser being restored "
                 f"(different config?): {err}"
             ) from err
-        return _from_storable(restored["state"], template), dict(restored["meta"])
+        items = {name: _from_storable(restored[name], t) for name, t in templates.items()}
+        return items, dict(restored["meta"])
 
     def _resolve(self, step: int | None) -> int:
         steps = self.all_steps()

@@ -1,0 +1,276 @@
+"""Command-line parsing of train.py, evaluate.py and predict.py (the scripts only call these `main`s)."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import math
+import pathlib
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_main"]
+
+BANDS = ("very-low", "low", "medium", "high")
+CONFIG_NAMES = ("tiny", "small", "paper")
+
+
+def _value(text: str) -> Any:
+    """'16' → 16, '0.1' → 0.1, 'true' → True, '2,2,2,2' or '[2,2,2,2]' → (2, 2, 2, 2), else the string."""
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        v = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        if "," in text:
+            return tuple(_value(part) for part in text.split(",") if part.strip())
+        return text
+    return tuple(v) if isinstance(v, list) else v
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """['embed_dim=16', 'depths=2,2,2,2'] → {'embed_dim': 16, 'depths': (2, 2, 2, 2)} (ValueError on bad items)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ValueError(f"--set expects FIELD=VALUE (e.g. embed_dim=16 or depths=2,2,2,2), got {item!r}")
+        out[key.strip()] = _value(value.strip())
+    return out
+
+
+def _positive(kind: type = int):
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+        if not (v > 0 and math.isfinite(v)):
+            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
+        return v
+
+    return parse
+
+
+def _fail(prog: str, err: BaseException) -> int:
+    print(f"{prog}: error: {err}", file=sys.stderr)
+    return 2
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+def train_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="train.py",
+        description="Train DarSwin-Unet for depth on fisheye images of one ξ band. With only --xi-band it trains "
+        "the tiny config on built-in procedural scenes for a few minutes on CPU, writing runs/<model>-<band>-<time> "
+        "(runs/latest points at it); --config paper is the published model.",
+    )
+    xi = p.add_mutually_exclusive_group()
+    xi.add_argument(
+        "--xi-band",
+        choices=BANDS,
+        help="training ξ band (SPEC §6): very-low [0, 0.05], low [0.2, 0.35], medium [0.5, 0.7], high [0.85, 1]",
+    )
+    xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
+    p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")
+    p.add_argument(
+        "--config",
+        default="tiny",
+        choices=CONFIG_NAMES,
+        help="model size (default tiny; paper = the published 84 M-parameter model)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a model config field, e.g. --set embed_dim=32 --set depths=2,2,2,2",
+    )
+    p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
+    p.add_argument("--panoramas", type=_positive(), default=300, help="procedural scenes to generate (default 300)")
+    p.add_argument(
+        "--render-size",
+        type=_positive(),
+        default=512,
+        help="fisheye render size before the resize to 64 px (default 512, as published)",
+    )
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--steps", type=_positive(), help="training steps (default 300)")
+    length.add_argument("--epochs", type=_positive(), help="training epochs over the training split")
+    p.add_argument("--batch-size", type=_positive(), default=8, help="global batch size (default 8, the paper's)")
+    p.add_argument("--lr", type=_positive(float), default=0.01, help="base learning rate (default 0.01)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --workdir (default runs/latest) from its latest checkpoint",
+    )
+    p.add_argument("--checkpoint-every", type=_positive(), default=100, help="steps between checkpoints (100)")
+    p.add_argument("--keep", type=_positive(), default=3, help="checkpoints kept (default 3)")
+    p.add_argument("--log-every", type=_positive(), default=10, help="steps between log rows (default 10)")
+    p.add_argument("--val-every", type=_positive(), default=100, help="steps between validations (default 100)")
+    p.add_argument("--val-images", type=int, default=16, help="held-out validation images (default 16; 0: none)")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() first (multi-host; Slurm/MPI auto-detected)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    args = train_parser().parse_args(argv)
+    try:
+        return _train(args)
+    except (ValueError, FileNotFoundError) as err:
+        return _fail("train.py", err)
+
+
+def _train(args: argparse.Namespace) -> int:
+    import jax
+
+    from darswin_jax.train.loop import train
+    from darswin_jax.train.run import RunConfig, default_workdir, load_run_config, point_latest, resolve_workdir
+
+    if args.distributed:
+        jax.distributed.initialize()
+    if args.resume:
+        workdir = resolve_workdir(args.workdir)
+        run = load_run_config(workdir)
+        if args.steps is not None:
+            run.steps = args.steps
+        print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
+        summary = train(run, workdir, resume=True, progress=not args.no_progress)
+        return 0 if summary["step"] >= 0 else 1
+
+    from darswin_jax.data import resolve_xi_range
+    from darswin_jax.models import get_config
+
+    if args.xi_band is None and args.xi_range is None:
+        raise ValueError("choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI")
+    xi_range = resolve_xi_range(args.xi_band, args.xi_range)
+    overrides = parse_overrides(args.overrides)
+    get_config(args.config, **overrides)  # validates the overrides before any work
+    run = RunConfig(
+        xi_range=xi_range,
+        band=args.xi_band,
+        model=args.model,
+        config=args.config,
+        overrides=overrides,
+        data=str(pathlib.Path(args.data).resolve()) if args.data else None,
+        steps=args.steps if args.steps is not None else 300,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        base_lr=args.lr,
+        checkpoint_every=args.checkpoint_every,
+        keep=args.keep,
+        log_every=args.log_every,
+        val_every=args.val_every,
+        val_images=args.val_images,
+        data_options={"count": args.panoramas} if args.data is None else {},
+        loader_options={"render_size": args.render_size},
+    )
+    if args.data is not None and not pathlib.Path(args.data).is_dir():
+        raise FileNotFoundError(f"--data {args.data} is not a folder")
+    if args.workdir is None:
+        workdir = default_workdir(args.model, args.xi_band, xi_range)
+    else:
+        workdir = pathlib.Path(args.workdir)
+    train(run, workdir, progress=not args.no_progress)
+    if args.workdir is None and jax.process_index() == 0:
+        point_latest(workdir.resolve())
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+def evaluate_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate.py",
+        description="Evaluate trained runs on the fixed-ξ test sets (ξ = 0, 0.05, ..., 1): writes "
+        "<workdir>/eval/metrics.csv, metrics.json, delta1_vs_xi.png and abs_rel_vs_xi.png (training band shaded).",
+    )
+    p.add_argument(
+        "--workdir",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="run folder (default runs/latest); repeat to compare several runs on one plot",
+    )
+    xi = p.add_mutually_exclusive_group()
+    xi.add_argument("--all-xi", action="store_true", help="all 21 test sets ξ = 0 ... 1.0 (the default)")
+    xi.add_argument("--xi", nargs="+", type=float, metavar="X", help="only these test ξ values")
+    p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
+    p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
+    p.add_argument("--num-images", type=_positive(), default=None, help="only the first N test images")
+    p.add_argument("--batch-size", type=_positive(), default=8)
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument(
+        "--out", default=None, help="folder of the plots (default: the run's eval/; runs/compare for several runs)"
+    )
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def evaluate_main(argv: Sequence[str] | None = None) -> int:
+    args = evaluate_parser().parse_args(argv)
+    try:
+        from darswin_jax.train.evaluate import ALL_XIS, evaluate_runs
+
+        out = evaluate_runs(
+            args.workdir or [None],
+            args.xi if args.xi else ALL_XIS,
+            out_dir=args.out,
+            labels=args.label,
+            data=args.data,
+            num_images=args.num_images,
+            batch_size=args.batch_size,
+            step=args.step,
+            progress=not args.no_progress,
+        )
+    except (ValueError, FileNotFoundError) as err:
+        return _fail("evaluate.py", err)
+    for res in out["results"]:
+        print(f"{res['label']} (step {res['step']}):")
+        print("   xi   delta1  abs_rel   rmse")
+        for r in res["rows"]:
+            print(f"  {r['xi']:.2f}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}")
+    for path in out["metrics_files"] + out["plots"]:
+        print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+def predict_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="predict.py",
+        description="Depth for your own fisheye photo: the FOV circle inscribed in the centred square is fitted to "
+        "the model's 175° view and resized to 64 px; writes <out>.png (colourised) and <out>.npy (metres).",
+    )
+    p.add_argument("image", help="the fisheye photo (PNG, JPEG, ...)")
+    p.add_argument("--xi", type=float, required=True, help="the lens' unified-model ξ in [0, 1]")
+    p.add_argument("--fov-deg", type=float, default=175.0, help="the photo's field of view (default 175)")
+    p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
+    p.add_argument("--out", default=None, help="output path prefix (default <image stem>_depth)")
+    return p
+
+
+def predict_main(argv: Sequence[str] | None = None) -> int:
+    args = predict_parser().parse_args(argv)
+    try:
+        from darswin_jax.train.predict import predict_photo
+
+        out = predict_photo(args.image, args.xi, fov_deg=args.fov_deg, workdir=args.workdir, out=args.out)
+    except (ValueError, FileNotFoundError) as err:
+        return _fail("predict.py", err)
+    d = out["depth"][out["mask"]]
+    print(
+        f"depth {d.min():.2f}-{d.max():.2f} m (median {float(sorted(d)[len(d) // 2]):.2f} m) over "
+        f"{out['mask'].sum()} pixels; wrote {out['png']} and {out['npy']}"
+    )
+    return 0

@@ -1,0 +1,176 @@
+"""Evaluation over the fixed-ξ test sets (SPEC §7, the paper's fig. 9): metrics per ξ, CSV/JSON, plots.
+
+For each run: rebuild the model from its checkpoint, predict every image of the test set at each ξ (yaw 0), average
+the per-image metrics over images with valid pixels, write <workdir>/eval/metrics.csv and metrics.json (one row per
+ξ) and plot δ1 and AbsRel against ξ with the training band shaded. Several runs go on one plot to compare them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import pathlib
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import numpy as np
+
+from darswin_jax._progress import Progress
+from darswin_jax.train.loop import BATCH_KEYS, Trainer, data_mesh, evaluate_batches
+from darswin_jax.train.metrics import METRIC_NAMES
+from darswin_jax.train.run import RunConfig, load_run, resolve_workdir
+
+__all__ = ["ALL_XIS", "EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
+
+# The 21 test sets ξ = 0, 0.05, ..., 1.0 (SPEC §6).
+ALL_XIS: tuple[float, ...] = tuple(round(0.05 * i, 2) for i in range(21))
+COLUMNS = ("xi", *METRIC_NAMES, "n_images")
+
+
+class EvalResult(dict):
+    """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...]}."""
+
+
+def _check_xis(xis: Sequence[float]) -> list[float]:
+    out = []
+    for x in xis:
+        x = float(x)
+        if not np.isfinite(x) or not 0.0 <= x <= 1.0:
+            raise ValueError(f"test ξ must be in [0, 1] (unified lens, FOV 175°), got {x}")
+        out.append(x)
+    if not out:
+        raise ValueError("no test ξ given")
+    return out
+
+
+def evaluate_run(
+    workdir: str | os.PathLike | None,
+    xis: Sequence[float] = ALL_XIS,
+    *,
+    data: str | None = None,
+    num_images: int | None = None,
+    batch_size: int = 8,
+    step: int | None = None,
+    label: str | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Metrics of one run's checkpoint on the test sets at `xis`.
+
+    data: the panorama source (default: the run's own); num_images: use only the first N test images.
+    """
+    from darswin_jax import data as data_mod
+
+    xis = _check_xis(xis)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if num_images is not None and num_images < 1:
+        raise ValueError(f"num_images must be >= 1, got {num_images}")
+    path = resolve_workdir(workdir)
+    model, config, run, ck_step = load_run(path, step=step)
+    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
+    render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
+    rows = []
+    bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
+    for xi in xis:
+        test = data_mod.test_set(source, xi, **render)
+        n = len(test["xi"]) if num_images is None else min(num_images, len(test["xi"]))
+        batches = [{k: np.asarray(test[k][i : i + batch_size]) for k in BATCH_KEYS} for i in range(0, n, batch_size)]
+        m = evaluate_batches(trainer, batches)
+        rows.append({"xi": xi, **m})
+        bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
+    bar.close()
+    return EvalResult(
+        workdir=str(path),
+        label=label or _default_label(run, path),
+        step=ck_step,
+        xi_range=list(run.xi_range),
+        band=run.band,
+        rows=rows,
+    )
+
+
+def _default_label(run: RunConfig, path: pathlib.Path) -> str:
+    band = run.band if run.band else f"ξ∈[{run.xi_range[0]:g}, {run.xi_range[1]:g}]"
+    return f"{run.model} ({run.config}, {band})"
+
+
+def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathlib.Path, pathlib.Path]:
+    """metrics.csv (one row per ξ: xi, abs_rel, sq_rel, rmse, rmse_log, delta1..3, log10, silog, n_images) and
+    metrics.json (the same rows plus the run's label, step and training ξ range) in `out_dir`."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, json_path = out / "metrics.csv", out / "metrics.json"
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(result["rows"])
+    json_path.write_text(json.dumps(dict(result), indent=2) + "\n")
+    return csv_path, json_path
+
+
+def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> list[pathlib.Path]:
+    """delta1_vs_xi.png and abs_rel_vs_xi.png: one line per run, its training ξ band shaded in its colour."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for key, ylabel, fname in (
+        ("delta1", "δ1 (higher is better)", "delta1_vs_xi.png"),
+        ("abs_rel", "AbsRel (lower is better)", "abs_rel_vs_xi.png"),
+    ):
+        fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+        for i, res in enumerate(results):
+            color = f"C{i}"
+            lo, hi = res["xi_range"]
+            ax.axvspan(lo, hi if hi > lo else lo + 0.005, color=color, alpha=0.15, lw=0)
+            xs = [r["xi"] for r in res["rows"]]
+            ys = [r[key] for r in res["rows"]]
+            ax.plot(xs, ys, "o-", color=color, ms=3.5, label=f"{res['label']} (step {res['step']})")
+        ax.set_xlabel("test ξ (unified camera model)")
+        ax.set_ylabel(ylabel)
+        ax.set_xlim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.set_title(f"{key} vs ξ (shaded: training band)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / fname
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def evaluate_runs(
+    workdirs: Sequence[str | os.PathLike | None],
+    xis: Sequence[float] = ALL_XIS,
+    *,
+    out_dir: str | os.PathLike | None = None,
+    labels: Sequence[str] | None = None,
+    **options: Any,
+) -> dict[str, Any]:
+    """Evaluate each run, write its metrics in <workdir>/eval/, and the plots in `out_dir` (default: the single
+    run's eval/ folder; required when comparing several runs). → {"results": [...], "plots": [...]}."""
+    workdirs = list(workdirs) or [None]
+    if labels is not None and len(labels) != len(workdirs):
+        raise ValueError(f"{len(labels)} labels for {len(workdirs)} workdirs")
+    results, written = [], []
+    for i, wd in enumerate(workdirs):
+        res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)
+        own = pathlib.Path(res["workdir"]) / "eval"
+        written.extend(write_metrics(res, own))
+        results.append(res)
+    if out_dir is None:
+        out_dir = pathlib.Path(results[0]["workdir"]) / "eval" if len(results) == 1 else pathlib.Path("runs/compare")
+    if len(results) > 1:
+        combined = pathlib.Path(out_dir)
+        combined.mkdir(parents=True, exist_ok=True)
+        (combined / "metrics.json").write_text(json.dumps([dict(r) for r in results], indent=2) + "\n")
+    plots = plot_metrics(results, out_dir)
+    return {"results": results, "metrics_files": written, "plots": plots}

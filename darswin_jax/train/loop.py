@@ -1,0 +1,438 @@
+"""The training loop: a jitted, data-parallel SGD step on the split NNX model, checkpoints, logs, validation.
+
+The step is a pure function of (params, rest, opt_state, batch) after `nnx.split`, compiled once with its state
+buffers donated. Data parallelism uses `jax.sharding`: the batch is sharded over a 1-D 'data' mesh of all devices
+(of all processes, after `jax.distributed.initialize()`), the state is replicated, and XLA inserts the gradient
+all-reduce. k-NN tables are computed inside the step from the batch's ξ.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import json
+import math
+import pathlib
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import AxisType, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from darswin_jax._progress import Progress
+from darswin_jax.train.checkpoint import Checkpointer
+from darswin_jax.train.losses import silog_loss
+from darswin_jax.train.metrics import depth_metrics, mean_metrics
+from darswin_jax.train.optim import make_optimizer, poly_schedule
+from darswin_jax.train.run import (
+    RunConfig,
+    build_model,
+    checkpoint_dir,
+    knn_tables,
+)
+
+__all__ = ["Trainer", "data_mesh", "train"]
+
+BATCH_KEYS = ("image", "depth", "mask", "xi")
+
+
+def data_mesh(devices: list[jax.Device] | None = None) -> jax.sharding.Mesh:
+    """A 1-D mesh named 'data' over `devices` (default: every device of every process)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return jax.make_mesh((len(devices),), ("data",), axis_types=(AxisType.Auto,), devices=devices)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """The static part of the compiled prediction (hashable): equal specs share one compilation in a process."""
+
+    graphdef: nnx.GraphDef
+    eval_graphdef: nnx.GraphDef
+    model_name: str
+    model_config: Any
+    mesh: jax.sharding.Mesh
+
+
+@dataclasses.dataclass(frozen=True)
+class StepSpec:
+    """The static part of the compiled train step: the model's, plus the optimiser's hyper-parameters."""
+
+    model: ModelSpec
+    max_steps: int
+    base_lr: float
+
+    def optimizer(self) -> optax.GradientTransformation:
+        return make_optimizer(self.max_steps, base_lr=self.base_lr)
+
+
+def _forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, image: jax.Array, xi: jax.Array):
+    # copy=True: the variables merged here belong to this trace, so BatchNorm may update them under grad.
+    model = nnx.merge(graphdef, params, rest, copy=True)
+    table = knn_tables(spec.model_name, spec.model_config, xi)
+    pred = model(image, xi, table) if table is not None else model(image, xi)
+    return model, pred
+
+
+@functools.partial(jax.jit, static_argnames="spec", donate_argnums=(0, 1, 2))
+def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Array], *, spec: StepSpec):
+    """One SGD step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state stays replicated."""
+
+    def loss_fn(p):
+        model, pred = _forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
+        new_rest = nnx.split(model, nnx.Param, ...)[2]
+        return silog_loss(pred, batch["depth"], batch["mask"]), new_rest
+
+    (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    updates, opt_state = spec.optimizer().update(grads, opt_state, params)
+    out = (optax.apply_updates(params, updates), new_rest, opt_state, loss)
+    return jax.lax.with_sharding_constraint(out, NamedSharding(spec.model.mesh, P()))
+
+
+@functools.partial(jax.jit, static_argnames="spec")
+def _predict(params: Any, rest: Any, image: jax.Array, xi: jax.Array, *, spec: ModelSpec) -> jax.Array:
+    pred = _forward(spec, spec.eval_graphdef, params, rest, image, xi)[1]
+    return jax.lax.with_sharding_constraint(pred, NamedSharding(spec.mesh, P("data")))
+
+
+class Trainer:
+    """The compiled train and predict steps of one model on one mesh, and its state (params, rest, opt_state).
+
+    `rest` is every non-parameter variable (BatchNorm statistics, the dropout RNG key and count). The state lives
+    replicated on the mesh; `step(batch)` advances it by one SGD step (the optimiser of `make_optimizer(max_steps,
+    base_lr=...)`) and returns the loss (a device scalar). `predict` runs eval mode in chunks of `predict_batch`.
+    """
+
+    def __init__(
+        self,
+        model: nnx.Module,
+        model_name: str,
+        model_config: Any,
+        *,
+        max_steps: int = 1,
+        base_lr: float = 0.01,
+        mesh: jax.sharding.Mesh | None = None,
+        predict_batch: int = 8,
+    ):
+        mesh = mesh if mesh is not None else data_mesh()
+        self.mesh = mesh
+        self.replicated = NamedSharding(mesh, P())
+        self.batch_sharding = NamedSharding(mesh, P("data"))
+        model.eval()
+        eval_graphdef = nnx.split(model, nnx.Param, ...)[0]
+        model.train()
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        self.model_spec = ModelSpec(graphdef, eval_graphdef, model_name, model_config, mesh)
+        self.spec = StepSpec(self.model_spec, int(max_steps), float(base_lr))
+        n = mesh.devices.size
+        self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
+        opt_state = self.spec.optimizer().init(params)
+        self.params, self.rest, self.opt_state = jax.device_put((params, rest, opt_state), self.replicated)
+
+    def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
+        """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
+        n = self.mesh.devices.size // jax.process_count()
+        b = len(batch["xi"])
+        if b % n:
+            raise ValueError(f"the per-process batch size {b} must be a multiple of the local device count {n}")
+        return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
+
+    def step(self, batch: dict[str, np.ndarray]) -> jax.Array:
+        self.params, self.rest, self.opt_state, loss = _train_step(
+            self.params, self.rest, self.opt_state, self.shard(batch), spec=self.spec
+        )
+        return loss
+
+    def predict(self, image: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) normalised images, (B,) ξ → (B, H, W) depth in metres, eval mode (one compilation for
+        every B: the images go through in chunks of predict_batch, the last one padded)."""
+        image, xi = np.asarray(image, np.float32), np.asarray(xi, np.float32)
+        out = []
+        for i in range(0, len(xi), self.predict_batch):
+            im, x = image[i : i + self.predict_batch], xi[i : i + self.predict_batch]
+            pad = self.predict_batch - len(x)
+            if pad:
+                im = np.concatenate([im, np.repeat(im[-1:], pad, 0)])
+                x = np.concatenate([x, np.repeat(x[-1:], pad, 0)])
+            batch = self.shard({"image": im, "xi": x}, keys=("image", "xi"))
+            pred = _predict(self.params, self.rest, batch["image"], batch["xi"], spec=self.model_spec)
+            out.append(np.asarray(jax.device_get(pred))[: len(x) - pad])
+        return np.concatenate(out)
+
+    def items(self) -> dict[str, Any]:
+        """The checkpoint items: "model" (params and rest) and "opt"."""
+        return {"model": {"params": self.params, "rest": self.rest}, "opt": self.opt_state}
+
+    def load_items(self, items: dict[str, Any]) -> None:
+        self.params = items["model"]["params"]
+        self.rest = items["model"]["rest"]
+        self.opt_state = items["opt"]
+
+    def num_params(self) -> int:
+        return int(sum(x.size for x in jax.tree.leaves(self.params)))
+
+
+def evaluate_batches(
+    trainer: Trainer, batches: list[dict[str, np.ndarray]], *, progress: Progress | None = None
+) -> dict[str, float]:
+    """Mean depth metrics of the trainer's model (eval mode) over `batches` (SPEC §7 aggregation)."""
+    per_image: dict[str, list[np.ndarray]] = {}
+    for batch in batches:
+        pred = trainer.predict(np.asarray(batch["image"]), np.asarray(batch["xi"], np.float32))
+        m = depth_metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
+        for k, v in m.items():
+            per_image.setdefault(k, []).append(np.asarray(v))
+        if progress is not None:
+            progress.update(len(batch["xi"]))
+    return mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
+
+
+class RunLog:
+    """metrics.jsonl (every record) and metrics.csv (fixed columns) in the workdir; resuming drops rows after the
+    resumed step, so a crash between a checkpoint and the kill leaves no duplicates."""
+
+    COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_delta1", "val_abs_rel")
+
+    def __init__(self, workdir: pathlib.Path, *, start_step: int):
+        self.jsonl = workdir / "metrics.jsonl"
+        self.csv = workdir / "metrics.csv"
+        rows = []
+        if start_step > 0 and self.jsonl.exists():
+            rows = [json.loads(line) for line in self.jsonl.read_text().splitlines() if line.strip()]
+            rows = [r for r in rows if r.get("step", 0) <= start_step]
+        with open(self.jsonl, "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in rows)
+        with open(self.csv, "w", newline="") as f:
+            writer = csv.DictWriter(f, self.COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+
+    def write(self, record: dict[str, Any]) -> None:
+        with open(self.jsonl, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        with open(self.csv, "a", newline="") as f:
+            csv.DictWriter(f, self.COLUMNS, extrasaction="ignore").writerow(record)
+
+
+class _StopOnSignal:
+    """SIGINT / SIGTERM set a flag that the loop checks after each step (a second SIGINT aborts at once)."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.received is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
+        print(
+            f"\nreceived {signal.Signals(signum).name}: saving a checkpoint after this step, then stopping "
+            "(Ctrl-C again to abort without saving)",
+            file=sys.stderr,
+        )
+
+    def __enter__(self) -> _StopOnSignal:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not the main thread: no handlers, the loop still works
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._previous.items():
+            signal.signal(sig, old)
+
+
+def _info(msg: str) -> None:
+    if jax.process_index() == 0:
+        print(msg, flush=True)
+
+
+def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[str, np.ndarray]]]:
+    """The training loader (this process's share of each batch) and a small fixed validation set: the first
+    run.val_images fisheyes of the held-out (test) split, ξ drawn in the training band, yaw 0, no augmentation."""
+    from darswin_jax import data
+
+    source = data.open_source(run.data, **run.data_options)
+    loader = data.Loader(
+        source,
+        split="train",
+        batch_size=batch_size,
+        xi_range=run.xi_range,
+        seed=run.seed + jax.process_index(),
+        **run.loader_options,
+    )
+    val_batches: list[dict[str, np.ndarray]] = []
+    if run.val_images > 0:
+        n_test = len(source.split_indices("test"))
+        n_val = min(run.val_images, n_test)
+        val_loader = data.Loader(
+            source,
+            split="test",
+            batch_size=n_val,
+            xi_range=run.xi_range,
+            seed=12345,
+            epochs=1,
+            prefetch=1,
+            **run.loader_options,
+        )
+        batch = next(iter(val_loader))
+        _close(val_loader)
+        step = min(batch_size, n_val)
+        val_batches = [{k: np.asarray(batch[k][i : i + step]) for k in BATCH_KEYS} for i in range(0, n_val, step)]
+    return source, loader, val_batches
+
+
+def _close(loader: Any) -> None:
+    close = getattr(loader, "close", None)
+    if close is not None:
+        close()
+
+
+def train(
+    run: RunConfig,
+    workdir: str | pathlib.Path,
+    *,
+    resume: bool = False,
+    devices: list[jax.Device] | None = None,
+    on_step: Callable[[int, float | None], None] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train `run` in `workdir` (created if needed); with `resume`, continue from its latest checkpoint exactly.
+
+    Saves a checkpoint every run.checkpoint_every steps, at the end, and on SIGINT/SIGTERM (then returns with
+    interrupted=True). `on_step(step, loss_or_None)` is called after every step (for tests and tools).
+    Returns a summary dict: workdir, step, steps, interrupted, last_loss, val (the last validation metrics).
+    """
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    mesh = data_mesh(devices)
+    n_dev = mesh.devices.size
+    if run.batch_size % n_dev:
+        raise ValueError(f"--batch-size {run.batch_size} must be a multiple of the device count {n_dev}")
+    local_batch = run.batch_size // jax.process_count()
+    source, loader, val_batches = _open_data(run, batch_size=local_batch)
+    if run.epochs is not None and not resume:
+        run = dataclasses.replace(run, steps=run.epochs * len(loader))
+    if run.steps < 1:
+        raise ValueError(f"steps must be >= 1, got {run.steps}")
+
+    model, model_config = build_model(run.model, run.config, run.overrides, seed=run.seed)
+    schedule = poly_schedule(run.steps, base_lr=run.base_lr)
+    trainer = Trainer(model, run.model, model_config, max_steps=run.steps, base_lr=run.base_lr, mesh=mesh)
+    del model
+
+    ckpt = Checkpointer(checkpoint_dir(workdir), max_to_keep=run.keep, save_every=run.checkpoint_every)
+    start = 0
+    if resume:
+        if ckpt.latest_step() is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {checkpoint_dir(workdir)}")
+        items, meta = ckpt.restore(trainer.items())
+        trainer.load_items(items)
+        loader.set_state(meta["loader"])
+        start = int(meta["step"])
+    elif ckpt.latest_step() is not None:
+        raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
+    if jax.process_index() == 0:
+        (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
+    log = RunLog(workdir, start_step=start)
+
+    def meta() -> dict[str, Any]:
+        return {"step": step, "loader": loader.get_state(), "run": run.to_json()}
+
+    band = f"band {run.band} " if run.band else ""
+    _info(
+        f"training {run.model} (config {run.config}{', ' + str(run.overrides) if run.overrides else ''}; "
+        f"{trainer.num_params():,} parameters) on ξ {band}[{run.xi_range[0]:g}, {run.xi_range[1]:g}], "
+        f"data: {'built-in procedural scenes' if run.data is None else run.data}\n"
+        f"  steps {start}→{run.steps}, batch {run.batch_size} over {n_dev} device(s) "
+        f"({jax.devices()[0].platform}), lr {run.base_lr} poly 0.9, checkpoints every {run.checkpoint_every} "
+        f"steps in {checkpoint_dir(workdir)}\n  log: {log.jsonl}"
+    )
+
+    step = start
+    last_loss: float | None = None
+    val: dict[str, float] = {}
+    interrupted = False
+    bar = Progress(run.steps, desc="train", unit="step", initial=start, disable=not progress)
+    t_log, n_log, t0 = time.perf_counter(), 0, time.perf_counter()
+    batches: Iterator[dict[str, np.ndarray]] = iter(loader)
+    try:
+        with _StopOnSignal() as stop:
+            while step < run.steps and stop.received is None:
+                lr = float(schedule(step))
+                loss = trainer.step(next(batches))
+                step += 1
+                n_log += 1
+                record: dict[str, Any] | None = None
+                if step % run.log_every == 0 or step == run.steps:
+                    last_loss = float(loss)  # host sync only at log steps
+                    if not math.isfinite(last_loss):
+                        raise FloatingPointError(f"loss is {last_loss} at step {step}; stopping")
+                    now = time.perf_counter()
+                    ips = n_log * run.batch_size / max(now - t_log, 1e-9)
+                    t_log, n_log = now, 0
+                    record = {
+                        "step": step,
+                        "loss": last_loss,
+                        "lr": lr,
+                        "images_per_s": round(ips, 2),
+                        "elapsed_s": round(now - t0, 2),
+                    }
+                if val_batches and (step % run.val_every == 0 or step == run.steps):
+                    val = evaluate_batches(trainer, val_batches)
+                    record = dict(record or {"step": step}, val_delta1=val["delta1"], val_abs_rel=val["abs_rel"])
+                if record is not None:
+                    if jax.process_index() == 0:
+                        log.write(record)
+                    bar.set_postfix(**_postfix(record, last_loss, lr))
+                bar.update(1)
+                if on_step is not None:
+                    on_step(step, last_loss if record is not None else None)
+                if step < run.steps and stop.received is None:
+                    ckpt.maybe_save(step, trainer.items(), meta())
+            interrupted = stop.received is not None and step < run.steps
+            ckpt.save(step, trainer.items(), meta())
+    finally:
+        bar.close()
+        ckpt.close()
+        _close(loader)
+    if interrupted:
+        _info(
+            f"stopped at step {step}/{run.steps}; checkpoint saved. Continue with: "
+            f"python train.py --resume --workdir {workdir}"
+        )
+    else:
+        _info(
+            f"done: {step} steps, last loss {last_loss:.4f}"
+            + (f", validation δ1 {val['delta1']:.3f}" if val else "")
+            + f"; checkpoint in {checkpoint_dir(workdir)}"
+        )
+    return {
+        "workdir": str(workdir),
+        "step": step,
+        "steps": run.steps,
+        "interrupted": interrupted,
+        "last_loss": last_loss,
+        "val": val,
+    }
+
+
+def _postfix(record: dict[str, Any], loss: float | None, lr: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if loss is not None:
+        out["loss"] = round(loss, 4)
+    out["lr"] = f"{lr:.2e}"
+    if "images_per_s" in record:
+        out["img/s"] = round(record["images_per_s"], 1)
+    if "val_delta1" in record:
+        out["val_d1"] = round(record["val_delta1"], 3)
+    return out

@@ -1,0 +1,147 @@
+"""Depth for one's own fisheye photo: centre it, fit its FOV circle to the model's, predict, save PNG and .npy."""
+
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+from typing import Any
+
+import cv2
+import numpy as np
+
+from darswin_jax import lens
+from darswin_jax.train.run import load_run
+
+__all__ = ["predict_photo", "prepare_photo", "read_photo", "save_depth"]
+
+# The FOV the published model (and ours) is trained for (SPEC §1).
+MODEL_FOV_DEG = 175.0
+
+
+def read_photo(path: str | os.PathLike) -> np.ndarray:
+    """An image file → (H, W, 3) float32 RGB in [0, 1]. Grey images are repeated to 3 channels, alpha is dropped,
+    8- and 16-bit images are scaled by their range. FileNotFoundError / ValueError with the reason."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image {path} does not exist" if not path.exists() else f"{path} is not a file")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"could not read {path} as an image (expected PNG, JPEG, TIFF, BMP, ...)")
+    if raw.dtype == np.uint8:
+        img = raw.astype(np.float32) / 255.0
+    elif raw.dtype == np.uint16:
+        img = raw.astype(np.float32) / 65535.0
+    elif raw.dtype in (np.float32, np.float64):
+        img = np.clip(raw.astype(np.float32), 0.0, 1.0)
+    else:
+        raise ValueError(f"{path}: unsupported pixel type {raw.dtype}")
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=-1)
+    elif img.ndim == 3 and img.shape[-1] in (3, 4):
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)  # OpenCV reads BGR(A)
+    else:
+        raise ValueError(f"{path}: expected a grey, RGB or RGBA image, got shape {raw.shape}")
+    if min(img.shape[:2]) < 8:
+        raise ValueError(f"{path}: image of {img.shape[1]}x{img.shape[0]} px is too small for a fisheye photo")
+    return img
+
+
+def _rho(theta: float, xi: float) -> float:
+    return math.sin(theta) / (math.cos(theta) + xi)
+
+
+def prepare_photo(
+    rgb: np.ndarray, xi: float, *, fov_deg: float = MODEL_FOV_DEG, size: int = 64
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) RGB in [0, 1] of a fisheye whose `fov_deg` circle is inscribed in the centred square of the shorter
+    side → the model's (size, size, 3) RGB and (size, size) bool mask.
+
+    The photo is scaled so that its lens curve matches the model's image: the model's circle (radius size/2) is the
+    175° FOV, so a photo circle of FOV F lands at radius size/2 · ρ(F/2) / ρ(87.5°), ρ(θ) = sin θ / (cos θ + ξ):
+    a wider photo is cropped to 175°, a narrower one sits inside a black border. Pixels outside both circles are
+    black (as in training) and masked.
+    """
+    lens.check_lens(xi, fov_deg)
+    lens.check_lens(xi, MODEL_FOV_DEG)
+    h, w = rgb.shape[:2]
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    square = rgb[top : top + side, left : left + side]
+    theta_photo = math.radians(fov_deg) / 2
+    theta_model = math.radians(MODEL_FOV_DEG) / 2
+    content_r = size / 2 * _rho(theta_photo, xi) / _rho(theta_model, xi)  # the photo's circle, in model pixels
+    scaled = max(1, round(2 * content_r))
+    interp = cv2.INTER_AREA if scaled < side else cv2.INTER_LINEAR
+    resized = cv2.resize(square, (scaled, scaled), interpolation=interp)
+    canvas = np.zeros((size, size, 3), np.float32)
+    # Centre `resized` on the canvas: crop it when larger, pad when smaller.
+    off = (scaled - size) // 2
+    if off >= 0:
+        canvas[:] = resized[off : off + size, off : off + size]
+    else:
+        canvas[-off : -off + scaled, -off : -off + scaled] = resized
+    u = np.linspace(-1.0, 1.0, size)
+    r = np.hypot(u[:, None], u[None, :])  # the data pipeline's fisheye convention: corner centres at ±1
+    mask = (r <= 1.0) & (r <= content_r / (size / 2))
+    canvas[~mask] = 0.0
+    return canvas, mask
+
+
+def predict_photo(
+    image_path: str | os.PathLike,
+    xi: float,
+    *,
+    fov_deg: float = MODEL_FOV_DEG,
+    workdir: str | os.PathLike | None = None,
+    out: str | os.PathLike | None = None,
+) -> dict[str, Any]:
+    """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
+    (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory."""
+    from darswin_jax import data
+    from darswin_jax.train.loop import Trainer, data_mesh
+
+    xi = float(xi)
+    if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
+        raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
+    rgb = read_photo(image_path)
+    model, config, run, step = load_run(workdir)
+    import jax
+
+    inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
+    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    depth = trainer.predict(data.normalize_rgb(inp)[None], np.array([xi], np.float32))[0]
+    depth = np.where(mask, depth, 0.0).astype(np.float32)
+    prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
+    png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, ξ = {xi:g}, FOV {fov_deg:g}°")
+    return {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
+
+
+def save_depth(
+    depth: np.ndarray, rgb: np.ndarray, mask: np.ndarray, prefix: pathlib.Path, *, title: str = ""
+) -> tuple[pathlib.Path, pathlib.Path]:
+    """<prefix>.npy (depth, metres) and <prefix>.png (the model's input beside the colourised depth)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    npy = prefix.with_suffix(".npy")
+    png = prefix.with_suffix(".png")
+    np.save(npy, depth)
+    fig, axes = plt.subplots(1, 2, figsize=(7.5, 3.6), dpi=120)
+    axes[0].imshow(np.clip(rgb, 0, 1))
+    axes[0].set_title("input (model view)")
+    shown = np.ma.masked_where(~mask, depth)
+    im = axes[1].imshow(shown, cmap="magma_r", vmin=0.0, vmax=max(float(depth[mask].max(initial=0.0)), 1e-3))
+    axes[1].set_title("depth (m)")
+    fig.colorbar(im, ax=axes[1], fraction=0.046, pad=0.04)
+    for ax in axes:
+        ax.set_axis_off()
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png, npy

@@ -1,0 +1,144 @@
+"""The three commands end to end on a tiny run: train (loss falls), interrupt + resume exactly, evaluate, predict.
+
+Everything runs in this process so that the train and predict steps compile once (about 40 s of the budget).
+"""
+
+import json
+import os
+import signal
+
+import cv2
+import numpy as np
+import pytest
+
+from darswin_jax import data
+from darswin_jax.train.cli import evaluate_main, predict_main, train_main
+from darswin_jax.train.loop import train
+from darswin_jax.train.run import load_run_config
+
+STEPS = 8
+COMMON = [
+    "--xi-band", "medium", "--steps", str(STEPS), "--batch-size", "4", "--panoramas", "12",
+    "--render-size", "64", "--log-every", "1", "--checkpoint-every", "3", "--keep", "2",
+    "--val-every", "4", "--val-images", "4", "--no-progress",
+]  # fmt: skip
+
+
+def losses(workdir):
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in rows if "loss" in r], rows
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("DARSWIN_CACHE", str(root / "cache"))
+    mp.chdir(root)
+    try:
+        assert train_main([*COMMON, "--workdir", str(root / "a")]) == 0
+        yield root
+    finally:
+        mp.undo()
+
+
+def test_train_writes_logs_checkpoints_and_loss_falls(runs):
+    a = runs / "a"
+    seq, rows = losses(a)
+    assert len(seq) == STEPS and all(np.isfinite(seq))
+    # Validation δ1 and abs_rel are logged at steps 4 and 8.
+    vals = [r for r in rows if "val_delta1" in r]
+    assert [r["step"] for r in vals] == [4, 8] and all(0 <= r["val_delta1"] <= 1 for r in vals)
+    csv_lines = (a / "metrics.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("step,loss,lr") and len(csv_lines) == STEPS + 1
+    assert sorted(int(p.name) for p in (a / "checkpoints").iterdir() if p.name.isdigit()) == [6, 8]
+    run = load_run_config(a)
+    assert run.xi_range == (0.5, 0.7) and run.band == "medium" and run.steps == STEPS
+    lr = [r["lr"] for r in rows if "lr" in r]
+    np.testing.assert_allclose(lr[:3], [0.01, 0.01, 0.01 * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
+
+
+def test_training_reduces_the_loss_on_a_fixed_batch(runs):
+    # Loss falls: the same train step, repeated on one batch, fits it step after step.
+    from darswin_jax.train.loop import Trainer
+    from darswin_jax.train.run import build_model
+
+    run = load_run_config(runs / "a")
+    source = data.open_source(None, count=12)
+    with data.Loader(source, split="train", batch_size=4, xi_range=run.xi_range, seed=3, render_size=64) as ld:
+        batch = next(iter(ld))
+    model, config = build_model(run.model, run.config, run.overrides, seed=0)
+    trainer = Trainer(model, run.model, config, max_steps=STEPS, base_lr=run.base_lr)
+    seq = [float(trainer.step(batch)) for _ in range(STEPS)]
+    assert all(b < a for a, b in zip(seq, seq[1:], strict=False)), seq
+    assert seq[-1] < 0.97 * seq[0], seq
+
+
+def test_interrupted_and_resumed_run_equals_uninterrupted(runs, capsys):
+    b = runs / "b"
+    run = load_run_config(runs / "a")
+
+    def sigterm_at_5(step, loss):
+        if step == 5:
+            os.kill(os.getpid(), signal.SIGTERM)  # the real handler: checkpoint, then a clean return
+
+    summary = train(run, b, on_step=sigterm_at_5, progress=False)
+    assert summary["interrupted"] and summary["step"] == 5
+    assert "stopped at step 5/8" in capsys.readouterr().out
+    assert sorted(int(p.name) for p in (b / "checkpoints").iterdir() if p.name.isdigit()) == [3, 5]
+    assert train_main(["--resume", "--workdir", str(b), "--no-progress"]) == 0
+    resumed, _ = losses(b)
+    uninterrupted, _ = losses(runs / "a")
+    assert len(resumed) == STEPS
+    assert resumed == uninterrupted  # bit for bit: parameters, momentum, BatchNorm, dropout RNG, data position
+
+
+def test_evaluate_two_xi_and_plots(runs):
+    a = runs / "a"
+    assert evaluate_main(["--workdir", str(a), "--xi", "0.0", "0.6", "--num-images", "2", "--no-progress"]) == 0
+    rows = json.loads((a / "eval" / "metrics.json").read_text())["rows"]
+    assert [r["xi"] for r in rows] == [0.0, 0.6]
+    for r in rows:
+        assert 0 <= r["delta1"] <= r["delta2"] <= r["delta3"] <= 1 and r["abs_rel"] > 0 and r["n_images"] == 2
+    csv = (a / "eval" / "metrics.csv").read_text().splitlines()
+    assert csv[0].split(",")[:8] == ["xi", "abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3"]
+    assert len(csv) == 3
+    for name in ("delta1_vs_xi.png", "abs_rel_vs_xi.png"):
+        img = cv2.imread(str(a / "eval" / name))
+        assert img is not None and img.shape[0] > 100
+    # Independent check of one value: the checkpoint's predictions on the same test images, metrics by hand.
+    from darswin_jax.train.loop import Trainer
+    from darswin_jax.train.run import load_run
+
+    model, config, run, _ = load_run(a)
+    test = data.test_set(data.open_source(None, count=12), 0.6, render_size=64)
+    pred = Trainer(model, run.model, config).predict(test["image"][:2], test["xi"][:2])
+    v = test["mask"][:2] & (test["depth"][:2] > 0)
+    ratio = np.maximum(pred / np.where(v, test["depth"][:2], 1), np.where(v, test["depth"][:2], 1) / pred)
+    d1 = np.mean([np.mean(ratio[i][v[i]] < 1.25) for i in range(2)])
+    assert rows[1]["delta1"] == pytest.approx(d1, abs=1e-6)
+
+
+def test_predict_on_a_photo(runs, tmp_path):
+    test = data.test_set(data.open_source(None, count=12), 0.6, render_size=64)
+    rgb = np.clip(data.denormalize_rgb(test["image"][0]), 0, 1)
+    big = cv2.resize(rgb, (150, 150), interpolation=cv2.INTER_LINEAR)
+    photo = np.zeros((150, 200, 3), np.float32)
+    photo[:, 25:175] = big  # a landscape frame with the fisheye circle in the middle
+    path = tmp_path / "photo.png"
+    cv2.imwrite(str(path), cv2.cvtColor((photo * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+    out = tmp_path / "out" / "depth"
+    assert predict_main([str(path), "--xi", "0.6", "--workdir", str(runs / "a"), "--out", str(out)]) == 0
+    depth = np.load(out.with_suffix(".npy"))
+    assert depth.shape == (64, 64) and depth.dtype == np.float32
+    u = np.linspace(-1, 1, 64)
+    inside = np.hypot(u[:, None], u[None, :]) <= 1
+    assert np.all(depth[~inside] == 0) and np.all((depth[inside] > 0) & (depth[inside] < 8))
+    assert cv2.imread(str(out.with_suffix(".png"))) is not None
+    # The photo path reproduces the direct prediction on the test image it was made from (up to resampling).
+    from darswin_jax.train.loop import Trainer
+    from darswin_jax.train.run import load_run
+
+    model, config, run, _ = load_run(runs / "a")
+    direct = Trainer(model, run.model, config).predict(test["image"][:1], test["xi"][:1])[0]
+    assert np.median(np.abs(direct[inside] - depth[inside])) < 0.15 * np.median(direct[inside])
