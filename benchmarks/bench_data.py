@@ -9,7 +9,7 @@
 - test sets: seconds to build the 21 fixed-ξ test sets of the default source (into a throw-away cache).
 The machine is shared and noisy: the figures are medians of repeated runs.
 
-Usage: python benchmarks/bench_data.py [--count 300] [--batches 40] [--paper-step-s 2.5]
+Usage: python benchmarks/bench_data.py [--count 300] [--batches 40] [--paper-step-s 2.0]
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def main() -> None:
     parser.add_argument(
         "--paper-step-s",
         type=float,
-        default=2.5,
+        default=2.0,
         help="the paper-size model's batch-8 train step on this machine (s), for the 10x bar",
     )
     args = parser.parse_args()
