@@ -162,3 +162,20 @@ def test_dropped_loader_stops_its_thread(source):
             break
         time.sleep(0.05)
     assert not alive
+
+
+def test_shards_partition_the_global_batch(source):
+    whole = _take(Loader(source, batch_size=6, xi_range=(0.0, 1.0), seed=4, **OPTS), 3)
+    parts = [
+        _take(Loader(source, batch_size=2, xi_range=(0.0, 1.0), seed=4, shard=(i, 3), **OPTS), 3)
+        for i in range(3)
+    ]
+    for b in range(3):
+        for k in whole[b]:
+            np.testing.assert_array_equal(np.concatenate([p[b][k] for p in parts]), whole[b][k])
+    loader = Loader(source, batch_size=2, xi_range="low", shard=(1, 3), **OPTS)
+    assert len(loader) == 2 and loader.get_state()["shard"] == [1, 3]
+    with pytest.raises(ValueError, match="shard"):
+        loader.set_state({"epoch": 0, "batch": 0, "shard": [0, 3]})
+    with pytest.raises(ValueError, match="shard"):
+        Loader(source, batch_size=2, xi_range="low", shard=(3, 3), **OPTS)

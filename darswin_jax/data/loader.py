@@ -77,7 +77,9 @@ class Loader:
     (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published"
     for train); shuffle (default on for train); drop_last (default True); epochs (None = endless); size /
     render_size / fov_deg of the fisheye; prefetch (batches queued ahead), workers (threads rendering
-    samples).
+    samples); shard (index, count) for data-parallel processes: every process gives the same seed and takes its
+    batch_size slice of each global batch of count · batch_size (the slices together are exactly the batch of
+    an unsharded loader with that batch size).
     """
 
     def __init__(
@@ -101,6 +103,7 @@ class Loader:
         max_depth: float = MAX_DEPTH,
         prefetch: int = 4,
         workers: int = 2,
+        shard: tuple[int, int] = (0, 1),
     ):
         if isinstance(xi_range, str):
             band, xi_range = xi_range, None
@@ -121,6 +124,13 @@ class Loader:
         self.split = split
         self.indices = source.split_indices(split)
         self.batch_size = int(batch_size)
+        try:
+            shard_index, shard_count = (int(v) for v in shard)
+        except (TypeError, ValueError):
+            raise ValueError(f"shard must be a pair (index, count), got {shard!r}") from None
+        if shard_count < 1 or not 0 <= shard_index < shard_count:
+            raise ValueError(f"shard must satisfy 0 <= index < count, got {shard!r}")
+        self.shard = (shard_index, shard_count)
         self.seed = int(seed)
         self.xi_mode = xi_mode
         self.random_yaw = train if random_yaw is None else bool(random_yaw)
@@ -132,11 +142,11 @@ class Loader:
             size=int(size), render_size=int(render_size), fov_deg=float(fov_deg), max_depth=float(max_depth)
         )
         n = len(self.indices)
-        self.steps_per_epoch = n // self.batch_size if self.drop_last else math.ceil(n / self.batch_size)
+        global_batch = self.batch_size * shard_count
+        self.steps_per_epoch = n // global_batch if self.drop_last else math.ceil(n / global_batch)
         if self.steps_per_epoch == 0:
             raise ValueError(
-                f"split {split!r} has {n} panoramas, fewer than one batch of {self.batch_size} "
-                "(drop_last=True)"
+                f"split {split!r} has {n} panoramas, fewer than one batch of {global_batch} (drop_last=True)"
             )
         self._prefetch = int(prefetch)
         self._workers = int(workers)
@@ -165,7 +175,11 @@ class Loader:
     ) -> dict[str, Any]:
         """Batch `batch` of epoch `epoch` (pure function of the loader's settings; what iteration yields)."""
         order = self.epoch_order(epoch)
-        positions = range(batch * self.batch_size, min((batch + 1) * self.batch_size, len(order)))
+        # Shard i of n takes its slice of the global batch; the per-sample seeds use the global position, so the
+        # shards of a batch together are exactly the unsharded loader's batch of n · batch_size.
+        index, count = self.shard
+        first = (batch * count + index) * self.batch_size
+        positions = range(first, min(first + self.batch_size, len(order)))
         jobs = [self._sample_job(epoch, p, int(order[p])) for p in positions]
         results = list(pool.map(lambda job: job(), jobs)) if pool is not None else [job() for job in jobs]
         rgb = np.stack([r[0] for r in results])
@@ -199,6 +213,7 @@ class Loader:
             "batch": self._batch,
             "seed": self.seed,
             "batch_size": self.batch_size,
+            "shard": list(self.shard),
             "split": self.split,
             "source": getattr(self.source, "key", None),
             "xi_range": list(self.xi_range),
@@ -212,8 +227,8 @@ class Loader:
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"not a Loader state (needs integer 'epoch' and 'batch'): {state!r}") from None
         mine = self.get_state()
-        for key in ("version", "seed", "batch_size", "split", "source", "xi_range", "xi_mode"):
-            if key in state and state[key] != mine[key]:
+        for key in ("version", "seed", "batch_size", "split", "source", "xi_range", "xi_mode", "shard"):
+            if key in state and list(np.atleast_1d(state[key])) != list(np.atleast_1d(mine[key])):
                 raise ValueError(
                     f"Loader state was saved with {key}={state[key]!r}, this loader has {key}={mine[key]!r}; "
                     "resuming would not replay the same batches"
