@@ -77,9 +77,9 @@ class Loader:
     (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published"
     for train); shuffle (default on for train); drop_last (default True); epochs (None = endless); size /
     render_size / fov_deg of the fisheye; prefetch (batches queued ahead), workers (threads rendering
-    samples); shard (index, count) for data-parallel processes: every process gives the same seed and takes its
-    batch_size slice of each global batch of count · batch_size (the slices together are exactly the batch of
-    an unsharded loader with that batch size).
+    samples); shard (index, count) for data-parallel processes: every process gives the same seed and takes
+    its batch_size slice of each global batch of count · batch_size (the slices together are exactly the batch
+    of an unsharded loader with that batch size).
     """
 
     def __init__(
@@ -175,8 +175,8 @@ class Loader:
     ) -> dict[str, Any]:
         """Batch `batch` of epoch `epoch` (pure function of the loader's settings; what iteration yields)."""
         order = self.epoch_order(epoch)
-        # Shard i of n takes its slice of the global batch; the per-sample seeds use the global position, so the
-        # shards of a batch together are exactly the unsharded loader's batch of n · batch_size.
+        # Shard i of n takes its slice of the global batch; the per-sample seeds use the global position, so
+        # the shards of a batch together are exactly the unsharded loader's batch of n · batch_size.
         index, count = self.shard
         first = (batch * count + index) * self.batch_size
         positions = range(first, min(first + self.batch_size, len(order)))
