@@ -11,6 +11,7 @@ from darswin_jax import lens
 from darswin_jax.data import (
     fisheye_from_panorama,
     fisheye_rays,
+    panorama_rays,
     render_fisheye,
     render_panorama,
     scene_from_seed,
@@ -260,3 +261,38 @@ def test_reference_resize_is_the_published_one(warp):
     f_rgb, f_depth, _ = fisheye_from_panorama(*args, yaw_deg=40.0, size=64, render_size=64)
     np.testing.assert_array_equal(d_depth, f_depth[4::8, 4::8])
     np.testing.assert_allclose(d_rgb, f_rgb.reshape(8, 8, 8, 8, 3).mean(axis=(1, 3)), atol=1e-5)
+
+
+def _direction_field(d):
+    """A smooth colour and depth as functions of the direction alone (an analytic 'panorama')."""
+    rgb = 0.5 + 0.4 * np.stack([d[..., 0], d[..., 1] * d[..., 2], np.sin(2 * d[..., 2] + d[..., 0])], axis=-1)
+    depth = 2.0 + d[..., 0] + 0.5 * d[..., 1] ** 2
+    return rgb.astype(np.float32), depth.astype(np.float32)
+
+
+@pytest.mark.parametrize(
+    "xi,yaw,pitch,roll", [(0.0, 0.0, 0.0, 0.0), (0.6, 123.0, 0.0, 0.0), (1.0, 300.0, 15.0, -30.0)]
+)
+def test_warp_of_an_analytic_panorama(xi, yaw, pitch, roll):
+    """Panorama pixels hold a smooth function of their direction; the fisheye must hold the same function of
+    each pixel's lens ray (closed form, fisheye_rays). Bilinear RGB is then accurate to the panorama's
+    second-order error, nearest depth to half a panorama pixel."""
+    h = 256
+    pano_rgb, pano_depth = _direction_field(panorama_rays(h, 2 * h))
+    rgb, depth, mask = fisheye_from_panorama(
+        pano_rgb, pano_depth, xi, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll, size=48, render_size=48
+    )
+    rays, inside = fisheye_rays(xi, size=48, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll)
+    exp_rgb, exp_depth = _direction_field(rays)
+    np.testing.assert_array_equal(mask, inside)
+    assert np.abs(rgb - exp_rgb)[inside].max() < 5e-3
+    # nearest: within the depth change over half a panorama pixel diagonal (|grad| <= ~1.2 m/rad)
+    assert np.abs(depth - exp_depth)[inside].max() < 1.2 * np.pi / h
+    assert np.all(depth[~inside] == 0)
+
+
+def test_positive_yaw_turns_the_camera_towards_plus_x():
+    h = 64
+    pano_rgb, pano_depth = _direction_field(panorama_rays(h, 2 * h))
+    _, depth, _ = fisheye_from_panorama(pano_rgb, pano_depth, 0.5, yaw_deg=90.0, size=33, render_size=33)
+    assert abs(depth[16, 16] - 3.0) < 0.05  # depth 2 + x with the centre ray along +x
