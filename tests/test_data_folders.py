@@ -213,3 +213,24 @@ def test_key_changes_when_a_file_changes(tmp_path):
     os.utime(path, ns=(1, 10**18))
     c = open_source(root, cache=tmp_path / "cache", progress=False)
     assert c.key != a.key
+
+
+def test_checked_pairs_are_not_decoded_again(tmp_path, monkeypatch):
+    import os
+
+    from darswin_jax.data import folders
+
+    root = _plain(tmp_path / "data")
+    open_source(root, cache=tmp_path / "cache", progress=False)
+    calls = []
+    real = folders.read_rgb
+    monkeypatch.setattr(folders, "read_rgb", lambda p: calls.append(p) or real(p))
+    open_source(root, cache=tmp_path / "cache", progress=False)
+    assert calls == []
+    # a file replaced since (new size / mtime) is checked again, and a bad one is still caught
+    path = root / "rgb" / "pano04.png"
+    path.write_bytes(b"broken")
+    os.utime(path, ns=(1, 10**18))
+    with pytest.raises(ValueError, match="pano04.png"):
+        open_source(root, cache=tmp_path / "cache", progress=False)
+    assert [p.name for p in calls] == ["pano04.png"]

@@ -212,17 +212,7 @@ class FolderSource:
                 continue
             good[name] = (rgb, depth)
         if validate:
-            from darswin_jax._progress import Progress
-
-            bar = Progress(len(good), desc=f"checking {self.root.name}", unit="pano", disable=not progress)
-            for name in list(good):
-                try:
-                    self._read(*good[name])
-                except (ValueError, FileNotFoundError) as err:
-                    self._problem(name, str(err), type(err))
-                    del good[name]
-                bar.update(1)
-            bar.close()
+            self._validate(good, cache, progress)
         if self.skipped:
             warnings.warn(
                 f"skipped {len(self.skipped)} of {len(pairs)} panoramas in {self.root}: "
@@ -241,6 +231,39 @@ class FolderSource:
             sort_keys=True,
         )
         self.key = f"folder-{self.root.name}-{hashlib.sha1(blob.encode()).hexdigest()[:16]}"
+
+    def _validate(self, good: dict[str, tuple[Path, Path]], cache, progress: bool) -> None:
+        """Decode every pair once (removing the bad ones from `good`); pairs that passed before with the same
+        file sizes and modification times are remembered in the cache and not decoded again."""
+        from darswin_jax._progress import Progress
+
+        digest = hashlib.sha1(str(self.root).encode()).hexdigest()[:16]
+        record = cache_dir(cache) / "folders" / f"{self.root.name}-{digest}-checked.json"
+        try:
+            passed = json.loads(record.read_text()) if record.exists() else {}
+        except ValueError:
+            passed = {}  # an unreadable record only costs a re-check
+        checked: dict[str, list[int]] = {}
+        bar = Progress(len(good), desc=f"checking {self.root.name}", unit="pano", disable=not progress)
+        for name in list(good):
+            stamp = [v for f in good[name] for v in (f.stat().st_size, f.stat().st_mtime_ns)]
+            if passed.get(name) == stamp:  # passed the strict check (no inf) before: passes any check
+                checked[name] = stamp
+            else:
+                try:
+                    self._read(*good[name])
+                    if not self.allow_inf:  # remember strict passes only
+                        checked[name] = stamp
+                except (ValueError, FileNotFoundError) as err:
+                    self._problem(name, str(err), type(err))
+                    del good[name]
+            bar.update(1)
+        bar.close()
+        if checked != passed:
+            record.parent.mkdir(parents=True, exist_ok=True)
+            tmp = record.with_name(f".{record.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(checked))
+            os.replace(tmp, record)
 
     def _problem(self, name: str, message: str, kind: type[Exception]) -> None:
         if self.on_error == "raise":
