@@ -24,8 +24,11 @@ from darswin_jax.data.fisheye import fisheye_rays, panorama_rays
 
 __all__ = [
     "GENERATOR_VERSION",
+    "Box",
     "Material",
+    "Pillar",
     "Scene",
+    "Sphere",
     "scene_from_seed",
     "render_rays",
     "render_panorama",
