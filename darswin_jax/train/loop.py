@@ -28,7 +28,7 @@ from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from darswin_jax._progress import Progress
-from darswin_jax.train.checkpoint import Checkpointer
+from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.train.losses import silog_loss
 from darswin_jax.train.metrics import depth_metrics, mean_metrics
 from darswin_jax.train.optim import make_optimizer, poly_schedule
@@ -313,6 +313,11 @@ def train(
     Returns a summary dict: workdir, step, steps, interrupted, last_loss, val (the last validation metrics).
     """
     workdir = pathlib.Path(workdir)
+    have = latest_checkpoint_step(checkpoint_dir(workdir))
+    if resume and have is None:
+        raise FileNotFoundError(f"--resume: no checkpoint in {checkpoint_dir(workdir)}")
+    if not resume and have is not None:
+        raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = data_mesh(devices)
     n_dev = mesh.devices.size
@@ -333,14 +338,10 @@ def train(
     ckpt = Checkpointer(checkpoint_dir(workdir), max_to_keep=run.keep, save_every=run.checkpoint_every)
     start = 0
     if resume:
-        if ckpt.latest_step() is None:
-            raise FileNotFoundError(f"--resume: no checkpoint in {checkpoint_dir(workdir)}")
         items, meta = ckpt.restore(trainer.items())
         trainer.load_items(items)
         loader.set_state(meta["loader"])
         start = int(meta["step"])
-    elif ckpt.latest_step() is not None:
-        raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
     if jax.process_index() == 0:
         (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
     log = RunLog(workdir, start_step=start)

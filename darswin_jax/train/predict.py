@@ -104,6 +104,7 @@ def predict_photo(
     xi = float(xi)
     if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
         raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
+    lens.check_lens(xi, fov_deg)
     rgb = read_photo(image_path)
     model, config, run, step = load_run(workdir)
     import jax

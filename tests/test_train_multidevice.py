@@ -1,0 +1,80 @@
+"""Data parallelism: 4 simulated CPU devices give the same losses and parameters as 1 device.
+
+Runs in a subprocess: the device count must be fixed before JAX starts, and must not change the other tests'.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax, numpy as np
+    from darswin_jax import data
+    from darswin_jax.train.loop import Trainer, data_mesh, _train_step
+    from darswin_jax.train.run import build_model
+
+    devices = jax.devices()
+    assert len(devices) == 4, devices
+    source = data.open_source(None, count=12, height=64, progress=False)
+    with data.Loader(source, split="train", batch_size=4, xi_range=(0.5, 0.7), seed=1, render_size=64) as ld:
+        it = iter(ld)
+        batches = [next(it) for _ in range(3)]
+    out = {}
+    trainers = {}
+    for n in (1, 4):
+        model, config = build_model("darswin-unet", "tiny", {}, seed=0)
+        trainers[n] = Trainer(model, "darswin-unet", config, max_steps=10, mesh=data_mesh(devices[:n]))
+    out[1] = [float(trainers[1].step(b)) for b in batches]
+    # The 4-device step through its ahead-of-time compilation, whose HLO is checked for the gradient all-reduce.
+    t = trainers[4]
+    sharded = t.shard(batches[0])
+    compiled = _train_step.lower(t.params, t.rest, t.opt_state, sharded, spec=t.spec).compile()
+    hlo = compiled.as_text()
+    out[4] = []
+    for b in batches:
+        t.params, t.rest, t.opt_state, loss = compiled(t.params, t.rest, t.opt_state, t.shard(b))
+        out[4].append(float(loss))
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+               for a, b in zip(jax.tree.leaves(trainers[1].params), jax.tree.leaves(trainers[4].params)))
+    print("RESULT " + json.dumps({
+        "loss1": out[1], "loss4": out[4], "param_diff": diff,
+        "all_reduce": "all-reduce" in hlo,
+        "batch_devices": len(sharded["image"].sharding.device_set),
+        "param_replicated": all(x.sharding.is_fully_replicated for x in jax.tree.leaves(trainers[4].params)),
+    }))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    env["DARSWIN_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=600
+    )
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stderr[-3000:]
+    return json.loads(lines[-1][len("RESULT ") :])
+
+
+def test_four_devices_give_the_same_losses_as_one(result):
+    assert len(result["loss1"]) == 3
+    for a, b in zip(result["loss1"], result["loss4"], strict=True):
+        assert abs(a - b) <= 1e-6, (result["loss1"], result["loss4"])
+    assert result["param_diff"] <= 1e-6
+
+
+def test_batch_is_sharded_state_replicated_gradients_all_reduced(result):
+    assert result["batch_devices"] == 4
+    assert result["param_replicated"]
+    assert result["all_reduce"]
