@@ -25,6 +25,8 @@ __all__ = ["bilinear"]
 def _check(image: jax.Array, coords: jax.Array) -> None:
     if image.ndim != 3:
         raise ValueError(f"bilinear: image must have shape (H, W, C), got shape {tuple(image.shape)}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"bilinear: image is empty, shape {tuple(image.shape)}")
     if coords.ndim < 1 or coords.shape[-1] != 2:
         raise ValueError(
             f"bilinear: coords must have shape (..., 2) holding (row, col), got shape {tuple(coords.shape)}"

@@ -33,6 +33,7 @@ so the distances are those of the grid's own float32 samples. Everything is jnp:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -40,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from darswin_jax import sampling
+from darswin_jax import lens, sampling
 
 __all__ = ["knn_table", "knn_search", "unproject"]
 
@@ -157,6 +158,49 @@ def _window_network(radii, cos_sin, points, start, az, width, k):
     return _smallest_of_sorted_lists(rows, k)
 
 
+def _first_pass(radii, cos_sin, points, k, inner_rings):
+    """The window search and its certificate: azimuth order (P, k), k-lists of (P,) d2 and idx, (P,) certified."""
+    num_rings, num_az = radii.shape[0], cos_sin.shape[0]
+    k_az = min(k, num_az)  # azimuths per ring that can matter
+    k_out = min(k, num_rings)  # rings from ρ outwards that can matter
+    width = min(inner_rings + k_out, num_rings)  # (width · k_az >= k always holds)
+
+    rho, az, delta0 = _azimuth_order(points, num_az, k_az)
+    i0 = jnp.searchsorted(radii, rho, side="left").astype(jnp.int32)  # first ring with r >= ρ
+    start = jnp.clip(i0 - (width - k_out), 0, num_rings - width)  # window holds i0 .. i0 + k_out - 1
+    if k_az == k and not k & (k - 1):
+        best_d2, best_idx = _window_network(radii, cos_sin, points, start, az, width, k)
+    else:  # fewer azimuths than k, or k not a power of two: top_k over the window
+        rings = start[:, None] + jnp.arange(width, dtype=jnp.int32)[None, :]
+        d2, idx = _top_k(*_candidates(radii, cos_sin, points, rings, az), k)
+        best_d2, best_idx = [d2[:, t] for t in range(k)], [idx[:, t] for t in range(k)]
+    best_idx = [i.astype(jnp.int32) for i in best_idx]
+
+    # Certificate: every sample on a ring inside the window's inner edge (radius <= r_b) is at least
+    # `bound` away. |P − t·u(α + δ)|² = (ρ − t)² + 4ρt·sin²(δ/2): no cancellation (ρ² + t² − 2ρt·cos δ
+    # loses ~1e-4 px² in float32 near the rim, where the bound can be as small as that).
+    delta = jnp.maximum(delta0 - _SLACK_RAD, 0.0)
+    r_b = radii.at[jnp.maximum(start - 1, 0)].get(mode="promise_in_bounds")
+    t = jnp.clip(rho * jnp.cos(delta), 0.0, r_b)
+    half_sin = jnp.sin(0.5 * delta)
+    bound2 = (rho - t) * (rho - t) + 4.0 * rho * t * half_sin * half_sin
+    bound = jnp.sqrt(bound2) - _SLACK_PX
+    certified = (start == 0) | ((bound > 0) & (best_d2[-1] <= bound * bound))
+    return az, best_d2, best_idx, certified
+
+
+def _check_search_args(radii, cos_sin, points, k):
+    if radii.ndim != 1 or cos_sin.ndim != 2 or cos_sin.shape[1] != 2 or points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(
+            f"knn_search: need radii (N_r,), cos_sin (N_phi, 2), points (P, 2); got shapes {radii.shape}, "
+            f"{cos_sin.shape}, {points.shape}"
+        )
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if k > radii.shape[0] * cos_sin.shape[0]:
+        raise ValueError(f"k={k} exceeds the number of samples ({radii.shape[0]} x {cos_sin.shape[0]})")
+
+
 def knn_search(
     radii: jax.Array,
     cos_sin: jax.Array,
@@ -170,46 +214,15 @@ def knn_search(
     radii (N_r,): ring radii r_i, non-decreasing, >= 0. cos_sin (N_φ, 2): (cos φ_j, sin φ_j) of the evenly
     spaced azimuths φ_j = 2πj/N_φ (``azimuth_table``). points (P, 2): (row, col) in the units of the radii.
     The samples are r_i · cos_sin[j], formed as float32 products like ``sampling.polar_grid``.
+    ``inner_rings``: rings below ρ in the first pass (a speed knob; any value >= 0 is exact).
     Returns (d2, idx): (P, k) squared distances, ascending, and int32 flat sample indices i · N_φ + j.
     """
-    radii = jnp.asarray(radii)
-    cos_sin = jnp.asarray(cos_sin)
-    points = jnp.asarray(points)
-    if radii.ndim != 1 or cos_sin.ndim != 2 or cos_sin.shape[1] != 2 or points.ndim != 2 or points.shape[1] != 2:
-        raise ValueError(
-            f"knn_search: need radii (N_r,), cos_sin (N_phi, 2), points (P, 2); got shapes {radii.shape}, "
-            f"{cos_sin.shape}, {points.shape}"
-        )
-    num_rings, num_az = radii.shape[0], cos_sin.shape[0]
-    if k > num_rings * num_az:
-        raise ValueError(f"k={k} exceeds the number of samples ({num_rings} x {num_az})")
+    radii, cos_sin, points = jnp.asarray(radii), jnp.asarray(cos_sin), jnp.asarray(points)
+    _check_search_args(radii, cos_sin, points, k)
     dtype = jnp.result_type(radii.dtype, cos_sin.dtype, points.dtype, jnp.float32)
     radii, cos_sin, points = radii.astype(dtype), cos_sin.astype(dtype), points.astype(dtype)
-    num_points = points.shape[0]
-    k_az = min(k, num_az)  # azimuths per ring that can matter
-    k_out = min(k, num_rings)  # rings from ρ outwards that can matter
-    width = min(inner_rings + k_out, num_rings)
-
-    rho, az, delta0 = _azimuth_order(points, num_az, k_az)
-    i0 = jnp.searchsorted(radii, rho, side="left").astype(jnp.int32)  # first ring with r >= ρ
-    start = jnp.clip(i0 - (width - k_out), 0, num_rings - width)  # window holds i0 .. i0 + k_out - 1
-    if k_az == k and not k & (k - 1):
-        best_d2, best_idx = _window_network(radii, cos_sin, points, start, az, width, k)
-    else:  # fewer azimuths than k, or k not a power of two: top_k over the window
-        rings = start[:, None] + jnp.arange(width, dtype=jnp.int32)[None, :]
-        d2, idx = _top_k(*_candidates(radii, cos_sin, points, rings, az), k)
-        best_d2, best_idx = [d2[:, t] for t in range(k)], [idx[:, t] for t in range(k)]
-
-    # Certificate: every sample on a ring inside the window's inner edge is at least `bound` away.
-    # |P − t·u(α + δ)|² = (ρ − t)² + 4ρt·sin²(δ/2): no cancellation (ρ² + t² − 2ρt·cos δ loses ~1e-4 px²
-    # in float32 near the rim, where the bound can be as small as 1e-4 px²).
-    delta = jnp.maximum(delta0 - _SLACK_RAD, 0.0)
-    r_b = radii.at[jnp.maximum(start - 1, 0)].get(mode="promise_in_bounds")
-    t = jnp.clip(rho * jnp.cos(delta), 0.0, r_b)
-    half_sin = jnp.sin(0.5 * delta)
-    bound2 = (rho - t) * (rho - t) + 4.0 * rho * t * half_sin * half_sin
-    bound = jnp.sqrt(bound2) - _SLACK_PX
-    certified = (start == 0) | ((bound > 0) & (best_d2[-1] <= bound * bound))
+    num_rings, num_points = radii.shape[0], points.shape[0]
+    az, best_d2, best_idx, certified = _first_pass(radii, cos_sin, points, k, inner_rings)
 
     # Fallback: every ring (x the k azimuths) for the uncertified points, _FALLBACK_CHUNK at a time.
     # The results stay k-lists of (P,) arrays through the loop (its carry is where XLA materialises the
@@ -232,7 +245,6 @@ def knn_search(
         done = done.at[todo].set(True, mode="drop")
         return done, out_d2, out_idx
 
-    best_idx = [i.astype(jnp.int32) for i in best_idx]
     _, best_d2, best_idx = lax.while_loop(pending, search_all_rings, (certified, best_d2, best_idx))
     return jnp.stack(best_d2, axis=1), jnp.stack(best_idx, axis=1)
 
@@ -265,18 +277,27 @@ def knn_table(
     """
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
+    k = int(k)
     if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 1:
         raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
     if jnp.ndim(xi) != 0:
         raise ValueError(f"knn_table takes one lens: xi must be a scalar, got shape {jnp.shape(xi)}; vmap over a batch")
+    lens.check_lens(xi, fov_deg)  # concrete values only; under jit the caller owns the range
     num_rings, num_az = sampling._grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    idx, d2 = _knn_table(
+        xi, k, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
+    )
+    return (idx, d2) if return_distances else idx
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6, 7))
+def _knn_table(xi, k, image_size, spacing, num_rings, num_az, fov_deg, ring_options):
+    # Jitted so that a plain (eager) call costs one compile per configuration, not a dispatch per op.
     radii = sampling.ring_radii(
-        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **ring_options
+        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **dict(ring_options)
     )
     d2, idx = knn_search(radii, jnp.asarray(azimuth_table(num_az)), jnp.asarray(pixel_offsets(image_size)), k=k)
-    if return_distances:
-        return idx, d2 / (image_size / 2) ** 2
-    return idx
+    return idx, d2 / (image_size / 2) ** 2
 
 
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
