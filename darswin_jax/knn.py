@@ -43,7 +43,7 @@ from jax import lax
 
 from darswin_jax import lens, sampling
 
-__all__ = ["knn_table", "knn_search", "unproject"]
+__all__ = ["knn_search", "knn_search_host", "knn_table", "knn_table_host", "unproject"]
 
 # Rings taken below ρ in the first pass (the k rings from ρ outwards are always taken).
 _INNER_RINGS = 4
@@ -298,6 +298,79 @@ def _knn_table(xi, k, image_size, spacing, num_rings, num_az, fov_deg, ring_opti
     )
     d2, idx = knn_search(radii, jnp.asarray(azimuth_table(num_az)), jnp.asarray(pixel_offsets(image_size)), k=k)
     return idx, d2 / (image_size / 2) ** 2
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Host version (numpy only): the same search, for data loaders and as a second implementation.
+
+
+def knn_search_host(radii, cos_sin, points, *, k: int = 4, inner_rings: int = _INNER_RINGS):
+    """``knn_search`` in numpy: (d2, idx) (P, k) float64 / int32, distances in float64 of the float32 samples."""
+    radii = np.asarray(radii, np.float32)
+    cos_sin = np.asarray(cos_sin, np.float32)
+    points = np.asarray(points, np.float64)
+    _check_search_args(radii, cos_sin, points, k)
+    num_rings, num_az = radii.shape[0], cos_sin.shape[0]
+    k_az, k_out = min(k, num_az), min(k, num_rings)
+    width = min(inner_rings + k_out, num_rings)
+
+    rho = np.hypot(points[:, 0], points[:, 1])
+    t = np.arctan2(points[:, 1], points[:, 0]) * (num_az / (2 * math.pi))
+    j0 = np.round(t)
+    side = np.where(t - j0 >= 0, 1, -1)
+    order = np.array([0] + [m for n in range(1, k_az) for m in (n, -n)][: k_az - 1])
+    az = np.mod(j0.astype(np.int64)[:, None] + side[:, None] * order[None, :], num_az)  # [P, k_az]
+    delta0 = np.abs(t - j0) * (2 * math.pi / num_az)
+
+    def nearest(sel, rings):  # rows sel of the points, candidate rings [len(sel), R] → k nearest
+        pos = (radii[rings][:, :, None, None] * cos_sin[az[sel]][:, None, :, :]).astype(np.float64)  # f32 products
+        d2 = ((pos - points[sel, None, None, :]) ** 2).sum(-1).reshape(len(sel), -1)
+        idx = (rings[:, :, None] * num_az + az[sel][:, None, :]).reshape(len(sel), -1)
+        part = np.argpartition(d2, k - 1, axis=1)[:, :k] if d2.shape[1] > k else np.tile(np.arange(k), (len(sel), 1))
+        part = np.take_along_axis(part, np.argsort(np.take_along_axis(d2, part, 1), axis=1, kind="stable"), 1)
+        return np.take_along_axis(d2, part, 1), np.take_along_axis(idx, part, 1)
+
+    everyone = np.arange(len(points))
+    start = np.clip(np.searchsorted(radii, rho, side="left") - (width - k_out), 0, num_rings - width)
+    d2, idx = nearest(everyone, start[:, None] + np.arange(width)[None, :])
+    # Certificate (see _first_pass), in float64.
+    delta = np.maximum(delta0 - _SLACK_RAD, 0.0)
+    r_b = radii[np.maximum(start - 1, 0)].astype(np.float64)
+    tt = np.clip(rho * np.cos(delta), 0.0, r_b)
+    bound = np.sqrt((rho - tt) ** 2 + 4.0 * rho * tt * np.sin(0.5 * delta) ** 2) - _SLACK_PX
+    fallback = np.nonzero(~((start == 0) | ((bound > 0) & (d2[:, -1] <= bound * bound))))[0]
+    for chunk in np.array_split(fallback, max(1, len(fallback) // 256)):
+        if len(chunk):
+            d2[chunk], idx[chunk] = nearest(chunk, np.broadcast_to(np.arange(num_rings), (len(chunk), num_rings)))
+    return d2, idx.astype(np.int32)
+
+
+def knn_table_host(
+    xi,
+    *,
+    k: int = 4,
+    image_size: int = 64,
+    spacing: str = "g",
+    radius_cuts: int = 16,
+    azimuth_cuts: int = 64,
+    samples_per_patch: tuple[int, int] = (25, 4),
+    fov_deg: float = 175.0,
+    return_distances: bool = False,
+    **ring_options,
+):
+    """``knn_table`` computed on the host with numpy (ξ a Python or numpy scalar): a numpy (S², k) int32 table."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if np.ndim(xi) != 0:
+        raise ValueError(f"knn_table_host takes one lens: xi must be a scalar, got shape {np.shape(xi)}")
+    num_rings, num_az = sampling._grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    radii = np.asarray(
+        sampling.ring_radii(
+            xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **ring_options
+        )
+    )
+    d2, idx = knn_search_host(radii, azimuth_table(num_az), pixel_offsets(image_size), k=int(k))
+    return (idx, (d2 / (image_size / 2) ** 2).astype(np.float32)) if return_distances else idx
 
 
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:

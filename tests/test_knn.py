@@ -261,3 +261,26 @@ def test_unproject_of_knn_table():
 def test_unproject_errors(features, table, match):
     with pytest.raises(ValueError, match=match):
         knn.unproject(features, table)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Host (numpy) version
+
+
+@pytest.mark.parametrize("spacing, xi", [("g", 0.3), ("tan", 0.8)])
+def test_host_version_is_exact(spacing, xi):
+    idx = knn.knn_table_host(xi, spacing=spacing)
+    assert isinstance(idx, np.ndarray)
+    _assert_exact(idx, sampling.polar_grid(jnp.float32(xi), spacing=spacing), 64, 4)
+    # Its fallback (every pixel uncertified without inner rings) is exact too.
+    radii = np.asarray(sampling.ring_radii(jnp.float32(xi), spacing=spacing))
+    _, idx0 = knn.knn_search_host(radii, knn.azimuth_table(256), knn.pixel_offsets(64), inner_rings=0)
+    _assert_exact(idx0, sampling.polar_grid(jnp.float32(xi), spacing=spacing), 64, 4)
+
+
+def test_host_matches_jax(golden_dir):
+    golden = np.load(golden_dir / "knn.npz")
+    idx, d2 = knn.knn_table_host(0.5, return_distances=True)
+    np.testing.assert_allclose(d2, golden["d2_xi0p500"], rtol=0, atol=1e-6)
+    same = (np.sort(idx, 1) == np.sort(np.asarray(knn.knn_table(0.5)), 1)).all(1)
+    assert same.mean() > 0.99
