@@ -20,15 +20,21 @@ The search is analytic and exact. For a pixel P at polar coordinates (ρ, α):
   least as far as the nearest point of the segment {t·u(α + δ0): 0 <= t <= r_b}. When the k-th candidate
   is no farther than that bound (less a slack for float32 rounding), the window result is certified exact.
 
-The window is (R + k) rings x k azimuths (32 candidates for k = 4), and since every ring's candidates come
-sorted, the k nearest are found by a merge network (no sort, no top_k). The few pixels whose certificate
-fails (next to the centre, where the inner rings are sparse, or none at all) are then searched over every
-ring (N_r x k candidates, still exact by the first two points), a fixed number of pixels at a time in a
-``lax.while_loop`` that runs zero times when every pixel is certified.
+Together: every sample outside the window either has k samples at least as close that come earlier in
+the azimuth or the outward ring order (so, by induction on that order, k samples of the window at least as
+close), or lies inside r_b and is no closer than the certified bound; the window's k nearest are the k
+nearest of the grid (ties may resolve either way).
 
-Positions are formed as the float32 products r_i · cos φ_j exactly as ``sampling.polar_grid`` forms them,
-so the distances are those of the grid's own float32 samples. Everything is jnp: jit with ξ traced, and
-``jax.vmap`` over a batch of ξ.
+The window is (R + k) rings x k azimuths (32 candidates for k = 4), and since every ring's candidates come
+sorted, the k nearest are found by a merge network (no sort, no top_k). Pixels whose certificate fails
+(none on the published grids; e.g. some when R = 0) are then searched over every ring (N_r x k candidates,
+still exact by the first two points), a fixed number of pixels at a time in a ``lax.while_loop`` that runs
+zero times when every pixel is certified.
+
+Positions are formed as the float32 products r_i · cos φ_j, as ``sampling.polar_grid`` forms them (XLA may
+fuse a product into the subtraction that follows and skip its rounding, which moves a sample by at most one
+float32 ulp, ~4e-6 px: only exact ties can change). Everything is jnp: jit with ξ traced, ``jax.vmap`` over
+a batch of ξ. ``knn_table_host`` runs the same search in numpy.
 """
 
 from __future__ import annotations

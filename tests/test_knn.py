@@ -19,6 +19,9 @@ def _table_fn(**options):
     return jax.jit(lambda xi: knn.knn_table(xi, return_distances=True, **options))
 
 
+_first_pass = jax.jit(knn._first_pass, static_argnums=(3, 4))
+
+
 def _reference_d2(grid: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
     """Sorted squared distances (P, k) of the k nearest grid points, float64: cKDTree, or numpy in chunks."""
     try:
@@ -129,7 +132,7 @@ def test_fallback_is_exact(spacing, xi):
     radii = sampling.ring_radii(jnp.float32(xi), spacing=spacing)
     cos_sin = jnp.asarray(knn.azimuth_table(256))
     points = jnp.asarray(knn.pixel_offsets(64))
-    *_, certified = knn._first_pass(radii, cos_sin, points, 4, 0)
+    *_, certified = _first_pass(radii, cos_sin, points, 4, 0)
     assert (~np.asarray(certified)).sum() > 100
     _, idx = jax.jit(functools.partial(knn.knn_search, k=4, inner_rings=0))(radii, cos_sin, points)
     _assert_exact(idx, sampling.polar_grid(jnp.float32(xi), spacing=spacing), 64, 4)
@@ -141,7 +144,7 @@ def test_first_pass_certifies_the_published_grid():
     points = jnp.asarray(knn.pixel_offsets(64))
     for xi in (0.0, 0.5, 1.0):
         radii = sampling.ring_radii(jnp.float32(xi))
-        *_, certified = knn._first_pass(radii, cos_sin, points, 4, knn._INNER_RINGS)
+        *_, certified = _first_pass(radii, cos_sin, points, 4, knn._INNER_RINGS)
         assert np.asarray(certified).all()
 
 
@@ -160,8 +163,8 @@ def test_samples_match_polar_grid():
 
 def test_plain_jit_vmap_agree():
     xis = (0.0, 0.37, 1.0)
-    plain = np.stack([np.asarray(knn.knn_table(xi)) for xi in xis])
-    jitted = np.stack([np.asarray(jax.jit(knn.knn_table)(jnp.float32(xi))) for xi in xis])
+    plain = np.stack([np.asarray(knn.knn_table(xi)) for xi in xis])  # eager (jitted inside per configuration)
+    jitted = np.stack([np.asarray(_table_fn()(jnp.float32(xi))[0]) for xi in xis])
     mapped = np.asarray(jax.jit(jax.vmap(knn.knn_table))(jnp.asarray(xis, jnp.float32)))
     assert mapped.shape == (3, 4096, 4) and mapped.dtype == np.int32
     np.testing.assert_array_equal(np.sort(plain, -1), np.sort(jitted, -1))
