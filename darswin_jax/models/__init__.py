@@ -1,5 +1,6 @@
 """The DarSwin-Unet network (SPEC §5), its classification variant, configurations and weight conversion."""
 
+from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import CONFIGS, ModelConfig, StageGeometry, get_config, stage_geometry
 from darswin_jax.models.darswin_unet import (
     DarSwinEncoder,
@@ -11,6 +12,7 @@ from darswin_jax.models.darswin_unet import (
 
 __all__ = [
     "CONFIGS",
+    "DarSwinClassifier",
     "DarSwinEncoder",
     "DarSwinUnet",
     "FinalExpansion",
@@ -18,6 +20,8 @@ __all__ = [
     "StageGeometry",
     "count_params",
     "get_config",
+    "load_model",
+    "save_model",
     "stage_geometry",
     "unproject",
 ]

@@ -48,7 +48,7 @@ class ModelConfig:
     # Compute the final expansion only at the samples the k-NN gathers (exactly equal to the full expansion).
     fused_expansion: bool = True
     # Rows per tile of the fused expansion's grouped matmul (a speed knob, no effect on the result).
-    fused_tile: int = 64
+    fused_tile: int = 256
     # Classification variant only.
     num_classes: int = 200
 

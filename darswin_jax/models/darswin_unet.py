@@ -82,12 +82,26 @@ class PatchEmbed(nnx.Module):
         self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), c * kh * kw))
         self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
         self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+        self.patch_kernel = config.patch_kernel
+
+    def composite(self) -> tuple[jax.Array, jax.Array]:
+        """The two linear convs as one: kernel (kh²·kw²·Cin, C) over a whole patch, bias (C,).
+
+        Patch rows are ordered (radial sub-index 5a + a1, azimuth sub-index 2b + b1, channel), where (a1, b1) is
+        the offset inside proj1's kernel and (a, b) inside proj2's (no activation between them, SPEC §5).
+        """
+        w1, w2 = self.proj1_kernel[...], self.proj2_kernel[...]
+        kernel = jnp.einsum("ABim,abmo->aAbBio", w1, w2).reshape(-1, w2.shape[-1])
+        bias = self.proj1_bias[...] @ w2.sum((0, 1)) + self.proj2_bias[...]
+        return kernel, bias
 
     def __call__(self, polar: jax.Array) -> jax.Array:
-        x = _strided_patch_conv(polar, self.proj1_kernel[...], self.proj1_bias[...])
-        x = _strided_patch_conv(x, self.proj2_kernel[...], self.proj2_bias[...])
-        b, h, w, c = x.shape
-        return self.norm(x.reshape(b, h * w, c))
+        b, rings, azimuths, cin = polar.shape
+        sr, sa = self.patch_kernel[0] ** 2, self.patch_kernel[1] ** 2
+        h, w = rings // sr, azimuths // sa
+        patches = polar.reshape(b, h, sr, w, sa, cin).transpose(0, 1, 3, 2, 4, 5).reshape(b, h * w, -1)
+        kernel, bias = self.composite()
+        return self.norm(patches @ kernel + bias)
 
 
 class DarSwinEncoder(nnx.Module):
@@ -255,11 +269,43 @@ class FinalExpansion(nnx.Module):
         return self.fused(tokens, table) if self.config.fused_expansion else self.full(tokens, table)
 
 
-def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
-    y = jax.lax.conv_general_dilated(
+def _conv3x3_plain(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    return jax.lax.conv_general_dilated(
         x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
     )
-    return y + bias
+
+
+@jax.custom_vjp
+def _conv3x3_nobias(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """3x3 conv, padding 1, NHWC/HWIO. Its VJP avoids XLA:CPU's slow kernel-gradient convolution."""
+    return _conv3x3_plain(x, kernel)
+
+
+def _conv3x3_fwd(x, kernel):
+    return _conv3x3_plain(x, kernel), (x, kernel)
+
+
+def _conv3x3_bwd(res, g):
+    x, kernel = res
+    # Input gradient: the same conv with the kernel flipped and in/out swapped (a fast forward conv).
+    dx = _conv3x3_plain(g, jnp.flip(kernel, (0, 1)).swapaxes(2, 3))
+    # Kernel gradient: one (Cin × N) @ (N × Cout) matmul per tap.
+    b, h, w, cin = x.shape
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    g2 = g.reshape(-1, g.shape[-1])
+    taps = [
+        jax.lax.dot_general(xp[:, i : i + h, j : j + w].reshape(-1, cin), g2, (((0,), (0,)), ((), ())))
+        for i in range(3)
+        for j in range(3)
+    ]
+    return dx, jnp.stack(taps).reshape(kernel.shape)
+
+
+_conv3x3_nobias.defvjp(_conv3x3_fwd, _conv3x3_bwd)
+
+
+def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    return _conv3x3_nobias(x, kernel) + bias
 
 
 class ResidualHead(nnx.Module):

@@ -1,0 +1,145 @@
+"""DarSwin-Unet speed and memory on this machine: prints one JSON object of medians.
+
+    python benchmarks/bench_model.py                      # the paper config (84.4 M parameters)
+    python benchmarks/bench_model.py --config small --repeats 3
+
+Keys: forward_b1_ms, forward_b8_ms (eval mode, jitted, k-NN tables given), train_step_b8_ms (forward + SILog loss +
+backward + SGD momentum/weight-decay update, train mode: drop path and BatchNorm batch statistics), peak_rss_mb
+(process peak), compile_s (train step), compile_forward_s (B=8 forward). Reference: the published PyTorch code on
+the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8 3.25 s, peak RSS 4.0 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import resource
+import statistics
+import sys
+import time
+
+_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"  # shared/jax_notes.md §0
+if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+from flax import nnx  # noqa: E402
+
+from darswin_jax import models  # noqa: E402
+
+PYTORCH = {"forward_b1_ms": 213.0, "forward_b8_ms": 930.0, "train_step_b8_ms": 3250.0, "peak_rss_mb": 4000.0}
+
+
+def _silog(pred, target, mask):
+    try:
+        from darswin_jax.train.losses import silog_loss
+    except ImportError:  # a local few-line version (SPEC §7)
+        valid = mask & (target > 0)
+        w = valid.astype(jnp.float32)
+        d = (jnp.log(jnp.where(valid, target, 1.0)) - jnp.log(jnp.where(valid, pred, 1.0))) * w
+        n = jnp.maximum(w.sum(), 1.0)
+        return jnp.sqrt(jnp.maximum((d * d).sum() / n - 0.85 * (d.sum() / n) ** 2, 1e-12))
+    return silog_loss(pred, target, mask)
+
+
+def _inputs(batch: int, config, seed: int):
+    from darswin_jax import knn
+
+    rng = np.random.default_rng(seed)
+    s = config.image_size
+    image = jnp.asarray(rng.normal(size=(batch, s, s, 3)).astype(np.float32))
+    xi = jnp.asarray(rng.uniform(0, 1, size=batch).astype(np.float32))
+    table = jax.jit(jax.vmap(lambda x: knn.knn_table(x, k=4, image_size=s, **config.grid_options())))(xi)
+    depth = jnp.asarray(rng.uniform(0.5, 8.0, size=(batch, s, s)).astype(np.float32))
+    return image, xi, jax.block_until_ready(table), depth, depth > 0
+
+
+def _time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", default="paper")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--override", action="append", default=[], help="FIELD=VALUE (JSON value), repeatable")
+    parser.add_argument("--skip-train", action="store_true")
+    args = parser.parse_args(argv)
+    overrides = {}
+    for item in args.override:
+        key, value = item.split("=", 1)
+        overrides[key] = json.loads(value)
+    config = models.get_config(args.config, **overrides)
+    model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
+    out: dict = {"config": args.config, "overrides": overrides, "params": models.count_params(model)}
+
+    model.eval()
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+    @jax.jit
+    def forward(params, rest, image, xi, table):
+        return nnx.merge(graphdef, params, rest, copy=True)(image, xi, table)
+
+    for batch in (1, 8):
+        image, xi, table, _, _ = _inputs(batch, config, batch)
+        t = time.perf_counter()
+        compiled = forward.lower(params, rest, image, xi, table).compile()
+        if batch == 8:
+            out["compile_forward_s"] = round(time.perf_counter() - t, 2)
+        jax.block_until_ready(compiled(params, rest, image, xi, table))
+        out[f"forward_b{batch}_ms"] = round(
+            _time(lambda c=compiled, i=image, x=xi, tb=table: c(params, rest, i, x, tb), args.repeats), 1
+        )
+        print(f"forward B={batch}: {out[f'forward_b{batch}_ms']} ms", file=sys.stderr)
+
+    if not args.skip_train:
+        model.train()
+        graphdef_t, params, rest = nnx.split(model, nnx.Param, ...)
+        tx = optax.chain(optax.add_decayed_weights(1e-4), optax.sgd(0.01, momentum=0.9))
+        opt_state = tx.init(params)
+
+        def train_step(params, rest, opt_state, image, xi, table, depth, mask):
+            def loss_fn(p, rest):
+                m = nnx.merge(graphdef_t, p, rest, copy=True)
+                pred = m(image, xi, table)
+                return _silog(pred, depth, mask), nnx.state(m, nnx.Not(nnx.Param))
+
+            (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, rest)
+            updates, opt_state = tx.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), new_rest, opt_state, loss
+
+        step = jax.jit(train_step, donate_argnums=(0, 1, 2))
+        image, xi, table, depth, mask = _inputs(8, config, 8)
+        t = time.perf_counter()
+        compiled = step.lower(params, rest, opt_state, image, xi, table, depth, mask).compile()
+        out["compile_s"] = round(time.perf_counter() - t, 2)
+        state = [params, rest, opt_state]
+
+        def run():
+            state[0], state[1], state[2], loss = compiled(*state, image, xi, table, depth, mask)
+            return loss
+
+        jax.block_until_ready(run())
+        out["train_step_b8_ms"] = round(_time(run, args.repeats), 1)
+        out["loss_finite"] = bool(np.isfinite(float(run())))
+
+    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    if args.config == "paper" and not overrides:
+        out["vs_pytorch"] = {k: round(out[k] / v, 3) for k, v in PYTORCH.items() if k in out}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""The classification variant: the DarSwin encoder, LayerNorm, mean pool over tokens, linear head.
+
+The DarSwin-Unet encoders were pre-trained this way on distorted tiny-ImageNet (SPEC §7); the encoder's
+parameter tree is the same as `DarSwinUnet.encoder`, so pre-trained weights transfer with
+`nnx.update(unet.encoder, nnx.state(classifier.encoder))`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from darswin_jax.models.config import ModelConfig, stage_geometry
+from darswin_jax.models.darswin_unet import DarSwinEncoder, _Dense, _LayerNorm
+
+__all__ = ["DarSwinClassifier"]
+
+
+class DarSwinClassifier(nnx.Module):
+    """(image (B, S, S, Cin) normalised, xi (B,)) → class logits (B, num_classes)."""
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        config.validate()
+        self.config = config
+        self.encoder = DarSwinEncoder(config, rngs=rngs)
+        dim = stage_geometry(config, config.num_stages - 1).dim
+        self.norm = _LayerNorm(dim, eps=config.layernorm_eps)
+        self.head = _Dense(dim, config.num_classes, use_bias=True, rngs=rngs)
+
+    def __call__(self, image: jax.Array, xi: jax.Array) -> jax.Array:
+        image, xi = jnp.asarray(image), jnp.asarray(xi)
+        size, cin = self.config.image_size, self.config.in_chans
+        if image.ndim != 4 or image.shape[1:] != (size, size, cin):
+            raise ValueError(f"DarSwinClassifier: image must be (B, {size}, {size}, {cin}), got {tuple(image.shape)}")
+        if xi.shape != image.shape[:1]:
+            raise ValueError(f"DarSwinClassifier: xi must have shape ({image.shape[0]},), got {tuple(xi.shape)}")
+        x, _ = self.encoder(image, xi)
+        return self.head(jnp.mean(self.norm(x), axis=1))

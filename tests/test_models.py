@@ -1,0 +1,367 @@
+"""DarSwin-Unet modules: shapes, exactness of the skipped work, fused expansion, modes, jit/vmap, gradients.
+
+Golden end-to-end parity with the published PyTorch model is in test_convert.py.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from darswin_jax import models
+from darswin_jax.models import darswin_unet as du
+from darswin_jax.models import swin
+from darswin_jax.models.config import stage_geometry
+from darswin_jax.models.layers import BatchNorm
+
+
+def _inputs(batch, seed=0, size=64):
+    rng = np.random.default_rng(seed)
+    image = jnp.asarray(rng.normal(size=(batch, size, size, 3)).astype(np.float32))
+    xi = jnp.asarray(rng.uniform(0, 1, batch).astype(np.float32))
+    table = jnp.asarray(rng.integers(0, 400 * 256, (batch, size * size, 4)).astype(np.int32))
+    return image, xi, table
+
+
+@pytest.fixture(scope="module")
+def golden(golden_dir):
+    with np.load(golden_dir / "model_small.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Configurations
+
+
+def test_paper_parameter_count_matches_published(golden_dir):
+    expected = json.loads((golden_dir / "model_full_params.json").read_text())["total_parameters"]
+    model = nnx.eval_shape(lambda: models.DarSwinUnet(models.get_config("paper"), rngs=nnx.Rngs(0)))
+    assert models.count_params(model) == expected == 84_406_272
+
+
+def test_get_config_overrides_and_errors():
+    cfg = models.get_config("small", embed_dim=48, depths=[2, 2, 4, 2], num_heads=(1, 2, 3, 6))
+    assert (cfg.embed_dim, cfg.depths, cfg.num_heads) == (48, (2, 2, 4, 2), (1, 2, 3, 6))
+    with pytest.raises(ValueError, match="unknown ModelConfig field"):
+        models.get_config("tiny", embed=3)
+    with pytest.raises(ValueError, match="unknown model config"):
+        models.get_config("huge")
+    with pytest.raises(ValueError, match="even number of blocks"):
+        models.get_config("tiny", depths=(2, 3, 2, 2))
+    with pytest.raises(ValueError, match="not divisible by num_heads"):
+        models.get_config("tiny", num_heads=(3, 1, 2, 4))
+    with pytest.raises(ValueError, match="azimuth_cuts"):
+        models.get_config("tiny", azimuth_cuts=48)
+
+
+def test_stage_geometry_published_rules():
+    cfg = models.get_config("paper")
+    geos = [stage_geometry(cfg, i) for i in range(4)]
+    assert [g.grid for g in geos] == [(16, 64), (16, 16), (16, 4), (16, 1)]
+    assert [g.window for g in geos] == [(1, 16), (1, 16), (4, 4), (16, 1)]
+    assert [g.shift for g in geos] == [(1, 4), (1, 4), (1, 4), (4, 1)]
+    assert [(g.rows_azimuth, g.rows_radial) for g in geos] == [(31, 1), (31, 1), (7, 7), (1, 31)]
+    # Only the real rolls are executed: azimuth 4 in stages 0/1, radial 1 in stage 2, radial 4 in stage 3.
+    assert [swin.executed_shift(g) for g in geos] == [(0, 4), (0, 4), (1, 0), (4, 0)]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Shapes at every stage, several sizes (abstract evaluation, nothing compiled)
+
+
+@pytest.mark.parametrize(
+    "name,overrides",
+    [("tiny", {}), ("small", {}), ("tiny", {"embed_dim": 24, "num_heads": (1, 2, 3, 6)}),
+     ("tiny", {"window_size": (2, 8), "depths": (2, 4, 2, 2)}),
+     ("tiny", {"depths": (2, 2, 2), "num_heads": (1, 1, 2)})],
+)  # fmt: skip
+def test_shapes_at_every_stage(name, overrides):
+    cfg = models.get_config(name, **overrides)
+    model = nnx.eval_shape(lambda: models.DarSwinUnet(cfg, rngs=nnx.Rngs(0)))
+    graphdef, state = nnx.split(model)
+
+    def run(state, image, xi, table):
+        inter = {}
+        out = nnx.merge(graphdef, state)(image, xi, table, intermediates=inter)
+        return out, inter
+
+    out, inter = jax.eval_shape(run, state, *_inputs(3))
+    n, c, h = cfg.num_stages, cfg.embed_dim, cfg.radius_cuts
+    widths = [cfg.azimuth_cuts // 4**i for i in range(n)]
+    assert out.shape == (3, 64, 64) and out.dtype == jnp.float32
+    assert inter["after_patch_embed"].shape == (3, h * widths[0], c)
+    for i in range(n - 1):
+        assert inter[f"encoder_stage{i}"].shape == (3, h * widths[i + 1], c * 2 ** (i + 1))
+    assert inter[f"encoder_stage{n - 1}"].shape == inter["bottleneck"].shape == (3, h * widths[-1], c * 2 ** (n - 1))
+    for j in range(1, n):
+        s = n - 1 - j
+        assert inter[f"decoder_concat_linear{j}"].shape == (3, h * widths[s], c * 2**s)
+    assert inter["decoder_output"].shape == (3, h * widths[0], c)
+    assert inter["after_knn"].shape == (3, 64, 64, c)
+    assert inter["logits"].shape == (3, 64, 64)
+
+
+def test_classifier_shapes():
+    cfg = models.get_config("tiny", num_classes=10)
+    model = nnx.eval_shape(lambda: models.DarSwinClassifier(cfg, rngs=nnx.Rngs(0)))
+    graphdef, state = nnx.split(model)
+    image, xi, _ = _inputs(2)
+    out = jax.eval_shape(lambda s, i, x: nnx.merge(graphdef, s)(i, x), state, image, xi)
+    assert out.shape == (2, 10)
+    # The classifier's encoder has exactly the U-Net encoder's parameter tree (pre-training transfers).
+    unet = nnx.eval_shape(lambda: models.DarSwinUnet(cfg, rngs=nnx.Rngs(0)))
+    shapes = lambda m: jax.tree.map(lambda v: v.shape, nnx.to_pure_dict(nnx.state(m.encoder, nnx.Param)))  # noqa: E731
+    assert shapes(model) == shapes(unet)
+
+
+def test_bad_inputs_raise_clear_errors():
+    cfg = models.get_config("tiny")
+    model = nnx.eval_shape(lambda: models.DarSwinUnet(cfg, rngs=nnx.Rngs(0)))
+    image, xi, table = _inputs(2)
+    with pytest.raises(ValueError, match="image must have shape"):
+        model(image[:, :32], xi, table)
+    with pytest.raises(ValueError, match="xi must have shape"):
+        model(image, xi[:1], table)
+    with pytest.raises(ValueError, match="knn_idx must have shape"):
+        model(image, xi, table[:, :100])
+    with pytest.raises(ValueError, match="integer"):
+        model(image, xi, table.astype(jnp.float32))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The work we skip is exactly the work that changes nothing
+
+
+@pytest.mark.parametrize("stage", [0, 1, 2, 3])
+def test_dropping_constant_bias_tables_is_exact(stage):
+    geo = stage_geometry(models.get_config("paper"), stage)
+    key = iter(jax.random.split(jax.random.key(stage), 5))
+    tables = {
+        "a_p": jax.random.normal(next(key), (geo.rows_azimuth, geo.heads)),
+        "b_p": jax.random.normal(next(key), (geo.rows_azimuth, geo.heads)),
+        "a_r": jax.random.normal(next(key), (geo.rows_radial, geo.heads)),
+        "b_r": jax.random.normal(next(key), (geo.rows_radial, geo.heads)),
+    }
+    kw = dict(radius_cuts=16, theta_max=np.radians(87.5))
+    full = swin.relative_bias_tables(tables, geo, dead=True, **kw)
+    used = swin.relative_bias_tables(tables, geo, **kw)
+    logits = jax.random.normal(next(key), full.shape) * 3
+    # Some stages do carry a constant term (a non-trivial check), and softmax removes it.
+    np.testing.assert_allclose(jax.nn.softmax(logits + full), jax.nn.softmax(logits + used), atol=2e-7)
+    diff = np.asarray(full - used)
+    np.testing.assert_allclose(diff, diff[:, :1, :1] * np.ones_like(diff), atol=1e-6)
+
+
+def _reference_shifted_block(stage, x, geo, theta_max, golden_mask):
+    """Second implementation of a shifted block: full published roll, published mask, all bias terms."""
+    p = jax.tree.map(lambda a: a[1], stage.block_params())
+    b, length, c = x.shape
+    (hh, ww), (wh, wwin), (sh, sw) = geo.grid, geo.window, geo.shift
+    heads, hd = geo.heads, c // geo.heads
+    ln = lambda v, s, o: (v - v.mean(-1, keepdims=True)) / jnp.sqrt(v.var(-1, keepdims=True) + 1e-5) * s + o  # noqa: E731
+    h = ln(x, p["norm1_scale"], p["norm1_bias"]).reshape(b, hh, ww, c)
+    h = jnp.roll(h, (-sh, -sw), axis=(1, 2))
+    win = h.reshape(b, hh // wh, wh, ww // wwin, wwin, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, -1, wh * wwin, c)
+    qkv = (win @ p["qkv_kernel"] + p["qkv_bias"]).reshape(*win.shape[:3], 3, heads, hd)
+    q, k, v = (jnp.moveaxis(qkv[..., i, :, :], -2, 2) for i in range(3))  # [B, nW, heads, T, hd]
+    bias = swin.relative_bias_tables(p, geo, radius_cuts=16, theta_max=theta_max, dead=True)
+    logits = q @ jnp.swapaxes(k, -1, -2) / np.sqrt(hd) + bias + jnp.asarray(golden_mask)[None, :, None]
+    out = jnp.moveaxis(jax.nn.softmax(logits) @ v, 2, -2).reshape(*win.shape[:3], c)
+    out = out @ p["proj_kernel"] + p["proj_bias"]
+    out = out.reshape(b, hh // wh, ww // wwin, wh, wwin, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hh, ww, c)
+    x = x + jnp.roll(out, (sh, sw), axis=(1, 2)).reshape(b, length, c)
+    mlp = jax.nn.gelu(ln(x, p["norm2_scale"], p["norm2_bias"]) @ p["fc1_kernel"] + p["fc1_bias"], approximate=False)
+    return x + mlp @ p["fc2_kernel"] + p["fc2_bias"]
+
+
+@pytest.mark.parametrize("stage", [0, 1, 2, 3])
+def test_shifted_block_matches_full_roll_reference(stage, golden):
+    """Skipped no-op rolls, dropped dead tables and the re-framed masks against the published procedure, with
+    the published masks (golden attn_mask buffers) and random tables on every axis."""
+    cfg = models.get_config("small")
+    geo = stage_geometry(cfg, stage)
+    golden_mask = golden[f"param/swin_unet.layers.{stage}.blocks.1.attn_mask"]
+    np.testing.assert_array_equal(swin.shift_window_mask(geo), golden_mask)
+    module = swin.SwinStage(
+        geo, 2, mlp_ratio=4.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5, radius_cuts=16,
+        theta_max=cfg.theta_max, rngs=nnx.Rngs(stage),
+    )  # fmt: skip
+    for name in ("a_p", "b_p", "a_r", "b_r"):
+        var = getattr(module, name)
+        var[...] = jax.random.normal(jax.random.key(len(name) + stage), var.shape) * 0.5
+    x = jax.random.normal(jax.random.key(7), (2, geo.grid[0] * geo.grid[1], geo.dim))
+    ours = jax.jit(lambda x: module.block(x, 1))(x)
+    ref = jax.jit(lambda x: _reference_shifted_block(module, x, geo, cfg.theta_max, golden_mask))(x)
+    np.testing.assert_allclose(ours, ref, atol=2e-5)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Layers with a faster formulation, against the plain one
+
+
+def test_patch_embed_composite_equals_two_convs():
+    cfg = models.get_config("small")
+    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(3))
+    polar = jax.random.normal(jax.random.key(0), (2, 400, 256, 3))
+    x = du._strided_patch_conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
+    x = du._strided_patch_conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
+    # and the strided einsum against XLA's convolution
+    lax1 = jax.lax.conv_general_dilated(polar, embed.proj1_kernel[...], (5, 2), "VALID",
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC")) + embed.proj1_bias[...]  # fmt: skip
+    np.testing.assert_allclose(du._strided_patch_conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...]), lax1,
+                               atol=1e-5)  # fmt: skip
+    expected = embed.norm(x.reshape(2, -1, cfg.embed_dim))
+    np.testing.assert_allclose(embed(polar), expected, atol=2e-5)
+
+
+def test_conv3x3_custom_gradient_equals_autodiff():
+    x = jax.random.normal(jax.random.key(0), (2, 16, 16, 8))
+    w = jax.random.normal(jax.random.key(1), (3, 3, 8, 8)) * 0.2
+    f = lambda conv: lambda x, w: jnp.sum(jnp.sin(conv(x, w)))  # noqa: E731
+    ours = jax.grad(f(du._conv3x3_nobias), argnums=(0, 1))(x, w)
+    plain = jax.grad(f(du._conv3x3_plain), argnums=(0, 1))(x, w)
+    for a, b in zip(ours, plain, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_batchnorm_follows_pytorch_semantics():
+    bn = BatchNorm(3, eps=0.5, momentum=0.1, init_scale=2.0)
+    x = np.random.default_rng(0).normal(2.0, 3.0, (4, 5, 5, 3)).astype(np.float32)
+    y = bn(jnp.asarray(x))
+    flat = x.reshape(-1, 3)
+    np.testing.assert_allclose(y, 2.0 * (x - flat.mean(0)) / np.sqrt(flat.var(0) + 0.5), atol=1e-5)
+    np.testing.assert_allclose(bn.mean[...], 0.1 * flat.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(bn.var[...], 0.9 + 0.1 * flat.var(0, ddof=1), rtol=1e-5)  # unbiased, as torch
+    bn.use_running_average = True
+    np.testing.assert_allclose(bn(jnp.asarray(x)), 2.0 * (x - bn.mean[...]) / np.sqrt(bn.var[...] + 0.5), atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The fused final expansion equals the published full expansion
+
+
+@pytest.fixture(scope="module")
+def expansion():
+    cfg = models.get_config("small", fused_tile=64)
+    module = du.FinalExpansion(cfg, rngs=nnx.Rngs(5))
+    module.norm.scale[...] = 1 + 0.1 * jax.random.normal(jax.random.key(1), (cfg.embed_dim,))
+    module.norm.bias[...] = 0.1 * jax.random.normal(jax.random.key(2), (cfg.embed_dim,))
+    return module
+
+
+def test_fused_expansion_equals_full(expansion, golden):
+    tokens = jax.random.normal(jax.random.key(0), (2, 1024, 32))
+    rng = np.random.default_rng(0)
+    tables = {
+        "golden": golden["cl"],
+        "random": rng.integers(0, 102400, (2, 4096, 4)).astype(np.int32),
+        "one_sample": np.full((2, 4096, 4), 102399, np.int32),  # one group holding every pair (many tiles)
+    }
+    fused = jax.jit(expansion.fused)
+    full = jax.jit(expansion.full)
+    for name, table in tables.items():
+        a, b = fused(tokens, jnp.asarray(table)), full(tokens, jnp.asarray(table))
+        assert a.shape == (2, 4096, 32)
+        np.testing.assert_allclose(a, b, atol=1e-5, err_msg=name)
+
+
+def test_fused_expansion_gradients_equal_full(expansion, golden):
+    tokens = jax.random.normal(jax.random.key(3), (2, 1024, 32))
+    graphdef, state = nnx.split(expansion)
+    weights = jax.random.normal(jax.random.key(4), (2, 4096, 32))
+
+    def loss(state, tokens, how):
+        return jnp.sum(getattr(nnx.merge(graphdef, state), how)(tokens, jnp.asarray(golden["cl"])) * weights)
+
+    g_fused = jax.jit(jax.grad(lambda s, t: loss(s, t, "fused"), argnums=(0, 1)))(state, tokens)
+    g_full = jax.jit(jax.grad(lambda s, t: loss(s, t, "full"), argnums=(0, 1)))(state, tokens)
+    for a, b in zip(jax.tree.leaves(g_fused), jax.tree.leaves(g_full), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Whole model: jit, vmap, one trace for every ξ, train/eval modes, gradients
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    model = models.DarSwinUnet(models.get_config("tiny", drop_path_rate=0.5), rngs=nnx.Rngs(params=0, dropout=1))
+    model.eval()
+    return model
+
+
+def test_jit_vmap_and_no_retrace_across_xi(tiny):
+    graphdef, params, rest = nnx.split(tiny, nnx.Param, ...)
+    traces = []
+
+    @jax.jit
+    def forward(params, rest, image, xi, table):
+        traces.append(1)
+        return nnx.merge(graphdef, params, rest, copy=True)(image, xi, table)
+
+    image, _, table = _inputs(2, seed=1)
+    outs = [forward(params, rest, image, jnp.asarray([x, 1 - x], jnp.float32), table) for x in (0.0, 0.37, 1.0)]
+    assert len(traces) == 1
+    assert not np.allclose(outs[0], outs[1])  # ξ reaches the sampling
+    assert all(np.all((o > 0) & (o < 8)) for o in outs)
+    # vmap over single examples gives the batched result
+    xi = jnp.asarray([0.37, 0.63], jnp.float32)
+    single = jax.jit(jax.vmap(lambda i, x, t: forward(params, rest, i[None], x[None], t[None])[0]))
+    np.testing.assert_allclose(single(image, xi, table), outs[1], atol=1e-5)
+
+
+def test_eval_is_deterministic(tiny):
+    image, xi, table = _inputs(2, seed=2)
+    graphdef, params, rest = nnx.split(tiny, nnx.Param, ...)
+
+    @jax.jit
+    def forward(params, rest, image, xi, table):
+        model = nnx.merge(graphdef, params, rest, copy=True)
+        out = model(image, xi, table)
+        return out, nnx.state(model, nnx.Not(nnx.Param))
+
+    out1, rest1 = forward(params, rest, image, xi, table)
+    out2, _ = forward(params, rest1, image, xi, table)
+    np.testing.assert_array_equal(out1, out2)  # eval: no drop path, running BatchNorm statistics
+    stats = lambda r: jax.tree.leaves(nnx.to_pure_dict(r)["head"])  # noqa: E731
+    for a, b in zip(stats(rest), stats(rest1), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+
+def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
+    # drop path 0.1 (tiny's default): rare enough that no parameter loses every gradient path in this seeded draw
+    model = models.DarSwinUnet(models.get_config("tiny"), rngs=nnx.Rngs(params=0, dropout=1))
+    model.train()
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    image, xi, table = _inputs(2, seed=3)
+    depth = jnp.asarray(np.random.default_rng(0).uniform(0.5, 8, (2, 64, 64)).astype(np.float32))
+
+    @jax.jit
+    def grad(params, rest):
+        def loss(p):
+            model = nnx.merge(graphdef, p, rest, copy=True)
+            pred = model(image, xi, table)
+            d = jnp.log(depth) - jnp.log(pred)
+            return jnp.sqrt(jnp.mean(d**2) - 0.85 * jnp.mean(d) ** 2), nnx.state(model, nnx.Not(nnx.Param))
+
+        return jax.value_and_grad(loss, has_aux=True)(params)
+
+    (value, rest1), grads = grad(params, rest)
+    assert np.isfinite(value)
+    (value2, _), _ = grad(params, rest1)
+    assert value2 != value  # a fresh drop-path draw per step (the RNG state advances)
+    assert not np.allclose(nnx.to_pure_dict(rest1)["head"]["bn0"]["mean"], 0.0)  # batch statistics updated
+    flat = {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(grads)}
+    assert all(np.all(np.isfinite(v)) for v in flat.values())
+    # Tables on a window axis of extent 1: radial in stages 0/1 (decoder_stages 1/2), azimuth in stage 3.
+    dead_tables = {"['encoder']['stages'][0]": "r", "['encoder']['stages'][1]": "r", "['encoder']['stages'][3]": "p",
+                   "['decoder_stages'][1]": "r", "['decoder_stages'][2]": "r"}  # fmt: skip
+    dead = [k for k in flat for prefix, axis in dead_tables.items()
+            if k.startswith(prefix) and (f"'a_{axis}'" in k or f"'b_{axis}'" in k)]  # fmt: skip
+    assert dead and all(np.all(flat[k] == 0) for k in dead)  # softmax-invariant, exactly as in PyTorch
+    live = [k for k in flat if k not in dead]
+    assert [k for k in live if not np.any(flat[k] != 0)] == []
