@@ -21,6 +21,8 @@ COMMON = [
     "--xi-band", "medium", "--steps", str(STEPS), "--batch-size", "4", "--panoramas", "12",
     "--render-size", "64", "--log-every", "1", "--checkpoint-every", "3", "--keep", "2",
     "--val-every", "4", "--val-images", "4", "--no-progress",
+    # Two stages instead of four: the same code paths, a third less XLA compile time.
+    "--set", "depths=2,2", "--set", "num_heads=1,1",
 ]  # fmt: skip
 
 
@@ -54,6 +56,7 @@ def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     assert sorted(int(p.name) for p in (a / "checkpoints").iterdir() if p.name.isdigit()) == [6, 8]
     run = load_run_config(a)
     assert run.xi_range == (0.5, 0.7) and run.band == "medium" and run.steps == STEPS
+    assert run.config == "tiny" and run.overrides == {"depths": [2, 2], "num_heads": [1, 1]}
     lr = [r["lr"] for r in rows if "lr" in r]
     np.testing.assert_allclose(lr[:3], [0.01, 0.01, 0.01 * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
 

@@ -28,7 +28,7 @@ SCRIPT = textwrap.dedent(
     out = {}
     trainers = {}
     for n in (1, 4):
-        model, config = build_model("darswin-unet", "tiny", {}, seed=0)
+        model, config = build_model("darswin-unet", "tiny", {"depths": (2, 2), "num_heads": (1, 1)}, seed=0)
         trainers[n] = Trainer(model, "darswin-unet", config, max_steps=10, mesh=data_mesh(devices[:n]))
     out[1] = [float(trainers[1].step(b)) for b in batches]
     # The 4-device step through its ahead-of-time compilation, whose HLO is checked for the gradient all-reduce.
