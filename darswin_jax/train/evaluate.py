@@ -69,7 +69,7 @@ def evaluate_run(
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
     model, config, run, ck_step = load_run(path, step=step)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
     render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
     rows = []

@@ -107,7 +107,8 @@ class Trainer:
 
     `rest` is every non-parameter variable (BatchNorm statistics, the dropout RNG key and count). The state lives
     replicated on the mesh; `step(batch)` advances it by one SGD step (the optimiser of `make_optimizer(max_steps,
-    base_lr=...)`) and returns the loss (a device scalar). `predict` runs eval mode in chunks of `predict_batch`.
+    base_lr=...)`) and returns the loss (a device scalar). `predict` runs eval mode in chunks of `predict_batch`;
+    with_optimizer=False builds a predict-only Trainer.
     """
 
     def __init__(
@@ -120,6 +121,7 @@ class Trainer:
         base_lr: float = 0.01,
         mesh: jax.sharding.Mesh | None = None,
         predict_batch: int = 8,
+        with_optimizer: bool = True,
     ):
         mesh = mesh if mesh is not None else data_mesh()
         self.mesh = mesh
@@ -133,7 +135,8 @@ class Trainer:
         self.spec = StepSpec(self.model_spec, int(max_steps), float(base_lr))
         n = mesh.devices.size
         self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
-        opt_state = self.spec.optimizer().init(params)
+        # Evaluation needs no optimiser state (for the paper model, 340 MB of momentum).
+        opt_state = self.spec.optimizer().init(params) if with_optimizer else None
         self.params, self.rest, self.opt_state = jax.device_put((params, rest, opt_state), self.replicated)
 
     def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
@@ -413,7 +416,8 @@ def train(
         )
     else:
         _info(
-            f"done: {step} steps, last loss {last_loss:.4f}"
+            f"done: {step} steps"
+            + (f", last loss {last_loss:.4f}" if last_loss is not None else "")
             + (f", validation δ1 {val['delta1']:.3f}" if val else "")
             + f"; checkpoint in {checkpoint_dir(workdir)}"
         )

@@ -110,7 +110,7 @@ def predict_photo(
     import jax
 
     inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
     depth = trainer.predict(data.normalize_rgb(inp)[None], np.array([xi], np.float32))[0]
     depth = np.where(mask, depth, 0.0).astype(np.float32)
     prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
