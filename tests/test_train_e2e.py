@@ -38,7 +38,13 @@ def runs(tmp_path_factory):
     mp.setenv("DARSWIN_CACHE", str(root / "cache"))
     mp.chdir(root)
     try:
-        assert train_main([*COMMON, "--workdir", str(root / "a")]) == 0
+        # No --workdir: the run goes to runs/<model>-<band>-<time>, and runs/latest points at it.
+        assert train_main(COMMON) == 0
+        runs_dir = root / "runs"
+        made = [p for p in runs_dir.iterdir() if p.name.startswith("darswin-unet-medium-")]
+        assert len(made) == 1 and (runs_dir / "latest").is_symlink()
+        assert (runs_dir / "latest").resolve() == made[0].resolve()
+        (root / "a").symlink_to(made[0])
         yield root
     finally:
         mp.undo()
@@ -98,7 +104,8 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(runs, capsys):
 
 def test_evaluate_two_xi_and_plots(runs):
     a = runs / "a"
-    assert evaluate_main(["--workdir", str(a), "--xi", "0.0", "0.6", "--num-images", "2", "--no-progress"]) == 0
+    # No --workdir: evaluates runs/latest (the fixture's cwd is the test root).
+    assert evaluate_main(["--xi", "0.0", "0.6", "--num-images", "2", "--no-progress"]) == 0
     rows = json.loads((a / "eval" / "metrics.json").read_text())["rows"]
     assert [r["xi"] for r in rows] == [0.0, 0.6]
     for r in rows:
@@ -145,3 +152,17 @@ def test_predict_on_a_photo(runs, tmp_path):
     model, config, run, _ = load_run(runs / "a")
     direct = Trainer(model, run.model, config).predict(test["image"][:1], test["xi"][:1])[0]
     assert np.median(np.abs(direct[inside] - depth[inside])) < 0.15 * np.median(direct[inside])
+
+
+def test_evaluate_several_runs_on_one_plot(runs, capsys):
+    if not (runs / "b" / "checkpoints").is_dir():
+        pytest.skip("needs run b of test_interrupted_and_resumed_run_equals_uninterrupted")
+    out = runs / "compare"
+    argv = ["--workdir", str(runs / "a"), "--workdir", str(runs / "b"), "--label", "A", "--label", "B"]
+    assert evaluate_main([*argv, "--xi", "0.6", "--num-images", "2", "--out", str(out), "--no-progress"]) == 0
+    both = json.loads((out / "metrics.json").read_text())
+    assert [r["label"] for r in both] == ["A", "B"] and all(len(r["rows"]) == 1 for r in both)
+    # a and b are the same training run (b interrupted and resumed), so they score the same.
+    assert both[0]["rows"][0]["delta1"] == both[1]["rows"][0]["delta1"]
+    assert (out / "delta1_vs_xi.png").is_file() and (out / "abs_rel_vs_xi.png").is_file()
+    assert (runs / "b" / "eval" / "metrics.csv").is_file()
