@@ -203,9 +203,12 @@ class RunLog:
 
     COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_delta1", "val_abs_rel")
 
-    def __init__(self, workdir: pathlib.Path, *, start_step: int):
+    def __init__(self, workdir: pathlib.Path, *, start_step: int, enabled: bool = True):
         self.jsonl = workdir / "metrics.jsonl"
         self.csv = workdir / "metrics.csv"
+        self.enabled = enabled  # only process 0 of a multi-host run writes
+        if not enabled:
+            return
         rows = []
         if start_step > 0 and self.jsonl.exists():
             rows = [json.loads(line) for line in self.jsonl.read_text().splitlines() if line.strip()]
@@ -218,6 +221,8 @@ class RunLog:
             writer.writerows(rows)
 
     def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
         with open(self.jsonl, "a") as f:
             f.write(json.dumps(record) + "\n")
         with open(self.csv, "a", newline="") as f:
@@ -274,7 +279,8 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
         **run.loader_options,
     )
     val_batches: list[dict[str, np.ndarray]] = []
-    if run.val_images > 0:
+    # Validation gathers predictions to the host, which a multi-host array does not allow: single process only.
+    if run.val_images > 0 and jax.process_count() == 1:
         n_test = len(source.split_indices("test"))
         n_val = min(run.val_images, n_test)
         val_loader = data.Loader(
@@ -347,7 +353,7 @@ def train(
         start = int(meta["step"])
     if jax.process_index() == 0:
         (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
-    log = RunLog(workdir, start_step=start)
+    log = RunLog(workdir, start_step=start, enabled=jax.process_index() == 0)
 
     def meta() -> dict[str, Any]:
         return {"step": step, "loader": loader.get_state(), "run": run.to_json()}
@@ -395,8 +401,7 @@ def train(
                     val = evaluate_batches(trainer, val_batches)
                     record = dict(record or {"step": step}, val_delta1=val["delta1"], val_abs_rel=val["abs_rel"])
                 if record is not None:
-                    if jax.process_index() == 0:
-                        log.write(record)
+                    log.write(record)
                     bar.set_postfix(**_postfix(record, last_loss, lr))
                 bar.update(1)
                 if on_step is not None:
