@@ -31,8 +31,10 @@ import numpy as np  # noqa: E402
 
 from darswin_jax import gather, knn, sampling  # noqa: E402
 
+_MIN_MS: dict[str, float] = {}  # fastest single call per figure: the floor when the shared CPU was free
 
-def _median_ms(fn, *args, repeats: int) -> float:
+
+def _median_ms(fn, *args, repeats: int, key: str) -> float:
     for _ in range(2):
         jax.block_until_ready(fn(*args))
     times = []
@@ -40,6 +42,7 @@ def _median_ms(fn, *args, repeats: int) -> float:
         start = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
+    _MIN_MS[key] = round(1e3 * min(times), 3)
     return 1e3 * statistics.median(times)
 
 
@@ -66,22 +69,26 @@ def main() -> None:
     out: dict[str, object] = {}
 
     grid_gather = jax.jit(jax.vmap(sampling.sample_polar))
-    out["grid_gather_b8_ms"] = _median_ms(grid_gather, images, xis, repeats=repeats)
+    out["grid_gather_b8_ms"] = _median_ms(grid_gather, images, xis, repeats=repeats, key="grid_gather_b8_ms")
     grids = jax.jit(jax.vmap(sampling.polar_grid))
-    out["grid_b8_ms"] = _median_ms(grids, xis, repeats=repeats)
+    out["grid_b8_ms"] = _median_ms(grids, xis, repeats=repeats, key="grid_b8_ms")
     coords = jax.block_until_ready(sampling.grid_to_pixels(grids(xis)))
-    out["gather_b8_ms"] = _median_ms(jax.jit(jax.vmap(gather.bilinear)), images, coords, repeats=repeats)
+    out["gather_b8_ms"] = _median_ms(
+        jax.jit(jax.vmap(gather.bilinear)), images, coords, repeats=repeats, key="gather_b8_ms"
+    )
 
     one_table = jax.jit(knn.knn_table)
-    out["knn_table_ms"] = _median_ms(one_table, jnp.float32(0.5), repeats=repeats)
-    out["knn_table_b8_ms"] = _median_ms(jax.jit(jax.vmap(knn.knn_table)), xis, repeats=repeats)
+    out["knn_table_ms"] = _median_ms(one_table, jnp.float32(0.5), repeats=repeats, key="knn_table_ms")
+    out["knn_table_b8_ms"] = _median_ms(jax.jit(jax.vmap(knn.knn_table)), xis, repeats=repeats, key="knn_table_b8_ms")
 
     tables = jax.block_until_ready(jax.vmap(knn.knn_table)(xis))
     feats = jnp.asarray(rng.normal(size=(8, 102400, args.channels)).astype(np.float32))
     unproject = jax.jit(jax.vmap(knn.unproject))
-    out["unproject_b8_fwd_ms"] = _median_ms(unproject, feats, tables, repeats=repeats)
+    out["unproject_b8_fwd_ms"] = _median_ms(unproject, feats, tables, repeats=repeats, key="unproject_b8_fwd_ms")
     fwd_bwd = jax.jit(jax.value_and_grad(lambda f, t: jnp.sum(jax.vmap(knn.unproject)(f, t) ** 2)))
-    out["unproject_b8_fwd_bwd_ms"] = _median_ms(fwd_bwd, feats, tables, repeats=max(repeats // 2, 20))
+    out["unproject_b8_fwd_bwd_ms"] = _median_ms(
+        fwd_bwd, feats, tables, repeats=max(repeats // 2, 20), key="unproject_b8_fwd_bwd_ms"
+    )
     out["unproject_channels"] = args.channels
     del feats
 
@@ -99,11 +106,13 @@ def main() -> None:
         out["scipy_ckdtree_ms"] = _median_host_ms(ckdtree, repeats)
         out["ckdtree_over_knn_table"] = out["scipy_ckdtree_ms"] / out["knn_table_ms"]
 
+    out["min_ms"] = dict(_MIN_MS)
     out["targets_ms"] = {"grid_gather_b8_ms": 2.0, "knn_table_ms": 5.0, "knn_table_b8_ms": 20.0}
     out["jax"] = jax.__version__
     out["devices"] = [str(d) for d in jax.devices()]
     out["cpu_count"] = os.cpu_count()
     out["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    out["load_avg_1min"] = os.getloadavg()[0]  # > cpu_count: other processes shared the CPU during the run
     out["repeats"] = repeats
     print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}))
 
