@@ -11,7 +11,12 @@ The functions handle one image; batch them with ``jax.vmap``.
 Speed notes (XLA:CPU, jax 0.10): the four taps are four separate gathers of whole C-channel rows of a
 (H*W, C) view on clipped indices, weighted by a validity mask and added. Written as one gather of the 4
 taps followed by a reduction over the tap axis, XLA:CPU routes the reduction to a YNNPACK fusion that is
-10-50x slower (jax issue 37465; ``shared/jax_notes.md`` §0, §4).
+10-50x slower (jax issue 37465; ``shared/jax_notes.md`` §0, §4). XLA:CPU then emits one loop that
+computes the indices and weights of 8 samples at a time in SIMD registers and fetches the 4 x C tap values
+with scalar loads; those loads bound the speed (~2.4 ms for 8 x 102,400 samples x 3 channels on the 2-core
+CI machine). Variants measured no faster: a zero-padded image without validity masks, one gather of a
+precomputed 2 x 2 x C neighbourhood, 2 x 2 window slices, horizontal pairs packed as complex64,
+channel-planar gathers, the polar grid's 90° symmetry with rotated images, precomputed indices.
 """
 
 from __future__ import annotations
