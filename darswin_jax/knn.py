@@ -67,10 +67,8 @@ def pixel_offsets(image_size: int) -> np.ndarray:
     return np.stack([rows.ravel(), cols.ravel()], axis=-1).astype(np.float32)
 
 
-def azimuth_table(num_azimuths: int) -> np.ndarray:
-    """(N_φ, 2) float32 (cos φ_j, sin φ_j), the factors ``sampling.polar_grid`` multiplies the radii by."""
-    phi = sampling.azimuths(num_azimuths)
-    return np.stack([np.cos(phi), np.sin(phi)], axis=-1).astype(np.float32)
+# The (cos φ_j, sin φ_j) factors of the grid, shared with ``sampling.polar_grid`` so both form the same products.
+azimuth_table = sampling.azimuth_table
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -289,7 +287,7 @@ def knn_table(
     if jnp.ndim(xi) != 0:
         raise ValueError(f"knn_table takes one lens: xi must be a scalar, got shape {jnp.shape(xi)}; vmap over a batch")
     lens.check_lens(xi, fov_deg)  # concrete values only; under jit the caller owns the range
-    num_rings, num_az = sampling._grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     idx, d2 = _knn_table(
         xi, k, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
     )
@@ -369,7 +367,7 @@ def knn_table_host(
         raise ValueError(f"k must be a positive integer, got {k!r}")
     if np.ndim(xi) != 0:
         raise ValueError(f"knn_table_host takes one lens: xi must be a scalar, got shape {np.shape(xi)}")
-    num_rings, num_az = sampling._grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     radii = np.asarray(
         sampling.ring_radii(
             xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **ring_options

@@ -191,7 +191,14 @@ def azimuths(num_azimuths: int = 256) -> np.ndarray:
     return 2 * np.pi * np.arange(num_azimuths) / num_azimuths
 
 
-def _grid_sizes(radius_cuts: int, azimuth_cuts: int, samples_per_patch) -> tuple[int, int]:
+def azimuth_table(num_azimuths: int = 256) -> np.ndarray:
+    """(N_φ, 2) float32 (cos φ_k, sin φ_k): the factors `polar_grid` multiplies the ring radii by."""
+    phi = azimuths(num_azimuths)
+    return np.stack([np.cos(phi), np.sin(phi)], axis=-1).astype(np.float32)
+
+
+def grid_sizes(radius_cuts: int, azimuth_cuts: int, samples_per_patch) -> tuple[int, int]:
+    """(num_rings, num_azimuths) of a polar grid: cuts times samples per patch on each axis, validated."""
     if len(tuple(samples_per_patch)) != 2:
         raise ValueError(f"samples_per_patch must be (radial, azimuthal), got {samples_per_patch!r}")
     n_r, n_a = samples_per_patch
@@ -216,7 +223,7 @@ def polar_grid(
     num_rings = radius_cuts · samples_per_patch[0] (400), num_azimuths = azimuth_cuts · samples_per_patch[1] (256).
     Sample (i, k) sits at r_i · (cos φ_k, sin φ_k). Patch (p, q) is rings 25p..25p+24 × azimuths 4q..4q+3.
     """
-    num_rings, num_az = _grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    num_rings, num_az = grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     r = ring_radii(
         xi,
         spacing=spacing,
@@ -226,8 +233,7 @@ def polar_grid(
         inverse=inverse,
         params=params,
     )
-    phi = azimuths(num_az)
-    cos_sin = jnp.asarray(np.stack([np.cos(phi), np.sin(phi)], axis=-1), jnp.float32)  # [A, 2]
+    cos_sin = jnp.asarray(azimuth_table(num_az))  # [A, 2]
     return r[:, None, None] * cos_sin[None, :, :]
 
 
@@ -398,7 +404,7 @@ def sample_gaps(
     neighbouring azimuths (on the outermost ring); "max": the larger of the two. The radial gap is the paper's
     sparsity story (fig. 3): large holes where the lens compresses the samples' spread.
     """
-    num_rings, num_az = _grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    num_rings, num_az = grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     r = ring_radii(
         xi,
         spacing=spacing,
