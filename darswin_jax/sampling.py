@@ -206,6 +206,15 @@ def grid_sizes(radius_cuts: int, azimuth_cuts: int, samples_per_patch) -> tuple[
     return radius_cuts * n_r, azimuth_cuts * n_a
 
 
+def _grid_radii(xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params):
+    """The ring radii (px) of a polar grid and its azimuth count."""
+    num_rings, num_az = grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    r = ring_radii(
+        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, inverse=inverse, params=params
+    )
+    return r, num_az
+
+
 def polar_grid(
     xi,
     *,
@@ -223,15 +232,8 @@ def polar_grid(
     num_rings = radius_cuts · samples_per_patch[0] (400), num_azimuths = azimuth_cuts · samples_per_patch[1] (256).
     Sample (i, k) sits at r_i · (cos φ_k, sin φ_k). Patch (p, q) is rings 25p..25p+24 × azimuths 4q..4q+3.
     """
-    num_rings, num_az = grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
-    r = ring_radii(
-        xi,
-        spacing=spacing,
-        num_rings=num_rings,
-        fov_deg=fov_deg,
-        image_size=image_size,
-        inverse=inverse,
-        params=params,
+    r, num_az = _grid_radii(
+        xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
     )
     cos_sin = jnp.asarray(azimuth_table(num_az))  # [A, 2]
     return r[:, None, None] * cos_sin[None, :, :]
@@ -404,15 +406,8 @@ def sample_gaps(
     neighbouring azimuths (on the outermost ring); "max": the larger of the two. The radial gap is the paper's
     sparsity story (fig. 3): large holes where the lens compresses the samples' spread.
     """
-    num_rings, num_az = grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
-    r = ring_radii(
-        xi,
-        spacing=spacing,
-        num_rings=num_rings,
-        fov_deg=fov_deg,
-        image_size=image_size,
-        inverse=inverse,
-        params=params,
+    r, num_az = _grid_radii(
+        xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
     )
     radial = jnp.max(jnp.diff(r))
     azimuthal = 2 * r[-1] * jnp.sin(jnp.pi / num_az)
