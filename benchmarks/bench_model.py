@@ -5,8 +5,10 @@
 
 Keys: forward_b1_ms, forward_b8_ms (eval mode, jitted, k-NN tables given), train_step_b8_ms (forward + SILog loss +
 backward + SGD momentum/weight-decay update, train mode: drop path and BatchNorm batch statistics), peak_rss_mb
-(process peak), compile_s (train step), compile_forward_s (B=8 forward). Reference: the published PyTorch code on
-the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8 3.25 s, peak RSS 4.0 GB.
+(process peak), compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
+same calls (all threads), a figure less disturbed by other jobs on a shared machine.
+Reference: the published PyTorch code on the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8
+3.25 s, peak RSS 4.0 GB.
 """
 
 from __future__ import annotations
@@ -60,13 +62,15 @@ def _inputs(batch: int, config, seed: int):
     return image, xi, jax.block_until_ready(table), depth, depth > 0
 
 
-def _time(fn, repeats: int) -> float:
-    times = []
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """Median wall and process-CPU milliseconds of fn() (CPU time is less sensitive to other load)."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - t) * 1e3)
+        cpu.append((time.process_time() - c) * 1e3)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main(argv=None) -> dict:
@@ -98,9 +102,8 @@ def main(argv=None) -> dict:
         if batch == 8:
             out["compile_forward_s"] = round(time.perf_counter() - t, 2)
         jax.block_until_ready(compiled(params, rest, image, xi, table))
-        out[f"forward_b{batch}_ms"] = round(
-            _time(lambda c=compiled, i=image, x=xi, tb=table: c(params, rest, i, x, tb), args.repeats), 1
-        )
+        wall, cpu = _time(lambda c=compiled, i=image, x=xi, tb=table: c(params, rest, i, x, tb), args.repeats)
+        out[f"forward_b{batch}_ms"], out[f"forward_b{batch}_cpu_ms"] = round(wall, 1), round(cpu, 1)
         print(f"forward B={batch}: {out[f'forward_b{batch}_ms']} ms", file=sys.stderr)
 
     if not args.skip_train:
@@ -131,9 +134,11 @@ def main(argv=None) -> dict:
             return loss
 
         jax.block_until_ready(run())
-        out["train_step_b8_ms"] = round(_time(run, args.repeats), 1)
+        wall, cpu = _time(run, args.repeats)
+        out["train_step_b8_ms"], out["train_step_b8_cpu_ms"] = round(wall, 1), round(cpu, 1)
         out["loss_finite"] = bool(np.isfinite(float(run())))
 
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     if args.config == "paper" and not overrides:
         out["vs_pytorch"] = {k: round(out[k] / v, 3) for k, v in PYTORCH.items() if k in out}

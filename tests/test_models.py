@@ -365,3 +365,26 @@ def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
     assert dead and all(np.all(flat[k] == 0) for k in dead)  # softmax-invariant, exactly as in PyTorch
     live = [k for k in flat if k not in dead]
     assert [k for k in live if not np.any(flat[k] != 0)] == []
+
+
+def test_layer_norm_and_gelu_gradients_equal_autodiff():
+    from darswin_jax.models.layers import gelu, layer_norm
+
+    x = jax.random.normal(jax.random.key(0), (3, 5, 24)) * 2 + 1
+    s = 1 + 0.1 * jax.random.normal(jax.random.key(1), (24,))
+    b = 0.1 * jax.random.normal(jax.random.key(2), (24,))
+    w = jax.random.normal(jax.random.key(3), (3, 5, 24))
+
+    def plain_ln(x, s, b):
+        c = x - x.mean(-1, keepdims=True)
+        return c / jnp.sqrt((c * c).mean(-1, keepdims=True) + 1e-5) * s + b
+
+    f = lambda ln: lambda x, s, b: jnp.sum(jnp.sin(ln(x, s, b)) * w)  # noqa: E731
+    ours = jax.grad(f(lambda x, s, b: layer_norm(x, s, b, 1e-5)), argnums=(0, 1, 2))(x, s, b)
+    ref = jax.grad(f(plain_ln), argnums=(0, 1, 2))(x, s, b)
+    for a, r in zip(ours, ref, strict=True):
+        np.testing.assert_allclose(a, r, rtol=1e-5, atol=1e-5)
+    g = lambda act: lambda x: jnp.sum(act(x) * w)  # noqa: E731
+    np.testing.assert_allclose(gelu(x), jax.nn.gelu(x, approximate=False), atol=1e-7)
+    np.testing.assert_allclose(jax.grad(g(gelu))(x), jax.grad(g(lambda v: jax.nn.gelu(v, approximate=False)))(x),
+                               rtol=1e-5, atol=1e-6)  # fmt: skip

@@ -49,6 +49,9 @@ class ModelConfig:
     fused_expansion: bool = True
     # Rows per tile of the fused expansion's grouped matmul (a speed knob, no effect on the result).
     fused_tile: int = 256
+    # Recompute each Swin block pair's activations in the backward pass instead of keeping them (less memory,
+    # about one more forward of the blocks per training step).
+    remat: bool = False
     # Classification variant only.
     num_classes: int = 200
 
@@ -101,9 +104,7 @@ class ModelConfig:
                 )
         for i, (c, h) in enumerate(zip(self.stage_dims(), self.num_heads, strict=True)):
             if h < 1 or c % h:
-                raise ValueError(
-                    f"ModelConfig: stage {i} has {c} channels, not divisible by num_heads[{i}] = {h}"
-                )
+                raise ValueError(f"ModelConfig: stage {i} has {c} channels, not divisible by num_heads[{i}] = {h}")
         if self.embed_dim < 2 or self.embed_dim % 2:
             raise ValueError(f"ModelConfig.embed_dim must be even and >= 2, got {self.embed_dim}")
         if self.azimuth_cuts % (self.merge_factor ** (n - 1)):

@@ -304,9 +304,7 @@ def _set(tree: dict, path: tuple, value) -> None:
     tree[path[-1]] = value
 
 
-def load_published(
-    sd: Mapping[str, np.ndarray], config: ModelConfig | None = None, *, seed: int = 0
-) -> DarSwinUnet:
+def load_published(sd: Mapping[str, np.ndarray], config: ModelConfig | None = None, *, seed: int = 0) -> DarSwinUnet:
     """A DarSwinUnet in eval mode holding the converted published weights (config read from the shapes if None)."""
     sd = strip_prefixes(sd)
     if config is None:
@@ -359,9 +357,7 @@ def save_model(
 
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    run = RunConfig(
-        xi_range=(0.0, 1.0), model="darswin-unet", config=base, overrides=_overrides(model.config, base)
-    )
+    run = RunConfig(xi_range=(0.0, 1.0), model="darswin-unet", config=base, overrides=_overrides(model.config, base))
     (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
     _, params, rest = nnx.split(model, nnx.Param, ...)
     with Checkpointer(checkpoint_dir(workdir)) as ck:
@@ -449,20 +445,12 @@ def golden_forward(model: DarSwinUnet, image, xi, table):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m darswin_jax.models.convert", description=__doc__.split("\n")[0]
-    )
+    parser = argparse.ArgumentParser(prog="python -m darswin_jax.models.convert", description=__doc__.split("\n")[0])
     parser.add_argument("weights", nargs="?", help="published state dict (.pth or .npz) to convert")
-    parser.add_argument(
-        "--out", help="workdir to write (run.json + checkpoints/0), loadable by evaluate/predict"
-    )
-    parser.add_argument(
-        "--check", metavar="FILE.npz", help="golden-format file: convert, run, compare, exit 1 > tol"
-    )
+    parser.add_argument("--out", help="workdir to write (run.json + checkpoints/0), loadable by evaluate/predict")
+    parser.add_argument("--check", metavar="FILE.npz", help="golden-format file: convert, run, compare, exit 1 > tol")
     parser.add_argument("--tol", type=float, default=1e-4)
-    parser.add_argument(
-        "--base", default="paper", help="named config the sizes are read onto (default paper)"
-    )
+    parser.add_argument("--base", default="paper", help="named config the sizes are read onto (default paper)")
     args = parser.parse_args(argv)
     if args.check is None and args.weights is None:
         parser.error("give WEIGHTS to convert, or --check FILE.npz")
@@ -470,9 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.check is not None:
         diffs = check_file(args.check, tol=args.tol)
         worst = max(diffs.values())
-        print(
-            f"max abs difference {worst:.3e} (tolerance {args.tol:g}): {'OK' if worst <= args.tol else 'FAIL'}"
-        )
+        print(f"max abs difference {worst:.3e} (tolerance {args.tol:g}): {'OK' if worst <= args.tol else 'FAIL'}")
         status = 0 if worst <= args.tol else 1
     if args.weights is not None:
         sd = load_state_dict(args.weights)

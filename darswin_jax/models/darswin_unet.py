@@ -128,6 +128,7 @@ class DarSwinEncoder(nnx.Module):
                     radius_cuts=config.radius_cuts,
                     theta_max=config.theta_max,
                     rngs=rngs,
+                    remat=config.remat,
                 )
                 for i in range(config.num_stages)
             ]
@@ -164,21 +165,42 @@ class DarSwinEncoder(nnx.Module):
         return x, skips
 
 
+@jax.custom_vjp
+def _gather_mean(rows: jax.Array, index: jax.Array) -> jax.Array:
+    """rows (N, C), index (P, k) int32 in [0, N) → (P, C): the mean of the k indexed rows.
+
+    Forward: k separate gathers added (a gather + small-axis mean is very slow on XLA:CPU, jax issue 37465).
+    Backward: one scatter-add of all P·k rows into a single (N, C) buffer, instead of k buffers summed.
+    """
+    k = index.shape[-1]
+    out = rows.at[index[:, 0]].get(mode="promise_in_bounds")
+    for j in range(1, k):
+        out = out + rows.at[index[:, j]].get(mode="promise_in_bounds")
+    return out * (1.0 / k)
+
+
+def _gather_mean_fwd(rows, index):
+    return _gather_mean(rows, index), (index, rows.shape[0])
+
+
+def _gather_mean_bwd(res, g):
+    index, n = res
+    k = index.shape[-1]
+    upd = jnp.broadcast_to((g * (1.0 / k))[:, None, :], (*index.shape, g.shape[-1])).reshape(-1, g.shape[-1])
+    d_rows = jnp.zeros((n, g.shape[-1]), g.dtype).at[index.reshape(-1)].add(upd, mode="promise_in_bounds")
+    return d_rows, None
+
+
+_gather_mean.defvjp(_gather_mean_fwd, _gather_mean_bwd)
+
+
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
     """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
 
-    Written as k separate gathers added together (a gather + small-axis mean is very slow on XLA:CPU).
     Out-of-range indices are clipped (the model validates the table shape, not its values, under jit).
     """
-    k = table.shape[-1]
-
-    def one(f, t):
-        out = f.at[t[:, 0]].get(mode="clip")
-        for j in range(1, k):
-            out = out + f.at[t[:, j]].get(mode="clip")
-        return out * (1.0 / k)
-
-    return jax.vmap(one)(features, table)
+    table = jnp.clip(table, 0, features.shape[1] - 1).astype(jnp.int32)
+    return jax.vmap(_gather_mean)(features, table)
 
 
 class FinalExpansion(nnx.Module):
@@ -259,20 +281,15 @@ class FinalExpansion(nnx.Module):
         x = x.reshape(num_tiles, tile, c)
         y = jnp.einsum("ntc,ncd->ntd", x, weights[tile_sub]) + offsets[tile_sub][:, None, :]
         y = self.norm(y).reshape(num_tiles * tile, c)
-        rows = row_of_pair.reshape(b * pixels, k)
-        out = y.at[rows[:, 0]].get(mode="promise_in_bounds")
-        for j in range(1, k):
-            out = out + y.at[rows[:, j]].get(mode="promise_in_bounds")
-        return (out * (1.0 / k)).reshape(b, pixels, c)
+        out = _gather_mean(y, row_of_pair.reshape(b * pixels, k).astype(jnp.int32))
+        return out.reshape(b, pixels, c)
 
     def __call__(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
         return self.fused(tokens, table) if self.config.fused_expansion else self.full(tokens, table)
 
 
 def _conv3x3_plain(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    return jax.lax.conv_general_dilated(
-        x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 @jax.custom_vjp
@@ -289,16 +306,18 @@ def _conv3x3_bwd(res, g):
     x, kernel = res
     # Input gradient: the same conv with the kernel flipped and in/out swapped (a fast forward conv).
     dx = _conv3x3_plain(g, jnp.flip(kernel, (0, 1)).swapaxes(2, 3))
-    # Kernel gradient: one (Cin × N) @ (N × Cout) matmul per tap.
+    # Kernel gradient: one (Cin × N) @ (N × Cout) matmul per tap, one tap at a time (a loop keeps a single shifted
+    # copy of the input alive instead of nine).
     b, h, w, cin = x.shape
     xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
     g2 = g.reshape(-1, g.shape[-1])
-    taps = [
-        jax.lax.dot_general(xp[:, i : i + h, j : j + w].reshape(-1, cin), g2, (((0,), (0,)), ((), ())))
-        for i in range(3)
-        for j in range(3)
-    ]
-    return dx, jnp.stack(taps).reshape(kernel.shape)
+
+    def tap(t, dk):
+        shifted = jax.lax.dynamic_slice(xp, (0, t // 3, t % 3, 0), (b, h, w, cin)).reshape(-1, cin)
+        return dk.at[t].set(jax.lax.dot_general(shifted, g2, (((0,), (0,)), ((), ()))))
+
+    dk = jax.lax.fori_loop(0, 9, tap, jnp.zeros((9, cin, g.shape[-1]), g.dtype))
+    return dx, dk.reshape(kernel.shape)
 
 
 _conv3x3_nobias.defvjp(_conv3x3_fwd, _conv3x3_bwd)
@@ -319,9 +338,7 @@ class ResidualHead(nnx.Module):
             init = kaiming_normal if i < 3 else conv_uniform
             setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (3, 3, c, c), fan_in)))
             setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), fan_in)))
-        bn = dict(
-            eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale
-        )
+        bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
         self.bn0 = BatchNorm(c, **bn)
         self.bn1 = BatchNorm(c, **bn)
         self.final = nnx.Param(conv_uniform(rngs.params(), (c, 1), c))
@@ -356,10 +373,7 @@ class DarSwinUnet(nnx.Module):
              for j in range(n - 1)]
         )  # fmt: skip
         self.concat_linears = nnx.List(
-            [
-                _Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs)
-                for j in range(1, n)
-            ]
+            [_Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
         )
         self.decoder_stages = nnx.List(
             [
@@ -373,6 +387,7 @@ class DarSwinUnet(nnx.Module):
                     radius_cuts=config.radius_cuts,
                     theta_max=config.theta_max,
                     rngs=rngs,
+                    remat=config.remat,
                 )
                 for j in range(1, n)
             ]

@@ -7,6 +7,7 @@ activations channels-last. `darswin_jax.models.convert` maps the PyTorch layouts
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -39,17 +40,52 @@ def kaiming_normal(key: jax.Array, shape: tuple[int, ...], fan_in: int) -> jax.A
     return jax.random.normal(key, shape, jnp.float32) * math.sqrt(2.0 / fan_in)
 
 
+@partial(jax.custom_vjp, nondiff_argnums=(3,))
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
-    """LayerNorm over the last axis (biased variance, PyTorch semantics)."""
+    """LayerNorm over the last axis (biased variance, PyTorch semantics); scale, bias (C,).
+
+    Its hand-written VJP (the textbook LayerNorm gradient from the saved normalised input) replaces XLA:CPU's
+    autodiff of the same expression, which it fuses badly next to the matmul gradients (shared/jax_notes.md §9).
+    """
+    return _layer_norm_fwd(x, scale, bias, eps)[0]
+
+
+def _layer_norm_fwd(x, scale, bias, eps):
     mean = jnp.mean(x, axis=-1, keepdims=True)
     centred = x - mean
-    var = jnp.mean(centred * centred, axis=-1, keepdims=True)
-    return centred * jax.lax.rsqrt(var + eps) * scale + bias
+    rstd = jax.lax.rsqrt(jnp.mean(centred * centred, axis=-1, keepdims=True) + eps)
+    normed = centred * rstd
+    return normed * scale + bias, (normed, rstd, scale)
 
 
+def _layer_norm_bwd(eps, res, dy):
+    normed, rstd, scale = res
+    g = dy * scale
+    dx = rstd * (g - jnp.mean(g, axis=-1, keepdims=True) - normed * jnp.mean(g * normed, axis=-1, keepdims=True))
+    axes = tuple(range(dy.ndim - 1))
+    return dx, jnp.sum(dy * normed, axis=axes), jnp.sum(dy, axis=axes)
+
+
+layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+@jax.custom_vjp
 def gelu(x: jax.Array) -> jax.Array:
-    """Exact (erf) GELU, as torch.nn.GELU()."""
+    """Exact (erf) GELU, as torch.nn.GELU(); its VJP recomputes Φ(x) + x·φ(x) from x."""
     return jax.nn.gelu(x, approximate=False)
+
+
+def _gelu_fwd(x):
+    return gelu(x), x
+
+
+def _gelu_bwd(x, dy):
+    cdf = 0.5 * (1.0 + jax.lax.erf(x * (1.0 / math.sqrt(2.0))))
+    pdf = jnp.exp(-0.5 * x * x) * (1.0 / math.sqrt(2.0 * math.pi))
+    return (dy * (cdf + x * pdf),)
+
+
+gelu.defvjp(_gelu_fwd, _gelu_bwd)
 
 
 def drop_path(x: jax.Array, rate: jax.Array | float, key: jax.Array) -> jax.Array:

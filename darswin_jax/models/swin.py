@@ -167,6 +167,7 @@ class SwinStage(nnx.Module):
         radius_cuts: int,
         theta_max: float,
         rngs: nnx.Rngs,
+        remat: bool = False,
     ):
         if depth % 2:
             raise ValueError(f"SwinStage: depth must be even (unshifted/shifted pairs), got {depth}")
@@ -176,6 +177,7 @@ class SwinStage(nnx.Module):
         self.radius_cuts = radius_cuts
         self.theta_max = theta_max
         self.drop_rates = tuple(float(r) for r in drop_rates)
+        self.remat = remat
         self.deterministic = False
         c, heads, hidden = geo.dim, geo.heads, int(geo.dim * mlp_ratio)
 
@@ -261,6 +263,8 @@ class SwinStage(nnx.Module):
                 x = self._block(x, pj, shifted=bool(j), rate=r[j], key=None if k is None else k[j])
             return x, None
 
+        if self.remat:
+            body = jax.checkpoint(body)
         x, _ = jax.lax.scan(body, x, (pairs, rates, keys))
         return x
 
