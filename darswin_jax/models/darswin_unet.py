@@ -253,14 +253,15 @@ class FinalExpansion(nnx.Module):
         sub_r, sub_a = cfg.samples_per_patch
         num_az = cfg.azimuth_cuts * sub_a
         num_sub = sub_r * sub_a
-        tile = cfg.fused_tile
+        count = b * pixels * k
+        # Tiles of at most fused_tile rows, smaller for small batches so that padding stays a minor part.
+        tile = max(8, min(cfg.fused_tile, 1 << max(0, (count // (4 * num_sub)).bit_length() - 1)))
 
         n = jnp.clip(table.reshape(-1), 0, cfg.radius_cuts * sub_r * num_az - 1)
         ring, az = n // num_az, n % num_az
         token = (ring // sub_r) * cfg.azimuth_cuts + az // sub_a
         token = token + (jnp.arange(b, dtype=n.dtype) * length).repeat(pixels * k)
         sub = (ring % sub_r) * sub_a + az % sub_a
-        count = sub.shape[0]
 
         # Group the (pixel, neighbour) pairs by sub-position; each group is padded to whole tiles.
         order = jnp.argsort(sub, stable=True)
