@@ -129,6 +129,10 @@ def test_bad_inputs_raise_clear_errors():
         model(image, xi, table[:, :100])
     with pytest.raises(ValueError, match="integer"):
         model(image, xi, table.astype(jnp.float32))
+    with pytest.raises(ValueError, match=r"knn_idx values must be flat sample indices in \[0, 102400\)"):
+        model(image, xi, table.at[0, 0, 0].set(102400))
+    with pytest.raises(ValueError):
+        model(image, xi.at[0].set(-0.5), table)
 
 
 # ---------------------------------------------------------------------------------------------------------------

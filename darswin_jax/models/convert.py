@@ -110,8 +110,8 @@ def strip_prefixes(state_dict: Mapping[str, np.ndarray]) -> dict[str, np.ndarray
 
 
 def load_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """Read a state dict from ``.npz`` (arrays by name; keys without ``param/`` that are not weights are skipped
-    only when the file is a golden-format file) or ``.pth`` (torch, weights_only)."""
+    """Read a published state dict (prefixes stripped) from ``.npz`` (arrays by PyTorch name; in a golden-format
+    file only the ``param/*`` entries) or ``.pth`` (``torch.load(weights_only=True)``, torch optional)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"weights file {path} does not exist")

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from darswin_jax import sampling
+from darswin_jax import lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import BatchNorm, conv_uniform, kaiming_normal, layer_norm, trunc_normal
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
@@ -413,6 +413,15 @@ class DarSwinUnet(nnx.Module):
             )
         if not jnp.issubdtype(knn_idx.dtype, jnp.integer):
             raise ValueError(f"DarSwinUnet: knn_idx must be an integer array, got dtype {knn_idx.dtype}")
+        # Values can only be checked outside jit (traced values are clipped into range by the gathers).
+        if not isinstance(knn_idx, jax.core.Tracer):
+            num_samples = cfg.radius_cuts * cfg.samples_per_patch[0] * cfg.azimuth_cuts * cfg.samples_per_patch[1]
+            lo, hi = int(jnp.min(knn_idx)), int(jnp.max(knn_idx))
+            if lo < 0 or hi >= num_samples:
+                raise ValueError(
+                    f"DarSwinUnet: knn_idx values must be flat sample indices in [0, {num_samples}), got [{lo}, {hi}]"
+                )
+        lens.check_lens(xi, cfg.fov_deg)
 
     def decode(self, x: jax.Array, skips: list[jax.Array], *, intermediates: dict | None = None) -> jax.Array:
         """Bottleneck tokens (B, H·W_last, C_last) and encoder skips → decoder tokens (B, H·W_0, C) after norm_up."""
