@@ -13,6 +13,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from darswin_jax import lens, sampling
@@ -416,7 +417,8 @@ class DarSwinUnet(nnx.Module):
         # Values can only be checked outside jit (traced values are clipped into range by the gathers).
         if not isinstance(knn_idx, jax.core.Tracer):
             num_samples = cfg.radius_cuts * cfg.samples_per_patch[0] * cfg.azimuth_cuts * cfg.samples_per_patch[1]
-            lo, hi = int(jnp.min(knn_idx)), int(jnp.max(knn_idx))
+            values = np.asarray(knn_idx)
+            lo, hi = int(values.min()), int(values.max())
             if lo < 0 or hi >= num_samples:
                 raise ValueError(
                     f"DarSwinUnet: knn_idx values must be flat sample indices in [0, {num_samples}), got [{lo}, {hi}]"
