@@ -98,3 +98,52 @@ def test_predict_bad_input(tmp_path, capsys):
     assert code == 2 and "beyond the unified lens' valid domain" in err
     code, err = run_cli(predict_main, [str(text)], capsys)
     assert code == 2 and "--xi" in err
+
+
+def _captured_run(argv, monkeypatch, tmp_path):
+    """The RunConfig train.py would train (the training itself replaced by a recorder)."""
+    from darswin_jax.train import loop
+
+    seen = {}
+    monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: seen.update(run=run, workdir=workdir))
+    assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
+    return seen["run"]
+
+
+def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(monkeypatch, tmp_path):
+    quick = _captured_run(["--xi-band", "medium"], monkeypatch, tmp_path)
+    got = (quick.config, quick.optimizer, quick.base_lr, quick.warmup_steps, quick.steps)
+    assert got == ("tiny", "sgd", 0.05, 20, 400)
+    assert quick.loader_options["augment"] == "none" and quick.batch_size == 8
+    paper = _captured_run(["--xi-band", "medium", "--config", "paper"], monkeypatch, tmp_path)
+    assert (paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps) == ("sgd", 0.01, 0, 300)
+    assert paper.loader_options["augment"] == "published"
+    mine = _captured_run(
+        ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "flip"],
+        monkeypatch,
+        tmp_path,
+    )
+    got = (mine.optimizer, mine.base_lr, mine.warmup_steps, mine.loader_options["augment"])
+    assert got == ("adamw", 1e-3, 0, "flip")
+    # A run.json written before these fields existed still loads, with the published optimiser.
+    old = RunConfig(xi_range=(0.5, 0.7)).to_json()
+    for key in ("optimizer", "warmup_steps", "weight_decay"):
+        old.pop(key)
+    back = RunConfig.from_json(old)
+    assert (back.optimizer, back.warmup_steps, back.weight_decay) == ("sgd", 0, 1e-4)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--optimizer", "lion"], "invalid choice: 'lion'"),
+        (["--augment", "mixup"], "invalid choice: 'mixup'"),
+        (["--warmup-steps", "-1"], "expected a non-negative int"),
+        (["--warmup-steps", "50", "--steps", "50"], "--warmup-steps 50 must be smaller than the 50 training steps"),
+        (["--lr", "0"], "expected a positive float"),
+    ],
+)
+def test_train_bad_optimizer_options(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = run_cli(train_main, ["--xi-band", "medium", *argv], capsys)
+    assert code == 2 and message in err, err

@@ -144,3 +144,36 @@ def test_sgd_poly_hyperparameters_match_golden_defaults(sgd):
     np.testing.assert_allclose(np.asarray(u), -0.01 * np.asarray(g), rtol=1e-6)
     with pytest.raises(ValueError, match="max_steps"):
         make_optimizer(0)
+
+
+def test_warmup_schedule_rises_linearly_then_decays_as_poly():
+    from darswin_jax.train.optim import make_schedule
+
+    s = make_schedule(100, base_lr=0.05, warmup_steps=20)
+    lrs = np.array([float(s(t)) for t in range(101)])
+    np.testing.assert_allclose(lrs[:20], 0.05 * np.arange(1, 21) / 20, rtol=1e-6)
+    # after the warm-up: 0.05 · (1 − (t − 19)/81)^0.9, reaching 0 after the last step
+    t = np.arange(19, 101)
+    np.testing.assert_allclose(lrs[19:], 0.05 * (1 - (t - 19) / 81) ** 0.9, rtol=1e-5, atol=1e-9)
+    assert lrs[99] > 0 and lrs[100] == 0
+    # warmup_steps = 0 is exactly the published schedule
+    p, q = make_schedule(50), poly_schedule(50)
+    assert [float(p(t)) for t in range(52)] == [float(q(t)) for t in range(52)]
+    for bad in (-1, 100, 150):
+        with pytest.raises(ValueError, match="warmup_steps"):
+            make_schedule(100, warmup_steps=bad)
+
+
+def test_adamw_option_is_optax_adamw_and_unknown_optimizers_are_refused(sgd):
+    w0, g = jnp.asarray(sgd["w0"]), jnp.asarray(sgd["grads"][:3])
+    tx = make_optimizer(10, base_lr=1e-3, optimizer="adamw", weight_decay=1e-2)
+    ref = optax.adamw(poly_schedule(10, base_lr=1e-3), weight_decay=1e-2)
+    w, wr, s, sr = w0, w0, tx.init(w0), ref.init(w0)
+    for t in range(3):
+        u, s = tx.update(g[t], s, w)
+        ur, sr = ref.update(g[t], sr, wr)
+        w, wr = optax.apply_updates(w, u), optax.apply_updates(wr, ur)
+    np.testing.assert_allclose(np.asarray(w), np.asarray(wr), rtol=1e-6)
+    assert not np.allclose(np.asarray(w), np.asarray(w0))
+    with pytest.raises(ValueError, match="unknown optimizer 'lion'"):
+        make_optimizer(10, optimizer="lion")

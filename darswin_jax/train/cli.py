@@ -14,6 +14,14 @@ __all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_main"]
 
 BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
+OPTIMIZERS = ("sgd", "adamw")
+AUGMENTS = ("published", "flip", "none")
+# The quick CPU default (tiny/small): measured in docs/training.md ("Why these defaults"). SGD at the published
+# lr 0.01 with augmentation hardly moves in a few hundred steps; 5x the lr after a short warm-up and no
+# augmentation train as far as AdamW does in the same time.
+QUICK = {"steps": 400, "lr": 0.05, "warmup_steps": 20, "augment": "none"}
+# The published recipe (SPEC §7), the default for --config paper.
+PUBLISHED = {"steps": 300, "lr": 0.01, "warmup_steps": 0, "augment": "published"}
 
 
 def _value(text: str) -> Any:
@@ -54,6 +62,21 @@ def _positive(kind: type = int):
     return parse
 
 
+def _non_negative(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative int, got {text!r}")
+    return v
+
+
+def quick_defaults(config: str) -> dict[str, Any]:
+    """The defaults that depend on the model size: the quick CPU recipe for tiny/small, the published for paper."""
+    return dict(PUBLISHED) if config == "paper" else dict(QUICK)
+
+
 def _fail(prog: str, err: BaseException) -> int:
     print(f"{prog}: error: {err}", file=sys.stderr)
     return 2
@@ -64,8 +87,10 @@ def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train.py",
         description="Train DarSwin-Unet for depth on fisheye images of one ξ band. With only --xi-band it trains "
-        "the tiny config on built-in procedural scenes for a few minutes on CPU, writing runs/<model>-<band>-<time> "
-        "(runs/latest points at it); --config paper is the published model.",
+        "the tiny config on built-in procedural scenes for a few minutes on CPU (SGD at lr 0.05 after a 20-step "
+        "warm-up, no augmentation, 400 steps), writing runs/<model>-<band>-<time> "
+        "(runs/latest points at it); --config paper is the published model and recipe (lr 0.01, no warm-up, "
+        "published augmentation).",
     )
     xi = p.add_mutually_exclusive_group()
     xi.add_argument(
@@ -98,10 +123,35 @@ def train_parser() -> argparse.ArgumentParser:
         help="fisheye render size before the resize to 64 px (default 512, as published)",
     )
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--steps", type=_positive(), help="training steps (default 300)")
+    length.add_argument("--steps", type=_positive(), help=f"training steps (default {QUICK['steps']})")
     length.add_argument("--epochs", type=_positive(), help="training epochs over the training split")
     p.add_argument("--batch-size", type=_positive(), default=8, help="global batch size (default 8, the paper's)")
-    p.add_argument("--lr", type=_positive(float), default=0.01, help="base learning rate (default 0.01)")
+    p.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        default="sgd",
+        help="sgd (default; the published SGD, momentum 0.9, weight decay 1e-4) or adamw (optax.adamw)",
+    )
+    p.add_argument(
+        "--lr",
+        type=_positive(float),
+        default=None,
+        help=f"base learning rate (default {QUICK['lr']:g} for tiny/small, the published 0.01 for --config paper)",
+    )
+    p.add_argument(
+        "--warmup-steps",
+        type=_non_negative,
+        default=None,
+        help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']} for tiny/small, "
+        "0 for --config paper)",
+    )
+    p.add_argument(
+        "--augment",
+        choices=AUGMENTS,
+        default=None,
+        help="training augmentation (default none for tiny/small; published for --config paper: rot90+flip "
+        "or a small rotation)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
     p.add_argument(
@@ -156,6 +206,11 @@ def _train(args: argparse.Namespace) -> int:
     xi_range = resolve_xi_range(args.xi_band, args.xi_range)
     overrides = parse_overrides(args.overrides)
     get_config(args.config, **overrides)  # validates the overrides before any work
+    defaults = quick_defaults(args.config)
+    steps = args.steps if args.steps is not None else defaults["steps"]
+    warmup = args.warmup_steps if args.warmup_steps is not None else defaults["warmup_steps"]
+    if args.epochs is None and warmup >= steps:
+        raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
         xi_range=xi_range,
         band=args.xi_band,
@@ -163,18 +218,23 @@ def _train(args: argparse.Namespace) -> int:
         config=args.config,
         overrides=overrides,
         data=str(pathlib.Path(args.data).resolve()) if args.data else None,
-        steps=args.steps if args.steps is not None else 300,
+        steps=steps,
         epochs=args.epochs,
         batch_size=args.batch_size,
         seed=args.seed,
-        base_lr=args.lr,
+        base_lr=args.lr if args.lr is not None else defaults["lr"],
+        optimizer=args.optimizer,
+        warmup_steps=warmup,
         checkpoint_every=args.checkpoint_every,
         keep=args.keep,
         log_every=args.log_every,
         val_every=args.val_every,
         val_images=args.val_images,
         data_options={"count": args.panoramas} if args.data is None else {},
-        loader_options={"render_size": args.render_size},
+        loader_options={
+            "render_size": args.render_size,
+            "augment": args.augment if args.augment is not None else defaults["augment"],
+        },
     )
     if args.data is not None and not pathlib.Path(args.data).is_dir():
         raise FileNotFoundError(f"--data {args.data} is not a folder")

@@ -31,7 +31,7 @@ from darswin_jax._progress import Progress
 from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.train.losses import silog_loss
 from darswin_jax.train.metrics import depth_metrics, mean_metrics
-from darswin_jax.train.optim import make_optimizer, poly_schedule
+from darswin_jax.train.optim import make_optimizer, make_schedule
 from darswin_jax.train.run import (
     RunConfig,
     build_model,
@@ -68,9 +68,18 @@ class StepSpec:
     model: ModelSpec
     max_steps: int
     base_lr: float
+    optimizer_name: str = "sgd"
+    warmup_steps: int = 0
+    weight_decay: float = 1e-4
 
     def optimizer(self) -> optax.GradientTransformation:
-        return make_optimizer(self.max_steps, base_lr=self.base_lr)
+        return make_optimizer(
+            self.max_steps,
+            base_lr=self.base_lr,
+            optimizer=self.optimizer_name,
+            warmup_steps=self.warmup_steps,
+            weight_decay=self.weight_decay,
+        )
 
 
 def _forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, image: jax.Array, xi: jax.Array):
@@ -106,9 +115,9 @@ class Trainer:
     """The compiled train and predict steps of one model on one mesh, and its state (params, rest, opt_state).
 
     `rest` is every non-parameter variable (BatchNorm statistics, the dropout RNG key and count). The state lives
-    replicated on the mesh; `step(batch)` advances it by one SGD step (the optimiser of `make_optimizer(max_steps,
-    base_lr=...)`) and returns the loss (a device scalar). `predict` runs eval mode in chunks of `predict_batch`;
-    with_optimizer=False builds a predict-only Trainer.
+    replicated on the mesh; `step(batch)` advances it by one step of `make_optimizer(max_steps,
+    base_lr=..., optimizer=..., warmup_steps=..., weight_decay=...)` and returns the loss (a device scalar).
+    `predict` runs eval mode in chunks of `predict_batch`; with_optimizer=False builds a predict-only Trainer.
     """
 
     def __init__(
@@ -119,6 +128,9 @@ class Trainer:
         *,
         max_steps: int = 1,
         base_lr: float = 0.01,
+        optimizer: str = "sgd",
+        warmup_steps: int = 0,
+        weight_decay: float = 1e-4,
         mesh: jax.sharding.Mesh | None = None,
         predict_batch: int = 8,
         with_optimizer: bool = True,
@@ -132,7 +144,9 @@ class Trainer:
         model.train()
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
         self.model_spec = ModelSpec(graphdef, eval_graphdef, model_name, model_config, mesh)
-        self.spec = StepSpec(self.model_spec, int(max_steps), float(base_lr))
+        self.spec = StepSpec(
+            self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay)
+        )
         n = mesh.devices.size
         self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
         # Evaluation needs no optimiser state (for the paper model, 340 MB of momentum).
@@ -340,8 +354,18 @@ def train(
         raise ValueError(f"steps must be >= 1, got {run.steps}")
 
     model, model_config = build_model(run.model, run.config, run.overrides, seed=run.seed)
-    schedule = poly_schedule(run.steps, base_lr=run.base_lr)
-    trainer = Trainer(model, run.model, model_config, max_steps=run.steps, base_lr=run.base_lr, mesh=mesh)
+    schedule = make_schedule(run.steps, base_lr=run.base_lr, warmup_steps=run.warmup_steps)
+    trainer = Trainer(
+        model,
+        run.model,
+        model_config,
+        max_steps=run.steps,
+        base_lr=run.base_lr,
+        optimizer=run.optimizer,
+        warmup_steps=run.warmup_steps,
+        weight_decay=run.weight_decay,
+        mesh=mesh,
+    )
     del model
 
     ckpt = Checkpointer(checkpoint_dir(workdir), max_to_keep=run.keep, save_every=run.checkpoint_every)
@@ -364,7 +388,9 @@ def train(
         f"{trainer.num_params():,} parameters) on ξ {band}[{run.xi_range[0]:g}, {run.xi_range[1]:g}], "
         f"data: {'built-in procedural scenes' if run.data is None else run.data}\n"
         f"  steps {start}→{run.steps}, batch {run.batch_size} over {n_dev} device(s) "
-        f"({jax.devices()[0].platform}), lr {run.base_lr} poly 0.9, checkpoints every {run.checkpoint_every} "
+        f"({jax.devices()[0].platform}), {run.optimizer} lr {run.base_lr:g}"
+        + (f" (warm-up {run.warmup_steps} steps)" if run.warmup_steps else "")
+        + f" poly 0.9, checkpoints every {run.checkpoint_every} "
         f"steps in {checkpoint_dir(workdir)}\n  log: {log.jsonl}"
     )
 

@@ -1,10 +1,13 @@
-"""The optimiser of the published trainer: SGD with momentum, coupled weight decay and a poly schedule (SPEC §7)."""
+"""Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule; SPEC §7) and AdamW for
+the quick CPU default (a deviation, see docs/training.md), both with an optional linear warm-up."""
 
 from __future__ import annotations
 
 import optax
 
-__all__ = ["make_optimizer", "poly_schedule"]
+__all__ = ["OPTIMIZERS", "make_optimizer", "make_schedule", "poly_schedule"]
+
+OPTIMIZERS = ("sgd", "adamw")
 
 
 def poly_schedule(max_steps: int, *, base_lr: float = 0.01, power: float = 0.9) -> optax.Schedule:
@@ -20,6 +23,24 @@ def poly_schedule(max_steps: int, *, base_lr: float = 0.01, power: float = 0.9) 
     )
 
 
+def make_schedule(
+    max_steps: int, *, base_lr: float = 0.01, power: float = 0.9, warmup_steps: int = 0
+) -> optax.Schedule:
+    """`poly_schedule`, or with warmup_steps > 0: lr rises linearly from base_lr / warmup_steps at step 0 to
+    base_lr at step warmup_steps, then decays as poly over the remaining max_steps − warmup_steps steps."""
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if not 0 <= warmup_steps < max_steps:
+        raise ValueError(f"warmup_steps must be in [0, max_steps = {max_steps}), got {warmup_steps}")
+    if warmup_steps == 0:
+        return poly_schedule(max_steps, base_lr=base_lr, power=power)
+    warm = optax.linear_schedule(base_lr / warmup_steps, base_lr, warmup_steps - 1)
+    decay = optax.polynomial_schedule(
+        init_value=base_lr, end_value=0.0, power=power, transition_steps=max_steps - warmup_steps + 1
+    )
+    return optax.join_schedules([warm, decay], [warmup_steps - 1])
+
+
 def make_optimizer(
     max_steps: int,
     *,
@@ -27,13 +48,22 @@ def make_optimizer(
     momentum: float = 0.9,
     weight_decay: float = 1e-4,
     power: float = 0.9,
+    optimizer: str = "sgd",
+    warmup_steps: int = 0,
 ) -> optax.GradientTransformation:
-    """PyTorch-equivalent SGD: d = g + weight_decay · w (before momentum); buf = momentum · buf + d; w -= lr · buf.
+    """The training optimiser over `make_schedule(max_steps, base_lr, power, warmup_steps)`.
 
+    "sgd" (the published one, PyTorch-equivalent): d = g + weight_decay · w (before momentum);
+    buf = momentum · buf + d; w -= lr · buf. "adamw": `optax.adamw` (b1 = 0.9, b2 = 0.999, eps = 1e-8) with
+    decoupled weight decay w -= lr · weight_decay · w; `momentum` is ignored.
     Weight decay applies to every parameter it is given (the published trainer decays all of them); BatchNorm
-    statistics are not parameters and must not be passed in. The schedule is `poly_schedule`.
+    statistics are not parameters and must not be passed in.
     """
-    schedule = poly_schedule(max_steps, base_lr=base_lr, power=power)
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {list(OPTIMIZERS)}")
+    schedule = make_schedule(max_steps, base_lr=base_lr, power=power, warmup_steps=warmup_steps)
+    if optimizer == "adamw":
+        return optax.adamw(schedule, weight_decay=weight_decay)
     return optax.chain(
         optax.add_decayed_weights(weight_decay),
         optax.sgd(schedule, momentum=momentum),

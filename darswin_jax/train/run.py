@@ -50,6 +50,9 @@ class RunConfig:
     batch_size: int = 8
     seed: int = 0
     base_lr: float = 0.01
+    optimizer: str = "sgd"  # "sgd" (published) or "adamw"
+    warmup_steps: int = 0  # linear warm-up before the poly decay (0: the published schedule)
+    weight_decay: float = 1e-4
     checkpoint_every: int = 100
     keep: int = 3
     log_every: int = 10
