@@ -142,8 +142,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--warmup-steps",
         type=_non_negative,
         default=None,
-        help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']} for tiny/small, "
-        "0 for --config paper)",
+        help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']} for tiny/small, at most "
+        "a tenth of --steps; 0 for --config paper)",
     )
     p.add_argument(
         "--augment",
@@ -208,7 +208,10 @@ def _train(args: argparse.Namespace) -> int:
     get_config(args.config, **overrides)  # validates the overrides before any work
     defaults = quick_defaults(args.config)
     steps = args.steps if args.steps is not None else defaults["steps"]
-    warmup = args.warmup_steps if args.warmup_steps is not None else defaults["warmup_steps"]
+    # The default warm-up is at most a tenth of the run (short test runs get none).
+    warmup = args.warmup_steps
+    if warmup is None:
+        warmup = defaults["warmup_steps"] if args.epochs is not None else min(defaults["warmup_steps"], steps // 10)
     if args.epochs is None and warmup >= steps:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
