@@ -113,9 +113,8 @@ def _captured_run(argv, monkeypatch, tmp_path):
 def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(monkeypatch, tmp_path):
     quick = _captured_run(["--xi-band", "medium"], monkeypatch, tmp_path)
     got = (quick.config, quick.optimizer, quick.base_lr, quick.warmup_steps, quick.steps)
-    assert got == ("tiny", "sgd", 0.05, 20, 400)
+    assert got == ("tiny", "sgd", 0.01, 0, 400)
     assert quick.loader_options["augment"] == "none" and quick.batch_size == 8
-    assert _captured_run(["--xi-band", "low", "--steps", "50"], monkeypatch, tmp_path).warmup_steps == 5
     paper = _captured_run(["--xi-band", "medium", "--config", "paper"], monkeypatch, tmp_path)
     assert (paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps) == ("sgd", 0.01, 0, 300)
     assert paper.loader_options["augment"] == "published"

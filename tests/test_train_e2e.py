@@ -64,9 +64,9 @@ def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     assert run.xi_range == (0.5, 0.7) and run.band == "medium" and run.steps == STEPS
     assert run.config == "tiny" and run.overrides == {"depths": [2, 2], "num_heads": [1, 1]}
     lr = [r["lr"] for r in rows if "lr" in r]
-    # The quick default: lr 0.05, SGD; an 8-step run gets no warm-up (at most a tenth of the steps).
-    assert (run.base_lr, run.optimizer, run.warmup_steps, run.loader_options["augment"]) == (0.05, "sgd", 0, "none")
-    np.testing.assert_allclose(lr[:3], [0.05, 0.05, 0.05 * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
+    # The quick default: the published SGD and schedule, no augmentation.
+    assert (run.base_lr, run.optimizer, run.warmup_steps, run.loader_options["augment"]) == (0.01, "sgd", 0, "none")
+    np.testing.assert_allclose(lr[:3], [0.01, 0.01, 0.01 * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
 
 
 def test_training_reduces_the_loss_on_a_fixed_batch(runs):

@@ -16,10 +16,9 @@ BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
 OPTIMIZERS = ("sgd", "adamw")
 AUGMENTS = ("published", "flip", "none")
-# The quick CPU default (tiny/small): measured in docs/training.md ("Why these defaults"). SGD at the published
-# lr 0.01 with augmentation hardly moves in a few hundred steps; 5x the lr after a short warm-up and no
-# augmentation train as far as AdamW does in the same time.
-QUICK = {"steps": 400, "lr": 0.05, "warmup_steps": 20, "augment": "none"}
+# The quick CPU default (tiny/small): measured in docs/training.md ("Why these defaults"). The published SGD and
+# schedule, 400 steps, without the rot90/flip/rotation augmentation (which holds a short run back).
+QUICK = {"steps": 400, "lr": 0.01, "warmup_steps": 0, "augment": "none"}
 # The published recipe (SPEC §7), the default for --config paper.
 PUBLISHED = {"steps": 300, "lr": 0.01, "warmup_steps": 0, "augment": "published"}
 
@@ -87,10 +86,10 @@ def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train.py",
         description="Train DarSwin-Unet for depth on fisheye images of one ξ band. With only --xi-band it trains "
-        "the tiny config on built-in procedural scenes for a few minutes on CPU (SGD at lr 0.05 after a 20-step "
-        "warm-up, no augmentation, 400 steps), writing runs/<model>-<band>-<time> "
-        "(runs/latest points at it); --config paper is the published model and recipe (lr 0.01, no warm-up, "
-        "published augmentation).",
+        "the tiny config on built-in procedural scenes for a few minutes on CPU (the published SGD and schedule, "
+        "no augmentation, 400 steps), writing runs/<model>-<band>-<time> "
+        "(runs/latest points at it); --config paper is the published model and recipe (with the published "
+        "augmentation).",
     )
     xi = p.add_mutually_exclusive_group()
     xi.add_argument(
@@ -123,7 +122,9 @@ def train_parser() -> argparse.ArgumentParser:
         help="fisheye render size before the resize to 64 px (default 512, as published)",
     )
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--steps", type=_positive(), help=f"training steps (default {QUICK['steps']})")
+    length.add_argument(
+        "--steps", type=_positive(), help=f"training steps (default {QUICK['steps']}; 300 for --config paper)"
+    )
     length.add_argument("--epochs", type=_positive(), help="training epochs over the training split")
     p.add_argument("--batch-size", type=_positive(), default=8, help="global batch size (default 8, the paper's)")
     p.add_argument(
@@ -136,14 +137,14 @@ def train_parser() -> argparse.ArgumentParser:
         "--lr",
         type=_positive(float),
         default=None,
-        help=f"base learning rate (default {QUICK['lr']:g} for tiny/small, the published 0.01 for --config paper)",
+        help=f"base learning rate (default {QUICK['lr']:g}, the published one)",
     )
     p.add_argument(
         "--warmup-steps",
         type=_non_negative,
         default=None,
-        help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']} for tiny/small, at most "
-        "a tenth of --steps; 0 for --config paper)",
+        help="linear warm-up steps before the poly decay (default 0, as published; a default warm-up is at "
+        "most a tenth of --steps)",
     )
     p.add_argument(
         "--augment",
