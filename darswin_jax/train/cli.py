@@ -186,7 +186,14 @@ def _train(args: argparse.Namespace) -> int:
     import jax
 
     from darswin_jax.train.loop import train
-    from darswin_jax.train.run import RunConfig, default_workdir, load_run_config, point_latest, resolve_workdir
+    from darswin_jax.train.run import (
+        MODELS,
+        RunConfig,
+        default_workdir,
+        load_run_config,
+        point_latest,
+        resolve_workdir,
+    )
 
     if args.distributed:
         jax.distributed.initialize()
@@ -207,6 +214,8 @@ def _train(args: argparse.Namespace) -> int:
     xi_range = resolve_xi_range(args.xi_band, args.xi_range)
     overrides = parse_overrides(args.overrides)
     get_config(args.config, **overrides)  # validates the overrides before any work
+    if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
+        raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
     defaults = quick_defaults(args.config)
     steps = args.steps if args.steps is not None else defaults["steps"]
     # The default warm-up is at most a tenth of the run (short test runs get none).
