@@ -258,6 +258,18 @@ def _top_k(d2, idx, k):
     return -neg, jnp.take_along_axis(idx.reshape(idx.shape[0], -1), sel, axis=1).astype(jnp.int32)
 
 
+def _check_table_args(name: str, xi, k, image_size, fov_deg) -> int:
+    """Validate the arguments shared by `knn_table` and `knn_table_host`; → k as an int."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 1:
+        raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
+    if jnp.ndim(xi) != 0:
+        raise ValueError(f"{name} takes one lens: xi must be a scalar, got shape {jnp.shape(xi)}; vmap over a batch")
+    lens.check_lens(xi, fov_deg)  # concrete values only; under jit the caller owns the range
+    return int(k)
+
+
 def knn_table(
     xi,
     *,
@@ -279,14 +291,7 @@ def knn_table(
     (table, d2), d2 (S², k) float32 the squared distances in the published model's normalised units
     ((px / (S/2))²). Pure jnp: jit with ξ traced, ``jax.vmap`` over a batch of ξ.
     """
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise ValueError(f"k must be a positive integer, got {k!r}")
-    k = int(k)
-    if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 1:
-        raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
-    if jnp.ndim(xi) != 0:
-        raise ValueError(f"knn_table takes one lens: xi must be a scalar, got shape {jnp.shape(xi)}; vmap over a batch")
-    lens.check_lens(xi, fov_deg)  # concrete values only; under jit the caller owns the range
+    k = _check_table_args("knn_table", xi, k, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     idx, d2 = _knn_table(
         xi, k, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
@@ -363,10 +368,7 @@ def knn_table_host(
     **ring_options,
 ):
     """``knn_table`` computed on the host with numpy (ξ a Python or numpy scalar): a numpy (S², k) int32 table."""
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise ValueError(f"k must be a positive integer, got {k!r}")
-    if np.ndim(xi) != 0:
-        raise ValueError(f"knn_table_host takes one lens: xi must be a scalar, got shape {np.shape(xi)}")
+    k = _check_table_args("knn_table_host", xi, k, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     radii = np.asarray(
         sampling.ring_radii(

@@ -287,3 +287,15 @@ def test_host_matches_jax(golden_dir):
     np.testing.assert_allclose(d2, golden["d2_xi0p500"], rtol=0, atol=1e-6)
     same = (np.sort(idx, 1) == np.sort(np.asarray(knn.knn_table(0.5)), 1)).all(1)
     assert same.mean() > 0.99
+
+
+@pytest.mark.parametrize("fn", [knn.knn_table, knn.knn_table_host])
+def test_table_argument_errors_are_the_same_on_host_and_device(fn):
+    with pytest.raises(ValueError, match="k must be a positive integer"):
+        fn(0.5, k=0)
+    with pytest.raises(ValueError, match="image_size must be a positive integer"):
+        fn(0.5, image_size=0)
+    with pytest.raises(ValueError, match="must be a scalar"):
+        fn(np.array([0.1, 0.2]))
+    with pytest.raises(ValueError, match="xi must be >= 0"):
+        fn(-0.3)
