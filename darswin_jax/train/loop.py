@@ -400,11 +400,11 @@ def train(
     interrupted = False
     bar = Progress(run.steps, desc="train", unit="step", initial=start, disable=not progress)
     t_log, n_log, t0 = time.perf_counter(), 0, time.perf_counter()
+    lr = float(schedule(start))
     batches: Iterator[dict[str, np.ndarray]] = iter(loader)
     try:
         with _StopOnSignal() as stop:
             while step < run.steps and stop.received is None:
-                lr = float(schedule(step))
                 loss = trainer.step(next(batches))
                 step += 1
                 n_log += 1
@@ -413,6 +413,7 @@ def train(
                     last_loss = float(loss)  # host sync only at log steps
                     if not math.isfinite(last_loss):
                         raise FloatingPointError(f"loss is {last_loss} at step {step}; stopping")
+                    lr = float(schedule(step - 1))  # the rate the step just taken used; read only when logged
                     now = time.perf_counter()
                     ips = n_log * run.batch_size / max(now - t_log, 1e-9)
                     t_log, n_log = now, 0
