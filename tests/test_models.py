@@ -162,8 +162,14 @@ def test_dropping_constant_bias_tables_is_exact(stage):
 def _reference_shifted_block(stage, x, geo, theta_max, golden_mask):
     """Second implementation of a shifted block: full published roll, published mask, all bias terms."""
     p = jax.tree.map(lambda a: a[1], stage.block_params())
+    return _reference_block(p, x, geo, theta_max, golden_mask)
+
+
+def _reference_block(p, x, geo, theta_max, mask=None, dead=True):
+    """A Swin block in plain jnp (autodiff everywhere): shifted with the full published roll when `mask` is given,
+    with the softmax-invariant bias terms unless dead=False."""
     b, length, c = x.shape
-    (hh, ww), (wh, wwin), (sh, sw) = geo.grid, geo.window, geo.shift
+    (hh, ww), (wh, wwin), (sh, sw) = geo.grid, geo.window, geo.shift if mask is not None else (0, 0)
     heads, hd = geo.heads, c // geo.heads
     ln = lambda v, s, o: (v - v.mean(-1, keepdims=True)) / jnp.sqrt(v.var(-1, keepdims=True) + 1e-5) * s + o  # noqa: E731
     h = ln(x, p["norm1_scale"], p["norm1_bias"]).reshape(b, hh, ww, c)
@@ -171,8 +177,10 @@ def _reference_shifted_block(stage, x, geo, theta_max, golden_mask):
     win = h.reshape(b, hh // wh, wh, ww // wwin, wwin, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, -1, wh * wwin, c)
     qkv = (win @ p["qkv_kernel"] + p["qkv_bias"]).reshape(*win.shape[:3], 3, heads, hd)
     q, k, v = (jnp.moveaxis(qkv[..., i, :, :], -2, 2) for i in range(3))  # [B, nW, heads, T, hd]
-    bias = swin.relative_bias_tables(p, geo, radius_cuts=16, theta_max=theta_max, dead=True)
-    logits = q @ jnp.swapaxes(k, -1, -2) / np.sqrt(hd) + bias + jnp.asarray(golden_mask)[None, :, None]
+    bias = swin.relative_bias_tables(p, geo, radius_cuts=16, theta_max=theta_max, dead=dead)
+    logits = q @ jnp.swapaxes(k, -1, -2) / np.sqrt(hd) + bias
+    if mask is not None:
+        logits = logits + jnp.asarray(mask)[None, :, None]
     out = jnp.moveaxis(jax.nn.softmax(logits) @ v, 2, -2).reshape(*win.shape[:3], c)
     out = out @ p["proj_kernel"] + p["proj_bias"]
     out = out.reshape(b, hh // wh, ww // wwin, wh, wwin, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hh, ww, c)
@@ -200,6 +208,75 @@ def test_shifted_block_matches_full_roll_reference(stage, golden):
     ours = jax.jit(lambda x: module.block(x, 1))(x)
     ref = jax.jit(lambda x: _reference_shifted_block(module, x, geo, cfg.theta_max, golden_mask))(x)
     np.testing.assert_allclose(ours, ref, atol=2e-5)
+
+
+@pytest.mark.parametrize("stage", [0, 2, 3])
+def test_stage_scan_gradients_match_plain_autodiff(stage):
+    """The scanned stage (parity-selected shift, fused LayerNorm/MLP VJPs, matmul parameter sums) against
+    plain-jnp blocks differentiated by JAX: outputs and the gradients of the input and every stacked parameter."""
+    cfg = models.get_config("small")
+    geo = stage_geometry(cfg, stage)
+    module = swin.SwinStage(
+        geo, 4, mlp_ratio=4.0, qkv_bias=True, drop_rates=(0.0,) * 4, layernorm_eps=1e-5, radius_cuts=16,
+        theta_max=cfg.theta_max, rngs=nnx.Rngs(stage),
+    )  # fmt: skip
+    keys = iter(jax.random.split(jax.random.key(stage), 32))
+    for name in swin._BLOCK_PARAMS:  # random values everywhere (norm scales and biases too)
+        var = getattr(module, name)
+        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.1
+    x = jax.random.normal(next(keys), (2, geo.grid[0] * geo.grid[1], geo.dim))
+    w = jax.random.normal(next(keys), x.shape)
+    graphdef, params = nnx.split(module)
+    mask = swin.shift_window_mask(geo)
+
+    def ours(params, x):
+        return jnp.sum(nnx.merge(graphdef, params)(x) * w)
+
+    def reference(params, x):
+        stacked = nnx.merge(graphdef, params).block_params()
+        for i in range(4):
+            p = jax.tree.map(lambda a, i=i: a[i], stacked)
+            # dead=False: the dead tables' exact zero gradient (their float noise is checked elsewhere)
+            x = _reference_block(p, x, geo, cfg.theta_max, mask if i % 2 else None, dead=False)
+        return jnp.sum(x * w)
+
+    (v1, g1), (v2, g2) = (jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(params, x) for f in (ours, reference))
+    np.testing.assert_allclose(v1, v2, rtol=1e-5)
+    flat1 = dict(jax.tree_util.tree_leaves_with_path(g1))
+    flat2 = dict(jax.tree_util.tree_leaves_with_path(g2))
+    assert flat1.keys() == flat2.keys()
+    for key in flat1:
+        ref = np.asarray(flat2[key])
+        scale = max(float(np.abs(ref).max()), 1.0)
+        np.testing.assert_allclose(flat1[key], ref, atol=2e-5 * scale, err_msg=jax.tree_util.keystr(key))
+
+
+def test_fused_linear_layernorm_mlp_gradients_equal_autodiff():
+    from darswin_jax.models.layers import linear, ln_linear, ln_mlp
+
+    keys = iter(jax.random.split(jax.random.key(0), 16))
+    x = jax.random.normal(next(keys), (3, 5, 24)) * 2 + 1
+    s, b = 1 + 0.1 * jax.random.normal(next(keys), (24,)), 0.1 * jax.random.normal(next(keys), (24,))
+    k1, b1 = jax.random.normal(next(keys), (24, 40)) * 0.2, jax.random.normal(next(keys), (40,))
+    k2, b2 = jax.random.normal(next(keys), (40, 24)) * 0.2, jax.random.normal(next(keys), (24,))
+    ln = lambda v, s, o: (v - v.mean(-1, keepdims=True)) / jnp.sqrt(v.var(-1, keepdims=True) + 1e-5) * s + o  # noqa: E731
+    cases = [
+        (lambda x, k, c: linear(x, k, c), lambda x, k, c: x @ k + c, (x, k1, b1)),
+        (lambda x, s, b, k, c: ln_linear(x, s, b, k, c, 1e-5), lambda x, s, b, k, c: ln(x, s, b) @ k + c,
+         (x, s, b, k1, b1)),
+        (lambda *a: ln_mlp(*a, 1e-5),
+         lambda x, s, b, k1, b1, k2, b2: jax.nn.gelu(ln(x, s, b) @ k1 + b1, approximate=False) @ k2 + b2,
+         (x, s, b, k1, b1, k2, b2)),
+    ]  # fmt: skip
+    for fused, plain, args in cases:
+        out = fused(*args)
+        np.testing.assert_allclose(out, plain(*args), rtol=1e-5, atol=1e-5)
+        w = jax.random.normal(next(keys), out.shape)
+        argnums = tuple(range(len(args)))
+        ours = jax.grad(lambda *a: jnp.sum(jnp.sin(fused(*a)) * w), argnums)(*args)
+        ref = jax.grad(lambda *a: jnp.sum(jnp.sin(plain(*a)) * w), argnums)(*args)
+        for a, r in zip(ours, ref, strict=True):
+            np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4)
 
 
 # ---------------------------------------------------------------------------------------------------------------

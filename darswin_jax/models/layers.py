@@ -20,6 +20,9 @@ __all__ = [
     "gelu",
     "kaiming_normal",
     "layer_norm",
+    "linear",
+    "ln_linear",
+    "ln_mlp",
     "trunc_normal",
 ]
 
@@ -86,6 +89,119 @@ def _gelu_bwd(x, dy):
 
 
 gelu.defvjp(_gelu_fwd, _gelu_bwd)
+
+
+# Fused transformer pieces with hand-written VJPs. They compute exactly what the plain expressions compute; the
+# backward passes are written so that XLA:CPU runs them fast and a scan over blocks saves little:
+# - parameter gradients summed over tokens are matmuls (a ones-row, or xᵀ·dy), never reductions that XLA:CPU
+#   fuses into the scan's gradient stacking as slow strided loops;
+# - LayerNorm outputs and the GELU output are recomputed from the block's input and the pre-activation instead
+#   of being saved (the residuals per token drop from ~15.5·C to ~10.5·C floats in a Swin block).
+
+
+def _rows(a: jax.Array) -> jax.Array:
+    return a.reshape(-1, a.shape[-1])
+
+
+def _colsum(a: jax.Array) -> jax.Array:
+    """Sum over every axis but the last, as a matmul with a ones row."""
+    a = _rows(a)
+    return (jnp.ones((1, a.shape[0]), a.dtype) @ a)[0]
+
+
+def _wgrad(x: jax.Array, dy: jax.Array) -> jax.Array:
+    """Kernel gradient xᵀ·dy over every axis but the last: (..., din), (..., dout) → (din, dout)."""
+    return jax.lax.dot_general(_rows(x), _rows(dy), (((0,), (0,)), ((), ())))
+
+
+def _ln_stats(x, eps):
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    centred = x - mean
+    rstd = jax.lax.rsqrt(jnp.mean(centred * centred, axis=-1, keepdims=True) + eps)
+    return centred * rstd, mean, rstd
+
+
+def _ln_input_grad(dxhat, normed, rstd, scale):
+    """LayerNorm backward: gradients of x, scale and bias from the gradient of its output."""
+    g = dxhat * scale
+    dx = rstd * (g - jnp.mean(g, axis=-1, keepdims=True) - normed * jnp.mean(g * normed, axis=-1, keepdims=True))
+    return dx, _colsum(dxhat * normed), _colsum(dxhat)
+
+
+@jax.custom_vjp
+def linear(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """x @ kernel + bias over the last axis; kernel (din, dout), bias (dout,)."""
+    return x @ kernel + bias
+
+
+def _linear_fwd(x, kernel, bias):
+    return linear(x, kernel, bias), (x, kernel)
+
+
+def _linear_bwd(res, dy):
+    x, kernel = res
+    return dy @ kernel.T, _wgrad(x, dy), _colsum(dy)
+
+
+linear.defvjp(_linear_fwd, _linear_bwd)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5,))
+def ln_linear(x, scale, bias, kernel, kernel_bias, eps: float):
+    """layer_norm(x, scale, bias, eps) @ kernel + kernel_bias; saves x and two per-token statistics only."""
+    normed, _, _ = _ln_stats(x, eps)
+    return (normed * scale + bias) @ kernel + kernel_bias
+
+
+def _ln_linear_fwd(x, scale, bias, kernel, kernel_bias, eps):
+    normed, mean, rstd = _ln_stats(x, eps)
+    y = (normed * scale + bias) @ kernel + kernel_bias
+    return y, (x, mean, rstd, scale, bias, kernel)
+
+
+def _ln_linear_bwd(eps, res, dy):
+    x, mean, rstd, scale, bias, kernel = res
+    normed = (x - mean) * rstd
+    dxhat = dy @ kernel.T
+    dx, dscale, dbias = _ln_input_grad(dxhat, normed, rstd, scale)
+    return dx, dscale, dbias, _wgrad(normed * scale + bias, dy), _colsum(dy)
+
+
+ln_linear.defvjp(_ln_linear_fwd, _ln_linear_bwd)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(7,))
+def ln_mlp(x, scale, bias, kernel1, bias1, kernel2, bias2, eps: float):
+    """The Swin MLP branch: gelu(layer_norm(x) @ kernel1 + bias1) @ kernel2 + bias2 (exact GELU).
+
+    Saves x, two per-token statistics and the pre-activation; the normalised input and the GELU output are
+    recomputed in the backward pass.
+    """
+    normed, _, _ = _ln_stats(x, eps)
+    h = (normed * scale + bias) @ kernel1 + bias1
+    return jax.nn.gelu(h, approximate=False) @ kernel2 + bias2
+
+
+def _ln_mlp_fwd(x, scale, bias, kernel1, bias1, kernel2, bias2, eps):
+    normed, mean, rstd = _ln_stats(x, eps)
+    h = (normed * scale + bias) @ kernel1 + bias1
+    y = jax.nn.gelu(h, approximate=False) @ kernel2 + bias2
+    return y, (x, mean, rstd, h, scale, bias, kernel1, kernel2)
+
+
+def _ln_mlp_bwd(eps, res, dy):
+    x, mean, rstd, h, scale, bias, kernel1, kernel2 = res
+    cdf = 0.5 * (1.0 + jax.lax.erf(h * (1.0 / math.sqrt(2.0))))
+    pdf = jnp.exp(-0.5 * h * h) * (1.0 / math.sqrt(2.0 * math.pi))
+    dkernel2 = _wgrad(h * cdf, dy)
+    dh = (dy @ kernel2.T) * (cdf + h * pdf)
+    normed = (x - mean) * rstd
+    dkernel1 = _wgrad(normed * scale + bias, dh)
+    dx, dscale, dbias = _ln_input_grad(dh @ kernel1.T, normed, rstd, scale)
+    return dx, dscale, dbias, dkernel1, _colsum(dh), dkernel2, _colsum(dy)
+
+
+ln_mlp.defvjp(_ln_mlp_fwd, _ln_mlp_bwd)
 
 
 def drop_path(x: jax.Array, rate: jax.Array | float, key: jax.Array) -> jax.Array:

@@ -3,7 +3,11 @@
 Token grids are (radial, azimuth) = (H, W), tokens flattened radial-major (index p·W + q), channels last.
 
 A stage's blocks are identical in shape, so their parameters are stacked along a leading block axis and the
-stage runs as one `jax.lax.scan` over (unshifted, shifted) pairs: one compiled body per stage whatever its depth.
+stage runs as one `jax.lax.scan` over its blocks: one compiled body per stage whatever its depth. The body takes
+the block's parity as an input and applies the shifted block's roll and mask by selection, so the scan consumes
+the stacked parameters exactly as stored: autodiff then reads them directly in the backward pass instead of
+saving a per-block copy of every weight (about 380 MB for the paper model at batch 8), and the gradients come out
+already stacked.
 
 Work the published model does that changes nothing is skipped here (each skip is exact):
 - a relative-bias table whose window extent is 1 on its axis is constant per head inside every window, so
@@ -21,7 +25,7 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax.models.config import StageGeometry
-from darswin_jax.models.layers import drop_path, gelu, layer_norm, trunc_normal
+from darswin_jax.models.layers import drop_path, layer_norm, linear, ln_linear, ln_mlp, trunc_normal
 
 __all__ = [
     "PatchExpanding",
@@ -207,39 +211,42 @@ class SwinStage(nnx.Module):
                 out[name] = var[...]
         return out
 
-    def _attention(self, h: jax.Array, p: dict, shifted: bool, bias: jax.Array) -> jax.Array:
+    def _attention(self, x: jax.Array, p: dict, shifted, bias: jax.Array) -> jax.Array:
+        """LayerNorm + window attention of x (B, H·W, C); `shifted` is a Python bool or a traced boolean.
+
+        The qkv and output projections act per token, so they run on the token grid (before the roll and window
+        partition, after the merge and roll back), where the fused LayerNorm + matmul applies.
+        """
         geo = self.geo
         heads, c = geo.heads, geo.dim
         hd = c // heads
-        shift = executed_shift(geo) if shifted else (0, 0)
-        h = _roll(h, geo.grid, shift, -1)
-        w = _partition(h, geo.grid, geo.window)  # [B, nW, T, C]
-        b, nw, t, _ = w.shape
-        qkv = w @ p["qkv_kernel"]
-        if "qkv_bias" in p:
-            qkv = qkv + p["qkv_bias"]
+        shift = executed_shift(geo)
+        qkv_bias = p["qkv_bias"] if "qkv_bias" in p else jnp.zeros((3 * c,), x.dtype)
+        qkv = ln_linear(x, p["norm1_scale"], p["norm1_bias"], p["qkv_kernel"], qkv_bias, self.eps)
+        qkv = _partition(_select_roll(qkv, geo.grid, shift, -1, shifted), geo.grid, geo.window)  # [B, nW, T, 3C]
+        b, nw, t, _ = qkv.shape
         qkv = qkv.reshape(b, nw, t, 3, heads, hd)
         q, k, v = qkv[..., 0, :, :] * (hd**-0.5), qkv[..., 1, :, :], qkv[..., 2, :, :]
         logits = jnp.einsum("bwthd,bwshd->bwhts", q, k) + bias
-        if shifted:
-            mask = shift_window_mask(geo, executed=shift)
-            if mask.any():
-                logits = logits + jnp.asarray(mask)[None, :, None]
+        mask = shift_window_mask(geo, executed=shift)
+        if mask.any() and shifted is not False:
+            mask = jnp.asarray(mask)[None, :, None]
+            logits = logits + (mask if shifted is True else jnp.where(shifted, mask, 0.0))
         attn = jax.nn.softmax(logits, axis=-1)
         out = jnp.einsum("bwhts,bwshd->bwthd", attn, v).reshape(b, nw, t, c)
-        out = out @ p["proj_kernel"] + p["proj_bias"]
-        out = _merge(out, geo.grid, geo.window)
-        return _roll(out, geo.grid, shift, +1)
+        out = _select_roll(_merge(out, geo.grid, geo.window), geo.grid, shift, +1, shifted)
+        return linear(out, p["proj_kernel"], p["proj_bias"])
 
-    def _block(self, x, p, shifted: bool, rate, key):
+    def _block(self, x, p, shifted, rate, key):
         bias = relative_bias_tables(p, self.geo, radius_cuts=self.radius_cuts, theta_max=self.theta_max)
-        h = layer_norm(x, p["norm1_scale"], p["norm1_bias"], self.eps)
-        h = self._attention(h, p, shifted, bias)
+        h = self._attention(x, p, shifted, bias)
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 0))
         x = x + h
-        h = layer_norm(x, p["norm2_scale"], p["norm2_bias"], self.eps)
-        h = gelu(h @ p["fc1_kernel"] + p["fc1_bias"]) @ p["fc2_kernel"] + p["fc2_bias"]
+        h = ln_mlp(
+            x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], p["fc2_kernel"], p["fc2_bias"],
+            self.eps,
+        )  # fmt: skip
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 1))
         return x + h
@@ -251,22 +258,27 @@ class SwinStage(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         params = self.block_params()
-        pairs = jax.tree.map(lambda a: a.reshape(self.depth // 2, 2, *a.shape[1:]), params)
-        rates = jnp.asarray(self.drop_rates, jnp.float32).reshape(-1, 2)
+        rates = jnp.asarray(self.drop_rates, jnp.float32)
+        shifted = jnp.arange(self.depth) % 2 == 1
         stochastic = not self.deterministic and self.rngs is not None
-        keys = jax.random.split(self.rngs(), self.depth).reshape(self.depth // 2, 2) if stochastic else None
+        keys = jax.random.split(self.rngs(), self.depth) if stochastic else None
 
         def body(x, xs):
-            p, r, k = xs
-            for j in range(2):
-                pj = jax.tree.map(lambda a, j=j: a[j], p)
-                x = self._block(x, pj, shifted=bool(j), rate=r[j], key=None if k is None else k[j])
-            return x, None
+            p, s, r, k = xs
+            return self._block(x, p, shifted=s, rate=r, key=k), None
 
         if self.remat:
             body = jax.checkpoint(body)
-        x, _ = jax.lax.scan(body, x, (pairs, rates, keys))
+        x, _ = jax.lax.scan(body, x, (params, shifted, rates, keys))
         return x
+
+
+def _select_roll(x: jax.Array, grid, shift, sign: int, shifted) -> jax.Array:
+    """`_roll` when `shifted` (a Python bool, or a traced boolean selecting between the rolled and plain grid)."""
+    if shifted is False or shift == (0, 0):
+        return x
+    rolled = _roll(x, grid, shift, sign)
+    return rolled if shifted is True else jnp.where(shifted, rolled, x)
 
 
 class PatchMerging(nnx.Module):
