@@ -251,6 +251,37 @@ def test_stage_scan_gradients_match_plain_autodiff(stage):
         np.testing.assert_allclose(flat1[key], ref, atol=2e-5 * scale, err_msg=jax.tree_util.keystr(key))
 
 
+def test_batchnorm_relu_softmax_vjps_equal_autodiff():
+    from darswin_jax.models.layers import batch_norm_train, relu, softmax
+
+    keys = iter(jax.random.split(jax.random.key(1), 8))
+    x = jax.random.normal(next(keys), (2, 6, 5, 12)) * 3 + 0.5
+    s, b = 1 + 0.2 * jax.random.normal(next(keys), (12,)), 0.3 * jax.random.normal(next(keys), (12,))
+
+    def plain_bn(x, s, b, eps, use_relu):
+        mean = x.mean((0, 1, 2))
+        y = (x - mean) / jnp.sqrt(jnp.square(x - mean).mean((0, 1, 2)) + eps) * s + b
+        return jnp.maximum(y, 0) if use_relu else y
+
+    for eps, use_relu in ((1e-5, False), (1e-5, True), (12.0, True)):  # 12 = the published eps (= channels)
+        fused = lambda x, s, b: batch_norm_train(x, s, b, eps, use_relu)[0]  # noqa: B023, E731
+        plain = lambda x, s, b: plain_bn(x, s, b, eps, use_relu)  # noqa: B023, E731
+        y, mean, var = batch_norm_train(x, s, b, eps, use_relu)
+        np.testing.assert_allclose(y, plain(x, s, b), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(mean, x.mean((0, 1, 2)), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(var, x.var((0, 1, 2)), rtol=1e-5)
+        w = jax.random.normal(next(keys), x.shape)
+        ours = jax.grad(lambda *a: jnp.sum(jnp.sin(fused(*a)) * w), (0, 1, 2))(x, s, b)
+        ref = jax.grad(lambda *a: jnp.sum(jnp.sin(plain(*a)) * w), (0, 1, 2))(x, s, b)
+        for a, r in zip(ours, ref, strict=True):
+            np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4)
+    w = jax.random.normal(next(keys), x.shape)
+    for fused, plain in ((relu, jax.nn.relu), (softmax, lambda v: jax.nn.softmax(v, axis=-1))):
+        np.testing.assert_allclose(fused(x), plain(x), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(jax.grad(lambda v: jnp.sum(jnp.sin(fused(v)) * w))(x),  # noqa: B023
+                                   jax.grad(lambda v: jnp.sum(jnp.sin(plain(v)) * w))(x), rtol=1e-5, atol=1e-6)  # noqa: B023
+
+
 def test_fused_linear_layernorm_mlp_gradients_equal_autodiff():
     from darswin_jax.models.layers import linear, ln_linear, ln_mlp
 

@@ -18,7 +18,7 @@ from flax import nnx
 
 from darswin_jax import lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.layers import BatchNorm, conv_uniform, kaiming_normal, layer_norm, trunc_normal
+from darswin_jax.models.layers import BatchNorm, conv_uniform, kaiming_normal, layer_norm, relu, trunc_normal
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
 __all__ = [
@@ -346,9 +346,9 @@ class ResidualHead(nnx.Module):
         self.final = nnx.Param(conv_uniform(rngs.params(), (c, 1), c))
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        h = jax.nn.relu(_conv3x3(x, self.conv0_kernel[...], self.conv0_bias[...]))
-        h = jax.nn.relu(self.bn0(_conv3x3(h, self.conv1_kernel[...], self.conv1_bias[...])))
-        h = jax.nn.relu(self.bn1(_conv3x3(h, self.conv2_kernel[...], self.conv2_bias[...])))
+        h = relu(_conv3x3(x, self.conv0_kernel[...], self.conv0_bias[...]))
+        h = self.bn0(_conv3x3(h, self.conv1_kernel[...], self.conv1_bias[...]), relu=True)
+        h = self.bn1(_conv3x3(h, self.conv2_kernel[...], self.conv2_bias[...]), relu=True)
         y = x + _conv3x3(h, self.conv3_kernel[...], self.conv3_bias[...])
         return (y @ self.final[...])[..., 0]
 

@@ -15,6 +15,7 @@ from flax import nnx
 
 __all__ = [
     "BatchNorm",
+    "batch_norm_train",
     "conv_uniform",
     "drop_path",
     "gelu",
@@ -23,6 +24,8 @@ __all__ = [
     "linear",
     "ln_linear",
     "ln_mlp",
+    "relu",
+    "softmax",
     "trunc_normal",
 ]
 
@@ -207,11 +210,30 @@ ln_mlp.defvjp(_ln_mlp_fwd, _ln_mlp_bwd)
 def drop_path(x: jax.Array, rate: jax.Array | float, key: jax.Array) -> jax.Array:
     """Stochastic depth per sample (timm DropPath): zero a sample's branch with probability `rate`, else / (1 − rate).
 
-    x (B, ...) is the residual branch; `rate` may be traced (scan over blocks with different rates).
+    x (B, ...) is the residual branch; `rate` may be traced (scan over blocks with different rates). Written as a
+    per-sample scale, so its gradient needs only that (B, 1, ...) scale (a `where` would save full-size masks).
     """
     keep = 1.0 - rate
     mask = jax.random.bernoulli(key, keep, (x.shape[0],) + (1,) * (x.ndim - 1))
-    return jnp.where(mask, x / keep, jnp.zeros_like(x))
+    return x * (mask.astype(x.dtype) / keep)
+
+
+@jax.custom_vjp
+def softmax(x: jax.Array) -> jax.Array:
+    """Softmax over the last axis (as jax.nn.softmax); its VJP saves the output only (autodiff saves two)."""
+    return jax.nn.softmax(x, axis=-1)
+
+
+def _softmax_fwd(x):
+    y = jax.nn.softmax(x, axis=-1)
+    return y, y
+
+
+def _softmax_bwd(y, dy):
+    return (y * (dy - jnp.sum(dy * y, axis=-1, keepdims=True)),)
+
+
+softmax.defvjp(_softmax_fwd, _softmax_bwd)
 
 
 class BatchNorm(nnx.Module):
@@ -231,16 +253,71 @@ class BatchNorm(nnx.Module):
         self.mean = nnx.BatchStat(jnp.zeros((features,), jnp.float32))
         self.var = nnx.BatchStat(jnp.ones((features,), jnp.float32))
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, *, relu: bool = False) -> jax.Array:
+        """Normalise x (..., C); with relu=True the ReLU that follows is fused in (one saved tensor, not five)."""
         if self.use_running_average:
-            mean, var = self.mean[...], self.var[...]
-        else:
-            axes = tuple(range(x.ndim - 1))
-            mean = jnp.mean(x, axis=axes)
-            var = jnp.mean(jnp.square(x - mean), axis=axes)
-            count = math.prod(x.shape[:-1])
-            unbiased = var * (count / max(count - 1, 1))
-            m = self.momentum
-            self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
-            self.var[...] = (1 - m) * self.var[...] + m * jax.lax.stop_gradient(unbiased)
-        return (x - mean) * jax.lax.rsqrt(var + self.eps) * self.scale[...] + self.bias[...]
+            y = (x - self.mean[...]) * jax.lax.rsqrt(self.var[...] + self.eps) * self.scale[...] + self.bias[...]
+            return jax.nn.relu(y) if relu else y
+        y, mean, var = batch_norm_train(x, self.scale[...], self.bias[...], self.eps, relu)
+        count = math.prod(x.shape[:-1])
+        unbiased = jax.lax.stop_gradient(var) * (count / max(count - 1, 1))
+        m = self.momentum
+        self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
+        self.var[...] = (1 - m) * self.var[...] + m * unbiased
+        return y
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def batch_norm_train(x, scale, bias, eps: float, relu: bool):
+    """Training-mode BatchNorm over all but the last axis (biased batch variance), optionally followed by ReLU.
+
+    → (y, batch mean, batch variance); the statistics are for the running averages and carry no gradient.
+    The VJP saves x and the two statistics, and recomputes the normalised input and the ReLU mask.
+    """
+    return _batch_norm_train_fwd(x, scale, bias, eps, relu)[0]
+
+
+def _batch_norm_train_fwd(x, scale, bias, eps, relu):
+    rows = _rows(x)
+    inv = 1.0 / rows.shape[0]
+    mean = _colsum(rows) * inv
+    var = _colsum(jnp.square(rows - mean)) * inv
+    rstd = jax.lax.rsqrt(var + eps)
+    y = (x - mean) * rstd * scale + bias
+    if relu:
+        y = jnp.maximum(y, 0.0)
+    return (y, mean, var), (x, mean, rstd, scale, bias)
+
+
+def _batch_norm_train_bwd(eps, relu, res, cts):
+    x, mean, rstd, scale, bias = res
+    dy = cts[0]  # the statistics' cotangents are ignored: they only feed the running averages
+    normed = (x - mean) * rstd
+    if relu:
+        dy = jnp.where(normed * scale + bias > 0, dy, 0.0)
+    rows_dy, rows_n = _rows(dy), _rows(normed)
+    inv = 1.0 / rows_dy.shape[0]
+    dscale, dbias = _colsum(rows_dy * rows_n), _colsum(rows_dy)
+    dx = rstd * scale * (dy - dbias * inv - normed * (dscale * inv))
+    return dx, dscale, dbias
+
+
+batch_norm_train.defvjp(_batch_norm_train_fwd, _batch_norm_train_bwd)
+
+
+@jax.custom_vjp
+def relu(x: jax.Array) -> jax.Array:
+    """max(x, 0); its VJP saves the output only (the mask is output > 0)."""
+    return jnp.maximum(x, 0.0)
+
+
+def _relu_fwd(x):
+    y = jnp.maximum(x, 0.0)
+    return y, y
+
+
+def _relu_bwd(y, dy):
+    return (jnp.where(y > 0, dy, 0.0),)
+
+
+relu.defvjp(_relu_fwd, _relu_bwd)

@@ -25,7 +25,7 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax.models.config import StageGeometry
-from darswin_jax.models.layers import drop_path, layer_norm, linear, ln_linear, ln_mlp, trunc_normal
+from darswin_jax.models.layers import drop_path, layer_norm, linear, ln_linear, ln_mlp, softmax, trunc_normal
 
 __all__ = [
     "PatchExpanding",
@@ -231,8 +231,8 @@ class SwinStage(nnx.Module):
         mask = shift_window_mask(geo, executed=shift)
         if mask.any() and shifted is not False:
             mask = jnp.asarray(mask)[None, :, None]
-            logits = logits + (mask if shifted is True else jnp.where(shifted, mask, 0.0))
-        attn = jax.nn.softmax(logits, axis=-1)
+            logits = logits + (mask if shifted is True else jax.lax.select_n(shifted, jnp.zeros_like(mask), mask))
+        attn = softmax(logits)
         out = jnp.einsum("bwhts,bwshd->bwthd", attn, v).reshape(b, nw, t, c)
         out = _select_roll(_merge(out, geo.grid, geo.window), geo.grid, shift, +1, shifted)
         return linear(out, p["proj_kernel"], p["proj_bias"])
@@ -278,7 +278,7 @@ def _select_roll(x: jax.Array, grid, shift, sign: int, shifted) -> jax.Array:
     if shifted is False or shift == (0, 0):
         return x
     rolled = _roll(x, grid, shift, sign)
-    return rolled if shifted is True else jnp.where(shifted, rolled, x)
+    return rolled if shifted is True else jax.lax.select_n(shifted, x, rolled)  # a scalar predicate: nothing saved
 
 
 class PatchMerging(nnx.Module):
