@@ -5,7 +5,8 @@
 
 Keys: forward_b1_ms, forward_b8_ms (eval mode, jitted, k-NN tables given), train_step_b8_ms (forward + SILog loss +
 backward + SGD momentum/weight-decay update, train mode: drop path and BatchNorm batch statistics), peak_rss_mb
-(process peak), compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
+(process peak, with freed heap returned to the OS after initialisation and compilation, as the training loop does),
+compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
 same calls (all threads), a figure less disturbed by other jobs on a shared machine.
 Reference: the published PyTorch code on the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8
 3.25 s, peak RSS 4.0 GB.
@@ -34,6 +35,7 @@ import optax  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from darswin_jax import models  # noqa: E402
+from darswin_jax._memory import release_unused_memory  # noqa: E402
 
 PYTORCH = {"forward_b1_ms": 213.0, "forward_b8_ms": 930.0, "train_step_b8_ms": 3250.0, "peak_rss_mb": 4000.0}
 
@@ -86,6 +88,7 @@ def main(argv=None) -> dict:
         overrides[key] = json.loads(value)
     config = models.get_config(args.config, **overrides)
     model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
+    release_unused_memory()  # the eager initialisation's temporaries (as the Trainer does)
     out: dict = {"config": args.config, "overrides": overrides, "params": models.count_params(model)}
 
     model.eval()
@@ -127,6 +130,7 @@ def main(argv=None) -> dict:
         t = time.perf_counter()
         compiled = step.lower(params, rest, opt_state, image, xi, table, depth, mask).compile()
         out["compile_s"] = round(time.perf_counter() - t, 2)
+        release_unused_memory()  # as the training loop does after its first (compiling) step
         state = [params, rest, opt_state]
 
         def run():

@@ -27,6 +27,7 @@ from flax import nnx
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.train.losses import silog_loss
@@ -152,6 +153,8 @@ class Trainer:
         # Evaluation needs no optimiser state (for the paper model, 340 MB of momentum).
         opt_state = self.spec.optimizer().init(params) if with_optimizer else None
         self.params, self.rest, self.opt_state = jax.device_put((params, rest, opt_state), self.replicated)
+        self._compiled = False
+        release_unused_memory()  # the eager initialisation's temporaries
 
     def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
         """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
@@ -165,6 +168,9 @@ class Trainer:
         self.params, self.rest, self.opt_state, loss = _train_step(
             self.params, self.rest, self.opt_state, self.shard(batch), spec=self.spec
         )
+        if not self._compiled:  # the first call compiled the step: give the compiler's freed heap back
+            self._compiled = True
+            release_unused_memory()
         return loss
 
     def predict(self, image: np.ndarray, xi: np.ndarray) -> np.ndarray:

@@ -1,0 +1,33 @@
+"""Hand freed heap memory back to the operating system after XLA compiles a large program.
+
+Compiling the paper model's training step allocates ~0.9 GB of small LLVM/XLA objects. glibc keeps the freed heap
+in the process, so without this the step's working set would be added on top of it: measured here, peak RSS of the
+benchmark 3.6 GB without, 2.7 GB with (see benchmarks/bench_model.py). Elsewhere (non-glibc platforms) a no-op.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+
+__all__ = ["release_unused_memory"]
+
+
+@functools.cache
+def _malloc_trim():
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    return trim
+
+
+def release_unused_memory() -> bool:
+    """Return free heap pages to the OS (glibc `malloc_trim(0)`); True when memory was released."""
+    trim = _malloc_trim()
+    return bool(trim(0)) if trim is not None else False
