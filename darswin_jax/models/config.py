@@ -48,7 +48,7 @@ class ModelConfig:
     # Compute the final expansion only at the samples the k-NN gathers (exactly equal to the full expansion).
     fused_expansion: bool = True
     # Rows per tile of the fused expansion's grouped matmul (a speed knob, no effect on the result).
-    fused_tile: int = 256
+    fused_tile: int = 2048
     # Recompute each Swin block pair's activations in the backward pass instead of keeping them (less memory,
     # about one more forward of the blocks per training step).
     remat: bool = False

@@ -207,10 +207,10 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
 class FinalExpansion(nnx.Module):
     """Two transposed convs kernel = stride = patch_kernel (tokens → polar samples), then LayerNorm, then the k-NN.
 
-    Each sample (i, k) is an affine function of its token (i // 25, k // 4): W_s·x + c_s with sub-position
-    s = (i % 25)·4 + k % 4 and W_s = W_n[(i//5)%5, (k//2)%2] @ W_m[i%5, k%2]. `fused` computes only the samples
-    the k-NN table gathers (grouped by s into tiles, one matmul per tile); `full` builds the whole
-    (B, 400, 256, C) tensor as the published model does. Both give the same (B, P, C) result.
+    Each sample (i, k) is an affine function of its token (i // 25, k // 4): the first conv's output at kernel
+    position ((i//5)%5, (k//2)%2), times W_m[i%5, k%2], plus the bias. `fused` computes only the samples the k-NN
+    table gathers; `full` builds the whole (B, 400, 256, C) tensor as the published model does. Both give the
+    same (B, P, C) result.
     """
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
@@ -236,52 +236,53 @@ class FinalExpansion(nnx.Module):
     def full(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
         return unproject(self.full_samples(tokens), table)
 
-    def composite(self) -> tuple[jax.Array, jax.Array]:
-        """Per sub-position affine maps: weights (S, C, C) and offsets (S, C), S = 25 · 4 sub-positions."""
-        (kh, kw), c = self.config.patch_kernel, self.config.embed_dim
-        wn, wm = self.n_kernel[...], self.m_kernel[...]
-        # sub-position (a, a2, b, b2): radial sub-index 5a + a2, azimuth sub-index 2b + b2.
-        weights = jnp.einsum("abio,cdoj->acbdij", wn, wm).reshape(kh * kh * kw * kw, c, c)
-        offsets = jnp.einsum("o,cdoj->cdj", self.n_bias[...], wm) + self.m_bias[...]  # [a2, b2, C]
-        offsets = jnp.broadcast_to(offsets[None, :, None], (kh, kh, kw, kw, c)).reshape(-1, c)
-        return weights, offsets
-
     def fused(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
-        """Only the gathered samples: tokens (B, H·W, C), table (B, P, k) → (B, P, C)."""
+        """Only the gathered samples: tokens (B, H·W, C), table (B, P, k) → (B, P, C).
+
+        Two steps, as the two transposed convs: every token's kh·kw first-conv outputs (one plain matmul, cheap),
+        then for each gathered (pixel, neighbour) pair its second-conv output from the right one of them. The pairs
+        are grouped by the second conv's kernel position (kh·kw groups, each padded to whole tiles), one matmul per
+        tile: few, large tiles (XLA:CPU runs a batch of small matmuls far below its matmul rate).
+        """
         cfg = self.config
         b, length, c = tokens.shape
         _, pixels, k = table.shape
-        sub_r, sub_a = cfg.samples_per_patch
+        (kh, kw), (sub_r, sub_a) = cfg.patch_kernel, cfg.samples_per_patch
         num_az = cfg.azimuth_cuts * sub_a
-        num_sub = sub_r * sub_a
+        groups = kh * kw
         count = b * pixels * k
         # Tiles of at most fused_tile rows, smaller for small batches so that padding stays a minor part.
-        tile = max(8, min(cfg.fused_tile, 1 << max(0, (count // (4 * num_sub)).bit_length() - 1)))
+        tile = max(8, min(cfg.fused_tile, 1 << max(0, (count // (4 * groups)).bit_length() - 1)))
 
         n = jnp.clip(table.reshape(-1), 0, cfg.radius_cuts * sub_r * num_az - 1)
         ring, az = n // num_az, n % num_az
         token = (ring // sub_r) * cfg.azimuth_cuts + az // sub_a
         token = token + (jnp.arange(b, dtype=n.dtype) * length).repeat(pixels * k)
-        sub = (ring % sub_r) * sub_a + az % sub_a
+        # Radial sub-index kh·a + a2 and azimuth sub-index kw·b + b2: (a, b) the first conv's kernel position,
+        # (a2, b2) the second's.
+        sub_i, sub_k = ring % sub_r, az % sub_a
+        mid = token * groups + (sub_i // kh) * kw + sub_k // kw  # row of the first conv's output
+        group = (sub_i % kh) * kw + sub_k % kw
 
-        # Group the (pixel, neighbour) pairs by sub-position; each group is padded to whole tiles.
-        order = jnp.argsort(sub, stable=True)
-        sub_sorted = sub[order]
-        sizes = jnp.bincount(sub, length=num_sub)
+        # Group the pairs by the second conv's position; each group is padded to whole tiles.
+        order = jnp.argsort(group, stable=True)
+        group_sorted = group[order]
+        sizes = jnp.bincount(group, length=groups)
         group_tiles = (sizes + tile - 1) // tile
         tile_end = jnp.cumsum(group_tiles)
         first_row = (tile_end - group_tiles) * tile
         first_pair = jnp.cumsum(sizes) - sizes
-        row_sorted = first_row[sub_sorted] + (jnp.arange(count) - first_pair[sub_sorted])
-        num_tiles = -(-count // tile) + num_sub  # static bound on sum(ceil(size / tile))
-        tile_sub = jnp.minimum(jnp.searchsorted(tile_end, jnp.arange(num_tiles), side="right"), num_sub - 1)
-        row_token = jnp.zeros((num_tiles * tile,), token.dtype).at[row_sorted].set(token[order])
+        row_sorted = first_row[group_sorted] + (jnp.arange(count) - first_pair[group_sorted])
+        num_tiles = -(-count // tile) + groups  # static bound on sum(ceil(size / tile))
+        tile_group = jnp.minimum(jnp.searchsorted(tile_end, jnp.arange(num_tiles), side="right"), groups - 1)
+        row_mid = jnp.zeros((num_tiles * tile,), mid.dtype).at[row_sorted].set(mid[order])
         row_of_pair = jnp.zeros((count,), row_sorted.dtype).at[order].set(row_sorted)
 
-        weights, offsets = self.composite()
-        x = tokens.reshape(b * length, c).at[row_token].get(mode="promise_in_bounds")
-        x = x.reshape(num_tiles, tile, c)
-        y = jnp.einsum("ntc,ncd->ntd", x, weights[tile_sub]) + offsets[tile_sub][:, None, :]
+        wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, groups * c)  # [C, (a, b, C)]
+        first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * groups, c) + self.n_bias[...]
+        x = first.at[row_mid].get(mode="promise_in_bounds").reshape(num_tiles, tile, c)
+        wm = self.m_kernel[...].reshape(groups, c, c)
+        y = jnp.einsum("ntc,ncd->ntd", x, wm[tile_group]) + self.m_bias[...]
         y = self.norm(y).reshape(num_tiles * tile, c)
         out = _gather_mean(y, row_of_pair.reshape(b * pixels, k).astype(jnp.int32))
         return out.reshape(b, pixels, c)
