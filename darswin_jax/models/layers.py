@@ -66,10 +66,7 @@ def _layer_norm_fwd(x, scale, bias, eps):
 
 def _layer_norm_bwd(eps, res, dy):
     normed, rstd, scale = res
-    g = dy * scale
-    dx = rstd * (g - jnp.mean(g, axis=-1, keepdims=True) - normed * jnp.mean(g * normed, axis=-1, keepdims=True))
-    axes = tuple(range(dy.ndim - 1))
-    return dx, jnp.sum(dy * normed, axis=axes), jnp.sum(dy, axis=axes)
+    return _ln_input_grad(dy, normed, rstd, scale)
 
 
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)

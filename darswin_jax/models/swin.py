@@ -226,7 +226,9 @@ class SwinStage(nnx.Module):
         qkv = _partition(_select_roll(qkv, geo.grid, shift, -1, shifted), geo.grid, geo.window)  # [B, nW, T, 3C]
         b, nw, t, _ = qkv.shape
         qkv = qkv.reshape(b, nw, t, 3, heads, hd)
-        q, k, v = qkv[..., 0, :, :] * (hd**-0.5), qkv[..., 1, :, :], qkv[..., 2, :, :]
+        # split, not indexing: its transpose is one concatenation (indexing's is three zero-padded adds)
+        q, k, v = (t.squeeze(3) for t in jnp.split(qkv, 3, axis=3))
+        q = q * (hd**-0.5)
         logits = jnp.einsum("bwthd,bwshd->bwhts", q, k) + bias
         mask = shift_window_mask(geo, executed=shift)
         if mask.any() and shifted is not False:
