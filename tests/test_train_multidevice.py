@@ -71,7 +71,9 @@ def test_four_devices_give_the_same_losses_as_one(result):
     assert len(result["loss1"]) == 3
     for a, b in zip(result["loss1"], result["loss4"], strict=True):
         assert abs(a - b) <= 1e-6, (result["loss1"], result["loss4"])
-    assert result["param_diff"] <= 1e-6
+    # Per-shard gradient sums all-reduced vs one sum, in float32: 3 steps leave ~1e-6 on unit-scale parameters
+    # (LayerNorm/BatchNorm scales), ~10 ulps; a wrong all-reduce (a mean missing, a shard dropped) is far larger.
+    assert result["param_diff"] <= 5e-6
 
 
 def test_batch_is_sharded_state_replicated_gradients_all_reduced(result):
