@@ -24,22 +24,21 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["bilinear"]
+__all__ = ["bilinear", "bilinear_rc"]
 
 
-def _check(image: jax.Array, coords: jax.Array) -> None:
+def _check_image(image: jax.Array, name: str) -> None:
     if image.ndim != 3:
-        raise ValueError(f"bilinear: image must have shape (H, W, C), got shape {tuple(image.shape)}")
+        raise ValueError(f"{name}: image must have shape (H, W, C), got shape {tuple(image.shape)}")
     if image.shape[0] == 0 or image.shape[1] == 0:
-        raise ValueError(f"bilinear: image is empty, shape {tuple(image.shape)}")
-    if coords.ndim < 1 or coords.shape[-1] != 2:
-        raise ValueError(
-            f"bilinear: coords must have shape (..., 2) holding (row, col), got shape {tuple(coords.shape)}"
-        )
+        raise ValueError(f"{name}: image is empty, shape {tuple(image.shape)}")
     if not jnp.issubdtype(image.dtype, jnp.floating):
-        raise ValueError(f"bilinear: image must be a floating-point array, got dtype {image.dtype}")
+        raise ValueError(f"{name}: image must be a floating-point array, got dtype {image.dtype}")
+
+
+def _check_coords(coords: jax.Array, name: str, what: str = "coords") -> None:
     if not jnp.issubdtype(coords.dtype, jnp.floating):
-        raise ValueError(f"bilinear: coords must be a floating-point array, got dtype {coords.dtype}")
+        raise ValueError(f"{name}: {what} must be a floating-point array, got dtype {coords.dtype}")
 
 
 def _row_gather(flat: jax.Array, index: jax.Array) -> jax.Array:
@@ -56,14 +55,33 @@ def bilinear(image: jax.Array, coords: jax.Array) -> jax.Array:
     """
     image = jnp.asarray(image)
     coords = jnp.asarray(coords)
-    _check(image, coords)
+    _check_image(image, "bilinear")
+    if coords.ndim < 1 or coords.shape[-1] != 2:
+        raise ValueError(
+            f"bilinear: coords must have shape (..., 2) holding (row, col), got shape {tuple(coords.shape)}"
+        )
+    _check_coords(coords, "bilinear")
+    return bilinear_rc(image, coords[..., 0], coords[..., 1])
+
+
+def bilinear_rc(image: jax.Array, row: jax.Array, col: jax.Array) -> jax.Array:
+    """`bilinear` with the row and column coordinates as two arrays of the same shape (..., ) → (..., C).
+
+    Callers that compute the coordinates (e.g. `sampling.sample_polar`) pass them separately: XLA:CPU then fuses
+    their computation into the gather loop instead of writing and re-reading a (..., 2) coordinate array.
+    """
+    image, row, col = jnp.asarray(image), jnp.asarray(row), jnp.asarray(col)
+    _check_image(image, "bilinear_rc")
+    _check_coords(row, "bilinear_rc", "row")
+    _check_coords(col, "bilinear_rc", "col")
+    if row.shape != col.shape:
+        raise ValueError(f"bilinear_rc: row and col must have the same shape, got {row.shape} and {col.shape}")
     height, width, channels = image.shape
-    dtype = jnp.result_type(image.dtype, coords.dtype)
-    coords = coords.astype(dtype)
+    dtype = jnp.result_type(image.dtype, row.dtype, col.dtype)
     # Clamping to [-1, size] changes no value: beyond it both taps of that axis are outside the image
     # (weight zero either way), and it keeps the int32 conversion below safe for huge or infinite inputs.
-    row = jnp.clip(coords[..., 0], -1.0, float(height))
-    col = jnp.clip(coords[..., 1], -1.0, float(width))
+    row = jnp.clip(row.astype(dtype), -1.0, float(height))
+    col = jnp.clip(col.astype(dtype), -1.0, float(width))
     row0f = jnp.floor(row)
     col0f = jnp.floor(col)
     frac_row = row - row0f

@@ -232,11 +232,28 @@ def polar_grid(
     num_rings = radius_cuts · samples_per_patch[0] (400), num_azimuths = azimuth_cuts · samples_per_patch[1] (256).
     Sample (i, k) sits at r_i · (cos φ_k, sin φ_k). Patch (p, q) is rings 25p..25p+24 × azimuths 4q..4q+3.
     """
+    r, cos_sin = _polar_axes(
+        xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
+    )
+    return r[:, None, None] * cos_sin[None, :, :]
+
+
+def _polar_axes(
+    xi,
+    image_size: int = 64,
+    spacing: str = "g",
+    radius_cuts: int = 16,
+    azimuth_cuts: int = 64,
+    samples_per_patch: tuple[int, int] = (25, 4),
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    inverse: str = "reference",
+    params: GParams | str = G_PUBLISHED,
+):
+    """The two factors of `polar_grid`: ring radii (num_rings,) px and the azimuth table (num_azimuths, 2)."""
     r, num_az = _grid_radii(
         xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
     )
-    cos_sin = jnp.asarray(azimuth_table(num_az))  # [A, 2]
-    return r[:, None, None] * cos_sin[None, :, :]
+    return r, jnp.asarray(azimuth_table(num_az))
 
 
 def grid_to_pixels(offsets, image_size: int = 64):
@@ -263,8 +280,14 @@ def sample_polar(image, xi, **grid_options) -> jax.Array:
     size = grid_options.pop("image_size", height)
     if size != height:
         raise ValueError(f"image_size={size} does not match the image's {height}x{width}")
-    grid = polar_grid(xi, image_size=size, **grid_options)
-    return gather.bilinear(image, grid_to_pixels(grid, size))
+    r, cos_sin = _polar_axes(xi, image_size=size, **grid_options)
+    # grid_to_pixels(polar_grid(...)) written per axis, the same operations in the same order (bit-identical):
+    # the gather then computes the coordinates in its own loop (no (rings, azimuths, 2) array in memory).
+    half = (size - 1) / 2
+    scale = half / (size / 2)
+    row = half + (r[:, None] * cos_sin[None, :, 0]) * scale
+    col = half + (r[:, None] * cos_sin[None, :, 1]) * scale
+    return gather.bilinear_rc(image, row, col)
 
 
 # ----------------------------------------------------------------------------------------------------------------
