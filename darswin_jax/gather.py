@@ -13,10 +13,13 @@ Speed notes (XLA:CPU, jax 0.10): the four taps are four separate gathers of whol
 taps followed by a reduction over the tap axis, XLA:CPU routes the reduction to a YNNPACK fusion that is
 10-50x slower (jax issue 37465; ``shared/jax_notes.md`` §0, §4). XLA:CPU then emits one loop that
 computes the indices and weights of 8 samples at a time in SIMD registers and fetches the 4 x C tap values
-with scalar loads; those loads bound the speed (~2.4 ms for 8 x 102,400 samples x 3 channels on the 2-core
-CI machine). Variants measured no faster: a zero-padded image without validity masks, one gather of a
-precomputed 2 x 2 x C neighbourhood, 2 x 2 window slices, horizontal pairs packed as complex64,
-channel-planar gathers, the polar grid's 90° symmetry with rotated images, precomputed indices.
+with scalar loads. Coordinates passed as one (..., 2) array made XLA:CPU write them to memory in a loop of their
+own and read them back; `bilinear_rc` takes row and column separately, so a caller that computes them
+(`sampling.sample_polar`) gets one loop: 8 x 102,400 samples x 3 channels with their polar grid in 2.4-2.9 ms
+on the 2-core CI machine (3.5-4.0 ms before), of which ~1.3 ms is the index and weight arithmetic alone.
+Variants measured no faster: a zero-padded image without validity masks (also re-measured with the fused
+coordinates), one gather of a precomputed 2 x 2 x C neighbourhood, 2 x 2 window slices, horizontal pairs packed
+as complex64, channel-planar gathers, the polar grid's 90° symmetry with rotated images, precomputed indices.
 """
 
 from __future__ import annotations
