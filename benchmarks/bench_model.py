@@ -88,7 +88,8 @@ def main(argv=None) -> dict:
         overrides[key] = json.loads(value)
     config = models.get_config(args.config, **overrides)
     model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
-    release_unused_memory()  # the eager initialisation's temporaries (as the Trainer does)
+    # The eager initialisation's temporaries and cached small programs, as the Trainer does for a model this size.
+    release_unused_memory(clear_jax_caches=True)
     out: dict = {"config": args.config, "overrides": overrides, "params": models.count_params(model)}
 
     model.eval()

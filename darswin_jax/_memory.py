@@ -2,7 +2,8 @@
 
 Compiling the paper model's training step allocates ~0.9 GB of small LLVM/XLA objects. glibc keeps the freed heap
 in the process, so without this the step's working set would be added on top of it: measured here, peak RSS of the
-benchmark 3.6 GB without, 2.7 GB with (see benchmarks/bench_model.py). Elsewhere (non-glibc platforms) a no-op.
+benchmark 3.6 GB without, 2.7 GB with trimming, 2.4-2.5 GB with the caches of the eager initialisation cleared too
+(see benchmarks/bench_model.py). Elsewhere (non-glibc platforms) the trim is a no-op.
 """
 
 from __future__ import annotations
@@ -27,7 +28,20 @@ def _malloc_trim():
     return trim
 
 
-def release_unused_memory() -> bool:
-    """Return free heap pages to the OS (glibc `malloc_trim(0)`); True when memory was released."""
+def release_unused_memory(*, clear_jax_caches: bool = False) -> bool:
+    """Return free heap pages to the OS (glibc `malloc_trim(0)`); True when memory was released.
+
+    clear_jax_caches=True first drops JAX's compiled-function caches (`jax.clear_caches()`): eager
+    initialisation of the paper model compiles hundreds of small programs (one per initialiser shape), ~0.25 GB
+    measured here. Everything compiled so far recompiles on its next call, so do it once, before compiling the
+    training step.
+    """
+    if clear_jax_caches:
+        import gc
+
+        import jax
+
+        jax.clear_caches()
+        gc.collect()
     trim = _malloc_trim()
     return bool(trim(0)) if trim is not None else False

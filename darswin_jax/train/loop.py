@@ -154,7 +154,11 @@ class Trainer:
         opt_state = self.spec.optimizer().init(params) if with_optimizer else None
         self.params, self.rest, self.opt_state = jax.device_put((params, rest, opt_state), self.replicated)
         self._compiled = False
-        release_unused_memory()  # the eager initialisation's temporaries
+        # The eager initialisation's temporaries; for a large model also its hundreds of cached small programs
+        # (~0.25 GB for the paper config). Not for small ones: clearing JAX's caches makes everything compiled
+        # so far in the process (e.g. an earlier Trainer's step in tests) compile again.
+        param_bytes = sum(x.nbytes for x in jax.tree.leaves(self.params))
+        release_unused_memory(clear_jax_caches=param_bytes >= 64 * 2**20)
 
     def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
         """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
