@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import inspect
 import json
 import math
 import sys
@@ -215,6 +216,14 @@ def _grid_radii(xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_
     return r, num_az
 
 
+def _polar_axes(xi, **grid_options):
+    """The two factors of `polar_grid` (same options and defaults): radii (num_rings,) px, azimuths (num_az, 2)."""
+    bound = inspect.signature(polar_grid).bind(xi, **grid_options)
+    bound.apply_defaults()
+    r, num_az = _grid_radii(**bound.arguments)
+    return r, jnp.asarray(azimuth_table(num_az))
+
+
 def polar_grid(
     xi,
     *,
@@ -232,28 +241,10 @@ def polar_grid(
     num_rings = radius_cuts · samples_per_patch[0] (400), num_azimuths = azimuth_cuts · samples_per_patch[1] (256).
     Sample (i, k) sits at r_i · (cos φ_k, sin φ_k). Patch (p, q) is rings 25p..25p+24 × azimuths 4q..4q+3.
     """
-    r, cos_sin = _polar_axes(
-        xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
-    )
-    return r[:, None, None] * cos_sin[None, :, :]
-
-
-def _polar_axes(
-    xi,
-    image_size: int = 64,
-    spacing: str = "g",
-    radius_cuts: int = 16,
-    azimuth_cuts: int = 64,
-    samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
-    inverse: str = "reference",
-    params: GParams | str = G_PUBLISHED,
-):
-    """The two factors of `polar_grid`: ring radii (num_rings,) px and the azimuth table (num_azimuths, 2)."""
     r, num_az = _grid_radii(
         xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
     )
-    return r, jnp.asarray(azimuth_table(num_az))
+    return r[:, None, None] * jnp.asarray(azimuth_table(num_az))[None, :, :]
 
 
 def grid_to_pixels(offsets, image_size: int = 64):
