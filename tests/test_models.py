@@ -271,8 +271,8 @@ def test_batchnorm_relu_softmax_vjps_equal_autodiff():
         np.testing.assert_allclose(mean, x.mean((0, 1, 2)), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(var, x.var((0, 1, 2)), rtol=1e-5)
         w = jax.random.normal(next(keys), x.shape)
-        ours = jax.grad(lambda *a: jnp.sum(jnp.sin(fused(*a)) * w), (0, 1, 2))(x, s, b)
-        ref = jax.grad(lambda *a: jnp.sum(jnp.sin(plain(*a)) * w), (0, 1, 2))(x, s, b)
+        ours = jax.grad(lambda *a, f=fused, w=w: jnp.sum(jnp.sin(f(*a)) * w), (0, 1, 2))(x, s, b)
+        ref = jax.grad(lambda *a, f=plain, w=w: jnp.sum(jnp.sin(f(*a)) * w), (0, 1, 2))(x, s, b)
         for a, r in zip(ours, ref, strict=True):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4)
     w = jax.random.normal(next(keys), x.shape)
@@ -304,8 +304,8 @@ def test_fused_linear_layernorm_mlp_gradients_equal_autodiff():
         np.testing.assert_allclose(out, plain(*args), rtol=1e-5, atol=1e-5)
         w = jax.random.normal(next(keys), out.shape)
         argnums = tuple(range(len(args)))
-        ours = jax.grad(lambda *a: jnp.sum(jnp.sin(fused(*a)) * w), argnums)(*args)
-        ref = jax.grad(lambda *a: jnp.sum(jnp.sin(plain(*a)) * w), argnums)(*args)
+        ours = jax.jit(jax.grad(lambda *a, f=fused, w=w: jnp.sum(jnp.sin(f(*a)) * w), argnums))(*args)
+        ref = jax.jit(jax.grad(lambda *a, f=plain, w=w: jnp.sum(jnp.sin(f(*a)) * w), argnums))(*args)
         for a, r in zip(ours, ref, strict=True):
             np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-4)
 
