@@ -383,7 +383,8 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
     """Mean of the k tabled samples per pixel: features (N_samples, C), table (P, k) int → (P, C).
 
     Differentiable in ``features``. The k taps are k separate row gathers added up (a gather followed by a
-    reduction over the tap axis hits a slow XLA:CPU fusion, jax issue 37465). Indices must lie in
+    reduction over the tap axis hits a slow XLA:CPU fusion, jax issue 37465); the gradient is one scatter-add of
+    all P·k rows into a single buffer (autodiff would build k buffers and sum them). Indices must lie in
     [0, N_samples). Batch it with ``jax.vmap``.
     """
     features = jnp.asarray(features)
@@ -394,9 +395,29 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
         raise ValueError(f"unproject: table must have shape (P, k), got shape {table.shape}")
     if not jnp.issubdtype(table.dtype, jnp.integer):
         raise ValueError(f"unproject: table must hold integer sample indices, got dtype {table.dtype}")
-    k = table.shape[1]
-    table = table.astype(jnp.int32)
-    out = features.at[table[:, 0]].get(mode="promise_in_bounds")
+    return _mean_of_rows(features, table.astype(jnp.int32))
+
+
+@jax.custom_vjp
+def _mean_of_rows(rows: jax.Array, index: jax.Array) -> jax.Array:
+    """rows (N, C), index (P, k) int32 in [0, N) → (P, C): the mean of the k indexed rows."""
+    k = index.shape[-1]
+    out = rows.at[index[:, 0]].get(mode="promise_in_bounds")
     for j in range(1, k):
-        out = out + features.at[table[:, j]].get(mode="promise_in_bounds")
-    return out * jnp.asarray(1.0 / k, features.dtype)
+        out = out + rows.at[index[:, j]].get(mode="promise_in_bounds")
+    return out * jnp.asarray(1.0 / k, rows.dtype)
+
+
+def _mean_of_rows_fwd(rows, index):
+    return _mean_of_rows(rows, index), (index, rows.shape[0])
+
+
+def _mean_of_rows_bwd(res, g):
+    index, n = res
+    k = index.shape[-1]
+    upd = jnp.broadcast_to((g * (1.0 / k))[:, None, :], (*index.shape, g.shape[-1])).reshape(-1, g.shape[-1])
+    d_rows = jnp.zeros((n, g.shape[-1]), g.dtype).at[index.reshape(-1)].add(upd, mode="promise_in_bounds")
+    return d_rows, None
+
+
+_mean_of_rows.defvjp(_mean_of_rows_fwd, _mean_of_rows_bwd)

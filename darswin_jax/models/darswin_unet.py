@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from darswin_jax import lens, sampling
+from darswin_jax import knn, lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import BatchNorm, conv_uniform, kaiming_normal, layer_norm, relu, trunc_normal
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
@@ -166,42 +166,13 @@ class DarSwinEncoder(nnx.Module):
         return x, skips
 
 
-@jax.custom_vjp
-def _gather_mean(rows: jax.Array, index: jax.Array) -> jax.Array:
-    """rows (N, C), index (P, k) int32 in [0, N) → (P, C): the mean of the k indexed rows.
-
-    Forward: k separate gathers added (a gather + small-axis mean is very slow on XLA:CPU, jax issue 37465).
-    Backward: one scatter-add of all P·k rows into a single (N, C) buffer, instead of k buffers summed.
-    """
-    k = index.shape[-1]
-    out = rows.at[index[:, 0]].get(mode="promise_in_bounds")
-    for j in range(1, k):
-        out = out + rows.at[index[:, j]].get(mode="promise_in_bounds")
-    return out * (1.0 / k)
-
-
-def _gather_mean_fwd(rows, index):
-    return _gather_mean(rows, index), (index, rows.shape[0])
-
-
-def _gather_mean_bwd(res, g):
-    index, n = res
-    k = index.shape[-1]
-    upd = jnp.broadcast_to((g * (1.0 / k))[:, None, :], (*index.shape, g.shape[-1])).reshape(-1, g.shape[-1])
-    d_rows = jnp.zeros((n, g.shape[-1]), g.dtype).at[index.reshape(-1)].add(upd, mode="promise_in_bounds")
-    return d_rows, None
-
-
-_gather_mean.defvjp(_gather_mean_fwd, _gather_mean_bwd)
-
-
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
     """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
 
     Out-of-range indices are clipped (the model validates the table shape, not its values, under jit).
     """
-    table = jnp.clip(table, 0, features.shape[1] - 1).astype(jnp.int32)
-    return jax.vmap(_gather_mean)(features, table)
+    table = jnp.clip(table, 0, features.shape[1] - 1)
+    return jax.vmap(knn.unproject)(features, table)
 
 
 class FinalExpansion(nnx.Module):
@@ -284,7 +255,7 @@ class FinalExpansion(nnx.Module):
         wm = self.m_kernel[...].reshape(groups, c, c)
         y = jnp.einsum("ntc,ncd->ntd", x, wm[tile_group]) + self.m_bias[...]
         y = self.norm(y).reshape(num_tiles * tile, c)
-        out = _gather_mean(y, row_of_pair.reshape(b * pixels, k).astype(jnp.int32))
+        out = knn.unproject(y, row_of_pair.reshape(b * pixels, k))
         return out.reshape(b, pixels, c)
 
     def __call__(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
