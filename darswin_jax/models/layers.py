@@ -57,10 +57,7 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> j
 
 
 def _layer_norm_fwd(x, scale, bias, eps):
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    centred = x - mean
-    rstd = jax.lax.rsqrt(jnp.mean(centred * centred, axis=-1, keepdims=True) + eps)
-    normed = centred * rstd
+    normed, _, rstd = _ln_stats(x, eps)
     return normed * scale + bias, (normed, rstd, scale)
 
 
@@ -83,9 +80,15 @@ def _gelu_fwd(x):
 
 
 def _gelu_bwd(x, dy):
+    cdf, pdf = _normal_cdf_pdf(x)
+    return (dy * (cdf + x * pdf),)
+
+
+def _normal_cdf_pdf(x):
+    """Φ(x) and φ(x) of the standard normal: GELU(x) = x·Φ(x), GELU'(x) = Φ(x) + x·φ(x)."""
     cdf = 0.5 * (1.0 + jax.lax.erf(x * (1.0 / math.sqrt(2.0))))
     pdf = jnp.exp(-0.5 * x * x) * (1.0 / math.sqrt(2.0 * math.pi))
-    return (dy * (cdf + x * pdf),)
+    return cdf, pdf
 
 
 gelu.defvjp(_gelu_fwd, _gelu_bwd)
@@ -149,8 +152,7 @@ linear.defvjp(_linear_fwd, _linear_bwd)
 @partial(jax.custom_vjp, nondiff_argnums=(5,))
 def ln_linear(x, scale, bias, kernel, kernel_bias, eps: float):
     """layer_norm(x, scale, bias, eps) @ kernel + kernel_bias; saves x and two per-token statistics only."""
-    normed, _, _ = _ln_stats(x, eps)
-    return (normed * scale + bias) @ kernel + kernel_bias
+    return _ln_linear_fwd(x, scale, bias, kernel, kernel_bias, eps)[0]
 
 
 def _ln_linear_fwd(x, scale, bias, kernel, kernel_bias, eps):
@@ -177,9 +179,7 @@ def ln_mlp(x, scale, bias, kernel1, bias1, kernel2, bias2, eps: float):
     Saves x, two per-token statistics and the pre-activation; the normalised input and the GELU output are
     recomputed in the backward pass.
     """
-    normed, _, _ = _ln_stats(x, eps)
-    h = (normed * scale + bias) @ kernel1 + bias1
-    return jax.nn.gelu(h, approximate=False) @ kernel2 + bias2
+    return _ln_mlp_fwd(x, scale, bias, kernel1, bias1, kernel2, bias2, eps)[0]
 
 
 def _ln_mlp_fwd(x, scale, bias, kernel1, bias1, kernel2, bias2, eps):
@@ -191,8 +191,7 @@ def _ln_mlp_fwd(x, scale, bias, kernel1, bias1, kernel2, bias2, eps):
 
 def _ln_mlp_bwd(eps, res, dy):
     x, mean, rstd, h, scale, bias, kernel1, kernel2 = res
-    cdf = 0.5 * (1.0 + jax.lax.erf(h * (1.0 / math.sqrt(2.0))))
-    pdf = jnp.exp(-0.5 * h * h) * (1.0 / math.sqrt(2.0 * math.pi))
+    cdf, pdf = _normal_cdf_pdf(h)
     dkernel2 = _wgrad(h * cdf, dy)
     dh = (dy @ kernel2.T) * (cdf + h * pdf)
     normed = (x - mean) * rstd
