@@ -272,12 +272,10 @@ def sample_polar(image, xi, **grid_options) -> jax.Array:
     if size != height:
         raise ValueError(f"image_size={size} does not match the image's {height}x{width}")
     r, cos_sin = _polar_axes(xi, image_size=size, **grid_options)
-    # grid_to_pixels(polar_grid(...)) written per axis, the same operations in the same order (bit-identical):
-    # the gather then computes the coordinates in its own loop (no (rings, azimuths, 2) array in memory).
-    half = (size - 1) / 2
-    scale = half / (size / 2)
-    row = half + (r[:, None] * cos_sin[None, :, 0]) * scale
-    col = half + (r[:, None] * cos_sin[None, :, 1]) * scale
+    # grid_to_pixels(polar_grid(...)) per axis (elementwise, so bit-identical): the gather then computes the
+    # coordinates in its own loop (no (rings, azimuths, 2) array in memory).
+    row = grid_to_pixels(r[:, None] * cos_sin[None, :, 0], size)
+    col = grid_to_pixels(r[:, None] * cos_sin[None, :, 1], size)
     return gather.bilinear_rc(image, row, col)
 
 
