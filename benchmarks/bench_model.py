@@ -36,20 +36,10 @@ from flax import nnx  # noqa: E402
 
 from darswin_jax import models  # noqa: E402
 from darswin_jax._memory import release_unused_memory  # noqa: E402
+from darswin_jax.train.losses import silog_loss  # noqa: E402
+from darswin_jax.train.optim import make_optimizer  # noqa: E402
 
 PYTORCH = {"forward_b1_ms": 213.0, "forward_b8_ms": 930.0, "train_step_b8_ms": 3250.0, "peak_rss_mb": 4000.0}
-
-
-def _silog(pred, target, mask):
-    try:
-        from darswin_jax.train.losses import silog_loss
-    except ImportError:  # a local few-line version (SPEC §7)
-        valid = mask & (target > 0)
-        w = valid.astype(jnp.float32)
-        d = (jnp.log(jnp.where(valid, target, 1.0)) - jnp.log(jnp.where(valid, pred, 1.0))) * w
-        n = jnp.maximum(w.sum(), 1.0)
-        return jnp.sqrt(jnp.maximum((d * d).sum() / n - 0.85 * (d.sum() / n) ** 2, 1e-12))
-    return silog_loss(pred, target, mask)
 
 
 def _inputs(batch: int, config, seed: int):
@@ -113,14 +103,14 @@ def main(argv=None) -> dict:
     if not args.skip_train:
         model.train()
         graphdef_t, params, rest = nnx.split(model, nnx.Param, ...)
-        tx = optax.chain(optax.add_decayed_weights(1e-4), optax.sgd(0.01, momentum=0.9))
+        tx = make_optimizer(100_000)  # the published SGD: momentum 0.9, weight decay 1e-4, poly lr from 0.01
         opt_state = tx.init(params)
 
         def train_step(params, rest, opt_state, image, xi, table, depth, mask):
             def loss_fn(p, rest):
                 m = nnx.merge(graphdef_t, p, rest, copy=True)
                 pred = m(image, xi, table)
-                return _silog(pred, depth, mask), nnx.state(m, nnx.Not(nnx.Param))
+                return silog_loss(pred, depth, mask), nnx.state(m, nnx.Not(nnx.Param))
 
             (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, rest)
             updates, opt_state = tx.update(grads, opt_state, params)

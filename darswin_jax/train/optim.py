@@ -1,5 +1,6 @@
-"""Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule; SPEC §7) and AdamW for
-the quick CPU default (a deviation, see docs/training.md), both with an optional linear warm-up."""
+"""Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule; SPEC §7; also the quick
+CPU default) and AdamW (`--optimizer adamw`, a deviation, see docs/training.md), both with an optional linear
+warm-up."""
 
 from __future__ import annotations
 
