@@ -10,6 +10,7 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,17 @@ from flax import nnx
 
 from darswin_jax import knn, lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.layers import BatchNorm, conv_uniform, kaiming_normal, layer_norm, relu, trunc_normal
+from darswin_jax.models.layers import (
+    BatchNorm,
+    _colsum,
+    _ln_input_grad,
+    _ln_stats,
+    conv_uniform,
+    kaiming_normal,
+    layer_norm,
+    relu,
+    trunc_normal,
+)
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
 __all__ = [
@@ -175,6 +186,69 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
     return jax.vmap(knn.unproject)(features, table)
 
 
+_CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: ~6 MB per array at C = 96
+
+
+def _chunk_rows(first, wm, m_bias, row_mid, tile_group):
+    """The chunk's second-conv outputs before the LayerNorm: (tiles, tile, C), and the rows they came from."""
+    x = first.at[row_mid].get(mode="promise_in_bounds")
+    return x, jnp.einsum("ntc,ncd->ntd", x, wm[tile_group]) + m_bias
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(8, 9, 10))
+def _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps):
+    """Σ over the rows r of pixel p of LayerNorm(first[row_mid[r]] @ wm[group(r)] + m_bias) / k → (num_pixels, C).
+
+    first (N, C) the first conv's outputs; wm (groups, C, C) the second conv's kernel per position; row_mid,
+    row_pixel (chunks, tiles, tile) int32 and tile_group (chunks, tiles): each row's first-conv row and output
+    pixel (num_pixels for padding) and each tile's kernel position. One chunk of tiles at a time, forward and
+    backward: the backward recomputes a chunk's rows from `first` instead of saving them, so the residuals are
+    only the inputs (the published model's 39 MB-per-image expansion tensor, and even the ~7 MB per image of
+    gathered rows, never exist whole).
+    """
+    c = first.shape[-1]
+
+    def chunk(i, out):
+        _, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
+        normed, _, _ = _ln_stats(y, eps)
+        return out.at[row_pixel[i]].add((normed * scale + bias) * (1.0 / k), mode="drop")
+
+    return jax.lax.fori_loop(0, row_mid.shape[0], chunk, jnp.zeros((num_pixels, c), first.dtype))
+
+
+def _expand_norm_mean_fwd(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps):
+    out = _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps)
+    return out, (first, wm, m_bias, scale, row_mid, tile_group, row_pixel)
+
+
+def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
+    first, wm, m_bias, scale, row_mid, tile_group, row_pixel = res
+    groups, c, _ = wm.shape
+    # Zeros that depend on g, so that XLA cannot schedule (and hold) the buffer before the backward reaches here.
+    zero = g[0, 0] * 0
+
+    def chunk(i, acc):
+        d_first, d_wm, d_mb, d_scale, d_bias = acc
+        x, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
+        normed, _, rstd = _ln_stats(y, eps)
+        g_rows = g.at[row_pixel[i]].get(mode="fill", fill_value=0) * (1.0 / k)
+        dy, ds, db = _ln_input_grad(g_rows, normed, rstd, scale)
+        d_wm = d_wm.at[tile_group[i]].add(jnp.einsum("ntc,ntd->ncd", x, dy))
+        dx = jnp.einsum("ntd,ncd->ntc", dy, wm[tile_group[i]])
+        d_first = d_first.at[row_mid[i]].add(dx, mode="promise_in_bounds")
+        return d_first, d_wm, d_mb + _colsum(dy), d_scale + ds, d_bias + db
+
+    init = (
+        jnp.full(first.shape, zero, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
+        jnp.zeros((c,), g.dtype), jnp.zeros((c,), g.dtype),
+    )  # fmt: skip
+    d_first, d_wm, d_mb, d_scale, d_bias = jax.lax.fori_loop(0, row_mid.shape[0], chunk, init)
+    return d_first, d_wm, d_mb, d_scale, d_bias, None, None, None
+
+
+_expand_norm_mean.defvjp(_expand_norm_mean_fwd, _expand_norm_mean_bwd)
+
+
 class FinalExpansion(nnx.Module):
     """Two transposed convs kernel = stride = patch_kernel (tokens → polar samples), then LayerNorm, then the k-NN.
 
@@ -213,7 +287,9 @@ class FinalExpansion(nnx.Module):
         Two steps, as the two transposed convs: every token's kh·kw first-conv outputs (one plain matmul, cheap),
         then for each gathered (pixel, neighbour) pair its second-conv output from the right one of them. The pairs
         are grouped by the second conv's kernel position (kh·kw groups, each padded to whole tiles), one matmul per
-        tile: few, large tiles (XLA:CPU runs a batch of small matmuls far below its matmul rate).
+        tile: few, large tiles (XLA:CPU runs a batch of small matmuls far below its matmul rate). The second step,
+        LayerNorm and k-NN mean run in chunks of tiles (`_expand_norm_mean`), so neither pass holds the
+        (pairs, C) arrays whole.
         """
         cfg = self.config
         b, length, c = tokens.shape
@@ -224,6 +300,10 @@ class FinalExpansion(nnx.Module):
         count = b * pixels * k
         # Tiles of at most fused_tile rows, smaller for small batches so that padding stays a minor part.
         tile = max(8, min(cfg.fused_tile, 1 << max(0, (count // (4 * groups)).bit_length() - 1)))
+        bound = -(-count // tile) + groups  # static bound on sum(ceil(size / tile))
+        num_chunks = -(-bound // max(1, _CHUNK_ROWS // tile))
+        per_chunk = -(-bound // num_chunks)
+        num_tiles = num_chunks * per_chunk
 
         n = jnp.clip(table.reshape(-1), 0, cfg.radius_cuts * sub_r * num_az - 1)
         ring, az = n // num_az, n % num_az
@@ -244,18 +324,19 @@ class FinalExpansion(nnx.Module):
         first_row = (tile_end - group_tiles) * tile
         first_pair = jnp.cumsum(sizes) - sizes
         row_sorted = first_row[group_sorted] + (jnp.arange(count) - first_pair[group_sorted])
-        num_tiles = -(-count // tile) + groups  # static bound on sum(ceil(size / tile))
         tile_group = jnp.minimum(jnp.searchsorted(tile_end, jnp.arange(num_tiles), side="right"), groups - 1)
         row_mid = jnp.zeros((num_tiles * tile,), mid.dtype).at[row_sorted].set(mid[order])
-        row_of_pair = jnp.zeros((count,), row_sorted.dtype).at[order].set(row_sorted)
+        # The output pixel of every row; padding rows point one past the last pixel (dropped / read as zero).
+        row_pixel = jnp.full((num_tiles * tile,), b * pixels, order.dtype).at[row_sorted].set(order // k)
 
         wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, groups * c)  # [C, (a, b, C)]
         first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * groups, c) + self.n_bias[...]
-        x = first.at[row_mid].get(mode="promise_in_bounds").reshape(num_tiles, tile, c)
-        wm = self.m_kernel[...].reshape(groups, c, c)
-        y = jnp.einsum("ntc,ncd->ntd", x, wm[tile_group]) + self.m_bias[...]
-        y = self.norm(y).reshape(num_tiles * tile, c)
-        out = knn.unproject(y, row_of_pair.reshape(b * pixels, k))
+        out = _expand_norm_mean(
+            first, self.m_kernel[...].reshape(groups, c, c), self.m_bias[...], self.norm.scale[...],
+            self.norm.bias[...], row_mid.reshape(num_chunks, per_chunk, tile),
+            tile_group.reshape(num_chunks, per_chunk), row_pixel.reshape(num_chunks, per_chunk, tile),
+            b * pixels, k, self.norm.eps,
+        )  # fmt: skip
         return out.reshape(b, pixels, c)
 
     def __call__(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
