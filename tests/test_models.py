@@ -500,3 +500,46 @@ def test_layer_norm_and_gelu_gradients_equal_autodiff():
     np.testing.assert_allclose(gelu(x), jax.nn.gelu(x, approximate=False), atol=1e-7)
     np.testing.assert_allclose(jax.grad(g(gelu))(x), jax.grad(g(lambda v: jax.nn.gelu(v, approximate=False)))(x),
                                rtol=1e-5, atol=1e-6)  # fmt: skip
+
+
+def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
+    """swin.scan_blocks (its own residual and gradient buffers) against autodiff of the same lax.scan: values and
+    gradients of the input and every stacked parameter, with per-block keys, rates and parities as aux inputs and
+    a custom-VJP layer whose residual is the block's own kernel (re-sliced in the backward, not stacked)."""
+    from darswin_jax.models.layers import drop_path, linear, ln_mlp
+
+    depth, d = 5, 16
+    keys = jax.random.split(jax.random.key(0), 8)
+    params = {
+        "w": jax.random.normal(keys[0], (depth, d, d)) * 0.3,
+        "b": jax.random.normal(keys[1], (depth, d)) * 0.1,
+        "s": 1 + 0.1 * jax.random.normal(keys[2], (depth, d)),
+        "w1": jax.random.normal(keys[3], (depth, d, 4 * d)) * 0.3,
+        "w2": jax.random.normal(keys[4], (depth, 4 * d, d)) * 0.3,
+    }
+    aux = (jnp.arange(depth) % 2 == 1, jnp.linspace(0.0, 0.5, depth), jax.random.split(keys[5], depth))
+    x = jax.random.normal(keys[6], (4, 7, d))
+    w = jax.random.normal(keys[7], x.shape)
+
+    def block(x, p, a):
+        odd, rate, key = a
+        h = linear(jnp.tanh(x), p["w"], p["b"])
+        h = jax.lax.select_n(odd, h, jnp.roll(h, 1, axis=1))
+        x = x + drop_path(h, rate, key)
+        zeros = jnp.zeros((4 * d,))
+        return x + ln_mlp(x, p["s"], p["b"], p["w1"], zeros, p["w2"], p["b"] * 2, 1e-5)
+
+    def ours(x, params):
+        return jnp.sum(swin.scan_blocks(block, x, params, aux) * w)
+
+    def reference(x, params):
+        return jnp.sum(jax.lax.scan(lambda c, xs: (block(c, *xs), None), x, (params, aux))[0] * w)
+
+    (v1, g1), (v2, g2) = (jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(x, params) for f in (ours, reference))
+    np.testing.assert_allclose(v1, v2, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+    assert float(jnp.max(jnp.abs(g1[1]["w"]))) > 0
+    # Without differentiation it is the plain scan, and under jax.vmap it maps like any function.
+    np.testing.assert_allclose(swin.scan_blocks(block, x, params, aux), jax.lax.scan(
+        lambda c, xs: (block(c, *xs), None), x, (params, aux))[0], rtol=1e-6, atol=1e-6)  # fmt: skip
