@@ -5,7 +5,8 @@
 
 Keys: forward_b1_ms, forward_b8_ms (eval mode, jitted, k-NN tables given), train_step_b8_ms (forward + SILog loss +
 backward + SGD momentum/weight-decay update, train mode: drop path and BatchNorm batch statistics), peak_rss_mb
-(process peak, with freed heap returned to the OS after initialisation and compilation, as the training loop does),
+(process peak, with freed heap returned to the OS after initialisation and compilation, and the optimiser
+state created after compiling, as the training loop does),
 compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
 same calls (all threads), a figure less disturbed by other jobs on a shared machine.
 Reference: the published PyTorch code on the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8
@@ -104,7 +105,7 @@ def main(argv=None) -> dict:
         model.train()
         graphdef_t, params, rest = nnx.split(model, nnx.Param, ...)
         tx = make_optimizer(100_000)  # the published SGD: momentum 0.9, weight decay 1e-4, poly lr from 0.01
-        opt_state = tx.init(params)
+        opt_shapes = jax.eval_shape(tx.init, params)  # the state itself is created after compiling, as the Trainer does
 
         def train_step(params, rest, opt_state, image, xi, table, depth, mask):
             def loss_fn(p, rest):
@@ -119,10 +120,10 @@ def main(argv=None) -> dict:
         step = jax.jit(train_step, donate_argnums=(0, 1, 2))
         image, xi, table, depth, mask = _inputs(8, config, 8)
         t = time.perf_counter()
-        compiled = step.lower(params, rest, opt_state, image, xi, table, depth, mask).compile()
+        compiled = step.lower(params, rest, opt_shapes, image, xi, table, depth, mask).compile()
         out["compile_s"] = round(time.perf_counter() - t, 2)
-        release_unused_memory()  # as the training loop does after its first (compiling) step
-        state = [params, rest, opt_state]
+        release_unused_memory()  # as the training loop does after compiling its step
+        state = [params, rest, tx.init(params)]
 
         def run():
             state[0], state[1], state[2], loss = compiled(*state, image, xi, table, depth, mask)

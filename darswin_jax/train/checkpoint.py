@@ -32,6 +32,8 @@ def _to_storable(tree: Any) -> Any:
 def _abstract(x: Any) -> Any:
     """The restore target of one leaf: shape, dtype and sharding of the template (so replicated state comes back
     replicated on the same devices)."""
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return x
     if _is_key(x):
         x = jax.random.key_data(x)
     if isinstance(x, jax.Array):

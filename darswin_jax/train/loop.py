@@ -150,10 +150,13 @@ class Trainer:
         )
         n = mesh.devices.size
         self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
-        # Evaluation needs no optimiser state (for the paper model, 340 MB of momentum).
-        opt_state = self.spec.optimizer().init(params) if with_optimizer else None
-        self.params, self.rest, self.opt_state = jax.device_put((params, rest, opt_state), self.replicated)
-        self._compiled = False
+        self.with_optimizer = with_optimizer
+        self.params, self.rest = jax.device_put((params, rest), self.replicated)
+        # The optimiser state is created on first use (`opt_state`), after the training step is compiled: the
+        # compiler's working memory and the state (340 MB of momentum for the paper model) are then never held at
+        # the same time. Evaluation needs none.
+        self._opt = None
+        self._compiled_steps: dict[tuple, Any] = {}  # per batch signature
         # The eager initialisation's temporaries; for a large model also its hundreds of cached small programs
         # (~0.25 GB for the paper config). Not for small ones: clearing JAX's caches makes everything compiled
         # so far in the process (e.g. an earlier Trainer's step in tests) compile again.
@@ -168,13 +171,41 @@ class Trainer:
             raise ValueError(f"the per-process batch size {b} must be a multiple of the local device count {n}")
         return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
 
+    @property
+    def opt_state(self) -> Any:
+        """The optimiser state (replicated), initialised on first use."""
+        if not self.with_optimizer:
+            raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
+        if self._opt is None:
+            self._opt = jax.device_put(self.spec.optimizer().init(self.params), self.replicated)
+        return self._opt
+
+    @opt_state.setter
+    def opt_state(self, value: Any) -> None:
+        self._opt = value
+
+    def _opt_shapes(self) -> Any:
+        shapes = jax.eval_shape(self.spec.optimizer().init, self.params)
+        return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.replicated), shapes)
+
+    def _compile_step(self, batch: dict[str, jax.Array]):
+        """Compile the training step for this batch's shapes (ahead of time, against the optimiser state's shapes
+        when it does not exist yet), then give the compiler's freed heap back to the OS."""
+        if not self.with_optimizer:
+            raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
+        opt_state = self._opt if self._opt is not None else self._opt_shapes()
+        compiled = _train_step.lower(self.params, self.rest, opt_state, batch, spec=self.spec).compile()
+        release_unused_memory()
+        return compiled
+
     def step(self, batch: dict[str, np.ndarray]) -> jax.Array:
-        self.params, self.rest, self.opt_state, loss = _train_step(
-            self.params, self.rest, self.opt_state, self.shard(batch), spec=self.spec
+        batch = self.shard(batch)
+        signature = tuple((k, v.shape, v.dtype) for k, v in sorted(batch.items()))
+        if signature not in self._compiled_steps:
+            self._compiled_steps[signature] = self._compile_step(batch)
+        self.params, self.rest, self.opt_state, loss = self._compiled_steps[signature](
+            self.params, self.rest, self.opt_state, batch
         )
-        if not self._compiled:  # the first call compiled the step: give the compiler's freed heap back
-            self._compiled = True
-            release_unused_memory()
         return loss
 
     def predict(self, image: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -194,8 +225,17 @@ class Trainer:
         return np.concatenate(out)
 
     def items(self) -> dict[str, Any]:
-        """The checkpoint items: "model" (params and rest) and "opt"."""
-        return {"model": {"params": self.params, "rest": self.rest}, "opt": self.opt_state}
+        """The checkpoint items: "model" (params and rest) and "opt" (None for a predict-only Trainer)."""
+        opt = self.opt_state if self.with_optimizer else None
+        return {"model": {"params": self.params, "rest": self.rest}, "opt": opt}
+
+    def templates(self) -> dict[str, Any]:
+        """`items()`' structure, shapes, dtypes and shardings (checkpoint restore targets), without creating the
+        optimiser state."""
+        opt = None
+        if self.with_optimizer:
+            opt = self._opt if self._opt is not None else self._opt_shapes()
+        return {"model": {"params": self.params, "rest": self.rest}, "opt": opt}
 
     def load_items(self, items: dict[str, Any]) -> None:
         self.params = items["model"]["params"]
@@ -381,7 +421,7 @@ def train(
     ckpt = Checkpointer(checkpoint_dir(workdir), max_to_keep=run.keep, save_every=run.checkpoint_every)
     start = 0
     if resume:
-        items, meta = ckpt.restore(trainer.items())
+        items, meta = ckpt.restore(trainer.templates())
         trainer.load_items(items)
         loader.set_state(meta["loader"])
         start = int(meta["step"])
