@@ -5,9 +5,10 @@
 
 Keys: forward_b1_ms, forward_b8_ms (eval mode, jitted, k-NN tables given), train_step_b8_ms (forward + SILog loss +
 backward + SGD momentum/weight-decay update, train mode: drop path and BatchNorm batch statistics), peak_rss_mb
-(process peak, with freed heap returned to the OS after initialisation and compilation, and the optimiser
-state created after compiling, as the training loop does),
-compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
+(process peak; the training section starts as the training loop does: the forward programs dropped, freed heap
+returned to the OS after initialisation and compilation, the optimiser state created after compiling),
+peak_rss_forward_mb / peak_rss_compile_mb: the peak so far after the forward timings / after compiling the
+train step; compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
 same calls (all threads), a figure less disturbed by other jobs on a shared machine.
 Reference: the published PyTorch code on the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8
 3.25 s, peak RSS 4.0 GB.
@@ -53,6 +54,10 @@ def _inputs(batch: int, config, seed: int):
     table = jax.jit(jax.vmap(lambda x: knn.knn_table(x, k=4, image_size=s, **config.grid_options())))(xi)
     depth = jnp.asarray(rng.uniform(0.5, 8.0, size=(batch, s, s)).astype(np.float32))
     return image, xi, jax.block_until_ready(table), depth, depth > 0
+
+
+def _peak_rss_mb() -> float:
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:
@@ -101,6 +106,10 @@ def main(argv=None) -> dict:
         out[f"forward_b{batch}_ms"], out[f"forward_b{batch}_cpu_ms"] = round(wall, 1), round(cpu, 1)
         print(f"forward B={batch}: {out[f'forward_b{batch}_ms']} ms", file=sys.stderr)
 
+    out["peak_rss_forward_mb"] = _peak_rss_mb()
+    # The training section starts as a training process does: no forward programs compiled, freed heap returned.
+    del compiled, forward
+    release_unused_memory(clear_jax_caches=True)
     if not args.skip_train:
         model.train()
         graphdef_t, params, rest = nnx.split(model, nnx.Param, ...)
@@ -122,8 +131,10 @@ def main(argv=None) -> dict:
         t = time.perf_counter()
         compiled = step.lower(params, rest, opt_shapes, image, xi, table, depth, mask).compile()
         out["compile_s"] = round(time.perf_counter() - t, 2)
+        out["peak_rss_compile_mb"] = _peak_rss_mb()
         release_unused_memory()  # as the training loop does after compiling its step
         state = [params, rest, tx.init(params)]
+        release_unused_memory()  # the initialiser's temporaries, as the Trainer does
 
         def run():
             state[0], state[1], state[2], loss = compiled(*state, image, xi, table, depth, mask)
@@ -135,7 +146,7 @@ def main(argv=None) -> dict:
         out["loss_finite"] = bool(np.isfinite(float(run())))
 
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
-    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    out["peak_rss_mb"] = _peak_rss_mb()
     if args.config == "paper" and not overrides:
         out["vs_pytorch"] = {k: round(out[k] / v, 3) for k, v in PYTORCH.items() if k in out}
     print(json.dumps(out))

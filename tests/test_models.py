@@ -55,6 +55,10 @@ def test_get_config_overrides_and_errors():
         models.get_config("tiny", num_heads=(3, 1, 2, 4))
     with pytest.raises(ValueError, match="azimuth_cuts"):
         models.get_config("tiny", azimuth_cuts=48)
+    assert models.get_config("tiny", remat=[0, 2]).remat == (0, 2)  # a JSON list from --override
+    for bad in ((4,), "all", (0.5,)):
+        with pytest.raises(ValueError, match="ModelConfig.remat"):
+            models.get_config("tiny", remat=bad)
 
 
 def test_stage_geometry_published_rules():
@@ -543,3 +547,31 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
     # Without differentiation it is the plain scan, and under jax.vmap it maps like any function.
     np.testing.assert_allclose(swin.scan_blocks(block, x, params, aux), jax.lax.scan(
         lambda c, xs: (block(c, *xs), None), x, (params, aux))[0], rtol=1e-6, atol=1e-6)  # fmt: skip
+
+
+@pytest.mark.parametrize("remat", [(0,), (1, 3), True])
+def test_recomputed_stages_give_the_same_gradients(remat):
+    """Recomputing stages in the backward (the default recomputes stage 0 and its decoder mirror) changes no
+    result: loss and every parameter gradient equal the keep-everything model's, drop path on."""
+    from darswin_jax.train.losses import silog_loss
+
+    rng = np.random.default_rng(0)
+    image = jnp.asarray(rng.normal(size=(2, 64, 64, 3)).astype(np.float32))
+    xi = jnp.asarray([0.3, 0.8], jnp.float32)
+    table = jnp.asarray(rng.integers(0, 102400, (2, 4096, 4)).astype(np.int32))
+    depth = jnp.asarray(rng.uniform(0.5, 8, (2, 64, 64)).astype(np.float32))
+    grads = []
+    for r in (False, remat):
+        model = models.DarSwinUnet(models.get_config("tiny", remat=r), rngs=nnx.Rngs(params=0, dropout=1))
+        assert [s.remat for s in model.encoder.stages] == [models.get_config("tiny", remat=r).remat_stage(i)
+                                                           for i in range(4)]  # fmt: skip
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+        def loss(p, graphdef=graphdef, rest=rest):
+            return silog_loss(nnx.merge(graphdef, p, rest, copy=True)(image, xi, table), depth, depth > 0)
+
+        grads.append(jax.jit(jax.value_and_grad(loss))(params))
+    (v1, g1), (v2, g2) = grads
+    np.testing.assert_allclose(v1, v2, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 + 1e-4 * float(jnp.max(jnp.abs(b))))

@@ -49,9 +49,11 @@ class ModelConfig:
     fused_expansion: bool = True
     # Rows per tile of the fused expansion's grouped matmul (a speed knob, no effect on the result).
     fused_tile: int = 2048
-    # Recompute each Swin block pair's activations in the backward pass instead of keeping them (less memory,
-    # about one more forward of the blocks per training step).
-    remat: bool = False
+    # Swin stages whose block activations are recomputed in the backward pass instead of kept: True (all), False
+    # (none) or encoder stage indices (each with its mirrored decoder stage). The default recomputes stage 0 (and
+    # the last decoder stage), the widest token grid: for the paper model at batch 8, 120 MB less step memory at
+    # no measurable cost in step time. Recomputation changes no result.
+    remat: bool | tuple[int, ...] = (0,)
     # Classification variant only.
     num_classes: int = 200
 
@@ -79,6 +81,10 @@ class ModelConfig:
             out.append(tuple(rates[start : start + d]))
             start += d
         return tuple(out)
+
+    def remat_stage(self, stage: int) -> bool:
+        """Whether encoder stage `stage` (and the decoder stage of the same geometry) recomputes its activations."""
+        return self.remat if isinstance(self.remat, bool) else stage in self.remat
 
     def grid_options(self) -> dict:
         """Keyword options of `darswin_jax.sampling.polar_grid` / `sample_polar` for this model."""
@@ -123,6 +129,12 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig: window {geo.window} does not tile the stage grid {geo.grid}")
         if not 0.0 <= self.drop_path_rate < 1.0:
             raise ValueError(f"ModelConfig.drop_path_rate must be in [0, 1), got {self.drop_path_rate}")
+        if not isinstance(self.remat, bool) and not (
+            isinstance(self.remat, tuple) and all(isinstance(i, int) and 0 <= i < n for i in self.remat)
+        ):
+            raise ValueError(
+                f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
+            )
         if self.fused_tile < 1:
             raise ValueError(f"ModelConfig.fused_tile must be >= 1, got {self.fused_tile}")
         return self
@@ -186,4 +198,6 @@ def get_config(name: str = "tiny", **overrides) -> ModelConfig:
     for key in ("depths", "num_heads", "window_size", "patch_kernel"):
         if key in overrides:
             overrides[key] = tuple(int(v) for v in overrides[key])
+    if isinstance(overrides.get("remat"), list):  # from JSON
+        overrides["remat"] = tuple(overrides["remat"])
     return dataclasses.replace(CONFIGS[name], **overrides).validate()

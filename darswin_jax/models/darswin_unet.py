@@ -140,7 +140,7 @@ class DarSwinEncoder(nnx.Module):
                     radius_cuts=config.radius_cuts,
                     theta_max=config.theta_max,
                     rngs=rngs,
-                    remat=config.remat,
+                    remat=config.remat_stage(i),
                 )
                 for i in range(config.num_stages)
             ]
@@ -442,7 +442,7 @@ class DarSwinUnet(nnx.Module):
                     radius_cuts=config.radius_cuts,
                     theta_max=config.theta_max,
                     rngs=rngs,
-                    remat=config.remat,
+                    remat=config.remat_stage(n - 1 - j),
                 )
                 for j in range(1, n)
             ]

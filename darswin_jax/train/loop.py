@@ -178,6 +178,7 @@ class Trainer:
             raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
         if self._opt is None:
             self._opt = jax.device_put(self.spec.optimizer().init(self.params), self.replicated)
+            release_unused_memory()  # the initialiser's temporaries
         return self._opt
 
     @opt_state.setter
