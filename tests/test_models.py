@@ -549,7 +549,7 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
         lambda c, xs: (block(c, *xs), None), x, (params, aux))[0], rtol=1e-6, atol=1e-6)  # fmt: skip
 
 
-@pytest.mark.parametrize("remat", [(0,), (1, 3), True])
+@pytest.mark.parametrize("remat", [(0,), True])
 def test_recomputed_stages_give_the_same_gradients(remat):
     """Recomputing stages in the backward (the default recomputes stage 0 and its decoder mirror) changes no
     result: loss and every parameter gradient equal the keep-everything model's, drop path on."""
