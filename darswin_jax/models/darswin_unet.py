@@ -24,6 +24,7 @@ from darswin_jax.models.layers import (
     _colsum,
     _ln_input_grad,
     _ln_stats,
+    _zeros_after,
     conv_uniform,
     kaiming_normal,
     layer_norm,
@@ -223,9 +224,7 @@ def _expand_norm_mean_fwd(first, wm, m_bias, scale, bias, row_mid, tile_group, r
 
 def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
     first, wm, m_bias, scale, row_mid, tile_group, row_pixel = res
-    groups, c, _ = wm.shape
-    # Zeros that depend on g, so that XLA cannot schedule (and hold) the buffer before the backward reaches here.
-    zero = g[0, 0] * 0
+    c = wm.shape[-1]
 
     def chunk(i, acc):
         d_first, d_wm, d_mb, d_scale, d_bias = acc
@@ -239,7 +238,7 @@ def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
         return d_first, d_wm, d_mb + _colsum(dy), d_scale + ds, d_bias + db
 
     init = (
-        jnp.full(first.shape, zero, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
+        _zeros_after(g, first.shape, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
         jnp.zeros((c,), g.dtype), jnp.zeros((c,), g.dtype),
     )  # fmt: skip
     d_first, d_wm, d_mb, d_scale, d_bias = jax.lax.fori_loop(0, row_mid.shape[0], chunk, init)

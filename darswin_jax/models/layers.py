@@ -117,6 +117,18 @@ def _wgrad(x: jax.Array, dy: jax.Array) -> jax.Array:
     return jax.lax.dot_general(_rows(x), _rows(dy), (((0,), (0,)), ((), ())))
 
 
+def _zeros_after(value: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
+    """Zeros of `shape` that XLA cannot create before `value` exists (for loop-carried accumulators).
+
+    Constant zeros have no operands, so XLA:CPU's scheduler may materialise them long before the loop that fills
+    them runs (and share equal ones between loops through copies). `value · 0` is not folded by XLA (it is NaN for
+    a non-finite value), which ties the buffer to `value`'s producer.
+    """
+    if jnp.issubdtype(dtype, jnp.floating):
+        return jnp.full(shape, value.reshape(-1)[0].astype(dtype) * 0, dtype)
+    return jnp.zeros(shape, dtype)
+
+
 def _ln_stats(x, eps):
     mean = jnp.mean(x, axis=-1, keepdims=True)
     centred = x - mean

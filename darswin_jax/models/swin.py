@@ -25,7 +25,16 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax.models.config import StageGeometry
-from darswin_jax.models.layers import drop_path, layer_norm, linear, ln_linear, ln_mlp, softmax, trunc_normal
+from darswin_jax.models.layers import (
+    _zeros_after,
+    drop_path,
+    layer_norm,
+    linear,
+    ln_linear,
+    ln_mlp,
+    softmax,
+    trunc_normal,
+)
 
 __all__ = [
     "PatchExpanding",
@@ -309,19 +318,13 @@ def scan_blocks(block, x: jax.Array, params, aux):
     def put(buffers, values, i):
         return [jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(buffers, values, strict=True)]
 
-    def zeros_after(value, shape, dtype):
-        # value · 0 is not folded by XLA (it is NaN for a non-finite value), so the buffer cannot exist before value.
-        if jnp.issubdtype(dtype, jnp.floating):
-            return jnp.full(shape, value.reshape(-1)[0].astype(dtype) * 0, dtype)
-        return jnp.zeros(shape, dtype)
-
     @jax.custom_vjp
     def scanned(x, params, aux):
         return jax.lax.scan(lambda c, xs: (block(c, *xs), None), x, (params, aux))[0]
 
     def fwd(x, params, aux):
         shapes = jax.eval_shape(lambda x, p, a: residuals(x, p, a)[1], x, at(params, 0), at(aux, 0))
-        buffers = [zeros_after(x, (depth, *s.shape), s.dtype) for s in shapes]
+        buffers = [_zeros_after(x, (depth, *s.shape), s.dtype) for s in shapes]
 
         def body(i, carry):
             x, buffers = carry
@@ -335,7 +338,7 @@ def scan_blocks(block, x: jax.Array, params, aux):
     def bwd(res, ct):
         buffers, params, aux = res
         treedef, sources = layout["treedef"], layout["sources"]
-        grads = jax.tree.map(lambda a: zeros_after(ct, a.shape, a.dtype), params)
+        grads = jax.tree.map(lambda a: _zeros_after(ct, a.shape, a.dtype), params)
 
         def body(j, carry):
             ct, grads = carry
