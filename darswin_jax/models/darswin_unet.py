@@ -314,19 +314,18 @@ class FinalExpansion(nnx.Module):
         mid = token * groups + (sub_i // kh) * kw + sub_k // kw  # row of the first conv's output
         group = (sub_i % kh) * kw + sub_k % kw
 
-        # Group the pairs by the second conv's position; each group is padded to whole tiles.
-        order = jnp.argsort(group, stable=True)
-        group_sorted = group[order]
-        sizes = jnp.bincount(group, length=groups)
-        group_tiles = (sizes + tile - 1) // tile
+        # Group the pairs by the second conv's position, in pair order within a group (a running count per group:
+        # a sort of the 10-valued group ids took 23-31 ms at B = 8, this 4 ms); each group is padded to whole tiles.
+        counts = jnp.cumsum((group[:, None] == jnp.arange(groups, dtype=group.dtype)).astype(jnp.int32), axis=0)
+        rank = jnp.take_along_axis(counts, group[:, None], axis=1)[:, 0] - 1  # the pair's place in its group
+        group_tiles = (counts[-1] + tile - 1) // tile
         tile_end = jnp.cumsum(group_tiles)
-        first_row = (tile_end - group_tiles) * tile
-        first_pair = jnp.cumsum(sizes) - sizes
-        row_sorted = first_row[group_sorted] + (jnp.arange(count) - first_pair[group_sorted])
+        row_of_pair = ((tile_end - group_tiles) * tile)[group] + rank
         tile_group = jnp.minimum(jnp.searchsorted(tile_end, jnp.arange(num_tiles), side="right"), groups - 1)
-        row_mid = jnp.zeros((num_tiles * tile,), mid.dtype).at[row_sorted].set(mid[order])
+        row_mid = jnp.zeros((num_tiles * tile,), mid.dtype).at[row_of_pair].set(mid)
         # The output pixel of every row; padding rows point one past the last pixel (dropped / read as zero).
-        row_pixel = jnp.full((num_tiles * tile,), b * pixels, order.dtype).at[row_sorted].set(order // k)
+        pair_pixel = jnp.arange(count, dtype=group.dtype) // k
+        row_pixel = jnp.full((num_tiles * tile,), b * pixels, group.dtype).at[row_of_pair].set(pair_pixel)
 
         wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, groups * c)  # [C, (a, b, C)]
         first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * groups, c) + self.n_bias[...]
