@@ -174,8 +174,7 @@ class Trainer:
     @property
     def opt_state(self) -> Any:
         """The optimiser state (replicated), initialised on first use."""
-        if not self.with_optimizer:
-            raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
+        self._require_optimizer()
         if self._opt is None:
             self._opt = jax.device_put(self.spec.optimizer().init(self.params), self.replicated)
             release_unused_memory()  # the initialiser's temporaries
@@ -185,6 +184,10 @@ class Trainer:
     def opt_state(self, value: Any) -> None:
         self._opt = value
 
+    def _require_optimizer(self) -> None:
+        if not self.with_optimizer:
+            raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
+
     def _opt_shapes(self) -> Any:
         shapes = jax.eval_shape(self.spec.optimizer().init, self.params)
         return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.replicated), shapes)
@@ -192,14 +195,14 @@ class Trainer:
     def _compile_step(self, batch: dict[str, jax.Array]):
         """Compile the training step for this batch's shapes (ahead of time, against the optimiser state's shapes
         when it does not exist yet), then give the compiler's freed heap back to the OS."""
-        if not self.with_optimizer:
-            raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
+        self._require_optimizer()
         opt_state = self._opt if self._opt is not None else self._opt_shapes()
         compiled = _train_step.lower(self.params, self.rest, opt_state, batch, spec=self.spec).compile()
         release_unused_memory()
         return compiled
 
     def step(self, batch: dict[str, np.ndarray]) -> jax.Array:
+        self._require_optimizer()
         batch = self.shard(batch)
         signature = tuple((k, v.shape, v.dtype) for k, v in sorted(batch.items()))
         if signature not in self._compiled_steps:
