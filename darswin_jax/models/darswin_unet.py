@@ -211,8 +211,7 @@ def _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_p
 
     def chunk(i, out):
         _, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
-        normed, _, _ = _ln_stats(y, eps)
-        return out.at[row_pixel[i]].add((normed * scale + bias) * (1.0 / k), mode="drop")
+        return out.at[row_pixel[i]].add(layer_norm(y, scale, bias, eps) * (1.0 / k), mode="drop")
 
     return jax.lax.fori_loop(0, row_mid.shape[0], chunk, jnp.zeros((num_pixels, c), first.dtype))
 

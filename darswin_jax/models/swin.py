@@ -315,8 +315,8 @@ def scan_blocks(block, x: jax.Array, params, aux):
     def at(tree, i):
         return jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), tree)
 
-    def put(buffers, values, i):
-        return [jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(buffers, values, strict=True)]
+    def put(stacks, values, i):
+        return jax.tree.map(lambda s, v: jax.lax.dynamic_update_index_in_dim(s, v, i, 0), stacks, values)
 
     @jax.custom_vjp
     def scanned(x, params, aux):
@@ -347,7 +347,7 @@ def scan_blocks(block, x: jax.Array, params, aux):
             inputs, stored = jax.tree.leaves(p), iter(at(buffers, i))
             leaves = [next(stored) if s is None else s[1] if isinstance(s, tuple) else inputs[s] for s in sources]
             dx, dp = jax.tree.unflatten(treedef, leaves)(ct)
-            return dx, jax.tree.map(lambda g, d: jax.lax.dynamic_update_index_in_dim(g, d, i, 0), grads, dp)
+            return dx, put(grads, dp, i)
 
         ct, grads = jax.lax.fori_loop(0, depth, body, (ct, grads))
         return ct, grads, None

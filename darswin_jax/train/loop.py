@@ -195,7 +195,6 @@ class Trainer:
     def _compile_step(self, batch: dict[str, jax.Array]):
         """Compile the training step for this batch's shapes (ahead of time, against the optimiser state's shapes
         when it does not exist yet), then give the compiler's freed heap back to the OS."""
-        self._require_optimizer()
         opt_state = self._opt if self._opt is not None else self._opt_shapes()
         compiled = _train_step.lower(self.params, self.rest, opt_state, batch, spec=self.spec).compile()
         release_unused_memory()
