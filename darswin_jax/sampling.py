@@ -2,7 +2,8 @@
 
 The ring angles θ_i are a constant of the model (they depend on the spacing and the FOV, never on ξ or the image), so
 they are computed once on the host. Everything that depends on ξ (ring radii, the grid, the gathered polar image) is
-pure jnp code: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`.
+pure: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`. All of it is jnp code except the
+CPU kernel `sample_polar` uses by default on a CPU (`darswin_jax.native`; `impl="xla"` is the jnp gather).
 
 Run `python -m darswin_jax.sampling search` for the paper's exhaustive search of the g constants.
 """
@@ -256,12 +257,25 @@ def grid_to_pixels(offsets, image_size: int = 64):
     return half + offsets * (half / (image_size / 2))
 
 
-def sample_polar(image, xi, **grid_options) -> jax.Array:
+IMPLS = ("auto", "xla", "native")
+
+
+def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
     """The image gathered on the polar grid of lens ξ: (H, W, C) → (num_rings, num_azimuths, C).
 
     Bilinear in the align-corners convention, zero outside the image, as the published patch embedding samples it.
     `grid_options` are those of `polar_grid` (image_size defaults to the image's height).
+
+    `impl`: "xla" is the pure-jnp gather (`gather.bilinear_rc` on the grid's pixel coordinates, fused by XLA into
+    one loop); "native" the compiled CPU kernel of `darswin_jax.native` (about 2x faster on an AVX2 / AVX-512 CPU;
+    raises if it is not available); "auto" (default) takes the kernel when the computation runs on a CPU, the
+    process has a single CPU device and the kernel is available, else the XLA gather. The two agree to the float
+    rounding of the sample coordinates (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same
+    derivatives (the kernel's are the XLA gather's). The kernel is opaque to XLA: a sharded "native" gather is
+    computed replicated, and it does not fuse with its neighbours (the model passes "xla").
     """
+    if impl not in IMPLS:
+        raise ValueError(f"sample_polar: impl must be one of {IMPLS}, got {impl!r}")
     image = jnp.asarray(image)
     if image.ndim != 3:
         raise ValueError(f"sample_polar takes one image (H, W, C), got shape {image.shape}; vmap over a batch")
@@ -272,11 +286,54 @@ def sample_polar(image, xi, **grid_options) -> jax.Array:
     if size != height:
         raise ValueError(f"image_size={size} does not match the image's {height}x{width}")
     r, cos_sin = _polar_axes(xi, image_size=size, **grid_options)
+    if impl == "xla" or jnp.result_type(image.dtype, r.dtype) != jnp.float32:
+        if impl == "native":
+            raise ValueError(f"sample_polar: the native kernel computes in float32, got an image of {image.dtype}")
+        return _gather_xla(image, r, cos_sin, size)
+    if impl == "native":
+        from darswin_jax import native
+
+        native.require()
+        return _gather_native(image, r, cos_sin.shape[0], size)
+    from darswin_jax import native
+
+    # With several CPU devices the gather may be sharded, which the opaque kernel would undo (XLA replicates a
+    # custom call's operands): the XLA gather partitions with its batch.
+    if jax.device_count("cpu") > 1 or not native.available():
+        return _gather_xla(image, r, cos_sin, size)
+    # The platform is known only when the computation is lowered (jit may place it on a GPU): decide then.
+    return jax.lax.platform_dependent(
+        image,
+        r,
+        cpu=lambda im, rr: _gather_native(im, rr, cos_sin.shape[0], size),
+        default=lambda im, rr: _gather_xla(im, rr, cos_sin, size),
+    )
+
+
+def _gather_xla(image, r, cos_sin, size: int):
     # grid_to_pixels(polar_grid(...)) per axis (elementwise, so bit-identical): the gather then computes the
     # coordinates in its own loop (no (rings, azimuths, 2) array in memory).
     row = grid_to_pixels(r[:, None] * cos_sin[None, :, 0], size)
     col = grid_to_pixels(r[:, None] * cos_sin[None, :, 1], size)
     return gather.bilinear_rc(image, row, col)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def _gather_native(image, r, num_azimuths: int, size: int):
+    """`_gather_xla` by the compiled kernel (CPU only; `native.status()` must be ok). Batched by vmap natively."""
+    from darswin_jax import native
+
+    table = azimuth_table(num_azimuths)
+    half = (size - 1) / 2
+    return native.polar_bilinear(image, r, table[:, 0], table[:, 1], centre=half, scale=half / (size / 2))
+
+
+@_gather_native.defjvp
+def _gather_native_jvp(num_azimuths, size, primals, tangents):
+    # The kernel's derivatives are the XLA gather's (linear in the tangents, so reverse mode transposes them).
+    cos_sin = jnp.asarray(azimuth_table(num_azimuths))
+    _, tangent = jax.jvp(lambda im, rr: _gather_xla(im, rr, cos_sin, size), primals, tangents)
+    return _gather_native(*primals, num_azimuths, size), tangent
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from darswin_jax import gather, sampling
+from darswin_jax import gather, native, sampling
 
 TAGS = {"xi0p000": 0.0, "xi0p500": 0.5, "xi1p000": 1.0}
 
@@ -34,10 +34,13 @@ def _random_coords(rng, shape, height, width):
     return coords
 
 
+@pytest.mark.parametrize("impl", ["xla", "native"])
 @pytest.mark.parametrize("tag", sorted(TAGS))
-def test_golden_polar_images(golden_dir, tag):
+def test_golden_polar_images(golden_dir, tag, impl):
+    if impl == "native" and not native.status().ok:
+        pytest.skip(f"native kernel not available here: {native.status().reason}")
     golden = np.load(golden_dir / "gather.npz")
-    polar = sampling.sample_polar(golden["image"], jnp.float32(TAGS[tag]))
+    polar = sampling.sample_polar(golden["image"], jnp.float32(TAGS[tag]), impl=impl)
     assert polar.shape == (400, 256, 3) and polar.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(polar), golden[f"polar_{tag}"], rtol=0, atol=1e-4)
 

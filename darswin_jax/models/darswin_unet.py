@@ -161,7 +161,9 @@ class DarSwinEncoder(nnx.Module):
     def sample(self, image: jax.Array, xi: jax.Array) -> jax.Array:
         """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens ξ."""
         opts = self.config.grid_options()
-        return jax.vmap(lambda im, x: sampling.sample_polar(im, x, **opts))(image, xi)
+        # The XLA gather (not the CPU kernel of `darswin_jax.native`): it fuses into the step and shards with the
+        # batch; the kernel would save ~1 ms of a forward that takes hundreds.
+        return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
 
     def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
         x = self.patch_embed(self.sample(image, xi))
