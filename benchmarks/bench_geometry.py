@@ -1,8 +1,10 @@
 """Geometry speed on this CPU: prints one JSON object of medians (ms).
 
-- grid_gather_b8_ms: polar grid + bilinear gather (``sample_polar``) of 8 images 64 x 64 x 3 at 8 ξ values,
-  jit(vmap); target <= 2 ms. Also its parts: grid_b8_ms (the 8 grids alone) and gather_b8_ms (the gather on
-  precomputed pixel coordinates).
+- grid_gather_b8_ms: polar grid + bilinear gather (``sample_polar``, default impl: the compiled CPU kernel of
+  ``darswin_jax.native`` where it is available) of 8 images 64 x 64 x 3 at 8 ξ values, jit(vmap); target <= 2 ms.
+  grid_gather_b8_xla_ms is the same with impl="xla" (the pure-XLA gather), timed alternately with it, and
+  native_over_xla their ratio; `native` says whether the kernel was in use and for which ISA. Also the XLA path's
+  parts: grid_b8_ms (the 8 grids alone) and gather_b8_ms (the gather on precomputed pixel coordinates).
 - knn_table_ms: one exact k-NN table (4096 x 4) inside jit, ξ traced; target <= 5 ms.
 - knn_table_b8_ms: 8 tables, jit(vmap) over ξ; target <= 20 ms.
 - unproject_b8_fwd_ms / unproject_b8_fwd_bwd_ms: k-NN mean (8, 102400, C) → (8, 4096, C), C = --channels.
@@ -17,6 +19,7 @@ Usage: python benchmarks/bench_geometry.py [--repeats 50] [--channels 96]
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -29,7 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from darswin_jax import gather, knn, sampling  # noqa: E402
+from darswin_jax import gather, knn, native, sampling  # noqa: E402
 
 _MIN_MS: dict[str, float] = {}  # fastest single call per figure: the floor when the shared CPU was free
 
@@ -42,7 +45,7 @@ def _median_ms(fn, *args, repeats: int, key: str) -> float:
         start = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
-    _MIN_MS[key] = round(1e3 * min(times), 3)
+    _MIN_MS[key] = round(min(1e3 * min(times), _MIN_MS.get(key, float("inf"))), 3)
     return 1e3 * statistics.median(times)
 
 
@@ -69,7 +72,17 @@ def main() -> None:
     out: dict[str, object] = {}
 
     grid_gather = jax.jit(jax.vmap(sampling.sample_polar))
-    out["grid_gather_b8_ms"] = _median_ms(grid_gather, images, xis, repeats=repeats, key="grid_gather_b8_ms")
+    grid_gather_xla = jax.jit(jax.vmap(functools.partial(sampling.sample_polar, impl="xla")))
+    # Alternating rounds of both, so that a change in the shared machine's load falls on both alike.
+    rounds = {"grid_gather_b8_ms": [], "grid_gather_b8_xla_ms": []}
+    for _ in range(5):
+        for key, fn in (("grid_gather_b8_ms", grid_gather), ("grid_gather_b8_xla_ms", grid_gather_xla)):
+            rounds[key].append(_median_ms(fn, images, xis, repeats=max(repeats // 5, 10), key=key))
+    for key, values in rounds.items():
+        out[key] = statistics.median(values)
+    out["native_over_xla"] = out["grid_gather_b8_ms"] / out["grid_gather_b8_xla_ms"]
+    status = native.status()
+    out["native"] = status.isa if status.ok else f"off: {status.reason}"
     grids = jax.jit(jax.vmap(sampling.polar_grid))
     out["grid_b8_ms"] = _median_ms(grids, xis, repeats=repeats, key="grid_b8_ms")
     coords = jax.block_until_ready(sampling.grid_to_pixels(grids(xis)))
