@@ -34,7 +34,8 @@ import jax.numpy as jnp
 __all__ = ["bilinear", "bilinear_rc"]
 
 
-def _check_image(image: jax.Array, name: str) -> None:
+def check_image(image: jax.Array, name: str) -> None:
+    """ValueError naming `name` unless `image` is a non-empty floating-point (H, W, C) array."""
     if image.ndim != 3:
         raise ValueError(f"{name}: image must have shape (H, W, C), got shape {tuple(image.shape)}")
     if image.shape[0] == 0 or image.shape[1] == 0:
@@ -62,7 +63,7 @@ def bilinear(image: jax.Array, coords: jax.Array) -> jax.Array:
     """
     image = jnp.asarray(image)
     coords = jnp.asarray(coords)
-    _check_image(image, "bilinear")
+    check_image(image, "bilinear")
     if coords.ndim < 1 or coords.shape[-1] != 2:
         raise ValueError(
             f"bilinear: coords must have shape (..., 2) holding (row, col), got shape {tuple(coords.shape)}"
@@ -78,7 +79,7 @@ def bilinear_rc(image: jax.Array, row: jax.Array, col: jax.Array) -> jax.Array:
     their computation into the gather loop instead of writing and re-reading a (..., 2) coordinate array.
     """
     image, row, col = jnp.asarray(image), jnp.asarray(row), jnp.asarray(col)
-    _check_image(image, "bilinear_rc")
+    check_image(image, "bilinear_rc")
     _check_coords(row, "bilinear_rc", "row")
     _check_coords(col, "bilinear_rc", "col")
     if row.shape != col.shape:

@@ -107,6 +107,8 @@ def build(*, compiler: str | None = None, flags: tuple[str, ...] = ("-march=nati
     compiler = compiler or _compiler()
     if compiler is None:
         raise RuntimeError("no C++ compiler found (set $CXX, or install g++ or clang++)")
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"C++ compiler {compiler!r} not found")
     include = jax.ffi.include_dir()
     command = [compiler, "-O3", "-std=c++17", "-shared", "-fPIC", *flags, f"-I{include}", str(SOURCE)]
     key = hashlib.sha256()

@@ -279,6 +279,7 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
     image = jnp.asarray(image)
     if image.ndim != 3:
         raise ValueError(f"sample_polar takes one image (H, W, C), got shape {image.shape}; vmap over a batch")
+    gather.check_image(image, "sample_polar")
     height, width = image.shape[:2]
     if height != width:
         raise ValueError(f"sample_polar needs a square image, got {height}x{width}")

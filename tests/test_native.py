@@ -4,6 +4,7 @@ gather (values, vmap, derivatives), its build cache, and the fallbacks when it c
 import os
 import uuid
 import warnings
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -179,10 +180,13 @@ def test_nan_lens_gives_nan():
         assert bool(jnp.isnan(out).all()), impl
 
 
-def test_impl_validation():
+def test_input_validation():
     image = np.zeros((64, 64, 3), np.float32)
     with pytest.raises(ValueError, match="impl must be one of"):
         sampling.sample_polar(image, 0.5, impl="cuda")
+    for impl in ("xla", "auto"):  # an integer image is an error on every path, not a silent cast
+        with pytest.raises(ValueError, match="floating-point"):
+            sampling.sample_polar(np.zeros((64, 64, 3), np.int32), 0.5, impl=impl)
 
 
 def test_build_cache_reuses_library(tmp_path):
@@ -195,9 +199,12 @@ def test_build_cache_reuses_library(tmp_path):
 
 
 def test_build_errors_are_clear(tmp_path, monkeypatch):
-    with pytest.raises(RuntimeError, match="compiling polar_bilinear.cc failed"):
-        native.build(compiler="false", out_dir=tmp_path)
-    assert list(tmp_path.iterdir()) == []
+    if Path("/bin/false").exists():  # a "compiler" that fails
+        with pytest.raises(RuntimeError, match="compiling polar_bilinear.cc failed"):
+            native.build(compiler="/bin/false", out_dir=tmp_path)
+        assert list(tmp_path.iterdir()) == []
+    with pytest.raises(RuntimeError, match="not found"):
+        native.build(compiler="no-such-compiler-x9", out_dir=tmp_path)
     monkeypatch.setattr(native, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
         native.build(out_dir=tmp_path)
@@ -254,7 +261,7 @@ def test_default_cache_location(monkeypatch, tmp_path):
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path))
     assert native._cache_dir() == tmp_path / "native"
     monkeypatch.delenv("DARSWIN_CACHE")
-    assert native._cache_dir() == __import__("pathlib").Path.home() / ".cache" / "darswin_jax" / "native"
+    assert native._cache_dir() == Path.home() / ".cache" / "darswin_jax" / "native"
     assert os.path.isfile(native.SOURCE)
 
 
