@@ -4,10 +4,13 @@
 same values (to float rounding). The kernel is C++ (``darswin_jax/csrc/polar_bilinear.cc``) for XLA's FFI, compiled
 once per machine with the host's C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++``) at ``-O3 -march=native``
 into ``$DARSWIN_CACHE/native`` (default ``~/.cache/darswin_jax/native``), the file named by a hash of the source, the
-jaxlib version and the CPU. It is used only where it compiles with AVX-512 or AVX2: on other CPUs the XLA gather is
-as fast. Why it exists: XLA:CPU fetches every gathered value with a scalar load and a vector insert, which bounds
-its loop at ~2.3 ms for 8 images x 102,400 samples x 3 channels on the 2-core CI machine; with hardware gathers the
-kernel takes ~1.2 ms (``benchmarks/bench_geometry.py``).
+jaxlib version and the CPU. It is used only where it compiles with AVX-512 or AVX2: its portable C++ path is slower
+than the XLA gather (4.6 against 2.5 ms below). Why it exists: XLA:CPU fetches every gathered value with a scalar
+load and a vector insert, which bounds its loop at ~2.3 ms for 8 images x 102,400 samples x 3 channels on the 2-core
+CI machine (an AVX-512 Intel Xeon); with hardware gathers the kernel takes 1.2-1.7 ms there, its AVX2 variant ~2.0 ms
+(``benchmarks/bench_geometry.py`` times it against the XLA gather). Only that Intel CPU has been measured; where
+gathers are slow (some AMD CPUs before Zen 4), compare the two with the benchmark and set ``DARSWIN_NATIVE=0`` if
+the kernel loses.
 
 Control: ``DARSWIN_NATIVE=0`` never builds or uses it, ``DARSWIN_NATIVE=1`` (or ``require()``) raises if it cannot
 be built instead of falling back. `status()` says what happened.

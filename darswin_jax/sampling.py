@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax import gather, lens
+from darswin_jax import gather, lens, native
 
 SPACINGS = ("g", "theta", "tan")
 INVERSES = ("reference", "exact")
@@ -267,7 +267,7 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
     `grid_options` are those of `polar_grid` (image_size defaults to the image's height).
 
     `impl`: "xla" is the pure-jnp gather (`gather.bilinear_rc` on the grid's pixel coordinates, fused by XLA into
-    one loop); "native" the compiled CPU kernel of `darswin_jax.native` (about 2x faster on an AVX2 / AVX-512 CPU;
+    one loop); "native" the compiled CPU kernel of `darswin_jax.native` (1.5-2x faster on an AVX2 / AVX-512 CPU;
     raises if it is not available); "auto" (default) takes the kernel when the computation runs on a CPU, the
     process has a single CPU device and the kernel is available, else the XLA gather. The two agree to the float
     rounding of the sample coordinates (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same
@@ -292,12 +292,8 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
             raise ValueError(f"sample_polar: the native kernel computes in float32, got an image of {image.dtype}")
         return _gather_xla(image, r, cos_sin, size)
     if impl == "native":
-        from darswin_jax import native
-
         native.require()
         return _gather_native(image, r, cos_sin.shape[0], size)
-    from darswin_jax import native
-
     # With several CPU devices the gather may be sharded, which the opaque kernel would undo (XLA replicates a
     # custom call's operands): the XLA gather partitions with its batch.
     if jax.device_count("cpu") > 1 or not native.available():
@@ -322,8 +318,6 @@ def _gather_xla(image, r, cos_sin, size: int):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
 def _gather_native(image, r, num_azimuths: int, size: int):
     """`_gather_xla` by the compiled kernel (CPU only; `native.status()` must be ok). Batched by vmap natively."""
-    from darswin_jax import native
-
     table = azimuth_table(num_azimuths)
     half = (size - 1) / 2
     return native.polar_bilinear(image, r, table[:, 0], table[:, 1], centre=half, scale=half / (size / 2))
