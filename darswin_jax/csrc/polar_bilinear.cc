@@ -9,7 +9,8 @@
 // Why a kernel: XLA:CPU vectorises the gather loop over 8 samples but fetches each of the 4 taps x C values with a
 // scalar load and a vector insert; the loop is bound by that shuffle port (~14 cycles a sample, ~2.3 ms for 8
 // images x 102,400 samples x 3 channels on the 2-core CI machine). Here the index and weight arithmetic runs on
-// 16 (AVX-512) or 8 (AVX2) samples at once and the taps come from hardware gathers, one per tap and channel.
+// 16 (AVX-512) or 8 (AVX2) samples at once and the taps come from hardware gathers: per tap, one per channel
+// (AVX2), or one 64-bit gather per pair of channels and one 32-bit gather for an odd last channel (AVX-512).
 //
 // Shapes: image (..., H, W, C) and radii (..., R) with the same leading (batch) dimensions; out (..., R, A, C).
 // Attributes: cos, sin (A floats each), centre, scale. Rows (b, i) are split into chunks run on XLA's intra-op
