@@ -272,7 +272,8 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
     process has a single CPU device and the kernel is available, else the XLA gather. The two agree to the float
     rounding of the sample coordinates (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same
     derivatives (the kernel's are the XLA gather's). The kernel is opaque to XLA: a sharded "native" gather is
-    computed replicated, and it does not fuse with its neighbours (the model passes "xla").
+    computed replicated, it does not fuse with its neighbours (the model passes "xla"), and `jax.export` refuses
+    its custom call (export with "xla").
     """
     if impl not in IMPLS:
         raise ValueError(f"sample_polar: impl must be one of {IMPLS}, got {impl!r}")
