@@ -24,6 +24,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 import warnings
@@ -101,8 +102,16 @@ def _cpu_signature() -> str:
         return platform.processor() or platform.machine()
 
 
-def build(*, compiler: str | None = None, flags: tuple[str, ...] = ("-march=native",), out_dir: Path | None = None):
+def build(
+    *,
+    compiler: str | None = None,
+    flags: tuple[str, ...] = ("-march=native",),
+    out_dir: Path | None = None,
+    quiet: bool = False,
+) -> Path:
     """Compile the kernel (cached) and return the library's path. Raises RuntimeError with the compiler's output.
+
+    A compilation (a few seconds, once per machine) says so on stderr unless `quiet`.
 
     `flags` are added to ``-O3 -std=c++17 -shared -fPIC``; tests use e.g. ``("-march=native", "-mno-avx512f")`` to
     build the AVX2 variant on an AVX-512 machine.
@@ -124,6 +133,8 @@ def build(*, compiler: str | None = None, flags: tuple[str, ...] = ("-march=nati
     if library.exists():
         return library
     out_dir.mkdir(parents=True, exist_ok=True)
+    if not quiet:
+        print(f"darswin_jax: compiling the CPU polar gather kernel once ({library})", file=sys.stderr, flush=True)
     # Compile to a private name and rename: a concurrent process never loads a half-written library.
     fd, partial = tempfile.mkstemp(prefix=library.stem + ".", suffix=".so.partial", dir=out_dir)
     os.close(fd)

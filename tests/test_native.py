@@ -189,12 +189,14 @@ def test_input_validation():
             sampling.sample_polar(np.zeros((64, 64, 3), np.int32), 0.5, impl=impl)
 
 
-def test_build_cache_reuses_library(tmp_path):
+def test_build_cache_reuses_library(tmp_path, capsys):
     if native._compiler() is None:
         pytest.skip("no C++ compiler")
     first = native.build(out_dir=tmp_path)
+    assert "compiling the CPU polar gather kernel" in capsys.readouterr().err
     stamp = first.stat().st_mtime_ns
     assert native.build(out_dir=tmp_path) == first and first.stat().st_mtime_ns == stamp
+    assert capsys.readouterr().err == ""  # a cache hit compiles nothing and says nothing
     assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no partial files left behind
 
 
