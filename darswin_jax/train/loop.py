@@ -188,15 +188,17 @@ class Trainer:
         if not self.with_optimizer:
             raise RuntimeError("this Trainer was built with with_optimizer=False (predict only)")
 
-    def _opt_shapes(self) -> Any:
+    def _opt_or_shapes(self) -> Any:
+        """The optimiser state if it exists, else its shapes, dtypes and shardings (without creating it)."""
+        if self._opt is not None:
+            return self._opt
         shapes = jax.eval_shape(self.spec.optimizer().init, self.params)
         return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self.replicated), shapes)
 
     def _compile_step(self, batch: dict[str, jax.Array]):
         """Compile the training step for this batch's shapes (ahead of time, against the optimiser state's shapes
         when it does not exist yet), then give the compiler's freed heap back to the OS."""
-        opt_state = self._opt if self._opt is not None else self._opt_shapes()
-        compiled = _train_step.lower(self.params, self.rest, opt_state, batch, spec=self.spec).compile()
+        compiled = _train_step.lower(self.params, self.rest, self._opt_or_shapes(), batch, spec=self.spec).compile()
         release_unused_memory()
         return compiled
 
@@ -235,9 +237,7 @@ class Trainer:
     def templates(self) -> dict[str, Any]:
         """`items()`' structure, shapes, dtypes and shardings (checkpoint restore targets), without creating the
         optimiser state."""
-        opt = None
-        if self.with_optimizer:
-            opt = self._opt if self._opt is not None else self._opt_shapes()
+        opt = self._opt_or_shapes() if self.with_optimizer else None
         return {"model": {"params": self.params, "rest": self.rest}, "opt": opt}
 
     def load_items(self, items: dict[str, Any]) -> None:
