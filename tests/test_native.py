@@ -220,11 +220,12 @@ def fresh_status(monkeypatch):
     monkeypatch.setattr(native, "_status", None)
 
 
-def test_fallback_when_build_fails(fresh_status, monkeypatch):
-    def broken(**_):
-        raise RuntimeError("no C++ compiler found")
+def _broken_build(**_):
+    raise RuntimeError("no C++ compiler found")
 
-    monkeypatch.setattr(native, "build", broken)
+
+def test_fallback_when_build_fails(fresh_status, monkeypatch):
+    monkeypatch.setattr(native, "build", _broken_build)
     monkeypatch.delenv("DARSWIN_NATIVE", raising=False)
     with pytest.warns(RuntimeWarning, match="using the XLA gather"):
         status = native.status()
@@ -239,10 +240,7 @@ def test_fallback_when_build_fails(fresh_status, monkeypatch):
 
 
 def test_required_but_unavailable_raises(fresh_status, monkeypatch):
-    def broken(**_):
-        raise RuntimeError("no C++ compiler found")
-
-    monkeypatch.setattr(native, "build", broken)
+    monkeypatch.setattr(native, "build", _broken_build)
     monkeypatch.setenv("DARSWIN_NATIVE", "1")
     with pytest.raises(RuntimeError, match="DARSWIN_NATIVE=1"):
         native.status()
