@@ -48,6 +48,7 @@ import numpy as np
 from jax import lax
 
 from darswin_jax import lens, sampling
+from darswin_jax.autodiff import hand_vjp
 
 __all__ = ["knn_search", "knn_search_host", "knn_table", "knn_table_host", "unproject"]
 
@@ -421,3 +422,4 @@ def _mean_of_rows_bwd(res, g):
 
 
 _mean_of_rows.defvjp(_mean_of_rows_fwd, _mean_of_rows_bwd)
+_mean_of_rows = hand_vjp(_mean_of_rows)

@@ -11,7 +11,9 @@ import dataclasses
 import math
 from typing import NamedTuple
 
-__all__ = ["CONFIGS", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
+__all__ = ["CONFIGS", "SHIFT_RULES", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
+
+SHIFT_RULES = ("published", "half")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +34,11 @@ class ModelConfig:
     radius_cuts: int = 16
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
+    # Cyclic shift of the odd blocks: "published" (the authors' rule, which reads the configured window) or "half"
+    # (Swin's half of each stage's effective window, so shifted windows straddle the unshifted ones on both axes).
+    shift_rule: str = "published"
+    # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
+    abs_pos_embed: bool = False
     # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
     merge_factor: int = 4
     image_size: int = 64
@@ -54,6 +61,9 @@ class ModelConfig:
     # the last decoder stage), the widest token grid: for the paper model at batch 8, 120 MB less step memory at
     # no measurable cost in step time. Recomputation changes no result.
     remat: bool | tuple[int, ...] = (0,)
+    # Differentiate with the hand-written backward rules (True) or with plain autodiff of the same forward (False,
+    # `darswin_jax.autodiff`): the same gradients to float rounding, a check on the rules and a GPU fallback.
+    hand_vjp: bool = True
     # Classification variant only.
     num_classes: int = 200
 
@@ -135,6 +145,8 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
             )
+        if self.shift_rule not in SHIFT_RULES:
+            raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
         if self.fused_tile < 1:
             raise ValueError(f"ModelConfig.fused_tile must be >= 1, got {self.fused_tile}")
         return self
@@ -162,8 +174,10 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         window = (wr * scale, wa // scale)
     else:
         window = (wr, wa)
-    # The published shift rule reads the configured (unadjusted) window.
-    shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
+    if config.shift_rule == "half":
+        shift = (max(1, window[0] // 2), max(1, window[1] // 2))
+    else:  # the published rule reads the configured (unadjusted) window
+        shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
     rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1
     rows_radial = 2 * window[0] - 1
     return StageGeometry(

@@ -9,6 +9,7 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 
 from __future__ import annotations
 
+import contextlib
 import math
 from functools import partial
 
@@ -18,6 +19,7 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax import knn, lens, sampling
+from darswin_jax.autodiff import hand_vjp, plain_autodiff
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import (
     BatchNorm,
@@ -128,6 +130,10 @@ class DarSwinEncoder(nnx.Module):
         config.validate()
         self.config = config
         self.patch_embed = PatchEmbed(config, rngs=rngs)
+        tokens = config.radius_cuts * config.azimuth_cuts
+        self.pos_embed = (
+            nnx.Param(trunc_normal(rngs.params(), (1, tokens, config.embed_dim))) if config.abs_pos_embed else None
+        )
         rates = config.drop_path_rates()
         self.stages = nnx.List(
             [
@@ -167,6 +173,8 @@ class DarSwinEncoder(nnx.Module):
 
     def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
         x = self.patch_embed(self.sample(image, xi))
+        if self.pos_embed is not None:
+            x = x + self.pos_embed[...]
         if intermediates is not None:
             intermediates["after_patch_embed"] = x
         skips = []
@@ -247,6 +255,7 @@ def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
 
 
 _expand_norm_mean.defvjp(_expand_norm_mean_fwd, _expand_norm_mean_bwd)
+_expand_norm_mean = hand_vjp(_expand_norm_mean)
 
 
 class FinalExpansion(nnx.Module):
@@ -375,6 +384,7 @@ def _conv3x3_bwd(res, g):
 
 
 _conv3x3_nobias.defvjp(_conv3x3_fwd, _conv3x3_bwd)
+_conv3x3_nobias = hand_vjp(_conv3x3_nobias)
 
 
 def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
@@ -502,6 +512,10 @@ class DarSwinUnet(nnx.Module):
     ) -> jax.Array:
         image, xi, knn_idx = jnp.asarray(image), jnp.asarray(xi), jnp.asarray(knn_idx)
         self._check_inputs(image, xi, knn_idx)
+        with plain_autodiff() if not self.config.hand_vjp else contextlib.nullcontext():
+            return self._forward(image, xi, knn_idx, intermediates)
+
+    def _forward(self, image, xi, knn_idx, intermediates):
         x, skips = self.encoder(image, xi, intermediates=intermediates)
         x = self.norm(x)
         if intermediates is not None:

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from darswin_jax.autodiff import hand_vjp
+
 __all__ = [
     "BatchNorm",
     "batch_norm_train",
@@ -67,6 +69,7 @@ def _layer_norm_bwd(eps, res, dy):
 
 
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+layer_norm = hand_vjp(layer_norm)
 
 
 @jax.custom_vjp
@@ -92,6 +95,7 @@ def _normal_cdf_pdf(x):
 
 
 gelu.defvjp(_gelu_fwd, _gelu_bwd)
+gelu = hand_vjp(gelu)
 
 
 # Fused transformer pieces with hand-written VJPs. They compute exactly what the plain expressions compute; the
@@ -159,6 +163,7 @@ def _linear_bwd(res, dy):
 
 
 linear.defvjp(_linear_fwd, _linear_bwd)
+linear = hand_vjp(linear)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(5,))
@@ -182,6 +187,7 @@ def _ln_linear_bwd(eps, res, dy):
 
 
 ln_linear.defvjp(_ln_linear_fwd, _ln_linear_bwd)
+ln_linear = hand_vjp(ln_linear)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
@@ -213,6 +219,7 @@ def _ln_mlp_bwd(eps, res, dy):
 
 
 ln_mlp.defvjp(_ln_mlp_fwd, _ln_mlp_bwd)
+ln_mlp = hand_vjp(ln_mlp)
 
 
 def drop_path(x: jax.Array, rate: jax.Array | float, key: jax.Array) -> jax.Array:
@@ -242,6 +249,7 @@ def _softmax_bwd(y, dy):
 
 
 softmax.defvjp(_softmax_fwd, _softmax_bwd)
+softmax = hand_vjp(softmax)
 
 
 class BatchNorm(nnx.Module):
@@ -311,6 +319,7 @@ def _batch_norm_train_bwd(eps, relu, res, cts):
 
 
 batch_norm_train.defvjp(_batch_norm_train_fwd, _batch_norm_train_bwd)
+batch_norm_train = hand_vjp(batch_norm_train)
 
 
 @jax.custom_vjp
@@ -329,3 +338,4 @@ def _relu_bwd(y, dy):
 
 
 relu.defvjp(_relu_fwd, _relu_bwd)
+relu = hand_vjp(relu)

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from darswin_jax.autodiff import use_plain_autodiff
+
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.layers import (
     _zeros_after,
@@ -296,6 +298,8 @@ def scan_blocks(block, x: jax.Array, params, aux):
     materialises early and shares between equal-shaped stages through copies: in the paper model's training step
     ~0.3-0.45 GB of such buffers were live at the step's peak, before their loops ran.
     """
+    if use_plain_autodiff():
+        return jax.lax.scan(lambda c, xs: (block(c, *xs), None), x, (params, aux))[0]
     depth = jax.tree.leaves(params)[0].shape[0]
     layout = {}  # set while tracing the forward: the residual pytree's structure and where each leaf comes from
 
