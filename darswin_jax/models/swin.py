@@ -25,7 +25,6 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax.autodiff import use_plain_autodiff
-
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.layers import (
     _zeros_after,
