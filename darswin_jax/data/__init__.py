@@ -16,6 +16,7 @@ from darswin_jax.data.common import (
     valid_depth,
 )
 from darswin_jax.data.fisheye import fisheye_from_panorama, fisheye_rays, panorama_rays
+from darswin_jax.data.floor import image_blind_floor
 from darswin_jax.data.loader import Loader, render_sample
 from darswin_jax.data.procedural import ProceduralSource, render_fisheye, render_panorama, scene_from_seed
 from darswin_jax.data.sources import open_source, split_names
@@ -35,6 +36,7 @@ __all__ = [
     "draw_xi",
     "fisheye_from_panorama",
     "fisheye_rays",
+    "image_blind_floor",
     "normalize_rgb",
     "open_source",
     "panorama_rays",

@@ -3,56 +3,74 @@
 The predictors are fitted on the training panoramas rendered at the test ξ (several random yaws each): the
 best constant depth (the constant that maximises δ1 on the training renders, on a log grid; also the one that
 minimises AbsRel), the per-pixel mean depth over the valid training pixels, and the per-pixel median (a
-stronger blind baseline). All are scored on the test set with per-image δ1 and AbsRel averaged over images. A
-trained network must clear these figures to show that it reads the image.
-
-The metrics here are a small local copy (the official ones live in darswin_jax.train): per image over the
-valid pixels, AbsRel = mean |p − t| / t and δ1 = the fraction with max(p/t, t/p) < 1.25, then averaged over
-images.
+stronger blind baseline). All are scored on the test set with the package's metrics (`darswin_jax.metrics`:
+per image over the valid pixels, averaged over images). A trained network must clear these figures to show
+that it reads the image.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from darswin_jax.data.common import cache_dir
 from darswin_jax.data.loader import render_sample
 from darswin_jax.data.testsets import test_set
+from darswin_jax.metrics import depth_metrics, mean_metrics
 
-__all__ = ["depth_metrics", "image_blind_floor"]
+__all__ = ["FLOOR_PREDICTORS", "image_blind_floor", "score"]
+
+# The blind predictors `image_blind_floor` scores, in the order evaluate.py draws them.
+FLOOR_PREDICTORS = ("constant", "per_pixel_mean")
+_FLOOR_VERSION = 1
 
 
-def depth_metrics(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
-    """δ1 and AbsRel per image over `mask`, averaged over images with at least one valid pixel.
-
-    pred, target (N, H, W) metres (pred > 0), mask (N, H, W) bool.
-    """
-    pred = np.broadcast_to(pred, target.shape)
-    d1, absrel = [], []
-    for p, t, m in zip(pred, target, mask, strict=True):
-        if not m.any():
-            continue
-        p, t = p[m].astype(np.float64), t[m].astype(np.float64)
-        d1.append(np.mean(np.maximum(p / t, t / p) < 1.25))
-        absrel.append(np.mean(np.abs(p - t) / t))
-    if not d1:
+def score(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """Mean per-image δ1 and AbsRel (and the other metrics) of `pred` (broadcast to target's (N, H, W))."""
+    pred = np.broadcast_to(np.asarray(pred, np.float32), target.shape)
+    m = mean_metrics(depth_metrics(pred, target, mask))
+    if m["n_images"] == 0:
         raise ValueError("no image has a valid pixel")
-    return {"d1": float(np.mean(d1)), "abs_rel": float(np.mean(absrel)), "images": len(d1)}
+    return m
+
+
+@jax.jit
+def _constant_scores(constants: jax.Array, depth: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:
+    """Mean per-image metrics of each constant prediction (K,) on (depth, mask) → dict of (K,) arrays."""
+
+    def one(c):
+        m = depth_metrics(jnp.full(depth.shape, c), depth, mask)
+        keep = m["n_valid"] > 0
+        return {k: jnp.sum(jnp.where(keep, m[k], 0.0)) / jnp.maximum(jnp.sum(keep), 1) for k in ("delta1", "abs_rel")}
+
+    return jax.lax.map(one, constants)
 
 
 def _best_constant(depth: np.ndarray, mask: np.ndarray, metric: str) -> float:
-    """The constant depth that is best for `metric` ("d1": highest, "abs_rel": lowest) on (depth, mask): a log
-    grid over [0.3, 8] m, then a finer one around the winner."""
-    sign = -1.0 if metric == "d1" else 1.0
+    """The constant depth that is best for `metric` ("delta1": highest, "abs_rel": lowest) on (depth, mask): a
+    log grid over [0.3, 8] m, then a finer one around the winner."""
+    sign = -1.0 if metric == "delta1" else 1.0
 
-    def score(c: float) -> float:
-        return sign * depth_metrics(np.full(depth.shape, c, np.float32), depth, mask)[metric]
+    def best(candidates: np.ndarray) -> float:
+        scores = np.asarray(_constant_scores(jnp.asarray(candidates, jnp.float32), depth, mask)[metric])
+        return float(candidates[int(np.argmin(sign * scores))])
 
-    coarse = np.exp(np.linspace(np.log(0.3), np.log(8.0), 50))
-    best = coarse[int(np.argmin([score(c) for c in coarse]))]
-    fine = best * np.exp(np.linspace(-0.08, 0.08, 33))
-    return float(fine[int(np.argmin([score(c) for c in fine]))])
+    coarse = best(np.exp(np.linspace(np.log(0.3), np.log(8.0), 50)))
+    return best(coarse * np.exp(np.linspace(-0.08, 0.08, 33)))
+
+
+def _cache_file(source, settings: dict, cache):
+    key = getattr(source, "key", None)
+    if key is None:
+        return None
+    blob = json.dumps({"source": key, "v": _FLOOR_VERSION, **settings}, sort_keys=True)
+    return cache_dir(cache) / "floors" / f"floor_{hashlib.sha1(blob.encode()).hexdigest()[:16]}.json"
 
 
 def image_blind_floor(
@@ -63,9 +81,25 @@ def image_blind_floor(
     seed: int = 0,
     size: int = 64,
     render_size: int = 512,
-    cache=None,
+    cache: str | os.PathLike | None = None,
+    use_cache: bool = True,
 ) -> dict[str, object]:
-    """Fit the image-blind predictors on the training split and score them on the ξ test set (module doc)."""
+    """Fit the image-blind predictors on the training split at ξ and score them on the ξ test set (module doc).
+
+    → {"xi", "train_renders", "test_images", "constant_m", "constant": metrics, "constant_absrel_m",
+    "constant_absrel", "per_pixel_mean", "per_pixel_median", ...}, each metrics entry a dict with delta1,
+    abs_rel, ... Cached as JSON beside the test sets (by source key, ξ and settings).
+    """
+    if yaws_per_panorama < 1:
+        raise ValueError(f"yaws_per_panorama must be >= 1, got {yaws_per_panorama}")
+    settings = dict(xi=round(float(xi), 6), yaws=int(yaws_per_panorama), seed=int(seed), size=int(size),
+                    render_size=int(render_size))  # fmt: skip
+    path = _cache_file(source, settings, cache) if use_cache else None
+    if path is not None and path.exists():
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            pass  # a corrupt cache entry is recomputed and rewritten
     rng = np.random.default_rng(seed)
     depths, masks = [], []
     for i in source.split_indices("train"):
@@ -77,7 +111,7 @@ def image_blind_floor(
             masks.append(m)
     depth = np.stack(depths)
     mask = np.stack(masks)
-    constant = _best_constant(depth, mask, "d1")
+    constant = _best_constant(depth, mask, "delta1")
     constant_absrel = _best_constant(depth, mask, "abs_rel")
     count = mask.sum(axis=0)
     per_pixel = np.where(count > 0, (depth * mask).sum(axis=0) / np.maximum(count, 1), constant).astype(
@@ -89,18 +123,22 @@ def image_blind_floor(
     per_pixel_median = np.where(np.isfinite(per_pixel_median), per_pixel_median, constant).astype(np.float32)
     test = test_set(source, xi, size=size, render_size=render_size, cache=cache)
     t_depth, t_mask = test["depth"], test["mask"]
-    return {
+    out = {
         "xi": float(xi),
         "train_renders": int(len(depth)),
         "test_images": int(len(t_depth)),
         "constant_m": constant,
-        "constant": depth_metrics(np.full(t_depth.shape, constant, np.float32), t_depth, t_mask),
+        "constant": score(np.float32(constant), t_depth, t_mask),
         "constant_absrel_m": constant_absrel,
-        "constant_absrel": depth_metrics(
-            np.full(t_depth.shape, constant_absrel, np.float32), t_depth, t_mask
-        ),
-        "per_pixel_mean": depth_metrics(np.broadcast_to(per_pixel, t_depth.shape), t_depth, t_mask),
-        "per_pixel_median": depth_metrics(np.broadcast_to(per_pixel_median, t_depth.shape), t_depth, t_mask),
+        "constant_absrel": score(np.float32(constant_absrel), t_depth, t_mask),
+        "per_pixel_mean": score(per_pixel, t_depth, t_mask),
+        "per_pixel_median": score(per_pixel_median, t_depth, t_mask),
         "valid_fraction_test": float(t_mask.mean()),
         "test_depth_median_m": float(np.median(t_depth[t_mask])),
     }
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(out, indent=1) + "\n")
+        os.replace(tmp, path)
+    return out

@@ -286,6 +286,9 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", default=None, help="folder of the plots (default: the run's eval/; runs/compare for several runs)"
     )
+    p.add_argument(
+        "--no-floor", action="store_true", help="skip the image-blind floor (best constant, per-pixel mean map)"
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -305,14 +308,20 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             batch_size=args.batch_size,
             step=args.step,
             progress=not args.no_progress,
+            floor=not args.no_floor,
         )
     except (ValueError, FileNotFoundError) as err:
         return _fail("evaluate.py", err)
     for res in out["results"]:
         print(f"{res['label']} (step {res['step']}):")
-        print("   xi   delta1  abs_rel   rmse")
+        floor = {f["xi"]: f for f in res.get("floor", [])}
+        print("   xi   delta1  abs_rel   rmse" + ("   | floor delta1: constant  mean map" if floor else ""))
         for r in res["rows"]:
-            print(f"  {r['xi']:.2f}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}")
+            line = f"  {r['xi']:.2f}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}"
+            if r["xi"] in floor:
+                f = floor[r["xi"]]
+                line += f"   |               {f['constant_delta1']:.4f}    {f['per_pixel_mean_delta1']:.4f}"
+            print(line)
     for path in out["metrics_files"] + out["plots"]:
         print(f"wrote {path}")
     return 0

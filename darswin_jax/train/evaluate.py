@@ -18,19 +18,28 @@ import jax
 import numpy as np
 
 from darswin_jax._progress import Progress
+from darswin_jax.data.bands import TEST_XIS
+from darswin_jax.metrics import METRIC_NAMES
 from darswin_jax.train.loop import BATCH_KEYS, Trainer, data_mesh, evaluate_batches
-from darswin_jax.train.metrics import METRIC_NAMES
 from darswin_jax.train.run import RunConfig, load_run, resolve_workdir
 
 __all__ = ["ALL_XIS", "EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
 
 # The 21 test sets ξ = 0, 0.05, ..., 1.0 (SPEC §6).
-ALL_XIS: tuple[float, ...] = tuple(round(0.05 * i, 2) for i in range(21))
+ALL_XIS: tuple[float, ...] = TEST_XIS
 COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 
 
+# The image-blind floor drawn beside each run: its predictors, metrics and yaws per training panorama.
+FLOOR_PREDICTORS = ("constant", "per_pixel_mean")
+FLOOR_METRICS = ("delta1", "abs_rel")
+FLOOR_YAWS = 2
+FLOOR_COLUMNS = ("xi", *(f"{p}_{m}" for p in FLOOR_PREDICTORS for m in FLOOR_METRICS))
+
+
 class EvalResult(dict):
-    """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...]}."""
+    """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...],
+    "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel}, ...]}."""
 
 
 def _check_xis(xis: Sequence[float]) -> list[float]:
@@ -55,10 +64,13 @@ def evaluate_run(
     step: int | None = None,
     label: str | None = None,
     progress: bool = True,
+    floor: bool = True,
 ) -> EvalResult:
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
-    data: the panorama source (default: the run's own); num_images: use only the first N test images.
+    data: the panorama source (default: the run's own); num_images: use only the first N test images; floor: also
+    score the image-blind floor at each ξ (`data.image_blind_floor`: the best constant and the per-pixel mean map
+    of the training split, cached after the first time), into the result's "floor" rows.
     """
     from darswin_jax import data as data_mod
 
@@ -82,6 +94,14 @@ def evaluate_run(
         rows.append({"xi": xi, **m})
         bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
     bar.close()
+    floors = []
+    if floor:
+        bar = Progress(len(xis), desc="image-blind floor", unit="ξ", disable=not progress)
+        for xi in xis:
+            f = data_mod.image_blind_floor(source, xi=xi, yaws_per_panorama=FLOOR_YAWS, **render)
+            floors.append({"xi": xi, **{f"{name}_{m}": f[name][m] for name in FLOOR_PREDICTORS for m in FLOOR_METRICS}})
+            bar.update(1, xi=xi)
+        bar.close()
     return EvalResult(
         workdir=str(path),
         label=label or _default_label(run, path),
@@ -89,6 +109,7 @@ def evaluate_run(
         xi_range=list(run.xi_range),
         band=run.band,
         rows=rows,
+        floor=floors,
     )
 
 
@@ -108,6 +129,11 @@ def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathl
         writer.writeheader()
         writer.writerows(result["rows"])
     json_path.write_text(json.dumps(dict(result), indent=2) + "\n")
+    if result.get("floor"):
+        with open(out / "floor.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, FLOOR_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(result["floor"])
     return csv_path, json_path
 
 
@@ -133,6 +159,12 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
             xs = [r["xi"] for r in res["rows"]]
             ys = [r[key] for r in res["rows"]]
             ax.plot(xs, ys, "o-", color=color, ms=3.5, label=f"{res['label']} (step {res['step']})")
+        floor = next((r["floor"] for r in results if r.get("floor")), None)
+        if floor:  # the runs share the data, so one floor: dashed reference lines
+            xs = [r["xi"] for r in floor]
+            for name, style, text in (("constant", ":", "best constant"), ("per_pixel_mean", "--", "mean map")):
+                ys = [r[f"{name}_{key}"] for r in floor]
+                ax.plot(xs, ys, style, color="0.35", lw=1.2, label=f"image-blind floor: {text}")
         ax.set_xlabel("test ξ (unified camera model)")
         ax.set_ylabel(ylabel)
         ax.set_xlim(-0.02, 1.02)

@@ -29,9 +29,9 @@ from jax.sharding import PartitionSpec as P
 
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
+from darswin_jax.metrics import depth_metrics, mean_metrics
 from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.train.losses import silog_loss
-from darswin_jax.train.metrics import depth_metrics, mean_metrics
 from darswin_jax.train.optim import make_optimizer, make_schedule
 from darswin_jax.train.run import (
     RunConfig,

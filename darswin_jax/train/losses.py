@@ -5,38 +5,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from darswin_jax.metrics import SILOG_LAMBDA, check_depth_shapes, valid_pixels
+
 __all__ = ["SILOG_LAMBDA", "silog_loss"]
 
-# λ of the scale-invariant loss: the published trainer's value (SPEC §7, reference utils.py).
-SILOG_LAMBDA = 0.85
 # The published loss replaces a zero prediction by this before the log, so ln(0) never appears.
 _MIN_PRED = 1e-24
-
-
-def _as_bhw(x: jax.Array, name: str) -> jax.Array:
-    """(B, H, W) or (B, H, W, 1) → (B, H, W)."""
-    if x.ndim == 4:
-        if x.shape[-1] != 1:
-            raise ValueError(f"{name} must be (B, H, W) or (B, H, W, 1), got shape {tuple(x.shape)}")
-        x = x[..., 0]
-    if x.ndim != 3:
-        raise ValueError(f"{name} must be (B, H, W) or (B, H, W, 1), got shape {tuple(x.shape)}")
-    return x
-
-
-def _check_shapes(pred: jax.Array, target: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    pred, target, mask = _as_bhw(pred, "pred"), _as_bhw(target, "target"), _as_bhw(mask, "mask")
-    if not pred.shape == target.shape == mask.shape:
-        raise ValueError(
-            f"pred, target and mask must have one shape, got {tuple(pred.shape)}, {tuple(target.shape)}, "
-            f"{tuple(mask.shape)}"
-        )
-    return pred, target, mask
-
-
-def valid_pixels(target: jax.Array, mask: jax.Array) -> jax.Array:
-    """The pixels the loss and the metrics use: V = mask & (target > 0), as the published code does."""
-    return jnp.logical_and(mask.astype(bool), target > 0)
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:
@@ -53,7 +27,7 @@ def silog_loss(pred: jax.Array, target: jax.Array, mask: jax.Array, *, lam: floa
     loss = sqrt(mean_V d² − lam · (mean_V d)²), a float32 scalar.
     A batch with no valid pixel gives loss 0 and gradient 0 (never NaN).
     """
-    pred, target, mask = _check_shapes(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(mask))
+    pred, target, mask = check_depth_shapes(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(mask))
     valid = valid_pixels(target, mask)
     weight = valid.astype(jnp.float32)
     # Outside V the arguments of the logs are replaced by 1 so that neither value nor gradient can be NaN there.

@@ -1,4 +1,8 @@
-"""Depth metrics of the evaluation (SPEC §7): per image over its valid pixels, then averaged over images."""
+"""Depth metrics (SPEC §7): per image over its valid pixels, then averaged over images; the valid-pixel rule.
+
+A leaf module (numpy and JAX only), so that the data package's image-blind floor, the training loss and the
+evaluation share one definition.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +12,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax.train.losses import SILOG_LAMBDA, _check_shapes, valid_pixels
+__all__ = ["METRIC_NAMES", "SILOG_LAMBDA", "check_depth_shapes", "depth_metrics", "mean_metrics", "valid_pixels"]
 
-__all__ = ["METRIC_NAMES", "depth_metrics", "mean_metrics"]
+# λ of the scale-invariant log loss and metric: the published trainer's value (SPEC §7, reference utils.py).
+SILOG_LAMBDA = 0.85
 
 # The order of metrics.csv / metrics.json columns (after xi). log10 and silog are extras of the published script.
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "log10", "silog")
+
+
+def _as_bhw(x: jax.Array, name: str) -> jax.Array:
+    """(B, H, W) or (B, H, W, 1) → (B, H, W)."""
+    if x.ndim == 4:
+        if x.shape[-1] != 1:
+            raise ValueError(f"{name} must be (B, H, W) or (B, H, W, 1), got shape {tuple(x.shape)}")
+        x = x[..., 0]
+    if x.ndim != 3:
+        raise ValueError(f"{name} must be (B, H, W) or (B, H, W, 1), got shape {tuple(x.shape)}")
+    return x
+
+
+def check_depth_shapes(pred: jax.Array, target: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """pred, target and mask as (B, H, W), checked to share one shape (ValueError naming the shapes)."""
+    pred, target, mask = _as_bhw(pred, "pred"), _as_bhw(target, "target"), _as_bhw(mask, "mask")
+    if not pred.shape == target.shape == mask.shape:
+        raise ValueError(
+            f"pred, target and mask must have one shape, got {tuple(pred.shape)}, {tuple(target.shape)}, "
+            f"{tuple(mask.shape)}"
+        )
+    return pred, target, mask
+
+
+def valid_pixels(target: jax.Array, mask: jax.Array) -> jax.Array:
+    """The pixels the loss and the metrics use: V = mask & (target > 0), as the published code does."""
+    return jnp.logical_and(mask.astype(bool), target > 0)
 
 
 def depth_metrics(pred: jax.Array, target: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:
@@ -24,7 +56,7 @@ def depth_metrics(pred: jax.Array, target: jax.Array, mask: jax.Array) -> dict[s
     plus ``n_valid`` (B,) int32. δ_t is the fraction with max(p/t, t/p) < 1.25^t (strict).
     An image without valid pixels has NaN metrics and n_valid 0: average with `mean_metrics`, which skips it.
     """
-    pred, target, mask = _check_shapes(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(mask))
+    pred, target, mask = check_depth_shapes(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(mask))
     valid = valid_pixels(target, mask)
     w = valid.astype(jnp.float32)
     n = jnp.sum(w, axis=(1, 2))
