@@ -1,0 +1,1 @@
+"""Diagnostic and ablation experiments, each a `python -m darswin_jax.experiments.NAME` command."""

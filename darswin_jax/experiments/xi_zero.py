@@ -1,0 +1,102 @@
+"""Where a trained model's error lives across lenses: δ1 per band of incidence angle θ, at each test ξ.
+
+    python -m darswin_jax.experiments.xi_zero --workdir runs/latest --xi 0 0.3 0.6 1.0 --out docs/results/xi_zero.csv
+
+For every test pixel the lens gives its incidence angle θ (its ray's angle to the optical axis); pixels are pooled
+per θ band over the test set. For each (ξ, band) it reports the share of the valid pixels the band holds, the
+pooled δ1, and the median of prediction / target. If a model's δ1 at a given θ is the same under every lens, a
+change of the per-image score with ξ comes from how the lens spreads the pixels over θ (a property of the lens and
+the scenes, not a defect); a δ1 that differs at equal θ points at what the lens does to the picture (resolution).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import pathlib
+import sys
+
+import jax
+import numpy as np
+
+from darswin_jax import lens
+from darswin_jax.data import open_source, test_set
+from darswin_jax.data.fisheye import unified_angle_np
+from darswin_jax.train.loop import Trainer, data_mesh
+from darswin_jax.train.run import load_run, resolve_workdir
+
+__all__ = ["THETA_BANDS_DEG", "pixel_theta", "theta_band_metrics"]
+
+THETA_BANDS_DEG = (0.0, 30.0, 60.0, 75.0, 82.0, 85.0, 87.5)
+
+
+def pixel_theta(xi: float, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG) -> np.ndarray:
+    """(size, size) incidence angle of each pixel centre in degrees (NaN outside the FOV circle), the data's
+    convention: centres on linspace(−1, 1, size), the FOV circle at radius 1."""
+    u = np.linspace(-1.0, 1.0, size)
+    r = np.hypot(u[None, :], u[:, None])
+    focal = float(lens.focal_for_fov(xi, fov_deg, width=2.0))  # the circle r = 1 is the FOV edge
+    theta = np.degrees(unified_angle_np(r, float(xi), focal))
+    return np.where(r <= 1.0, theta, np.nan)
+
+
+def theta_band_metrics(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray, theta: np.ndarray) -> list[dict]:
+    """Per θ band: share of valid pixels, pooled δ1 and median pred / target (pred, depth, mask (N, S, S))."""
+    valid = mask & (depth > 0) & np.isfinite(theta)[None]
+    total = valid.sum()
+    rows = []
+    for lo, hi in zip(THETA_BANDS_DEG[:-1], THETA_BANDS_DEG[1:], strict=True):
+        sel = valid & ((theta >= lo) & (theta < hi))[None]
+        n = int(sel.sum())
+        p, t = pred[sel], depth[sel]
+        ratio = p / t if n else np.array([np.nan])
+        rows.append(
+            {
+                "theta_lo": lo,
+                "theta_hi": hi,
+                "pixel_share": n / max(int(total), 1),
+                "delta1": float(np.mean(np.maximum(ratio, 1 / ratio) < 1.25)) if n else float("nan"),
+                "median_ratio": float(np.median(ratio)) if n else float("nan"),
+                "pixels": n,
+            }
+        )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.xi_zero", description=__doc__.split("\n")[0])
+    p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
+    p.add_argument("--xi", nargs="+", type=float, default=[0.0, 0.3, 0.6, 1.0])
+    p.add_argument("--out", default=None, help="CSV to write (default <workdir>/eval/theta_bands.csv)")
+    args = p.parse_args(argv)
+    path = resolve_workdir(args.workdir)
+    model, config, run, step = load_run(path)
+    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
+    source = open_source(run.data, **run.data_options)
+    render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
+    rows = []
+    for xi in args.xi:
+        test = test_set(source, xi, **render)
+        pred = np.concatenate(
+            [trainer.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
+        )
+        theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
+        for r in theta_band_metrics(pred, test["depth"], test["mask"].astype(bool), theta):
+            rows.append({"xi": xi, **r})
+            print(
+                f"xi {xi:.2f}  theta {r['theta_lo']:4.1f}-{r['theta_hi']:4.1f}  share {r['pixel_share']:.3f}  "
+                f"delta1 {r['delta1']:.3f}  median pred/target {r['median_ratio']:.3f}",
+                flush=True,
+            )
+    out = pathlib.Path(args.out) if args.out else path / "eval" / "theta_bands.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"wrote {out} (step {step})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
