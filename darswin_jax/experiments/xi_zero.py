@@ -6,7 +6,9 @@ For every test pixel the lens gives its incidence angle θ (its ray's angle to t
 per θ band over the test set. For each (ξ, band) it reports the share of the valid pixels the band holds, the
 pooled δ1, and the median of prediction / target. If a model's δ1 at a given θ is the same under every lens, a
 change of the per-image score with ξ comes from how the lens spreads the pixels over θ (a property of the lens and
-the scenes, not a defect); a δ1 that differs at equal θ points at what the lens does to the picture (resolution).
+the scenes, not a defect); a δ1 that differs at equal θ points at what the lens does to the picture. The last
+column measures that: the mean change of the polar samples from one ring to the next in the band (the rings sit at
+fixed θ, so a lens that spreads a band over more pixels shows the model more detail there).
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ import pathlib
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
 from darswin_jax.data.fisheye import unified_angle_np
 from darswin_jax.train.loop import Trainer, data_mesh
@@ -63,6 +66,16 @@ def theta_band_metrics(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray, th
     return rows
 
 
+def ring_roughness(images: np.ndarray, xi: float, **grid_options) -> tuple[np.ndarray, np.ndarray]:
+    """How much the polar samples change from one ring to the next: (ring θ in degrees (R − 1,), mean |Δ| over
+    images, azimuths and channels (R − 1,)). Rings are fixed in θ, so at equal θ this compares how sharp the
+    same part of the view looks to the model under different lenses."""
+    polar = jax.vmap(lambda im: sampling.sample_polar(im, xi, impl="xla", **grid_options))(jnp.asarray(images))
+    diff = jnp.mean(jnp.abs(jnp.diff(polar, axis=1)), axis=(0, 2, 3))
+    theta = np.degrees(np.asarray(sampling.ring_angles(grid_options.get("spacing", "g"))))
+    return (theta[1:] + theta[:-1]) / 2, np.asarray(diff)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.xi_zero", description=__doc__.split("\n")[0])
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
@@ -81,11 +94,15 @@ def main(argv: list[str] | None = None) -> int:
             [trainer.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
         )
         theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
+        ring_theta, rough = ring_roughness(test["image"], xi, **config.grid_options())
         for r in theta_band_metrics(pred, test["depth"], test["mask"].astype(bool), theta):
+            band = (ring_theta >= r["theta_lo"]) & (ring_theta < r["theta_hi"])
+            r["sample_roughness"] = float(rough[band].mean()) if band.any() else float("nan")
             rows.append({"xi": xi, **r})
             print(
                 f"xi {xi:.2f}  theta {r['theta_lo']:4.1f}-{r['theta_hi']:4.1f}  share {r['pixel_share']:.3f}  "
-                f"delta1 {r['delta1']:.3f}  median pred/target {r['median_ratio']:.3f}",
+                f"delta1 {r['delta1']:.3f}  median pred/target {r['median_ratio']:.3f}  "
+                f"ring-to-ring |Δ| {r['sample_roughness']:.4f}",
                 flush=True,
             )
     out = pathlib.Path(args.out) if args.out else path / "eval" / "theta_bands.csv"

@@ -39,12 +39,22 @@ class ModelConfig:
     shift_rule: str = "published"
     # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
     abs_pos_embed: bool = False
+    # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch) or
+    # "gelu" (a nonlinear embedding of each patch's sub-patches).
+    patch_embed_act: str = "none"
+    # A depthwise 3x3 convolution on the token grid at the start of every stage, added to its input (a CPVT-style
+    # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
+    # rim; the azimuth wraps around). Off in the published model.
+    pos_conv: bool = False
     # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
     merge_factor: int = 4
     image_size: int = 64
     in_chans: int = 3
     fov_deg: float = 175.0
     spacing: str = "g"
+    # Give the head the input image beside the unprojected features (its first conv sees C + in_chans channels): a
+    # full-resolution skip the published model does not have.
+    head_image: bool = False
     # Output depth = max_depth * sigmoid(logits).
     max_depth: float = 8.0
     # The published head BatchNorms use eps = embed_dim and weight init 1.25·sqrt(C) (a bug its checkpoints depend
@@ -145,6 +155,8 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
             )
+        if self.patch_embed_act not in ("none", "gelu"):
+            raise ValueError(f"ModelConfig.patch_embed_act must be 'none' or 'gelu', got {self.patch_embed_act!r}")
         if self.shift_rule not in SHIFT_RULES:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
         if self.fused_tile < 1:

@@ -28,6 +28,7 @@ from darswin_jax.models.layers import (
     _ln_stats,
     _zeros_after,
     conv_uniform,
+    gelu,
     kaiming_normal,
     layer_norm,
     relu,
@@ -98,6 +99,7 @@ class PatchEmbed(nnx.Module):
         self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
         self.norm = _LayerNorm(c, eps=config.layernorm_eps)
         self.patch_kernel = config.patch_kernel
+        self.act = config.patch_embed_act
 
     def composite(self) -> tuple[jax.Array, jax.Array]:
         """The two linear convs as one: kernel (kh²·kw²·Cin, C) over a whole patch, bias (C,).
@@ -114,6 +116,13 @@ class PatchEmbed(nnx.Module):
         b, rings, azimuths, cin = polar.shape
         sr, sa = self.patch_kernel[0] ** 2, self.patch_kernel[1] ** 2
         h, w = rings // sr, azimuths // sa
+        if self.act == "gelu":  # the two convs one after the other, GELU between them
+            (kh, kw), c = self.patch_kernel, self.proj2_bias.shape[0]
+            x = polar.reshape(b, h, kh, kh, w, kw, kw, cin)  # (p, a, a1, q, b, b1, i): ring 25p + 5a + a1
+            y = jnp.einsum("phAqwBi,ABio->phqwo", x.reshape(b * h, kh, kh, w, kw, kw, cin), self.proj1_kernel[...])
+            y = gelu(y + self.proj1_bias[...])
+            out = jnp.einsum("phqwo,hwoc->pqc", y, self.proj2_kernel[...]) + self.proj2_bias[...]
+            return self.norm(out.reshape(b, h * w, c))
         patches = polar.reshape(b, h, sr, w, sa, cin).transpose(0, 1, 3, 2, 4, 5).reshape(b, h * w, -1)
         kernel, bias = self.composite()
         return self.norm(patches @ kernel + bias)
@@ -148,6 +157,7 @@ class DarSwinEncoder(nnx.Module):
                     theta_max=config.theta_max,
                     rngs=rngs,
                     remat=config.remat_stage(i),
+                    pos_conv=config.pos_conv,
                 )
                 for i in range(config.num_stages)
             ]
@@ -398,17 +408,21 @@ class ResidualHead(nnx.Module):
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         c = config.embed_dim
         fan_in = 9 * c
+        extra = config.in_chans if config.head_image else 0
         for i in range(4):
             init = kaiming_normal if i < 3 else conv_uniform
-            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (3, 3, c, c), fan_in)))
-            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), fan_in)))
+            cin, fan = (c + extra, 9 * (c + extra)) if i == 0 else (c, fan_in)
+            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (3, 3, cin, c), fan)))
+            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), fan)))
         bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
         self.bn0 = BatchNorm(c, **bn)
         self.bn1 = BatchNorm(c, **bn)
         self.final = nnx.Param(conv_uniform(rngs.params(), (c, 1), c))
 
-    def __call__(self, x: jax.Array) -> jax.Array:
-        h = relu(_conv3x3(x, self.conv0_kernel[...], self.conv0_bias[...]))
+    def __call__(self, x: jax.Array, image: jax.Array | None = None) -> jax.Array:
+        """x (B, S, S, C) features; image (B, S, S, Cin), required iff the config's head_image."""
+        first = x if image is None else jnp.concatenate([x, image.astype(x.dtype)], axis=-1)
+        h = relu(_conv3x3(first, self.conv0_kernel[...], self.conv0_bias[...]))
         h = self.bn0(_conv3x3(h, self.conv1_kernel[...], self.conv1_bias[...]), relu=True)
         h = self.bn1(_conv3x3(h, self.conv2_kernel[...], self.conv2_bias[...]), relu=True)
         y = x + _conv3x3(h, self.conv3_kernel[...], self.conv3_bias[...])
@@ -452,6 +466,7 @@ class DarSwinUnet(nnx.Module):
                     theta_max=config.theta_max,
                     rngs=rngs,
                     remat=config.remat_stage(n - 1 - j),
+                    pos_conv=config.pos_conv,
                 )
                 for j in range(1, n)
             ]
@@ -526,7 +541,7 @@ class DarSwinUnet(nnx.Module):
         feats = feats.reshape(feats.shape[0], size, size, -1)
         if intermediates is not None:
             intermediates["after_knn"] = feats
-        logits = self.head(feats)
+        logits = self.head(feats, image if self.config.head_image else None)
         if intermediates is not None:
             intermediates["logits"] = logits
         return self.config.max_depth * jax.nn.sigmoid(logits)

@@ -183,6 +183,7 @@ class SwinStage(nnx.Module):
         theta_max: float,
         rngs: nnx.Rngs,
         remat: bool = False,
+        pos_conv: bool = False,
     ):
         if depth % 2:
             raise ValueError(f"SwinStage: depth must be even (unshifted/shifted pairs), got {depth}")
@@ -212,6 +213,11 @@ class SwinStage(nnx.Module):
         self.fc1_kernel, self.fc1_bias = normal((c, hidden)), const((hidden,), 0.0)
         self.fc2_kernel, self.fc2_bias = normal((hidden, c)), const((c,), 0.0)
         self.rngs = rngs.dropout.fork() if any(r > 0 for r in self.drop_rates) else None
+        if pos_conv:
+            self.pos_kernel = nnx.Param(trunc_normal(rngs.params(), (3, 3, c)))
+            self.pos_bias = nnx.Param(jnp.zeros((c,), jnp.float32))
+        else:
+            self.pos_kernel = self.pos_bias = None
 
     def block_params(self) -> dict[str, jax.Array]:
         """The stacked parameters as a dict of (depth, ...) arrays (qkv_bias absent when disabled)."""
@@ -269,7 +275,19 @@ class SwinStage(nnx.Module):
         p = jax.tree.map(lambda a: a[index], self.block_params())
         return self._block(x, p, shifted=bool(index % 2), rate=0.0, key=None)
 
+    def position_conv(self, x: jax.Array) -> jax.Array:
+        """x + depthwise 3x3 conv of x on the (radial, azimuth) grid: zero padding radially, circular in azimuth."""
+        (height, width), c = self.geo.grid, x.shape[-1]
+        g = x.reshape(x.shape[0], height, width, c)
+        g = jnp.concatenate([g[:, :, -1:], g, g[:, :, :1]], axis=2)
+        g = jnp.pad(g, ((0, 0), (1, 1), (0, 0), (0, 0)))
+        kernel = self.pos_kernel[...]
+        out = sum(g[:, i : i + height, j : j + width] * kernel[i, j] for i in range(3) for j in range(3))
+        return x + (out + self.pos_bias[...]).reshape(x.shape)
+
     def __call__(self, x: jax.Array) -> jax.Array:
+        if self.pos_kernel is not None:
+            x = self.position_conv(x)
         params = self.block_params()
         rates = jnp.asarray(self.drop_rates, jnp.float32)
         shifted = jnp.arange(self.depth) % 2 == 1

@@ -16,11 +16,17 @@ BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
 OPTIMIZERS = ("sgd", "adamw")
 AUGMENTS = ("published", "flip", "none")
-# The quick CPU default (tiny/small): measured in docs/training.md ("Why these defaults"). The published SGD and
-# schedule, 400 steps, without the rot90/flip/rotation augmentation (which holds a short run back).
-QUICK = {"steps": 400, "lr": 0.01, "warmup_steps": 0, "augment": "none"}
-# The published recipe (SPEC §7), the default for --config paper.
-PUBLISHED = {"steps": 300, "lr": 0.01, "warmup_steps": 0, "augment": "published"}
+# The CPU default for the tiny/small configs, chosen by the controlled runs of docs/training.md ("A default that
+# learns"); `overrides` are model-config fields it sets unless --set says otherwise.
+QUICK: dict[str, Any] = {
+    "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 400,
+    "batch_size": 16, "augment": "none",
+}  # fmt: skip
+# The published recipe (SPEC §7), the default for --config paper: the published model unchanged.
+PUBLISHED: dict[str, Any] = {
+    "config": "paper", "overrides": {}, "optimizer": "sgd", "lr": 0.01, "warmup_steps": 0, "steps": 300,
+    "batch_size": 8, "augment": "published",
+}  # fmt: skip
 
 
 def _value(text: str) -> Any:
@@ -71,9 +77,12 @@ def _non_negative(text: str) -> int:
     return v
 
 
-def quick_defaults(config: str) -> dict[str, Any]:
-    """The defaults that depend on the model size: the quick CPU recipe for tiny/small, the published for paper."""
-    return dict(PUBLISHED) if config == "paper" else dict(QUICK)
+def quick_defaults(config: str | None = None) -> dict[str, Any]:
+    """The recipe for a model size: the published one for "paper", else the quick CPU recipe with that config
+    (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment."""
+    if config == "paper":
+        return {**PUBLISHED, "overrides": dict(PUBLISHED["overrides"])}
+    return {**QUICK, "config": config or QUICK["config"], "overrides": dict(QUICK["overrides"])}
 
 
 def _fail(prog: str, err: BaseException) -> int:
@@ -101,9 +110,9 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")
     p.add_argument(
         "--config",
-        default="tiny",
+        default=None,
         choices=CONFIG_NAMES,
-        help="model size (default tiny; paper = the published 84 M-parameter model)",
+        help=f"model size (default {QUICK['config']}; paper = the published 84 M-parameter model and recipe)",
     )
     p.add_argument(
         "--set",
@@ -126,18 +135,24 @@ def train_parser() -> argparse.ArgumentParser:
         "--steps", type=_positive(), help=f"training steps (default {QUICK['steps']}; 300 for --config paper)"
     )
     length.add_argument("--epochs", type=_positive(), help="training epochs over the training split")
-    p.add_argument("--batch-size", type=_positive(), default=8, help="global batch size (default 8, the paper's)")
+    p.add_argument(
+        "--batch-size",
+        type=_positive(),
+        default=None,
+        help=f"global batch size (default {QUICK['batch_size']}; {PUBLISHED['batch_size']} for --config paper)",
+    )
     p.add_argument(
         "--optimizer",
         choices=OPTIMIZERS,
-        default="sgd",
-        help="sgd (default; the published SGD, momentum 0.9, weight decay 1e-4) or adamw (optax.adamw)",
+        default=None,
+        help=f"adamw (optax.adamw, decoupled weight decay 1e-4) or sgd (the published SGD, momentum 0.9, weight decay "
+        f"1e-4); default {QUICK['optimizer']}, {PUBLISHED['optimizer']} for --config paper",
     )
     p.add_argument(
         "--lr",
         type=_positive(float),
         default=None,
-        help=f"base learning rate (default {QUICK['lr']:g}, the published one)",
+        help=f"base learning rate (default {QUICK['lr']:g}; for --config paper {PUBLISHED['lr']:g}, the published one)",
     )
     p.add_argument(
         "--warmup-steps",
@@ -212,11 +227,11 @@ def _train(args: argparse.Namespace) -> int:
     if args.xi_band is None and args.xi_range is None:
         raise ValueError("choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI")
     xi_range = resolve_xi_range(args.xi_band, args.xi_range)
-    overrides = parse_overrides(args.overrides)
-    get_config(args.config, **overrides)  # validates the overrides before any work
+    defaults = quick_defaults(args.config)
+    overrides = {**defaults["overrides"], **parse_overrides(args.overrides)}
+    get_config(defaults["config"], **overrides)  # validates the overrides before any work
     if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
         raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
-    defaults = quick_defaults(args.config)
     steps = args.steps if args.steps is not None else defaults["steps"]
     # The default warm-up is at most a tenth of the run (short test runs get none).
     warmup = args.warmup_steps
@@ -228,15 +243,15 @@ def _train(args: argparse.Namespace) -> int:
         xi_range=xi_range,
         band=args.xi_band,
         model=args.model,
-        config=args.config,
+        config=defaults["config"],
         overrides=overrides,
         data=str(pathlib.Path(args.data).resolve()) if args.data else None,
         steps=steps,
         epochs=args.epochs,
-        batch_size=args.batch_size,
+        batch_size=args.batch_size if args.batch_size is not None else defaults["batch_size"],
         seed=args.seed,
         base_lr=args.lr if args.lr is not None else defaults["lr"],
-        optimizer=args.optimizer,
+        optimizer=args.optimizer if args.optimizer is not None else defaults["optimizer"],
         warmup_steps=warmup,
         checkpoint_every=args.checkpoint_every,
         keep=args.keep,

@@ -1,0 +1,130 @@
+"""Controlled training runs at one fixed budget: which part of the recipe or the network limits learning.
+
+    python -m darswin_jax.experiments.learning run [--only NAME ...]   # train + evaluate each row (4-9 min each)
+    python -m darswin_jax.experiments.learning summary --out docs/results/learning
+
+Each row is `train.py --xi-band medium` with the row's flags on top of a common base (AdamW 1e-3, 50 warm-up
+steps, batch 16, 500 steps, seed 0: the same data order, so the curves are comparable), then `evaluate.py` on
+ξ = 0, 0.3, 0.6, 0.9, 1.0. The summary writes <out>.csv (one line per row: validation δ1 at each logged step's
+end, test δ1 / AbsRel per ξ, images per second) and <out>.png (validation δ1 and smoothed training loss against
+step for every row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+import sys
+
+BASE = ["--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "50", "--batch-size", "16", "--steps", "500",
+        "--val-every", "100"]  # fmt: skip
+EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
+
+# name → (what it changes, flags after BASE; later flags override earlier ones)
+ROWS: dict[str, tuple[str, list[str]]] = {
+    "e0_base": ("base: tiny, AdamW 1e-3, warm-up 50, batch 16", []),
+    "e1_win44": ("4x4 windows with half shifts (radial mixing from stage 0)",
+                 ["--set", "window_size=4,4", "--set", "shift_rule=half"]),
+    "e2_ape": ("learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
+    "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
+    "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
+    "e5_dp0": ("no drop path", ["--set", "drop_path_rate=0"]),
+    "e6_pegelu": ("GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
+    "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
+    "e9_r128": ("fisheyes rendered at 128 px before the resize to 64 (not 512)", ["--render-size", "128"]),
+    "e7_small": ("small config (C = 32, 3.1 M parameters)", ["--config", "small"]),
+}  # fmt: skip
+
+
+def run_rows(names: list[str], root: pathlib.Path) -> None:
+    from darswin_jax.train.cli import evaluate_main, train_main
+
+    for name in names:
+        _, flags = ROWS[name]
+        workdir = root / name
+        if (workdir / "eval" / "metrics.csv").exists():
+            print(f"{name}: done already ({workdir})")
+            continue
+        code = train_main(["--xi-band", "medium", "--workdir", str(workdir), "--no-progress", *BASE, *flags])
+        if code:
+            raise SystemExit(f"{name}: train.py exited {code}")
+        evaluate_main(["--workdir", str(workdir), "--xi", *EVAL_XIS, "--no-progress", "--no-floor"])
+
+
+def _records(workdir: pathlib.Path) -> list[dict]:
+    path = workdir / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def summarize(root: pathlib.Path, out: pathlib.Path, names: list[str]) -> pathlib.Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows, curves = [], {}
+    for name in names:
+        recs = _records(root / name)
+        if not recs:
+            continue
+        val = [(r["step"], r["val_delta1"]) for r in recs if "val_delta1" in r]
+        loss = [(r["step"], r["loss"]) for r in recs if "loss" in r]
+        speed = [r["images_per_s"] for r in recs if r.get("images_per_s")]
+        row = {"name": name, "change": ROWS.get(name, ("?",))[0]}
+        for step, v in val:
+            row[f"val_delta1_{step}"] = round(v, 4)
+        row["loss_last50"] = round(float(np.mean([v for s, v in loss if s > loss[-1][0] - 50])), 4)
+        row["images_per_s_median"] = round(float(np.median(speed)), 1) if speed else ""
+        metrics = root / name / "eval" / "metrics.csv"
+        if metrics.exists():
+            for r in csv.DictReader(metrics.open()):
+                xi = float(r["xi"])
+                row[f"test_delta1_xi{xi:g}"] = round(float(r["delta1"]), 4)
+                row[f"test_abs_rel_xi{xi:g}"] = round(float(r["abs_rel"]), 4)
+        rows.append(row)
+        curves[name] = (val, loss)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    for i, (name, (val, loss)) in enumerate(curves.items()):
+        if val:
+            a.plot(*zip(*val, strict=True), "o-", ms=3, color=f"C{i}", label=name)
+        s, v = np.asarray(loss).T
+        k = min(10, len(v))
+        b.plot(s[k - 1 :], np.convolve(v, np.ones(k) / k, "valid"), color=f"C{i}", label=name)
+    a.set(xlabel="step", ylabel="validation δ1 (16 held-out, in band)", title="validation δ1")
+    b.set(xlabel="step", ylabel="training SILog (running mean of 10 logs)", title="training loss")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"))
+    plt.close(fig)
+    return out.with_suffix(".csv")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.learning", description=__doc__.split("\n")[0])
+    p.add_argument("command", choices=["run", "summary"])
+    p.add_argument("--only", nargs="+", choices=list(ROWS), default=None, help="only these rows")
+    p.add_argument("--root", default="runs/exp", help="folder of the rows' run folders (default runs/exp)")
+    p.add_argument("--out", default="docs/results/learning", help="summary path without suffix")
+    args = p.parse_args(argv)
+    names = args.only or list(ROWS)
+    root = pathlib.Path(args.root)
+    if args.command == "run":
+        run_rows(names, root)
+    else:
+        print(f"wrote {summarize(root, pathlib.Path(args.out), names)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
