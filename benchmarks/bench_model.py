@@ -25,7 +25,7 @@ import statistics
 import sys
 import time
 
-_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"  # shared/jax_notes.md §0
+_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"  # docs/performance.md#slow-reduce-fusion
 if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))

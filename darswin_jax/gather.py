@@ -1,4 +1,4 @@
-"""Bilinear sampling of one image at arbitrary pixel coordinates (SPEC §3).
+"""Bilinear sampling of one image at arbitrary pixel coordinates (docs/reference.md#sample-grid).
 
 Convention: an image (H, W, C) has its pixel centres at integer coordinates (row, col), row 0..H-1 going
 down and col 0..W-1 going right. A coordinate between centres is interpolated bilinearly from its four
@@ -11,7 +11,7 @@ The functions handle one image; batch them with ``jax.vmap``.
 Speed notes (XLA:CPU, jax 0.10): the four taps are four separate gathers of whole C-channel rows of a
 (H*W, C) view on clipped indices, weighted by a validity mask and added. Written as one gather of the 4
 taps followed by a reduction over the tap axis, XLA:CPU routes the reduction to a YNNPACK fusion that is
-10-50x slower (jax issue 37465; ``shared/jax_notes.md`` §0, §4). XLA:CPU then emits one loop that
+10-50x slower (jax issue 37465; docs/performance.md#slow-reduce-fusion). XLA:CPU then emits one loop that
 computes the indices and weights of 8 samples at a time in SIMD registers and fetches the 4 x C tap values
 with scalar loads. Coordinates passed as one (..., 2) array made XLA:CPU write them to memory in a loop of their
 own and read them back; `bilinear_rc` takes row and column separately, so a caller that computes them

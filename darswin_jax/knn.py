@@ -1,4 +1,4 @@
-"""Exact k-nearest-neighbour tables from image pixels to polar samples, and the unprojection (SPEC §4).
+"""Exact k-nearest-neighbour tables from image pixels to polar samples, and the unprojection (docs/reference.md#k-nn).
 
 Pixel (row, col) of an S x S image sits at (row − c, col − c) px from the centre, c = (S − 1)/2; sample (i, j)
 of the polar grid at r_i · (cos φ_j, sin φ_j) px, φ_j = 2πj/N_φ (``sampling.polar_grid``). The published model

@@ -1,4 +1,5 @@
-"""Radially symmetric lens curves: the unified camera model (SPEC §1) and the interface other lenses plug into.
+"""Radially symmetric lens curves: the unified camera model (docs/reference.md#lens) and the interface other
+lenses plug into.
 
 Conventions: θ is the angle of incidence from the optical axis (rad); a lens maps it to an image radius r(θ) in units
 of its focal length (times `focal`). The unified model is r(θ) = f · sin θ / (cos θ + ξ): ξ = 0 is perspective,
@@ -20,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# The field of view of every experiment in the paper (SPEC §1): θ_max = 87.5°.
+# The field of view of every experiment in the paper (docs/reference.md#lens): θ_max = 87.5°.
 DEFAULT_FOV_DEG = 175.0
 
 

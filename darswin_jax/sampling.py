@@ -1,4 +1,5 @@
-"""Where DarSwin-Unet samples the image: g(θ), ring angles, ring radii and the polar sample grid (SPEC §2-3).
+"""Where DarSwin-Unet samples the image: g(θ), ring angles, ring radii and the polar sample grid
+(docs/reference.md#ring-angles, #sample-grid).
 
 The ring angles θ_i are a constant of the model (they depend on the spacing and the FOV, never on ξ or the image), so
 they are computed once on the host. Everything that depends on ξ (ring radii, the grid, the gathered polar image) is
@@ -27,7 +28,7 @@ from darswin_jax import gather, lens, native
 
 SPACINGS = ("g", "theta", "tan")
 INVERSES = ("reference", "exact")
-# The published model's g look-up table has 10,000 entries on [0, θ_max] (SPEC §2).
+# The published model's g look-up table has 10,000 entries on [0, θ_max] (docs/reference.md#ring-angles).
 _G_TABLE_SIZE = 10_000
 
 
@@ -40,7 +41,7 @@ class GParams(NamedTuple):
     b: float
 
 
-# The constants of the authors' released code, which produced the published checkpoints (SPEC §2).
+# The constants of the authors' released code, which produced the published checkpoints (docs/reference.md#ring-angles).
 G_PUBLISHED = GParams(lam=1 / 3, m=2.288135593220339, n=5.0, b=8.31578947368421)
 # The constants printed in the paper's text (sec. 3.2); they score worse on the paper's own objective.
 G_PAPER = GParams(lam=0.777, m=5.5084, n=5.0, b=4.1052)
@@ -74,7 +75,7 @@ def _torch_linspace_f32(start: float, end: float, steps: int) -> np.ndarray:
     PyTorch fills the first half as start + i·step and the second half as end − (steps − 1 − i)·step, with a float32
     step and one fused multiply-add (a single rounding). numpy emulates the FMA exactly in float64: the product of two
     float32 numbers and its sum with a float32 are exact there. Matching this is what makes the floor look-up pick
-    the same table entries as the published model (verified bit for bit on shared/golden/rings.npz).
+    the same table entries as the published model (verified bit for bit on tests/golden/rings.npz).
     """
     f32 = np.float32
     i = np.arange(steps, dtype=np.float64)
@@ -249,9 +250,10 @@ def polar_grid(
 
 
 def grid_to_pixels(offsets, image_size: int = 64):
-    """Offsets (..., 2) in px from the centre → pixel coordinates of the align-corners image gather (SPEC §3).
+    """Offsets (..., 2) in px from the centre → pixel coordinates of the align-corners image gather.
 
-    A normalised offset u = offset / (S/2) maps to pixel (u + 1)/2 · (S − 1): ±S/2 px lands on the border pixel centres.
+    A normalised offset u = offset / (S/2) maps to pixel (u + 1)/2 · (S − 1): ±S/2 px lands on the border pixel centres
+    (docs/reference.md#sample-grid).
     """
     half = (image_size - 1) / 2
     return half + offsets * (half / (image_size / 2))

@@ -1,4 +1,4 @@
-"""Loss, metrics and optimiser against the authors' PyTorch values (shared/golden loss_metrics.npz, sgd_poly.npz)."""
+"""Loss, metrics and optimiser against the authors' PyTorch values (tests/golden loss_metrics.npz, sgd_poly.npz)."""
 
 import jax
 import jax.numpy as jnp

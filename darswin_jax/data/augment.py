@@ -1,4 +1,4 @@
-"""Training augmentation on the size² fisheye (SPEC §6), applied identically to image, depth and mask.
+"""Training augmentation on the size² fisheye (docs/reference.md#data), applied identically to image, depth and mask.
 
 The published loader's scheme: with p = 1/2 a rot90 by k ∈ {0..3} followed by a flip along a random axis; else
 with p = 1/2 (1/4 overall) a rotation by an integer angle in [−20°, 19°] (bilinear for RGB, nearest for depth,
@@ -74,7 +74,7 @@ def augment_sample(
 def roll_polar(polar: np.ndarray, shift: int) -> np.ndarray:
     """Rotate a polar image (rings, azimuths, ...) about the optical axis by `shift` azimuth steps (exact).
 
-    With the sample grid of SPEC §3 (φ = 0 down, φ = 90° right), roll_polar(polar(img), s) is the polar image
-    of img turned counter-clockwise (as displayed) by 360°·s/N_φ: s = 64 of 256 is np.rot90(img).
+    With the sample grid of docs/reference.md#sample-grid (φ = 0 down, φ = 90° right), roll_polar(polar(img), s) is
+    the polar image of img turned counter-clockwise (as displayed) by 360°·s/N_φ: s = 64 of 256 is np.rot90(img).
     """
     return np.roll(polar, shift, axis=1)

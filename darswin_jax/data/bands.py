@@ -1,4 +1,4 @@
-"""ξ bands of the paper and the draws of ξ and yaw for training (SPEC §6)."""
+"""ξ bands of the paper and the draws of ξ and yaw for training (docs/reference.md#data)."""
 
 from __future__ import annotations
 

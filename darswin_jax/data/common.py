@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-# Depth beyond this (metres) is invalid, like the published data loader (SPEC §6).
+# Depth beyond this (metres) is invalid, like the published data loader (docs/reference.md#data).
 MAX_DEPTH = 8.0
 
 # RGB statistics of the published data loader (dataset_synapse.py), channel order R, G, B, on [0, 1] images
-# that include the black border outside the fisheye circle (SPEC §6).
+# that include the black border outside the fisheye circle (docs/reference.md#data).
 RGB_MEAN = np.array([0.2217, 0.1939, 0.1688], dtype=np.float32)
 RGB_STD = np.array([0.1884, 0.1744, 0.1835], dtype=np.float32)
 

@@ -1,4 +1,4 @@
-"""Fisheye synthesis: an equirectangular RGB-D panorama seen through the unified lens (SPEC §6).
+"""Fisheye synthesis: an equirectangular RGB-D panorama seen through the unified lens (docs/reference.md#data).
 
 Panorama convention (the published code's, via skylibs): latitude-longitude, row 0 = straight up, the centre
 column looks forward along −z, y is up and x right. A direction d maps to u = (1 + atan2(x, −z)/π)/2 and v =
@@ -12,7 +12,7 @@ image upright.
 
 Camera rotation: d_world = R_yaw · R_pitch · R_roll · d, yaw about +y (a yaw adds yaw/360 to u), pitch about
 +x (positive looks up), roll about the optical axis. The published code rotates the panorama itself; the yaw
-convention here reproduces it (see `tests/test_data_fisheye.py` against shared/golden/warp.npz).
+convention here reproduces it (see `tests/test_data_fisheye.py` against tests/golden/warp.npz).
 """
 
 from __future__ import annotations
@@ -228,7 +228,7 @@ def fisheye_from_panorama(
     max_depth: float = MAX_DEPTH,
     reference: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Render a fisheye of an equirectangular RGB-D panorama through the unified lens ξ (SPEC §6).
+    """Render a fisheye of an equirectangular RGB-D panorama through the unified lens ξ (docs/reference.md#data).
 
     rgb (H, W, 3) uint8 or float in [0, 1], depth (H, W) metres (inf = far), W = 2H. Each pixel of a
     render_size² fisheye takes its ray's panorama value, bilinear for RGB and nearest for depth, seam-aware in

@@ -1,4 +1,5 @@
-"""The DarSwin-Unet network (SPEC §5), its classification variant, configurations and weight conversion."""
+"""The DarSwin-Unet network (docs/reference.md#network), its classification variant, configurations, weight
+conversion."""
 
 from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import CONFIGS, ModelConfig, StageGeometry, get_config, stage_geometry

@@ -1,7 +1,7 @@
 """The classification variant: the DarSwin encoder, LayerNorm, mean pool over tokens, linear head.
 
-The DarSwin-Unet encoders were pre-trained this way on distorted tiny-ImageNet (SPEC §7); the encoder's
-parameter tree is the same as `DarSwinUnet.encoder`, so pre-trained weights transfer with
+The DarSwin-Unet encoders were pre-trained this way on distorted tiny-ImageNet (docs/reference.md#training); the
+encoder's parameter tree is the same as `DarSwinUnet.encoder`, so pre-trained weights transfer with
 `nnx.update(unet.encoder, nnx.state(classifier.encoder))`.
 """
 

@@ -1,4 +1,4 @@
-"""Model configurations: the published DarSwin-Unet ("paper", SPEC §5) and small variants for CPU work.
+"""Model configurations: the published DarSwin-Unet ("paper", docs/reference.md#network), small variants for CPU.
 
 Every field can be overridden: ``get_config("small", embed_dim=48, depths=(2, 2, 4, 2))``. The stage geometry
 (token grid, window, shift, relative-bias table sizes) is derived here once, so that the modules, the weight
@@ -16,7 +16,7 @@ __all__ = ["CONFIGS", "ModelConfig", "StageGeometry", "get_config", "stage_geome
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Hyper-parameters of DarSwin-Unet (defaults: the published model "exp1_64", SPEC §5)."""
+    """Hyper-parameters of DarSwin-Unet (defaults: the published model "exp1_64", docs/reference.md#network)."""
 
     embed_dim: int = 96
     depths: tuple[int, ...] = (2, 2, 18, 2)
@@ -153,7 +153,7 @@ class StageGeometry(NamedTuple):
 
 
 def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
-    """Token grid, window, shift and bias-table sizes of encoder stage `stage` (published rules, SPEC §5)."""
+    """Token grid, window, shift and bias-table sizes of encoder stage `stage` (docs/reference.md#network)."""
     height = config.radius_cuts
     width = config.azimuth_cuts // config.merge_factor**stage
     wr, wa = config.window_size
@@ -178,7 +178,7 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
 
 
 CONFIGS: dict[str, ModelConfig] = {
-    # SPEC §5, the published exp1_64 model: 84,406,272 parameters.
+    # docs/reference.md#network, the published exp1_64 model: 84,406,272 parameters.
     "paper": ModelConfig(),
     # The golden model_small.npz sizes (C = 32, 2 blocks per stage, head dim 32).
     "small": ModelConfig(embed_dim=32, depths=(2, 2, 2, 2), num_heads=(1, 2, 4, 8), drop_path_rate=0.1),

@@ -1,7 +1,7 @@
 """Weight converter: a PyTorch state dict of the published DarSwin-Unet → our DarSwinUnet parameters.
 
     python -m darswin_jax.models.convert WEIGHTS.{pth,npz} --out runs/published-gp4   # writes an orbax workdir
-    python -m darswin_jax.models.convert --check ../shared/golden/model_small.npz     # parity check, exit 1 > tol
+    python -m darswin_jax.models.convert --check tests/golden/model_small.npz          # parity check, exit 1 > tol
 
 Input: an ``.npz`` of arrays under their PyTorch names (optionally prefixed ``param/``), or the authors' ``.pth``
 checkpoint (read with ``torch.load(..., weights_only=True)`` when torch is installed; the state dict may sit under

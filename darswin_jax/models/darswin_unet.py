@@ -1,4 +1,5 @@
-"""DarSwin-Unet (SPEC §5): polar patch embedding, Swin encoder/decoder, final expansion, k-NN unprojection, head.
+"""DarSwin-Unet (docs/reference.md#network): polar patch embedding, Swin encoder/decoder, final expansion, k-NN
+unprojection, head.
 
     model = DarSwinUnet(get_config("paper"), rngs=nnx.Rngs(params=0, dropout=1))
     depth = model(image, xi, knn_idx)   # (B, 64, 64, 3) normalised, (B,), (B, 4096, k) int32 → (B, 64, 64) m
@@ -101,7 +102,8 @@ class PatchEmbed(nnx.Module):
         """The two linear convs as one: kernel (kh²·kw²·Cin, C) over a whole patch, bias (C,).
 
         Patch rows are ordered (radial sub-index 5a + a1, azimuth sub-index 2b + b1, channel), where (a1, b1) is
-        the offset inside proj1's kernel and (a, b) inside proj2's (no activation between them, SPEC §5).
+        the offset inside proj1's kernel and (a, b) inside proj2's (no activation between them,
+        docs/reference.md#network).
         """
         w1, w2 = self.proj1_kernel[...], self.proj2_kernel[...]
         kernel = jnp.einsum("ABim,abmo->aAbBio", w1, w2).reshape(-1, w2.shape[-1])

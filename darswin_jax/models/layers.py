@@ -51,7 +51,8 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> j
     """LayerNorm over the last axis (biased variance, PyTorch semantics); scale, bias (C,).
 
     Its hand-written VJP (the textbook LayerNorm gradient from the saved normalised input) replaces XLA:CPU's
-    autodiff of the same expression, which it fuses badly next to the matmul gradients (shared/jax_notes.md §9).
+    autodiff of the same expression, which it fuses badly next to the matmul gradients
+    (docs/performance.md#layernorm-backward).
     """
     return _layer_norm_fwd(x, scale, bias, eps)[0]
 

@@ -4,7 +4,7 @@ A checkpoint holds named pytrees of arrays ("items", e.g. "model": parameters, B
 "opt": the optimiser state) and one JSON document "meta" (step, data-loader position, configuration). Items restore
 independently, so evaluation reads the model without the optimiser. Orbax writes each step into
 ``<dir>/<step>.orbax-checkpoint-tmp-*`` and renames it to ``<dir>/<step>`` only when complete, so a kill during a save
-leaves the previous checkpoint the latest usable one (shared/jax_notes.md §3).
+leaves the previous checkpoint the latest usable one (docs/performance.md#orbax-checkpoints).
 """
 
 from __future__ import annotations

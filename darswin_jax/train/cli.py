@@ -19,7 +19,7 @@ AUGMENTS = ("published", "flip", "none")
 # The quick CPU default (tiny/small): measured in docs/training.md ("Why these defaults"). The published SGD and
 # schedule, 400 steps, without the rot90/flip/rotation augmentation (which holds a short run back).
 QUICK = {"steps": 400, "lr": 0.01, "warmup_steps": 0, "augment": "none"}
-# The published recipe (SPEC §7), the default for --config paper.
+# The published recipe (docs/reference.md#training), the default for --config paper.
 PUBLISHED = {"steps": 300, "lr": 0.01, "warmup_steps": 0, "augment": "published"}
 
 
@@ -95,7 +95,8 @@ def train_parser() -> argparse.ArgumentParser:
     xi.add_argument(
         "--xi-band",
         choices=BANDS,
-        help="training ξ band (SPEC §6): very-low [0, 0.05], low [0.2, 0.35], medium [0.5, 0.7], high [0.85, 1]",
+        help="training ξ band (docs/reference.md#data): very-low [0, 0.05], low [0.2, 0.35], medium [0.5, 0.7], "
+        "high [0.85, 1]",
     )
     xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
     p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")

@@ -1,4 +1,5 @@
-"""Evaluation over the fixed-ξ test sets (SPEC §7, the paper's fig. 9): metrics per ξ, CSV/JSON, plots.
+"""Evaluation over the fixed-ξ test sets (docs/reference.md#evaluation; the paper's fig. 9): metrics per ξ, CSV/JSON,
+plots.
 
 For each run: rebuild the model from its checkpoint, predict every image of the test set at each ξ (yaw 0), average
 the per-image metrics over images with valid pixels, write <workdir>/eval/metrics.csv and metrics.json (one row per
@@ -24,7 +25,7 @@ from darswin_jax.train.run import RunConfig, load_run, resolve_workdir
 
 __all__ = ["ALL_XIS", "EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
 
-# The 21 test sets ξ = 0, 0.05, ..., 1.0 (SPEC §6).
+# The 21 test sets ξ = 0, 0.05, ..., 1.0 (docs/reference.md#data).
 ALL_XIS: tuple[float, ...] = tuple(round(0.05 * i, 2) for i in range(21))
 COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 

@@ -252,7 +252,7 @@ class Trainer:
 def evaluate_batches(
     trainer: Trainer, batches: list[dict[str, np.ndarray]], *, progress: Progress | None = None
 ) -> dict[str, float]:
-    """Mean depth metrics of the trainer's model (eval mode) over `batches` (SPEC §7 aggregation)."""
+    """Mean depth metrics of the trainer's model (eval mode) over `batches` (docs/reference.md#evaluation)."""
     per_image: dict[str, list[np.ndarray]] = {}
     for batch in batches:
         pred = trainer.predict(np.asarray(batch["image"]), np.asarray(batch["xi"], np.float32))

@@ -1,4 +1,4 @@
-"""The training loss of DarSwin-Unet: the scale-invariant log loss (SPEC §7)."""
+"""The training loss of DarSwin-Unet: the scale-invariant log loss (docs/reference.md#training)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 __all__ = ["SILOG_LAMBDA", "silog_loss"]
 
-# λ of the scale-invariant loss: the published trainer's value (SPEC §7, reference utils.py).
+# λ of the scale-invariant loss: the published trainer's value (docs/reference.md#training).
 SILOG_LAMBDA = 0.85
 # The published loss replaces a zero prediction by this before the log, so ln(0) never appears.
 _MIN_PRED = 1e-24

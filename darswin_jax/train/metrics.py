@@ -1,4 +1,5 @@
-"""Depth metrics of the evaluation (SPEC §7): per image over its valid pixels, then averaged over images."""
+"""Depth metrics of the evaluation (docs/reference.md#evaluation): per image over its valid pixels, then averaged
+over images."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule; SPEC §7; also the quick
-CPU default) and AdamW (`--optimizer adamw`, a deviation, see docs/training.md), both with an optional linear
-warm-up."""
+"""Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule;
+docs/reference.md#training; also the quick CPU default) and AdamW (`--optimizer adamw`, a deviation, see
+docs/training.md), both with an optional linear warm-up."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def poly_schedule(max_steps: int, *, base_lr: float = 0.01, power: float = 0.9) 
     """lr(t) = base_lr · (1 − (t − 1)/max_steps)^power for t ≥ 1 and lr(0) = base_lr.
 
     The published trainer steps with the current lr and only then sets lr = base_lr · (1 − it/max_it)^power,
-    so steps 0 and 1 both run at base_lr (shared/golden sgd_poly.npz): ``transition_begin=1`` reproduces that.
+    so steps 0 and 1 both run at base_lr (tests/golden/sgd_poly.npz): ``transition_begin=1`` reproduces that.
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")

@@ -15,7 +15,7 @@ from darswin_jax.train.run import load_run
 
 __all__ = ["predict_photo", "prepare_photo", "read_photo", "save_depth"]
 
-# The FOV the published model (and ours) is trained for (SPEC §1).
+# The FOV the published model (and ours) is trained for (docs/reference.md#lens).
 MODEL_FOV_DEG = 175.0
 
 
