@@ -1,10 +1,11 @@
 """Geometry speed on this CPU: prints one JSON object of medians (ms).
 
-- grid_gather_b8_ms: polar grid + bilinear gather (``sample_polar``, default impl: the compiled CPU kernel of
-  ``darswin_jax.native`` where it is available) of 8 images 64 x 64 x 3 at 8 ξ values, jit(vmap); target <= 2 ms.
-  grid_gather_b8_xla_ms is the same with impl="xla" (the pure-XLA gather), timed alternately with it, and
-  native_over_xla their ratio; `native` says whether the kernel was in use and for which ISA. Also the XLA path's
-  parts: grid_b8_ms (the 8 grids alone) and gather_b8_ms (the gather on precomputed pixel coordinates).
+- grid_gather_b8_xla_ms: polar grid + bilinear gather (``sample_polar``, impl="xla", the default) of 8 images
+  64 x 64 x 3 at 8 ξ values, jit(vmap). grid_gather_b8_native_ms is the same with impl="native" (the opt-in
+  compiled CPU kernel of ``darswin_jax.native``, built here if needed; target <= 2 ms), timed alternately with it,
+  and native_over_xla their ratio; `native` says whether the kernel could be used and for which ISA (without it
+  the native figures are left out). Also the XLA path's parts: grid_b8_ms (the 8 grids alone) and gather_b8_ms
+  (the gather on precomputed pixel coordinates).
 - knn_table_ms: one exact k-NN table (4096 x 4) inside jit, ξ traced; target <= 5 ms.
 - knn_table_b8_ms: 8 tables, jit(vmap) over ξ; target <= 20 ms.
 - unproject_b8_fwd_ms / unproject_b8_fwd_bwd_ms: k-NN mean (8, 102400, C) → (8, 4096, C), C = --channels.
@@ -71,18 +72,21 @@ def main() -> None:
     xis = jnp.linspace(0.0, 1.0, 8, dtype=jnp.float32)
     out: dict[str, object] = {}
 
-    grid_gather = jax.jit(jax.vmap(sampling.sample_polar))
-    grid_gather_xla = jax.jit(jax.vmap(functools.partial(sampling.sample_polar, impl="xla")))
+    status = native.status()  # the kernel is opt-in: asked for here, so built (once) if needed
+    out["native"] = status.isa if status.ok else f"off: {status.reason}"
+    impls = {"grid_gather_b8_xla_ms": "xla"}
+    if status.ok:
+        impls["grid_gather_b8_native_ms"] = "native"
+    fns = {key: jax.jit(jax.vmap(functools.partial(sampling.sample_polar, impl=impl))) for key, impl in impls.items()}
     # Alternating rounds of both, so that a change in the shared machine's load falls on both alike.
-    rounds = {"grid_gather_b8_ms": [], "grid_gather_b8_xla_ms": []}
+    rounds = {key: [] for key in fns}
     for _ in range(5):
-        for key, fn in (("grid_gather_b8_ms", grid_gather), ("grid_gather_b8_xla_ms", grid_gather_xla)):
+        for key, fn in fns.items():
             rounds[key].append(_median_ms(fn, images, xis, repeats=max(repeats // 5, 10), key=key))
     for key, values in rounds.items():
         out[key] = statistics.median(values)
-    out["native_over_xla"] = out["grid_gather_b8_ms"] / out["grid_gather_b8_xla_ms"]
-    status = native.status()
-    out["native"] = status.isa if status.ok else f"off: {status.reason}"
+    if status.ok:
+        out["native_over_xla"] = out["grid_gather_b8_native_ms"] / out["grid_gather_b8_xla_ms"]
     grids = jax.jit(jax.vmap(sampling.polar_grid))
     out["grid_b8_ms"] = _median_ms(grids, xis, repeats=repeats, key="grid_b8_ms")
     coords = jax.block_until_ready(sampling.grid_to_pixels(grids(xis)))
@@ -120,7 +124,7 @@ def main() -> None:
         out["ckdtree_over_knn_table"] = out["scipy_ckdtree_ms"] / out["knn_table_ms"]
 
     out["min_ms"] = dict(_MIN_MS)
-    out["targets_ms"] = {"grid_gather_b8_ms": 2.0, "knn_table_ms": 5.0, "knn_table_b8_ms": 20.0}
+    out["targets_ms"] = {"grid_gather_b8_native_ms": 2.0, "knn_table_ms": 5.0, "knn_table_b8_ms": 20.0}
     out["jax"] = jax.__version__
     out["devices"] = [str(d) for d in jax.devices()]
     out["cpu_count"] = os.cpu_count()

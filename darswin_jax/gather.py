@@ -21,9 +21,9 @@ Variants measured no faster: a zero-padded image without validity masks (also re
 coordinates), one gather of a precomputed 2 x 2 x C neighbourhood, 2 x 2 window slices, horizontal pairs packed
 as complex64, channel-planar gathers, the polar grid's 90° symmetry with rotated images, precomputed indices.
 The loop's machine code shows why: per 8 samples, 96 scalar loads each merged into a vector by an insert, ~115
-shuffle-port operations, ~14 cycles a sample; XLA:CPU does not emit hardware gathers for it. `sample_polar`
-therefore runs a compiled kernel on CPU (`darswin_jax.native`: AVX-512 / AVX2 gathers, ~2x faster); this module
-stays the portable, fusable, shardable implementation and the kernel's reference.
+shuffle-port operations, ~14 cycles a sample; XLA:CPU does not emit hardware gathers for it. `sample_polar` can
+therefore run an opt-in compiled kernel on CPU (`darswin_jax.native`: AVX-512 / AVX2 gathers, ~2x faster); this
+module is the default: the portable, fusable, shardable implementation and the kernel's reference.
 """
 
 from __future__ import annotations

@@ -1,19 +1,21 @@
-"""The optional compiled CPU kernel of `sampling.sample_polar` (polar grid + bilinear gather), built at first use.
+"""The optional compiled CPU kernel of `sampling.sample_polar` (polar grid + bilinear gather), opt-in.
 
-`sample_polar` on a CPU uses it when it is available and falls back to the pure-XLA gather otherwise; both give the
-same values (to float rounding). The kernel is C++ (``darswin_jax/csrc/polar_bilinear.cc``) for XLA's FFI, compiled
-once per machine with the host's C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++``) at ``-O3 -march=native``
-into ``$DARSWIN_CACHE/native`` (default ``~/.cache/darswin_jax/native``), the file named by a hash of the source, the
-jaxlib version and the CPU. It is used only where it compiles with AVX-512 or AVX2: its portable C++ path is slower
-than the XLA gather (4.6 against 2.5 ms below). Why it exists: XLA:CPU fetches every gathered value with a scalar
-load and a vector insert, which bounds its loop at ~2.3 ms for 8 images x 102,400 samples x 3 channels on the 2-core
-CI machine (an AVX-512 Intel Xeon); with hardware gathers the kernel takes 1.2-1.7 ms there, its AVX2 variant ~2.0 ms
+`sample_polar` uses the pure-XLA gather unless asked for the kernel: ``impl="native"``, or ``DARSWIN_NATIVE=1`` in the
+environment for ``impl="auto"``. Nothing here is built or loaded before one of those asks (or a direct call of
+`status`, `available`, `require` or `build`). Both give the same values (to float rounding) and the same derivatives.
+The kernel is C++ (``darswin_jax/csrc/polar_bilinear.cc``) for XLA's FFI, compiled once per machine with the host's
+C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++``) at ``-O3 -march=native`` into ``$DARSWIN_CACHE/native``
+(default ``~/.cache/darswin_jax/native``), the file named by a hash of the source, the jaxlib version and the CPU.
+It is used only where it compiles with AVX-512 or AVX2: its portable C++ path is slower than the XLA gather (4.6
+against 2.5 ms below). Why it exists: XLA:CPU fetches every gathered value with a scalar load and a vector insert,
+which bounds its loop at ~2.3 ms for 8 images x 102,400 samples x 3 channels on the 2-core CI machine (an AVX-512
+Intel Xeon); with hardware gathers the kernel takes 1.2-1.7 ms there, its AVX2 variant ~2.0 ms
 (``benchmarks/bench_geometry.py`` times it against the XLA gather). Only that Intel CPU has been measured; where
-gathers are slow (some AMD CPUs before Zen 4), compare the two with the benchmark and set ``DARSWIN_NATIVE=0`` if
-the kernel loses.
+gathers are slow (some AMD CPUs before Zen 4), compare the two with the benchmark before opting in.
 
-Control: ``DARSWIN_NATIVE=0`` never builds or uses it, ``DARSWIN_NATIVE=1`` (or ``require()``) raises if it cannot
-be built instead of falling back. `status()` says what happened.
+Control: ``DARSWIN_NATIVE`` unset, ``0`` or ``off`` (the default): ``impl="auto"`` is the XLA gather and never
+touches the kernel; ``1`` or ``on``: ``impl="auto"`` uses the kernel on a single-CPU-device process and raises if it
+cannot be built. `status()` says what happened once it has been asked.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +47,7 @@ __all__ = [
     "polar_bilinear",
     "register",
     "require",
+    "requested",
     "status",
 ]
 
@@ -68,15 +70,14 @@ _lock = threading.Lock()
 _status: Status | None = None
 
 
-def _mode() -> str:
-    value = os.environ.get("DARSWIN_NATIVE", "auto").strip().lower()
-    if value in ("", "auto"):
-        return "auto"
-    if value in ("0", "off", "false", "no"):
-        return "off"
-    if value in ("1", "on", "true", "yes", "require"):
-        return "require"
-    raise ValueError(f"DARSWIN_NATIVE must be 0, 1 or auto, got {value!r}")
+def requested() -> bool:
+    """Whether ``DARSWIN_NATIVE`` asks ``sample_polar(impl="auto")`` for the kernel (read at each call)."""
+    value = os.environ.get("DARSWIN_NATIVE", "").strip().lower()
+    if value in ("", "0", "off", "false", "no"):
+        return False
+    if value in ("1", "on", "true", "yes"):
+        return True
+    raise ValueError(f"DARSWIN_NATIVE must be 0 or 1, got {value!r}")
 
 
 def _cache_dir() -> Path:
@@ -187,30 +188,21 @@ def polar_bilinear(image, radii, cos, sin, *, centre: float, scale: float, targe
 
 
 def _init() -> Status:
-    mode = _mode()
-    if mode == "off":
-        return Status(False, reason="disabled by DARSWIN_NATIVE=0")
     try:
         library = build()
         lib, isa = load(library)
         if isa not in _FAST_ISAS:
-            return Status(False, isa, str(library), f"compiled without AVX2/AVX-512 ({isa}): the XLA gather is used")
+            reason = f"compiled without AVX2/AVX-512 ({isa}): slower than the XLA gather"
+            return Status(False, isa, str(library), reason)
         register(lib)
         return Status(True, isa, str(library))
-    except Exception as error:  # noqa: BLE001 - any failure means: use the XLA gather, and say why
-        if mode == "require":
-            raise RuntimeError(f"DARSWIN_NATIVE=1 but the native polar gather is unavailable: {error}") from error
-        warnings.warn(
-            f"darswin_jax: the native polar gather is unavailable, using the XLA gather (about 2x slower on CPU): "
-            f"{error}. Set DARSWIN_NATIVE=0 to silence this.",
-            RuntimeWarning,
-            stacklevel=3,
-        )
+    except Exception as error:  # noqa: BLE001 - any failure means: not available, and say why
         return Status(False, reason=str(error))
 
 
 def status() -> Status:
-    """Build and register the kernel on first call (thread-safe); later calls return the same answer."""
+    """Build and register the kernel on first call (thread-safe); later calls return the same answer. Never raises:
+    a kernel that cannot be built or is not worth using is ``Status(ok=False, reason=...)``."""
     global _status
     if _status is None:
         with _lock:
@@ -220,7 +212,7 @@ def status() -> Status:
 
 
 def available() -> bool:
-    """True when `sample_polar` can use the compiled kernel on CPU."""
+    """True when `sample_polar` can use the compiled kernel on CPU (builds it on first call)."""
     return status().ok
 
 
@@ -228,5 +220,5 @@ def require() -> Status:
     """`status()`, raising RuntimeError when the kernel is not in use."""
     s = status()
     if not s.ok:
-        raise RuntimeError(f"the native polar gather is not in use: {s.reason}")
+        raise RuntimeError(f"the native polar gather is not available: {s.reason}")
     return s

@@ -3,8 +3,8 @@
 
 The ring angles θ_i are a constant of the model (they depend on the spacing and the FOV, never on ξ or the image), so
 they are computed once on the host. Everything that depends on ξ (ring radii, the grid, the gathered polar image) is
-pure: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`. All of it is jnp code except the
-CPU kernel `sample_polar` uses by default on a CPU (`darswin_jax.native`; `impl="xla"` is the jnp gather).
+pure: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`. All of it is jnp code; the compiled
+CPU kernel of `darswin_jax.native` runs only when `sample_polar` is asked for it (`impl="native"`, or DARSWIN_NATIVE=1).
 
 Run `python -m darswin_jax.sampling search` for the paper's exhaustive search of the g constants.
 """
@@ -270,12 +270,13 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
 
     `impl`: "xla" is the pure-jnp gather (`gather.bilinear_rc` on the grid's pixel coordinates, fused by XLA into
     one loop); "native" the compiled CPU kernel of `darswin_jax.native` (1.5-2x faster on an AVX2 / AVX-512 CPU;
-    raises if it is not available); "auto" (default) takes the kernel when the computation runs on a CPU, the
-    process has a single CPU device and the kernel is available, else the XLA gather. The two agree to the float
-    rounding of the sample coordinates (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same
-    derivatives (the kernel's are the XLA gather's). The kernel is opaque to XLA: a sharded "native" gather is
-    computed replicated, it does not fuse with its neighbours (the model passes "xla"), and `jax.export` refuses
-    its custom call (export with "xla").
+    built at its first use, raises if it is not available); "auto" (default) is the XLA gather, unless the
+    environment variable DARSWIN_NATIVE=1 asks for the kernel: then it takes the kernel when the computation runs
+    on a CPU and the process has a single CPU device (raising if it cannot be built), else the XLA gather. The
+    variable is read when the call is traced. The two agree to the float rounding of the sample coordinates
+    (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same derivatives (the kernel's are the XLA
+    gather's). The kernel is opaque to XLA: a sharded "native" gather is computed replicated, it does not fuse with
+    its neighbours, and `jax.export` refuses its custom call.
     """
     if impl not in IMPLS:
         raise ValueError(f"sample_polar: impl must be one of {IMPLS}, got {impl!r}")
@@ -299,8 +300,11 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
         return _gather_native(image, r, cos_sin.shape[0], size)
     # With several CPU devices the gather may be sharded, which the opaque kernel would undo (XLA replicates a
     # custom call's operands): the XLA gather partitions with its batch.
-    if jax.device_count("cpu") > 1 or not native.available():
+    if not native.requested() or jax.device_count("cpu") > 1:
         return _gather_xla(image, r, cos_sin, size)
+    status = native.status()
+    if not status.ok:
+        raise RuntimeError(f"DARSWIN_NATIVE=1 asks for the native polar gather; it is not available: {status.reason}")
     # The platform is known only when the computation is lowered (jit may place it on a GPU): decide then.
     return jax.lax.platform_dependent(
         image,

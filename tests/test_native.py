@@ -1,6 +1,8 @@
 """The compiled CPU kernel of sample_polar (darswin_jax.native): every ISA variant against scipy, against the XLA
-gather (values, vmap, derivatives), its build cache, and the fallbacks when it cannot be built."""
+gather (values, vmap, derivatives), its build cache, the opt-in (never built unless asked) and the errors when it is
+asked for but cannot be built."""
 
+import functools
 import os
 import uuid
 import warnings
@@ -123,7 +125,7 @@ def _both(fn):
     return fn("xla"), fn("native")
 
 
-def test_sample_polar_native_matches_xla():
+def test_sample_polar_native_matches_xla(monkeypatch):
     _require_kernel()
     rng = np.random.default_rng(0)
     images = jnp.asarray(rng.uniform(size=(2, 64, 64, 3)).astype(np.float32))
@@ -137,8 +139,15 @@ def test_sample_polar_native_matches_xla():
     assert a.shape == b.shape == (2, 3, 400, 256, 3)
     # The two round the sample coordinates differently (XLA may or may not contract r·cos·s + c into an FMA).
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=2e-5)
+    # "auto" is the XLA gather by default and the kernel when DARSWIN_NATIVE=1 asks for it (read at trace time).
+    monkeypatch.delenv("DARSWIN_NATIVE", raising=False)
     auto = jax.jit(jax.vmap(sampling.sample_polar))(images, xis[:, 0])
-    np.testing.assert_array_equal(np.asarray(auto), np.asarray(jax.vmap(sampling.sample_polar)(images, xis[:, 0])))
+    xla = jax.jit(jax.vmap(functools.partial(sampling.sample_polar, impl="xla")))(images, xis[:, 0])
+    np.testing.assert_array_equal(np.asarray(auto), np.asarray(xla))
+    monkeypatch.setenv("DARSWIN_NATIVE", "1")
+    auto = jax.jit(jax.vmap(sampling.sample_polar))(images, xis[:, 0])
+    kernel = jax.vmap(functools.partial(sampling.sample_polar, impl="native"))(images, xis[:, 0])
+    np.testing.assert_array_equal(np.asarray(auto), np.asarray(kernel))
     np.testing.assert_allclose(np.asarray(auto), np.asarray(a[:, 0]), rtol=0, atol=2e-5)
     # Other grid shapes and channel counts, unjitted.
     image = jnp.asarray(rng.normal(size=(32, 32, 5)).astype(np.float32))
@@ -148,9 +157,10 @@ def test_sample_polar_native_matches_xla():
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-4)
 
 
-def test_sample_polar_native_derivatives():
+def test_sample_polar_native_derivatives(monkeypatch):
     """The kernel's derivatives are the XLA gather's: gradients in the image and in ξ, and forward mode."""
     _require_kernel()
+    monkeypatch.setenv("DARSWIN_NATIVE", "1")  # so that "auto" takes the kernel too
     rng = np.random.default_rng(1)
     image = jnp.asarray(rng.uniform(size=(64, 64, 3)).astype(np.float32))
 
@@ -224,37 +234,60 @@ def _broken_build(**_):
     raise RuntimeError("no C++ compiler found")
 
 
-def test_fallback_when_build_fails(fresh_status, monkeypatch):
-    monkeypatch.setattr(native, "build", _broken_build)
-    monkeypatch.delenv("DARSWIN_NATIVE", raising=False)
-    with pytest.warns(RuntimeWarning, match="using the XLA gather"):
-        status = native.status()
-    assert not status.ok and "compiler" in status.reason
+@pytest.mark.parametrize("value", [None, "", "0", "off"])
+def test_default_never_builds_the_kernel(fresh_status, monkeypatch, value):
+    """Without DARSWIN_NATIVE=1, "auto" is the XLA gather and an ordinary call compiles or loads nothing."""
+    if value is None:
+        monkeypatch.delenv("DARSWIN_NATIVE", raising=False)
+    else:
+        monkeypatch.setenv("DARSWIN_NATIVE", value)
+    monkeypatch.setattr(native, "build", lambda **_: pytest.fail("built the kernel without being asked"))
+    monkeypatch.setattr(native, "load", lambda *_: pytest.fail("loaded the kernel without being asked"))
+    assert not native.requested()
     image = np.random.default_rng(2).uniform(size=(64, 64, 3)).astype(np.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        out = sampling.sample_polar(image, 0.5)  # auto: the XLA gather, no second warning
-    np.testing.assert_array_equal(np.asarray(out), np.asarray(sampling.sample_polar(image, 0.5, impl="xla")))
-    with pytest.raises(RuntimeError, match="not in use"):
-        sampling.sample_polar(image, 0.5, impl="native")
+        plain = sampling.sample_polar(image, 0.5)
+        jitted = jax.jit(jax.vmap(sampling.sample_polar))(image[None], jnp.asarray([0.5], jnp.float32))[0]
+        grad = jax.grad(lambda im: jnp.sum(sampling.sample_polar(im, 0.5) ** 2))(jnp.asarray(image))
+    xla = sampling.sample_polar(image, 0.5, impl="xla")
+    np.testing.assert_array_equal(np.asarray(plain), np.asarray(xla))
+    jitted_xla = jax.jit(lambda im: sampling.sample_polar(im, 0.5, impl="xla"))(image)
+    np.testing.assert_array_equal(np.asarray(jitted), np.asarray(jitted_xla))
+    assert grad.shape == image.shape
+    assert native._status is None  # never initialised
 
 
-def test_required_but_unavailable_raises(fresh_status, monkeypatch):
+def test_asked_for_but_unavailable_raises(fresh_status, monkeypatch):
+    """impl="native" or DARSWIN_NATIVE=1 with a kernel that cannot be built: a clear error, never a silent fallback."""
     monkeypatch.setattr(native, "build", _broken_build)
     monkeypatch.setenv("DARSWIN_NATIVE", "1")
-    with pytest.raises(RuntimeError, match="DARSWIN_NATIVE=1"):
-        native.status()
-
-
-def test_disabled_by_environment(fresh_status, monkeypatch):
-    monkeypatch.setenv("DARSWIN_NATIVE", "0")
-    monkeypatch.setattr(native, "build", lambda **_: pytest.fail("built although disabled"))
+    image = np.zeros((64, 64, 3), np.float32)
+    with pytest.raises(RuntimeError, match="DARSWIN_NATIVE=1 asks for the native polar gather.*compiler"):
+        sampling.sample_polar(image, 0.5)
+    with pytest.raises(RuntimeError, match="not available: no C\\+\\+ compiler"):
+        sampling.sample_polar(image, 0.5, impl="native")
     status = native.status()
-    assert not status.ok and "DARSWIN_NATIVE=0" in status.reason
-    monkeypatch.setattr(native, "_status", None)
+    assert not status.ok and "compiler" in status.reason
+    # The XLA gather stays available on request, and "auto" is it again once the variable is gone.
+    monkeypatch.delenv("DARSWIN_NATIVE")
+    np.testing.assert_array_equal(
+        np.asarray(sampling.sample_polar(image, 0.5)), np.asarray(sampling.sample_polar(image, 0.5, impl="xla"))
+    )
+
+
+def test_environment_values(monkeypatch):
+    for value in ("1", "on", "true", "YES"):
+        monkeypatch.setenv("DARSWIN_NATIVE", value)
+        assert native.requested(), value
+    for value in ("", "0", "off", "false", "no"):
+        monkeypatch.setenv("DARSWIN_NATIVE", value)
+        assert not native.requested(), value
     monkeypatch.setenv("DARSWIN_NATIVE", "maybe")
     with pytest.raises(ValueError, match="DARSWIN_NATIVE must be"):
-        native.status()
+        native.requested()
+    with pytest.raises(ValueError, match="DARSWIN_NATIVE must be"):
+        sampling.sample_polar(np.zeros((64, 64, 3), np.float32), 0.5)
 
 
 def test_default_cache_location(monkeypatch, tmp_path):
@@ -282,11 +315,12 @@ print("ok")
 
 
 def test_auto_keeps_a_sharded_gather_sharded():
-    """With several CPU devices "auto" is the XLA gather, which stays sharded (the kernel would be replicated)."""
+    """With several CPU devices "auto" is the XLA gather even with DARSWIN_NATIVE=1: it stays sharded (the kernel
+    would be replicated)."""
     import subprocess
     import sys
 
     flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(native.SOURCE.parents[2]))
+    env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(native.SOURCE.parents[2]), DARSWIN_NATIVE="1")
     result = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-3000:]
