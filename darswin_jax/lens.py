@@ -119,9 +119,9 @@ def focal_for_fov(xi, fov_deg=DEFAULT_FOV_DEG, width=64.0):
 class RadialLens(abc.ABC):
     """A radially symmetric, monotone lens curve r(θ), in units of the focal length.
 
-    Subclasses implement `radius` and `angle` (its inverse) and `check`. Everything that only needs a lens curve (ring
-    radii of the polar sampler, fisheye synthesis) can take any RadialLens; the unified model is the one the
-    published model uses.
+    Subclasses implement `radius` and `angle` (its inverse) and `check`, and get `focal_for_fov`. The interface is
+    where other lenses plug in; today the ring radii of the polar sampler, the k-NN tables and fisheye synthesis
+    take the unified model's ξ only (`UnifiedLens`, the lens of the published model), not an arbitrary RadialLens.
     """
 
     @abc.abstractmethod

@@ -105,7 +105,12 @@ def _captured_run(argv, monkeypatch, tmp_path):
     from darswin_jax.train import loop
 
     seen = {}
-    monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: seen.update(run=run, workdir=workdir))
+
+    def record(run, workdir, **kw):
+        seen.update(run=run, workdir=workdir)
+        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
+
+    monkeypatch.setattr(loop, "train", record)
     assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
     return seen["run"]
 
@@ -147,3 +152,27 @@ def test_train_bad_optimizer_options(argv, message, capsys, tmp_path, monkeypatc
     monkeypatch.chdir(tmp_path)
     code, err = run_cli(train_main, ["--xi-band", "medium", *argv], capsys)
     assert code == 2 and message in err, err
+
+
+@pytest.mark.parametrize(
+    "summary, status",
+    [
+        ({"step": 400, "steps": 400, "interrupted": False, "signal": None}, 0),
+        ({"step": 57, "steps": 400, "interrupted": True, "signal": 2}, 130),  # Ctrl-C
+        ({"step": 57, "steps": 400, "interrupted": True, "signal": 15}, 143),  # SIGTERM
+        ({"step": 57, "steps": 400, "interrupted": True, "signal": None}, 1),
+        ({"step": 57, "steps": 400, "interrupted": False, "signal": None}, 1),  # short of its steps
+    ],
+)
+def test_train_exit_status_says_whether_the_run_finished(summary, status, monkeypatch, tmp_path):
+    """train.py exits 0 only when the run reached its last step, for a new run and for --resume alike."""
+    from darswin_jax.train import loop
+    from darswin_jax.train.cli import train_exit_status
+
+    assert train_exit_status(summary) == status
+    monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: summary)
+    assert train_main(["--xi-band", "medium", "--workdir", str(tmp_path / "new"), "--no-progress"]) == status
+    old = tmp_path / "old"
+    (old / "checkpoints" / "5").mkdir(parents=True)
+    (old / "run.json").write_text(json.dumps(RunConfig(xi_range=(0.5, 0.7)).to_json()))
+    assert train_main(["--resume", "--workdir", str(old), "--no-progress"]) == status

@@ -3,6 +3,8 @@
 Everything runs in this process so that the train and predict steps compile once (about 40 s of the budget).
 """
 
+import contextlib
+import io
 import json
 import os
 import signal
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 
 from darswin_jax import data
-from darswin_jax.train.cli import evaluate_main, predict_main, train_main
+from darswin_jax.train.cli import evaluate_main, predict_main, train_exit_status, train_main
 from darswin_jax.train.loop import train
 from darswin_jax.train.run import load_run_config
 
@@ -85,7 +87,13 @@ def test_training_reduces_the_loss_on_a_fixed_batch(runs):
     assert seq[-1] < 0.97 * seq[0], seq
 
 
-def test_interrupted_and_resumed_run_equals_uninterrupted(runs, capsys):
+def _checkpoint_steps(workdir):
+    return sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+
+
+@pytest.fixture(scope="module")
+def resumed(runs):
+    """Run b: run a's configuration stopped by SIGTERM after step 5, then finished by train.py --resume."""
     b = runs / "b"
     run = load_run_config(runs / "a")
 
@@ -93,15 +101,26 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(runs, capsys):
         if step == 5:
             os.kill(os.getpid(), signal.SIGTERM)  # the real handler: checkpoint, then a clean return
 
-    summary = train(run, b, on_step=sigterm_at_5, progress=False)
-    assert summary["interrupted"] and summary["step"] == 5
-    assert "stopped at step 5/8" in capsys.readouterr().out
-    assert sorted(int(p.name) for p in (b / "checkpoints").iterdir() if p.name.isdigit()) == [3, 5]
-    assert train_main(["--resume", "--workdir", str(b), "--no-progress"]) == 0
-    resumed, _ = losses(b)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        summary = train(run, b, on_step=sigterm_at_5, progress=False)
+    stopped = {"summary": summary, "stdout": out.getvalue(), "checkpoints": _checkpoint_steps(b)}
+    status = train_main(["--resume", "--workdir", str(b), "--no-progress"])
+    return {"workdir": b, "stopped": stopped, "resume_status": status}
+
+
+def test_interrupted_and_resumed_run_equals_uninterrupted(runs, resumed):
+    b, stopped = resumed["workdir"], resumed["stopped"]
+    summary = stopped["summary"]
+    assert summary["interrupted"] and summary["step"] == 5 and summary["signal"] == signal.SIGTERM
+    assert train_exit_status(summary) == 128 + signal.SIGTERM  # what train.py would exit with
+    assert "stopped at step 5/8" in stopped["stdout"]
+    assert stopped["checkpoints"] == [3, 5]
+    assert resumed["resume_status"] == 0
+    seq, _ = losses(b)
     uninterrupted, _ = losses(runs / "a")
-    assert len(resumed) == STEPS
-    assert resumed == uninterrupted  # bit for bit: parameters, momentum, BatchNorm, dropout RNG, data position
+    assert len(seq) == STEPS
+    assert seq == uninterrupted  # bit for bit: parameters, momentum, BatchNorm, dropout RNG, data position
 
 
 def test_evaluate_two_xi_and_plots(runs):
@@ -156,11 +175,9 @@ def test_predict_on_a_photo(runs, tmp_path):
     assert np.median(np.abs(direct[inside] - depth[inside])) < 0.15 * np.median(direct[inside])
 
 
-def test_evaluate_several_runs_on_one_plot(runs, capsys):
-    if not (runs / "b" / "checkpoints").is_dir():
-        pytest.skip("needs run b of test_interrupted_and_resumed_run_equals_uninterrupted")
+def test_evaluate_several_runs_on_one_plot(runs, resumed):
     out = runs / "compare"
-    argv = ["--workdir", str(runs / "a"), "--workdir", str(runs / "b"), "--label", "A", "--label", "B"]
+    argv = ["--workdir", str(runs / "a"), "--workdir", str(resumed["workdir"]), "--label", "A", "--label", "B"]
     assert evaluate_main([*argv, "--xi", "0.6", "--num-images", "2", "--out", str(out), "--no-progress"]) == 0
     both = json.loads((out / "metrics.json").read_text())
     assert [r["label"] for r in both] == ["A", "B"] and all(len(r["rows"]) == 1 for r in both)

@@ -1,6 +1,8 @@
-"""Data parallelism: 4 simulated CPU devices give the same losses and parameters as 1 device.
+"""Data parallelism: 4 simulated CPU devices give the same losses and parameters as 1 device; several processes
+together train on the single-process run's batches.
 
-Runs in a subprocess: the device count must be fixed before JAX starts, and must not change the other tests'.
+The device test runs in a subprocess: the device count must be fixed before JAX starts, and must not change the
+other tests'.
 """
 
 import json
@@ -80,3 +82,45 @@ def test_batch_is_sharded_state_replicated_gradients_all_reduced(result):
     assert result["batch_devices"] == 4
     assert result["param_replicated"]
     assert result["all_reduce"]
+
+
+def test_processes_shards_together_are_the_single_process_batches(tmp_path, monkeypatch):
+    """Multi-host: the training loader of each of 2 simulated processes (jax.process_index / process_count as
+    jax.distributed would report them) gives its half of every global batch, and the halves concatenated are the
+    batches of the one-process run with the same seed."""
+    import jax
+    import numpy as np
+
+    from darswin_jax.train import loop
+    from darswin_jax.train.run import RunConfig
+
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    run = RunConfig(
+        xi_range=(0.5, 0.7),
+        batch_size=4,
+        seed=3,
+        val_images=0,
+        data_options={"count": 12, "height": 32, "progress": False},
+        loader_options={"render_size": 64, "augment": "published"},
+    )
+
+    def batches(index, count, n=3):
+        monkeypatch.setattr(jax, "process_index", lambda: index)
+        monkeypatch.setattr(jax, "process_count", lambda: count)
+        _, loader, _ = loop._open_data(run, batch_size=run.batch_size // count)
+        try:
+            it = iter(loader)
+            return len(loader), [next(it) for _ in range(n)]
+        finally:
+            loop._close(loader)
+
+    n_one, one = batches(0, 1)
+    shards = [batches(i, 2) for i in range(2)]
+    assert [n for n, _ in shards] == [n_one, n_one]  # an epoch has as many (global) steps either way
+    for step, whole in enumerate(one):
+        parts = [b[step] for _, b in shards]
+        assert all(len(p["xi"]) == 2 for p in parts)
+        for key in ("image", "depth", "mask", "xi"):
+            np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), whole[key], err_msg=key)
+    # Not the same batch twice: the two processes' shards differ.
+    assert not np.array_equal(shards[0][1][0]["xi"], shards[1][1][0]["xi"])

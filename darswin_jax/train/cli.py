@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_main"]
+__all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_exit_status", "train_main"]
 
 BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
@@ -81,6 +81,15 @@ def _fail(prog: str, err: BaseException) -> int:
     return 2
 
 
+def train_exit_status(summary: dict[str, Any]) -> int:
+    """train.py's exit status for a training summary: 0 when the run reached its last step; when it stopped
+    before (a signal; its checkpoint resumes it), 128 + the signal's number as a shell reports it (130 for Ctrl-C,
+    143 for SIGTERM), or 1 without a signal."""
+    if summary["step"] >= summary["steps"] and not summary["interrupted"]:
+        return 0
+    return 128 + int(summary["signal"]) if summary.get("signal") else 1
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -144,8 +153,7 @@ def train_parser() -> argparse.ArgumentParser:
         "--warmup-steps",
         type=_non_negative,
         default=None,
-        help="linear warm-up steps before the poly decay (default 0, as published; a default warm-up is at "
-        "most a tenth of --steps)",
+        help="linear warm-up steps before the poly decay (default 0, as published)",
     )
     p.add_argument(
         "--augment",
@@ -205,7 +213,7 @@ def _train(args: argparse.Namespace) -> int:
             run.steps = args.steps
         print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
         summary = train(run, workdir, resume=True, progress=not args.no_progress)
-        return 0 if summary["step"] >= 0 else 1
+        return train_exit_status(summary)
 
     from darswin_jax.data import resolve_xi_range
     from darswin_jax.models import get_config
@@ -256,10 +264,10 @@ def _train(args: argparse.Namespace) -> int:
         workdir = default_workdir(args.model, args.xi_band, xi_range)
     else:
         workdir = pathlib.Path(args.workdir)
-    train(run, workdir, progress=not args.no_progress)
+    summary = train(run, workdir, progress=not args.no_progress)
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
-    return 0
+    return train_exit_status(summary)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

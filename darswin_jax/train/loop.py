@@ -333,7 +333,10 @@ def _info(msg: str) -> None:
 
 def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[str, np.ndarray]]]:
     """The training loader (this process's share of each batch) and a small fixed validation set: the first
-    run.val_images fisheyes of the held-out (test) split, ξ drawn in the training band, yaw 0, no augmentation."""
+    run.val_images fisheyes of the held-out (test) split, ξ drawn in the training band, yaw 0, no augmentation.
+
+    Every process uses the same seed and takes its shard of each global batch (`batch_size` = the per-process
+    share), so the processes' shards together are the single-process run's batches."""
     from darswin_jax import data
 
     source = data.open_source(run.data, **run.data_options)
@@ -342,7 +345,8 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
         split="train",
         batch_size=batch_size,
         xi_range=run.xi_range,
-        seed=run.seed + jax.process_index(),
+        seed=run.seed,
+        shard=(jax.process_index(), jax.process_count()),
         **run.loader_options,
     )
     val_batches: list[dict[str, np.ndarray]] = []
@@ -386,7 +390,8 @@ def train(
 
     Saves a checkpoint every run.checkpoint_every steps, at the end, and on SIGINT/SIGTERM (then returns with
     interrupted=True). `on_step(step, loss_or_None)` is called after every step (for tests and tools).
-    Returns a summary dict: workdir, step, steps, interrupted, last_loss, val (the last validation metrics).
+    Returns a summary dict: workdir, step, steps, interrupted, signal (the number of the signal that stopped it, or
+    None), last_loss, val (the last validation metrics).
     """
     workdir = pathlib.Path(workdir)
     have = latest_checkpoint_step(checkpoint_dir(workdir))
@@ -489,6 +494,7 @@ def train(
                 if step < run.steps and stop.received is None:
                     ckpt.maybe_save(step, trainer.items(), meta())
             interrupted = stop.received is not None and step < run.steps
+            stop_signal = stop.received if interrupted else None
             ckpt.save(step, trainer.items(), meta())
     finally:
         bar.close()
@@ -511,6 +517,7 @@ def train(
         "step": step,
         "steps": run.steps,
         "interrupted": interrupted,
+        "signal": stop_signal,
         "last_loss": last_loss,
         "val": val,
     }
