@@ -27,7 +27,6 @@ import platform
 import shutil
 import subprocess
 import sys
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import jaxlib
 import numpy as np
+
+from darswin_jax._atomic import atomic_path
 
 __all__ = [
     "SOURCE",
@@ -138,16 +139,10 @@ def build(
     if not quiet:
         print(f"darswin_jax: compiling the CPU polar gather kernel once ({library})", file=sys.stderr, flush=True)
     # Compile to a private name and rename: a concurrent process never loads a half-written library.
-    fd, partial = tempfile.mkstemp(prefix=library.stem + ".", suffix=".so.partial", dir=out_dir)
-    os.close(fd)
-    try:
-        result = subprocess.run([*command, "-o", partial], capture_output=True, text=True, timeout=300)
+    with atomic_path(library) as partial:
+        result = subprocess.run([*command, "-o", str(partial)], capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
             raise RuntimeError(f"compiling {SOURCE.name} failed ({' '.join(command)}):\n{result.stderr.strip()}")
-        os.replace(partial, library)
-    finally:
-        if os.path.exists(partial):
-            os.unlink(partial)
     return library
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir
 from darswin_jax.data.sources import indices_of_split, split_names
 
@@ -261,9 +262,8 @@ class FolderSource:
         bar.close()
         if checked != passed:
             record.parent.mkdir(parents=True, exist_ok=True)
-            tmp = record.with_name(f".{record.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(checked))
-            os.replace(tmp, record)
+            with atomic_path(record) as tmp:
+                tmp.write_text(json.dumps(checked))
 
     def _problem(self, name: str, message: str, kind: type[Exception]) -> None:
         if self.on_error == "raise":
@@ -323,9 +323,8 @@ class FolderSource:
             "skipped": self.skipped,
             **splits,
         }
-        tmp = self.manifest.with_name(f".{self.manifest.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(record, indent=1))
-        os.replace(tmp, self.manifest)
+        with atomic_path(self.manifest) as tmp:
+            tmp.write_text(json.dumps(record, indent=1))
         return splits
 
     def __len__(self) -> int:

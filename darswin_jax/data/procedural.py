@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir as _cache_dir
 from darswin_jax.data.fisheye import fisheye_rays, panorama_rays
 
@@ -396,13 +397,6 @@ def render_fisheye(
     return rgb, depth, inside
 
 
-def _atomic_save(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, array)
-    os.replace(tmp, path)  # atomic: concurrent generators never see half-written files
-
-
 class ProceduralSource:
     """`count` procedural panoramas (height x 2·height), generated once and cached on disk as .npy files.
 
@@ -467,8 +461,9 @@ class ProceduralSource:
         for i in missing:
             rgb, depth = render_panorama(self.scene(i), self.height, self.width)
             rgb_path, depth_path = self._paths(i)
-            _atomic_save(depth_path, depth)
-            _atomic_save(rgb_path, rgb)
+            for path, array in ((depth_path, depth), (rgb_path, rgb)):
+                with atomic_path(path) as tmp:  # concurrent generators never see half-written files
+                    np.save(tmp, array)
             bar.update(1)
         bar.close()
         self.generation_seconds = time.perf_counter() - start

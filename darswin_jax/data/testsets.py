@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from darswin_jax._atomic import atomic_path
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.common import MAX_DEPTH, cache_dir, normalize_rgb
 from darswin_jax.data.fisheye import fisheye_from_panorama
@@ -86,9 +87,8 @@ def test_set(
     }
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **out)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            np.savez(tmp, **out)
     return out
 
 

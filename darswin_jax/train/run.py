@@ -20,6 +20,8 @@ from typing import Any
 import jax
 from flax import nnx
 
+from darswin_jax._atomic import atomic_path
+
 __all__ = [
     "MODELS",
     "RunConfig",
@@ -128,12 +130,8 @@ def default_workdir(model: str, band: str | None, xi_range: tuple[float, float])
 
 def point_latest(workdir: pathlib.Path) -> None:
     """Make <parent>/latest a relative symlink to `workdir` (atomically: a temporary link renamed over it)."""
-    link = workdir.parent / LATEST
-    tmp = workdir.parent / f".{LATEST}.{os.getpid()}"
-    if tmp.is_symlink() or tmp.exists():
-        tmp.unlink()
-    tmp.symlink_to(workdir.name)
-    os.replace(tmp, link)
+    with atomic_path(workdir.parent / LATEST) as tmp:
+        tmp.symlink_to(workdir.name)
 
 
 def resolve_workdir(workdir: str | os.PathLike | None) -> pathlib.Path:
