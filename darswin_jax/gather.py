@@ -1,4 +1,4 @@
-"""Bilinear sampling of one image at arbitrary pixel coordinates (SPEC §3).
+"""Bilinear sampling of one image at arbitrary pixel coordinates (docs/reference.md#sample-grid).
 
 Convention: an image (H, W, C) has its pixel centres at integer coordinates (row, col), row 0..H-1 going
 down and col 0..W-1 going right. A coordinate between centres is interpolated bilinearly from its four
@@ -11,7 +11,7 @@ The functions handle one image; batch them with ``jax.vmap``.
 Speed notes (XLA:CPU, jax 0.10): the four taps are four separate gathers of whole C-channel rows of a
 (H*W, C) view on clipped indices, weighted by a validity mask and added. Written as one gather of the 4
 taps followed by a reduction over the tap axis, XLA:CPU routes the reduction to a YNNPACK fusion that is
-10-50x slower (jax issue 37465; ``shared/jax_notes.md`` §0, §4). XLA:CPU then emits one loop that
+10-50x slower (jax issue 37465; docs/performance.md#slow-reduce-fusion). XLA:CPU then emits one loop that
 computes the indices and weights of 8 samples at a time in SIMD registers and fetches the 4 x C tap values
 with scalar loads. Coordinates passed as one (..., 2) array made XLA:CPU write them to memory in a loop of their
 own and read them back; `bilinear_rc` takes row and column separately, so a caller that computes them
@@ -21,9 +21,9 @@ Variants measured no faster: a zero-padded image without validity masks (also re
 coordinates), one gather of a precomputed 2 x 2 x C neighbourhood, 2 x 2 window slices, horizontal pairs packed
 as complex64, channel-planar gathers, the polar grid's 90° symmetry with rotated images, precomputed indices.
 The loop's machine code shows why: per 8 samples, 96 scalar loads each merged into a vector by an insert, ~115
-shuffle-port operations, ~14 cycles a sample; XLA:CPU does not emit hardware gathers for it. `sample_polar`
-therefore runs a compiled kernel on CPU (`darswin_jax.native`: AVX-512 / AVX2 gathers, ~2x faster); this module
-stays the portable, fusable, shardable implementation and the kernel's reference.
+shuffle-port operations, ~14 cycles a sample; XLA:CPU does not emit hardware gathers for it. `sample_polar` can
+therefore run an opt-in compiled kernel on CPU (`darswin_jax.native`: AVX-512 / AVX2 gathers, ~2x faster); this
+module is the default: the portable, fusable, shardable implementation and the kernel's reference.
 """
 
 from __future__ import annotations

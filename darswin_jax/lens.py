@@ -1,4 +1,5 @@
-"""Radially symmetric lens curves: the unified camera model (SPEC §1) and the interface other lenses plug into.
+"""Radially symmetric lens curves: the unified camera model (docs/reference.md#lens) and the interface other
+lenses plug into.
 
 Conventions: θ is the angle of incidence from the optical axis (rad); a lens maps it to an image radius r(θ) in units
 of its focal length (times `focal`). The unified model is r(θ) = f · sin θ / (cos θ + ξ): ξ = 0 is perspective,
@@ -20,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# The field of view of every experiment in the paper (SPEC §1): θ_max = 87.5°.
+# The field of view of every experiment in the paper (docs/reference.md#lens): θ_max = 87.5°.
 DEFAULT_FOV_DEG = 175.0
 
 
@@ -118,9 +119,9 @@ def focal_for_fov(xi, fov_deg=DEFAULT_FOV_DEG, width=64.0):
 class RadialLens(abc.ABC):
     """A radially symmetric, monotone lens curve r(θ), in units of the focal length.
 
-    Subclasses implement `radius` and `angle` (its inverse) and `check`. Everything that only needs a lens curve (ring
-    radii of the polar sampler, fisheye synthesis) can take any RadialLens; the unified model is the one the
-    published model uses.
+    Subclasses implement `radius` and `angle` (its inverse) and `check`, and get `focal_for_fov`. The interface is
+    where other lenses plug in; today the ring radii of the polar sampler, the k-NN tables and fisheye synthesis
+    take the unified model's ξ only (`UnifiedLens`, the lens of the published model), not an arbitrary RadialLens.
     """
 
     @abc.abstractmethod

@@ -1,4 +1,4 @@
-"""Depth metrics (SPEC §7): per image over its valid pixels, then averaged over images; the valid-pixel rule.
+"""Depth metrics (docs/reference.md#evaluation): per image over its valid pixels, then averaged over images.
 
 A leaf module (numpy and JAX only), so that the data package's image-blind floor, the training loss and the
 evaluation share one definition.
@@ -14,7 +14,7 @@ import numpy as np
 
 __all__ = ["METRIC_NAMES", "SILOG_LAMBDA", "check_depth_shapes", "depth_metrics", "mean_metrics", "valid_pixels"]
 
-# λ of the scale-invariant log loss and metric: the published trainer's value (SPEC §7, reference utils.py).
+# λ of the scale-invariant log loss and metric: the published trainer's value (docs/reference.md#training).
 SILOG_LAMBDA = 0.85
 
 # The order of metrics.csv / metrics.json columns (after xi). log10 and silog are extras of the published script.

@@ -1,9 +1,10 @@
-"""Where DarSwin-Unet samples the image: g(θ), ring angles, ring radii and the polar sample grid (SPEC §2-3).
+"""Where DarSwin-Unet samples the image: g(θ), ring angles, ring radii and the polar sample grid
+(docs/reference.md#ring-angles, #sample-grid).
 
 The ring angles θ_i are a constant of the model (they depend on the spacing and the FOV, never on ξ or the image), so
 they are computed once on the host. Everything that depends on ξ (ring radii, the grid, the gathered polar image) is
-pure: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`. All of it is jnp code except the
-CPU kernel `sample_polar` uses by default on a CPU (`darswin_jax.native`; `impl="xla"` is the jnp gather).
+pure: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`. All of it is jnp code; the compiled
+CPU kernel of `darswin_jax.native` runs only when `sample_polar` is asked for it (`impl="native"`, or DARSWIN_NATIVE=1).
 
 Run `python -m darswin_jax.sampling search` for the paper's exhaustive search of the g constants.
 """
@@ -27,7 +28,7 @@ from darswin_jax import gather, lens, native
 
 SPACINGS = ("g", "theta", "tan")
 INVERSES = ("reference", "exact")
-# The published model's g look-up table has 10,000 entries on [0, θ_max] (SPEC §2).
+# The published model's g look-up table has 10,000 entries on [0, θ_max] (docs/reference.md#ring-angles).
 _G_TABLE_SIZE = 10_000
 
 
@@ -40,7 +41,7 @@ class GParams(NamedTuple):
     b: float
 
 
-# The constants of the authors' released code, which produced the published checkpoints (SPEC §2).
+# The constants of the authors' released code, which produced the published checkpoints (docs/reference.md#ring-angles).
 G_PUBLISHED = GParams(lam=1 / 3, m=2.288135593220339, n=5.0, b=8.31578947368421)
 # The constants printed in the paper's text (sec. 3.2); they score worse on the paper's own objective.
 G_PAPER = GParams(lam=0.777, m=5.5084, n=5.0, b=4.1052)
@@ -74,7 +75,7 @@ def _torch_linspace_f32(start: float, end: float, steps: int) -> np.ndarray:
     PyTorch fills the first half as start + i·step and the second half as end − (steps − 1 − i)·step, with a float32
     step and one fused multiply-add (a single rounding). numpy emulates the FMA exactly in float64: the product of two
     float32 numbers and its sum with a float32 are exact there. Matching this is what makes the floor look-up pick
-    the same table entries as the published model (verified bit for bit on shared/golden/rings.npz).
+    the same table entries as the published model (verified bit for bit on tests/golden/rings.npz).
     """
     f32 = np.float32
     i = np.arange(steps, dtype=np.float64)
@@ -249,9 +250,10 @@ def polar_grid(
 
 
 def grid_to_pixels(offsets, image_size: int = 64):
-    """Offsets (..., 2) in px from the centre → pixel coordinates of the align-corners image gather (SPEC §3).
+    """Offsets (..., 2) in px from the centre → pixel coordinates of the align-corners image gather.
 
-    A normalised offset u = offset / (S/2) maps to pixel (u + 1)/2 · (S − 1): ±S/2 px lands on the border pixel centres.
+    A normalised offset u = offset / (S/2) maps to pixel (u + 1)/2 · (S − 1): ±S/2 px lands on the border pixel centres
+    (docs/reference.md#sample-grid).
     """
     half = (image_size - 1) / 2
     return half + offsets * (half / (image_size / 2))
@@ -268,12 +270,13 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
 
     `impl`: "xla" is the pure-jnp gather (`gather.bilinear_rc` on the grid's pixel coordinates, fused by XLA into
     one loop); "native" the compiled CPU kernel of `darswin_jax.native` (1.5-2x faster on an AVX2 / AVX-512 CPU;
-    raises if it is not available); "auto" (default) takes the kernel when the computation runs on a CPU, the
-    process has a single CPU device and the kernel is available, else the XLA gather. The two agree to the float
-    rounding of the sample coordinates (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same
-    derivatives (the kernel's are the XLA gather's). The kernel is opaque to XLA: a sharded "native" gather is
-    computed replicated, it does not fuse with its neighbours (the model passes "xla"), and `jax.export` refuses
-    its custom call (export with "xla").
+    built at its first use, raises if it is not available); "auto" (default) is the XLA gather, unless the
+    environment variable DARSWIN_NATIVE=1 asks for the kernel: then it takes the kernel when the computation runs
+    on a CPU and the process has a single CPU device (raising if it cannot be built), else the XLA gather. The
+    variable is read when the call is traced. The two agree to the float rounding of the sample coordinates
+    (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same derivatives (the kernel's are the XLA
+    gather's). The kernel is opaque to XLA: a sharded "native" gather is computed replicated, it does not fuse with
+    its neighbours, and `jax.export` refuses its custom call.
     """
     if impl not in IMPLS:
         raise ValueError(f"sample_polar: impl must be one of {IMPLS}, got {impl!r}")
@@ -297,8 +300,11 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
         return _gather_native(image, r, cos_sin.shape[0], size)
     # With several CPU devices the gather may be sharded, which the opaque kernel would undo (XLA replicates a
     # custom call's operands): the XLA gather partitions with its batch.
-    if jax.device_count("cpu") > 1 or not native.available():
+    if not native.requested() or jax.device_count("cpu") > 1:
         return _gather_xla(image, r, cos_sin, size)
+    status = native.status()
+    if not status.ok:
+        raise RuntimeError(f"DARSWIN_NATIVE=1 asks for the native polar gather; it is not available: {status.reason}")
     # The platform is known only when the computation is lowered (jit may place it on a GPU): decide then.
     return jax.lax.platform_dependent(
         image,

@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_main"]
+__all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_exit_status", "train_main"]
 
 BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
@@ -22,7 +22,7 @@ QUICK: dict[str, Any] = {
     "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 400,
     "batch_size": 16, "augment": "none",
 }  # fmt: skip
-# The published recipe (SPEC §7), the default for --config paper: the published model unchanged.
+# The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
 PUBLISHED: dict[str, Any] = {
     "config": "paper", "overrides": {}, "optimizer": "sgd", "lr": 0.01, "warmup_steps": 0, "steps": 300,
     "batch_size": 8, "augment": "published",
@@ -90,6 +90,15 @@ def _fail(prog: str, err: BaseException) -> int:
     return 2
 
 
+def train_exit_status(summary: dict[str, Any]) -> int:
+    """train.py's exit status for a training summary: 0 when the run reached its last step; when it stopped
+    before (a signal; its checkpoint resumes it), 128 + the signal's number as a shell reports it (130 for Ctrl-C,
+    143 for SIGTERM), or 1 without a signal."""
+    if summary["step"] >= summary["steps"] and not summary["interrupted"]:
+        return 0
+    return 128 + int(summary["signal"]) if summary.get("signal") else 1
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -104,7 +113,8 @@ def train_parser() -> argparse.ArgumentParser:
     xi.add_argument(
         "--xi-band",
         choices=BANDS,
-        help="training ξ band (SPEC §6): very-low [0, 0.05], low [0.2, 0.35], medium [0.5, 0.7], high [0.85, 1]",
+        help="training ξ band (docs/reference.md#data): very-low [0, 0.05], low [0.2, 0.35], medium [0.5, 0.7], "
+        "high [0.85, 1]",
     )
     xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
     p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")
@@ -158,8 +168,7 @@ def train_parser() -> argparse.ArgumentParser:
         "--warmup-steps",
         type=_non_negative,
         default=None,
-        help="linear warm-up steps before the poly decay (default 0, as published; a default warm-up is at "
-        "most a tenth of --steps)",
+        help="linear warm-up steps before the poly decay (default 0, as published)",
     )
     p.add_argument(
         "--augment",
@@ -219,7 +228,7 @@ def _train(args: argparse.Namespace) -> int:
             run.steps = args.steps
         print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
         summary = train(run, workdir, resume=True, progress=not args.no_progress)
-        return 0 if summary["step"] >= 0 else 1
+        return train_exit_status(summary)
 
     from darswin_jax.data import resolve_xi_range
     from darswin_jax.models import get_config
@@ -270,10 +279,10 @@ def _train(args: argparse.Namespace) -> int:
         workdir = default_workdir(args.model, args.xi_band, xi_range)
     else:
         workdir = pathlib.Path(args.workdir)
-    train(run, workdir, progress=not args.no_progress)
+    summary = train(run, workdir, progress=not args.no_progress)
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
-    return 0
+    return train_exit_status(summary)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The training loss of DarSwin-Unet: the scale-invariant log loss (SPEC §7)."""
+"""The training loss of DarSwin-Unet: the scale-invariant log loss (docs/reference.md#training)."""
 
 from __future__ import annotations
 
