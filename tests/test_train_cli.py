@@ -116,13 +116,24 @@ def _captured_run(argv, monkeypatch, tmp_path):
 
 
 def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(monkeypatch, tmp_path):
+    from darswin_jax.train.cli import QUICK
+
     quick = _captured_run(["--xi-band", "medium"], monkeypatch, tmp_path)
-    got = (quick.config, quick.optimizer, quick.base_lr, quick.warmup_steps, quick.steps)
-    assert got == ("tiny", "sgd", 0.01, 0, 400)
-    assert quick.loader_options["augment"] == "none" and quick.batch_size == 8
+    got = (quick.config, quick.overrides, quick.optimizer, quick.base_lr, quick.steps, quick.batch_size)
+    assert got == (QUICK["config"], QUICK["overrides"], QUICK["optimizer"], QUICK["lr"], QUICK["steps"], 16)
+    assert quick.warmup_steps == min(QUICK["warmup_steps"], QUICK["steps"] // 10)
+    assert quick.loader_options["augment"] == QUICK["augment"]
+    # --config small keeps the quick recipe (and its model overrides) with the small network; --set wins
+    small = _captured_run(["--xi-band", "medium", "--config", "small", "--set", "drop_path_rate=0.3"], monkeypatch,
+                          tmp_path)  # fmt: skip
+    assert small.config == "small" and small.optimizer == QUICK["optimizer"]
+    assert small.overrides == {**QUICK["overrides"], "drop_path_rate": 0.3}
+    # The published model and recipe exactly: SGD 0.01, no warm-up, 300 steps of batch 8, published augmentation,
+    # no model override, the published SILog λ
     paper = _captured_run(["--xi-band", "medium", "--config", "paper"], monkeypatch, tmp_path)
-    assert (paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps) == ("sgd", 0.01, 0, 300)
-    assert paper.loader_options["augment"] == "published"
+    got = (paper.config, paper.overrides, paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps)
+    assert got == ("paper", {}, "sgd", 0.01, 0, 300)
+    assert paper.batch_size == 8 and paper.loader_options["augment"] == "published" and paper.silog_lambda == 0.85
     mine = _captured_run(
         ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "flip"],
         monkeypatch,

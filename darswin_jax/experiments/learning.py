@@ -25,6 +25,7 @@ EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 # name → (what it changes, flags after BASE; later flags override earlier ones)
 ROWS: dict[str, tuple[str, list[str]]] = {
     "e0_base": ("base: tiny, AdamW 1e-3, warm-up 50, batch 16", []),
+    "e0_seed1": ("base, seed 1 (run-to-run spread)", ["--seed", "1"]),
     "e1_win44": ("4x4 windows with half shifts (radial mixing from stage 0)",
                  ["--set", "window_size=4,4", "--set", "shift_rule=half"]),
     "e2_ape": ("learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
@@ -34,6 +35,7 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e6_pegelu": ("GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
     "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
     "e9_r128": ("fisheyes rendered at 128 px before the resize to 64 (not 512)", ["--render-size", "128"]),
+    "e10_lam05": ("SILog λ 0.5 in the training loss (more weight on absolute scale)", ["--silog-lambda", "0.5"]),
     "e7_small": ("small config (C = 32, 3.1 M parameters)", ["--config", "small"]),
 }  # fmt: skip
 

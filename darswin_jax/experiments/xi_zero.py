@@ -25,6 +25,7 @@ import numpy as np
 from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
 from darswin_jax.data.fisheye import unified_angle_np
+from darswin_jax.train.evaluate import TEST_RENDER_SIZE
 from darswin_jax.train.loop import Trainer, data_mesh
 from darswin_jax.train.run import load_run, resolve_workdir
 
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     model, config, run, step = load_run(path)
     trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
     source = open_source(run.data, **run.data_options)
-    render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
+    render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
+    render["render_size"] = TEST_RENDER_SIZE
     rows = []
     for xi in args.xi:
         test = test_set(source, xi, **render)

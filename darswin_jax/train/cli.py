@@ -20,12 +20,12 @@ AUGMENTS = ("published", "flip", "none")
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise.
 QUICK: dict[str, Any] = {
     "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 400,
-    "batch_size": 16, "augment": "none",
+    "batch_size": 16, "augment": "none", "silog_lambda": None,
 }  # fmt: skip
 # The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
 PUBLISHED: dict[str, Any] = {
     "config": "paper", "overrides": {}, "optimizer": "sgd", "lr": 0.01, "warmup_steps": 0, "steps": 300,
-    "batch_size": 8, "augment": "published",
+    "batch_size": 8, "augment": "published", "silog_lambda": None,
 }  # fmt: skip
 
 
@@ -83,6 +83,11 @@ def quick_defaults(config: str | None = None) -> dict[str, Any]:
     if config == "paper":
         return {**PUBLISHED, "overrides": dict(PUBLISHED["overrides"])}
     return {**QUICK, "config": config or QUICK["config"], "overrides": dict(QUICK["overrides"])}
+
+
+def _given(**fields: Any) -> dict[str, Any]:
+    """The fields that are not None (None leaves RunConfig's own default)."""
+    return {k: v for k, v in fields.items() if v is not None}
 
 
 def _fail(prog: str, err: BaseException) -> int:
@@ -171,6 +176,13 @@ def train_parser() -> argparse.ArgumentParser:
         help="linear warm-up steps before the poly decay (default 0, as published)",
     )
     p.add_argument(
+        "--silog-lambda",
+        type=float,
+        default=None,
+        help="λ of the scale-invariant training loss in [0, 1] (default: the published 0.85; the metrics always "
+        "use that)",
+    )
+    p.add_argument(
         "--augment",
         choices=AUGMENTS,
         default=None,
@@ -246,6 +258,8 @@ def _train(args: argparse.Namespace) -> int:
     warmup = args.warmup_steps
     if warmup is None:
         warmup = defaults["warmup_steps"] if args.epochs is not None else min(defaults["warmup_steps"], steps // 10)
+    if args.silog_lambda is not None and not 0.0 <= args.silog_lambda <= 1.0:
+        raise ValueError(f"--silog-lambda must lie in [0, 1], got {args.silog_lambda}")
     if args.epochs is None and warmup >= steps:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
@@ -261,6 +275,7 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         base_lr=args.lr if args.lr is not None else defaults["lr"],
         optimizer=args.optimizer if args.optimizer is not None else defaults["optimizer"],
+        **_given(silog_lambda=args.silog_lambda if args.silog_lambda is not None else defaults["silog_lambda"]),
         warmup_steps=warmup,
         checkpoint_every=args.checkpoint_every,
         keep=args.keep,
@@ -311,6 +326,12 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "--out", default=None, help="folder of the plots (default: the run's eval/; runs/compare for several runs)"
     )
     p.add_argument(
+        "--render-size",
+        type=_positive(),
+        default=None,
+        help="test fisheyes' render size before the resize to 64 px (default 512, as published, for every run)",
+    )
+    p.add_argument(
         "--no-floor", action="store_true", help="skip the image-blind floor (best constant, per-pixel mean map)"
     )
     p.add_argument("--no-progress", action="store_true")
@@ -333,6 +354,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             step=args.step,
             progress=not args.no_progress,
             floor=not args.no_floor,
+            render_size=args.render_size,
         )
     except (ValueError, FileNotFoundError) as err:
         return _fail("evaluate.py", err)

@@ -35,6 +35,7 @@ COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 FLOOR_PREDICTORS = ("constant", "per_pixel_mean")
 FLOOR_METRICS = ("delta1", "abs_rel")
 FLOOR_YAWS = 2
+TEST_RENDER_SIZE = 512
 FLOOR_COLUMNS = ("xi", *(f"{p}_{m}" for p in FLOOR_PREDICTORS for m in FLOOR_METRICS))
 
 
@@ -66,12 +67,14 @@ def evaluate_run(
     label: str | None = None,
     progress: bool = True,
     floor: bool = True,
+    render_size: int | None = None,
 ) -> EvalResult:
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
     data: the panorama source (default: the run's own); num_images: use only the first N test images; floor: also
     score the image-blind floor at each ξ (`data.image_blind_floor`: the best constant and the per-pixel mean map
-    of the training split, cached after the first time), into the result's "floor" rows.
+    of the training split, cached after the first time), into the result's "floor" rows; render_size: the test
+    fisheyes' render size before the resize (default TEST_RENDER_SIZE, the published 512, for every run).
     """
     from darswin_jax import data as data_mod
 
@@ -84,7 +87,9 @@ def evaluate_run(
     model, config, run, ck_step = load_run(path, step=step)
     trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
-    render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
+    # The test sets are a fixed benchmark: rendered at TEST_RENDER_SIZE whatever render size the run trained at.
+    render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
+    render["render_size"] = TEST_RENDER_SIZE if render_size is None else int(render_size)
     rows = []
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
     for xi in xis:
@@ -99,7 +104,10 @@ def evaluate_run(
     if floor:
         bar = Progress(len(xis), desc="image-blind floor", unit="ξ", disable=not progress)
         for xi in xis:
-            f = data_mod.image_blind_floor(source, xi=xi, yaws_per_panorama=FLOOR_YAWS, **render)
+            size = render.get("size", 64)
+            f = data_mod.image_blind_floor(
+                source, xi=xi, yaws_per_panorama=FLOOR_YAWS, size=size, render_size=render["render_size"]
+            )
             floors.append({"xi": xi, **{f"{name}_{m}": f[name][m] for name in FLOOR_PREDICTORS for m in FLOOR_METRICS}})
             bar.update(1, xi=xi)
         bar.close()

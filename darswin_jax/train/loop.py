@@ -31,7 +31,7 @@ from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.metrics import depth_metrics, mean_metrics
 from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
-from darswin_jax.train.losses import silog_loss
+from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
 from darswin_jax.train.run import (
     RunConfig,
@@ -72,6 +72,7 @@ class StepSpec:
     optimizer_name: str = "sgd"
     warmup_steps: int = 0
     weight_decay: float = 1e-4
+    silog_lambda: float = SILOG_LAMBDA
 
     def optimizer(self) -> optax.GradientTransformation:
         return make_optimizer(
@@ -98,7 +99,7 @@ def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Arr
     def loss_fn(p):
         model, pred = _forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
         new_rest = nnx.split(model, nnx.Param, ...)[2]
-        return silog_loss(pred, batch["depth"], batch["mask"]), new_rest
+        return silog_loss(pred, batch["depth"], batch["mask"], lam=spec.silog_lambda), new_rest
 
     (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     updates, opt_state = spec.optimizer().update(grads, opt_state, params)
@@ -132,6 +133,7 @@ class Trainer:
         optimizer: str = "sgd",
         warmup_steps: int = 0,
         weight_decay: float = 1e-4,
+        silog_lambda: float = SILOG_LAMBDA,
         mesh: jax.sharding.Mesh | None = None,
         predict_batch: int = 8,
         with_optimizer: bool = True,
@@ -146,8 +148,9 @@ class Trainer:
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
         self.model_spec = ModelSpec(graphdef, eval_graphdef, model_name, model_config, mesh)
         self.spec = StepSpec(
-            self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay)
-        )
+            self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay),
+            float(silog_lambda),
+        )  # fmt: skip
         n = mesh.devices.size
         self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
         self.with_optimizer = with_optimizer
@@ -422,6 +425,7 @@ def train(
         optimizer=run.optimizer,
         warmup_steps=run.warmup_steps,
         weight_decay=run.weight_decay,
+        silog_lambda=run.silog_lambda,
         mesh=mesh,
     )
     del model

@@ -21,6 +21,7 @@ import jax
 from flax import nnx
 
 from darswin_jax._atomic import atomic_path
+from darswin_jax.metrics import SILOG_LAMBDA
 
 __all__ = [
     "MODELS",
@@ -55,6 +56,7 @@ class RunConfig:
     optimizer: str = "sgd"  # "sgd" (published) or "adamw"
     warmup_steps: int = 0  # linear warm-up before the poly decay (0: the published schedule)
     weight_decay: float = 1e-4
+    silog_lambda: float = SILOG_LAMBDA  # λ of the training loss (the published value; metrics always use it)
     checkpoint_every: int = 100
     keep: int = 3
     log_every: int = 10
