@@ -2,6 +2,7 @@
 
     python -m darswin_jax.experiments.learning run [--only NAME ...]   # train + evaluate each row (4-9 min each)
     python -m darswin_jax.experiments.learning summary --out docs/results/learning
+    python -m darswin_jax.experiments.learning curve --workdir runs/latest --out docs/results/default/curve.png
 
 Each row is `train.py --xi-band medium` with the row's flags on top of a common base (AdamW 1e-3, 50 warm-up
 steps, batch 16, 500 steps, seed 0: the same data order, so the curves are comparable), then `evaluate.py` on
@@ -31,12 +32,12 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e2_ape": ("learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
     "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
     "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
+    "e12_lr5e4": ("AdamW lr 5e-4", ["--lr", "5e-4"]),
     "e5_dp0": ("no drop path", ["--set", "drop_path_rate=0"]),
     "e6_pegelu": ("GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
     "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
     "e9_r128": ("fisheyes rendered at 128 px before the resize to 64 (not 512)", ["--render-size", "128"]),
     "e10_lam05": ("SILog λ 0.5 in the training loss (more weight on absolute scale)", ["--silog-lambda", "0.5"]),
-    "e7_small": ("small config (C = 32, 3.1 M parameters)", ["--config", "small"]),
 }  # fmt: skip
 
 
@@ -112,9 +113,44 @@ def summarize(root: pathlib.Path, out: pathlib.Path, names: list[str]) -> pathli
     return out.with_suffix(".csv")
 
 
+def curve(workdir: pathlib.Path, out: pathlib.Path, *, floor_delta1: float | None = None) -> pathlib.Path:
+    """One run's learning curve: validation δ1 and AbsRel, and the training loss (running mean), against step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    recs = _records(workdir)
+    if not recs:
+        raise FileNotFoundError(f"{workdir / 'metrics.jsonl'} has no records")
+    val = np.asarray([(r["step"], r["val_delta1"], r["val_abs_rel"]) for r in recs if "val_delta1" in r])
+    loss = np.asarray([(r["step"], r["loss"]) for r in recs if "loss" in r])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    a.plot(val[:, 0], val[:, 1], "o-", ms=3, label="validation δ1")
+    a.plot(val[:, 0], val[:, 2], "s-", ms=3, label="validation AbsRel")
+    if floor_delta1 is not None:
+        a.axhline(floor_delta1, ls="--", color="0.4", label="δ1 of the per-pixel mean map (ξ = 0.6 test)")
+    k = min(20, len(loss))
+    b.plot(loss[:, 0], loss[:, 1], color="0.8", lw=0.8, label="logged batch")
+    b.plot(loss[k - 1 :, 0], np.convolve(loss[:, 1], np.ones(k) / k, "valid"), label=f"running mean of {k}")
+    a.set(xlabel="step", title="validation (16 held-out fisheyes in the band)")
+    b.set(xlabel="step", ylabel="training SILog", title="training loss")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.learning", description=__doc__.split("\n")[0])
-    p.add_argument("command", choices=["run", "summary"])
+    p.add_argument("command", choices=["run", "summary", "curve"])
+    p.add_argument("--workdir", default="runs/latest", help="curve: the run folder (default runs/latest)")
+    p.add_argument("--floor", type=float, default=None, help="curve: a δ1 floor to draw as a reference line")
     p.add_argument("--only", nargs="+", choices=list(ROWS), default=None, help="only these rows")
     p.add_argument("--root", default="runs/exp", help="folder of the rows' run folders (default runs/exp)")
     p.add_argument("--out", default="docs/results/learning", help="summary path without suffix")
@@ -123,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     root = pathlib.Path(args.root)
     if args.command == "run":
         run_rows(names, root)
+    elif args.command == "curve":
+        print(f"wrote {curve(pathlib.Path(args.workdir), pathlib.Path(args.out), floor_delta1=args.floor)}")
     else:
         print(f"wrote {summarize(root, pathlib.Path(args.out), names)}")
     return 0
