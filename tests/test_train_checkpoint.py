@@ -9,8 +9,8 @@ import optax
 import pytest
 from flax import nnx
 
+from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.train import make_optimizer
-from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
 
 
 class Tiny(nnx.Module):

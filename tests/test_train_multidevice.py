@@ -18,7 +18,8 @@ SCRIPT = textwrap.dedent(
     import json, sys
     import jax, numpy as np
     from darswin_jax import data
-    from darswin_jax.train.loop import Trainer, data_mesh, _train_step
+    from darswin_jax.train.inference import data_mesh
+    from darswin_jax.train.loop import Trainer, _train_step
     from darswin_jax.train.run import build_model
 
     devices = jax.devices()

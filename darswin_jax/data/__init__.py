@@ -19,7 +19,8 @@ from darswin_jax.data.fisheye import fisheye_from_panorama, fisheye_rays, panora
 from darswin_jax.data.floor import image_blind_floor
 from darswin_jax.data.loader import Loader, render_sample
 from darswin_jax.data.procedural import ProceduralSource, render_fisheye, render_panorama, scene_from_seed
-from darswin_jax.data.sources import open_source, split_names
+from darswin_jax.data.sources import open_source
+from darswin_jax.data.split import split_names
 from darswin_jax.data.testsets import test_set, test_sets
 
 __all__ = [

@@ -30,7 +30,7 @@ import numpy as np
 
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir
-from darswin_jax.data.sources import indices_of_split, split_names
+from darswin_jax.data.split import indices_of_split, split_names
 
 __all__ = ["FolderSource", "read_depth", "read_rgb", "LAYOUTS"]
 

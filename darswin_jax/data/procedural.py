@@ -22,6 +22,7 @@ import numpy as np
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir as _cache_dir
 from darswin_jax.data.fisheye import fisheye_rays, panorama_rays
+from darswin_jax.data.split import indices_of_split, split_names
 
 __all__ = [
     "GENERATOR_VERSION",
@@ -415,8 +416,6 @@ class ProceduralSource:
         test_fraction: float = 0.15,
         progress: bool = True,
     ):
-        from darswin_jax.data.sources import split_names
-
         if not isinstance(count, (int, np.integer)) or count < 2:
             raise ValueError(f"count must be an integer >= 2 (a train and a test panorama), got {count!r}")
         if not isinstance(height, (int, np.integer)) or height < 4:
@@ -471,8 +470,6 @@ class ProceduralSource:
 
     def split_indices(self, split: str) -> np.ndarray:
         """Indices of the panoramas of `split` ("train", "test" or "all"), ascending."""
-        from darswin_jax.data.sources import indices_of_split
-
         return indices_of_split(self.names, self.splits, split)
 
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray]:

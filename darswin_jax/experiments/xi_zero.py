@@ -25,8 +25,9 @@ import numpy as np
 from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
 from darswin_jax.data.fisheye import unified_angle_np
-from darswin_jax.train.loop import Trainer, data_mesh
-from darswin_jax.train.run import load_run, resolve_workdir
+from darswin_jax.models.io import load_run
+from darswin_jax.rundir import resolve_workdir
+from darswin_jax.train.inference import Predictor, data_mesh
 
 __all__ = ["THETA_BANDS_DEG", "pixel_theta", "theta_band_metrics"]
 
@@ -84,14 +85,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     path = resolve_workdir(args.workdir)
     model, config, run, step = load_run(path)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = open_source(run.data, **run.data_options)
     render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
     rows = []
     for xi in args.xi:
         test = test_set(source, xi, **render)
         pred = np.concatenate(
-            [trainer.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
+            [predictor.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
         )
         theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
         ring_theta, rough = ring_roughness(test["image"], xi, **config.grid_options())

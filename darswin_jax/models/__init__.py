@@ -10,21 +10,7 @@ from darswin_jax.models.darswin_unet import (
     count_params,
     unproject,
 )
-
-
-def save_model(model, workdir, **kwargs):
-    """Write a model as a training-run workdir (run.json + orbax checkpoints/<step>); see `convert.save_model`."""
-    from darswin_jax.models.convert import save_model as _save
-
-    return _save(model, workdir, **kwargs)
-
-
-def load_model(workdir, *, step=None):
-    """The model of a workdir (written by `save_model` or by training), in eval mode."""
-    from darswin_jax.models.convert import load_model as _load
-
-    return _load(workdir, step=step)
-
+from darswin_jax.models.io import load_model, save_model
 
 __all__ = [
     "CONFIGS",

@@ -12,7 +12,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.darswin_unet import DarSwinEncoder, _Dense, _LayerNorm
+from darswin_jax.models.darswin_unet import DarSwinEncoder
+from darswin_jax.models.layers import Dense, LayerNorm
 
 __all__ = ["DarSwinClassifier"]
 
@@ -25,8 +26,8 @@ class DarSwinClassifier(nnx.Module):
         self.config = config
         self.encoder = DarSwinEncoder(config, rngs=rngs)
         dim = stage_geometry(config, config.num_stages - 1).dim
-        self.norm = _LayerNorm(dim, eps=config.layernorm_eps)
-        self.head = _Dense(dim, config.num_classes, use_bias=True, rngs=rngs)
+        self.norm = LayerNorm(dim, eps=config.layernorm_eps)
+        self.head = Dense(dim, config.num_classes, use_bias=True, rngs=rngs)
 
     def __call__(self, image: jax.Array, xi: jax.Array) -> jax.Array:
         image, xi = jnp.asarray(image), jnp.asarray(xi)

@@ -17,7 +17,6 @@ set to the published value (= embed_dim).
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 from collections.abc import Mapping
@@ -29,6 +28,7 @@ from flax import nnx
 
 from darswin_jax.models.config import ModelConfig, get_config, stage_geometry
 from darswin_jax.models.darswin_unet import DarSwinUnet
+from darswin_jax.models.io import save_model
 from darswin_jax.models.swin import shift_window_mask
 
 __all__ = [
@@ -38,8 +38,6 @@ __all__ = [
     "load_published",
     "load_state_dict",
     "main",
-    "save_model",
-    "load_model",
 ]
 
 _PREFIXES = ("module.", "swin_unet.")
@@ -326,50 +324,6 @@ def load_published(sd: Mapping[str, np.ndarray], config: ModelConfig | None = No
     nnx.update(model, state)
     model.eval()
     return model
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Saving in the training run's layout, so that evaluate.py / predict.py load converted weights like a trained run.
-
-
-def _overrides(config: ModelConfig, base: str) -> dict:
-    base_cfg = get_config(base)
-    out = {}
-    for field in config.__dataclass_fields__:
-        value = getattr(config, field)
-        if value != getattr(base_cfg, field):
-            out[field] = list(value) if isinstance(value, tuple) else value
-    return out
-
-
-def save_model(
-    model: DarSwinUnet,
-    workdir: str | pathlib.Path,
-    *,
-    base: str = "paper",
-    step: int = 0,
-    meta: dict | None = None,
-) -> pathlib.Path:
-    """Write `model` as a training-run workdir: <workdir>/run.json and <workdir>/checkpoints/<step> (orbax item
-    "model" = {"params": nnx.Param state, "rest": everything else}), the layout `darswin_jax.train` restores."""
-    from darswin_jax.train.checkpoint import Checkpointer
-    from darswin_jax.train.run import RunConfig, checkpoint_dir
-
-    workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    run = RunConfig(xi_range=(0.0, 1.0), model="darswin-unet", config=base, overrides=_overrides(model.config, base))
-    (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
-    _, params, rest = nnx.split(model, nnx.Param, ...)
-    with Checkpointer(checkpoint_dir(workdir)) as ck:
-        ck.save(step, {"model": {"params": params, "rest": rest}}, {"step": step, **(meta or {})})
-    return workdir
-
-
-def load_model(workdir: str | pathlib.Path, *, step: int | None = None) -> DarSwinUnet:
-    """The model of a workdir written by `save_model` or by training, in eval mode."""
-    from darswin_jax.train.run import load_run
-
-    return load_run(workdir, step=step)[0]
 
 
 # ---------------------------------------------------------------------------------------------------------------

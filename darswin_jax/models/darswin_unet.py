@@ -24,16 +24,18 @@ from darswin_jax.autodiff import hand_vjp, plain_autodiff
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import (
     BatchNorm,
-    _colsum,
-    _ln_input_grad,
-    _ln_stats,
-    _zeros_after,
+    Dense,
+    LayerNorm,
+    colsum,
     conv_uniform,
     gelu,
     kaiming_normal,
     layer_norm,
+    ln_input_grad,
+    ln_stats,
     relu,
     trunc_normal,
+    zeros_after,
 )
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
@@ -45,28 +47,6 @@ __all__ = [
     "ResidualHead",
     "unproject",
 ]
-
-
-class _Dense(nnx.Module):
-    """Linear layer, kernel (in, out), trunc-normal(0.02) init and zero bias (the published `_init_weights`)."""
-
-    def __init__(self, din: int, dout: int, *, use_bias: bool, rngs: nnx.Rngs):
-        self.kernel = nnx.Param(trunc_normal(rngs.params(), (din, dout)))
-        self.bias = nnx.Param(jnp.zeros((dout,), jnp.float32)) if use_bias else None
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        y = x @ self.kernel[...]
-        return y if self.bias is None else y + self.bias[...]
-
-
-class _LayerNorm(nnx.Module):
-    def __init__(self, dim: int, *, eps: float):
-        self.eps = eps
-        self.scale = nnx.Param(jnp.ones((dim,), jnp.float32))
-        self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        return layer_norm(x, self.scale[...], self.bias[...], self.eps)
 
 
 def _strided_patch_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
@@ -98,7 +78,7 @@ class PatchEmbed(nnx.Module):
         self.proj1_bias = nnx.Param(conv_uniform(rngs.params(), (c,), cin * kh * kw))
         self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), c * kh * kw))
         self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
-        self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+        self.norm = LayerNorm(c, eps=config.layernorm_eps)
         self.patch_kernel = config.patch_kernel
         self.act = config.patch_embed_act
 
@@ -250,16 +230,16 @@ def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
     def chunk(i, acc):
         d_first, d_wm, d_mb, d_scale, d_bias = acc
         x, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
-        normed, _, rstd = _ln_stats(y, eps)
+        normed, _, rstd = ln_stats(y, eps)
         g_rows = g.at[row_pixel[i]].get(mode="fill", fill_value=0) * (1.0 / k)
-        dy, ds, db = _ln_input_grad(g_rows, normed, rstd, scale)
+        dy, ds, db = ln_input_grad(g_rows, normed, rstd, scale)
         d_wm = d_wm.at[tile_group[i]].add(jnp.einsum("ntc,ntd->ncd", x, dy))
         dx = jnp.einsum("ntd,ncd->ntc", dy, wm[tile_group[i]])
         d_first = d_first.at[row_mid[i]].add(dx, mode="promise_in_bounds")
-        return d_first, d_wm, d_mb + _colsum(dy), d_scale + ds, d_bias + db
+        return d_first, d_wm, d_mb + colsum(dy), d_scale + ds, d_bias + db
 
     init = (
-        _zeros_after(g, first.shape, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
+        zeros_after(g, first.shape, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
         jnp.zeros((c,), g.dtype), jnp.zeros((c,), g.dtype),
     )  # fmt: skip
     d_first, d_wm, d_mb, d_scale, d_bias = jax.lax.fori_loop(0, row_mid.shape[0], chunk, init)
@@ -288,7 +268,7 @@ class FinalExpansion(nnx.Module):
         self.n_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
         self.m_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), fan_in))
         self.m_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
-        self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+        self.norm = LayerNorm(c, eps=config.layernorm_eps)
 
     def full_samples(self, tokens: jax.Array) -> jax.Array:
         """tokens (B, H·W, C) → every sample after the LayerNorm, (B, rings · azimuths, C)."""
@@ -446,14 +426,14 @@ class DarSwinUnet(nnx.Module):
         geos = [stage_geometry(config, i) for i in range(n)]
         rates = config.drop_path_rates()
         eps = config.layernorm_eps
-        self.norm = _LayerNorm(geos[-1].dim, eps=eps)
+        self.norm = LayerNorm(geos[-1].dim, eps=eps)
         # Decoder step j = 1..n-1 works at the resolution of encoder stage s = n-1-j.
         self.expands = nnx.List(
             [PatchExpanding(geos[n - 1 - j].dim, factor=config.merge_factor, layernorm_eps=eps, rngs=rngs)
              for j in range(n - 1)]
         )  # fmt: skip
         self.concat_linears = nnx.List(
-            [_Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
+            [Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
         )
         self.decoder_stages = nnx.List(
             [
@@ -473,7 +453,7 @@ class DarSwinUnet(nnx.Module):
                 for j in range(1, n)
             ]
         )
-        self.norm_up = _LayerNorm(config.embed_dim, eps=eps)
+        self.norm_up = LayerNorm(config.embed_dim, eps=eps)
         self.expansion = FinalExpansion(config, rngs=rngs)
         self.head = ResidualHead(config, rngs=rngs)
 

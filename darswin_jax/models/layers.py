@@ -17,18 +17,24 @@ from darswin_jax.autodiff import hand_vjp
 
 __all__ = [
     "BatchNorm",
+    "Dense",
+    "LayerNorm",
     "batch_norm_train",
+    "colsum",
     "conv_uniform",
     "drop_path",
     "gelu",
     "kaiming_normal",
     "layer_norm",
     "linear",
+    "ln_input_grad",
+    "ln_stats",
     "ln_linear",
     "ln_mlp",
     "relu",
     "softmax",
     "trunc_normal",
+    "zeros_after",
 ]
 
 
@@ -60,13 +66,13 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> j
 
 
 def _layer_norm_fwd(x, scale, bias, eps):
-    normed, _, rstd = _ln_stats(x, eps)
+    normed, _, rstd = ln_stats(x, eps)
     return normed * scale + bias, (normed, rstd, scale)
 
 
 def _layer_norm_bwd(eps, res, dy):
     normed, rstd, scale = res
-    return _ln_input_grad(dy, normed, rstd, scale)
+    return ln_input_grad(dy, normed, rstd, scale)
 
 
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
@@ -111,7 +117,7 @@ def _rows(a: jax.Array) -> jax.Array:
     return a.reshape(-1, a.shape[-1])
 
 
-def _colsum(a: jax.Array) -> jax.Array:
+def colsum(a: jax.Array) -> jax.Array:
     """Sum over every axis but the last, as a matmul with a ones row."""
     a = _rows(a)
     return (jnp.ones((1, a.shape[0]), a.dtype) @ a)[0]
@@ -122,7 +128,7 @@ def _wgrad(x: jax.Array, dy: jax.Array) -> jax.Array:
     return jax.lax.dot_general(_rows(x), _rows(dy), (((0,), (0,)), ((), ())))
 
 
-def _zeros_after(value: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
+def zeros_after(value: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
     """Zeros of `shape` that XLA cannot create before `value` exists (for loop-carried accumulators).
 
     Constant zeros have no operands, so XLA:CPU's scheduler may materialise them long before the loop that fills
@@ -134,18 +140,18 @@ def _zeros_after(value: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
     return jnp.zeros(shape, dtype)
 
 
-def _ln_stats(x, eps):
+def ln_stats(x, eps):
     mean = jnp.mean(x, axis=-1, keepdims=True)
     centred = x - mean
     rstd = jax.lax.rsqrt(jnp.mean(centred * centred, axis=-1, keepdims=True) + eps)
     return centred * rstd, mean, rstd
 
 
-def _ln_input_grad(dxhat, normed, rstd, scale):
+def ln_input_grad(dxhat, normed, rstd, scale):
     """LayerNorm backward: gradients of x, scale and bias from the gradient of its output."""
     g = dxhat * scale
     dx = rstd * (g - jnp.mean(g, axis=-1, keepdims=True) - normed * jnp.mean(g * normed, axis=-1, keepdims=True))
-    return dx, _colsum(dxhat * normed), _colsum(dxhat)
+    return dx, colsum(dxhat * normed), colsum(dxhat)
 
 
 @jax.custom_vjp
@@ -160,7 +166,7 @@ def _linear_fwd(x, kernel, bias):
 
 def _linear_bwd(res, dy):
     x, kernel = res
-    return dy @ kernel.T, _wgrad(x, dy), _colsum(dy)
+    return dy @ kernel.T, _wgrad(x, dy), colsum(dy)
 
 
 linear.defvjp(_linear_fwd, _linear_bwd)
@@ -174,7 +180,7 @@ def ln_linear(x, scale, bias, kernel, kernel_bias, eps: float):
 
 
 def _ln_linear_fwd(x, scale, bias, kernel, kernel_bias, eps):
-    normed, mean, rstd = _ln_stats(x, eps)
+    normed, mean, rstd = ln_stats(x, eps)
     y = (normed * scale + bias) @ kernel + kernel_bias
     return y, (x, mean, rstd, scale, bias, kernel)
 
@@ -183,8 +189,8 @@ def _ln_linear_bwd(eps, res, dy):
     x, mean, rstd, scale, bias, kernel = res
     normed = (x - mean) * rstd
     dxhat = dy @ kernel.T
-    dx, dscale, dbias = _ln_input_grad(dxhat, normed, rstd, scale)
-    return dx, dscale, dbias, _wgrad(normed * scale + bias, dy), _colsum(dy)
+    dx, dscale, dbias = ln_input_grad(dxhat, normed, rstd, scale)
+    return dx, dscale, dbias, _wgrad(normed * scale + bias, dy), colsum(dy)
 
 
 ln_linear.defvjp(_ln_linear_fwd, _ln_linear_bwd)
@@ -202,7 +208,7 @@ def ln_mlp(x, scale, bias, kernel1, bias1, kernel2, bias2, eps: float):
 
 
 def _ln_mlp_fwd(x, scale, bias, kernel1, bias1, kernel2, bias2, eps):
-    normed, mean, rstd = _ln_stats(x, eps)
+    normed, mean, rstd = ln_stats(x, eps)
     h = (normed * scale + bias) @ kernel1 + bias1
     y = jax.nn.gelu(h, approximate=False) @ kernel2 + bias2
     return y, (x, mean, rstd, h, scale, bias, kernel1, kernel2)
@@ -215,8 +221,8 @@ def _ln_mlp_bwd(eps, res, dy):
     dh = (dy @ kernel2.T) * (cdf + h * pdf)
     normed = (x - mean) * rstd
     dkernel1 = _wgrad(normed * scale + bias, dh)
-    dx, dscale, dbias = _ln_input_grad(dh @ kernel1.T, normed, rstd, scale)
-    return dx, dscale, dbias, dkernel1, _colsum(dh), dkernel2, _colsum(dy)
+    dx, dscale, dbias = ln_input_grad(dh @ kernel1.T, normed, rstd, scale)
+    return dx, dscale, dbias, dkernel1, colsum(dh), dkernel2, colsum(dy)
 
 
 ln_mlp.defvjp(_ln_mlp_fwd, _ln_mlp_bwd)
@@ -251,6 +257,30 @@ def _softmax_bwd(y, dy):
 
 softmax.defvjp(_softmax_fwd, _softmax_bwd)
 softmax = hand_vjp(softmax)
+
+
+class Dense(nnx.Module):
+    """Linear layer, kernel (in, out), trunc-normal(0.02) init and zero bias (the published `_init_weights`)."""
+
+    def __init__(self, din: int, dout: int, *, use_bias: bool, rngs: nnx.Rngs):
+        self.kernel = nnx.Param(trunc_normal(rngs.params(), (din, dout)))
+        self.bias = nnx.Param(jnp.zeros((dout,), jnp.float32)) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = x @ self.kernel[...]
+        return y if self.bias is None else y + self.bias[...]
+
+
+class LayerNorm(nnx.Module):
+    """LayerNorm over the last axis with a learnt scale (ones) and bias (zeros); see `layer_norm`."""
+
+    def __init__(self, dim: int, *, eps: float):
+        self.eps = eps
+        self.scale = nnx.Param(jnp.ones((dim,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return layer_norm(x, self.scale[...], self.bias[...], self.eps)
 
 
 class BatchNorm(nnx.Module):
@@ -297,8 +327,8 @@ def batch_norm_train(x, scale, bias, eps: float, relu: bool):
 def _batch_norm_train_fwd(x, scale, bias, eps, relu):
     rows = _rows(x)
     inv = 1.0 / rows.shape[0]
-    mean = _colsum(rows) * inv
-    var = _colsum(jnp.square(rows - mean)) * inv
+    mean = colsum(rows) * inv
+    var = colsum(jnp.square(rows - mean)) * inv
     rstd = jax.lax.rsqrt(var + eps)
     y = (x - mean) * rstd * scale + bias
     if relu:
@@ -314,7 +344,7 @@ def _batch_norm_train_bwd(eps, relu, res, cts):
         dy = jnp.where(normed * scale + bias > 0, dy, 0.0)
     rows_dy, rows_n = _rows(dy), _rows(normed)
     inv = 1.0 / rows_dy.shape[0]
-    dscale, dbias = _colsum(rows_dy * rows_n), _colsum(rows_dy)
+    dscale, dbias = colsum(rows_dy * rows_n), colsum(rows_dy)
     dx = rstd * scale * (dy - dbias * inv - normed * (dscale * inv))
     return dx, dscale, dbias
 

@@ -27,7 +27,6 @@ from flax import nnx
 from darswin_jax.autodiff import use_plain_autodiff
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.layers import (
-    _zeros_after,
     drop_path,
     layer_norm,
     linear,
@@ -35,6 +34,7 @@ from darswin_jax.models.layers import (
     ln_mlp,
     softmax,
     trunc_normal,
+    zeros_after,
 )
 
 __all__ = [
@@ -345,7 +345,7 @@ def scan_blocks(block, x: jax.Array, params, aux):
 
     def fwd(x, params, aux):
         shapes = jax.eval_shape(lambda x, p, a: residuals(x, p, a)[1], x, at(params, 0), at(aux, 0))
-        buffers = [_zeros_after(x, (depth, *s.shape), s.dtype) for s in shapes]
+        buffers = [zeros_after(x, (depth, *s.shape), s.dtype) for s in shapes]
 
         def body(i, carry):
             x, buffers = carry
@@ -359,7 +359,7 @@ def scan_blocks(block, x: jax.Array, params, aux):
     def bwd(res, ct):
         buffers, params, aux = res
         treedef, sources = layout["treedef"], layout["sources"]
-        grads = jax.tree.map(lambda a: _zeros_after(ct, a.shape, a.dtype), params)
+        grads = jax.tree.map(lambda a: zeros_after(ct, a.shape, a.dtype), params)
 
         def body(j, carry):
             ct, grads = carry

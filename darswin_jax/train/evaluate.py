@@ -21,8 +21,9 @@ import numpy as np
 from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.metrics import METRIC_NAMES
-from darswin_jax.train.loop import BATCH_KEYS, Trainer, data_mesh, evaluate_batches
-from darswin_jax.train.run import RunConfig, load_run, resolve_workdir
+from darswin_jax.models.io import load_run
+from darswin_jax.rundir import RunConfig, resolve_workdir
+from darswin_jax.train.inference import BATCH_KEYS, Predictor, data_mesh, evaluate_batches
 
 __all__ = ["ALL_XIS", "EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
 
@@ -82,7 +83,7 @@ def evaluate_run(
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
     model, config, run, ck_step = load_run(path, step=step)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
     render = {k: v for k, v in run.loader_options.items() if k in ("size", "render_size", "fov_deg", "max_depth")}
     rows = []
@@ -91,7 +92,7 @@ def evaluate_run(
         test = data_mod.test_set(source, xi, **render)
         n = len(test["xi"]) if num_images is None else min(num_images, len(test["xi"]))
         batches = [{k: np.asarray(test[k][i : i + batch_size]) for k in BATCH_KEYS} for i in range(0, n, batch_size)]
-        m = evaluate_batches(trainer, batches)
+        m = evaluate_batches(predictor, batches)
         rows.append({"xi": xi, **m})
         bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
     bar.close()

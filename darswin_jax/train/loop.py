@@ -24,42 +24,19 @@ import jax
 import numpy as np
 import optax
 from flax import nnx
-from jax.sharding import AxisType, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
-from darswin_jax.metrics import depth_metrics, mean_metrics
-from darswin_jax.train.checkpoint import Checkpointer, latest_checkpoint_step
+from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
+from darswin_jax.models.io import build_model
+from darswin_jax.rundir import RunConfig, checkpoint_dir
+from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_mesh, evaluate_batches, forward
 from darswin_jax.train.losses import silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
-from darswin_jax.train.run import (
-    RunConfig,
-    build_model,
-    checkpoint_dir,
-    knn_tables,
-)
 
-__all__ = ["Trainer", "data_mesh", "train"]
-
-BATCH_KEYS = ("image", "depth", "mask", "xi")
-
-
-def data_mesh(devices: list[jax.Device] | None = None) -> jax.sharding.Mesh:
-    """A 1-D mesh named 'data' over `devices` (default: every device of every process)."""
-    devices = list(jax.devices() if devices is None else devices)
-    return jax.make_mesh((len(devices),), ("data",), axis_types=(AxisType.Auto,), devices=devices)
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelSpec:
-    """The static part of the compiled prediction (hashable): equal specs share one compilation in a process."""
-
-    graphdef: nnx.GraphDef
-    eval_graphdef: nnx.GraphDef
-    model_name: str
-    model_config: Any
-    mesh: jax.sharding.Mesh
+__all__ = ["Trainer", "train"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,20 +60,12 @@ class StepSpec:
         )
 
 
-def _forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, image: jax.Array, xi: jax.Array):
-    # copy=True: the variables merged here belong to this trace, so BatchNorm may update them under grad.
-    model = nnx.merge(graphdef, params, rest, copy=True)
-    table = knn_tables(spec.model_name, spec.model_config, xi)
-    pred = model(image, xi, table) if table is not None else model(image, xi)
-    return model, pred
-
-
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=(0, 1, 2))
 def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Array], *, spec: StepSpec):
     """One SGD step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state stays replicated."""
 
     def loss_fn(p):
-        model, pred = _forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
+        model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
         new_rest = nnx.split(model, nnx.Param, ...)[2]
         return silog_loss(pred, batch["depth"], batch["mask"]), new_rest
 
@@ -106,19 +75,13 @@ def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Arr
     return jax.lax.with_sharding_constraint(out, NamedSharding(spec.model.mesh, P()))
 
 
-@functools.partial(jax.jit, static_argnames="spec")
-def _predict(params: Any, rest: Any, image: jax.Array, xi: jax.Array, *, spec: ModelSpec) -> jax.Array:
-    pred = _forward(spec, spec.eval_graphdef, params, rest, image, xi)[1]
-    return jax.lax.with_sharding_constraint(pred, NamedSharding(spec.mesh, P("data")))
+class Trainer(Predictor):
+    """The compiled train step of one model on one mesh, beside the `Predictor`'s eval-mode prediction, and its
+    state (params, rest, opt_state).
 
-
-class Trainer:
-    """The compiled train and predict steps of one model on one mesh, and its state (params, rest, opt_state).
-
-    `rest` is every non-parameter variable (BatchNorm statistics, the dropout RNG key and count). The state lives
-    replicated on the mesh; `step(batch)` advances it by one step of `make_optimizer(max_steps,
+    The state lives replicated on the mesh; `step(batch)` advances it by one step of `make_optimizer(max_steps,
     base_lr=..., optimizer=..., warmup_steps=..., weight_decay=...)` and returns the loss (a device scalar).
-    `predict` runs eval mode in chunks of `predict_batch`; with_optimizer=False builds a predict-only Trainer.
+    with_optimizer=False builds a Trainer without optimiser state (a `Predictor` is the plain way to predict).
     """
 
     def __init__(
@@ -136,40 +99,16 @@ class Trainer:
         predict_batch: int = 8,
         with_optimizer: bool = True,
     ):
-        mesh = mesh if mesh is not None else data_mesh()
-        self.mesh = mesh
-        self.replicated = NamedSharding(mesh, P())
-        self.batch_sharding = NamedSharding(mesh, P("data"))
-        model.eval()
-        eval_graphdef = nnx.split(model, nnx.Param, ...)[0]
-        model.train()
-        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-        self.model_spec = ModelSpec(graphdef, eval_graphdef, model_name, model_config, mesh)
+        super().__init__(model, model_name, model_config, mesh=mesh, predict_batch=predict_batch)
         self.spec = StepSpec(
             self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay)
         )
-        n = mesh.devices.size
-        self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
         self.with_optimizer = with_optimizer
-        self.params, self.rest = jax.device_put((params, rest), self.replicated)
         # The optimiser state is created on first use (`opt_state`), after the training step is compiled: the
         # compiler's working memory and the state (340 MB of momentum for the paper model) are then never held at
         # the same time. Evaluation needs none.
         self._opt = None
         self._compiled_steps: dict[tuple, Any] = {}  # per batch signature
-        # The eager initialisation's temporaries; for a large model also its hundreds of cached small programs
-        # (~0.25 GB for the paper config). Not for small ones: clearing JAX's caches makes everything compiled
-        # so far in the process (e.g. an earlier Trainer's step in tests) compile again.
-        param_bytes = sum(x.nbytes for x in jax.tree.leaves(self.params))
-        release_unused_memory(clear_jax_caches=param_bytes >= 64 * 2**20)
-
-    def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
-        """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
-        n = self.mesh.devices.size // jax.process_count()
-        b = len(batch["xi"])
-        if b % n:
-            raise ValueError(f"the per-process batch size {b} must be a multiple of the local device count {n}")
-        return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
 
     @property
     def opt_state(self) -> Any:
@@ -213,22 +152,6 @@ class Trainer:
         )
         return loss
 
-    def predict(self, image: np.ndarray, xi: np.ndarray) -> np.ndarray:
-        """(B, H, W, 3) normalised images, (B,) ξ → (B, H, W) depth in metres, eval mode (one compilation for
-        every B: the images go through in chunks of predict_batch, the last one padded)."""
-        image, xi = np.asarray(image, np.float32), np.asarray(xi, np.float32)
-        out = []
-        for i in range(0, len(xi), self.predict_batch):
-            im, x = image[i : i + self.predict_batch], xi[i : i + self.predict_batch]
-            pad = self.predict_batch - len(x)
-            if pad:
-                im = np.concatenate([im, np.repeat(im[-1:], pad, 0)])
-                x = np.concatenate([x, np.repeat(x[-1:], pad, 0)])
-            batch = self.shard({"image": im, "xi": x}, keys=("image", "xi"))
-            pred = _predict(self.params, self.rest, batch["image"], batch["xi"], spec=self.model_spec)
-            out.append(np.asarray(jax.device_get(pred))[: len(x) - pad])
-        return np.concatenate(out)
-
     def items(self) -> dict[str, Any]:
         """The checkpoint items: "model" (params and rest) and "opt" (None for a predict-only Trainer)."""
         opt = self.opt_state if self.with_optimizer else None
@@ -244,24 +167,6 @@ class Trainer:
         self.params = items["model"]["params"]
         self.rest = items["model"]["rest"]
         self.opt_state = items["opt"]
-
-    def num_params(self) -> int:
-        return int(sum(x.size for x in jax.tree.leaves(self.params)))
-
-
-def evaluate_batches(
-    trainer: Trainer, batches: list[dict[str, np.ndarray]], *, progress: Progress | None = None
-) -> dict[str, float]:
-    """Mean depth metrics of the trainer's model (eval mode) over `batches` (docs/reference.md#evaluation)."""
-    per_image: dict[str, list[np.ndarray]] = {}
-    for batch in batches:
-        pred = trainer.predict(np.asarray(batch["image"]), np.asarray(batch["xi"], np.float32))
-        m = depth_metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
-        for k, v in m.items():
-            per_image.setdefault(k, []).append(np.asarray(v))
-        if progress is not None:
-            progress.update(len(batch["xi"]))
-    return mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
 
 
 class RunLog:

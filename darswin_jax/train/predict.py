@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from darswin_jax import lens
-from darswin_jax.train.run import load_run
+from darswin_jax.models.io import load_run
 
 __all__ = ["predict_photo", "prepare_photo", "read_photo", "save_depth"]
 
@@ -99,7 +99,7 @@ def predict_photo(
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
     (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory."""
     from darswin_jax import data
-    from darswin_jax.train.loop import Trainer, data_mesh
+    from darswin_jax.train.inference import Predictor, data_mesh
 
     xi = float(xi)
     if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
@@ -110,8 +110,8 @@ def predict_photo(
     import jax
 
     inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
-    depth = trainer.predict(data.normalize_rgb(inp)[None], np.array([xi], np.float32))[0]
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    depth = predictor.predict(data.normalize_rgb(inp)[None], np.array([xi], np.float32))[0]
     depth = np.where(mask, depth, 0.0).astype(np.float32)
     prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
     png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, ξ = {xi:g}, FOV {fov_deg:g}°")

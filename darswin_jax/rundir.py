@@ -1,0 +1,88 @@
+"""A run directory on disk: its configuration (run.json) and its layout. A leaf module that training, the model
+directory I/O (`models.io`), evaluation and prediction all read.
+
+Layout (written by `darswin_jax.train.loop.train`, or by `models.save_model` for converted weights):
+    <workdir>/run.json          the RunConfig (model, config, overrides, ξ range, data, steps, ...)
+    <workdir>/checkpoints/<step>/   orbax checkpoints (items "model", "opt"; JSON "meta")
+    <workdir>/metrics.jsonl, metrics.csv   the training log (one row per logged step, validation δ1)
+    <workdir>/eval/             evaluate.py's metrics.csv, metrics.json and plots
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+from typing import Any
+
+__all__ = [
+    "LATEST",
+    "RUNS_DIR",
+    "RunConfig",
+    "checkpoint_dir",
+    "load_run_config",
+    "resolve_workdir",
+]
+
+RUNS_DIR = pathlib.Path("runs")
+LATEST = "latest"
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """Everything that defines a training run; saved as <workdir>/run.json."""
+
+    xi_range: tuple[float, float]
+    band: str | None = None  # the named ξ band, when the range came from one
+    model: str = "darswin-unet"
+    config: str = "tiny"
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    data: str | None = None  # None: the built-in procedural scenes
+    steps: int = 300
+    epochs: int | None = None  # when set, steps = epochs × batches per epoch (resolved when training starts)
+    batch_size: int = 8
+    seed: int = 0
+    base_lr: float = 0.01
+    optimizer: str = "sgd"  # "sgd" (published) or "adamw"
+    warmup_steps: int = 0  # linear warm-up before the poly decay (0: the published schedule)
+    weight_decay: float = 1e-4
+    checkpoint_every: int = 100
+    keep: int = 3
+    log_every: int = 10
+    val_every: int = 100
+    val_images: int = 16
+    data_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # open_source options
+    loader_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # Loader / test_set render options
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["xi_range"] = list(self.xi_range)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> RunConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k in known}
+        d["xi_range"] = tuple(float(v) for v in d["xi_range"])
+        return cls(**d)
+
+
+def checkpoint_dir(workdir: str | os.PathLike) -> pathlib.Path:
+    return pathlib.Path(workdir) / "checkpoints"
+
+
+def resolve_workdir(workdir: str | os.PathLike | None) -> pathlib.Path:
+    """The workdir given, or runs/latest; FileNotFoundError when it is not a training run."""
+    path = pathlib.Path(workdir) if workdir is not None else RUNS_DIR / LATEST
+    if not path.exists():
+        hint = " (train one first: python train.py --xi-band medium)" if workdir is None else ""
+        raise FileNotFoundError(f"workdir {path} does not exist{hint}")
+    if not (path / "run.json").is_file():
+        raise FileNotFoundError(f"{path} is not a training run: it has no run.json")
+    return path.resolve()
+
+
+def load_run_config(workdir: pathlib.Path) -> RunConfig:
+    with open(workdir / "run.json") as f:
+        return RunConfig.from_json(json.load(f))

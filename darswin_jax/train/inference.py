@@ -1,0 +1,137 @@
+"""The compiled eval-mode forward of a model on a device mesh, shared by the training loop (validation),
+evaluation, prediction and the experiments; none of them needs the training loop itself.
+
+The prediction is a pure function of (params, rest, image, ξ) after `nnx.split`, jitted with a hashable
+`ModelSpec` as its static part. Images are sharded over a 1-D 'data' mesh, the model state is replicated, and the
+k-NN tables are computed inside the compiled function from ξ.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+from jax.sharding import AxisType, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from darswin_jax._memory import release_unused_memory
+from darswin_jax._progress import Progress
+from darswin_jax.metrics import depth_metrics, mean_metrics
+from darswin_jax.models.io import knn_tables
+
+__all__ = ["BATCH_KEYS", "ModelSpec", "Predictor", "data_mesh", "evaluate_batches", "forward"]
+
+BATCH_KEYS = ("image", "depth", "mask", "xi")
+
+
+def data_mesh(devices: list[jax.Device] | None = None) -> jax.sharding.Mesh:
+    """A 1-D mesh named 'data' over `devices` (default: every device of every process)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return jax.make_mesh((len(devices),), ("data",), axis_types=(AxisType.Auto,), devices=devices)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """The static part of the compiled prediction (hashable): equal specs share one compilation in a process."""
+
+    graphdef: nnx.GraphDef
+    eval_graphdef: nnx.GraphDef
+    model_name: str
+    model_config: Any
+    mesh: jax.sharding.Mesh
+
+
+def forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, image: jax.Array, xi: jax.Array):
+    """The merged model and its prediction for (image, ξ); k-NN tables from ξ. → (model, pred)."""
+    # copy=True: the variables merged here belong to this trace, so BatchNorm may update them under grad.
+    model = nnx.merge(graphdef, params, rest, copy=True)
+    table = knn_tables(spec.model_name, spec.model_config, xi)
+    pred = model(image, xi, table) if table is not None else model(image, xi)
+    return model, pred
+
+
+@functools.partial(jax.jit, static_argnames="spec")
+def _predict(params: Any, rest: Any, image: jax.Array, xi: jax.Array, *, spec: ModelSpec) -> jax.Array:
+    pred = forward(spec, spec.eval_graphdef, params, rest, image, xi)[1]
+    return jax.lax.with_sharding_constraint(pred, NamedSharding(spec.mesh, P("data")))
+
+
+class Predictor:
+    """A model's state (params, rest) replicated on a mesh and its compiled eval-mode prediction.
+
+    `rest` is every non-parameter variable (BatchNorm statistics, the dropout RNG key and count). `predict` runs
+    eval mode in chunks of `predict_batch` (rounded up to a multiple of the device count).
+    """
+
+    def __init__(
+        self,
+        model: nnx.Module,
+        model_name: str,
+        model_config: Any,
+        *,
+        mesh: jax.sharding.Mesh | None = None,
+        predict_batch: int = 8,
+    ):
+        mesh = mesh if mesh is not None else data_mesh()
+        self.mesh = mesh
+        self.replicated = NamedSharding(mesh, P())
+        self.batch_sharding = NamedSharding(mesh, P("data"))
+        model.eval()
+        eval_graphdef = nnx.split(model, nnx.Param, ...)[0]
+        model.train()
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        self.model_spec = ModelSpec(graphdef, eval_graphdef, model_name, model_config, mesh)
+        n = mesh.devices.size
+        self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
+        self.params, self.rest = jax.device_put((params, rest), self.replicated)
+        # The eager initialisation's temporaries; for a large model also its hundreds of cached small programs
+        # (~0.25 GB for the paper config). Not for small ones: clearing JAX's caches makes everything compiled
+        # so far in the process (e.g. an earlier Trainer's step in tests) compile again.
+        param_bytes = sum(x.nbytes for x in jax.tree.leaves(self.params))
+        release_unused_memory(clear_jax_caches=param_bytes >= 64 * 2**20)
+
+    def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
+        """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
+        n = self.mesh.devices.size // jax.process_count()
+        b = len(batch["xi"])
+        if b % n:
+            raise ValueError(f"the per-process batch size {b} must be a multiple of the local device count {n}")
+        return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
+
+    def predict(self, image: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) normalised images, (B,) ξ → (B, H, W) depth in metres, eval mode (one compilation for
+        every B: the images go through in chunks of predict_batch, the last one padded)."""
+        image, xi = np.asarray(image, np.float32), np.asarray(xi, np.float32)
+        out = []
+        for i in range(0, len(xi), self.predict_batch):
+            im, x = image[i : i + self.predict_batch], xi[i : i + self.predict_batch]
+            pad = self.predict_batch - len(x)
+            if pad:
+                im = np.concatenate([im, np.repeat(im[-1:], pad, 0)])
+                x = np.concatenate([x, np.repeat(x[-1:], pad, 0)])
+            batch = self.shard({"image": im, "xi": x}, keys=("image", "xi"))
+            pred = _predict(self.params, self.rest, batch["image"], batch["xi"], spec=self.model_spec)
+            out.append(np.asarray(jax.device_get(pred))[: len(x) - pad])
+        return np.concatenate(out)
+
+    def num_params(self) -> int:
+        return int(sum(x.size for x in jax.tree.leaves(self.params)))
+
+
+def evaluate_batches(
+    predictor: Predictor, batches: list[dict[str, np.ndarray]], *, progress: Progress | None = None
+) -> dict[str, float]:
+    """Mean depth metrics of the predictor's model (eval mode) over `batches` (docs/reference.md#evaluation)."""
+    per_image: dict[str, list[np.ndarray]] = {}
+    for batch in batches:
+        pred = predictor.predict(np.asarray(batch["image"]), np.asarray(batch["xi"], np.float32))
+        m = depth_metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
+        for k, v in m.items():
+            per_image.setdefault(k, []).append(np.asarray(v))
+        if progress is not None:
+            progress.update(len(batch["xi"]))
+    return mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
