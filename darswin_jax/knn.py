@@ -280,7 +280,7 @@ def knn_table(
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = 175.0,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
     return_distances: bool = False,
     **ring_options,
 ):
@@ -364,7 +364,7 @@ def knn_table_host(
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = 175.0,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
     return_distances: bool = False,
     **ring_options,
 ):

@@ -109,11 +109,35 @@ def unified_angle(radius, xi, focal=1.0):
     return jnp.arctan(m) + jnp.arcsin(xi * m / jnp.sqrt(1 + m * m))
 
 
+# Numpy / Python-float twins of the curves for host code: the data generator, the photo preparation and the g
+# search compute on the host in float64, where jnp would compute in float32 and add a device round trip.
+
+
+def unified_radius_np(theta, xi, focal=1.0):
+    """Numpy (float64) twin of `unified_radius`. No checks."""
+    return focal * np.sin(theta) / (np.cos(theta) + xi)
+
+
+def unified_angle_np(radius, xi, focal=1.0):
+    """Numpy (float64) twin of `unified_angle` (same closed form; tests check they agree).
+
+    θ = atan(m) + asin(ξ · m / sqrt(1 + m²)), m = radius / focal. No checks.
+    """
+    m = radius / focal
+    return np.arctan(m) + np.arcsin(xi * m / np.sqrt(1.0 + m * m))
+
+
 def focal_for_fov(xi, fov_deg=DEFAULT_FOV_DEG, width=64.0):
     """Focal length (px) that inscribes the FOV circle in an image `width` px wide: (W/2)(ξ + cos θmax)/sin θmax."""
     check_lens(xi, fov_deg)
     half = jnp.deg2rad(jnp.asarray(fov_deg)) / 2
     return (width / 2) * (xi + jnp.cos(half)) / jnp.sin(half)
+
+
+def focal_for_fov_np(xi: float, fov_deg: float = DEFAULT_FOV_DEG, width: float = 64.0) -> float:
+    """Python-float (float64) twin of `focal_for_fov` for host code. No checks."""
+    half = math.radians(fov_deg) / 2
+    return (width / 2) * (xi + math.cos(half)) / math.sin(half)
 
 
 class RadialLens(abc.ABC):

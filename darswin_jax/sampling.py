@@ -348,7 +348,7 @@ def _objective_terms(theta_max: float, num_theta: int):
     dp = []
     for xi in (0.0, 1.0):
         drho = (1 + xi * np.cos(theta)) / (np.cos(theta) + xi) ** 2  # d/dθ of sin θ / (cos θ + ξ)
-        rho_max = math.sin(theta_max) / (math.cos(theta_max) + xi)
+        rho_max = lens.unified_radius_np(theta_max, xi)
         dp.append(drho / rho_max)
     return theta, np.stack(dp)  # [T], [2, T]
 

@@ -16,7 +16,7 @@ from darswin_jax.data import (
     render_panorama,
     scene_from_seed,
 )
-from darswin_jax.data.fisheye import _camera_rays, _directions_to_uv, fov_mask, unified_angle_np
+from darswin_jax.data.fisheye import _camera_rays, _directions_to_uv, fov_mask
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_closed_form_inverse_matches_lens_module():
     for xi in (0.0, 0.3, 0.6, 1.0):
         f = float(lens.focal_for_fov(xi, 175.0, 2.0))
         np.testing.assert_allclose(
-            unified_angle_np(r, xi, f), np.asarray(lens.unified_angle(r, xi, f)), atol=1e-6
+            lens.unified_angle_np(r, xi, f), np.asarray(lens.unified_angle(r, xi, f)), atol=1e-6
         )
 
 

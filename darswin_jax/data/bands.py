@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from darswin_jax import lens
+
 __all__ = ["XI_BANDS", "TEST_XIS", "resolve_xi_range", "draw_xi"]
 
 # The paper's four training bands (inclusive ranges of the unified-lens ξ).
@@ -44,7 +46,7 @@ def resolve_xi_range(band: str | None = None, xi_range=None) -> tuple[float, flo
         raise ValueError(f"xi_range must be finite, got ({lo}, {hi})")
     if not 0.0 <= lo <= hi <= 1.0:
         raise ValueError(
-            f"xi_range must satisfy 0 <= lo <= hi <= 1 (unified lens, FOV 175°), got ({lo}, {hi})"
+            f"xi_range must satisfy 0 <= lo <= hi <= 1 (unified lens, FOV {lens.DEFAULT_FOV_DEG:g}°), got ({lo}, {hi})"
         )
     return lo, hi
 

@@ -32,18 +32,7 @@ __all__ = [
     "fov_mask",
     "panorama_rays",
     "panorama_lookup",
-    "unified_angle_np",
 ]
-
-
-def unified_angle_np(radius: np.ndarray, xi: float, focal: float) -> np.ndarray:
-    """Numpy twin of `lens.unified_angle` for the host data path (same closed form; tests check they agree).
-
-    θ = atan(m) + asin(ξ · m / sqrt(1 + m²)), m = radius / focal. jnp would add a device round trip per
-    sample.
-    """
-    m = radius / focal
-    return np.arctan(m) + np.arcsin(xi * m / np.sqrt(1.0 + m * m))
 
 
 def _check_common(xi: float, fov_deg: float, size: int, name: str = "size") -> None:
@@ -72,14 +61,14 @@ def _camera_rays(xi: float, fov_deg: float, size: int, inverse: str) -> tuple[np
     v, u = np.meshgrid(t, t, indexing="ij")  # v = row, u = column
     r = np.hypot(u, v)
     theta_max = math.radians(fov_deg) / 2
-    focal = (xi + math.cos(theta_max)) / math.sin(theta_max)  # rim r = 1 at θ_max (FOV circle inscribed)
+    focal = lens.focal_for_fov_np(xi, fov_deg, width=2.0)  # rim r = 1 at θ_max (FOV circle inscribed)
     rc = np.minimum(r, 1.0)  # outside pixels are zeroed later; clamping keeps them finite for every ξ
     if inverse == "closed":
-        theta = unified_angle_np(rc, xi, focal)
+        theta = lens.unified_angle_np(rc, xi, focal)
     elif inverse == "table":
         # The published generator: linear interpolation of r(θ) tabulated at 100 angles on [0, θ_max].
         th_tab = np.linspace(0.0, theta_max, 100)
-        r_tab = focal * np.sin(th_tab) / (np.cos(th_tab) + xi)
+        r_tab = lens.unified_radius_np(th_tab, xi, focal)
         theta = np.interp(rc, r_tab, th_tab)
     else:
         raise ValueError(f"inverse must be 'closed' or 'table', got {inverse!r}")
@@ -334,9 +323,8 @@ def _fast_uv(
         # flip maps v to 1 − v. Compute one quadrant (a quarter of the trigonometry) and mirror it.
         q = (size + 1) // 2
         r, cos_phi, sin_phi = r[:q, :q], cos_phi[:q, :q], sin_phi[:q, :q]
-    theta_max = math.radians(fov_deg) / 2
-    focal = np.float32((xi + math.cos(theta_max)) / math.sin(theta_max))
-    theta = unified_angle_np(r, np.float32(xi), focal)
+    focal = np.float32(lens.focal_for_fov_np(xi, fov_deg, width=2.0))
+    theta = lens.unified_angle_np(r, np.float32(xi), focal)
     st = np.sin(theta)
     x, y, z = st * cos_phi, -st * sin_phi, -np.cos(theta)
     if not mirror:

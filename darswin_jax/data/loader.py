@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax.data.augment import AUGMENTATIONS, augment_sample
 from darswin_jax.data.bands import draw_xi, resolve_xi_range
 from darswin_jax.data.common import MAX_DEPTH, normalize_rgb
@@ -40,7 +41,7 @@ def render_sample(
     augment: str = "none",
     size: int = 64,
     render_size: int = 512,
-    fov_deg: float = 175.0,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
     max_depth: float = MAX_DEPTH,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One fisheye of panorama `index`: rgb (S, S, 3) in [0, 1], depth (S, S) m, mask (S, S) bool."""
@@ -99,7 +100,7 @@ class Loader:
         epochs: int | None = None,
         size: int = 64,
         render_size: int = 512,
-        fov_deg: float = 175.0,
+        fov_deg: float = lens.DEFAULT_FOV_DEG,
         max_depth: float = MAX_DEPTH,
         prefetch: int = 4,
         workers: int = 2,

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir as _cache_dir
 from darswin_jax.data.fisheye import fisheye_rays, panorama_rays
@@ -385,7 +386,7 @@ def render_panorama(
 
 
 def render_fisheye(
-    scene: Scene, xi: float, *, fov_deg: float = 175.0, size: int = 64, yaw_deg: float = 0.0
+    scene: Scene, xi: float, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64, yaw_deg: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast the scene directly through the unified lens: RGB (S, S, 3) float32, depth (S, S), inside mask.
 

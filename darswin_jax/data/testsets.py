@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.common import MAX_DEPTH, cache_dir, normalize_rgb
@@ -38,7 +39,7 @@ def test_set(
     split: str = "test",
     size: int = 64,
     render_size: int = 512,
-    fov_deg: float = 175.0,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
     max_depth: float = MAX_DEPTH,
     cache: str | os.PathLike | None = None,
     use_cache: bool = True,

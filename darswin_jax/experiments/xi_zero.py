@@ -24,7 +24,6 @@ import numpy as np
 
 from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
-from darswin_jax.data.fisheye import unified_angle_np
 from darswin_jax.models.io import load_run
 from darswin_jax.rundir import resolve_workdir
 from darswin_jax.train.inference import Predictor, data_mesh
@@ -40,7 +39,7 @@ def pixel_theta(xi: float, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG
     u = np.linspace(-1.0, 1.0, size)
     r = np.hypot(u[None, :], u[:, None])
     focal = float(lens.focal_for_fov(xi, fov_deg, width=2.0))  # the circle r = 1 is the FOV edge
-    theta = np.degrees(unified_angle_np(r, float(xi), focal))
+    theta = np.degrees(lens.unified_angle_np(r, float(xi), focal))
     return np.where(r <= 1.0, theta, np.nan)
 
 

@@ -11,6 +11,8 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+from darswin_jax import lens
+
 __all__ = ["CONFIGS", "SHIFT_RULES", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
 
 SHIFT_RULES = ("published", "half")
@@ -50,7 +52,7 @@ class ModelConfig:
     merge_factor: int = 4
     image_size: int = 64
     in_chans: int = 3
-    fov_deg: float = 175.0
+    fov_deg: float = lens.DEFAULT_FOV_DEG
     spacing: str = "g"
     # Give the head the input image beside the unprojected features (its first conv sees C + in_chans channels): a
     # full-resolution skip the published model does not have.

@@ -10,11 +10,13 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from darswin_jax import lens
+from darswin_jax.train.optim import OPTIMIZERS
+
 __all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_exit_status", "train_main"]
 
 BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
-OPTIMIZERS = ("sgd", "adamw")
 AUGMENTS = ("published", "flip", "none")
 # The CPU default for the tiny/small configs, chosen by the controlled runs of docs/training.md ("A default that
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise.
@@ -320,11 +322,12 @@ def evaluate_parser() -> argparse.ArgumentParser:
 def evaluate_main(argv: Sequence[str] | None = None) -> int:
     args = evaluate_parser().parse_args(argv)
     try:
-        from darswin_jax.train.evaluate import ALL_XIS, evaluate_runs
+        from darswin_jax.data.bands import TEST_XIS
+        from darswin_jax.train.evaluate import evaluate_runs
 
         out = evaluate_runs(
             args.workdir or [None],
-            args.xi if args.xi else ALL_XIS,
+            args.xi if args.xi else TEST_XIS,
             out_dir=args.out,
             labels=args.label,
             data=args.data,
@@ -360,7 +363,9 @@ def predict_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("image", help="the fisheye photo (PNG, JPEG, ...)")
     p.add_argument("--xi", type=float, required=True, help="the lens' unified-model ξ in [0, 1]")
-    p.add_argument("--fov-deg", type=float, default=175.0, help="the photo's field of view (default 175)")
+    p.add_argument(
+        "--fov-deg", type=float, default=lens.DEFAULT_FOV_DEG, help="the photo's field of view (default 175)"
+    )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
     p.add_argument("--out", default=None, help="output path prefix (default <image stem>_depth)")
     return p

@@ -18,6 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.metrics import METRIC_NAMES
@@ -25,10 +26,8 @@ from darswin_jax.models.io import load_run
 from darswin_jax.rundir import RunConfig, resolve_workdir
 from darswin_jax.train.inference import BATCH_KEYS, Predictor, data_mesh, evaluate_batches
 
-__all__ = ["ALL_XIS", "EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
+__all__ = ["EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
 
-# The 21 test sets ξ = 0, 0.05, ..., 1.0 (docs/reference.md#data).
-ALL_XIS: tuple[float, ...] = TEST_XIS
 COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 
 
@@ -49,7 +48,7 @@ def _check_xis(xis: Sequence[float]) -> list[float]:
     for x in xis:
         x = float(x)
         if not np.isfinite(x) or not 0.0 <= x <= 1.0:
-            raise ValueError(f"test ξ must be in [0, 1] (unified lens, FOV 175°), got {x}")
+            raise ValueError(f"test ξ must be in [0, 1] (unified lens, FOV {lens.DEFAULT_FOV_DEG:g}°), got {x}")
         out.append(x)
     if not out:
         raise ValueError("no test ξ given")
@@ -58,7 +57,7 @@ def _check_xis(xis: Sequence[float]) -> list[float]:
 
 def evaluate_run(
     workdir: str | os.PathLike | None,
-    xis: Sequence[float] = ALL_XIS,
+    xis: Sequence[float] = TEST_XIS,
     *,
     data: str | None = None,
     num_images: int | None = None,
@@ -183,7 +182,7 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
 
 def evaluate_runs(
     workdirs: Sequence[str | os.PathLike | None],
-    xis: Sequence[float] = ALL_XIS,
+    xis: Sequence[float] = TEST_XIS,
     *,
     out_dir: str | os.PathLike | None = None,
     labels: Sequence[str] | None = None,

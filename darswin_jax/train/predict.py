@@ -15,10 +15,6 @@ from darswin_jax.models.io import load_run
 
 __all__ = ["predict_photo", "prepare_photo", "read_photo", "save_depth"]
 
-# The FOV the published model (and ours) is trained for (docs/reference.md#lens).
-MODEL_FOV_DEG = 175.0
-
-
 def read_photo(path: str | os.PathLike) -> np.ndarray:
     """An image file → (H, W, 3) float32 RGB in [0, 1]. Grey images are repeated to 3 channels, alpha is dropped,
     8- and 16-bit images are scaled by their range. FileNotFoundError / ValueError with the reason."""
@@ -47,12 +43,8 @@ def read_photo(path: str | os.PathLike) -> np.ndarray:
     return img
 
 
-def _rho(theta: float, xi: float) -> float:
-    return math.sin(theta) / (math.cos(theta) + xi)
-
-
 def prepare_photo(
-    rgb: np.ndarray, xi: float, *, fov_deg: float = MODEL_FOV_DEG, size: int = 64
+    rgb: np.ndarray, xi: float, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64
 ) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 3) RGB in [0, 1] of a fisheye whose `fov_deg` circle is inscribed in the centred square of the shorter
     side → the model's (size, size, 3) RGB and (size, size) bool mask.
@@ -63,14 +55,15 @@ def prepare_photo(
     black (as in training) and masked.
     """
     lens.check_lens(xi, fov_deg)
-    lens.check_lens(xi, MODEL_FOV_DEG)
+    lens.check_lens(xi, lens.DEFAULT_FOV_DEG)
     h, w = rgb.shape[:2]
     side = min(h, w)
     top, left = (h - side) // 2, (w - side) // 2
     square = rgb[top : top + side, left : left + side]
     theta_photo = math.radians(fov_deg) / 2
-    theta_model = math.radians(MODEL_FOV_DEG) / 2
-    content_r = size / 2 * _rho(theta_photo, xi) / _rho(theta_model, xi)  # the photo's circle, in model pixels
+    theta_model = math.radians(lens.DEFAULT_FOV_DEG) / 2
+    # The photo's circle, in model pixels.
+    content_r = size / 2 * lens.unified_radius_np(theta_photo, xi) / lens.unified_radius_np(theta_model, xi)
     scaled = max(1, round(2 * content_r))
     interp = cv2.INTER_AREA if scaled < side else cv2.INTER_LINEAR
     resized = cv2.resize(square, (scaled, scaled), interpolation=interp)
@@ -92,7 +85,7 @@ def predict_photo(
     image_path: str | os.PathLike,
     xi: float,
     *,
-    fov_deg: float = MODEL_FOV_DEG,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
     workdir: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
