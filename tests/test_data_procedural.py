@@ -121,5 +121,5 @@ def test_image_blind_floor_stays_low(tmp_path):
     src = ProceduralSource(60, height=32, cache=tmp_path, progress=False)
     floor = image_blind_floor(src, xi=0.6, yaws_per_panorama=1, size=32, render_size=64, cache=tmp_path)
     assert floor["test_images"] == 9
-    assert floor["constant"]["d1"] < 0.5
+    assert floor["constant"]["delta1"] < 0.5
     assert floor["constant_absrel"]["abs_rel"] > 0.25

@@ -6,7 +6,7 @@ import pytest
 from darswin_jax.data import RGB_MEAN, RGB_STD, ProceduralSource, fisheye_from_panorama
 from darswin_jax.data import test_set as build_test_set
 from darswin_jax.data import test_sets as build_test_sets
-from darswin_jax.data.floor import depth_metrics, image_blind_floor
+from darswin_jax.data.floor import image_blind_floor, score
 
 OPTS = dict(size=16, render_size=32)
 
@@ -50,16 +50,16 @@ def test_local_metrics_on_known_values():
     t = np.array([[[1.0, 2.0], [4.0, 8.0]]])
     p = np.array([[[1.2, 2.6], [4.0, 1.0]]])
     m = np.ones_like(t, dtype=bool)
-    out = depth_metrics(p, t, m)
-    assert out["d1"] == pytest.approx(0.5)  # 1.2 and 4.0 within 1.25; 2.6/2 = 1.3 and 8 are not
+    out = score(p, t, m)
+    assert out["delta1"] == pytest.approx(0.5)  # 1.2 and 4.0 within 1.25; 2.6/2 = 1.3 and 8 are not
     assert out["abs_rel"] == pytest.approx(np.mean([0.2, 0.3, 0.0, 0.875]))
     with pytest.raises(ValueError, match="no image"):
-        depth_metrics(p, t, ~m)
+        score(p, t, ~m)
 
 
 def test_floor_runs_and_constant_is_optimal_on_train(source, tmp_path):
     floor = image_blind_floor(source, xi=0.6, yaws_per_panorama=1, cache=tmp_path, **OPTS)
-    assert 0 < floor["constant"]["d1"] < 1 and floor["constant_m"] > 0
+    assert 0 < floor["constant"]["delta1"] < 1 and floor["constant_m"] > 0
     assert floor["constant_absrel_m"] > 0 and floor["constant_absrel"]["abs_rel"] > 0
     assert floor["test_images"] == len(source.split_indices("test"))
 
