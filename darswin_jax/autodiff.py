@@ -1,6 +1,6 @@
 """One switch between the package's hand-written backward rules and plain JAX autodiff of the same forward.
 
-The models' fused ops (`models.layers`, the Swin stage scan, the final expansion, the k-NN mean) carry
+The models' fused ops (all in `models.ops`, with what each saves; the k-NN mean in `knn`) carry
 `jax.custom_vjp` rules written for XLA:CPU's speed and memory; each computes exactly what its forward
 expression computes. Under `plain_autodiff()` (or with the environment variable DARSWIN_PLAIN_AUTODIFF=1) every
 such op calls its plain forward instead, so JAX differentiates that: a second implementation of every gradient

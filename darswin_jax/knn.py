@@ -401,7 +401,11 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
 
 @jax.custom_vjp
 def _mean_of_rows(rows: jax.Array, index: jax.Array) -> jax.Array:
-    """rows (N, C), index (P, k) int32 in [0, N) → (P, C): the mean of the k indexed rows."""
+    """rows (N, C), index (P, k) int32 in [0, N) → (P, C): the mean of the k indexed rows.
+
+    The one hand-written backward rule outside `models.ops` (which lists the others): it stays here because moving
+    it would make this geometry module import the models. Its gain alone was not measured.
+    """
     k = index.shape[-1]
     out = rows.at[index[:, 0]].get(mode="promise_in_bounds")
     for j in range(1, k):

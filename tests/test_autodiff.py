@@ -13,7 +13,7 @@ from flax import nnx
 
 import darswin_jax as dj
 from darswin_jax import autodiff, models
-from darswin_jax.models import layers
+from darswin_jax.models import ops
 from darswin_jax.train import silog_loss
 
 
@@ -77,7 +77,7 @@ def test_switch_selects_the_plain_forward_and_restores(monkeypatch):
             assert float(jax.grad(f)(x)) == 12.0
         assert float(f(x)) == 9.0
     assert not autodiff.use_plain_autodiff()
-    assert layers.layer_norm.rule is not layers.layer_norm
+    assert ops.layer_norm.rule is not ops.layer_norm
     monkeypatch.setenv(autodiff.ENV_VAR, "1")
     assert autodiff.use_plain_autodiff()
     assert float(jax.grad(f)(x)) == 6.0

@@ -13,7 +13,7 @@ from flax import nnx
 
 from darswin_jax import models
 from darswin_jax.models import darswin_unet as du
-from darswin_jax.models import swin
+from darswin_jax.models import ops, swin
 from darswin_jax.models.config import stage_geometry
 from darswin_jax.models.layers import BatchNorm
 
@@ -256,7 +256,7 @@ def test_stage_scan_gradients_match_plain_autodiff(stage):
 
 
 def test_batchnorm_relu_softmax_vjps_equal_autodiff():
-    from darswin_jax.models.layers import batch_norm_train, relu, softmax
+    from darswin_jax.models.ops import batch_norm_train, relu, softmax
 
     keys = iter(jax.random.split(jax.random.key(1), 8))
     x = jax.random.normal(next(keys), (2, 6, 5, 12)) * 3 + 0.5
@@ -287,7 +287,7 @@ def test_batchnorm_relu_softmax_vjps_equal_autodiff():
 
 
 def test_fused_linear_layernorm_mlp_gradients_equal_autodiff():
-    from darswin_jax.models.layers import linear, ln_linear, ln_mlp
+    from darswin_jax.models.ops import linear, ln_linear, ln_mlp
 
     keys = iter(jax.random.split(jax.random.key(0), 16))
     x = jax.random.normal(next(keys), (3, 5, 24)) * 2 + 1
@@ -337,8 +337,8 @@ def test_conv3x3_custom_gradient_equals_autodiff():
     x = jax.random.normal(jax.random.key(0), (2, 16, 16, 8))
     w = jax.random.normal(jax.random.key(1), (3, 3, 8, 8)) * 0.2
     f = lambda conv: lambda x, w: jnp.sum(jnp.sin(conv(x, w)))  # noqa: E731
-    ours = jax.grad(f(du._conv3x3_nobias), argnums=(0, 1))(x, w)
-    plain = jax.grad(f(du._conv3x3_plain), argnums=(0, 1))(x, w)
+    ours = jax.grad(f(ops.conv3x3_nobias), argnums=(0, 1))(x, w)
+    plain = jax.grad(f(ops._conv3x3_plain), argnums=(0, 1))(x, w)
     for a, b in zip(ours, plain, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
@@ -484,7 +484,7 @@ def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
 
 
 def test_layer_norm_and_gelu_gradients_equal_autodiff():
-    from darswin_jax.models.layers import gelu, layer_norm
+    from darswin_jax.models.ops import gelu, layer_norm
 
     x = jax.random.normal(jax.random.key(0), (3, 5, 24)) * 2 + 1
     s = 1 + 0.1 * jax.random.normal(jax.random.key(1), (24,))
@@ -507,10 +507,11 @@ def test_layer_norm_and_gelu_gradients_equal_autodiff():
 
 
 def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
-    """swin.scan_blocks (its own residual and gradient buffers) against autodiff of the same lax.scan: values and
+    """ops.scan_blocks (its own residual and gradient buffers) against autodiff of the same lax.scan: values and
     gradients of the input and every stacked parameter, with per-block keys, rates and parities as aux inputs and
     a custom-VJP layer whose residual is the block's own kernel (re-sliced in the backward, not stacked)."""
-    from darswin_jax.models.layers import drop_path, linear, ln_mlp
+    from darswin_jax.models.layers import drop_path
+    from darswin_jax.models.ops import linear, ln_mlp, scan_blocks
 
     depth, d = 5, 16
     keys = jax.random.split(jax.random.key(0), 8)
@@ -534,7 +535,7 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
         return x + ln_mlp(x, p["s"], p["b"], p["w1"], zeros, p["w2"], p["b"] * 2, 1e-5)
 
     def ours(x, params):
-        return jnp.sum(swin.scan_blocks(block, x, params, aux) * w)
+        return jnp.sum(scan_blocks(block, x, params, aux) * w)
 
     def reference(x, params):
         return jnp.sum(jax.lax.scan(lambda c, xs: (block(c, *xs), None), x, (params, aux))[0] * w)
@@ -545,7 +546,7 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
     assert float(jnp.max(jnp.abs(g1[1]["w"]))) > 0
     # Without differentiation it is the plain scan, and under jax.vmap it maps like any function.
-    np.testing.assert_allclose(swin.scan_blocks(block, x, params, aux), jax.lax.scan(
+    np.testing.assert_allclose(scan_blocks(block, x, params, aux), jax.lax.scan(
         lambda c, xs: (block(c, *xs), None), x, (params, aux))[0], rtol=1e-6, atol=1e-6)  # fmt: skip
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -20,23 +19,10 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax import knn, lens, sampling
-from darswin_jax.autodiff import hand_vjp, plain_autodiff
+from darswin_jax.autodiff import plain_autodiff
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.layers import (
-    BatchNorm,
-    Dense,
-    LayerNorm,
-    colsum,
-    conv_uniform,
-    gelu,
-    kaiming_normal,
-    layer_norm,
-    ln_input_grad,
-    ln_stats,
-    relu,
-    trunc_normal,
-    zeros_after,
-)
+from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal, trunc_normal
+from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, gelu, relu
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
 __all__ = [
@@ -192,64 +178,6 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
 _CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: ~6 MB per array at C = 96
 
 
-def _chunk_rows(first, wm, m_bias, row_mid, tile_group):
-    """The chunk's second-conv outputs before the LayerNorm: (tiles, tile, C), and the rows they came from."""
-    x = first.at[row_mid].get(mode="promise_in_bounds")
-    return x, jnp.einsum("ntc,ncd->ntd", x, wm[tile_group]) + m_bias
-
-
-@partial(jax.custom_vjp, nondiff_argnums=(8, 9, 10))
-def _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps):
-    """Σ over the rows r of pixel p of LayerNorm(first[row_mid[r]] @ wm[group(r)] + m_bias) / k → (num_pixels, C).
-
-    first (N, C) the first conv's outputs; wm (groups, C, C) the second conv's kernel per position; row_mid,
-    row_pixel (chunks, tiles, tile) int32 and tile_group (chunks, tiles): each row's first-conv row and output
-    pixel (num_pixels for padding) and each tile's kernel position. One chunk of tiles at a time, forward and
-    backward: the backward recomputes a chunk's rows from `first` instead of saving them, so the residuals are
-    only the inputs (the published model's 39 MB-per-image expansion tensor, and even the ~7 MB per image of
-    gathered rows, never exist whole).
-    """
-    c = first.shape[-1]
-
-    def chunk(i, out):
-        _, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
-        return out.at[row_pixel[i]].add(layer_norm(y, scale, bias, eps) * (1.0 / k), mode="drop")
-
-    return jax.lax.fori_loop(0, row_mid.shape[0], chunk, jnp.zeros((num_pixels, c), first.dtype))
-
-
-def _expand_norm_mean_fwd(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps):
-    out = _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps)
-    return out, (first, wm, m_bias, scale, row_mid, tile_group, row_pixel)
-
-
-def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
-    first, wm, m_bias, scale, row_mid, tile_group, row_pixel = res
-    c = wm.shape[-1]
-
-    def chunk(i, acc):
-        d_first, d_wm, d_mb, d_scale, d_bias = acc
-        x, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
-        normed, _, rstd = ln_stats(y, eps)
-        g_rows = g.at[row_pixel[i]].get(mode="fill", fill_value=0) * (1.0 / k)
-        dy, ds, db = ln_input_grad(g_rows, normed, rstd, scale)
-        d_wm = d_wm.at[tile_group[i]].add(jnp.einsum("ntc,ntd->ncd", x, dy))
-        dx = jnp.einsum("ntd,ncd->ntc", dy, wm[tile_group[i]])
-        d_first = d_first.at[row_mid[i]].add(dx, mode="promise_in_bounds")
-        return d_first, d_wm, d_mb + colsum(dy), d_scale + ds, d_bias + db
-
-    init = (
-        zeros_after(g, first.shape, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
-        jnp.zeros((c,), g.dtype), jnp.zeros((c,), g.dtype),
-    )  # fmt: skip
-    d_first, d_wm, d_mb, d_scale, d_bias = jax.lax.fori_loop(0, row_mid.shape[0], chunk, init)
-    return d_first, d_wm, d_mb, d_scale, d_bias, None, None, None
-
-
-_expand_norm_mean.defvjp(_expand_norm_mean_fwd, _expand_norm_mean_bwd)
-_expand_norm_mean = hand_vjp(_expand_norm_mean)
-
-
 class FinalExpansion(nnx.Module):
     """Two transposed convs kernel = stride = patch_kernel (tokens → polar samples), then LayerNorm, then the k-NN.
 
@@ -289,7 +217,7 @@ class FinalExpansion(nnx.Module):
         then for each gathered (pixel, neighbour) pair its second-conv output from the right one of them. The pairs
         are grouped by the second conv's kernel position (kh·kw groups, each padded to whole tiles), one matmul per
         tile: few, large tiles (XLA:CPU runs a batch of small matmuls far below its matmul rate). The second step,
-        LayerNorm and k-NN mean run in chunks of tiles (`_expand_norm_mean`), so neither pass holds the
+        LayerNorm and k-NN mean run in chunks of tiles (`expand_norm_mean`), so neither pass holds the
         (pairs, C) arrays whole.
         """
         cfg = self.config
@@ -331,7 +259,7 @@ class FinalExpansion(nnx.Module):
 
         wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, groups * c)  # [C, (a, b, C)]
         first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * groups, c) + self.n_bias[...]
-        out = _expand_norm_mean(
+        out = expand_norm_mean(
             first, self.m_kernel[...].reshape(groups, c, c), self.m_bias[...], self.norm.scale[...],
             self.norm.bias[...], row_mid.reshape(num_chunks, per_chunk, tile),
             tile_group.reshape(num_chunks, per_chunk), row_pixel.reshape(num_chunks, per_chunk, tile),
@@ -343,44 +271,8 @@ class FinalExpansion(nnx.Module):
         return self.fused(tokens, table) if self.config.fused_expansion else self.full(tokens, table)
 
 
-def _conv3x3_plain(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-
-@jax.custom_vjp
-def _conv3x3_nobias(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """3x3 conv, padding 1, NHWC/HWIO. Its VJP avoids XLA:CPU's slow kernel-gradient convolution."""
-    return _conv3x3_plain(x, kernel)
-
-
-def _conv3x3_fwd(x, kernel):
-    return _conv3x3_plain(x, kernel), (x, kernel)
-
-
-def _conv3x3_bwd(res, g):
-    x, kernel = res
-    # Input gradient: the same conv with the kernel flipped and in/out swapped (a fast forward conv).
-    dx = _conv3x3_plain(g, jnp.flip(kernel, (0, 1)).swapaxes(2, 3))
-    # Kernel gradient: one (Cin × N) @ (N × Cout) matmul per tap, one tap at a time (a loop keeps a single shifted
-    # copy of the input alive instead of nine).
-    b, h, w, cin = x.shape
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    g2 = g.reshape(-1, g.shape[-1])
-
-    def tap(t, dk):
-        shifted = jax.lax.dynamic_slice(xp, (0, t // 3, t % 3, 0), (b, h, w, cin)).reshape(-1, cin)
-        return dk.at[t].set(jax.lax.dot_general(shifted, g2, (((0,), (0,)), ((), ()))))
-
-    dk = jax.lax.fori_loop(0, 9, tap, jnp.zeros((9, cin, g.shape[-1]), g.dtype))
-    return dx, dk.reshape(kernel.shape)
-
-
-_conv3x3_nobias.defvjp(_conv3x3_fwd, _conv3x3_bwd)
-_conv3x3_nobias = hand_vjp(_conv3x3_nobias)
-
-
 def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
-    return _conv3x3_nobias(x, kernel) + bias
+    return conv3x3_nobias(x, kernel) + bias
 
 
 class ResidualHead(nnx.Module):

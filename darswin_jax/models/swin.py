@@ -24,18 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from darswin_jax.autodiff import use_plain_autodiff
 from darswin_jax.models.config import StageGeometry
-from darswin_jax.models.layers import (
-    drop_path,
-    layer_norm,
-    linear,
-    ln_linear,
-    ln_mlp,
-    softmax,
-    trunc_normal,
-    zeros_after,
-)
+from darswin_jax.models.layers import drop_path, trunc_normal
+from darswin_jax.models.ops import layer_norm, linear, ln_linear, ln_mlp, scan_blocks, softmax
 
 __all__ = [
     "PatchExpanding",
@@ -43,7 +34,6 @@ __all__ = [
     "SwinStage",
     "executed_shift",
     "relative_bias_tables",
-    "scan_blocks",
     "shift_window_mask",
 ]
 
@@ -302,79 +292,6 @@ class SwinStage(nnx.Module):
             x, _ = jax.lax.scan(jax.checkpoint(body), x, (params, shifted, rates, keys))
             return x
         return scan_blocks(lambda x, p, a: body(x, (p, *a))[0], x, params, (shifted, rates, keys))
-
-
-def scan_blocks(block, x: jax.Array, params, aux):
-    """x ← block(x, params[i], aux[i]) for i = 0 … depth − 1 (pytrees stacked on a leading axis): `lax.scan`'s result.
-
-    Differentiable in x and params (aux: per-block inputs without gradients, e.g. the shift parity, the drop-path
-    rate and key). Its VJP keeps what autodiff of the scan keeps, each block's `jax.vjp` residuals, minus the ones
-    that are the block's own parameters (re-sliced from `params` in the backward), but it allocates the stacked
-    residual and gradient buffers itself, from zeros that depend on the stage's input (forward) and output
-    cotangent (backward). Autodiff of `lax.scan` creates them from constant zeros, which XLA:CPU's scheduler
-    materialises early and shares between equal-shaped stages through copies: in the paper model's training step
-    ~0.3-0.45 GB of such buffers were live at the step's peak, before their loops ran.
-    """
-    if use_plain_autodiff():
-        return jax.lax.scan(lambda c, xs: (block(c, *xs), None), x, (params, aux))[0]
-    depth = jax.tree.leaves(params)[0].shape[0]
-    layout = {}  # set while tracing the forward: the residual pytree's structure and where each leaf comes from
-
-    def residuals(x, p, a):
-        y, pullback = jax.vjp(lambda x, p: block(x, p, a), x, p)
-        leaves, treedef = jax.tree.flatten(pullback)
-        inputs = jax.tree.leaves(p)
-        sources = []  # per leaf: index of the parameter it is, None (stacked per block) or a constant
-        for leaf in leaves:
-            index = next((j for j, q in enumerate(inputs) if leaf is q), None)
-            if index is None and not isinstance(leaf, jax.core.Tracer):
-                index = ("constant", leaf)
-            sources.append(index)
-        saved = [leaf for leaf, s in zip(leaves, sources, strict=True) if s is None]
-        return y, saved, treedef, sources
-
-    def at(tree, i):
-        return jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), tree)
-
-    def put(stacks, values, i):
-        return jax.tree.map(lambda s, v: jax.lax.dynamic_update_index_in_dim(s, v, i, 0), stacks, values)
-
-    @jax.custom_vjp
-    def scanned(x, params, aux):
-        return jax.lax.scan(lambda c, xs: (block(c, *xs), None), x, (params, aux))[0]
-
-    def fwd(x, params, aux):
-        shapes = jax.eval_shape(lambda x, p, a: residuals(x, p, a)[1], x, at(params, 0), at(aux, 0))
-        buffers = [zeros_after(x, (depth, *s.shape), s.dtype) for s in shapes]
-
-        def body(i, carry):
-            x, buffers = carry
-            y, saved, treedef, sources = residuals(x, at(params, i), at(aux, i))
-            layout.update(treedef=treedef, sources=sources)
-            return y, put(buffers, saved, i)
-
-        y, buffers = jax.lax.fori_loop(0, depth, body, (x, buffers))
-        return y, (buffers, params, aux)
-
-    def bwd(res, ct):
-        buffers, params, aux = res
-        treedef, sources = layout["treedef"], layout["sources"]
-        grads = jax.tree.map(lambda a: zeros_after(ct, a.shape, a.dtype), params)
-
-        def body(j, carry):
-            ct, grads = carry
-            i = depth - 1 - j
-            p = at(params, i)
-            inputs, stored = jax.tree.leaves(p), iter(at(buffers, i))
-            leaves = [next(stored) if s is None else s[1] if isinstance(s, tuple) else inputs[s] for s in sources]
-            dx, dp = jax.tree.unflatten(treedef, leaves)(ct)
-            return dx, put(grads, dp, i)
-
-        ct, grads = jax.lax.fori_loop(0, depth, body, (ct, grads))
-        return ct, grads, None
-
-    scanned.defvjp(fwd, bwd)
-    return scanned(x, params, aux)
 
 
 def _select_roll(x: jax.Array, grid, shift, sign: int, shifted) -> jax.Array:
