@@ -10,8 +10,7 @@ returned to the OS after initialisation and compilation, the optimiser state cre
 peak_rss_forward_mb / peak_rss_compile_mb: the peak so far after the forward timings / after compiling the
 train step; compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
 same calls (all threads), a figure less disturbed by other jobs on a shared machine.
-Reference: the published PyTorch code on the same 2 cores: forward B=1 213 ms, B=8 930 ms, training step B=8
-3.25 s, peak RSS 4.0 GB.
+Reference: the published PyTorch code's figures on the same 2 cores are in docs/model.md ("Speed and memory").
 """
 
 from __future__ import annotations

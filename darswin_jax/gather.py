@@ -8,22 +8,12 @@ normalised coordinates u in [-1, 1] to pixels with ``(u + 1) / 2 * (size - 1)``.
 
 The functions handle one image; batch them with ``jax.vmap``.
 
-Speed notes (XLA:CPU, jax 0.10): the four taps are four separate gathers of whole C-channel rows of a
-(H*W, C) view on clipped indices, weighted by a validity mask and added. Written as one gather of the 4
-taps followed by a reduction over the tap axis, XLA:CPU routes the reduction to a YNNPACK fusion that is
-10-50x slower (jax issue 37465; docs/performance.md#slow-reduce-fusion). XLA:CPU then emits one loop that
-computes the indices and weights of 8 samples at a time in SIMD registers and fetches the 4 x C tap values
-with scalar loads. Coordinates passed as one (..., 2) array made XLA:CPU write them to memory in a loop of their
-own and read them back; `bilinear_rc` takes row and column separately, so a caller that computes them
-(`sampling.sample_polar`) gets one loop: 8 x 102,400 samples x 3 channels with their polar grid in 2.4-2.9 ms
-on the 2-core CI machine (3.5-4.0 ms before), of which ~1.3 ms is the index and weight arithmetic alone.
-Variants measured no faster: a zero-padded image without validity masks (also re-measured with the fused
-coordinates), one gather of a precomputed 2 x 2 x C neighbourhood, 2 x 2 window slices, horizontal pairs packed
-as complex64, channel-planar gathers, the polar grid's 90° symmetry with rotated images, precomputed indices.
-The loop's machine code shows why: per 8 samples, 96 scalar loads each merged into a vector by an insert, ~115
-shuffle-port operations, ~14 cycles a sample; XLA:CPU does not emit hardware gathers for it. `sample_polar` can
-therefore run an opt-in compiled kernel on CPU (`darswin_jax.native`: AVX-512 / AVX2 gathers, ~2x faster); this
-module is the default: the portable, fusable, shardable implementation and the kernel's reference.
+Form: the four taps are four separate gathers of whole C-channel rows of a (H*W, C) view on clipped indices,
+weighted by a validity mask and added, because one gather of the 4 taps followed by a reduction over the tap axis
+hits a slow XLA:CPU fusion (docs/performance.md#slow-reduce-fusion). `bilinear_rc` takes row and column
+separately so that a caller computing them (`sampling.sample_polar`) gets one fused loop. The variants tried and
+the timings are in docs/performance.md#bilinear-gather. This module is the default: the portable, fusable,
+shardable implementation and the reference of the opt-in compiled kernel (`darswin_jax.native`).
 """
 
 from __future__ import annotations

@@ -6,12 +6,10 @@ environment for ``impl="auto"``. Nothing here is built or loaded before one of t
 The kernel is C++ (``darswin_jax/csrc/polar_bilinear.cc``) for XLA's FFI, compiled once per machine with the host's
 C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++``) at ``-O3 -march=native`` into ``$DARSWIN_CACHE/native``
 (default ``~/.cache/darswin_jax/native``), the file named by a hash of the source, the jaxlib version and the CPU.
-It is used only where it compiles with AVX-512 or AVX2: its portable C++ path is slower than the XLA gather (4.6
-against 2.5 ms below). Why it exists: XLA:CPU fetches every gathered value with a scalar load and a vector insert,
-which bounds its loop at ~2.3 ms for 8 images x 102,400 samples x 3 channels on the 2-core CI machine (an AVX-512
-Intel Xeon); with hardware gathers the kernel takes 1.2-1.7 ms there, its AVX2 variant ~2.0 ms
-(``benchmarks/bench_geometry.py`` times it against the XLA gather). Only that Intel CPU has been measured; where
-gathers are slow (some AMD CPUs before Zen 4), compare the two with the benchmark before opting in.
+It is used only where it compiles with AVX-512 or AVX2 (its portable C++ path is slower than the XLA gather). Why
+it exists: XLA:CPU fetches every gathered value with a scalar load and a vector insert, the kernel with hardware
+gathers (figures, and the one CPU they were measured on, in docs/performance.md#compiled-cpu-kernel; where gathers
+are slow, compare the two with ``benchmarks/bench_geometry.py`` before opting in).
 
 Control: ``DARSWIN_NATIVE`` unset, ``0`` or ``off`` (the default): ``impl="auto"`` is the XLA gather and never
 touches the kernel; ``1`` or ``on``: ``impl="auto"`` uses the kernel on a single-CPU-device process and raises if it

@@ -146,7 +146,7 @@ class DarSwinEncoder(nnx.Module):
         """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens ξ."""
         opts = self.config.grid_options()
         # The XLA gather (not the CPU kernel of `darswin_jax.native`): it fuses into the step and shards with the
-        # batch; the kernel would save ~1 ms of a forward that takes hundreds.
+        # batch, and the kernel's gain is small beside the forward.
         return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
 
     def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
@@ -244,8 +244,9 @@ class FinalExpansion(nnx.Module):
         mid = token * groups + (sub_i // kh) * kw + sub_k // kw  # row of the first conv's output
         group = (sub_i % kh) * kw + sub_k % kw
 
-        # Group the pairs by the second conv's position, in pair order within a group (a running count per group:
-        # a sort of the 10-valued group ids took 23-31 ms at B = 8, this 4 ms); each group is padded to whole tiles.
+        # Group the pairs by the second conv's position, in pair order within a group (a running count per group,
+        # cheaper than a sort of the 10-valued ids: docs/performance.md#final-expansion); each group is padded to
+        # whole tiles.
         counts = jnp.cumsum((group[:, None] == jnp.arange(groups, dtype=group.dtype)).astype(jnp.int32), axis=0)
         rank = jnp.take_along_axis(counts, group[:, None], axis=1)[:, 0] - 1  # the pair's place in its group
         group_tiles = (counts[-1] + tile - 1) // tile
