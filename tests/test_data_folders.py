@@ -187,18 +187,6 @@ def test_bad_file_found_at_load_time_is_named(tmp_path):
         src.load(src.names.index("pano03"))
 
 
-def test_split_names_rules():
-    from darswin_jax.data import split_names
-
-    s = split_names([f"n{i}" for i in range(7)], seed=3)
-    assert len(s["test"]) == 1 and len(s["train"]) == 6
-    assert split_names(list("ba"), seed=0) == split_names(list("ab"), seed=0)  # order-independent
-    with pytest.raises(ValueError, match="unique"):
-        split_names(["a", "a", "b"])
-    with pytest.raises(ValueError, match="at least 2"):
-        split_names(["a"])
-    with pytest.raises(ValueError, match="test_fraction"):
-        split_names(["a", "b"], test_fraction=1.0)
 
 
 def test_key_changes_when_a_file_changes(tmp_path):

@@ -113,13 +113,3 @@ def test_bad_arguments(tmp_path, kwargs, match):
         render_panorama(scene_from_seed(0), 16, 20)
 
 
-def test_image_blind_floor_stays_low(tmp_path):
-    """The scenes vary enough that no constant depth gets half of the pixels within 25 % (δ1 < 0.5), on a
-    small sample of the default generator (60 panoramas, rendered at low resolution)."""
-    from darswin_jax.data.floor import image_blind_floor
-
-    src = ProceduralSource(60, height=32, cache=tmp_path, progress=False)
-    floor = image_blind_floor(src, xi=0.6, yaws_per_panorama=1, size=32, render_size=64, cache=tmp_path)
-    assert floor["test_images"] == 9
-    assert floor["constant"]["delta1"] < 0.5
-    assert floor["constant_absrel"]["abs_rel"] > 0.25

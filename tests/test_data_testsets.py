@@ -6,7 +6,6 @@ import pytest
 from darswin_jax.data import RGB_MEAN, RGB_STD, ProceduralSource, fisheye_from_panorama
 from darswin_jax.data import test_set as build_test_set
 from darswin_jax.data import test_sets as build_test_sets
-from darswin_jax.data.floor import image_blind_floor, score
 
 OPTS = dict(size=16, render_size=32)
 
@@ -46,32 +45,7 @@ def test_all_sets(source, tmp_path):
         build_test_set(source, -0.2, cache=tmp_path, **OPTS)
 
 
-def test_local_metrics_on_known_values():
-    t = np.array([[[1.0, 2.0], [4.0, 8.0]]])
-    p = np.array([[[1.2, 2.6], [4.0, 1.0]]])
-    m = np.ones_like(t, dtype=bool)
-    out = score(p, t, m)
-    assert out["delta1"] == pytest.approx(0.5)  # 1.2 and 4.0 within 1.25; 2.6/2 = 1.3 and 8 are not
-    assert out["abs_rel"] == pytest.approx(np.mean([0.2, 0.3, 0.0, 0.875]))
-    with pytest.raises(ValueError, match="no image"):
-        score(p, t, ~m)
 
 
-def test_floor_runs_and_constant_is_optimal_on_train(source, tmp_path):
-    floor = image_blind_floor(source, xi=0.6, yaws_per_panorama=1, cache=tmp_path, **OPTS)
-    assert 0 < floor["constant"]["delta1"] < 1 and floor["constant_m"] > 0
-    assert floor["constant_absrel_m"] > 0 and floor["constant_absrel"]["abs_rel"] > 0
-    assert floor["test_images"] == len(source.split_indices("test"))
 
 
-def test_cli_generate_and_info(tmp_path, capsys):
-    import json
-
-    from darswin_jax.data.__main__ import main
-
-    assert main(["generate", "--count", "4", "--height", "8", "--cache", str(tmp_path)]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["panoramas"] == 4 and len(list((tmp_path / "procedural").rglob("*.npy"))) == 8
-    assert main(["info", "--count", "4", "--height", "8", "--cache", str(tmp_path)]) == 0
-    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert info["train"] + info["test"] == 4

@@ -68,15 +68,3 @@ def test_unknown_total():
     assert buf.getvalue().splitlines()[-1].startswith("checking") and "3/?" in buf.getvalue()
 
 
-def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
-    from darswin_jax.train.loop import _postfix
-
-    bar, buf = _bar(400, desc="train", unit="step", initial=100, plain_interval_s=0.0)
-    record = {"step": 110, "loss": 0.3104, "lr": 0.0098, "images_per_s": 41.37, "val_delta1": 0.4447}
-    bar.set_postfix(**_postfix(record, record["loss"], record["lr"]))
-    bar.update(10)
-    bar.close()
-    line = buf.getvalue().splitlines()[-1]
-    assert line.startswith("train") and "110/400" in line and " < " in line and "step/s" in line
-    for shown in ("loss=0.3104", "lr=9.80e-03", "img/s=41.4", "val_d1=0.445"):
-        assert shown in line, line

@@ -1,5 +1,6 @@
-"""Data parallelism: 4 simulated CPU devices give the same losses and parameters as 1 device; several processes
-together train on the single-process run's batches.
+"""The training loop (darswin_jax.train.loop). Data parallelism: 4 simulated CPU devices give the same losses and
+parameters as 1 device; several processes together train on the single-process run's batches. The training bar's
+postfix.
 
 The device test runs in a subprocess: the device count must be fixed before JAX starts, and must not change the
 other tests'.
@@ -125,3 +126,24 @@ def test_processes_shards_together_are_the_single_process_batches(tmp_path, monk
             np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), whole[key], err_msg=key)
     # Not the same batch twice: the two processes' shards differ.
     assert not np.array_equal(shards[0][1][0]["xi"], shards[1][1][0]["xi"])
+
+
+def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
+    import io
+
+    from rich.console import Console
+
+    from darswin_jax._progress import Progress
+    from darswin_jax.train.loop import _postfix
+
+    buf = io.StringIO()
+    bar = Progress(400, console=Console(file=buf, width=100, force_terminal=False, color_system=None), desc="train",
+                   unit="step", initial=100, plain_interval_s=0.0)  # fmt: skip
+    record = {"step": 110, "loss": 0.3104, "lr": 0.0098, "images_per_s": 41.37, "val_delta1": 0.4447}
+    bar.set_postfix(**_postfix(record, record["loss"], record["lr"]))
+    bar.update(10)
+    bar.close()
+    line = buf.getvalue().splitlines()[-1]
+    assert line.startswith("train") and "110/400" in line and " < " in line and "step/s" in line
+    for shown in ("loss=0.3104", "lr=9.80e-03", "img/s=41.4", "val_d1=0.445"):
+        assert shown in line, line
