@@ -1,9 +1,8 @@
 """Hand freed heap memory back to the operating system after XLA compiles a large program.
 
-Compiling the paper model's training step allocates ~0.9 GB of small LLVM/XLA objects. glibc keeps the freed heap
-in the process, so without this the step's working set would be added on top of it: measured here, peak RSS of the
-benchmark 3.6 GB without, 2.7 GB with trimming, 2.4-2.5 GB with the caches of the eager initialisation cleared too
-(see benchmarks/bench_model.py). Elsewhere (non-glibc platforms) the trim is a no-op.
+glibc keeps freed heap in the process, so a large compilation's working set would stay on top of the next one
+(figures: docs/performance.md#memory-release). Elsewhere (non-glibc platforms) the trim is a no-op. Process-wide:
+`Predictor` / `Trainer` call it only with `release_memory`.
 """
 
 from __future__ import annotations
@@ -31,10 +30,9 @@ def _malloc_trim():
 def release_unused_memory(*, clear_jax_caches: bool = False) -> bool:
     """Return free heap pages to the OS (glibc `malloc_trim(0)`); True when memory was released.
 
-    clear_jax_caches=True first drops JAX's compiled-function caches (`jax.clear_caches()`): eager
-    initialisation of the paper model compiles hundreds of small programs (one per initialiser shape), ~0.25 GB
-    measured here. Everything compiled so far recompiles on its next call, so do it once, before compiling the
-    training step.
+    clear_jax_caches=True first drops JAX's compiled-function caches (`jax.clear_caches()`), e.g. the small
+    programs of an eager initialisation. Everything compiled so far recompiles on its next call, so do it once,
+    before compiling the training step.
     """
     if clear_jax_caches:
         import gc

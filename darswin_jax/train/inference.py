@@ -26,6 +26,8 @@ from darswin_jax.models.io import knn_tables
 __all__ = ["BATCH_KEYS", "ModelSpec", "Predictor", "data_mesh", "evaluate_batches", "forward"]
 
 BATCH_KEYS = ("image", "depth", "mask", "xi")
+# `release_memory=None` releases memory for models at least this large (docs/performance.md#memory-release).
+RELEASE_MEMORY_MIN_BYTES = 64 * 2**20
 
 
 def data_mesh(devices: list[jax.Device] | None = None) -> jax.sharding.Mesh:
@@ -65,6 +67,11 @@ class Predictor:
 
     `rest` is every non-parameter variable (BatchNorm statistics, the dropout RNG key and count). `predict` runs
     eval mode in chunks of `predict_batch` (rounded up to a multiple of the device count).
+
+    release_memory: whether to hand freed heap back to the OS (`malloc_trim`) and drop JAX's compiled-function
+    caches after building the state (and, in a `Trainer`, after compiling and after creating the optimiser state).
+    Both are process-wide. None (default): only for a model whose parameters take >= 64 MiB, where they were
+    measured to cut the peak memory (docs/performance.md#memory-release); True / False: always / never.
     """
 
     def __init__(
@@ -75,6 +82,7 @@ class Predictor:
         *,
         mesh: jax.sharding.Mesh | None = None,
         predict_batch: int = 8,
+        release_memory: bool | None = None,
     ):
         mesh = mesh if mesh is not None else data_mesh()
         self.mesh = mesh
@@ -88,11 +96,11 @@ class Predictor:
         n = mesh.devices.size
         self.predict_batch = -(-predict_batch // n) * n  # a multiple of the device count
         self.params, self.rest = jax.device_put((params, rest), self.replicated)
-        # The eager initialisation's temporaries; for a large model also its hundreds of cached small programs
-        # (~0.25 GB for the paper config). Not for small ones: clearing JAX's caches makes everything compiled
-        # so far in the process (e.g. an earlier Trainer's step in tests) compile again.
-        param_bytes = sum(x.nbytes for x in jax.tree.leaves(self.params))
-        release_unused_memory(clear_jax_caches=param_bytes >= 64 * 2**20)
+        if release_memory is None:
+            release_memory = sum(x.nbytes for x in jax.tree.leaves(self.params)) >= RELEASE_MEMORY_MIN_BYTES
+        self.release_memory = bool(release_memory)
+        if self.release_memory:  # the eager initialisation's temporaries and its cached small programs
+            release_unused_memory(clear_jax_caches=True)
 
     def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
         """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""

@@ -82,6 +82,7 @@ class Trainer(Predictor):
     The state lives replicated on the mesh; `step(batch)` advances it by one step of `make_optimizer(max_steps,
     base_lr=..., optimizer=..., warmup_steps=..., weight_decay=...)` and returns the loss (a device scalar).
     with_optimizer=False builds a Trainer without optimiser state (a `Predictor` is the plain way to predict).
+    release_memory: see `Predictor`.
     """
 
     def __init__(
@@ -98,8 +99,11 @@ class Trainer(Predictor):
         mesh: jax.sharding.Mesh | None = None,
         predict_batch: int = 8,
         with_optimizer: bool = True,
+        release_memory: bool | None = None,
     ):
-        super().__init__(model, model_name, model_config, mesh=mesh, predict_batch=predict_batch)
+        super().__init__(
+            model, model_name, model_config, mesh=mesh, predict_batch=predict_batch, release_memory=release_memory
+        )
         self.spec = StepSpec(
             self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay)
         )
@@ -116,7 +120,8 @@ class Trainer(Predictor):
         self._require_optimizer()
         if self._opt is None:
             self._opt = jax.device_put(self.spec.optimizer().init(self.params), self.replicated)
-            release_unused_memory()  # the initialiser's temporaries
+            if self.release_memory:
+                release_unused_memory()  # the initialiser's temporaries
         return self._opt
 
     @opt_state.setter
@@ -136,9 +141,10 @@ class Trainer(Predictor):
 
     def _compile_step(self, batch: dict[str, jax.Array]):
         """Compile the training step for this batch's shapes (ahead of time, against the optimiser state's shapes
-        when it does not exist yet), then give the compiler's freed heap back to the OS."""
+        when it does not exist yet), then give the compiler's freed heap back to the OS (with release_memory)."""
         compiled = _train_step.lower(self.params, self.rest, self._opt_or_shapes(), batch, spec=self.spec).compile()
-        release_unused_memory()
+        if self.release_memory:
+            release_unused_memory()
         return compiled
 
     def step(self, batch: dict[str, np.ndarray]) -> jax.Array:

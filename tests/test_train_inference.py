@@ -1,0 +1,41 @@
+"""The compiled eval-mode forward (darswin_jax.train.inference): the process-wide memory release is opt-in by size."""
+
+import numpy as np
+import pytest
+
+from darswin_jax.train import inference, loop
+from darswin_jax.train.run import build_model
+
+OVERRIDES = {"depths": (2, 2), "num_heads": (1, 1)}
+
+
+@pytest.mark.parametrize("release_memory,expected", [(None, False), (False, False), (True, True)])
+def test_release_memory_only_when_asked_or_large(monkeypatch, release_memory, expected):
+    calls = []
+    monkeypatch.setattr(inference, "release_unused_memory", lambda **kw: calls.append(kw))
+    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
+    p = inference.Predictor(model, "darswin-unet", config, release_memory=release_memory)
+    assert p.release_memory is expected  # the tiny model is far below RELEASE_MEMORY_MIN_BYTES
+    assert calls == ([{"clear_jax_caches": True}] if expected else [])
+
+
+def test_trainer_passes_release_memory_to_its_compile_and_optimiser_state(monkeypatch):
+    calls = []
+    monkeypatch.setattr(inference, "release_unused_memory", lambda **kw: calls.append(("init", kw)))
+    monkeypatch.setattr(loop, "release_unused_memory", lambda **kw: calls.append(("loop", kw)))
+    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
+    t = loop.Trainer(model, "darswin-unet", config, release_memory=False)
+    rng = np.random.default_rng(0)
+    s = config.image_size
+    batch = {
+        "image": rng.normal(size=(2, s, s, 3)).astype(np.float32),
+        "depth": rng.uniform(1, 8, size=(2, s, s)).astype(np.float32),
+        "mask": np.ones((2, s, s), bool),
+        "xi": np.array([0.2, 0.7], np.float32),
+    }
+    assert np.isfinite(float(t.step(batch)))
+    assert calls == []
+    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)  # the first Trainer donated its arrays
+    t2 = loop.Trainer(model, "darswin-unet", config, release_memory=True)
+    t2.step(batch)
+    assert [where for where, _ in calls] == ["init", "loop", "loop"]  # after init, after compiling, after the state
