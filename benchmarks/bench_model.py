@@ -24,7 +24,9 @@ import statistics
 import sys
 import time
 
-_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"  # docs/performance.md#slow-reduce-fusion
+# Kept only so that the paper-config figures of docs/model.md stay comparable: they were measured with the flag,
+# and the paper config has not been timed without it (docs/performance.md#slow-reduce-fusion).
+_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
 if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))

@@ -1,15 +1,10 @@
-"""Test set-up shared by all modules: the package on the path, XLA:CPU flags, golden data location."""
+"""Test set-up shared by all modules: the package on the path, golden data location."""
 
-import os
 import pathlib
 import sys
 
-# A small-axis reduction fused after a gather is 10-50x slow on XLA:CPU (jax issue 37465);
-# see docs/performance.md#slow-reduce-fusion.
-_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
-if _FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
-
+# No XLA flags: the tests run as a user's process does (docs/performance.md#slow-reduce-fusion: the YNN reduce-fusion
+# flag makes no measured difference to the package).
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
