@@ -19,9 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir as _cache_dir
 from darswin_jax.data.fisheye import fisheye_rays, panorama_rays
+from darswin_jax.data.split import indices_of_split, split_names
 
 __all__ = [
     "GENERATOR_VERSION",
@@ -384,7 +386,7 @@ def render_panorama(
 
 
 def render_fisheye(
-    scene: Scene, xi: float, *, fov_deg: float = 175.0, size: int = 64, yaw_deg: float = 0.0
+    scene: Scene, xi: float, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64, yaw_deg: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast the scene directly through the unified lens: RGB (S, S, 3) float32, depth (S, S), inside mask.
 
@@ -415,8 +417,6 @@ class ProceduralSource:
         test_fraction: float = 0.15,
         progress: bool = True,
     ):
-        from darswin_jax.data.sources import split_names
-
         if not isinstance(count, (int, np.integer)) or count < 2:
             raise ValueError(f"count must be an integer >= 2 (a train and a test panorama), got {count!r}")
         if not isinstance(height, (int, np.integer)) or height < 4:
@@ -471,8 +471,6 @@ class ProceduralSource:
 
     def split_indices(self, split: str) -> np.ndarray:
         """Indices of the panoramas of `split` ("train", "test" or "all"), ascending."""
-        from darswin_jax.data.sources import indices_of_split
-
         return indices_of_split(self.names, self.splits, split)
 
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray]:

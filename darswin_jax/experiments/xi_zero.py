@@ -24,10 +24,10 @@ import numpy as np
 
 from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
-from darswin_jax.data.fisheye import unified_angle_np
+from darswin_jax.models.io import load_run
+from darswin_jax.rundir import resolve_workdir
 from darswin_jax.train.evaluate import TEST_RENDER_SIZE
-from darswin_jax.train.loop import Trainer, data_mesh
-from darswin_jax.train.run import load_run, resolve_workdir
+from darswin_jax.train.inference import Predictor, data_mesh
 
 __all__ = ["THETA_BANDS_DEG", "pixel_theta", "theta_band_metrics"]
 
@@ -40,7 +40,7 @@ def pixel_theta(xi: float, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG
     u = np.linspace(-1.0, 1.0, size)
     r = np.hypot(u[None, :], u[:, None])
     focal = float(lens.focal_for_fov(xi, fov_deg, width=2.0))  # the circle r = 1 is the FOV edge
-    theta = np.degrees(unified_angle_np(r, float(xi), focal))
+    theta = np.degrees(lens.unified_angle_np(r, float(xi), focal))
     return np.where(r <= 1.0, theta, np.nan)
 
 
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     path = resolve_workdir(args.workdir)
     model, config, run, step = load_run(path)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = open_source(run.data, **run.data_options)
     render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
     render["render_size"] = TEST_RENDER_SIZE
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     for xi in args.xi:
         test = test_set(source, xi, **render)
         pred = np.concatenate(
-            [trainer.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
+            [predictor.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
         )
         theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
         ring_theta, rough = ring_roughness(test["image"], xi, **config.grid_options())

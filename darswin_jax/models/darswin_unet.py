@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -20,21 +19,10 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax import knn, lens, sampling
-from darswin_jax.autodiff import hand_vjp, plain_autodiff
+from darswin_jax.autodiff import plain_autodiff
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.layers import (
-    BatchNorm,
-    _colsum,
-    _ln_input_grad,
-    _ln_stats,
-    _zeros_after,
-    conv_uniform,
-    gelu,
-    kaiming_normal,
-    layer_norm,
-    relu,
-    trunc_normal,
-)
+from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal, trunc_normal
+from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, gelu, relu
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
 __all__ = [
@@ -45,28 +33,6 @@ __all__ = [
     "ResidualHead",
     "unproject",
 ]
-
-
-class _Dense(nnx.Module):
-    """Linear layer, kernel (in, out), trunc-normal(0.02) init and zero bias (the published `_init_weights`)."""
-
-    def __init__(self, din: int, dout: int, *, use_bias: bool, rngs: nnx.Rngs):
-        self.kernel = nnx.Param(trunc_normal(rngs.params(), (din, dout)))
-        self.bias = nnx.Param(jnp.zeros((dout,), jnp.float32)) if use_bias else None
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        y = x @ self.kernel[...]
-        return y if self.bias is None else y + self.bias[...]
-
-
-class _LayerNorm(nnx.Module):
-    def __init__(self, dim: int, *, eps: float):
-        self.eps = eps
-        self.scale = nnx.Param(jnp.ones((dim,), jnp.float32))
-        self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        return layer_norm(x, self.scale[...], self.bias[...], self.eps)
 
 
 def _strided_patch_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
@@ -98,7 +64,7 @@ class PatchEmbed(nnx.Module):
         self.proj1_bias = nnx.Param(conv_uniform(rngs.params(), (c,), cin * kh * kw))
         self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), c * kh * kw))
         self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
-        self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+        self.norm = LayerNorm(c, eps=config.layernorm_eps)
         self.patch_kernel = config.patch_kernel
         self.act = config.patch_embed_act
 
@@ -180,7 +146,7 @@ class DarSwinEncoder(nnx.Module):
         """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens ξ."""
         opts = self.config.grid_options()
         # The XLA gather (not the CPU kernel of `darswin_jax.native`): it fuses into the step and shards with the
-        # batch; the kernel would save ~1 ms of a forward that takes hundreds.
+        # batch, and the kernel's gain is small beside the forward.
         return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
 
     def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
@@ -212,64 +178,6 @@ def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
 _CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: ~6 MB per array at C = 96
 
 
-def _chunk_rows(first, wm, m_bias, row_mid, tile_group):
-    """The chunk's second-conv outputs before the LayerNorm: (tiles, tile, C), and the rows they came from."""
-    x = first.at[row_mid].get(mode="promise_in_bounds")
-    return x, jnp.einsum("ntc,ncd->ntd", x, wm[tile_group]) + m_bias
-
-
-@partial(jax.custom_vjp, nondiff_argnums=(8, 9, 10))
-def _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps):
-    """Σ over the rows r of pixel p of LayerNorm(first[row_mid[r]] @ wm[group(r)] + m_bias) / k → (num_pixels, C).
-
-    first (N, C) the first conv's outputs; wm (groups, C, C) the second conv's kernel per position; row_mid,
-    row_pixel (chunks, tiles, tile) int32 and tile_group (chunks, tiles): each row's first-conv row and output
-    pixel (num_pixels for padding) and each tile's kernel position. One chunk of tiles at a time, forward and
-    backward: the backward recomputes a chunk's rows from `first` instead of saving them, so the residuals are
-    only the inputs (the published model's 39 MB-per-image expansion tensor, and even the ~7 MB per image of
-    gathered rows, never exist whole).
-    """
-    c = first.shape[-1]
-
-    def chunk(i, out):
-        _, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
-        return out.at[row_pixel[i]].add(layer_norm(y, scale, bias, eps) * (1.0 / k), mode="drop")
-
-    return jax.lax.fori_loop(0, row_mid.shape[0], chunk, jnp.zeros((num_pixels, c), first.dtype))
-
-
-def _expand_norm_mean_fwd(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps):
-    out = _expand_norm_mean(first, wm, m_bias, scale, bias, row_mid, tile_group, row_pixel, num_pixels, k, eps)
-    return out, (first, wm, m_bias, scale, row_mid, tile_group, row_pixel)
-
-
-def _expand_norm_mean_bwd(num_pixels, k, eps, res, g):
-    first, wm, m_bias, scale, row_mid, tile_group, row_pixel = res
-    c = wm.shape[-1]
-
-    def chunk(i, acc):
-        d_first, d_wm, d_mb, d_scale, d_bias = acc
-        x, y = _chunk_rows(first, wm, m_bias, row_mid[i], tile_group[i])
-        normed, _, rstd = _ln_stats(y, eps)
-        g_rows = g.at[row_pixel[i]].get(mode="fill", fill_value=0) * (1.0 / k)
-        dy, ds, db = _ln_input_grad(g_rows, normed, rstd, scale)
-        d_wm = d_wm.at[tile_group[i]].add(jnp.einsum("ntc,ntd->ncd", x, dy))
-        dx = jnp.einsum("ntd,ncd->ntc", dy, wm[tile_group[i]])
-        d_first = d_first.at[row_mid[i]].add(dx, mode="promise_in_bounds")
-        return d_first, d_wm, d_mb + _colsum(dy), d_scale + ds, d_bias + db
-
-    init = (
-        _zeros_after(g, first.shape, first.dtype), jnp.zeros_like(wm), jnp.zeros((c,), g.dtype),
-        jnp.zeros((c,), g.dtype), jnp.zeros((c,), g.dtype),
-    )  # fmt: skip
-    d_first, d_wm, d_mb, d_scale, d_bias = jax.lax.fori_loop(0, row_mid.shape[0], chunk, init)
-    return d_first, d_wm, d_mb, d_scale, d_bias, None, None, None
-
-
-_expand_norm_mean.defvjp(_expand_norm_mean_fwd, _expand_norm_mean_bwd)
-_expand_norm_mean = hand_vjp(_expand_norm_mean)
-
-
 class FinalExpansion(nnx.Module):
     """Two transposed convs kernel = stride = patch_kernel (tokens → polar samples), then LayerNorm, then the k-NN.
 
@@ -288,7 +196,7 @@ class FinalExpansion(nnx.Module):
         self.n_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
         self.m_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), fan_in))
         self.m_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
-        self.norm = _LayerNorm(c, eps=config.layernorm_eps)
+        self.norm = LayerNorm(c, eps=config.layernorm_eps)
 
     def full_samples(self, tokens: jax.Array) -> jax.Array:
         """tokens (B, H·W, C) → every sample after the LayerNorm, (B, rings · azimuths, C)."""
@@ -309,7 +217,7 @@ class FinalExpansion(nnx.Module):
         then for each gathered (pixel, neighbour) pair its second-conv output from the right one of them. The pairs
         are grouped by the second conv's kernel position (kh·kw groups, each padded to whole tiles), one matmul per
         tile: few, large tiles (XLA:CPU runs a batch of small matmuls far below its matmul rate). The second step,
-        LayerNorm and k-NN mean run in chunks of tiles (`_expand_norm_mean`), so neither pass holds the
+        LayerNorm and k-NN mean run in chunks of tiles (`expand_norm_mean`), so neither pass holds the
         (pairs, C) arrays whole.
         """
         cfg = self.config
@@ -336,8 +244,9 @@ class FinalExpansion(nnx.Module):
         mid = token * groups + (sub_i // kh) * kw + sub_k // kw  # row of the first conv's output
         group = (sub_i % kh) * kw + sub_k % kw
 
-        # Group the pairs by the second conv's position, in pair order within a group (a running count per group:
-        # a sort of the 10-valued group ids took 23-31 ms at B = 8, this 4 ms); each group is padded to whole tiles.
+        # Group the pairs by the second conv's position, in pair order within a group (a running count per group,
+        # cheaper than a sort of the 10-valued ids: docs/performance.md#final-expansion); each group is padded to
+        # whole tiles.
         counts = jnp.cumsum((group[:, None] == jnp.arange(groups, dtype=group.dtype)).astype(jnp.int32), axis=0)
         rank = jnp.take_along_axis(counts, group[:, None], axis=1)[:, 0] - 1  # the pair's place in its group
         group_tiles = (counts[-1] + tile - 1) // tile
@@ -351,7 +260,7 @@ class FinalExpansion(nnx.Module):
 
         wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, groups * c)  # [C, (a, b, C)]
         first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * groups, c) + self.n_bias[...]
-        out = _expand_norm_mean(
+        out = expand_norm_mean(
             first, self.m_kernel[...].reshape(groups, c, c), self.m_bias[...], self.norm.scale[...],
             self.norm.bias[...], row_mid.reshape(num_chunks, per_chunk, tile),
             tile_group.reshape(num_chunks, per_chunk), row_pixel.reshape(num_chunks, per_chunk, tile),
@@ -363,44 +272,8 @@ class FinalExpansion(nnx.Module):
         return self.fused(tokens, table) if self.config.fused_expansion else self.full(tokens, table)
 
 
-def _conv3x3_plain(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-
-@jax.custom_vjp
-def _conv3x3_nobias(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """3x3 conv, padding 1, NHWC/HWIO. Its VJP avoids XLA:CPU's slow kernel-gradient convolution."""
-    return _conv3x3_plain(x, kernel)
-
-
-def _conv3x3_fwd(x, kernel):
-    return _conv3x3_plain(x, kernel), (x, kernel)
-
-
-def _conv3x3_bwd(res, g):
-    x, kernel = res
-    # Input gradient: the same conv with the kernel flipped and in/out swapped (a fast forward conv).
-    dx = _conv3x3_plain(g, jnp.flip(kernel, (0, 1)).swapaxes(2, 3))
-    # Kernel gradient: one (Cin × N) @ (N × Cout) matmul per tap, one tap at a time (a loop keeps a single shifted
-    # copy of the input alive instead of nine).
-    b, h, w, cin = x.shape
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    g2 = g.reshape(-1, g.shape[-1])
-
-    def tap(t, dk):
-        shifted = jax.lax.dynamic_slice(xp, (0, t // 3, t % 3, 0), (b, h, w, cin)).reshape(-1, cin)
-        return dk.at[t].set(jax.lax.dot_general(shifted, g2, (((0,), (0,)), ((), ()))))
-
-    dk = jax.lax.fori_loop(0, 9, tap, jnp.zeros((9, cin, g.shape[-1]), g.dtype))
-    return dx, dk.reshape(kernel.shape)
-
-
-_conv3x3_nobias.defvjp(_conv3x3_fwd, _conv3x3_bwd)
-_conv3x3_nobias = hand_vjp(_conv3x3_nobias)
-
-
 def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
-    return _conv3x3_nobias(x, kernel) + bias
+    return conv3x3_nobias(x, kernel) + bias
 
 
 class ResidualHead(nnx.Module):
@@ -446,14 +319,14 @@ class DarSwinUnet(nnx.Module):
         geos = [stage_geometry(config, i) for i in range(n)]
         rates = config.drop_path_rates()
         eps = config.layernorm_eps
-        self.norm = _LayerNorm(geos[-1].dim, eps=eps)
+        self.norm = LayerNorm(geos[-1].dim, eps=eps)
         # Decoder step j = 1..n-1 works at the resolution of encoder stage s = n-1-j.
         self.expands = nnx.List(
             [PatchExpanding(geos[n - 1 - j].dim, factor=config.merge_factor, layernorm_eps=eps, rngs=rngs)
              for j in range(n - 1)]
         )  # fmt: skip
         self.concat_linears = nnx.List(
-            [_Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
+            [Dense(2 * geos[n - 1 - j].dim, geos[n - 1 - j].dim, use_bias=True, rngs=rngs) for j in range(1, n)]
         )
         self.decoder_stages = nnx.List(
             [
@@ -473,7 +346,7 @@ class DarSwinUnet(nnx.Module):
                 for j in range(1, n)
             ]
         )
-        self.norm_up = _LayerNorm(config.embed_dim, eps=eps)
+        self.norm_up = LayerNorm(config.embed_dim, eps=eps)
         self.expansion = FinalExpansion(config, rngs=rngs)
         self.head = ResidualHead(config, rngs=rngs)
 

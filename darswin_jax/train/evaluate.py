@@ -18,16 +18,16 @@ from typing import Any
 import jax
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.metrics import METRIC_NAMES
-from darswin_jax.train.loop import BATCH_KEYS, Trainer, data_mesh, evaluate_batches
-from darswin_jax.train.run import RunConfig, load_run, resolve_workdir
+from darswin_jax.models.io import load_run
+from darswin_jax.rundir import RunConfig, resolve_workdir
+from darswin_jax.train.inference import BATCH_KEYS, Predictor, data_mesh, evaluate_batches
 
-__all__ = ["ALL_XIS", "EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
+__all__ = ["EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
 
-# The 21 test sets ξ = 0, 0.05, ..., 1.0 (docs/reference.md#data).
-ALL_XIS: tuple[float, ...] = TEST_XIS
 COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 
 
@@ -49,7 +49,7 @@ def _check_xis(xis: Sequence[float]) -> list[float]:
     for x in xis:
         x = float(x)
         if not np.isfinite(x) or not 0.0 <= x <= 1.0:
-            raise ValueError(f"test ξ must be in [0, 1] (unified lens, FOV 175°), got {x}")
+            raise ValueError(f"test ξ must be in [0, 1] (unified lens, FOV {lens.DEFAULT_FOV_DEG:g}°), got {x}")
         out.append(x)
     if not out:
         raise ValueError("no test ξ given")
@@ -58,7 +58,7 @@ def _check_xis(xis: Sequence[float]) -> list[float]:
 
 def evaluate_run(
     workdir: str | os.PathLike | None,
-    xis: Sequence[float] = ALL_XIS,
+    xis: Sequence[float] = TEST_XIS,
     *,
     data: str | None = None,
     num_images: int | None = None,
@@ -85,7 +85,7 @@ def evaluate_run(
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
     model, config, run, ck_step = load_run(path, step=step)
-    trainer = Trainer(model, run.model, config, mesh=data_mesh(jax.local_devices()), with_optimizer=False)
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
     # The test sets are a fixed benchmark: rendered at TEST_RENDER_SIZE whatever render size the run trained at.
     render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
@@ -96,7 +96,7 @@ def evaluate_run(
         test = data_mod.test_set(source, xi, **render)
         n = len(test["xi"]) if num_images is None else min(num_images, len(test["xi"]))
         batches = [{k: np.asarray(test[k][i : i + batch_size]) for k in BATCH_KEYS} for i in range(0, n, batch_size)]
-        m = evaluate_batches(trainer, batches)
+        m = evaluate_batches(predictor, batches)
         rows.append({"xi": xi, **m})
         bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
     bar.close()
@@ -190,7 +190,7 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
 
 def evaluate_runs(
     workdirs: Sequence[str | os.PathLike | None],
-    xis: Sequence[float] = ALL_XIS,
+    xis: Sequence[float] = TEST_XIS,
     *,
     out_dir: str | os.PathLike | None = None,
     labels: Sequence[str] | None = None,
