@@ -66,9 +66,13 @@ def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     assert run.xi_range == (0.5, 0.7) and run.band == "medium" and run.steps == STEPS
     assert run.config == "tiny" and run.overrides == {"depths": [2, 2], "num_heads": [1, 1]}
     lr = [r["lr"] for r in rows if "lr" in r]
-    # The quick default: the published SGD and schedule, no augmentation.
-    assert (run.base_lr, run.optimizer, run.warmup_steps, run.loader_options["augment"]) == (0.01, "sgd", 0, "none")
-    np.testing.assert_allclose(lr[:3], [0.01, 0.01, 0.01 * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
+    # The quick default recipe; its warm-up is at most a tenth of the run, so none in 8 steps: the poly decay from
+    # the start, steps 0 and 1 both at the base rate.
+    quick = quick_defaults()
+    assert (run.base_lr, run.optimizer, run.loader_options["augment"]) == (quick["lr"], quick["optimizer"], "none")
+    assert run.warmup_steps == 0
+    base = quick["lr"]
+    np.testing.assert_allclose(lr[:3], [base, base, base * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
 
 
 def test_training_reduces_the_loss_on_a_fixed_batch(runs):
@@ -81,7 +85,10 @@ def test_training_reduces_the_loss_on_a_fixed_batch(runs):
     with data.Loader(source, split="train", batch_size=4, xi_range=run.xi_range, seed=3, render_size=64) as ld:
         batch = next(iter(ld))
     model, config = build_model(run.model, run.config, run.overrides, seed=0)
-    trainer = Trainer(model, run.model, config, max_steps=STEPS, base_lr=run.base_lr)
+    trainer = Trainer(
+        model, run.model, config, max_steps=STEPS, base_lr=run.base_lr, optimizer=run.optimizer,
+        warmup_steps=run.warmup_steps,
+    )  # fmt: skip
     seq = [float(trainer.step(batch)) for _ in range(STEPS)]
     assert all(b < a for a, b in zip(seq, seq[1:], strict=False)), seq
     assert seq[-1] < 0.97 * seq[0], seq
