@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from darswin_jax import data
-from darswin_jax.train.cli import evaluate_main, predict_main, train_exit_status, train_main
+from darswin_jax.train.cli import evaluate_main, predict_main, quick_defaults, train_exit_status, train_main
 from darswin_jax.train.loop import train
 from darswin_jax.train.run import load_run_config
 
