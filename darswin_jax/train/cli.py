@@ -21,7 +21,7 @@ AUGMENTS = ("published", "flip", "none")
 # The CPU default for the tiny/small configs, chosen by the controlled runs of docs/training.md ("A default that
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise.
 QUICK: dict[str, Any] = {
-    "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 400,
+    "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 3500,
     "batch_size": 16, "augment": "none", "silog_lambda": None,
 }  # fmt: skip
 # The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
