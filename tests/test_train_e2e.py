@@ -15,6 +15,7 @@ import pytest
 
 from darswin_jax import data
 from darswin_jax.train.cli import evaluate_main, predict_main, quick_defaults, train_exit_status, train_main
+from darswin_jax.train.evaluate import TEST_RENDER_SIZE
 from darswin_jax.train.loop import train
 from darswin_jax.train.run import load_run_config
 
@@ -149,7 +150,8 @@ def test_evaluate_two_xi_and_plots(runs):
     from darswin_jax.train.run import load_run
 
     model, config, run, _ = load_run(a)
-    test = data.test_set(data.open_source(None, count=12), 0.6, render_size=64)
+    # evaluate.py renders the test sets at the benchmark's fixed size, not the run's training render size
+    test = data.test_set(data.open_source(None, count=12), 0.6, render_size=TEST_RENDER_SIZE)
     pred = Trainer(model, run.model, config).predict(test["image"][:2], test["xi"][:2])
     v = test["mask"][:2] & (test["depth"][:2] > 0)
     ratio = np.maximum(pred / np.where(v, test["depth"][:2], 1), np.where(v, test["depth"][:2], 1) / pred)
