@@ -18,3 +18,21 @@ GOLDEN = pathlib.Path(__file__).resolve().parent / "golden"
 @pytest.fixture(scope="session")
 def golden_dir() -> pathlib.Path:
     return GOLDEN
+
+
+@pytest.fixture(scope="session")
+def lm(golden_dir):
+    """tests/golden/loss_metrics.npz, its pred, target and mask as (B, H, W) arrays (stored NCHW with C = 1)."""
+    import numpy as np
+
+    with np.load(golden_dir / "loss_metrics.npz") as z:
+        out = {k: z[k] for k in z.files}
+    for k in ("pred", "target", "mask"):
+        out[k] = out[k][:, 0]
+    return out
+
+
+@pytest.fixture(scope="session")
+def as_layout():
+    """(B, H, W) → itself ("bhw") or (B, H, W, 1) ("bhw1"): the two input layouts the loss and metrics accept."""
+    return lambda x, layout: x if layout == "bhw" else x[..., None]

@@ -10,18 +10,9 @@ from darswin_jax.metrics import depth_metrics, mean_metrics
 GOLDEN_NAMES = {"d1": "delta1", "d2": "delta2", "d3": "delta3"}
 
 
-@pytest.fixture(scope="module")
-def lm(golden_dir):
-    return dict(np.load(golden_dir / "loss_metrics.npz"))
-
-
-def nchw_to(x, layout):
-    return x[:, 0] if layout == "bhw" else x.transpose(0, 2, 3, 1)
-
-
 @pytest.mark.parametrize("layout", ["bhw", "bhw1"])
-def test_depth_metrics_match_golden_per_image(lm, layout):
-    pred, target, mask = (nchw_to(lm[k], layout) for k in ("pred", "target", "mask"))
+def test_depth_metrics_match_golden_per_image(lm, layout, as_layout):
+    pred, target, mask = (as_layout(lm[k], layout) for k in ("pred", "target", "mask"))
     m = jax.jit(depth_metrics)(pred, target, mask)
     np.testing.assert_array_equal(np.asarray(m["n_valid"]), lm["n_valid"])
     for j, name in enumerate(lm["metric_names"].tolist()):
@@ -45,7 +36,7 @@ def test_delta_thresholds_are_strict():
 
 
 def test_metrics_skip_images_without_valid_pixels(lm):
-    pred, target, mask = (nchw_to(lm[k], "bhw").copy() for k in ("pred", "target", "mask"))
+    pred, target, mask = (lm[k].copy() for k in ("pred", "target", "mask"))
     mask[1] = False
     m = depth_metrics(pred, target, mask)
     assert int(m["n_valid"][1]) == 0 and np.isnan(float(m["abs_rel"][1]))

@@ -8,18 +8,9 @@ import pytest
 from darswin_jax.train.losses import silog_loss
 
 
-@pytest.fixture(scope="module")
-def lm(golden_dir):
-    return dict(np.load(golden_dir / "loss_metrics.npz"))
-
-
-def nchw_to(x, layout):
-    return x[:, 0] if layout == "bhw" else x.transpose(0, 2, 3, 1)
-
-
 @pytest.mark.parametrize("layout", ["bhw", "bhw1"])
-def test_silog_loss_matches_golden_batch_pooled(lm, layout):
-    pred, target, mask = (nchw_to(lm[k], layout) for k in ("pred", "target", "mask"))
+def test_silog_loss_matches_golden_batch_pooled(lm, layout, as_layout):
+    pred, target, mask = (as_layout(lm[k], layout) for k in ("pred", "target", "mask"))
     loss = silog_loss(pred, target, mask)
     assert loss.shape == () and loss.dtype == jnp.float32
     np.testing.assert_allclose(float(loss), float(lm["mde_loss"]), rtol=2e-6)
@@ -30,7 +21,7 @@ def test_silog_loss_matches_golden_batch_pooled(lm, layout):
 
 
 def test_silog_loss_under_jit_and_its_gradient_is_finite(lm):
-    pred, target, mask = (nchw_to(lm[k], "bhw") for k in ("pred", "target", "mask"))
+    pred, target, mask = (lm[k] for k in ("pred", "target", "mask"))
     loss, grad = jax.jit(jax.value_and_grad(silog_loss))(pred, target, mask)
     np.testing.assert_allclose(float(loss), float(lm["mde_loss"]), rtol=2e-6)
     grad = np.asarray(grad)
