@@ -111,8 +111,9 @@ def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train.py",
         description="Train DarSwin-Unet for depth on fisheye images of one ξ band. With only --xi-band it trains "
-        "the tiny config on built-in procedural scenes for a few minutes on CPU (the published SGD and schedule, "
-        "no augmentation, 400 steps), writing runs/<model>-<band>-<time> "
+        f"the tiny config on built-in procedural scenes in about half an hour on a 2-core CPU ({QUICK['steps']} "
+        f"{QUICK['optimizer']} steps of batch {QUICK['batch_size']}, no augmentation; --steps 400 for a quick check), "
+        "writing runs/<model>-<band>-<time> "
         "(runs/latest points at it); --config paper is the published model and recipe (with the published "
         "augmentation).",
     )
@@ -175,7 +176,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--warmup-steps",
         type=_non_negative,
         default=None,
-        help="linear warm-up steps before the poly decay (default 0, as published)",
+        help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']}, at most a tenth of "
+        "--steps; 0, as published, for --config paper)",
     )
     p.add_argument(
         "--silog-lambda",
