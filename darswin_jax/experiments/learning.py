@@ -32,8 +32,8 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e2_ape": ("learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
     "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
     "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
-    "e12_lr5e4": ("AdamW lr 5e-4", ["--lr", "5e-4"]),
     "e5_dp0": ("no drop path", ["--set", "drop_path_rate=0"]),
+    # Stopped at step 300 in the measured set (to free the CPU for the default run), so not in docs/results.
     "e6_pegelu": ("GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
     "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
     "e9_r128": ("fisheyes rendered at 128 px before the resize to 64 (not 512)", ["--render-size", "128"]),
