@@ -1,0 +1,62 @@
+"""darswin_jax.experiments: the θ-band breakdown of xi_zero and the summary of the learning rows."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from darswin_jax.experiments import learning, xi_zero
+
+
+@pytest.mark.parametrize("xi", [0.0, 0.3, 1.0])
+def test_pixel_theta_follows_the_unified_lens(xi):
+    theta = xi_zero.pixel_theta(xi, size=64)
+    assert theta.shape == (64, 64)
+    inside = np.isfinite(theta)
+    assert np.nanmax(theta) <= 87.5 + 1e-9 and np.nanmin(theta) >= 0
+    # The closed form: r = f·sin θ / (cos θ + ξ) with the rim r = 1 at θ = 87.5°
+    t = np.radians(theta[inside])
+    rim = np.radians(87.5)
+    focal = (xi + np.cos(rim)) / np.sin(rim)
+    u = np.linspace(-1, 1, 64)
+    r = np.hypot(u[None, :], u[:, None])[inside]
+    np.testing.assert_allclose(focal * np.sin(t) / (np.cos(t) + xi), r, rtol=1e-5)  # float32 focal
+    assert not inside[0, 0] and inside[32, 32]
+
+
+def test_theta_band_metrics_shares_and_perfect_prediction():
+    rng = np.random.default_rng(0)
+    theta = xi_zero.pixel_theta(0.6, size=16)
+    depth = rng.uniform(0.5, 7.0, (3, 16, 16)).astype(np.float32)
+    mask = np.isfinite(theta)[None].repeat(3, 0)
+    rows = xi_zero.theta_band_metrics(depth, depth, mask, theta)
+    assert [r["theta_lo"] for r in rows] == list(xi_zero.THETA_BANDS_DEG[:-1])
+    assert sum(r["pixel_share"] for r in rows) == pytest.approx(1.0)
+    assert sum(r["pixels"] for r in rows) == mask.sum()
+    for r in rows:
+        if r["pixels"]:
+            assert r["delta1"] == 1.0 and r["median_ratio"] == pytest.approx(1.0)
+    # Twice the depth everywhere: δ1 is 0 and the median ratio 2 in every band
+    for r in xi_zero.theta_band_metrics(2 * depth, depth, mask, theta):
+        if r["pixels"]:
+            assert r["delta1"] == 0.0 and r["median_ratio"] == pytest.approx(2.0)
+
+
+def test_learning_summary_reads_the_logs_and_the_evaluation(tmp_path):
+    run = tmp_path / "e0_base"
+    (run / "eval").mkdir(parents=True)
+    records = [{"step": s, "loss": 0.5 - s / 1000, "images_per_s": 40.0} for s in range(10, 110, 10)]
+    records[-1].update(val_delta1=0.5, val_abs_rel=0.3)
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    (run / "eval" / "metrics.csv").write_text("xi,abs_rel,delta1\n0.6,0.25,0.61\n")
+    out = learning.summarize(tmp_path, tmp_path / "out" / "summary", ["e0_base", "e4_lr3"])
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 1  # e4_lr3 has no run: left out
+    row = rows[0]
+    assert row["name"] == "e0_base" and float(row["val_delta1_100"]) == 0.5
+    assert float(row["test_delta1_xi0.6"]) == 0.61 and float(row["test_abs_rel_xi0.6"]) == 0.25
+    # The mean loss of the steps after the last 50: steps 60..100 → 0.5 - 0.08 on average
+    assert float(row["loss_last50"]) == pytest.approx(0.42)
+    assert (tmp_path / "out" / "summary.png").stat().st_size > 1000
+    assert learning.curve(run, tmp_path / "curve.png", floor_delta1=0.44).stat().st_size > 1000
