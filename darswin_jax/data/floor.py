@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir
 from darswin_jax.data.loader import render_sample
 from darswin_jax.data.testsets import test_set
@@ -138,7 +139,6 @@ def image_blind_floor(
     }
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(out, indent=1) + "\n")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(out, indent=1) + "\n")
     return out

@@ -26,7 +26,7 @@ from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
 from darswin_jax.models.io import load_run
 from darswin_jax.rundir import resolve_workdir
-from darswin_jax.train.evaluate import TEST_RENDER_SIZE
+from darswin_jax.train.evaluate import benchmark_render_options
 from darswin_jax.train.inference import Predictor, data_mesh
 
 __all__ = ["THETA_BANDS_DEG", "pixel_theta", "theta_band_metrics"]
@@ -87,8 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     model, config, run, step = load_run(path)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = open_source(run.data, **run.data_options)
-    render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
-    render["render_size"] = TEST_RENDER_SIZE
+    render = benchmark_render_options(run)
     rows = []
     for xi in args.xi:
         test = test_set(source, xi, **render)

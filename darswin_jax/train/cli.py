@@ -22,12 +22,12 @@ AUGMENTS = ("published", "flip", "none")
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise.
 QUICK: dict[str, Any] = {
     "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 3500,
-    "batch_size": 16, "augment": "none", "silog_lambda": None,
+    "batch_size": 16, "augment": "none",
 }  # fmt: skip
 # The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
 PUBLISHED: dict[str, Any] = {
     "config": "paper", "overrides": {}, "optimizer": "sgd", "lr": 0.01, "warmup_steps": 0, "steps": 300,
-    "batch_size": 8, "augment": "published", "silog_lambda": None,
+    "batch_size": 8, "augment": "published",
 }  # fmt: skip
 
 
@@ -279,7 +279,7 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         base_lr=args.lr if args.lr is not None else defaults["lr"],
         optimizer=args.optimizer if args.optimizer is not None else defaults["optimizer"],
-        **_given(silog_lambda=args.silog_lambda if args.silog_lambda is not None else defaults["silog_lambda"]),
+        **_given(silog_lambda=args.silog_lambda),
         warmup_steps=warmup,
         checkpoint_every=args.checkpoint_every,
         keep=args.keep,

@@ -21,18 +21,19 @@ import numpy as np
 from darswin_jax import lens
 from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
+from darswin_jax.data.floor import FLOOR_PREDICTORS
 from darswin_jax.metrics import METRIC_NAMES
 from darswin_jax.models.io import load_run
 from darswin_jax.rundir import RunConfig, resolve_workdir
 from darswin_jax.train.inference import BATCH_KEYS, Predictor, data_mesh, evaluate_batches
 
-__all__ = ["EvalResult", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
+__all__ = ["EvalResult", "benchmark_render_options", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
 
 COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 
 
-# The image-blind floor drawn beside each run: its predictors, metrics and yaws per training panorama.
-FLOOR_PREDICTORS = ("constant", "per_pixel_mean")
+# The image-blind floor drawn beside each run (its predictors: data.floor.FLOOR_PREDICTORS): metrics and yaws per
+# training panorama.
 FLOOR_METRICS = ("delta1", "abs_rel")
 FLOOR_YAWS = 2
 TEST_RENDER_SIZE = 512
@@ -87,9 +88,7 @@ def evaluate_run(
     model, config, run, ck_step = load_run(path, step=step)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
-    # The test sets are a fixed benchmark: rendered at TEST_RENDER_SIZE whatever render size the run trained at.
-    render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
-    render["render_size"] = TEST_RENDER_SIZE if render_size is None else int(render_size)
+    render = benchmark_render_options(run, render_size)
     rows = []
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
     for xi in xis:
@@ -120,6 +119,14 @@ def evaluate_run(
         rows=rows,
         floor=floors,
     )
+
+
+def benchmark_render_options(run: RunConfig, render_size: int | None = None) -> dict[str, Any]:
+    """`data.test_set` render options for a run's test sets: its size, FOV and depth range, rendered at
+    TEST_RENDER_SIZE (a fixed benchmark, whatever render size the run trained at) unless `render_size` says."""
+    render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
+    render["render_size"] = TEST_RENDER_SIZE if render_size is None else int(render_size)
+    return render
 
 
 def _default_label(run: RunConfig, path: pathlib.Path) -> str:
