@@ -17,7 +17,7 @@ import os
 import threading
 from collections.abc import Callable, Iterator
 
-__all__ = ["hand_vjp", "plain_autodiff", "use_plain_autodiff"]
+__all__ = ["for_config", "hand_vjp", "plain_autodiff", "use_plain_autodiff"]
 
 ENV_VAR = "DARSWIN_PLAIN_AUTODIFF"
 _state = threading.local()
@@ -43,6 +43,12 @@ def plain_autodiff(enabled: bool = True) -> Iterator[None]:
         yield
     finally:
         _state.plain = previous
+
+
+def for_config(hand_vjp: bool) -> contextlib.AbstractContextManager:
+    """The context a model enters for its config's `hand_vjp` field: plain autodiff when False, else nothing
+    (so that DARSWIN_PLAIN_AUTODIFF=1 still applies to a model configured with the rules)."""
+    return contextlib.nullcontext() if hand_vjp else plain_autodiff()
 
 
 def hand_vjp(rule) -> Callable:

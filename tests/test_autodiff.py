@@ -84,3 +84,19 @@ def test_switch_selects_the_plain_forward_and_restores(monkeypatch):
     monkeypatch.setenv(autodiff.ENV_VAR, "yes please")
     with pytest.raises(ValueError, match=autodiff.ENV_VAR):
         autodiff.use_plain_autodiff()
+
+
+@pytest.mark.parametrize("cls", ["DarSwinUnet", "DarSwinClassifier"])
+def test_models_honour_hand_vjp(cls, monkeypatch):
+    """Every fused op asks `use_plain_autodiff` while it is traced: False under hand_vjp=True, True under False."""
+    seen = []
+    real = autodiff.use_plain_autodiff
+    monkeypatch.setattr(autodiff, "use_plain_autodiff", lambda: seen.append(real()) or seen[-1])
+    image, xi, table, *_ = _batch()
+    for hand in (True, False):
+        seen.clear()
+        model = getattr(models, cls)(models.get_config("tiny", hand_vjp=hand), rngs=nnx.Rngs(0))
+        args = (image, xi, table) if cls == "DarSwinUnet" else (image, xi)
+        model.eval()
+        model(*args)
+        assert seen and all(v is (not hand) for v in seen), (hand, seen[:5])

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from darswin_jax import autodiff
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.darswin_unet import DarSwinEncoder
 from darswin_jax.models.layers import Dense, LayerNorm
@@ -36,5 +37,6 @@ class DarSwinClassifier(nnx.Module):
             raise ValueError(f"DarSwinClassifier: image must be (B, {size}, {size}, {cin}), got {tuple(image.shape)}")
         if xi.shape != image.shape[:1]:
             raise ValueError(f"DarSwinClassifier: xi must have shape ({image.shape[0]},), got {tuple(xi.shape)}")
-        x, _ = self.encoder(image, xi)
-        return self.head(jnp.mean(self.norm(x), axis=1))
+        with autodiff.for_config(self.config.hand_vjp):
+            x, _ = self.encoder(image, xi)
+            return self.head(jnp.mean(self.norm(x), axis=1))

@@ -10,7 +10,6 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import jax
@@ -18,8 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from darswin_jax import knn, lens, sampling
-from darswin_jax.autodiff import plain_autodiff
+from darswin_jax import autodiff, knn, lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal, trunc_normal
 from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, gelu, relu
@@ -402,7 +400,7 @@ class DarSwinUnet(nnx.Module):
     ) -> jax.Array:
         image, xi, knn_idx = jnp.asarray(image), jnp.asarray(xi), jnp.asarray(knn_idx)
         self._check_inputs(image, xi, knn_idx)
-        with plain_autodiff() if not self.config.hand_vjp else contextlib.nullcontext():
+        with autodiff.for_config(self.config.hand_vjp):
             return self._forward(image, xi, knn_idx, intermediates)
 
     def _forward(self, image, xi, knn_idx, intermediates):
