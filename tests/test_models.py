@@ -576,3 +576,42 @@ def test_recomputed_stages_give_the_same_gradients(remat):
     np.testing.assert_allclose(v1, v2, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 + 1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The per-pixel head and decoding from given samples
+
+
+def test_pointwise_head_depends_only_on_each_pixels_knn_features():
+    """head_kernel=1: permuting the pixels of the k-NN table permutes the depth map the same way (eval mode), so
+    a pixel's depth is a function of its neighbours' features alone; the published 3x3 head mixes pixels."""
+    image, xi, table = _inputs(2, seed=3)
+    perm = np.random.default_rng(0).permutation(64 * 64)
+    for kernel, pointwise in ((1, True), (3, False)):
+        model = models.DarSwinUnet(models.get_config("tiny", head_kernel=kernel), rngs=nnx.Rngs(params=0, dropout=1))
+        model.eval()
+        out = np.asarray(model(image, xi, table)).reshape(2, -1)
+        shuffled = np.asarray(model(image, xi, table[:, perm])).reshape(2, -1)
+        if pointwise:
+            np.testing.assert_allclose(shuffled, out[:, perm], rtol=1e-5, atol=1e-6)
+        else:
+            assert np.abs(shuffled - out[:, perm]).max() > 1e-3
+    assert model.head.conv0_kernel.shape == (3, 3, 16, 16)
+    with pytest.raises(ValueError, match="head_kernel"):
+        models.get_config("tiny", head_kernel=5)
+
+
+def test_from_polar_of_the_images_own_samples_is_the_forward():
+    from darswin_jax import sampling
+
+    cfg = models.get_config("tiny", head_kernel=1)
+    model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
+    model.eval()
+    image, xi, table = _inputs(2, seed=4)
+    polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
+    np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
+    with pytest.raises(ValueError, match="polar must have shape"):
+        model.from_polar(polar[:, :-1], xi, table)
+    img_model = models.DarSwinUnet(models.get_config("tiny", head_image=True), rngs=nnx.Rngs(0))
+    with pytest.raises(ValueError, match="head_image"):
+        img_model.from_polar(polar, xi, table)

@@ -57,6 +57,10 @@ class ModelConfig:
     # Give the head the input image beside the unprojected features (its first conv sees C + in_chans channels): a
     # full-resolution skip the published model does not have.
     head_image: bool = False
+    # Spatial size of the head's convolutions: 3 (published) or 1 (a per-pixel MLP on the k-NN features). The head
+    # is the one operation on the Cartesian pixel grid: with 1 a pixel's depth depends only on the features of the
+    # samples nearest to it, so two lenses that see the same ray give it the same depth (docs/training.md).
+    head_kernel: int = 3
     # Output depth = max_depth * sigmoid(logits).
     max_depth: float = 8.0
     # The published head BatchNorms use eps = embed_dim and weight init 1.25·sqrt(C) (a bug its checkpoints depend
@@ -161,6 +165,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.patch_embed_act must be 'none' or 'gelu', got {self.patch_embed_act!r}")
         if self.shift_rule not in SHIFT_RULES:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
+        if self.head_kernel not in (1, 3):
+            raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:
             raise ValueError(f"ModelConfig.fused_tile must be >= 1, got {self.fused_tile}")
         return self

@@ -147,8 +147,11 @@ class DarSwinEncoder(nnx.Module):
         # batch, and the kernel's gain is small beside the forward.
         return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
 
-    def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
-        x = self.patch_embed(self.sample(image, xi))
+    def __call__(
+        self, image: jax.Array, xi: jax.Array, *, polar: jax.Array | None = None, intermediates: dict | None = None
+    ):
+        """`polar` (B, rings, azimuths, Cin), when given, replaces the samples of `image` (which is then unused)."""
+        x = self.patch_embed(self.sample(image, xi) if polar is None else polar)
         if self.pos_embed is not None:
             x = x + self.pos_embed[...]
         if intermediates is not None:
@@ -276,29 +279,36 @@ def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
 
 class ResidualHead(nnx.Module):
     """The published head (UDnCNN, D = 2): h = ReLU(conv0 x); h = ReLU(BN0(conv1 h)); h = ReLU(BN1(conv2 h));
-    y = x + conv3 h; logits = conv1x1(y) (no bias). x (B, S, S, C) → logits (B, S, S)."""
+    y = x + conv3 h; logits = conv1x1(y) (no bias). x (B, S, S, C) → logits (B, S, S).
+
+    The convs are 3x3 (padding 1) as published, or 1x1 with `head_kernel=1` (the same head pixel by pixel)."""
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
-        c = config.embed_dim
-        fan_in = 9 * c
+        c, k = config.embed_dim, config.head_kernel
         extra = config.in_chans if config.head_image else 0
         for i in range(4):
             init = kaiming_normal if i < 3 else conv_uniform
-            cin, fan = (c + extra, 9 * (c + extra)) if i == 0 else (c, fan_in)
-            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (3, 3, cin, c), fan)))
-            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), fan)))
+            cin = c + extra if i == 0 else c
+            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (k, k, cin, c), k * k * cin)))
+            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), k * k * cin)))
         bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
         self.bn0 = BatchNorm(c, **bn)
         self.bn1 = BatchNorm(c, **bn)
         self.final = nnx.Param(conv_uniform(rngs.params(), (c, 1), c))
 
+    def _conv(self, x: jax.Array, i: int) -> jax.Array:
+        kernel, bias = getattr(self, f"conv{i}_kernel")[...], getattr(self, f"conv{i}_bias")[...]
+        if kernel.shape[0] == 1:
+            return x @ kernel[0, 0] + bias
+        return _conv3x3(x, kernel, bias)
+
     def __call__(self, x: jax.Array, image: jax.Array | None = None) -> jax.Array:
         """x (B, S, S, C) features; image (B, S, S, Cin), required iff the config's head_image."""
         first = x if image is None else jnp.concatenate([x, image.astype(x.dtype)], axis=-1)
-        h = relu(_conv3x3(first, self.conv0_kernel[...], self.conv0_bias[...]))
-        h = self.bn0(_conv3x3(h, self.conv1_kernel[...], self.conv1_bias[...]), relu=True)
-        h = self.bn1(_conv3x3(h, self.conv2_kernel[...], self.conv2_bias[...]), relu=True)
-        y = x + _conv3x3(h, self.conv3_kernel[...], self.conv3_bias[...])
+        h = relu(self._conv(first, 0))
+        h = self.bn0(self._conv(h, 1), relu=True)
+        h = self.bn1(self._conv(h, 2), relu=True)
+        y = x + self._conv(h, 3)
         return (y @ self.final[...])[..., 0]
 
 
@@ -403,8 +413,28 @@ class DarSwinUnet(nnx.Module):
         with autodiff.for_config(self.config.hand_vjp):
             return self._forward(image, xi, knn_idx, intermediates)
 
-    def _forward(self, image, xi, knn_idx, intermediates):
-        x, skips = self.encoder(image, xi, intermediates=intermediates)
+    def from_polar(self, polar: jax.Array, xi: jax.Array, knn_idx: jax.Array) -> jax.Array:
+        """Depth from given polar samples (B, rings, azimuths, Cin) instead of an image's own: the encoder reads
+        `polar`, the k-NN table `knn_idx` places its features on the pixels. With the samples of one lens and the
+        table of another, this separates what the encoder sees from how the decoder lays it out (used by
+        `darswin_jax.experiments.xi_zero`). Not for `head_image` configs, whose head needs the image."""
+        if self.config.head_image:
+            raise ValueError("DarSwinUnet.from_polar: a head_image config needs the image itself")
+        polar, xi, knn_idx = jnp.asarray(polar), jnp.asarray(xi), jnp.asarray(knn_idx)
+        size, cin = self.config.image_size, self.config.in_chans
+        placeholder = jnp.zeros((polar.shape[0], size, size, cin), polar.dtype)
+        self._check_inputs(placeholder, xi, knn_idx)
+        rings, azimuths = (n * s for n, s in zip((self.config.radius_cuts, self.config.azimuth_cuts),
+                                                  self.config.samples_per_patch, strict=True))  # fmt: skip
+        if polar.shape[1:] != (rings, azimuths, cin):
+            raise ValueError(
+                f"DarSwinUnet.from_polar: polar must have shape (B, {rings}, {azimuths}, {cin}), got {polar.shape}"
+            )
+        with autodiff.for_config(self.config.hand_vjp):
+            return self._forward(placeholder, xi, knn_idx, None, polar=polar)
+
+    def _forward(self, image, xi, knn_idx, intermediates, polar=None):
+        x, skips = self.encoder(image, xi, polar=polar, intermediates=intermediates)
         x = self.norm(x)
         if intermediates is not None:
             intermediates["bottleneck"] = x
