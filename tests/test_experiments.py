@@ -60,3 +60,25 @@ def test_learning_summary_reads_the_logs_and_the_evaluation(tmp_path):
     assert float(row["loss_last50"]) == pytest.approx(0.42)
     assert (tmp_path / "out" / "summary.png").stat().st_size > 1000
     assert learning.curve(run, tmp_path / "curve.png", floor_delta1=0.44).stat().st_size > 1000
+
+
+def test_warp_to_lens_is_the_identity_for_one_lens_and_follows_the_rays():
+    from darswin_jax.data.fisheye import fisheye_from_panorama
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 7.0, (2, 32, 32)).astype(np.float32)
+    theta = xi_zero.pixel_theta(0.6, size=32)
+    same = xi_zero.warp_to_lens(depth, 0.6, 0.6)
+    inside = np.isfinite(theta)
+    np.testing.assert_array_equal(same[:, inside], depth[:, inside])
+    assert np.all(same[:, ~inside] == 0)
+    # A depth that varies with the ray only (here: elevation rows of a panorama) warps from one lens to another as
+    # the other lens renders it, up to the nearest-pixel lookup at the edges of its bands.
+    h = 256
+    rows = np.linspace(1.0, 7.0, h, dtype=np.float32)[:, None].repeat(2 * h, 1)
+    rgb = np.zeros((h, 2 * h, 3), np.uint8)
+    renders = {x: fisheye_from_panorama(rgb, rows, x, size=64, render_size=64)[1] for x in (0.0, 0.6)}
+    warped = xi_zero.warp_to_lens(renders[0.6][None], 0.6, 0.0)[0]
+    valid = (renders[0.0] > 0) & (warped > 0)
+    assert valid.mean() > 0.6
+    assert np.median(np.abs(warped[valid] / renders[0.0][valid] - 1)) < 0.02

@@ -9,6 +9,11 @@ change of the per-image score with ξ comes from how the lens spreads the pixels
 the scenes, not a defect); a δ1 that differs at equal θ points at what the lens does to the picture. The last
 column measures that: the mean change of the polar samples from one ring to the next in the band (the rings sit at
 fixed θ, so a lens that spreads a band over more pixels shows the model more detail there).
+
+`--decoder-check XI_REF` separates the encoder from the decoder (`decoder_check`): since the rings sit at fixed θ,
+the XI_REF samples of a panorama see the same rays as the ξ samples, so feeding them to the encoder under the ξ
+k-NN table changes only what the encoder sees; and the XI_REF prediction warped to the ξ pixels is what a decoder
+that only placed features by ray would give.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from darswin_jax.rundir import resolve_workdir
 from darswin_jax.train.evaluate import benchmark_render_options
 from darswin_jax.train.inference import Predictor, data_mesh
 
-__all__ = ["THETA_BANDS_DEG", "pixel_theta", "theta_band_metrics"]
+__all__ = ["THETA_BANDS_DEG", "decoder_check", "pixel_theta", "theta_band_metrics", "warp_to_lens"]
 
 THETA_BANDS_DEG = (0.0, 30.0, 60.0, 75.0, 82.0, 85.0, 87.5)
 
@@ -67,6 +72,89 @@ def theta_band_metrics(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray, th
     return rows
 
 
+def warp_to_lens(depth: np.ndarray, xi_from: float, xi_to: float, fov_deg: float = lens.DEFAULT_FOV_DEG) -> np.ndarray:
+    """Depth maps (N, S, S) of lens ξ_from → the same maps on the pixels of lens ξ_to: each pixel takes the value
+    of the ξ_from pixel nearest to where its ray lands (0 outside the FOV). The geometric truth a lens-invariant
+    decoder would reach from the ξ_from features."""
+    size = depth.shape[-1]
+    u = np.linspace(-1.0, 1.0, size)
+    x, y = np.meshgrid(u, u)
+    theta = np.radians(pixel_theta(xi_to, size=size, fov_deg=fov_deg))
+    r_from = lens.unified_radius_np(theta, float(xi_from), float(lens.focal_for_fov(xi_from, fov_deg, width=2.0)))
+    phi = np.arctan2(y, x)
+    col = np.rint((r_from * np.cos(phi) + 1) / 2 * (size - 1))
+    row = np.rint((r_from * np.sin(phi) + 1) / 2 * (size - 1))
+    inside = np.isfinite(theta) & (col >= 0) & (col < size) & (row >= 0) & (row < size)
+    col, row = np.where(inside, col, 0).astype(int), np.where(inside, row, 0).astype(int)
+    return np.where(inside[None], depth[:, row, col], 0.0).astype(depth.dtype)
+
+
+def _pooled(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """Mean per-image δ1 and the median of prediction / target over all valid pixels."""
+    valid = mask & (depth > 0) & (pred > 0)
+    ratios = [pred[i][valid[i]] / depth[i][valid[i]] for i in range(len(pred))]
+    d1 = [np.mean(np.maximum(r, 1 / r) < 1.25) for r in ratios if r.size]
+    return float(np.mean(d1)), float(np.median(np.concatenate(ratios)))
+
+
+def decoder_check(model, config, sets: dict[float, dict], xi_ref: float, *, batch: int = 8) -> list[dict]:
+    """Where a lens's error arises, in the encoder's input or in the decoder's layout on the pixels.
+
+    `sets`: {ξ: test set} of the same panoramas, including ξ_ref. Per ξ: δ1 and median pred / target of the model
+    on its own images ("own"); with the encoder fed the ξ_ref samples of the same panoramas and the decoder the ξ
+    k-NN table ("ref_samples": the rings sit at fixed θ, so both lenses' samples see the same rays and only the
+    pixel layout is the ξ lens's); and of the ξ_ref prediction warped to the ξ pixels ("ref_warped").
+    """
+    from flax import nnx
+
+    from darswin_jax.models.io import knn_tables
+
+    model.eval()
+    opts = config.grid_options()
+    sample = jax.jit(jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts)))
+    from_polar = nnx.jit(lambda m, polar, xi, table: m.from_polar(polar, xi, table))
+    own_forward = nnx.jit(lambda m, im, xi, table: m(im, xi, table))
+    ref = sets[xi_ref]
+
+    def run(images, xis, polar_images=None, polar_xi=None):
+        out = []
+        for i in range(0, len(xis), batch):
+            xi = jnp.asarray(xis[i : i + batch])
+            table = knn_tables("darswin-unet", config, xi)
+            if polar_images is None:
+                out.append(np.asarray(own_forward(model, jnp.asarray(images[i : i + batch]), xi, table)))
+            else:
+                polar = sample(jnp.asarray(polar_images[i : i + batch]), jnp.full(xi.shape, polar_xi, jnp.float32))
+                out.append(np.asarray(from_polar(model, polar, xi, table)))
+        return np.concatenate(out)
+
+    ref_pred = run(ref["image"], ref["xi"])
+    rows = []
+    for xi, test in sets.items():
+        if not np.array_equal(test["index"], ref["index"]):
+            raise ValueError("decoder_check: every test set must hold the same panoramas as the ξ_ref set")
+        mask = test["mask"].astype(bool)
+        own = _pooled(run(test["image"], test["xi"]), test["depth"], mask)
+        swapped = _pooled(run(test["image"], test["xi"], ref["image"], xi_ref), test["depth"], mask)
+        warped = _pooled(warp_to_lens(ref_pred, xi_ref, xi, config.fov_deg), test["depth"], mask)
+        rows.append(
+            {
+                "xi": xi, "xi_ref": xi_ref, "own_delta1": own[0], "own_median_ratio": own[1],
+                "ref_samples_delta1": swapped[0], "ref_samples_median_ratio": swapped[1],
+                "ref_warped_delta1": warped[0], "ref_warped_median_ratio": warped[1],
+            }
+        )  # fmt: skip
+    return rows
+
+
+def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def ring_roughness(images: np.ndarray, xi: float, **grid_options) -> tuple[np.ndarray, np.ndarray]:
     """How much the polar samples change from one ring to the next: (ring θ in degrees (R − 1,), mean |Δ| over
     images, azimuths and channels (R − 1,)). Rings are fixed in θ, so at equal θ this compares how sharp the
@@ -82,6 +170,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
     p.add_argument("--xi", nargs="+", type=float, default=[0.0, 0.3, 0.6, 1.0])
     p.add_argument("--out", default=None, help="CSV to write (default <workdir>/eval/theta_bands.csv)")
+    p.add_argument(
+        "--decoder-check",
+        type=float,
+        default=None,
+        metavar="XI_REF",
+        help="also write <workdir>/eval/decoder_check.csv: each --xi with the encoder fed the XI_REF samples of the "
+        "same panoramas, and the XI_REF prediction warped to its pixels (`decoder_check`)",
+    )
     args = p.parse_args(argv)
     path = resolve_workdir(args.workdir)
     model, config, run, step = load_run(path)
@@ -107,12 +203,23 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     out = pathlib.Path(args.out) if args.out else path / "eval" / "theta_bands.csv"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    _write_csv(out, rows)
     print(f"wrote {out} (step {step})")
+    if args.decoder_check is not None:
+        xis = sorted(set(args.xi) | {args.decoder_check})
+        sets = {xi: test_set(source, xi, **render) for xi in xis}
+        checks = decoder_check(model, config, sets, args.decoder_check)
+        for r in checks:
+            print(
+                f"xi {r['xi']:.2f}  own delta1 {r['own_delta1']:.3f} (median ratio {r['own_median_ratio']:.3f})  "
+                f"encoder fed xi={r['xi_ref']:g} samples {r['ref_samples_delta1']:.3f} "
+                f"({r['ref_samples_median_ratio']:.3f})  xi={r['xi_ref']:g} prediction warped "
+                f"{r['ref_warped_delta1']:.3f} ({r['ref_warped_median_ratio']:.3f})",
+                flush=True,
+            )
+        check_out = out.with_name("decoder_check.csv")
+        _write_csv(check_out, checks)
+        print(f"wrote {check_out}")
     return 0
 
 
