@@ -50,7 +50,7 @@ from jax import lax
 from darswin_jax import lens, sampling
 from darswin_jax.autodiff import hand_vjp
 
-__all__ = ["knn_search", "knn_search_host", "knn_table", "knn_table_host", "unproject"]
+__all__ = ["cell_table", "knn_search", "knn_search_host", "knn_table", "knn_table_host", "unproject"]
 
 # Rings taken below ρ in the first pass (the k rings from ρ outwards are always taken).
 _INNER_RINGS = 4
@@ -308,6 +308,51 @@ def _knn_table(xi, k, image_size, spacing, num_rings, num_az, fov_deg, ring_opti
     )
     d2, idx = knn_search(radii, jnp.asarray(azimuth_table(num_az)), jnp.asarray(pixel_offsets(image_size)), k=k)
     return idx, d2 / (image_size / 2) ** 2
+
+
+def cell_table(
+    xi,
+    *,
+    image_size: int = 64,
+    spacing: str = "g",
+    radius_cuts: int = 16,
+    azimuth_cuts: int = 64,
+    samples_per_patch: tuple[int, int] = (25, 4),
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    **ring_options,
+) -> jax.Array:
+    """The polar cell of each pixel: (image_size², 4) int32 flat sample indices i · N_φ + j of the 2 x 2 samples
+    (rings i0, i0 + 1; azimuths j0, j0 + 1 mod N_φ) whose ring radii and azimuths bracket the pixel centre.
+
+    An alternative to `knn_table` for the unprojection (`ModelConfig.unproject="cell"`): the cell depends on the
+    pixel's ray only through the ring and azimuth it falls between, so every lens gives a pixel the same mix of
+    samples for the same ray (a pixel-space 4-NN takes 4 samples along one azimuth where rings crowd together and
+    2 x 2 where they spread apart). Pixel centres sit at the data's convention (linspace(−1, 1), the FOV circle at
+    radius image_size / 2 in grid units); pixels past the last ring take the outermost cell. Pure jnp: jit with ξ
+    traced, `jax.vmap` over a batch of ξ.
+    """
+    _check_table_args("cell_table", xi, 4, image_size, fov_deg)
+    num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
+    return _cell_table(
+        xi, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6))
+def _cell_table(xi, image_size, spacing, num_rings, num_az, fov_deg, ring_options):
+    radii = sampling.ring_radii(
+        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **dict(ring_options)
+    )
+    # Pixel centres in grid units: the border centres at ±image_size / 2 (`sampling.grid_to_pixels` inverted).
+    off = jnp.asarray(pixel_offsets(image_size) * (image_size / (image_size - 1)))
+    r = jnp.hypot(off[:, 0], off[:, 1])
+    i1 = jnp.clip(jnp.searchsorted(radii, r, side="right"), 1, num_rings - 1)
+    i0 = i1 - 1
+    # φ = 0 points down the image (+row), φ = 90° to the right (+col), as `sampling.azimuths`.
+    phi = jnp.mod(jnp.arctan2(off[:, 1], off[:, 0]), 2 * jnp.pi)
+    j0 = jnp.floor(phi * (num_az / (2 * jnp.pi))).astype(jnp.int32) % num_az
+    j1 = (j0 + 1) % num_az
+    return jnp.stack([i0 * num_az + j0, i0 * num_az + j1, i1 * num_az + j0, i1 * num_az + j1], -1).astype(jnp.int32)
 
 
 # ---------------------------------------------------------------------------------------------------------

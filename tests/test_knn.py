@@ -299,3 +299,39 @@ def test_table_argument_errors_are_the_same_on_host_and_device(fn):
         fn(np.array([0.1, 0.2]))
     with pytest.raises(ValueError, match="xi must be >= 0"):
         fn(-0.3)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The polar-cell table (ModelConfig.unproject="cell")
+
+
+@pytest.mark.parametrize("xi", [0.0, 0.37, 1.0])
+def test_cell_table_brackets_every_pixel_by_brute_force(xi):
+    size = 64
+    table = np.asarray(knn.cell_table(xi, image_size=size))
+    grid = np.asarray(sampling.polar_grid(xi, image_size=size), np.float64)  # (400, 256, 2)
+    radii = np.hypot(grid[:, 0, 0], grid[:, 0, 1])
+    num_az = grid.shape[1]
+    off = knn.pixel_offsets(size).astype(np.float64) * size / (size - 1)
+    r, phi = np.hypot(off[:, 0], off[:, 1]), np.mod(np.arctan2(off[:, 1], off[:, 0]), 2 * np.pi)
+    for p in np.random.default_rng(0).choice(size * size, 400, replace=False):
+        # brute force: the last ring at or below the pixel's radius, the last azimuth at or below its angle
+        i0 = min(int(np.flatnonzero(radii <= r[p] + 1e-4)[-1]), len(radii) - 2)
+        j0 = int(np.floor(phi[p] / (2 * np.pi / num_az))) % num_az
+        want = {i * num_az + j % num_az for i in (i0, i0 + 1) for j in (j0, j0 + 1)}
+        got = set(table[p].tolist())
+        if got != want:  # only a pixel on a ring radius (to float32 rounding) may pick the ring above instead
+            assert abs(r[p] - radii[i0 + 1]) < 1e-3 or abs(r[p] - radii[i0]) < 1e-3, (p, got, want)
+    # Same-ray invariance of the ring part: a pixel's ring pair follows its radius through the ring radii alone.
+    assert table.dtype == np.int32 and table.shape == (size * size, 4)
+
+
+def test_cell_table_jit_vmap_and_errors():
+    xis = jnp.asarray([0.0, 0.5, 1.0], jnp.float32)
+    batched = jax.jit(jax.vmap(knn.cell_table))(xis)
+    for i, x in enumerate((0.0, 0.5, 1.0)):
+        np.testing.assert_array_equal(batched[i], knn.cell_table(x))
+    with pytest.raises(ValueError, match="one lens"):
+        knn.cell_table(xis)
+    with pytest.raises(ValueError):
+        knn.cell_table(-0.1)

@@ -13,9 +13,10 @@ from typing import NamedTuple
 
 from darswin_jax import lens
 
-__all__ = ["CONFIGS", "SHIFT_RULES", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
+__all__ = ["CONFIGS", "SHIFT_RULES", "UNPROJECTIONS", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
 
 SHIFT_RULES = ("published", "half")
+UNPROJECTIONS = ("knn", "cell")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +62,10 @@ class ModelConfig:
     # is the one operation on the Cartesian pixel grid: with 1 a pixel's depth depends only on the features of the
     # samples nearest to it, so two lenses that see the same ray give it the same depth (docs/training.md).
     head_kernel: int = 3
+    # Which samples a pixel's feature averages: "knn" (published: its 4 nearest samples in the image) or "cell" (the
+    # 2 x 2 samples of the polar cell its ray falls in, `knn.cell_table`: the same mix for the same ray under
+    # every lens).
+    unproject: str = "knn"
     # Output depth = max_depth * sigmoid(logits).
     max_depth: float = 8.0
     # The published head BatchNorms use eps = embed_dim and weight init 1.25·sqrt(C) (a bug its checkpoints depend
@@ -165,6 +170,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.patch_embed_act must be 'none' or 'gelu', got {self.patch_embed_act!r}")
         if self.shift_rule not in SHIFT_RULES:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
+        if self.unproject not in UNPROJECTIONS:
+            raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:

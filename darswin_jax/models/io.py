@@ -44,7 +44,8 @@ def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed:
 
 
 def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
-    """(B,) ξ → (B, image_size², 4) int32 k-NN tables for the model (None for models without a k-NN step).
+    """(B,) ξ → (B, image_size², 4) int32 unprojection tables for the model: the k-NN tables, or the polar cells
+    of `config.unproject="cell"` (None for models without an unprojection step).
 
     Pure and jit-able: computed inside the jitted step so no table crosses from the host.
     """
@@ -52,6 +53,8 @@ def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
         return None
 
     def one(x: jax.Array) -> jax.Array:
+        if getattr(config, "unproject", "knn") == "cell":
+            return knn.cell_table(x, image_size=config.image_size, **config.grid_options())
         return knn.knn_table(x, k=4, image_size=config.image_size, **config.grid_options())
 
     return jax.vmap(one)(xi)
