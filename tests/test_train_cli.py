@@ -134,13 +134,15 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
     got = (paper.config, paper.overrides, paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps)
     assert got == ("paper", {}, "sgd", 0.01, 0, 300)
     assert paper.batch_size == 8 and paper.loader_options["augment"] == "published" and paper.silog_lambda == 0.85
+    assert paper.weight_decay == quick.weight_decay == 1e-4
     mine = _captured_run(
-        ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "flip"],
+        ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "none",
+         "--weight-decay", "0.05"],
         monkeypatch,
         tmp_path,
-    )
-    got = (mine.optimizer, mine.base_lr, mine.warmup_steps, mine.loader_options["augment"])
-    assert got == ("adamw", 1e-3, 0, "flip")
+    )  # fmt: skip
+    got = (mine.optimizer, mine.base_lr, mine.warmup_steps, mine.loader_options["augment"], mine.weight_decay)
+    assert got == ("adamw", 1e-3, 0, "none", 0.05)
     # A run.json written before these fields existed still loads, with the published optimiser.
     old = RunConfig(xi_range=(0.5, 0.7)).to_json()
     for key in ("optimizer", "warmup_steps", "weight_decay"):
@@ -157,6 +159,7 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
         (["--warmup-steps", "-1"], "expected a non-negative int"),
         (["--warmup-steps", "50", "--steps", "50"], "--warmup-steps 50 must be smaller than the 50 training steps"),
         (["--lr", "0"], "expected a positive float"),
+        (["--weight-decay", "2"], "--weight-decay must lie in"),
     ],
 )
 def test_train_bad_optimizer_options(argv, message, capsys, tmp_path, monkeypatch):

@@ -21,8 +21,8 @@ AUGMENTS = ("published", "flip", "none")
 # The CPU default for the tiny/small configs, chosen by the controlled runs of docs/training.md ("A default that
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise.
 QUICK: dict[str, Any] = {
-    "config": "tiny", "overrides": {}, "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 3500,
-    "batch_size": 16, "augment": "none",
+    "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell"}, "optimizer": "adamw", "lr": 1e-3,
+    "warmup_steps": 50, "steps": 3500, "batch_size": 16, "augment": "flip",
 }  # fmt: skip
 # The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
 PUBLISHED: dict[str, Any] = {
@@ -112,7 +112,8 @@ def train_parser() -> argparse.ArgumentParser:
         prog="train.py",
         description="Train DarSwin-Unet for depth on fisheye images of one ξ band. With only --xi-band it trains "
         f"the tiny config on built-in procedural scenes in about half an hour on a 2-core CPU ({QUICK['steps']} "
-        f"{QUICK['optimizer']} steps of batch {QUICK['batch_size']}, no augmentation; --steps 400 for a quick check), "
+        f"{QUICK['optimizer']} steps of batch {QUICK['batch_size']}, {QUICK['augment']} augmentation, a per-pixel "
+        "head; --steps 400 for a quick check), "
         "writing runs/<model>-<band>-<time> "
         "(runs/latest points at it); --config paper is the published model and recipe (with the published "
         "augmentation).",
@@ -180,6 +181,12 @@ def train_parser() -> argparse.ArgumentParser:
         "--steps; 0, as published, for --config paper)",
     )
     p.add_argument(
+        "--weight-decay",
+        type=float,
+        default=None,
+        help="weight decay (default 1e-4, the published value; decoupled for adamw, added to the gradient for sgd)",
+    )
+    p.add_argument(
         "--silog-lambda",
         type=float,
         default=None,
@@ -190,8 +197,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--augment",
         choices=AUGMENTS,
         default=None,
-        help="training augmentation (default none for tiny/small; published for --config paper: rot90+flip "
-        "or a small rotation)",
+        help=f"training augmentation (default {QUICK['augment']} for tiny/small: a random left-right flip; published "
+        "for --config paper: rot90+flip or a small rotation)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
@@ -264,6 +271,8 @@ def _train(args: argparse.Namespace) -> int:
         warmup = defaults["warmup_steps"] if args.epochs is not None else min(defaults["warmup_steps"], steps // 10)
     if args.silog_lambda is not None and not 0.0 <= args.silog_lambda <= 1.0:
         raise ValueError(f"--silog-lambda must lie in [0, 1], got {args.silog_lambda}")
+    if args.weight_decay is not None and not (0.0 <= args.weight_decay < 1.0 and math.isfinite(args.weight_decay)):
+        raise ValueError(f"--weight-decay must lie in [0, 1), got {args.weight_decay}")
     if args.epochs is None and warmup >= steps:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
@@ -279,7 +288,7 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         base_lr=args.lr if args.lr is not None else defaults["lr"],
         optimizer=args.optimizer if args.optimizer is not None else defaults["optimizer"],
-        **_given(silog_lambda=args.silog_lambda),
+        **_given(silog_lambda=args.silog_lambda, weight_decay=args.weight_decay),
         warmup_steps=warmup,
         checkpoint_every=args.checkpoint_every,
         keep=args.keep,
