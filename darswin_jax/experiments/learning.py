@@ -3,12 +3,14 @@
     python -m darswin_jax.experiments.learning run [--only NAME ...]   # train + evaluate each row (4-9 min each)
     python -m darswin_jax.experiments.learning summary --out docs/results/learning
     python -m darswin_jax.experiments.learning curve --workdir runs/latest --out docs/results/default/curve.png
+    python -m darswin_jax.experiments.learning fit --workdir runs/latest --out docs/results/default/fit.csv
 
 Each row is `train.py --xi-band medium` with the row's flags on top of a common base (AdamW 1e-3, 50 warm-up
 steps, batch 16, 500 steps, seed 0: the same data order, so the curves are comparable), then `evaluate.py` on
 ξ = 0, 0.3, 0.6, 0.9, 1.0. The summary writes <out>.csv (one line per row: validation δ1 at each logged step's
 end, test δ1 / AbsRel per ξ, images per second) and <out>.png (validation δ1 and smoothed training loss against
-step for every row).
+step for every row). `fit` scores a run on its own training panoramas and on the test panoramas, rendered alike
+(fixed ξ, yaw 0): the gap between the two is how much the model overfits its training scenes.
 """
 
 from __future__ import annotations
@@ -146,9 +148,44 @@ def curve(workdir: pathlib.Path, out: pathlib.Path, *, floor_delta1: float | Non
     return out
 
 
+def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_images: int = 64) -> pathlib.Path:
+    """δ1 / AbsRel of a run on the first `num_images` panoramas of its training and of its test split at each ξ."""
+    import jax
+
+    from darswin_jax.data import open_source, test_set
+    from darswin_jax.models.io import load_run
+    from darswin_jax.train.evaluate import benchmark_render_options
+    from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches
+
+    model, config, run, step = load_run(workdir)
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    source = open_source(run.data, **run.data_options)
+    rows = []
+    for split in ("train", "test"):
+        for xi in xis:
+            data = test_set(source, xi, split=split, **benchmark_render_options(run))
+            n = min(num_images, len(data["xi"]))
+            batches = [
+                {k: data[k][i : min(i + 8, n)] for k in ("image", "depth", "mask", "xi")} for i in range(0, n, 8)
+            ]
+            m = evaluate_batches(predictor, batches)
+            rows.append({"split": split, "xi": xi, "images": n, "delta1": m["delta1"], "abs_rel": m["abs_rel"]})
+            print(
+                f"{split:5s} xi {xi:.2f}  {n} images  delta1 {m['delta1']:.3f}  AbsRel {m['abs_rel']:.3f}", flush=True
+            )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.learning", description=__doc__.split("\n")[0])
-    p.add_argument("command", choices=["run", "summary", "curve"])
+    p.add_argument("command", choices=["run", "summary", "curve", "fit"])
+    p.add_argument("--xi", nargs="+", type=float, default=[0.0, 0.6], help="fit: test ξ values (default 0 0.6)")
+    p.add_argument("--num-images", type=int, default=64, help="fit: panoramas per split (default 64)")
     p.add_argument("--workdir", default="runs/latest", help="curve: the run folder (default runs/latest)")
     p.add_argument("--floor", type=float, default=None, help="curve: a δ1 floor to draw as a reference line")
     p.add_argument("--only", nargs="+", choices=list(ROWS), default=None, help="only these rows")
@@ -159,6 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     root = pathlib.Path(args.root)
     if args.command == "run":
         run_rows(names, root)
+    elif args.command == "fit":
+        out = pathlib.Path(
+            args.out if args.out != p.get_default("out") else pathlib.Path(args.workdir) / "eval/fit.csv"
+        )
+        print(f"wrote {fit(pathlib.Path(args.workdir), args.xi, out, num_images=args.num_images)}")
     elif args.command == "curve":
         print(f"wrote {curve(pathlib.Path(args.workdir), pathlib.Path(args.out), floor_delta1=args.floor)}")
     else:
