@@ -65,6 +65,18 @@ def check_lens(xi, fov_deg=DEFAULT_FOV_DEG) -> None:
                 f"lens' valid domain at xi={float(np.broadcast_to(xi_v, margin.shape).flat[bad]):g}: cos(FOV/2) + xi "
                 f"must be > 0, so that FOV < 2*arccos(-xi)"
             )
+        # ξ > 1: r(θ) peaks at cos θ = −1/ξ and folds back beyond it (no inverse there).
+        with np.errstate(divide="ignore"):
+            fold = np.arccos(-1.0 / np.maximum(xi_v, 1.0))
+        past = np.deg2rad(fov_v) / 2 >= fold
+        if np.any(past):
+            bad = np.argmax(np.broadcast_to(past, np.broadcast(fov_v, xi_v).shape))
+            fold_deg = math.degrees(float(np.broadcast_to(fold, past.shape).flat[bad]))
+            raise ValueError(
+                f"the unified lens at xi={float(np.broadcast_to(xi_v, past.shape).flat[bad]):g} is not monotone over a "
+                f"{float(np.broadcast_to(fov_v, past.shape).flat[bad]):g} deg field of view: r(theta) folds at theta = "
+                f"{fold_deg:.6g} deg (FOV must stay below {2 * fold_deg:.6g} deg)"
+            )
 
 
 def unified_radius(theta, xi, focal=1.0):
