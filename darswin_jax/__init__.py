@@ -1,6 +1,7 @@
 """darswin-jax: DarSwin-Unet (WACV 2025) in JAX / Flax NNX.
 
-The geometric core is importable on its own: lens curves, g(θ) sample rings, the polar sample grid, the bilinear
+The geometric core is importable on its own: lens curves (the unified model's ξ or any `RadialLens`: equidistant,
+equisolid, stereographic, OpenCV's Kannala-Brandt fisheye), g(θ) sample rings, the polar sample grid, the bilinear
 image gather and the exact k-NN unprojection tables. All are pure, jit-compiled and vmap over a batch of lenses.
 
     >>> import jax, darswin_jax as dj
@@ -21,10 +22,16 @@ warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modul
 from darswin_jax.gather import bilinear  # noqa: E402
 from darswin_jax.knn import knn_table, unproject  # noqa: E402
 from darswin_jax.lens import (  # noqa: E402
+    Equidistant,
+    Equisolid,
+    KannalaBrandt,
     RadialLens,
+    Stereographic,
     UnifiedLens,
+    as_lens,
     check_lens,
     focal_for_fov,
+    lens_from_opencv,
     unified_angle,
     unified_radius,
 )
@@ -48,15 +55,21 @@ __version__ = "0.1.0"
 __all__ = [
     "G_PAPER",
     "G_PUBLISHED",
+    "Equidistant",
+    "Equisolid",
     "GParams",
+    "KannalaBrandt",
     "RadialLens",
+    "Stereographic",
     "UnifiedLens",
+    "as_lens",
     "bilinear",
     "check_lens",
     "focal_for_fov",
     "g_function",
     "g_objective",
     "knn_table",
+    "lens_from_opencv",
     "polar_grid",
     "ring_angles",
     "ring_radii",

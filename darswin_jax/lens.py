@@ -1,14 +1,16 @@
-"""Radially symmetric lens curves: the unified camera model (docs/reference.md#lens) and the interface other
-lenses plug into.
+"""Radially symmetric lens curves (docs/lenses.md): the unified camera model (docs/reference.md#lens), the
+equidistant, equisolid and stereographic fisheyes, OpenCV's Kannala-Brandt fisheye model (and a calibration of it
+as a lens), all behind one interface, `RadialLens`.
 
 Conventions: θ is the angle of incidence from the optical axis (rad); a lens maps it to an image radius r(θ) in units
 of its focal length (times `focal`). The unified model is r(θ) = f · sin θ / (cos θ + ξ): ξ = 0 is perspective,
-ξ = 1 stereographic. It is valid where cos θ + ξ > 0.
+ξ = 1 stereographic. It is valid where cos θ + ξ > 0 (and, for ξ > 1, below its fold at cos θ = −1/ξ).
 
-All functions are pure jnp code, so they run under `jax.jit` and map over a batch of ξ with `jax.vmap`. When the
-arguments are concrete (not traced) they are also validated and a bad lens raises a `ValueError` naming the problem;
-under `jit` no check can run, and the caller is responsible for the range (the data and training code validate ξ
-bands before tracing).
+All functions are pure jnp code, so they run under `jax.jit` and map over a batch of lenses with `jax.vmap` (a lens
+is a pytree of its parameters). When the arguments are concrete (not traced) they are also validated and a bad lens
+raises a `ValueError` naming the problem; under `jit` no check can run, and the caller is responsible for the range
+(the data and training code validate ξ bands before tracing). Wherever the package takes a lens, a number is the
+unified model's ξ (`as_lens`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -152,12 +155,27 @@ def focal_for_fov_np(xi: float, fov_deg: float = DEFAULT_FOV_DEG, width: float =
     return (width / 2) * (xi + math.cos(half)) / math.sin(half)
 
 
-class RadialLens(abc.ABC):
-    """A radially symmetric, monotone lens curve r(θ), in units of the focal length.
+def _float(x):
+    """`x` as a jnp array of a floating dtype (integers and Python numbers become float32)."""
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
 
-    Subclasses implement `radius` and `angle` (its inverse) and `check`, and get `focal_for_fov`. The interface is
-    where other lenses plug in; today the ring radii of the polar sampler, the k-NN tables and fisheye synthesis
-    take the unified model's ξ only (`UnifiedLens`, the lens of the published model), not an arbitrary RadialLens.
+
+def _float_np(x) -> np.ndarray:
+    """`x` as a numpy array of its own floating dtype (float32 stays float32), else float64."""
+    x = np.asarray(x)
+    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
+
+
+class RadialLens(abc.ABC):
+    """A radially symmetric lens curve r(θ), strictly increasing over its field of view, in units of the focal length.
+
+    Subclasses are frozen dataclasses registered as pytrees, whose fields are the lens parameters: a lens with
+    scalar fields is one lens, one with fields of a shared leading shape (B,) a batch that `jax.vmap` maps over.
+    They implement `radius` and `angle` (its inverse) in jnp, their numpy twins `radius_np` and `angle_np` for host
+    code, and `max_angle` (the largest incidence angle up to which r increases); the base class derives `check`,
+    `focal_for_fov`, `focal_for_fov_np` and `radius_ratio` (the sampler's ring radii) from them. Concrete parameters
+    are validated (finite, consistent shapes) by every method; traced ones are the caller's responsibility.
     """
 
     @abc.abstractmethod
@@ -168,13 +186,121 @@ class RadialLens(abc.ABC):
     def angle(self, radius):
         """θ(r), the inverse of `radius`."""
 
-    def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:  # noqa: B027 - optional hook, default accepts every FOV
-        """Raise ValueError when the lens is not valid over `fov_deg`."""
+    def radius_np(self, theta, focal=1.0):
+        """Numpy twin of `radius` times `focal`, in θ's float dtype (float64 for other inputs). No checks."""
+        return focal * np.asarray(self.radius(jnp.asarray(theta)))
+
+    def angle_np(self, radius, focal=1.0):
+        """Numpy twin of `angle` for an image radius in units of `focal`. No checks."""
+        return np.asarray(self.angle(jnp.asarray(radius / focal)))
+
+    def max_angle(self) -> float:
+        """The largest incidence angle (rad) up to which r(θ) increases: its fold or the end of its domain (at most
+        π). Concrete, scalar parameters only. The field of view must stay below twice this angle."""
+        return math.pi
+
+    def params(self) -> dict[str, np.ndarray] | None:
+        """The concrete parameters as float64 numpy arrays, validated (finite, one shape); None when traced."""
+        return _lens_params(self)
+
+    def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
+        """Raise ValueError unless the lens is valid and strictly increasing over `fov_deg` (degrees).
+
+        For a batch of lenses every one is checked. Traced parameters or FOV are not checked.
+        """
+        params = self.params()
+        fov = _check_fov(fov_deg)
+        if params is None or fov is None:
+            return
+        theta_max = np.deg2rad(fov) / 2
+        for one in _unbatched(self):
+            limit = one.max_angle()
+            if np.any(theta_max >= limit):
+                raise ValueError(
+                    f"{one!r} is not monotone over a {float(np.max(fov)):g} deg field of view: r(theta) folds at "
+                    f"theta = {math.degrees(limit):.6g} deg (the FOV must stay below {2 * math.degrees(limit):.6g} deg)"
+                )
 
     def focal_for_fov(self, fov_deg=DEFAULT_FOV_DEG, width=64.0):
-        """Focal length (px) that puts the rim θ = FOV/2 at radius width/2."""
+        """Focal length (px) that puts the rim θ = FOV/2 at radius width/2 (the FOV circle inscribed)."""
         self.check(fov_deg)
         return (width / 2) / self.radius(jnp.deg2rad(jnp.asarray(fov_deg)) / 2)
+
+    def focal_for_fov_np(self, fov_deg: float = DEFAULT_FOV_DEG, width: float = 64.0) -> float:
+        """Python-float (float64) twin of `focal_for_fov` for host code (concrete parameters). No checks."""
+        return (width / 2) / float(self.radius_np(np.float64(math.radians(fov_deg) / 2)))
+
+    def radius_ratio(self, theta: np.ndarray, theta_ref: float, *, scale: float = 1.0) -> jax.Array:
+        """scale · r(θ) / r(θ_ref), float32, for host-constant angles (numpy float64): the sampler's ring radii.
+
+        A lens may override it to evaluate the constant angles' trigonometry in float64 on the host.
+        """
+        r = self.radius(jnp.asarray(theta, jnp.float32))
+        r_ref = self.radius(jnp.float32(theta_ref))
+        return (scale * r) / r_ref
+
+
+def _lens_params(lens: RadialLens) -> dict[str, np.ndarray] | None:
+    """The concrete fields of `lens` (validated), or None when any is traced."""
+    values = {}
+    for field in dataclasses.fields(lens):
+        value = _concrete(getattr(lens, field.name))
+        if value is None:
+            return None
+        values[field.name] = value
+    name = type(lens).__name__
+    shapes = {k: v.shape for k, v in values.items()}
+    if len(set(shapes.values())) > 1:
+        raise ValueError(
+            f"{name} parameters must all be scalars (one lens) or share one shape (a batch), got shapes "
+            + ", ".join(f"{k}: {s}" for k, s in shapes.items())
+        )
+    for k, v in values.items():
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} parameter {k} must be finite, got {v!r}")
+    return values
+
+
+def _check_fov(fov_deg) -> np.ndarray | None:
+    fov = _concrete(fov_deg)
+    if fov is not None and (not np.all(np.isfinite(fov)) or np.any(fov <= 0) or np.any(fov >= 360)):
+        raise ValueError(f"field of view must lie in (0, 360) degrees, got {fov!r}")
+    return fov
+
+
+def _unbatched(lens: RadialLens):
+    """The single lenses of a concrete lens or batch, with Python-float fields."""
+    params = _lens_params(lens)
+    shape = next(iter(params.values())).shape if params else ()
+    for idx in np.ndindex(shape):
+        yield dataclasses.replace(lens, **{k: float(v[idx]) for k, v in params.items()})
+
+
+def _check_theta(lens: RadialLens, theta) -> None:
+    """Concrete angles must be finite and >= 0."""
+    lens.params()
+    th = _concrete(theta)
+    if th is not None and (not np.all(np.isfinite(th)) or np.any(th < 0)):
+        raise ValueError(f"incidence angle theta must be finite and >= 0 rad, got min {float(np.min(th)):.6g}")
+
+
+def _check_radius(lens: RadialLens, radius) -> None:
+    """Concrete radii must be finite, >= 0 and within the largest radius the (scalar, concrete) lens reaches."""
+    params = lens.params()
+    r = _concrete(radius)
+    if r is None:
+        return
+    if not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise ValueError("image radius must be finite and >= 0")
+    if params is not None and all(v.ndim == 0 for v in params.values()):
+        one = next(_unbatched(lens))
+        limit = one.max_angle()
+        r_max = float(one.radius_np(np.float64(limit)))
+        if np.any(r > r_max * (1 + 1e-6)):
+            raise ValueError(
+                f"image radius {float(np.max(r)):.6g} is beyond the largest radius {r_max:.6g} of {one!r} "
+                f"(reached at theta = {math.degrees(limit):.6g} deg)"
+            )
 
 
 @jax.tree_util.register_dataclass
@@ -190,11 +316,273 @@ class UnifiedLens(RadialLens):
     def angle(self, radius):
         return unified_angle(radius, self.xi)
 
+    def radius_np(self, theta, focal=1.0):
+        theta = _float_np(theta)
+        return unified_radius_np(theta, np.asarray(self.xi, theta.dtype), focal)
+
+    def angle_np(self, radius, focal=1.0):
+        radius = _float_np(radius)
+        return unified_angle_np(radius, np.asarray(self.xi, radius.dtype), focal)
+
+    def max_angle(self) -> float:
+        xi = float(self.params()["xi"])
+        # The domain ends where cos θ + ξ = 0 (ξ <= 1); beyond ξ = 1 the curve peaks at cos θ = −1/ξ.
+        return math.acos(-xi) if xi <= 1 else math.acos(-1.0 / xi)
+
     def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
         check_lens(self.xi, fov_deg)
 
     def focal_for_fov(self, fov_deg=DEFAULT_FOV_DEG, width=64.0):
         return focal_for_fov(self.xi, fov_deg, width)
+
+    def focal_for_fov_np(self, fov_deg: float = DEFAULT_FOV_DEG, width: float = 64.0) -> float:
+        return focal_for_fov_np(float(self.xi), fov_deg, width)
+
+    def radius_ratio(self, theta: np.ndarray, theta_ref: float, *, scale: float = 1.0) -> jax.Array:
+        xi = jnp.asarray(self.xi, jnp.float32)
+        # sin and cos of the constant angles are taken in float64 on the host: near the rim cos θ is small, and a
+        # float32 θ would cost ~1e-4 px there at ξ = 0.
+        sin_t, cos_t = (jnp.asarray(f(theta), jnp.float32) for f in (np.sin, np.cos))
+        sin_n, cos_n = (np.float32(f(theta_ref)) for f in (np.sin, np.cos))
+        # ρ_ξ(θ) / ρ_ξ(θ_ref) with ρ_ξ(θ) = sin θ / (cos θ + ξ), in one division.
+        return scale * (sin_t * (cos_n + xi)) / (sin_n * (cos_t + xi))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Equidistant(RadialLens):
+    """The equidistant (f-θ) fisheye: r = θ."""
+
+    def radius(self, theta):
+        _check_theta(self, theta)
+        return _float(theta)
+
+    def angle(self, radius):
+        _check_radius(self, radius)
+        return _float(radius)
+
+    def radius_np(self, theta, focal=1.0):
+        return focal * _float_np(theta)
+
+    def angle_np(self, radius, focal=1.0):
+        return _float_np(radius) / focal
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Equisolid(RadialLens):
+    """The equisolid-angle (equal-area) fisheye: r = 2 sin(θ/2), inverse θ = 2 asin(r/2); r <= 2."""
+
+    def radius(self, theta):
+        _check_theta(self, theta)
+        return 2 * jnp.sin(_float(theta) / 2)
+
+    def angle(self, radius):
+        _check_radius(self, radius)
+        return 2 * jnp.arcsin(_float(radius) / 2)
+
+    def radius_np(self, theta, focal=1.0):
+        return focal * (2 * np.sin(_float_np(theta) / 2))
+
+    def angle_np(self, radius, focal=1.0):
+        return 2 * np.arcsin(np.minimum(_float_np(radius) / focal / 2, 1))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Stereographic(RadialLens):
+    """The stereographic fisheye: r = 2 tan(θ/2), inverse θ = 2 atan(r/2) (the unified lens at ξ = 1, times 2)."""
+
+    def radius(self, theta):
+        _check_theta(self, theta)
+        return 2 * jnp.tan(_float(theta) / 2)
+
+    def angle(self, radius):
+        _check_radius(self, radius)
+        return 2 * jnp.arctan(_float(radius) / 2)
+
+    def radius_np(self, theta, focal=1.0):
+        return focal * (2 * np.tan(_float_np(theta) / 2))
+
+    def angle_np(self, radius, focal=1.0):
+        return 2 * np.arctan(_float_np(radius) / focal / 2)
+
+
+# The Kannala-Brandt inverse: a table of r(θ) on this many angles of [0, π] brackets each root in one cell...
+_KB_TABLE = 256
+# ... the fold (first zero of r'(θ)) is located in its cell by this many bisection steps ...
+_KB_FOLD_STEPS = 30
+# ... and Newton's method, started from the linear interpolation in the cell and kept inside it, polishes the root.
+_KB_NEWTON_STEPS = 6
+# `check` accepts a FOV where the inverse's relative residual |θ_d(θ) − r| / r stays below this (1 float32 ulp).
+_KB_RESIDUAL = 2.0**-24
+
+
+def _kb_radius(theta, k1, k2, k3, k4):
+    """θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸), by Horner's rule in θ² (numpy or jnp)."""
+    u = theta * theta
+    return theta * (1 + u * (k1 + u * (k2 + u * (k3 + u * k4))))
+
+
+def _kb_slope(theta, k1, k2, k3, k4):
+    """dθ_d/dθ = 1 + 3 k1 θ² + 5 k2 θ⁴ + 7 k3 θ⁶ + 9 k4 θ⁸."""
+    u = theta * theta
+    return 1 + u * (3 * k1 + u * (5 * k2 + u * (7 * k3 + u * (9 * k4))))
+
+
+def _kb_invert(radius, k, xp):
+    """θ with θ_d(θ) = radius on the increasing branch [0, fold], in radius' dtype: fixed steps, numpy or jnp."""
+    dtype = radius.dtype
+    k = [xp.asarray(c, dtype) for c in k]
+    grid = xp.asarray(np.linspace(0.0, math.pi, _KB_TABLE), dtype)
+    # The fold: the first grid angle where r' <= 0 ends the cell that holds it; bisection finds it there.
+    slope = _kb_slope(grid, *k)
+    first = xp.argmax(slope <= 0)  # 0 when r' > 0 everywhere (r'(0) = 1): no fold before π
+    hi = xp.where(first > 0, grid[first], math.pi)
+    lo = xp.where(first > 0, grid[xp.maximum(first - 1, 0)], math.pi)
+    for _ in range(_KB_FOLD_STEPS):
+        mid = (lo + hi) / 2
+        rising = _kb_slope(mid, *k) > 0
+        lo, hi = xp.where(rising, mid, lo), xp.where(rising, hi, mid)
+    # Angles past the fold collapse onto it, so that the tabled curve is non-decreasing and its cells bracket roots.
+    table_theta = xp.minimum(grid, lo)
+    table_r = _kb_radius(table_theta, *k)
+    j = xp.clip(xp.searchsorted(table_r, radius, side="left"), 1, _KB_TABLE - 1)
+    a, b = table_theta[j - 1], table_theta[j]
+    ra, rb = table_r[j - 1], table_r[j]
+    width = rb - ra
+    theta = a + (b - a) * xp.where(width > 0, (radius - ra) / xp.where(width > 0, width, 1), 0)
+    for _ in range(_KB_NEWTON_STEPS):
+        step = (_kb_radius(theta, *k) - radius) / _kb_slope(theta, *k)
+        theta = xp.clip(theta - xp.where(xp.isfinite(step), step, 0), a, b)
+    return theta
+
+
+@jax.custom_jvp
+def _kb_angle(radius, k1, k2, k3, k4):
+    """The Kannala-Brandt inverse in jnp (radius a float array; the coefficients scalars)."""
+    shape = jnp.broadcast_shapes(radius.shape, *(jnp.shape(c) for c in (k1, k2, k3, k4)))
+    if any(jnp.ndim(c) for c in (k1, k2, k3, k4)):
+        raise ValueError("KannalaBrandt.angle takes one lens (scalar coefficients); vmap over a batch")
+    theta = _kb_invert(radius.reshape(-1), (k1, k2, k3, k4), jnp)
+    return theta.reshape(shape)
+
+
+@_kb_angle.defjvp
+def _kb_angle_jvp(primals, tangents):
+    # The implicit function theorem on θ_d(θ, k) = r: dθ = (dr − Σ ∂θ_d/∂k_i dk_i) / θ_d'(θ), exact at the root
+    # (differentiating through the bracketing and the Newton steps would not be).
+    radius, *k = primals
+    d_radius, *d_k = tangents
+    theta = _kb_angle(radius, *k)
+    u = theta * theta
+    d_curve = theta * u * (d_k[0] + u * (d_k[1] + u * (d_k[2] + u * d_k[3])))
+    return theta, (d_radius - d_curve) / _kb_slope(theta, *k)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class KannalaBrandt(RadialLens):
+    """OpenCV's fisheye model (`cv2.fisheye`, Kannala-Brandt with four coefficients): r = θ_d in focal units,
+    θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸). All zero is the equidistant lens.
+
+    The inverse brackets the root in a table of θ_d on [0, π] cut at the fold and polishes it with Newton steps
+    kept inside the bracket: a fixed amount of work (jit), exact to float32, differentiable (the implicit-function
+    derivative) and vmappable over a batch of coefficients.
+    """
+
+    k1: jax.Array | float = 0.0
+    k2: jax.Array | float = 0.0
+    k3: jax.Array | float = 0.0
+    k4: jax.Array | float = 0.0
+
+    @classmethod
+    def from_coeffs(cls, coeffs) -> KannalaBrandt:
+        """From OpenCV's D: shape (4,), (4, 1) or (1, 4) for one lens, (B, 4) for a batch."""
+        d = np.asarray(coeffs, np.float64)
+        if d.shape in ((4, 1), (1, 4)):
+            d = d.reshape(4)
+        if d.ndim not in (1, 2) or d.shape[-1] != 4:
+            pinhole = d.size in (5, 8, 12, 14)  # the lengths of OpenCV's pinhole (cv2.calibrateCamera) distortion
+            raise ValueError(
+                f"Kannala-Brandt coefficients must have shape (4,), (4, 1), (1, 4) or (B, 4) (k1..k4), got {d.shape}"
+                + ("; that many belong to OpenCV's pinhole model, not cv2.fisheye" if pinhole else "")
+            )
+        return cls(*(d[..., i] if d.ndim == 2 else float(d[i]) for i in range(4)))
+
+    def coeffs(self):
+        return (self.k1, self.k2, self.k3, self.k4)
+
+    def radius(self, theta):
+        _check_theta(self, theta)
+        return _kb_radius(_float(theta), *self.coeffs())
+
+    def angle(self, radius):
+        _check_radius(self, radius)
+        return _kb_angle(_float(radius), *(jnp.asarray(c, jnp.float32) for c in self.coeffs()))
+
+    def radius_np(self, theta, focal=1.0):
+        theta = _float_np(theta)
+        return focal * _kb_radius(theta, *(np.asarray(c, theta.dtype) for c in self.coeffs()))
+
+    def angle_np(self, radius, focal=1.0):
+        radius = _float_np(radius) / focal
+        return _kb_invert(radius.reshape(-1), self.coeffs(), np).reshape(radius.shape)
+
+    def max_angle(self) -> float:
+        k = self.params()
+        # r'(θ) is a quartic in u = θ²; its smallest positive real root is the first fold.
+        roots = np.roots([9 * k["k4"], 7 * k["k3"], 5 * k["k2"], 3 * k["k1"], 1.0])
+        real = roots.real[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))]
+        real = real[real > 0]
+        return min(math.pi, math.sqrt(float(real.min()))) if real.size else math.pi
+
+    def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
+        super().check(fov_deg)
+        fov = _concrete(fov_deg)
+        if self.params() is None or fov is None:
+            return
+        # Near a fold r' is small and Newton converges slowly: verify (in float64) that the fixed steps reach a
+        # residual below float32 resolution over the whole FOV.
+        for one in _unbatched(self):
+            theta = np.linspace(0.0, float(np.max(fov)) * math.pi / 360, 2001)
+            r = one.radius_np(theta)
+            exact = np.abs(one.radius_np(one.angle_np(r)) - r) <= _KB_RESIDUAL * np.maximum(r, 1e-3)
+            if not np.all(exact):
+                bad = theta[np.argmin(exact)]
+                raise ValueError(
+                    f"{one!r}: the inverse is not exact at theta = {math.degrees(bad):.6g} deg, too close to the fold "
+                    f"at {math.degrees(one.max_angle()):.6g} deg; use a smaller field of view"
+                )
+
+
+def as_lens(lens) -> RadialLens:
+    """A RadialLens as it is; a number or array ξ as `UnifiedLens(ξ)` (unchanged, so results stay bit-identical)."""
+    if isinstance(lens, RadialLens):
+        return lens
+    if isinstance(lens, (bool, str, bytes)) or lens is None:
+        raise TypeError(f"a lens is a RadialLens or the unified model's xi (a number), got {lens!r}")
+    return UnifiedLens(lens)
+
+
+def lens_shape(lens) -> tuple[int, ...]:
+    """The batch shape of a lens (() for one lens); ξ for a number or array."""
+    lens = as_lens(lens)
+    shapes = {jnp.shape(getattr(lens, f.name)) for f in dataclasses.fields(lens)}
+    if len(shapes) > 1:
+        lens.params()  # the clear error when concrete
+        raise ValueError(f"{type(lens).__name__} parameters must share one shape, got {sorted(shapes)}")
+    return shapes.pop() if shapes else ()
+
+
+def host_lens(lens) -> RadialLens:
+    """`as_lens(lens)` with concrete Python-float fields (hashable), for host code; one lens only."""
+    lens = as_lens(lens)
+    if lens.params() is None:
+        raise ValueError(f"host code needs a concrete lens, got traced parameters in {type(lens).__name__}")
+    if lens_shape(lens) != ():
+        raise ValueError(f"host code takes one lens, got a batch of shape {lens_shape(lens)}")
+    return next(_unbatched(lens))
 
 
 def max_angle(fov_deg=DEFAULT_FOV_DEG) -> float:
@@ -203,3 +591,143 @@ def max_angle(fov_deg=DEFAULT_FOV_DEG) -> float:
     if not 0 < fov < 360:
         raise ValueError(f"field of view must lie in (0, 360) degrees, got {fov}")
     return math.radians(fov) / 2
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# An OpenCV fisheye calibration (cv2.fisheye.calibrate: K and D = k1..k4) as a lens.
+
+# The names cv2.fisheye samples, calibration tools and ROS camera_info files store K, D and the image size under.
+_K_KEYS = ("K", "camera_matrix", "cameraMatrix", "intrinsics")
+_D_KEYS = ("D", "distortion_coefficients", "dist_coeffs", "distCoeffs", "distortion")
+_SIZE_KEYS = ("image_size", "imageSize", "resolution")
+_WIDTH_KEYS = ("image_width", "imageWidth", "width")
+_HEIGHT_KEYS = ("image_height", "imageHeight", "height")
+# A FOV that the calibrated curve would fold inside is cut this fraction below the fold (where the inverse is
+# still exact, see KannalaBrandt.check).
+_FOLD_MARGIN = 1e-2
+
+
+class OpenCVCalibration(NamedTuple):
+    """An OpenCV fisheye calibration as a lens, its image circle and centre."""
+
+    lens: KannalaBrandt
+    focal_px: float  # f = (fx + fy) / 2: a ray at θ lands f · θ_d(θ) px from the centre
+    centre_xy: tuple[float, float]  # (cx, cy) px, OpenCV's convention: x = column, y = row, pixel centres at integers
+    image_size: tuple[int, int]  # (width, height) px
+    circle_px: float  # radius of the largest circle about the centre that stays inside the image
+    fov_deg: float  # 2 θ at that circle, or cut below the fold when the curve folds inside it
+
+
+def _read_node(node) -> np.ndarray | None:
+    """A cv2.FileNode (matrix, number or nested sequence) as a float64 array; None when empty."""
+    if node.empty() or node.isNone():
+        return None
+    if node.isSeq():
+        items = [_read_node(node.at(i)) for i in range(node.size())]
+        return np.asarray([np.ravel(v) for v in items if v is not None], np.float64).reshape(-1)
+    if node.isMap():
+        mat = node.mat()
+        return None if mat is None else np.asarray(mat, np.float64)
+    return np.asarray(node.real(), np.float64)
+
+
+def read_opencv_calibration(path) -> dict[str, np.ndarray | tuple[int, int] | None]:
+    """K (3, 3), D and the image size (width, height) or None from a YAML / JSON / XML file as `cv2.FileStorage`
+    writes it (keys K / camera_matrix, D / distortion_coefficients, image_size or image_width + image_height)."""
+    import os
+
+    import cv2
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"calibration file {path} does not exist")
+    fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
+    try:
+        if not fs.isOpened():
+            raise ValueError(f"{path}: cv2.FileStorage cannot read it (expected OpenCV YAML, JSON or XML)")
+        keys = list(fs.root().keys())
+
+        def find(names, what):
+            for name in names:
+                if name in keys:
+                    value = _read_node(fs.getNode(name))
+                    if value is not None:
+                        return value
+            if what:
+                raise ValueError(f"{path}: no {what} (looked for {', '.join(names)}; the file has {', '.join(keys)})")
+            return None
+
+        k = find(_K_KEYS, "camera matrix")
+        d = find(_D_KEYS, "distortion coefficients")
+        size = find(_SIZE_KEYS, None)
+        if size is None:
+            width, height = find(_WIDTH_KEYS, None), find(_HEIGHT_KEYS, None)
+            size = None if width is None or height is None else np.array([width, height]).reshape(-1)
+    finally:
+        fs.release()
+    if k.size != 9:
+        raise ValueError(f"{path}: the camera matrix must have 9 entries (3 x 3), got {k.size}")
+    if size is not None and size.size != 2:
+        raise ValueError(f"{path}: the image size must be (width, height), got {size.tolist()}")
+    return {"K": k.reshape(3, 3), "D": d, "image_size": None if size is None else tuple(int(v) for v in size)}
+
+
+def lens_from_opencv(K, D=None, image_size=None, *, max_asymmetry: float = 0.02) -> OpenCVCalibration:
+    """The lens, focal length, centre, image circle and FOV of an OpenCV fisheye calibration.
+
+    K: the (3, 3) camera matrix, D: the 4 coefficients k1..k4 of `cv2.fisheye` (any of the shapes OpenCV uses),
+    image_size: (width, height) px as OpenCV gives it. Or K the path of a YAML / JSON file written by
+    `cv2.FileStorage` holding them (`read_opencv_calibration`); an image_size given here replaces the file's.
+    A radial lens has one focal length: fx and fy (and the skew) may differ by `max_asymmetry` of it at most.
+    The FOV is that of the largest circle about (cx, cy) inside the image; where the calibrated polynomial folds
+    inside that circle (it was fitted on fewer angles), the FOV is cut just below the fold, with a warning.
+    """
+    import os
+    import warnings
+
+    if isinstance(K, (str, os.PathLike)):
+        if D is not None:
+            raise ValueError("lens_from_opencv: give either a calibration file or K and D, not both")
+        stored = read_opencv_calibration(K)
+        K, D, image_size = stored["K"], stored["D"], image_size or stored["image_size"]
+    if D is None:
+        raise ValueError("lens_from_opencv needs the distortion coefficients D (k1..k4)")
+    if image_size is None:
+        raise ValueError("lens_from_opencv needs the image size (width, height) px")
+    k_mat = np.asarray(K, np.float64)
+    if k_mat.shape != (3, 3) or not np.all(np.isfinite(k_mat)):
+        raise ValueError(f"the camera matrix K must be a finite 3 x 3 matrix, got shape {k_mat.shape}")
+    fx, fy, skew, cx, cy = k_mat[0, 0], k_mat[1, 1], k_mat[0, 1], k_mat[0, 2], k_mat[1, 2]
+    if not (fx > 0 and fy > 0) or np.any(k_mat[1, 0] != 0) or not np.allclose(k_mat[2], [0, 0, 1]):
+        raise ValueError(f"K is not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0: {k_mat}")
+    focal = (fx + fy) / 2
+    if abs(fx - fy) > max_asymmetry * focal or abs(skew) > max_asymmetry * focal:
+        raise ValueError(
+            f"fx = {fx:g}, fy = {fy:g}, skew {skew:g}: the lens is not radially symmetric within {max_asymmetry:g} "
+            "of its focal length (raise max_asymmetry to accept it)"
+        )
+    size = np.asarray(image_size)
+    if size.shape != (2,) or not np.all(size >= 1) or not np.all(size == np.round(size)):
+        raise ValueError(f"image_size must be (width, height) in px, got {image_size!r}")
+    width, height = int(size[0]), int(size[1])
+    curve = KannalaBrandt.from_coeffs(D)
+    if lens_shape(curve) != ():
+        raise ValueError("lens_from_opencv takes one calibration: D must hold 4 coefficients")
+    curve = host_lens(curve)
+    # The image spans [-0.5, W - 0.5] x [-0.5, H - 0.5] with pixel centres at integers.
+    circle = min(cx + 0.5, cy + 0.5, width - 0.5 - cx, height - 0.5 - cy)
+    if not circle > 0:
+        raise ValueError(f"the principal point ({cx:g}, {cy:g}) lies outside the {width} x {height} image")
+    limit = curve.max_angle() * (1 - _FOLD_MARGIN)  # a fold, or the 360 deg a FOV cannot reach
+    if circle / focal < float(curve.radius_np(np.float64(limit))):
+        theta = float(curve.angle_np(np.float64(circle / focal)))
+    else:
+        theta = limit
+        warnings.warn(
+            f"the calibrated curve {curve!r} folds (or reaches 180 deg) inside the image circle ({circle:g} px): "
+            f"the FOV is cut at {2 * math.degrees(theta):.4g} deg",
+            stacklevel=2,
+        )
+    fov = 2 * math.degrees(theta)
+    curve.check(fov)
+    return OpenCVCalibration(curve, float(focal), (float(cx), float(cy)), (width, height), float(circle), fov)
