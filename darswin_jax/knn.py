@@ -33,8 +33,8 @@ zero times when every pixel is certified.
 
 Positions are formed as the float32 products r_i · cos φ_j, as ``sampling.polar_grid`` forms them (XLA may
 fuse a product into the subtraction that follows and skip its rounding, which moves a sample by at most one
-float32 ulp, ~4e-6 px: only exact ties can change). Everything is jnp: jit with ξ traced, ``jax.vmap`` over
-a batch of ξ. ``knn_table_host`` runs the same search in numpy.
+float32 ulp, ~4e-6 px: only exact ties can change). Everything is jnp: jit with the lens (ξ or a
+``lens.RadialLens``) traced, ``jax.vmap`` over a batch of lenses. ``knn_table_host`` runs the same search in numpy.
 """
 
 from __future__ import annotations
@@ -265,9 +265,11 @@ def _check_table_args(name: str, xi, k, image_size, fov_deg) -> int:
         raise ValueError(f"k must be a positive integer, got {k!r}")
     if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 1:
         raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
-    if jnp.ndim(xi) != 0:
-        raise ValueError(f"{name} takes one lens: xi must be a scalar, got shape {jnp.shape(xi)}; vmap over a batch")
-    lens.check_lens(xi, fov_deg)  # concrete values only; under jit the caller owns the range
+    if lens.lens_shape(xi) != ():
+        raise ValueError(
+            f"{name} takes one lens: xi must be a scalar, got shape {lens.lens_shape(xi)}; vmap over a batch"
+        )
+    lens.as_lens(xi).check(fov_deg)  # concrete values only; under jit the caller owns the range
     return int(k)
 
 
@@ -284,13 +286,14 @@ def knn_table(
     return_distances: bool = False,
     **ring_options,
 ):
-    """Exact k-NN table of lens ξ: (image_size², k) int32 flat sample indices i · N_φ + j, nearest first.
+    """Exact k-NN table of a lens (ξ or a `lens.RadialLens`): (image_size², k) int32 flat sample indices i · N_φ + j,
+    nearest first.
 
     Pixel row · S + col takes the k samples of ``sampling.polar_grid(xi, ...)`` (same options) nearest to its
     centre; every pixel gets neighbours, also those outside the fisheye circle. ``ring_options`` go to
     ``sampling.ring_radii`` (``inverse``, ``params``). With ``return_distances=True`` it returns
     (table, d2), d2 (S², k) float32 the squared distances in the published model's normalised units
-    ((px / (S/2))²). Pure jnp: jit with ξ traced, ``jax.vmap`` over a batch of ξ.
+    ((px / (S/2))²). Pure jnp: jit with the lens traced, ``jax.vmap`` over a batch of lenses.
     """
     k = _check_table_args("knn_table", xi, k, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
@@ -368,7 +371,7 @@ def knn_table_host(
     return_distances: bool = False,
     **ring_options,
 ):
-    """``knn_table`` computed on the host with numpy (ξ a Python or numpy scalar): a numpy (S², k) int32 table."""
+    """``knn_table`` computed on the host with numpy (one concrete lens): a numpy (S², k) int32 table."""
     k = _check_table_args("knn_table_host", xi, k, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     radii = np.asarray(

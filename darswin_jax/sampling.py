@@ -1,10 +1,11 @@
 """Where DarSwin-Unet samples the image: g(θ), ring angles, ring radii and the polar sample grid
 (docs/reference.md#ring-angles, #sample-grid).
 
-The ring angles θ_i are a constant of the model (they depend on the spacing and the FOV, never on ξ or the image), so
-they are computed once on the host. Everything that depends on ξ (ring radii, the grid, the gathered polar image) is
-pure: jit-able, with ξ traced, and mapped over a batch of lenses with `jax.vmap`. All of it is jnp code; the compiled
-CPU kernel of `darswin_jax.native` runs only when `sample_polar` is asked for it (`impl="native"`, or DARSWIN_NATIVE=1).
+The ring angles θ_i are a constant of the model (they depend on the spacing and the FOV, never on the lens or the
+image), so they are computed once on the host. Everything that depends on the lens (ring radii, the grid, the gathered
+polar image) is pure: jit-able, with the lens traced, and mapped over a batch of lenses with `jax.vmap`. A lens is the
+unified model's ξ (a number) or any `lens.RadialLens`. All of it is jnp code; the compiled CPU kernel of
+`darswin_jax.native` runs only when `sample_polar` is asked for it (`impl="native"`, or DARSWIN_NATIVE=1).
 
 Run `python -m darswin_jax.sampling search` for the paper's exhaustive search of the g constants.
 """
@@ -170,22 +171,19 @@ def ring_radii(
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
 ) -> jax.Array:
-    """Ring radii r_i(ξ) in px, shape (num_rings,): ring 0 at 0, the outermost at image_size / 2.
+    """Ring radii r_i in px of a lens, shape (num_rings,): ring 0 at 0, the outermost at image_size / 2.
 
-    r_i = R · ρ_ξ(θ_i) / ρ_ξ(θ_norm), ρ_ξ(θ) = sin θ / (cos θ + ξ), R = image_size / 2. As published, the g spacing
-    normalises by its last ring θ_{N−1} (not θ_max); "theta" and "tan" normalise by θ_max.
+    `xi`: the unified lens' ξ (a number) or any `lens.RadialLens` (one lens; vmap over a batch).
+    r_i = R · ρ(θ_i) / ρ(θ_norm), ρ the lens curve (ρ_ξ(θ) = sin θ / (cos θ + ξ) for the unified lens),
+    R = image_size / 2. As published, the g spacing normalises by its last ring θ_{N−1} (not θ_max); "theta" and
+    "tan" normalise by θ_max.
     """
-    lens.check_lens(xi, fov_deg)
+    curve = lens.as_lens(xi)
+    curve.check(fov_deg)
     _check_counts(image_size=image_size)
     theta = ring_angles_np(spacing, num_rings=num_rings, fov_deg=fov_deg, inverse=inverse, params=params)
     theta_norm = theta[-1] if spacing == "g" else lens.max_angle(fov_deg)
-    xi = jnp.asarray(xi, jnp.float32)
-    # sin and cos of the constant angles are taken in float64 on the host: near the rim cos θ is small, and a
-    # float32 θ would cost ~1e-4 px there at ξ = 0.
-    sin_t, cos_t = (jnp.asarray(f(theta), jnp.float32) for f in (np.sin, np.cos))
-    sin_n, cos_n = (np.float32(f(theta_norm)) for f in (np.sin, np.cos))
-    # ρ_ξ(θ_i) / ρ_ξ(θ_norm) with ρ_ξ(θ) = sin θ / (cos θ + ξ), the unified lens curve (lens.unified_radius).
-    return (image_size / 2) * (sin_t * (cos_n + xi)) / (sin_n * (cos_t + xi))
+    return curve.radius_ratio(theta, theta_norm, scale=image_size / 2)
 
 
 def azimuths(num_azimuths: int = 256) -> np.ndarray:
@@ -238,7 +236,8 @@ def polar_grid(
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
 ) -> jax.Array:
-    """The polar sample grid of lens ξ: (num_rings, num_azimuths, 2) float32 px offsets (row, col) from the centre.
+    """The polar sample grid of a lens (ξ or a `lens.RadialLens`): (num_rings, num_azimuths, 2) float32 px offsets
+    (row, col) from the centre.
 
     num_rings = radius_cuts · samples_per_patch[0] (400), num_azimuths = azimuth_cuts · samples_per_patch[1] (256).
     Sample (i, k) sits at r_i · (cos φ_k, sin φ_k). Patch (p, q) is rings 25p..25p+24 × azimuths 4q..4q+3.
@@ -263,7 +262,8 @@ IMPLS = ("auto", "xla", "native")
 
 
 def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
-    """The image gathered on the polar grid of lens ξ: (H, W, C) → (num_rings, num_azimuths, C).
+    """The image gathered on the polar grid of a lens (ξ or a `lens.RadialLens`): (H, W, C) → (num_rings,
+    num_azimuths, C).
 
     Bilinear in the align-corners convention, zero outside the image, as the published patch embedding samples it.
     `grid_options` are those of `polar_grid` (image_size defaults to the image's height).

@@ -1,4 +1,5 @@
-"""Fisheye synthesis: an equirectangular RGB-D panorama seen through the unified lens (docs/reference.md#data).
+"""Fisheye synthesis: an equirectangular RGB-D panorama seen through a radial lens (docs/reference.md#data): the
+unified lens' ξ (a number) or any `lens.RadialLens`.
 
 Panorama convention (the published code's, via skylibs): latitude-longitude, row 0 = straight up, the centre
 column looks forward along −z, y is up and x right. A direction d maps to u = (1 + atan2(x, −z)/π)/2 and v =
@@ -35,10 +36,10 @@ __all__ = [
 ]
 
 
-def _check_common(xi: float, fov_deg: float, size: int, name: str = "size") -> None:
+def _check_common(curve: lens.RadialLens, fov_deg: float, size: int, name: str = "size") -> None:
     if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or size < 2:
         raise ValueError(f"{name} must be an integer >= 2, got {size!r}")
-    lens.check_lens(float(xi), float(fov_deg))
+    curve.check(float(fov_deg))
     if not 0 < fov_deg < 360:
         raise ValueError(f"fov_deg must lie in (0, 360), got {fov_deg}")
 
@@ -55,20 +56,24 @@ def _rotation(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _camera_rays(xi: float, fov_deg: float, size: int, inverse: str) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame unit rays (size, size, 3) float64 and the inside-FOV mask (r <= 1), read-only (cached)."""
+def _camera_rays(
+    curve: float | lens.RadialLens, fov_deg: float, size: int, inverse: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame unit rays (size, size, 3) float64 and the inside-FOV mask (r <= 1), read-only (cached; `curve`
+    is a number ξ or a host lens, hashable)."""
+    curve = lens.host_lens(curve)
     t = np.linspace(-1.0, 1.0, size)
     v, u = np.meshgrid(t, t, indexing="ij")  # v = row, u = column
     r = np.hypot(u, v)
     theta_max = math.radians(fov_deg) / 2
-    focal = lens.focal_for_fov_np(xi, fov_deg, width=2.0)  # rim r = 1 at θ_max (FOV circle inscribed)
-    rc = np.minimum(r, 1.0)  # outside pixels are zeroed later; clamping keeps them finite for every ξ
-    if inverse == "closed":
-        theta = lens.unified_angle_np(rc, xi, focal)
+    focal = curve.focal_for_fov_np(fov_deg, width=2.0)  # rim r = 1 at θ_max (FOV circle inscribed)
+    rc = np.minimum(r, 1.0)  # outside pixels are zeroed later; clamping keeps them finite for every lens
+    if inverse == "closed":  # the lens' own inverse (closed form, or exact to float rounding)
+        theta = curve.angle_np(rc, focal)
     elif inverse == "table":
         # The published generator: linear interpolation of r(θ) tabulated at 100 angles on [0, θ_max].
         th_tab = np.linspace(0.0, theta_max, 100)
-        r_tab = lens.unified_radius_np(th_tab, xi, focal)
+        r_tab = curve.radius_np(th_tab, focal)
         theta = np.interp(rc, r_tab, th_tab)
     else:
         raise ValueError(f"inverse must be 'closed' or 'table', got {inverse!r}")
@@ -84,7 +89,7 @@ def _camera_rays(xi: float, fov_deg: float, size: int, inverse: str) -> tuple[np
 
 
 def fisheye_rays(
-    xi: float,
+    xi: float | lens.RadialLens,
     *,
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     size: int = 64,
@@ -94,16 +99,18 @@ def fisheye_rays(
 ) -> tuple[np.ndarray, np.ndarray]:
     """World-frame unit rays (size, size, 3) float64 of a size² fisheye, and its inside mask (size, size).
 
-    Uses the closed-form inverse of the unified lens; pixels outside the FOV circle get the rim ray.
+    `xi`: the unified lens' ξ or a `lens.RadialLens`. Uses the lens' exact inverse; pixels outside the FOV circle
+    get the rim ray.
     """
-    _check_common(xi, fov_deg, size)
-    rays, inside = _camera_rays(float(xi), float(fov_deg), int(size), "closed")
+    curve = lens.host_lens(xi)
+    _check_common(curve, fov_deg, size)
+    rays, inside = _camera_rays(curve, float(fov_deg), int(size), "closed")
     rot = _rotation(yaw_deg, pitch_deg, roll_deg)
     return rays @ rot.T, inside.copy()
 
 
 def fov_mask(size: int = 64, render_size: int = 512) -> np.ndarray:
-    """(size, size) bool: the output pixels whose depth comes from inside the FOV circle (ξ-independent).
+    """(size, size) bool: the output pixels whose depth comes from inside the FOV circle (lens-independent).
 
     Depth is read at the render pixel under each output pixel's centre (see `fisheye_from_panorama`), so this
     is that render pixel's r <= 1 on the render's linspace(−1, 1, render_size) grid.
@@ -206,7 +213,7 @@ def _check_panorama(rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.
 def fisheye_from_panorama(
     rgb: np.ndarray,
     depth: np.ndarray,
-    xi: float,
+    xi: float | lens.RadialLens,
     *,
     yaw_deg: float = 0.0,
     pitch_deg: float = 0.0,
@@ -217,7 +224,8 @@ def fisheye_from_panorama(
     max_depth: float = MAX_DEPTH,
     reference: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Render a fisheye of an equirectangular RGB-D panorama through the unified lens ξ (docs/reference.md#data).
+    """Render a fisheye of an equirectangular RGB-D panorama through a lens (docs/reference.md#data): `xi` is the
+    unified lens' ξ or any `lens.RadialLens`; the FOV circle r <= 1 is θ <= fov_deg / 2.
 
     rgb (H, W, 3) uint8 or float in [0, 1], depth (H, W) metres (inf = far), W = 2H. Each pixel of a
     render_size² fisheye takes its ray's panorama value, bilinear for RGB and nearest for depth, seam-aware in
@@ -232,26 +240,26 @@ def fisheye_from_panorama(
     at 64).
     """
     rgb, depth = _check_panorama(rgb, depth)
-    _check_common(xi, fov_deg, size)
-    _check_common(xi, fov_deg, render_size, "render_size")
+    curve = lens.host_lens(xi)
+    _check_common(curve, fov_deg, size)
+    _check_common(curve, fov_deg, render_size, "render_size")
     if render_size < size:
         raise ValueError(f"render_size ({render_size}) must be >= size ({size})")
     if not max_depth > 0:
         raise ValueError(f"max_depth must be > 0, got {max_depth}")
-    xi = float(xi)
     if reference:
         if pitch_deg or roll_deg:
             raise ValueError(
                 "reference=True supports a yaw only (the published generator's pitch and roll are 0)"
             )
-        fish_rgb, fish_depth = _render_reference(rgb, depth, xi, yaw_deg, fov_deg, render_size)
+        fish_rgb, fish_depth = _render_reference(rgb, depth, curve, yaw_deg, fov_deg, render_size)
         if render_size != size:
             fish_rgb = cv2.resize(fish_rgb, (size, size), interpolation=cv2.INTER_LINEAR)
             fish_depth = cv2.resize(fish_depth, (size, size), interpolation=cv2.INTER_NEAREST)
         fish_rgb = fish_rgb.astype(np.float32)
         fish_depth = fish_depth.astype(np.float32)
     else:
-        u, v, inside = _fast_uv(xi, float(fov_deg), int(render_size), pitch_deg, roll_deg)
+        u, v, inside = _fast_uv(curve, float(fov_deg), int(render_size), pitch_deg, roll_deg)
         h, w = depth.shape
         # cv2.remap: bilinear with 1/32-px fixed-point weights; BORDER_WRAP joins the seam (columns taken mod
         # W), and rows are clamped so that the wrap never reaches across the poles (edge replication in
@@ -288,7 +296,7 @@ def fisheye_from_panorama(
 
 @functools.lru_cache(maxsize=4)
 def _fast_base(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """ξ-free float32 parts of the fisheye grid: clamped radius, cos φ, sin φ, inside mask (cached)."""
+    """Lens-free float32 parts of the fisheye grid: clamped radius, cos φ, sin φ, inside mask (cached)."""
     t = np.linspace(-1.0, 1.0, size)
     v, u = np.meshgrid(t, t, indexing="ij")
     r = np.hypot(u, v)
@@ -313,9 +321,10 @@ def _inside3(size: int, dtype: str) -> np.ndarray:
 
 
 def _fast_uv(
-    xi: float, fov_deg: float, size: int, pitch_deg: float, roll_deg: float
+    curve: float | lens.RadialLens, fov_deg: float, size: int, pitch_deg: float, roll_deg: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Panorama (u, v) of every fisheye pixel, float32, yaw 0 (the hot path of the loader: ~2 ms at 512²)."""
+    curve = lens.host_lens(curve)
     r, cos_phi, sin_phi, inside = _fast_base(size)
     mirror = not (pitch_deg or roll_deg)
     if mirror:
@@ -323,8 +332,8 @@ def _fast_uv(
         # flip maps v to 1 − v. Compute one quadrant (a quarter of the trigonometry) and mirror it.
         q = (size + 1) // 2
         r, cos_phi, sin_phi = r[:q, :q], cos_phi[:q, :q], sin_phi[:q, :q]
-    focal = np.float32(lens.focal_for_fov_np(xi, fov_deg, width=2.0))
-    theta = lens.unified_angle_np(r, np.float32(xi), focal)
+    focal = np.float32(curve.focal_for_fov_np(fov_deg, width=2.0))
+    theta = curve.angle_np(r, focal)  # float32, the lens' parameters cast to it
     st = np.sin(theta)
     x, y, z = st * cos_phi, -st * sin_phi, -np.cos(theta)
     if not mirror:
@@ -343,7 +352,7 @@ def _fast_uv(
 
 
 def _render_reference(
-    rgb: np.ndarray, depth: np.ndarray, xi: float, yaw_deg: float, fov_deg: float, render_size: int
+    rgb: np.ndarray, depth: np.ndarray, curve: lens.RadialLens, yaw_deg: float, fov_deg: float, render_size: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """The published generator's steps at render_size² (float64), before any resize."""
     h, w = depth.shape
@@ -356,7 +365,7 @@ def _render_reference(
     with np.errstate(invalid="ignore"):  # inf depth times a zero weight
         rotated = panorama_lookup(pano, uu, vv, order=1, wrap=False)
     # 2-5. table inverse, rays, lookup with edge replication
-    rays, inside = _camera_rays(xi, float(fov_deg), int(render_size), "table")
+    rays, inside = _camera_rays(curve, float(fov_deg), int(render_size), "table")
     u, v = _directions_to_uv(rays)
     fish_rgb = panorama_lookup(rotated[..., :3], u, v, order=1, wrap=False)
     fish_depth = panorama_lookup(rotated[..., 3], u, v, order=0, wrap=False)
