@@ -1,0 +1,308 @@
+"""The radial lens families: closed forms, exact inverses, OpenCV's fisheye model, the unified lens through the
+generic interface (bit-identical to the ξ path), synthesis read back through the same lens, and the errors."""
+
+import math
+import warnings
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import darswin_jax as dj
+from darswin_jax import lens, sampling
+from darswin_jax.data import fisheye_from_panorama, fisheye_rays, panorama_rays
+
+# A few Kannala-Brandt lenses valid over wide fields of view: mild, strong barrel, and with higher-order terms.
+KB_LENSES = (
+    dj.KannalaBrandt(0.0035, 0.0007, -0.0021, 0.0002),
+    dj.KannalaBrandt(-0.05, 0.004, -0.0002, 0.0),
+    dj.KannalaBrandt(0.08, -0.02, 0.003, -0.0002),
+)
+# (lens, field of view in degrees over which it is tested)
+LENSES = (
+    (dj.UnifiedLens(0.6), 175.0),
+    (dj.Equidistant(), 340.0),
+    (dj.Equisolid(), 340.0),
+    (dj.Stereographic(), 340.0),
+    *((kb, 200.0) for kb in KB_LENSES),
+)
+IDS = [f"{type(c).__name__}-{i}" for i, (c, _) in enumerate(LENSES)]
+
+
+def _slope(curve, theta):
+    """dr/dθ in float64 by central differences (the conditioning of the inverse)."""
+    h = 1e-6
+    return (curve.radius_np(theta + h) - curve.radius_np(np.maximum(theta - h, 0.0))) / (
+        theta + h - np.maximum(theta - h, 0.0)
+    )
+
+
+@pytest.mark.parametrize("curve, fov", LENSES, ids=IDS)
+def test_round_trip_over_the_fov(curve, fov):
+    curve.check(fov)
+    theta = np.linspace(0.0, math.radians(fov) / 2, 1001)
+    # float32: the error in θ is a few float32 ulps of r over the slope (the inverse's conditioning).
+    back = np.asarray(curve.angle(curve.radius(theta.astype(np.float32))), np.float64)
+    tol = 1e-6 * np.maximum(theta, 1.0) / np.minimum(_slope(curve, theta), 1.0)
+    assert np.all(np.abs(back - theta) <= tol), np.max(np.abs(back - theta) / tol)
+    # float64 host twins: exact to ~1e-12.
+    np.testing.assert_allclose(curve.angle_np(curve.radius_np(theta)), theta, atol=1e-11)
+    # ... and they agree with the jnp functions.
+    np.testing.assert_allclose(np.asarray(curve.radius(theta)), curve.radius_np(theta), rtol=2e-6, atol=1e-7)
+
+
+def test_closed_forms():
+    theta = np.linspace(0.0, math.radians(170), 200)
+    np.testing.assert_array_equal(dj.Equidistant().radius_np(theta), theta)
+    np.testing.assert_allclose(dj.Equisolid().radius_np(theta), 2 * np.sin(theta / 2), rtol=1e-15)
+    np.testing.assert_allclose(dj.Stereographic().radius_np(theta), 2 * np.tan(theta / 2), rtol=1e-15)
+    for curve, closed in (
+        (dj.Equidistant(), theta),
+        (dj.Equisolid(), 2 * np.sin(theta / 2)),
+        (dj.Stereographic(), 2 * np.tan(theta / 2)),
+    ):
+        np.testing.assert_allclose(np.asarray(curve.radius(theta)), closed, rtol=2e-6, atol=1e-7)
+    # The stereographic lens is the unified lens at ξ = 1 at twice the focal length; KB with k = 0 is equidistant.
+    t = theta[theta < math.radians(175)]
+    np.testing.assert_allclose(dj.Stereographic().radius_np(t), 2 * dj.UnifiedLens(1.0).radius_np(t), rtol=1e-12)
+    np.testing.assert_allclose(dj.KannalaBrandt().radius_np(theta), theta, rtol=0, atol=0)
+    np.testing.assert_allclose(np.asarray(dj.KannalaBrandt().angle(theta)), theta, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kannala_brandt_is_opencv_fisheye(seed):
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(150, 400)
+    K = np.array([[f, 0, rng.uniform(300, 340)], [0, f, rng.uniform(220, 260)], [0, 0, 1]])
+    D = rng.normal(size=4) * np.array([0.05, 0.02, 0.01, 0.002])
+    curve = dj.KannalaBrandt.from_coeffs(D)
+    theta = rng.uniform(0.0, min(math.radians(85), 0.9 * curve.max_angle()), 64)  # where the random lens increases
+    phi = rng.uniform(0.0, 2 * math.pi, 64)
+    points = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+    pixels, _ = cv2.fisheye.projectPoints(points[:, None, :], np.zeros(3), np.zeros(3), K, D)
+    r_cv = np.hypot(pixels[:, 0, 0] - K[0, 2], pixels[:, 0, 1] - K[1, 2])
+    np.testing.assert_allclose(curve.radius_np(theta, f), r_cv, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(curve.radius(theta)) * f, r_cv, rtol=2e-6)
+    # The inverse recovers OpenCV's incidence angles from its pixels.
+    np.testing.assert_allclose(curve.angle_np(r_cv, f), theta, atol=1e-9)
+
+
+def test_kannala_brandt_jit_vmap_grad():
+    batch = dj.KannalaBrandt(*(jnp.asarray(c, jnp.float32) for c in np.array([kb.coeffs() for kb in KB_LENSES]).T))
+    radius = jnp.linspace(0.0, 2.0, 11)
+    mapped = jax.jit(jax.vmap(lambda c: c.angle(radius)))(batch)
+    one_by_one = np.stack([np.asarray(kb.angle(radius)) for kb in KB_LENSES])
+    np.testing.assert_allclose(np.asarray(mapped), one_by_one, rtol=1e-6)  # XLA's fusions round differently
+    kb = KB_LENSES[2]
+    # d θ / d r = 1 / r'(θ); d θ / d k1 = −θ³ / r'(θ) (the implicit function), against float64 differences.
+    theta = float(kb.angle(1.2))
+    slope = float(_slope(kb, np.float64(theta)))
+    assert float(jax.grad(kb.angle)(1.2)) == pytest.approx(1 / slope, rel=1e-5)
+    assert float(jax.jit(jax.grad(kb.angle))(1.2)) == pytest.approx(1 / slope, rel=1e-5)
+    d_k1 = jax.grad(lambda k1: dj.KannalaBrandt(k1, kb.k2, kb.k3, kb.k4).angle(1.2))(kb.k1)
+    eps = 1e-5
+    numeric = (
+        dj.KannalaBrandt(kb.k1 + eps, kb.k2, kb.k3, kb.k4).angle_np(1.2)
+        - dj.KannalaBrandt(kb.k1 - eps, kb.k2, kb.k3, kb.k4).angle_np(1.2)
+    ) / (2 * eps)
+    assert float(d_k1) == pytest.approx(float(numeric), rel=1e-4)
+    # The inverse near a fold: exact to float32 where check() accepts the FOV.
+    folding = dj.KannalaBrandt(-0.3)
+    fold = folding.max_angle()
+    assert math.degrees(fold) == pytest.approx(math.degrees(math.sqrt(1 / 0.9)), rel=1e-9)
+    folding.check(2 * math.degrees(fold) * 0.99)
+    theta = np.linspace(0.0, fold * 0.99, 500)
+    r = folding.radius_np(theta)
+    np.testing.assert_allclose(folding.radius_np(folding.angle_np(r)), r, rtol=2.0**-24, atol=0)
+
+
+def test_lens_objects_are_pytrees():
+    for curve, _ in LENSES:
+        leaves, tree = jax.tree.flatten(curve)
+        assert jax.tree.unflatten(tree, leaves) == curve
+        assert isinstance(curve, dj.RadialLens)
+    assert dj.as_lens(0.3) == dj.UnifiedLens(0.3)
+    assert dj.as_lens(KB_LENSES[0]) is KB_LENSES[0]
+
+
+@pytest.mark.parametrize("xi", [0.0, 0.37, 1.0, 1.7])
+def test_unified_lens_is_bit_identical_to_the_xi_path(xi):
+    image = np.random.default_rng(0).uniform(size=(64, 64, 3)).astype(np.float32)
+    via = dj.UnifiedLens(xi)
+    for spacing in ("g", "theta", "tan"):
+        np.testing.assert_array_equal(dj.ring_radii(via, spacing=spacing), dj.ring_radii(xi, spacing=spacing))
+    # The formula of the ξ path before lenses, 32 · sin θ_i (cos θ_n + ξ) / (sin θ_n (cos θ_i + ξ)),
+    # with the float64 ring angles' trigonometry from the host.
+    theta = sampling.ring_angles_np("g")
+    sin_t, cos_t = (jnp.asarray(f(theta), jnp.float32) for f in (np.sin, np.cos))
+    sin_n, cos_n = np.float32(np.sin(theta[-1])), np.float32(np.cos(theta[-1]))
+    x = jnp.asarray(xi, jnp.float32)
+    np.testing.assert_array_equal(dj.ring_radii(via), 32.0 * (sin_t * (cos_n + x)) / (sin_n * (cos_t + x)))
+    np.testing.assert_array_equal(dj.polar_grid(via), dj.polar_grid(xi))
+    np.testing.assert_array_equal(dj.sample_polar(image, via), dj.sample_polar(image, xi))
+    np.testing.assert_array_equal(dj.knn_table(via), dj.knn_table(xi))
+    batch = jnp.asarray([xi, xi], jnp.float32)
+    np.testing.assert_array_equal(jax.vmap(dj.knn_table)(dj.UnifiedLens(batch)), jax.vmap(dj.knn_table)(batch))
+    rng = np.random.default_rng(1)
+    pano = (rng.uniform(size=(64, 128, 3)) * 255).astype(np.uint8)
+    depth = rng.uniform(0.5, 9.0, size=(64, 128)).astype(np.float32)
+    for options in ({"yaw_deg": 30.0}, {"pitch_deg": 10.0, "roll_deg": 5.0}, {"yaw_deg": 30.0, "reference": True}):
+        for a, b in zip(
+            fisheye_from_panorama(pano, depth, via, render_size=128, **options),
+            fisheye_from_panorama(pano, depth, xi, render_size=128, **options),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_ring_radii_follow_any_lens():
+    theta = lens.max_angle(200.0) * np.arange(400) / 399  # the "theta" spacing's rings, both ends included
+    for curve, _ in LENSES[1:]:
+        radii = np.asarray(dj.ring_radii(curve, spacing="theta", fov_deg=200.0))
+        expected = 32 * curve.radius_np(theta) / curve.radius_np(theta[-1])
+        np.testing.assert_allclose(radii, expected, rtol=2e-6, atol=2e-5)
+        assert np.all(np.diff(radii) > 0)
+    # A batch of Kannala-Brandt lenses through jit and vmap, as one lens at a time.
+    batch = dj.KannalaBrandt(*(jnp.asarray(c, jnp.float32) for c in np.array([kb.coeffs() for kb in KB_LENSES]).T))
+    mapped = jax.jit(jax.vmap(lambda c: dj.ring_radii(c, fov_deg=200.0)))(batch)
+    for row, kb in zip(np.asarray(mapped), KB_LENSES, strict=True):
+        np.testing.assert_allclose(row, dj.ring_radii(kb, fov_deg=200.0), rtol=1e-6, atol=1e-6)
+    tables = jax.jit(jax.vmap(lambda c: dj.knn_table(c, fov_deg=200.0)))(batch)
+    for table, kb in zip(np.asarray(tables), KB_LENSES, strict=True):
+        own = np.asarray(dj.knn_table(kb, fov_deg=200.0))
+        assert (np.sort(table, -1) == np.sort(own, -1)).mean() > 0.999  # equal up to ties
+
+
+@pytest.mark.parametrize("curve, fov", LENSES, ids=IDS)
+def test_fisheye_rays_are_where_the_lens_says(curve, fov):
+    fov = min(fov, 200.0)
+    rays, inside = fisheye_rays(curve, fov_deg=fov, size=33)
+    t = np.linspace(-1.0, 1.0, 33)
+    r = np.hypot(t[None, :], t[:, None])
+    theta = np.arccos(-rays[..., 2])  # the camera looks along −z
+    # The FOV circle r = 1 is θ = FOV/2: r = ρ(θ) / ρ(FOV/2).
+    expected = curve.radius_np(theta) / curve.radius_np(np.float64(math.radians(fov) / 2))
+    np.testing.assert_allclose(expected[inside], r[inside], atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "curve, fov",
+    [(dj.Equidistant(), 190.0), (dj.Equisolid(), 190.0), (KB_LENSES[1], 190.0), (dj.UnifiedLens(0.2), 175.0)],
+    ids=["equidistant", "equisolid", "kb", "unified"],
+)
+def test_synthesised_fisheye_read_back_through_the_same_lens(curve, fov):
+    # A panorama whose red channel is (1 + cos θ) / 2 of each ray's angle θ from the forward axis −z (smooth at θ = 0):
+    # a fisheye made through a lens and sampled on that lens' polar grid sees, on ring i, the ring's angle θ_i.
+    rays = panorama_rays(512, 1024)
+    red = (1 - rays[..., 2]) / 2
+    rgb = np.stack([red, np.zeros_like(red), np.zeros_like(red)], -1).astype(np.float32)
+    depth = np.ones(red.shape, np.float32)
+    fish, _, _ = fisheye_from_panorama(rgb, depth, curve, fov_deg=fov, size=256, render_size=256)
+    expected = (1 + np.cos(sampling.ring_angles_np("theta", fov_deg=fov)))[:, None] / 2
+    inner = slice(0, 390)  # the outermost rings blend in the black border outside the FOV circle
+    seen = np.asarray(dj.sample_polar(fish, curve, spacing="theta", fov_deg=fov))[..., 0]
+    error = np.abs(seen - expected)[inner]
+    assert error.max() < 1e-3, error.max()
+    # The same fisheye read through a different lens sees the rays elsewhere.
+    other = dj.Stereographic() if not isinstance(curve, dj.Stereographic) else dj.Equidistant()
+    wrong = np.asarray(dj.sample_polar(fish, other, spacing="theta", fov_deg=fov))[..., 0]
+    assert np.abs(wrong - expected)[inner].max() > 10 * error.max()
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: dj.KannalaBrandt(-0.3).check(175.0), r"not monotone over a 175 deg .* folds at theta = 60\.3951 deg"),
+        (lambda: dj.ring_radii(dj.KannalaBrandt(-0.3)), r"folds at theta = 60\.3951 deg"),
+        (lambda: dj.knn_table(dj.KannalaBrandt(0.1, -0.2)), "folds at theta"),
+        (lambda: dj.KannalaBrandt(float("nan")).check(), "k1 must be finite"),
+        (lambda: dj.KannalaBrandt(0.0, 0.0, float("inf")).radius(1.0), "k3 must be finite"),
+        (lambda: dj.KannalaBrandt(np.ones(4)).check(), r"share one shape.*k1: \(4,\)"),
+        (lambda: dj.KannalaBrandt.from_coeffs(np.zeros(5)), "pinhole model"),
+        (lambda: dj.KannalaBrandt.from_coeffs(np.zeros((2, 3))), r"shape \(4,\)"),
+        (lambda: dj.KannalaBrandt(0.1).angle(100.0), "beyond the largest radius"),
+        (lambda: dj.Equisolid().angle(2.5), "beyond the largest radius"),
+        (lambda: dj.Equidistant().radius(-0.1), ">= 0"),
+        (lambda: dj.Equidistant().check(360.0), r"\(0, 360\)"),
+        (lambda: dj.UnifiedLens(2.0).check(250.0), r"folds at theta = 120 deg"),
+        (lambda: dj.knn_table(dj.KannalaBrandt(jnp.zeros(2), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2))), "one lens"),
+        (lambda: fisheye_rays(dj.KannalaBrandt(-0.3), fov_deg=175.0), "folds at theta"),
+    ],
+)
+def test_bad_lenses_raise(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_as_lens_refuses_non_lenses():
+    with pytest.raises(TypeError, match="RadialLens"):
+        dj.as_lens("equidistant")
+    with pytest.raises(ValueError, match="concrete lens"):
+        jax.jit(lambda k: lens.host_lens(dj.KannalaBrandt(k)))(0.1)
+
+
+def _calibration(rng):
+    f = rng.uniform(280, 320)
+    K = np.array([[f, 0, 639.5 + rng.uniform(-3, 3)], [0, f * 1.001, 479.5 + rng.uniform(-3, 3)], [0, 0, 1]])
+    D = np.array([[0.02], [-0.01], [0.003], [-0.0004]])
+    return K, D
+
+
+@pytest.mark.parametrize("suffix", [".yaml", ".json"])
+def test_lens_from_opencv_reads_filestorage(tmp_path, suffix):
+    K, D = _calibration(np.random.default_rng(0))
+    path = str(tmp_path / f"calib{suffix}")
+    fs = cv2.FileStorage(path, cv2.FILE_STORAGE_WRITE)
+    fs.write("K", K)
+    fs.write("D", D)
+    fs.write("image_width", 1280)
+    fs.write("image_height", 960)
+    fs.release()
+    calib = dj.lens_from_opencv(path)
+    assert calib == dj.lens_from_opencv(K, D, (1280, 960))
+    assert calib.lens == dj.KannalaBrandt(0.02, -0.01, 0.003, -0.0004)
+    assert calib.image_size == (1280, 960)
+    assert calib.centre_xy == (K[0, 2], K[1, 2])
+    focal = (K[0, 0] + K[1, 1]) / 2
+    assert calib.focal_px == pytest.approx(focal)
+    circle = min(K[0, 2] + 0.5, K[1, 2] + 0.5, 1279.5 - K[0, 2], 959.5 - K[1, 2])
+    assert calib.circle_px == pytest.approx(circle)
+    # The rim of the FOV lands on the circle.
+    rim = calib.lens.radius_np(np.float64(math.radians(calib.fov_deg) / 2), calib.focal_px)
+    assert rim == pytest.approx(circle, rel=1e-9)
+    assert 170 < calib.fov_deg < 200
+    calib.lens.check(calib.fov_deg)
+
+
+def test_lens_from_opencv_cuts_the_fov_at_a_fold_and_refuses_bad_calibrations(tmp_path):
+    K = np.array([[200.0, 0, 500], [0, 200, 500], [0, 0, 1]])
+    with pytest.warns(UserWarning, match="FOV is cut"):
+        calib = dj.lens_from_opencv(K, [-0.2, 0.0, 0.0, 0.0], (1000, 1000))
+    fold = math.degrees(dj.KannalaBrandt(-0.2).max_angle())
+    assert calib.fov_deg == pytest.approx(2 * fold * 0.99)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="not radially symmetric"):
+            dj.lens_from_opencv(
+                np.diag([200.0, 220.0, 1.0]) + [[0, 0, 500], [0, 0, 500], [0, 0, 0]], np.zeros(4), (1000, 1000)
+            )
+        with pytest.raises(ValueError, match="pinhole model"):
+            dj.lens_from_opencv(K, np.zeros(5), (1000, 1000))
+        with pytest.raises(ValueError, match="3 x 3"):
+            dj.lens_from_opencv(K[:2], np.zeros(4), (1000, 1000))
+        with pytest.raises(ValueError, match="finite"):
+            dj.lens_from_opencv(K, [float("nan"), 0, 0, 0], (1000, 1000))
+        with pytest.raises(ValueError, match="outside"):
+            dj.lens_from_opencv(K, np.zeros(4), (400, 400))
+        with pytest.raises(ValueError, match="image size"):
+            dj.lens_from_opencv(K, np.zeros(4))
+        path = str(tmp_path / "partial.yaml")
+        fs = cv2.FileStorage(path, cv2.FILE_STORAGE_WRITE)
+        fs.write("camera_matrix", K)
+        fs.release()
+        with pytest.raises(ValueError, match="no distortion coefficients"):
+            dj.lens_from_opencv(path, image_size=(1000, 1000))
+        with pytest.raises(FileNotFoundError):
+            dj.lens_from_opencv(str(tmp_path / "missing.yaml"))
