@@ -187,12 +187,14 @@ class RadialLens(abc.ABC):
         """θ(r), the inverse of `radius`."""
 
     def radius_np(self, theta, focal=1.0):
-        """Numpy twin of `radius` times `focal`, in θ's float dtype (float64 for other inputs). No checks."""
+        """Numpy twin of `radius`, times `focal`. The lenses here compute it in θ's float dtype (float64 for other
+        inputs) without checks; this default goes through `radius` (float32)."""
         return focal * np.asarray(self.radius(jnp.asarray(theta)))
 
     def angle_np(self, radius, focal=1.0):
-        """Numpy twin of `angle` for an image radius in units of `focal`. No checks."""
-        return np.asarray(self.angle(jnp.asarray(radius / focal)))
+        """Numpy twin of `angle` for an image radius in units of `focal` (as `radius_np`: this default goes through
+        `angle`)."""
+        return np.asarray(self.angle(jnp.asarray(np.asarray(radius) / focal)))
 
     def max_angle(self) -> float:
         """The largest incidence angle (rad) up to which r(θ) increases: its fold or the end of its domain (at most
@@ -519,7 +521,8 @@ class KannalaBrandt(RadialLens):
 
     def angle(self, radius):
         _check_radius(self, radius)
-        return _kb_angle(_float(radius), *(jnp.asarray(c, jnp.float32) for c in self.coeffs()))
+        radius = _float(radius)
+        return _kb_angle(radius, *(jnp.asarray(c, radius.dtype) for c in self.coeffs()))
 
     def radius_np(self, theta, focal=1.0):
         theta = _float_np(theta)

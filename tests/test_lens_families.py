@@ -1,6 +1,7 @@
 """The radial lens families: closed forms, exact inverses, OpenCV's fisheye model, the unified lens through the
 generic interface (bit-identical to the ξ path), synthesis read back through the same lens, and the errors."""
 
+import dataclasses
 import math
 import warnings
 
@@ -306,3 +307,32 @@ def test_lens_from_opencv_cuts_the_fov_at_a_fold_and_refuses_bad_calibrations(tm
             dj.lens_from_opencv(path, image_size=(1000, 1000))
         with pytest.raises(FileNotFoundError):
             dj.lens_from_opencv(str(tmp_path / "missing.yaml"))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Orthographic(dj.RadialLens):
+    """A family written outside the package: r = sin θ, up to 90°; everything else from the base class."""
+
+    def radius(self, theta):
+        return jnp.sin(jnp.asarray(theta, jnp.float32))
+
+    def angle(self, radius):
+        return jnp.arcsin(jnp.asarray(radius, jnp.float32))
+
+    def max_angle(self):
+        return math.pi / 2
+
+
+def test_a_new_family_plugs_in_with_three_methods():
+    ortho = _Orthographic()
+    with pytest.raises(ValueError, match="folds at theta = 90 deg"):
+        ortho.check(185.0)
+    theta = lens.max_angle(170.0) * np.arange(400) / 399
+    radii = np.asarray(dj.ring_radii(ortho, spacing="theta", fov_deg=170.0))
+    np.testing.assert_allclose(radii, 32 * np.sin(theta) / np.sin(theta[-1]), rtol=2e-6, atol=2e-5)
+    assert np.asarray(dj.knn_table(ortho, fov_deg=170.0)).shape == (4096, 4)
+    rays, inside = fisheye_rays(ortho, fov_deg=170.0, size=33)
+    t = np.linspace(-1.0, 1.0, 33)
+    r = np.hypot(t[None, :], t[:, None])
+    np.testing.assert_allclose(np.sin(np.arccos(-rays[..., 2]))[inside], (r * np.sin(theta[-1]))[inside], atol=1e-6)
