@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from darswin_jax import models
+from darswin_jax import knn, lens, models
 from darswin_jax.models import darswin_unet as du
 from darswin_jax.models import ops, swin
 from darswin_jax.models.config import stage_geometry
@@ -427,6 +427,32 @@ def test_jit_vmap_and_no_retrace_across_xi(tiny):
     xi = jnp.asarray([0.37, 0.63], jnp.float32)
     single = jax.jit(jax.vmap(lambda i, x, t: forward(params, rest, i[None], x[None], t[None])[0]))
     np.testing.assert_allclose(single(image, xi, table), outs[1], atol=1e-5)
+
+
+def test_lens_batches_are_traced_inputs(tiny):
+    image, xi, _ = _inputs(2, seed=4)
+    # The unified lens as a lens object samples exactly what its ξ does.
+    np.testing.assert_array_equal(tiny.encoder.sample(image, lens.UnifiedLens(xi)), tiny.encoder.sample(image, xi))
+    graphdef, params, rest = nnx.split(tiny, nnx.Param, ...)
+    traces = []
+
+    @jax.jit
+    def forward(params, rest, image, curve, table):
+        traces.append(1)
+        return nnx.merge(graphdef, params, rest, copy=True)(image, curve, table)
+
+    def kb(k1):
+        zero = jnp.zeros(2, jnp.float32)
+        return lens.KannalaBrandt(jnp.asarray([k1, -k1], jnp.float32), zero, zero, zero)
+
+    outs = [forward(params, rest, image, kb(k1), jax.vmap(knn.knn_table)(kb(k1))) for k1 in (0.0, 0.05)]
+    assert len(traces) == 1  # one compilation for every lens of the family
+    assert not np.allclose(outs[0], outs[1])  # the coefficients reach the sampling
+    assert all(np.all((o > 0) & (o < 8)) for o in outs)
+    with pytest.raises(ValueError, match=r"xi must have shape \(2,\)"):
+        tiny(image, lens.Equisolid(), _inputs(2)[2])
+    with pytest.raises(ValueError, match="folds at theta"):
+        tiny(image, lens.KannalaBrandt(jnp.asarray([-0.3, 0.0]), *(jnp.zeros(2),) * 3), _inputs(2)[2])
 
 
 def test_eval_is_deterministic(tiny):

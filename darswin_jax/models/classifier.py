@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from darswin_jax import autodiff
+from darswin_jax import autodiff, lens
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.darswin_unet import DarSwinEncoder
 from darswin_jax.models.layers import Dense, LayerNorm
@@ -20,7 +20,8 @@ __all__ = ["DarSwinClassifier"]
 
 
 class DarSwinClassifier(nnx.Module):
-    """(image (B, S, S, Cin) normalised, xi (B,)) → class logits (B, num_classes)."""
+    """(image (B, S, S, Cin) normalised, xi (B,) or a `lens.RadialLens` batch of that shape) → class logits
+    (B, num_classes)."""
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         config.validate()
@@ -30,13 +31,17 @@ class DarSwinClassifier(nnx.Module):
         self.norm = LayerNorm(dim, eps=config.layernorm_eps)
         self.head = Dense(dim, config.num_classes, use_bias=True, rngs=rngs)
 
-    def __call__(self, image: jax.Array, xi: jax.Array) -> jax.Array:
-        image, xi = jnp.asarray(image), jnp.asarray(xi)
+    def __call__(self, image: jax.Array, xi) -> jax.Array:
+        image = jnp.asarray(image)
+        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
         size, cin = self.config.image_size, self.config.in_chans
         if image.ndim != 4 or image.shape[1:] != (size, size, cin):
             raise ValueError(f"DarSwinClassifier: image must be (B, {size}, {size}, {cin}), got {tuple(image.shape)}")
-        if xi.shape != image.shape[:1]:
-            raise ValueError(f"DarSwinClassifier: xi must have shape ({image.shape[0]},), got {tuple(xi.shape)}")
+        if lens.lens_shape(xi) != image.shape[:1]:
+            raise ValueError(
+                f"DarSwinClassifier: xi must have shape ({image.shape[0]},) (or be a lens batch of that shape), "
+                f"got {lens.lens_shape(xi)}"
+            )
         with autodiff.for_config(self.config.hand_vjp):
             x, _ = self.encoder(image, xi)
             return self.head(jnp.mean(self.norm(x), axis=1))

@@ -140,14 +140,15 @@ class DarSwinEncoder(nnx.Module):
             ]
         )
 
-    def sample(self, image: jax.Array, xi: jax.Array) -> jax.Array:
-        """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens ξ."""
+    def sample(self, image: jax.Array, xi) -> jax.Array:
+        """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens: ξ (B,) or a
+        `lens.RadialLens` batch whose fields have shape (B,)."""
         opts = self.config.grid_options()
         # The XLA gather (not the CPU kernel of `darswin_jax.native`): it fuses into the step and shards with the
         # batch, and the kernel's gain is small beside the forward.
         return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
 
-    def __call__(self, image: jax.Array, xi: jax.Array, *, intermediates: dict | None = None):
+    def __call__(self, image: jax.Array, xi, *, intermediates: dict | None = None):
         x = self.patch_embed(self.sample(image, xi))
         if self.pos_embed is not None:
             x = x + self.pos_embed[...]
@@ -305,8 +306,10 @@ class ResidualHead(nnx.Module):
 class DarSwinUnet(nnx.Module):
     """The published DarSwin-Unet. Call (image, xi, knn_idx) → depth (B, S, S) in (0, max_depth) metres.
 
-    image (B, S, S, Cin) float32 normalised, xi (B,) float, knn_idx (B, S², k) int32 flat sample indices
-    (ring · azimuths + azimuth). `.train()` / `.eval()` switch drop path and BatchNorm.
+    image (B, S, S, Cin) float32 normalised, xi (B,) float (the unified lens per image) or any `lens.RadialLens`
+    batch with fields of shape (B,) (a traced input: one compilation serves every lens of a family), knn_idx
+    (B, S², k) int32 flat sample indices (ring · azimuths + azimuth) of the same lenses. `.train()` / `.eval()` switch
+    drop path and BatchNorm.
     """
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
@@ -356,8 +359,11 @@ class DarSwinUnet(nnx.Module):
                 f"DarSwinUnet: image must have shape (B, {size}, {size}, {cfg.in_chans}), got {tuple(image.shape)}"
             )
         batch = image.shape[0]
-        if xi.shape != (batch,):
-            raise ValueError(f"DarSwinUnet: xi must have shape ({batch},), got {tuple(xi.shape)}")
+        if lens.lens_shape(xi) != (batch,):
+            raise ValueError(
+                f"DarSwinUnet: xi must have shape ({batch},) (or be a lens batch of that shape), "
+                f"got {lens.lens_shape(xi)}"
+            )
         if knn_idx.ndim != 3 or knn_idx.shape[:2] != (batch, size * size) or knn_idx.shape[2] < 1:
             raise ValueError(
                 f"DarSwinUnet: knn_idx must have shape ({batch}, {size * size}, k), got {tuple(knn_idx.shape)}"
@@ -373,7 +379,7 @@ class DarSwinUnet(nnx.Module):
                 raise ValueError(
                     f"DarSwinUnet: knn_idx values must be flat sample indices in [0, {num_samples}), got [{lo}, {hi}]"
                 )
-        lens.check_lens(xi, cfg.fov_deg)
+        lens.as_lens(xi).check(cfg.fov_deg)
 
     def decode(self, x: jax.Array, skips: list[jax.Array], *, intermediates: dict | None = None) -> jax.Array:
         """Bottleneck tokens (B, H·W_last, C_last) and encoder skips → decoder tokens (B, H·W_0, C) after norm_up."""
@@ -395,10 +401,9 @@ class DarSwinUnet(nnx.Module):
             intermediates["decoder_output"] = x
         return x
 
-    def __call__(
-        self, image: jax.Array, xi: jax.Array, knn_idx: jax.Array, *, intermediates: dict | None = None
-    ) -> jax.Array:
-        image, xi, knn_idx = jnp.asarray(image), jnp.asarray(xi), jnp.asarray(knn_idx)
+    def __call__(self, image: jax.Array, xi, knn_idx: jax.Array, *, intermediates: dict | None = None) -> jax.Array:
+        image, knn_idx = jnp.asarray(image), jnp.asarray(knn_idx)
+        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
         self._check_inputs(image, xi, knn_idx)
         with autodiff.for_config(self.config.hand_vjp):
             return self._forward(image, xi, knn_idx, intermediates)
