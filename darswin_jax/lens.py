@@ -692,7 +692,8 @@ def lens_from_opencv(K, D=None, image_size=None, *, max_asymmetry: float = 0.02)
         if D is not None:
             raise ValueError("lens_from_opencv: give either a calibration file or K and D, not both")
         stored = read_opencv_calibration(K)
-        K, D, image_size = stored["K"], stored["D"], image_size or stored["image_size"]
+        K, D = stored["K"], stored["D"]
+        image_size = stored["image_size"] if image_size is None else image_size
     if D is None:
         raise ValueError("lens_from_opencv needs the distortion coefficients D (k1..k4)")
     if image_size is None:

@@ -10,6 +10,11 @@ import darswin_jax as dj
 XIS = (0.0, 0.37, 1.0)
 IMAGE = np.random.default_rng(0).uniform(size=(64, 64, 3)).astype(np.float32)
 
+
+def _kb(x):
+    return dj.KannalaBrandt(0.05 * x, -0.01 * x, 0.002 * x, -0.0002 * x)
+
+
 # name → function of one scalar ξ returning an array
 FUNCTIONS = {
     "unified_radius": lambda xi: dj.unified_radius(jnp.linspace(0.0, 1.5, 9), xi),
@@ -20,6 +25,10 @@ FUNCTIONS = {
     "sample_polar": lambda xi: dj.sample_polar(IMAGE, xi),
     "knn_table": lambda xi: dj.knn_table(xi),
     "sparsity": lambda xi: dj.sparsity(xi),
+    # A Kannala-Brandt lens whose coefficients follow the scalar: the lens is the traced, vmapped input.
+    "kb_angle": lambda xi: _kb(xi).angle(jnp.linspace(0.0, 1.5, 9)),
+    "kb_ring_radii": lambda xi: dj.ring_radii(_kb(xi)),
+    "kb_knn_table": lambda xi: dj.knn_table(_kb(xi)),
 }
 
 

@@ -262,7 +262,9 @@ def test_lens_from_opencv_reads_filestorage(tmp_path, suffix):
     fs.write("image_height", 960)
     fs.release()
     calib = dj.lens_from_opencv(path)
-    assert calib == dj.lens_from_opencv(K, D, (1280, 960))
+    assert (
+        calib == dj.lens_from_opencv(K, D, (1280, 960)) == dj.lens_from_opencv(path, image_size=np.array([1280, 960]))
+    )
     assert calib.lens == dj.KannalaBrandt(0.02, -0.01, 0.003, -0.0004)
     assert calib.image_size == (1280, 960)
     assert calib.centre_xy == (K[0, 2], K[1, 2])
