@@ -251,7 +251,7 @@ def _calibration(rng):
     return K, D
 
 
-@pytest.mark.parametrize("suffix", [".yaml", ".json"])
+@pytest.mark.parametrize("suffix", [".yaml", ".json", ".xml"])
 def test_lens_from_opencv_reads_filestorage(tmp_path, suffix):
     K, D = _calibration(np.random.default_rng(0))
     path = str(tmp_path / f"calib{suffix}")

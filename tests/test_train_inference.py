@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from darswin_jax import lens
 from darswin_jax.train import inference, loop
 from darswin_jax.train.run import build_model
 
@@ -39,3 +40,15 @@ def test_trainer_passes_release_memory_to_its_compile_and_optimiser_state(monkey
     t2 = loop.Trainer(model, "darswin-unet", config, release_memory=True)
     t2.step(batch)
     assert [where for where, _ in calls] == ["init", "loop", "loop"]  # after init, after compiling, after the state
+
+
+def test_predict_takes_a_lens_batch():
+    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
+    p = inference.Predictor(model, "darswin-unet", config, predict_batch=2)
+    s = config.image_size
+    image = np.random.default_rng(0).normal(size=(3, s, s, 3)).astype(np.float32)  # chunks of 2, the last padded
+    xi = np.array([0.2, 0.5, 0.9], np.float32)
+    # The lens' parameters are chunked, padded and sharded like ξ: the unified lens predicts exactly what ξ does.
+    np.testing.assert_array_equal(p.predict(image, lens.UnifiedLens(xi)), p.predict(image, xi))
+    with pytest.raises(ValueError, match=r"xi must have shape \(3,\)"):
+        p.predict(image, lens.UnifiedLens(xi[:2]))

@@ -18,6 +18,7 @@ from flax import nnx
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from darswin_jax import lens
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.metrics import depth_metrics, mean_metrics
@@ -105,25 +106,32 @@ class Predictor:
     def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
         """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
         n = self.mesh.devices.size // jax.process_count()
-        b = len(batch["xi"])
+        b = len(batch[keys[0]])
         if b % n:
             raise ValueError(f"the per-process batch size {b} must be a multiple of the local device count {n}")
         return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
 
-    def predict(self, image: np.ndarray, xi: np.ndarray) -> np.ndarray:
-        """(B, H, W, 3) normalised images, (B,) ξ → (B, H, W) depth in metres, eval mode (one compilation for
-        every B: the images go through in chunks of predict_batch, the last one padded)."""
-        image, xi = np.asarray(image, np.float32), np.asarray(xi, np.float32)
+    def predict(self, image: np.ndarray, xi) -> np.ndarray:
+        """(B, H, W, 3) normalised images, (B,) ξ or a `lens.RadialLens` batch of that shape → (B, H, W) depth in
+        metres, eval mode (one compilation for every B and lens family: the images go through in chunks of
+        predict_batch, the last one padded)."""
+        image = np.asarray(image, np.float32)
+        # A lens batch is a pytree of (B,) parameter arrays: each leaf is chunked, padded and sharded like ξ.
+        leaves, tree = jax.tree.flatten(xi if isinstance(xi, lens.RadialLens) else np.asarray(xi, np.float32))
+        leaves = [np.asarray(v, np.float32) for v in leaves]
+        if any(v.shape != image.shape[:1] for v in leaves):
+            raise ValueError(f"predict: xi must have shape ({len(image)},) (or be a lens batch of that shape)")
         out = []
-        for i in range(0, len(xi), self.predict_batch):
-            im, x = image[i : i + self.predict_batch], xi[i : i + self.predict_batch]
-            pad = self.predict_batch - len(x)
+        for i in range(0, len(image), self.predict_batch):
+            im, xs = image[i : i + self.predict_batch], [v[i : i + self.predict_batch] for v in leaves]
+            pad = self.predict_batch - len(im)
             if pad:
                 im = np.concatenate([im, np.repeat(im[-1:], pad, 0)])
-                x = np.concatenate([x, np.repeat(x[-1:], pad, 0)])
-            batch = self.shard({"image": im, "xi": x}, keys=("image", "xi"))
-            pred = _predict(self.params, self.rest, batch["image"], batch["xi"], spec=self.model_spec)
-            out.append(np.asarray(jax.device_get(pred))[: len(x) - pad])
+                xs = [np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for v in xs]
+            sharded = self.shard({"image": im}, keys=("image",))["image"]
+            curve = jax.tree.unflatten(tree, [self.shard({"xi": v}, keys=("xi",))["xi"] for v in xs])
+            pred = _predict(self.params, self.rest, sharded, curve, spec=self.model_spec)
+            out.append(np.asarray(jax.device_get(pred))[: len(im) - pad])
         return np.concatenate(out)
 
     def num_params(self) -> int:
