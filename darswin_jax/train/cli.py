@@ -382,13 +382,26 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
 def predict_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="predict.py",
-        description="Depth for your own fisheye photo: the FOV circle inscribed in the centred square is fitted to "
-        "the model's 175° view and resized to 64 px; writes <out>.png (colourised) and <out>.npy (metres).",
+        description="Depth for your own fisheye photo. With --xi the FOV circle inscribed in the centred square is "
+        "fitted to the model's 175° view; with --calib the photo is centred on its principal point, its calibrated "
+        "lens' 175° circle fitted to the model's view, and the model samples it through that lens. Resized to 64 px; "
+        "writes <out>.png (colourised) and <out>.npy (metres).",
     )
     p.add_argument("image", help="the fisheye photo (PNG, JPEG, ...)")
-    p.add_argument("--xi", type=float, required=True, help="the lens' unified-model ξ in [0, 1]")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--xi", type=float, default=None, help="the lens' unified-model ξ in [0, 1]")
+    which.add_argument(
+        "--calib",
+        default=None,
+        metavar="FILE",
+        help="an OpenCV fisheye calibration (K, D and the image size, as cv2.FileStorage writes them in YAML, JSON "
+        "or XML): the photo's own centre, focal length and Kannala-Brandt lens, which the model samples through",
+    )
     p.add_argument(
-        "--fov-deg", type=float, default=lens.DEFAULT_FOV_DEG, help="the photo's field of view (default 175)"
+        "--fov-deg",
+        type=float,
+        default=lens.DEFAULT_FOV_DEG,
+        help="the photo's field of view with --xi (default 175; --calib gives its own)",
     )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
     p.add_argument("--out", default=None, help="output path prefix (default <image stem>_depth)")
@@ -400,7 +413,9 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
     try:
         from darswin_jax.train.predict import predict_photo
 
-        out = predict_photo(args.image, args.xi, fov_deg=args.fov_deg, workdir=args.workdir, out=args.out)
+        out = predict_photo(
+            args.image, args.xi, calib=args.calib, fov_deg=args.fov_deg, workdir=args.workdir, out=args.out
+        )
     except (ValueError, FileNotFoundError) as err:
         return _fail("predict.py", err)
     d = out["depth"][out["mask"]]

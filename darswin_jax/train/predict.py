@@ -13,7 +13,7 @@ import numpy as np
 from darswin_jax import lens
 from darswin_jax.models.io import load_run
 
-__all__ = ["predict_photo", "prepare_photo", "read_photo", "save_depth"]
+__all__ = ["predict_photo", "prepare_calibrated_photo", "prepare_photo", "read_photo", "save_depth"]
 
 def read_photo(path: str | os.PathLike) -> np.ndarray:
     """An image file → (H, W, 3) float32 RGB in [0, 1]. Grey images are repeated to 3 channels, alpha is dropped,
@@ -81,33 +81,84 @@ def prepare_photo(
     return canvas, mask
 
 
+def prepare_calibrated_photo(
+    rgb: np.ndarray, calib: lens.OpenCVCalibration, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) RGB in [0, 1] of a photo with an OpenCV fisheye calibration → the model's (size, size, 3) RGB and
+    (size, size) bool mask, in the calibrated lens itself (no resampling to another lens).
+
+    The photo is centred on the principal point and scaled so that the model's `fov_deg` circle (θ = FOV/2 at
+    f · θ_d(θ) px) is inscribed in the output, as the training fisheyes are (corner pixel centres at ±1). A photo
+    of another size than the calibration's is taken as the calibrated image resized (its aspect must match).
+    Pixels outside the model's circle or the photo's image circle are black and masked.
+    """
+    h, w = rgb.shape[:2]
+    cal_w, cal_h = calib.image_size
+    sx, sy = w / cal_w, h / cal_h
+    if abs(sx - sy) > 0.01 * max(sx, sy):
+        raise ValueError(f"the photo is {w}x{h} px, the calibration is for {cal_w}x{cal_h}: not the same aspect")
+    calib.lens.check(fov_deg)  # the model reads the photo out to θ = FOV/2: the curve must not fold before it
+    scale = (sx + sy) / 2
+    cx, cy = ((c + 0.5) * s - 0.5 for c, s in zip(calib.centre_xy, (sx, sy), strict=True))
+    rim = calib.focal_px * scale * float(calib.lens.radius_np(np.float64(math.radians(fov_deg) / 2)))  # photo px
+    # Area-average down to about the output's resolution first, then map each output pixel to its photo point.
+    shrink = min(1.0, (size - 1) / (2 * rim))
+    small = cv2.resize(rgb, (max(1, round(w * shrink)), max(1, round(h * shrink))), interpolation=cv2.INTER_AREA)
+    kx, ky = small.shape[1] / w, small.shape[0] / h
+    t = np.linspace(-1.0, 1.0, size)
+    v, u = np.meshgrid(t, t, indexing="ij")
+    map_x = ((cx + 0.5 + rim * u) * kx - 0.5).astype(np.float32)
+    map_y = ((cy + 0.5 + rim * v) * ky - 0.5).astype(np.float32)
+    canvas = cv2.remap(small.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    r = np.hypot(u, v)
+    mask = (r <= 1.0) & (r * rim <= calib.circle_px * scale)
+    canvas[~mask] = 0.0
+    return canvas, mask
+
+
 def predict_photo(
     image_path: str | os.PathLike,
-    xi: float,
+    xi: float | None = None,
     *,
+    calib: str | os.PathLike | lens.OpenCVCalibration | None = None,
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     workdir: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
-    (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory."""
+    (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory.
+
+    The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: an OpenCV fisheye calibration
+    (`lens.lens_from_opencv`, or the path of its cv2.FileStorage file), which gives the photo's own centre, focal
+    length and lens; the model then samples the photo through that Kannala-Brandt lens."""
     from darswin_jax import data
     from darswin_jax.train.inference import Predictor, data_mesh
 
-    xi = float(xi)
-    if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
-        raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
-    lens.check_lens(xi, fov_deg)
+    if (xi is None) == (calib is None):
+        raise ValueError("give the photo's lens: either --xi (unified model) or --calib (an OpenCV calibration)")
+    if calib is None:
+        xi = float(xi)
+        if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
+            raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
+        lens.check_lens(xi, fov_deg)
+    elif not isinstance(calib, lens.OpenCVCalibration):
+        calib = lens.lens_from_opencv(calib)
     rgb = read_photo(image_path)
     model, config, run, step = load_run(workdir)
     import jax
 
-    inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
+    if calib is None:
+        inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
+        curve, title = np.array([xi], np.float32), f"ξ = {xi:g}, FOV {fov_deg:g}°"
+    else:
+        inp, mask = prepare_calibrated_photo(rgb, calib, fov_deg=config.fov_deg, size=config.image_size)
+        curve = jax.tree.map(lambda c: np.array([c], np.float32), calib.lens)  # a batch of one lens
+        title = "k = " + ", ".join(f"{c:.3g}" for c in calib.lens.coeffs()) + f", FOV {calib.fov_deg:.0f}°"
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    depth = predictor.predict(data.normalize_rgb(inp)[None], np.array([xi], np.float32))[0]
+    depth = predictor.predict(data.normalize_rgb(inp)[None], curve)[0]
     depth = np.where(mask, depth, 0.0).astype(np.float32)
     prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
-    png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, ξ = {xi:g}, FOV {fov_deg:g}°")
+    png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, {title}")
     return {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
 
 
