@@ -148,9 +148,7 @@ class DarSwinEncoder(nnx.Module):
         # batch, and the kernel's gain is small beside the forward.
         return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
 
-    def __call__(
-        self, image: jax.Array, xi, *, polar: jax.Array | None = None, intermediates: dict | None = None
-    ):
+    def __call__(self, image: jax.Array, xi, *, polar: jax.Array | None = None, intermediates: dict | None = None):
         """`polar` (B, rings, azimuths, Cin), when given, replaces the samples of `image` (which is then unused)."""
         x = self.patch_embed(self.sample(image, xi) if polar is None else polar)
         if self.pos_embed is not None:
