@@ -20,7 +20,7 @@ import warnings
 warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modules", category=RuntimeWarning)
 
 from darswin_jax.gather import bilinear  # noqa: E402
-from darswin_jax.knn import knn_table, unproject  # noqa: E402
+from darswin_jax.knn import cell_table, knn_table, unproject  # noqa: E402
 from darswin_jax.lens import (  # noqa: E402
     Equidistant,
     Equisolid,
@@ -64,6 +64,7 @@ __all__ = [
     "UnifiedLens",
     "as_lens",
     "bilinear",
+    "cell_table",
     "check_lens",
     "focal_for_fov",
     "g_function",

@@ -24,11 +24,13 @@ FUNCTIONS = {
     "polar_grid": lambda xi: dj.polar_grid(xi),
     "sample_polar": lambda xi: dj.sample_polar(IMAGE, xi),
     "knn_table": lambda xi: dj.knn_table(xi),
+    "cell_table": lambda xi: dj.cell_table(xi),
     "sparsity": lambda xi: dj.sparsity(xi),
     # A Kannala-Brandt lens whose coefficients follow the scalar: the lens is the traced, vmapped input.
     "kb_angle": lambda xi: _kb(xi).angle(jnp.linspace(0.0, 1.5, 9)),
     "kb_ring_radii": lambda xi: dj.ring_radii(_kb(xi)),
     "kb_knn_table": lambda xi: dj.knn_table(_kb(xi)),
+    "kb_cell_table": lambda xi: dj.cell_table(_kb(xi)),
 }
 
 
@@ -56,6 +58,7 @@ def test_public_names():
         "polar_grid",
         "sample_polar",
         "knn_table",
+        "cell_table",
         "g_objective",
         "search_g_params",
         "unproject",
