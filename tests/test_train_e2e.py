@@ -65,12 +65,12 @@ def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     assert sorted(int(p.name) for p in (a / "checkpoints").iterdir() if p.name.isdigit()) == [6, 8]
     run = load_run_config(a)
     assert run.xi_range == (0.5, 0.7) and run.band == "medium" and run.steps == STEPS
-    assert run.config == "tiny" and run.overrides == {"depths": [2, 2], "num_heads": [1, 1]}
+    quick = quick_defaults()
+    assert run.config == "tiny" and run.overrides == {**quick["overrides"], "depths": [2, 2], "num_heads": [1, 1]}
     lr = [r["lr"] for r in rows if "lr" in r]
     # The quick default recipe; its warm-up is at most a tenth of the run, so none in 8 steps: the poly decay from
     # the start, steps 0 and 1 both at the base rate.
-    quick = quick_defaults()
-    assert (run.base_lr, run.optimizer, run.loader_options["augment"]) == (quick["lr"], quick["optimizer"], "none")
+    assert (run.base_lr, run.optimizer, run.loader_options["augment"]) == (quick["lr"], quick["optimizer"], "flip")
     assert run.warmup_steps == 0
     base = quick["lr"]
     np.testing.assert_allclose(lr[:3], [base, base, base * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
