@@ -597,6 +597,55 @@ def max_angle(fov_deg=DEFAULT_FOV_DEG) -> float:
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# A lens as a short text (the command lines' --lens SPEC).
+
+_SPEC_FAMILIES = {"equidistant": Equidistant, "equisolid": Equisolid, "stereographic": Stereographic}
+LENS_SPEC_HELP = "equidistant, equisolid, stereographic, unified:XI or kb:K1,K2,K3,K4 (OpenCV fisheye D)"
+
+
+def lens_from_spec(spec: str) -> RadialLens:
+    """One lens from its text: `equidistant`, `equisolid`, `stereographic`, `unified:XI` or `kb:K1,K2,K3,K4`
+    (OpenCV's fisheye D). ValueError naming the problem for anything else; the FOV is checked by the caller."""
+    text = str(spec).strip()
+    family, _, args = text.partition(":")
+    family = family.strip().lower()
+    if family in _SPEC_FAMILIES:
+        if args.strip():
+            raise ValueError(f"lens {text!r}: {family} takes no parameters")
+        return _SPEC_FAMILIES[family]()
+    if family not in ("unified", "kb"):
+        raise ValueError(f"unknown lens {text!r}; use {LENS_SPEC_HELP}")
+    parts = [a.strip() for a in args.split(",")] if args.strip() else []
+    want = 1 if family == "unified" else 4
+    if len(parts) != want:
+        raise ValueError(f"lens {text!r}: {family} takes {want} comma-separated number(s), got {len(parts)}")
+    try:
+        values = [float(a) for a in parts]
+    except ValueError:
+        raise ValueError(f"lens {text!r}: parameters must be numbers") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"lens {text!r}: parameters must be finite")
+    if family == "unified":
+        if values[0] < 0:
+            raise ValueError(f"lens {text!r}: the unified model's xi must be >= 0")
+        return UnifiedLens(values[0])
+    return KannalaBrandt(*values)
+
+
+def lens_spec(lens) -> str:
+    """The text `lens_from_spec` reads back to the same lens (one concrete lens; repr'd floats round-trip)."""
+    lens = host_lens(lens)
+    for name, cls in _SPEC_FAMILIES.items():
+        if type(lens) is cls:
+            return name
+    if isinstance(lens, UnifiedLens):
+        return f"unified:{float(lens.xi)!r}"
+    if isinstance(lens, KannalaBrandt):
+        return "kb:" + ",".join(repr(float(k)) for k in lens.coeffs())
+    raise ValueError(f"{type(lens).__name__} has no text form")
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # An OpenCV fisheye calibration (cv2.fisheye.calibrate: K and D = k1..k4) as a lens.
 
 # The names cv2.fisheye samples, calibration tools and ROS camera_info files store K, D and the image size under.
