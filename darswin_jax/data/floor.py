@@ -19,10 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir
 from darswin_jax.data.loader import render_sample
-from darswin_jax.data.testsets import test_set
+from darswin_jax.data.testsets import lens_key, test_set
 from darswin_jax.metrics import depth_metrics, mean_metrics
 
 __all__ = ["FLOOR_PREDICTORS", "image_blind_floor", "score"]
@@ -77,7 +78,7 @@ def _cache_file(source, settings: dict, cache):
 def image_blind_floor(
     source,
     *,
-    xi: float = 0.6,
+    xi: float | lens.RadialLens = 0.6,
     yaws_per_panorama: int = 4,
     seed: int = 0,
     size: int = 64,
@@ -86,6 +87,7 @@ def image_blind_floor(
     use_cache: bool = True,
 ) -> dict[str, object]:
     """Fit the image-blind predictors on the training split at ξ and score them on the ξ test set (module doc).
+    xi may be any one `lens.RadialLens` (a `UnifiedLens` is its ξ), rendered and keyed like its test set.
 
     → {"xi", "train_renders", "test_images", "constant_m", "constant": metrics, "constant_absrel_m",
     "constant_absrel", "per_pixel_mean", "per_pixel_median", ...}, each metrics entry a dict with delta1,
@@ -93,7 +95,10 @@ def image_blind_floor(
     """
     if yaws_per_panorama < 1:
         raise ValueError(f"yaws_per_panorama must be >= 1, got {yaws_per_panorama}")
-    settings = dict(xi=round(float(xi), 6), yaws=int(yaws_per_panorama), seed=int(seed), size=int(size),
+    xi = lens_key(xi)
+    # A ξ keeps the key (and cache file) it always had; another lens is keyed by its text.
+    which = dict(lens=lens.lens_spec(xi)) if isinstance(xi, lens.RadialLens) else dict(xi=round(float(xi), 6))
+    settings = dict(**which, yaws=int(yaws_per_panorama), seed=int(seed), size=int(size),
                     render_size=int(render_size))  # fmt: skip
     path = _cache_file(source, settings, cache) if use_cache else None
     if path is not None and path.exists():
@@ -115,9 +120,7 @@ def image_blind_floor(
     constant = _best_constant(depth, mask, "delta1")
     constant_absrel = _best_constant(depth, mask, "abs_rel")
     count = mask.sum(axis=0)
-    per_pixel = np.where(count > 0, (depth * mask).sum(axis=0) / np.maximum(count, 1), constant).astype(
-        np.float32
-    )
+    per_pixel = np.where(count > 0, (depth * mask).sum(axis=0) / np.maximum(count, 1), constant).astype(np.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # pixels never valid (outside the circle)
         per_pixel_median = np.nanmedian(np.where(mask, depth, np.nan), axis=0)
@@ -125,7 +128,7 @@ def image_blind_floor(
     test = test_set(source, xi, size=size, render_size=render_size, cache=cache)
     t_depth, t_mask = test["depth"], test["mask"]
     out = {
-        "xi": float(xi),
+        **({"lens": which["lens"]} if "lens" in which else {"xi": float(xi)}),
         "train_renders": int(len(depth)),
         "test_images": int(len(t_depth)),
         "constant_m": constant,

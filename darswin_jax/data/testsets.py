@@ -1,4 +1,5 @@
-"""Fixed-ξ test sets: the test panoramas at ξ = 0, 0.05, ..., 1.0, yaw 0, rendered once and cached as npz."""
+"""Fixed-lens test sets: the test panoramas at ξ = 0, 0.05, ..., 1.0 (or through any `lens.RadialLens`), yaw 0,
+rendered once and cached as npz."""
 
 from __future__ import annotations
 
@@ -16,25 +17,37 @@ from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.common import MAX_DEPTH, cache_dir, normalize_rgb
 from darswin_jax.data.fisheye import fisheye_from_panorama
 
-__all__ = ["test_set", "test_sets", "TEST_XIS"]
+__all__ = ["lens_key", "test_set", "test_sets", "TEST_XIS"]
 
 _TESTSET_VERSION = 1
 
 
-def _cache_path(source, xi: float, settings: dict, cache) -> Path | None:
+def lens_key(curve) -> float | lens.RadialLens:
+    """ξ as a float for a number or one concrete `UnifiedLens` (so it keys and renders as the ξ sets always have);
+    any other lens as one concrete lens (`lens.host_lens`)."""
+    if not isinstance(curve, lens.RadialLens):
+        return float(curve)
+    one = lens.host_lens(curve)
+    return float(one.xi) if isinstance(one, lens.UnifiedLens) else one
+
+
+def _cache_path(source, curve: float | lens.RadialLens, settings: dict, cache) -> Path | None:
     key = getattr(source, "key", None)
     if key is None:
         return None
-    blob = json.dumps(
-        {"source": key, "xi": round(float(xi), 6), "v": _TESTSET_VERSION, **settings}, sort_keys=True
-    )
+    if isinstance(curve, lens.RadialLens):
+        spec = lens.lens_spec(curve)
+        blob = json.dumps({"source": key, "lens": spec, "v": _TESTSET_VERSION, **settings}, sort_keys=True)
+        digest = hashlib.sha1(blob.encode()).hexdigest()[:16]
+        return cache_dir(cache) / "testsets" / f"lens_{spec.partition(':')[0]}_{digest}.npz"
+    blob = json.dumps({"source": key, "xi": round(float(curve), 6), "v": _TESTSET_VERSION, **settings}, sort_keys=True)
     digest = hashlib.sha1(blob.encode()).hexdigest()[:16]
-    return cache_dir(cache) / "testsets" / f"xi{float(xi):.3f}_{digest}.npz"
+    return cache_dir(cache) / "testsets" / f"xi{float(curve):.3f}_{digest}.npz"
 
 
 def test_set(
     source,
-    xi: float,
+    xi: float | lens.RadialLens,
     *,
     split: str = "test",
     size: int = 64,
@@ -47,11 +60,19 @@ def test_set(
 ) -> dict[str, np.ndarray]:
     """The split's panoramas as fisheyes at fixed ξ, yaw 0, no augmentation: a dict of stacked arrays with the
     batch keys (image (N, S, S, 3) normalised, depth (N, S, S) metres, mask (N, S, S) bool, xi (N,) float32)
-    plus index (N,) int64, the panorama indices. Cached on disk (npz) by source key, ξ and settings."""
+    plus index (N,) int64, the panorama indices. Cached on disk (npz) by source key, ξ and settings.
+
+    xi may be any one `lens.RadialLens`: a `UnifiedLens` is its ξ set (the same file and arrays); another lens's set
+    has, instead of xi, its parameters as `lens_<field>` (N,) float32 arrays (none for a lens without parameters),
+    keyed in the cache by `lens.lens_spec`."""
     from darswin_jax._progress import Progress
     from darswin_jax.lens import check_lens
 
-    check_lens(float(xi), float(fov_deg))
+    xi = lens_key(xi)
+    if isinstance(xi, lens.RadialLens):
+        xi.check(float(fov_deg))
+    else:
+        check_lens(xi, float(fov_deg))
     settings = dict(
         split=split,
         size=int(size),
@@ -66,9 +87,11 @@ def test_set(
     indices = source.split_indices(split)
     if len(indices) == 0:
         raise ValueError(f"split {split!r} of the source is empty")
-    xi32 = float(np.float32(xi))
+    is_lens = isinstance(xi, lens.RadialLens)
+    xi32 = xi if is_lens else float(np.float32(xi))
+    desc = f"test set {lens.lens_spec(xi)}" if is_lens else f"test set xi={xi:.2f}"
     rgbs, depths, masks = [], [], []
-    bar = Progress(len(indices), desc=f"test set xi={xi:.2f}", unit="img", disable=not progress)
+    bar = Progress(len(indices), desc=desc, unit="img", disable=not progress)
     for i in indices:
         rgb, depth = source.load(int(i))
         f_rgb, f_depth, f_mask = fisheye_from_panorama(
@@ -83,9 +106,13 @@ def test_set(
         "image": normalize_rgb(np.stack(rgbs)),
         "depth": np.stack(depths).astype(np.float32),
         "mask": np.stack(masks),
-        "xi": np.full(len(indices), xi32, dtype=np.float32),
-        "index": np.asarray(indices, dtype=np.int64),
     }
+    if is_lens:
+        for name, value in (xi.params() or {}).items():
+            out[f"lens_{name}"] = np.full(len(indices), value, dtype=np.float32)
+    else:
+        out["xi"] = np.full(len(indices), xi32, dtype=np.float32)
+    out["index"] = np.asarray(indices, dtype=np.int64)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
@@ -93,9 +120,7 @@ def test_set(
     return out
 
 
-def test_sets(
-    source, xis=TEST_XIS, *, progress: bool = True, **options
-) -> dict[float, dict[str, np.ndarray]]:
+def test_sets(source, xis=TEST_XIS, *, progress: bool = True, **options) -> dict[float, dict[str, np.ndarray]]:
     """All fixed-ξ test sets (default the 21 ξ = 0, 0.05, ..., 1.0) → {ξ: test_set(...)}, with progress."""
     from darswin_jax._progress import Progress
 
