@@ -449,8 +449,13 @@ def test_lens_batches_are_traced_inputs(tiny):
     assert len(traces) == 1  # one compilation for every lens of the family
     assert not np.allclose(outs[0], outs[1])  # the coefficients reach the sampling
     assert all(np.all((o > 0) & (o < 8)) for o in outs)
+    # A lens without parameters is every image's lens: equidistant is Kannala-Brandt with zero coefficients.
+    table = jnp.broadcast_to(knn.knn_table(lens.Equidistant()), (2, *knn.knn_table(0.5).shape))
+    np.testing.assert_allclose(
+        tiny(image, lens.Equidistant(), table), forward(params, rest, image, kb(0.0), table), rtol=1e-5, atol=1e-5
+    )
     with pytest.raises(ValueError, match=r"xi must have shape \(2,\)"):
-        tiny(image, lens.Equisolid(), _inputs(2)[2])
+        tiny(image, lens.KannalaBrandt(*(jnp.zeros(3),) * 4), _inputs(2)[2])
     with pytest.raises(ValueError, match="folds at theta"):
         tiny(image, lens.KannalaBrandt(jnp.asarray([-0.3, 0.0]), *(jnp.zeros(2),) * 3), _inputs(2)[2])
 

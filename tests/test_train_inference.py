@@ -52,3 +52,8 @@ def test_predict_takes_a_lens_batch():
     np.testing.assert_array_equal(p.predict(image, lens.UnifiedLens(xi)), p.predict(image, xi))
     with pytest.raises(ValueError, match=r"xi must have shape \(3,\)"):
         p.predict(image, lens.UnifiedLens(xi[:2]))
+    # A lens without parameters serves every image (its one table broadcast): equidistant is zero Kannala-Brandt.
+    zero = np.zeros(3, np.float32)
+    np.testing.assert_allclose(
+        p.predict(image, lens.Equidistant()), p.predict(image, lens.KannalaBrandt(zero, zero, zero, zero)), rtol=1e-5
+    )

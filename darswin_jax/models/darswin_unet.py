@@ -10,6 +10,7 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -315,7 +316,8 @@ class DarSwinUnet(nnx.Module):
     """The published DarSwin-Unet. Call (image, xi, knn_idx) → depth (B, S, S) in (0, max_depth) metres.
 
     image (B, S, S, Cin) float32 normalised, xi (B,) float (the unified lens per image) or any `lens.RadialLens`
-    batch with fields of shape (B,) (a traced input: one compilation serves every lens of a family), knn_idx
+    batch with fields of shape (B,) (a traced input: one compilation serves every lens of a family), or one lens
+    without parameters (`lens.Equidistant()`, `Equisolid()`, `Stereographic()`) for every image, knn_idx
     (B, S², k) int32 flat sample indices (ring · azimuths + azimuth) of the same lenses. `.train()` / `.eval()` switch
     drop path and BatchNorm.
     """
@@ -367,7 +369,9 @@ class DarSwinUnet(nnx.Module):
                 f"DarSwinUnet: image must have shape (B, {size}, {size}, {cfg.in_chans}), got {tuple(image.shape)}"
             )
         batch = image.shape[0]
-        if lens.lens_shape(xi) != (batch,):
+        # A lens without parameters (Equidistant(), ...) has no batch axis: it is every image's lens.
+        fixed = isinstance(xi, lens.RadialLens) and not dataclasses.fields(xi)
+        if lens.lens_shape(xi) != (batch,) and not fixed:
             raise ValueError(
                 f"DarSwinUnet: xi must have shape ({batch},) (or be a lens batch of that shape), "
                 f"got {lens.lens_shape(xi)}"

@@ -44,8 +44,10 @@ def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed:
 
 
 def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
-    """(B,) ξ → (B, image_size², 4) int32 unprojection tables for the model: the k-NN tables, or the polar cells
-    of `config.unproject="cell"` (None for models without an unprojection step).
+    """(B,) ξ (or a lens batch with fields of shape (B,)) → (B, image_size², 4) int32 unprojection tables for the
+    model: the k-NN tables, or the polar cells of `config.unproject="cell"` (None for models without an
+    unprojection step). A lens without parameters (`lens.Equidistant()`, ...) is one lens for every image: its
+    one table comes back as (1, image_size², 4), for the caller to broadcast.
 
     Pure and jit-able: computed inside the jitted step so no table crosses from the host.
     """
@@ -57,6 +59,8 @@ def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
             return knn.cell_table(x, image_size=config.image_size, **config.grid_options())
         return knn.knn_table(x, k=4, image_size=config.image_size, **config.grid_options())
 
+    if not jax.tree.leaves(xi):  # nothing to map over
+        return one(xi)[None]
     return jax.vmap(one)(xi)
 
 

@@ -13,6 +13,7 @@ import functools
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jax.sharding import AxisType, NamedSharding
@@ -53,6 +54,8 @@ def forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, ima
     # copy=True: the variables merged here belong to this trace, so BatchNorm may update them under grad.
     model = nnx.merge(graphdef, params, rest, copy=True)
     table = knn_tables(spec.model_name, spec.model_config, xi)
+    if table is not None and table.shape[0] != image.shape[0]:  # one lens without parameters for the whole batch
+        table = jnp.broadcast_to(table, (image.shape[0], *table.shape[1:]))
     pred = model(image, xi, table) if table is not None else model(image, xi)
     return model, pred
 
@@ -112,9 +115,9 @@ class Predictor:
         return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
 
     def predict(self, image: np.ndarray, xi) -> np.ndarray:
-        """(B, H, W, 3) normalised images, (B,) ξ or a `lens.RadialLens` batch of that shape → (B, H, W) depth in
-        metres, eval mode (one compilation for every B and lens family: the images go through in chunks of
-        predict_batch, the last one padded)."""
+        """(B, H, W, 3) normalised images, (B,) ξ or a `lens.RadialLens` batch of that shape (or one lens without
+        parameters, for every image) → (B, H, W) depth in metres, eval mode (one compilation for every B and lens
+        family: the images go through in chunks of predict_batch, the last one padded)."""
         image = np.asarray(image, np.float32)
         # A lens batch is a pytree of (B,) parameter arrays: each leaf is chunked, padded and sharded like ξ.
         leaves, tree = jax.tree.flatten(xi if isinstance(xi, lens.RadialLens) else np.asarray(xi, np.float32))
@@ -144,10 +147,12 @@ def evaluate_batches(
     """Mean depth metrics of the predictor's model (eval mode) over `batches` (docs/reference.md#evaluation)."""
     per_image: dict[str, list[np.ndarray]] = {}
     for batch in batches:
-        pred = predictor.predict(np.asarray(batch["image"]), np.asarray(batch["xi"], np.float32))
+        curve = batch["xi"]  # ξ (B,), or a lens batch / one lens without parameters (Predictor.predict)
+        curve = curve if isinstance(curve, lens.RadialLens) else np.asarray(curve, np.float32)
+        pred = predictor.predict(np.asarray(batch["image"]), curve)
         m = depth_metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
         for k, v in m.items():
             per_image.setdefault(k, []).append(np.asarray(v))
         if progress is not None:
-            progress.update(len(batch["xi"]))
+            progress.update(len(batch["image"]))
     return mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
