@@ -314,6 +314,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
+def _lens_spec(text: str):
+    """--lens [LABEL=]SPEC → (label, lens); a bad spec is an argparse error naming the problem."""
+    from darswin_jax.train.evaluate import named_lens
+
+    try:
+        return named_lens(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
@@ -330,6 +340,15 @@ def evaluate_parser() -> argparse.ArgumentParser:
     xi = p.add_mutually_exclusive_group()
     xi.add_argument("--all-xi", action="store_true", help="all 21 test sets ξ = 0 ... 1.0 (the default)")
     xi.add_argument("--xi", nargs="+", type=float, metavar="X", help="only these test ξ values")
+    p.add_argument(
+        "--lens",
+        action="append",
+        default=[],
+        type=_lens_spec,
+        metavar="[LABEL=]SPEC",
+        help="also a test set through this lens (repeatable), scored and floored like the ξ sets, into "
+        f"eval/lens_metrics.csv and lens_delta1.png: {lens.LENS_SPEC_HELP}",
+    )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
     p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
     p.add_argument("--num-images", type=_positive(), default=None, help="only the first N test images")
@@ -369,6 +388,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
             floor=not args.no_floor,
             render_size=args.render_size,
+            lenses=args.lens,
         )
     except (ValueError, FileNotFoundError) as err:
         return _fail("evaluate.py", err)
@@ -382,6 +402,16 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
                 f = floor[r["xi"]]
                 line += f"   |               {f['constant_delta1']:.4f}    {f['per_pixel_mean_delta1']:.4f}"
             print(line)
+        if res.get("lenses"):
+            print(
+                "  lens                      delta1  abs_rel   rmse"
+                + ("   | floor delta1: constant  mean map" if "constant_delta1" in res["lenses"][0] else "")
+            )
+            for r in res["lenses"]:
+                line = f"  {r['label'][:24]:<24}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}"
+                if "constant_delta1" in r:
+                    line += f"   |               {r['constant_delta1']:.4f}    {r['per_pixel_mean_delta1']:.4f}"
+                print(line)
     for path in out["metrics_files"] + out["plots"]:
         print(f"wrote {path}")
     return 0

@@ -1,9 +1,11 @@
 """Evaluation over the fixed-ξ test sets (docs/reference.md#evaluation; the paper's fig. 9): metrics per ξ, CSV/JSON,
-plots.
+plots; and over fixed-lens test sets of other lens families (docs/lenses.md#evaluation).
 
 For each run: rebuild the model from its checkpoint, predict every image of the test set at each ξ (yaw 0), average
 the per-image metrics over images with valid pixels, write <workdir>/eval/metrics.csv and metrics.json (one row per
 ξ) and plot δ1 and AbsRel against ξ with the training band shaded. Several runs go on one plot to compare them.
+With `lenses`, each lens gets its test set too (rendered like the ξ sets), scored and floored alike, written to
+<workdir>/eval/lens_metrics.csv (and metrics.json's "lenses") and drawn in lens_delta1.png.
 """
 
 from __future__ import annotations
@@ -24,10 +26,19 @@ from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.floor import FLOOR_PREDICTORS
 from darswin_jax.metrics import METRIC_NAMES
 from darswin_jax.models.io import load_run
-from darswin_jax.rundir import RunConfig, resolve_workdir
+from darswin_jax.rundir import RunConfig, load_run_config, resolve_workdir
 from darswin_jax.train.inference import BATCH_KEYS, Predictor, data_mesh, evaluate_batches
 
-__all__ = ["EvalResult", "benchmark_render_options", "evaluate_run", "evaluate_runs", "plot_metrics", "write_metrics"]
+__all__ = [
+    "EvalResult",
+    "benchmark_render_options",
+    "evaluate_run",
+    "evaluate_runs",
+    "named_lens",
+    "plot_lens_metrics",
+    "plot_metrics",
+    "write_metrics",
+]
 
 COLUMNS = ("xi", *METRIC_NAMES, "n_images")
 
@@ -38,11 +49,31 @@ FLOOR_METRICS = ("delta1", "abs_rel")
 FLOOR_YAWS = 2
 TEST_RENDER_SIZE = 512
 FLOOR_COLUMNS = ("xi", *(f"{p}_{m}" for p in FLOOR_PREDICTORS for m in FLOOR_METRICS))
+# lens_metrics.csv: one row per lens, its metrics and (when scored) its floors.
+LENS_COLUMNS = ("label", "lens", *METRIC_NAMES, "n_images", *FLOOR_COLUMNS[1:])
+
+
+def named_lens(text: str) -> tuple[str, lens.RadialLens]:
+    """`[LABEL=]SPEC` → (label, lens): SPEC as `lens.lens_from_spec` reads it, the label defaulting to SPEC."""
+    label, sep, spec = str(text).partition("=")
+    if not sep:
+        label, spec = "", label
+    curve = lens.lens_from_spec(spec)
+    return (label.strip() or spec.strip()), curve
+
+
+def _lens_batch(curve: lens.RadialLens, n: int):
+    """n copies of one lens as a batch (fields (n,) float32); a lens without parameters stays itself."""
+    params = curve.params() or {}
+    if not params:
+        return curve
+    return type(curve)(**{k: np.full(n, v, np.float32) for k, v in params.items()})
 
 
 class EvalResult(dict):
     """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...],
-    "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel}, ...]}."""
+    "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel}, ...],
+    "lenses": [{label, lens, abs_rel, ..., n_images, constant_delta1, ...}, ...]}."""
 
 
 def _check_xis(xis: Sequence[float]) -> list[float]:
@@ -69,13 +100,17 @@ def evaluate_run(
     progress: bool = True,
     floor: bool = True,
     render_size: int | None = None,
+    lenses: Sequence[str | lens.RadialLens | tuple[str, lens.RadialLens]] = (),
 ) -> EvalResult:
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
     data: the panorama source (default: the run's own); num_images: use only the first N test images; floor: also
     score the image-blind floor at each ξ (`data.image_blind_floor`: the best constant and the per-pixel mean map
     of the training split, cached after the first time), into the result's "floor" rows; render_size: the test
-    fisheyes' render size before the resize (default TEST_RENDER_SIZE, the published 512, for every run).
+    fisheyes' render size before the resize (default TEST_RENDER_SIZE, the published 512, for every run);
+    lenses: more test sets, one per lens (a `lens.RadialLens`, a `[LABEL=]SPEC` text or a (label, lens) pair),
+    rendered, scored and floored like the ξ sets into the result's "lenses" rows. Every lens is checked against the
+    run's FOV before anything is evaluated (ValueError naming the fold angle).
     """
     from darswin_jax import data as data_mod
 
@@ -85,6 +120,11 @@ def evaluate_run(
     if num_images is not None and num_images < 1:
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
+    named = [_named(x) for x in lenses]
+    # Every lens against the run's FOV before the model is even loaded: a bad lens fails at once.
+    fov = benchmark_render_options(load_run_config(path)).get("fov_deg", lens.DEFAULT_FOV_DEG)
+    for _, curve in named:
+        curve.check(fov)
     model, config, run, ck_step = load_run(path, step=step)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
@@ -110,6 +150,36 @@ def evaluate_run(
             floors.append({"xi": xi, **{f"{name}_{m}": f[name][m] for name in FLOOR_PREDICTORS for m in FLOOR_METRICS}})
             bar.update(1, xi=xi)
         bar.close()
+    lens_rows = []
+    if named:
+        bar = Progress(len(named), desc=f"evaluate {label or run.model} on lenses", unit="lens", disable=not progress)
+        for name, curve in named:
+            test = data_mod.test_set(source, curve, **render)
+            n = len(test["index"]) if num_images is None else min(num_images, len(test["index"]))
+            batch_lens = _lens_batch(curve, batch_size)
+            batches = []
+            for i in range(0, n, batch_size):
+                b = {k: np.asarray(test[k][i : i + batch_size]) for k in ("image", "depth", "mask")}
+                if "xi" in test:  # a unified lens: its ξ set, scored exactly as the ξ rows are
+                    b["xi"] = np.asarray(test["xi"][i : i + batch_size])
+                else:
+                    size = len(b["image"])
+                    b["xi"] = jax.tree.map(lambda v, size=size: v[:size], batch_lens)
+                batches.append(b)
+            m = evaluate_batches(predictor, batches)
+            row = {"label": name, "lens": lens.lens_spec(curve), **m}
+            if floor:
+                f = data_mod.image_blind_floor(
+                    source,
+                    xi=curve,
+                    yaws_per_panorama=FLOOR_YAWS,
+                    size=render.get("size", 64),
+                    render_size=render["render_size"],
+                )
+                row.update({f"{p}_{k}": f[p][k] for p in FLOOR_PREDICTORS for k in FLOOR_METRICS})
+            lens_rows.append(row)
+            bar.update(1, lens=name, delta1=round(m["delta1"], 3))
+        bar.close()
     return EvalResult(
         workdir=str(path),
         label=label or _default_label(run, path),
@@ -118,7 +188,18 @@ def evaluate_run(
         band=run.band,
         rows=rows,
         floor=floors,
+        lenses=lens_rows,
     )
+
+
+def _named(item) -> tuple[str, lens.RadialLens]:
+    if isinstance(item, str):
+        return named_lens(item)
+    if isinstance(item, tuple):
+        name, curve = item
+        return str(name), lens.host_lens(curve)
+    curve = lens.host_lens(item)
+    return lens.lens_spec(curve), curve
 
 
 def benchmark_render_options(run: RunConfig, render_size: int | None = None) -> dict[str, Any]:
@@ -136,7 +217,8 @@ def _default_label(run: RunConfig, path: pathlib.Path) -> str:
 
 def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathlib.Path, pathlib.Path]:
     """metrics.csv (one row per ξ: xi, abs_rel, sq_rel, rmse, rmse_log, delta1..3, log10, silog, n_images) and
-    metrics.json (the same rows plus the run's label, step and training ξ range) in `out_dir`."""
+    metrics.json (the same rows plus the run's label, step and training ξ range) in `out_dir`; floor.csv with the
+    floors, and lens_metrics.csv (one row per lens: label, lens spec, the metrics, its floors) when there are any."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = out / "metrics.csv", out / "metrics.json"
@@ -150,6 +232,11 @@ def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathl
             writer = csv.DictWriter(f, FLOOR_COLUMNS, extrasaction="ignore")
             writer.writeheader()
             writer.writerows(result["floor"])
+    if result.get("lenses"):
+        with open(out / "lens_metrics.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, LENS_COLUMNS, extrasaction="ignore", restval="")
+            writer.writeheader()
+            writer.writerows(result["lenses"])
     return csv_path, json_path
 
 
@@ -195,6 +282,55 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
     return paths
 
 
+def _in_band_reference(result: EvalResult) -> dict | None:
+    """The ξ row nearest the centre of the run's training band, if one inside the band was evaluated."""
+    lo, hi = result["xi_range"]
+    inside = [r for r in result["rows"] if lo - 1e-9 <= r["xi"] <= hi + 1e-9]
+    return min(inside, key=lambda r: abs(r["xi"] - (lo + hi) / 2)) if inside else None
+
+
+def plot_lens_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> pathlib.Path:
+    """lens_delta1.png: δ1 per lens (one point per run and lens), each run's in-band ξ result as a dashed line in
+    its colour, the image-blind floors as grey markers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    labels = list(dict.fromkeys(r["label"] for res in results for r in res.get("lenses", [])))
+    fig, ax = plt.subplots(figsize=(max(6.4, 1.1 * len(labels) + 2.5), 4.2), dpi=120)
+    width = 0.6 / max(len(results), 1)
+    for i, res in enumerate(results):
+        color = f"C{i}"
+        by_label = {r["label"]: r for r in res.get("lenses", [])}
+        xs = [j + (i - (len(results) - 1) / 2) * width for j, name in enumerate(labels) if name in by_label]
+        ys = [by_label[name]["delta1"] for name in labels if name in by_label]
+        ax.plot(xs, ys, "o", color=color, ms=6, label=f"{res['label']} (step {res['step']})")
+        ref = _in_band_reference(res)
+        if ref is not None:
+            ax.axhline(
+                ref["delta1"], color=color, ls="--", lw=1.2, label=f"ξ = {ref['xi']:g} (in band): {ref['delta1']:.3f}"
+            )
+    floors = {r["label"]: r for res in results for r in res.get("lenses", []) if "constant_delta1" in r}
+    for name, marker, text in (("constant", "v", "best constant"), ("per_pixel_mean", "x", "mean map")):
+        pts = [(j, floors[n][f"{name}_delta1"]) for j, n in enumerate(labels) if n in floors]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), marker, color="0.35", ms=6, ls="none", label=f"image-blind floor: {text}")
+    ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    ax.set_ylabel("δ1 (higher is better)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title("δ1 per test lens (dashed: the in-band ξ result)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "lens_delta1.png"
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def evaluate_runs(
     workdirs: Sequence[str | os.PathLike | None],
     xis: Sequence[float] = TEST_XIS,
@@ -213,6 +349,8 @@ def evaluate_runs(
         res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)
         own = pathlib.Path(res["workdir"]) / "eval"
         written.extend(write_metrics(res, own))
+        if res.get("lenses"):
+            written.append(own / "lens_metrics.csv")
         results.append(res)
     if out_dir is None:
         out_dir = pathlib.Path(results[0]["workdir"]) / "eval" if len(results) == 1 else pathlib.Path("runs/compare")
@@ -221,4 +359,6 @@ def evaluate_runs(
         combined.mkdir(parents=True, exist_ok=True)
         (combined / "metrics.json").write_text(json.dumps([dict(r) for r in results], indent=2) + "\n")
     plots = plot_metrics(results, out_dir)
+    if any(r.get("lenses") for r in results):
+        plots.append(plot_lens_metrics(results, out_dir))
     return {"results": results, "metrics_files": written, "plots": plots}
