@@ -143,5 +143,8 @@ def test_evaluate_lens_errors(workdir, capsys):
     assert code == 2 and "argument --lens" in err and "kb takes 4 comma-separated number(s), got 2" in err
     code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "fisheye"], capsys)
     assert code == 2 and "unknown lens 'fisheye'" in err
+    twice = ["--lens", "equisolid", "--lens", "equisolid"]
+    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), *twice], capsys)
+    assert code == 2 and "two test lenses share a label" in err
     code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:-0.3,0,0,0"], capsys)
     assert code == 2 and "is not monotone over a 175 deg field of view" in err and "folds at theta = 60.3951 deg" in err

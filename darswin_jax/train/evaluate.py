@@ -121,6 +121,9 @@ def evaluate_run(
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
     named = [_named(x) for x in lenses]
+    labels_seen = [name for name, _ in named]
+    if len(set(labels_seen)) != len(labels_seen):  # rows and plot points are keyed by label
+        raise ValueError(f"two test lenses share a label: {labels_seen}; name them with LABEL=SPEC")
     # Every lens against the run's FOV before the model is even loaded: a bad lens fails at once.
     fov = benchmark_render_options(load_run_config(path)).get("fov_deg", lens.DEFAULT_FOV_DEG)
     for _, curve in named:
