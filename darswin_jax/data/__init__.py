@@ -5,7 +5,7 @@ depth (B, 64, 64) float32 metres (0 where invalid), mask (B, 64, 64) bool, xi (B
 """
 
 from darswin_jax.data.augment import augment_sample, roll_polar, rotate_sample
-from darswin_jax.data.bands import TEST_XIS, XI_BANDS, draw_xi, resolve_xi_range
+from darswin_jax.data.bands import TEST_XIS, XI_BANDS, LensFamily, draw_xi, resolve_xi_range
 from darswin_jax.data.common import (
     MAX_DEPTH,
     RGB_MEAN,
@@ -29,6 +29,7 @@ __all__ = [
     "RGB_STD",
     "TEST_XIS",
     "XI_BANDS",
+    "LensFamily",
     "Loader",
     "ProceduralSource",
     "augment_sample",

@@ -1,14 +1,17 @@
-"""ξ bands of the paper and the draws of ξ and yaw for training (docs/reference.md#data)."""
+"""ξ bands of the paper and the draws of ξ and yaw for training (docs/reference.md#data); lens families with a
+range per parameter, drawn the same way (docs/lenses.md#training)."""
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 
 import numpy as np
 
 from darswin_jax import lens
 
-__all__ = ["XI_BANDS", "TEST_XIS", "resolve_xi_range", "draw_xi"]
+__all__ = ["XI_BANDS", "TEST_XIS", "LensFamily", "resolve_xi_range", "draw_xi"]
 
 # The paper's four training bands (inclusive ranges of the unified-lens ξ).
 XI_BANDS: dict[str, tuple[float, float]] = {
@@ -55,3 +58,56 @@ def draw_xi(rng: np.random.Generator, xi_range: tuple[float, float], size: int |
     """ξ uniform in [lo, hi] (a float, or an array of `size`)."""
     lo, hi = xi_range
     return rng.uniform(lo, hi, size=size) if hi > lo else (lo if size is None else np.full(size, lo))
+
+
+@dataclasses.dataclass(frozen=True)
+class LensFamily:
+    """A lens family and a range (lo, hi) per parameter (lo == hi: fixed), read from text by `from_spec`:
+    `kb:-0.02..0.02,0..0.01,0,0`, `unified:0.5..0.7`, `equisolid` (one lens). `draw` gives a lens with every ranged
+    parameter uniform in its range (float32 values, so the batch carries exactly the lens that was rendered)."""
+
+    family: str
+    ranges: tuple[tuple[float, float], ...] = ()
+
+    @classmethod
+    def from_spec(cls, spec: str) -> LensFamily:
+        text = str(spec).strip()
+        family, parts = lens.split_lens_spec(text)
+        ranges = []
+        for part in parts:
+            lo, sep, hi = part.partition("..")
+            lo = lens.spec_number(lo, text)
+            hi = lens.spec_number(hi, text) if sep else lo
+            if lo > hi:
+                raise ValueError(f"lens family {text!r}: a range LO..HI needs LO <= HI, got {part!r}")
+            ranges.append((lo, hi))
+        if family == "unified" and ranges[0][0] < 0:
+            raise ValueError(f"lens family {text!r}: the unified model's xi must be >= 0")
+        return cls(family, tuple(ranges))
+
+    def spec(self) -> str:
+        """The text `from_spec` reads back to this family."""
+        if not self.ranges:
+            return self.family
+        return f"{self.family}:" + ",".join(repr(lo) if lo == hi else f"{lo!r}..{hi!r}" for lo, hi in self.ranges)
+
+    def _lens(self, values) -> lens.RadialLens:
+        return lens.lens_class(self.family)(*(float(np.float32(v)) for v in values))
+
+    def corners(self) -> list[lens.RadialLens]:
+        """The lenses at the corners of the parameter box (one per distinct corner)."""
+        return [self._lens(c) for c in dict.fromkeys(itertools.product(*self.ranges))]
+
+    def centre(self) -> lens.RadialLens:
+        return self._lens([(lo + hi) / 2 for lo, hi in self.ranges])
+
+    def check(self, fov_deg: float = lens.DEFAULT_FOV_DEG) -> None:
+        """ValueError (naming the lens and its fold) unless every lens of the box is monotone over `fov_deg`. For
+        Kannala-Brandt r'(θ) is linear in the coefficients, so the lenses valid at a θ form a convex set and the
+        corners of the box decide; the unified lens is valid for every ξ >= 0 below 180°."""
+        for one in [*self.corners(), self.centre()]:
+            one.check(fov_deg)
+
+    def draw(self, rng: np.random.Generator) -> lens.RadialLens:
+        """One lens: each ranged parameter uniform in its range (in order; a fixed one draws nothing)."""
+        return self._lens([rng.uniform(lo, hi) if hi > lo else lo for lo, hi in self.ranges])

@@ -9,6 +9,7 @@ replays exactly the batches an uninterrupted run would have produced.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import math
 import queue
 import threading
@@ -19,7 +20,7 @@ import numpy as np
 
 from darswin_jax import lens
 from darswin_jax.data.augment import AUGMENTATIONS, augment_sample
-from darswin_jax.data.bands import draw_xi, resolve_xi_range
+from darswin_jax.data.bands import LensFamily, draw_xi, resolve_xi_range
 from darswin_jax.data.common import MAX_DEPTH, normalize_rgb
 from darswin_jax.data.fisheye import fisheye_from_panorama, fov_mask
 
@@ -34,7 +35,7 @@ _SALT_SAMPLE, _SALT_PANORAMA, _SALT_ORDER = 1, 2, 3
 def render_sample(
     source,
     index: int,
-    xi: float,
+    xi: float | lens.RadialLens,
     *,
     yaw_deg: float = 0.0,
     rng: np.random.Generator | None = None,
@@ -44,7 +45,8 @@ def render_sample(
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     max_depth: float = MAX_DEPTH,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One fisheye of panorama `index`: rgb (S, S, 3) in [0, 1], depth (S, S) m, mask (S, S) bool."""
+    """One fisheye of panorama `index` through ξ or one lens: rgb (S, S, 3) in [0, 1], depth (S, S) m, mask (S, S)
+    bool."""
     rgb, depth = source.load(int(index))
     try:
         fish = fisheye_from_panorama(
@@ -71,10 +73,14 @@ class Loader:
     """Iterator of fisheye batches from a panorama source (see `open_source`).
 
     Each batch is a dict of numpy arrays: image (B, S, S, 3) float32 normalised with the published RGB
-    statistics, depth (B, S, S) float32 metres (0 where invalid), mask (B, S, S) bool, xi (B,) float32.
+    statistics, depth (B, S, S) float32 metres (0 where invalid), mask (B, S, S) bool, xi (B,) float32 (with a
+    lens_family: the batch's lenses, a lens batch of that family with fields (B,) float32, or the one lens of a
+    family without parameters).
 
     Options: split "train" | "test" | "all"; xi_range (lo, hi) or a band name (or band=); xi_mode "sample" (ξ
-    drawn for every sample, the paper) or "panorama" (once per panorama, the published code); random_yaw
+    drawn for every sample, the paper) or "panorama" (once per panorama, the published code); lens_family (a
+    `bands.LensFamily` or its text, such as "kb:-0.02..0.02,0,0,0", in place of a ξ range: each sample's lens is
+    drawn from it as ξ would be); random_yaw
     (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published"
     for train); shuffle (default on for train); drop_last (default True); epochs (None = endless); size /
     render_size / fov_deg of the fisheye; prefetch (batches queued ahead), workers (threads rendering
@@ -105,10 +111,18 @@ class Loader:
         prefetch: int = 4,
         workers: int = 2,
         shard: tuple[int, int] = (0, 1),
+        lens_family: LensFamily | str | None = None,
     ):
         if isinstance(xi_range, str):
             band, xi_range = xi_range, None
-        self.xi_range = resolve_xi_range(band, xi_range)
+        if lens_family is not None:
+            if band is not None or xi_range is not None:
+                raise ValueError("give either a lens_family or a ξ band / xi_range, not both")
+            family = lens_family if isinstance(lens_family, LensFamily) else LensFamily.from_spec(lens_family)
+            family.check(fov_deg)
+            self.lens_family, self.xi_range = family, None
+        else:
+            self.lens_family, self.xi_range = None, resolve_xi_range(band, xi_range)
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
         if xi_mode not in XI_MODES:
@@ -168,12 +182,16 @@ class Loader:
             return self.indices
         return np.random.default_rng([self.seed, _SALT_ORDER, epoch]).permutation(self.indices)
 
-    def _panorama_xi(self, index: int) -> float:
-        return float(draw_xi(np.random.default_rng([self.seed, _SALT_PANORAMA, int(index)]), self.xi_range))
+    def _draw(self, rng: np.random.Generator):
+        """One sample's lens: ξ (float32-exact) from the band, or a lens of the family."""
+        if self.lens_family is not None:
+            return self.lens_family.draw(rng)
+        return float(np.float32(draw_xi(rng, self.xi_range)))  # the batch reports float32; render exactly that
 
-    def make_batch(
-        self, epoch: int, batch: int, pool: concurrent.futures.Executor | None = None
-    ) -> dict[str, Any]:
+    def _panorama_xi(self, index: int):
+        return self._draw(np.random.default_rng([self.seed, _SALT_PANORAMA, int(index)]))
+
+    def make_batch(self, epoch: int, batch: int, pool: concurrent.futures.Executor | None = None) -> dict[str, Any]:
         """Batch `batch` of epoch `epoch` (pure function of the loader's settings; what iteration yields)."""
         order = self.epoch_order(epoch)
         # Shard i of n takes its slice of the global batch; the per-sample seeds use the global position, so
@@ -188,19 +206,24 @@ class Loader:
             "image": normalize_rgb(rgb),
             "depth": np.stack([r[1] for r in results]).astype(np.float32),
             "mask": np.stack([r[2] for r in results]),
-            "xi": np.array([r[3] for r in results], dtype=np.float32),
+            "xi": self._stack_lenses([r[3] for r in results]),
         }
+
+    def _stack_lenses(self, lenses: list):
+        if self.lens_family is None:
+            return np.array(lenses, dtype=np.float32)
+        names = [f.name for f in dataclasses.fields(lenses[0])]
+        if not names:  # a family without parameters: one lens for the batch
+            return lenses[0]
+        return type(lenses[0])(**{k: np.array([getattr(x, k) for x in lenses], np.float32) for k in names})
 
     def _sample_job(self, epoch: int, position: int, index: int):
         rng = np.random.default_rng([self.seed, _SALT_SAMPLE, epoch, position])
-        xi = float(draw_xi(rng, self.xi_range)) if self.xi_mode == "sample" else self._panorama_xi(index)
-        xi = float(np.float32(xi))  # the batch reports float32; render with exactly that value
+        xi = self._draw(rng) if self.xi_mode == "sample" else self._panorama_xi(index)
         yaw = float(rng.uniform(0.0, 360.0)) if self.random_yaw else 0.0
 
         def job():
-            out = render_sample(
-                self.source, index, xi, yaw_deg=yaw, rng=rng, augment=self.augment, **self.render
-            )
+            out = render_sample(self.source, index, xi, yaw_deg=yaw, rng=rng, augment=self.augment, **self.render)
             return out + (xi,)
 
         return job
@@ -217,7 +240,8 @@ class Loader:
             "shard": list(self.shard),
             "split": self.split,
             "source": getattr(self.source, "key", None),
-            "xi_range": list(self.xi_range),
+            "xi_range": None if self.xi_range is None else list(self.xi_range),
+            "lens_family": None if self.lens_family is None else self.lens_family.spec(),
             "xi_mode": self.xi_mode,
         }
 
@@ -228,7 +252,7 @@ class Loader:
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"not a Loader state (needs integer 'epoch' and 'batch'): {state!r}") from None
         mine = self.get_state()
-        for key in ("version", "seed", "batch_size", "split", "source", "xi_range", "xi_mode", "shard"):
+        for key in ("version", "seed", "batch_size", "split", "source", "xi_range", "lens_family", "xi_mode", "shard"):
             if key in state and list(np.atleast_1d(state[key])) != list(np.atleast_1d(mine[key])):
                 raise ValueError(
                     f"Loader state was saved with {key}={state[key]!r}, this loader has {key}={mine[key]!r}; "
