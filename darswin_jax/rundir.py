@@ -35,7 +35,7 @@ LATEST = "latest"
 class RunConfig:
     """Everything that defines a training run; saved as <workdir>/run.json."""
 
-    xi_range: tuple[float, float]
+    xi_range: tuple[float, float] | None  # None: trained on a lens family instead
     band: str | None = None  # the named ξ band, when the range came from one
     model: str = "darswin-unet"
     config: str = "tiny"
@@ -56,18 +56,19 @@ class RunConfig:
     val_every: int = 100
     val_images: int = 16
     data_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # open_source options
+    lens_family: str | None = None  # a `data.LensFamily` text in place of the ξ range (docs/lenses.md#training)
     loader_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # Loader / test_set render options
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d["xi_range"] = list(self.xi_range)
+        d["xi_range"] = None if self.xi_range is None else list(self.xi_range)
         return d
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> RunConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         d = {k: v for k, v in d.items() if k in known}
-        d["xi_range"] = tuple(float(v) for v in d["xi_range"])
+        d["xi_range"] = None if d.get("xi_range") is None else tuple(float(v) for v in d["xi_range"])
         return cls(**d)
 
 

@@ -126,6 +126,13 @@ def train_parser() -> argparse.ArgumentParser:
         "high [0.85, 1]",
     )
     xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
+    xi.add_argument(
+        "--lens-family",
+        metavar="FAMILY[:P,...]",
+        help="train on a lens family instead of a ξ band: each parameter a value or a range LO..HI, drawn "
+        "uniformly per sample, e.g. kb:-0.02..0.02,0..0.01,0,0 or equisolid (docs/lenses.md#training); "
+        "unified:LO..HI is --xi-range LO HI",
+    )
     p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")
     p.add_argument(
         "--config",
@@ -253,12 +260,21 @@ def _train(args: argparse.Namespace) -> int:
         summary = train(run, workdir, resume=True, progress=not args.no_progress)
         return train_exit_status(summary)
 
-    from darswin_jax.data import resolve_xi_range
+    from darswin_jax.data import LensFamily, resolve_xi_range
     from darswin_jax.models import get_config
 
-    if args.xi_band is None and args.xi_range is None:
-        raise ValueError("choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI")
-    xi_range = resolve_xi_range(args.xi_band, args.xi_range)
+    if args.xi_band is None and args.xi_range is None and args.lens_family is None:
+        raise ValueError(
+            "choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI "
+            "(or a lens family with --lens-family)"
+        )
+    family = None
+    if args.lens_family is not None:
+        family = LensFamily.from_spec(args.lens_family)
+        family.check()  # the fold of any lens of the box, before any work
+        if family.family == "unified":  # the ξ path itself: the same run, loader and files as --xi-range
+            args.xi_range, family = family.ranges[0], None
+    xi_range = None if family is not None else resolve_xi_range(args.xi_band, args.xi_range)
     defaults = quick_defaults(args.config)
     overrides = {**defaults["overrides"], **parse_overrides(args.overrides)}
     get_config(defaults["config"], **overrides)  # validates the overrides before any work
@@ -277,6 +293,7 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
         xi_range=xi_range,
+        lens_family=None if family is None else family.spec(),
         band=args.xi_band,
         model=args.model,
         config=defaults["config"],
@@ -304,7 +321,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.data is not None and not pathlib.Path(args.data).is_dir():
         raise FileNotFoundError(f"--data {args.data} is not a folder")
     if args.workdir is None:
-        workdir = default_workdir(args.model, args.xi_band, xi_range)
+        workdir = default_workdir(args.model, args.xi_band, xi_range, run.lens_family)
     else:
         workdir = pathlib.Path(args.workdir)
     summary = train(run, workdir, progress=not args.no_progress)

@@ -187,7 +187,8 @@ def evaluate_run(
         workdir=str(path),
         label=label or _default_label(run, path),
         step=ck_step,
-        xi_range=list(run.xi_range),
+        xi_range=None if run.xi_range is None else list(run.xi_range),
+        lens_family=run.lens_family,
         band=run.band,
         rows=rows,
         floor=floors,
@@ -214,6 +215,8 @@ def benchmark_render_options(run: RunConfig, render_size: int | None = None) -> 
 
 
 def _default_label(run: RunConfig, path: pathlib.Path) -> str:
+    if run.lens_family is not None:
+        return f"{run.model} ({run.config}, {run.lens_family})"
     band = run.band if run.band else f"ξ∈[{run.xi_range[0]:g}, {run.xi_range[1]:g}]"
     return f"{run.model} ({run.config}, {band})"
 
@@ -260,8 +263,9 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
         fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
         for i, res in enumerate(results):
             color = f"C{i}"
-            lo, hi = res["xi_range"]
-            ax.axvspan(lo, hi if hi > lo else lo + 0.005, color=color, alpha=0.15, lw=0)
+            if res.get("xi_range") is not None:  # a lens-family run has no ξ band
+                lo, hi = res["xi_range"]
+                ax.axvspan(lo, hi if hi > lo else lo + 0.005, color=color, alpha=0.15, lw=0)
             xs = [r["xi"] for r in res["rows"]]
             ys = [r[key] for r in res["rows"]]
             ax.plot(xs, ys, "o-", color=color, ms=3.5, label=f"{res['label']} (step {res['step']})")
@@ -287,6 +291,8 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
 
 def _in_band_reference(result: EvalResult) -> dict | None:
     """The ξ row nearest the centre of the run's training band, if one inside the band was evaluated."""
+    if result.get("xi_range") is None:
+        return None
     lo, hi = result["xi_range"]
     inside = [r for r in result["rows"] if lo - 1e-9 <= r["xi"] <= hi + 1e-9]
     return min(inside, key=lambda r: abs(r["xi"] - (lo + hi) / 2)) if inside else None

@@ -107,12 +107,17 @@ class Predictor:
             release_unused_memory(clear_jax_caches=True)
 
     def shard(self, batch: dict[str, np.ndarray], keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, jax.Array]:
-        """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis."""
+        """This process's part of a batch (numpy) → global arrays sharded over the 'data' axis (a lens batch
+        field by field)."""
         n = self.mesh.devices.size // jax.process_count()
         b = len(batch[keys[0]])
         if b % n:
             raise ValueError(f"the per-process batch size {b} must be a multiple of the local device count {n}")
-        return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k])) for k in keys}
+
+        def put(v):
+            return jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(v))
+
+        return {k: jax.tree.map(put, batch[k]) for k in keys}
 
     def predict(self, image: np.ndarray, xi) -> np.ndarray:
         """(B, H, W, 3) normalised images, (B,) ξ or a `lens.RadialLens` batch of that shape (or one lens without

@@ -153,7 +153,10 @@ class Trainer(Predictor):
     def step(self, batch: dict[str, np.ndarray]) -> jax.Array:
         self._require_optimizer()
         batch = self.shard(batch)
-        signature = tuple((k, v.shape, v.dtype) for k, v in sorted(batch.items()))
+        signature = tuple(
+            (k, jax.tree.structure(v), tuple((x.shape, x.dtype) for x in jax.tree.leaves(v)))
+            for k, v in sorted(batch.items())
+        )
         if signature not in self._compiled_steps:
             self._compiled_steps[signature] = self._compile_step(batch)
         self.params, self.rest, self.opt_state, loss = self._compiled_steps[signature](
@@ -259,6 +262,7 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
         split="train",
         batch_size=batch_size,
         xi_range=run.xi_range,
+        lens_family=run.lens_family,
         seed=run.seed,
         shard=(jax.process_index(), jax.process_count()),
         **run.loader_options,
@@ -273,6 +277,7 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
             split="test",
             batch_size=n_val,
             xi_range=run.xi_range,
+            lens_family=run.lens_family,
             seed=12345,
             epochs=1,
             prefetch=1,
@@ -281,8 +286,13 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
         batch = next(iter(val_loader))
         _close(val_loader)
         step = min(batch_size, n_val)
-        val_batches = [{k: np.asarray(batch[k][i : i + step]) for k in BATCH_KEYS} for i in range(0, n_val, step)]
+        val_batches = [{k: _rows(batch[k], i, i + step) for k in BATCH_KEYS} for i in range(0, n_val, step)]
     return source, loader, val_batches
+
+
+def _rows(value: Any, start: int, stop: int) -> Any:
+    """Rows start:stop of a batch entry: an array, or a lens batch (each field sliced; none without fields)."""
+    return jax.tree.map(lambda v: np.asarray(v)[start:stop], value)
 
 
 def _close(loader: Any) -> None:
@@ -356,9 +366,14 @@ def train(
         return {"step": step, "loader": loader.get_state(), "run": run.to_json()}
 
     band = f"band {run.band} " if run.band else ""
+    lenses = (
+        f"lens family {run.lens_family}"
+        if run.lens_family is not None
+        else f"ξ {band}[{run.xi_range[0]:g}, {run.xi_range[1]:g}]"
+    )
     _info(
         f"training {run.model} (config {run.config}{', ' + str(run.overrides) if run.overrides else ''}; "
-        f"{trainer.num_params():,} parameters) on ξ {band}[{run.xi_range[0]:g}, {run.xi_range[1]:g}], "
+        f"{trainer.num_params():,} parameters) on {lenses}, "
         f"data: {'built-in procedural scenes' if run.data is None else run.data}\n"
         f"  steps {start}→{run.steps}, batch {run.batch_size} over {n_dev} device(s) "
         f"({jax.devices()[0].platform}), {run.optimizer} lr {run.base_lr:g}"

@@ -26,9 +26,15 @@ __all__ = [
 ]
 
 
-def default_workdir(model: str, band: str | None, xi_range: tuple[float, float]) -> pathlib.Path:
-    """runs/<model>-<band>-<UTC time>, e.g. runs/darswin-unet-medium-20261212-171500."""
-    tag = band if band else f"xi{xi_range[0]:g}-{xi_range[1]:g}"
+def default_workdir(
+    model: str, band: str | None, xi_range: tuple[float, float] | None, lens_family: str | None = None
+) -> pathlib.Path:
+    """runs/<model>-<band>-<UTC time>, e.g. runs/darswin-unet-medium-20261212-171500 (the family's name, e.g.
+    runs/darswin-unet-kb-..., for a lens-family run)."""
+    if lens_family is not None:
+        tag = lens_family.partition(":")[0]
+    else:
+        tag = band if band else f"xi{xi_range[0]:g}-{xi_range[1]:g}"
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     path = RUNS_DIR / f"{model}-{tag}-{stamp}"
     n = 1
