@@ -73,7 +73,8 @@ def _lens_batch(curve: lens.RadialLens, n: int):
 class EvalResult(dict):
     """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...],
     "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel}, ...],
-    "lenses": [{label, lens, abs_rel, ..., n_images, constant_delta1, ...}, ...]}."""
+    "lenses": [{label, lens, abs_rel, ..., n_images, constant_delta1, ...}, ...] (with lenses only),
+    "lens_family" (for a run trained on one)}."""
 
 
 def _check_xis(xis: Sequence[float]) -> list[float]:
@@ -183,17 +184,21 @@ def evaluate_run(
             lens_rows.append(row)
             bar.update(1, lens=name, delta1=round(m["delta1"], 3))
         bar.close()
-    return EvalResult(
+    result = EvalResult(
         workdir=str(path),
         label=label or _default_label(run, path),
         step=ck_step,
         xi_range=None if run.xi_range is None else list(run.xi_range),
-        lens_family=run.lens_family,
         band=run.band,
         rows=rows,
         floor=floors,
-        lenses=lens_rows,
     )
+    # Only when used, so that a ξ-only evaluation writes the metrics.json it always has.
+    if run.lens_family is not None:
+        result["lens_family"] = run.lens_family
+    if lens_rows:
+        result["lenses"] = lens_rows
+    return result
 
 
 def _named(item) -> tuple[str, lens.RadialLens]:
