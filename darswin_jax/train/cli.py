@@ -126,6 +126,13 @@ def train_parser() -> argparse.ArgumentParser:
         "high [0.85, 1]",
     )
     xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
+    xi.add_argument(
+        "--lens-family",
+        metavar="FAMILY[:P,...]",
+        help="train on a lens family instead of a ξ band: each parameter a value or a range LO..HI, drawn "
+        "uniformly per sample, e.g. kb:-0.02..0.02,0..0.01,0,0 or equisolid (docs/lenses.md#training); "
+        "unified:LO..HI is --xi-range LO HI",
+    )
     p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")
     p.add_argument(
         "--config",
@@ -253,12 +260,21 @@ def _train(args: argparse.Namespace) -> int:
         summary = train(run, workdir, resume=True, progress=not args.no_progress)
         return train_exit_status(summary)
 
-    from darswin_jax.data import resolve_xi_range
+    from darswin_jax.data import LensFamily, resolve_xi_range
     from darswin_jax.models import get_config
 
-    if args.xi_band is None and args.xi_range is None:
-        raise ValueError("choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI")
-    xi_range = resolve_xi_range(args.xi_band, args.xi_range)
+    if args.xi_band is None and args.xi_range is None and args.lens_family is None:
+        raise ValueError(
+            "choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI "
+            "(or a lens family with --lens-family)"
+        )
+    family = None
+    if args.lens_family is not None:
+        family = LensFamily.from_spec(args.lens_family)
+        family.check()  # the fold of any lens of the box, before any work
+        if family.family == "unified":  # the ξ path itself: the same run, loader and files as --xi-range
+            args.xi_range, family = family.ranges[0], None
+    xi_range = None if family is not None else resolve_xi_range(args.xi_band, args.xi_range)
     defaults = quick_defaults(args.config)
     overrides = {**defaults["overrides"], **parse_overrides(args.overrides)}
     get_config(defaults["config"], **overrides)  # validates the overrides before any work
@@ -277,6 +293,7 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
         xi_range=xi_range,
+        lens_family=None if family is None else family.spec(),
         band=args.xi_band,
         model=args.model,
         config=defaults["config"],
@@ -304,7 +321,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.data is not None and not pathlib.Path(args.data).is_dir():
         raise FileNotFoundError(f"--data {args.data} is not a folder")
     if args.workdir is None:
-        workdir = default_workdir(args.model, args.xi_band, xi_range)
+        workdir = default_workdir(args.model, args.xi_band, xi_range, run.lens_family)
     else:
         workdir = pathlib.Path(args.workdir)
     summary = train(run, workdir, progress=not args.no_progress)
@@ -314,6 +331,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
+def _lens_spec(text: str):
+    """--lens [LABEL=]SPEC → (label, lens); a bad spec is an argparse error naming the problem."""
+    from darswin_jax.train.evaluate import named_lens
+
+    try:
+        return named_lens(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
@@ -330,6 +357,15 @@ def evaluate_parser() -> argparse.ArgumentParser:
     xi = p.add_mutually_exclusive_group()
     xi.add_argument("--all-xi", action="store_true", help="all 21 test sets ξ = 0 ... 1.0 (the default)")
     xi.add_argument("--xi", nargs="+", type=float, metavar="X", help="only these test ξ values")
+    p.add_argument(
+        "--lens",
+        action="append",
+        default=[],
+        type=_lens_spec,
+        metavar="[LABEL=]SPEC",
+        help="also a test set through this lens (repeatable), scored and floored like the ξ sets, into "
+        f"eval/lens_metrics.csv and lens_delta1.png: {lens.LENS_SPEC_HELP}",
+    )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
     p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
     p.add_argument("--num-images", type=_positive(), default=None, help="only the first N test images")
@@ -369,6 +405,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
             floor=not args.no_floor,
             render_size=args.render_size,
+            lenses=args.lens,
         )
     except (ValueError, FileNotFoundError) as err:
         return _fail("evaluate.py", err)
@@ -382,6 +419,16 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
                 f = floor[r["xi"]]
                 line += f"   |               {f['constant_delta1']:.4f}    {f['per_pixel_mean_delta1']:.4f}"
             print(line)
+        if res.get("lenses"):
+            print(
+                "  lens                      delta1  abs_rel   rmse"
+                + ("   | floor delta1: constant  mean map" if "constant_delta1" in res["lenses"][0] else "")
+            )
+            for r in res["lenses"]:
+                line = f"  {r['label'][:24]:<24}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}"
+                if "constant_delta1" in r:
+                    line += f"   |               {r['constant_delta1']:.4f}    {r['per_pixel_mean_delta1']:.4f}"
+                print(line)
     for path in out["metrics_files"] + out["plots"]:
         print(f"wrote {path}")
     return 0
