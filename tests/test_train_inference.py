@@ -57,3 +57,21 @@ def test_predict_takes_a_lens_batch():
     np.testing.assert_allclose(
         p.predict(image, lens.Equidistant()), p.predict(image, lens.KannalaBrandt(zero, zero, zero, zero)), rtol=1e-5
     )
+
+
+def test_evaluate_test_set_scores_exactly_the_first_n_images():
+    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
+    p = inference.Predictor(model, "darswin-unet", config, predict_batch=2)
+    s, n = config.image_size, 5
+    rng = np.random.default_rng(1)
+    test = {
+        "image": rng.normal(size=(n, s, s, 3)).astype(np.float32),
+        "depth": rng.uniform(0.5, 7.0, (n, s, s)).astype(np.float32),
+        "mask": np.ones((n, s, s), bool),
+        "xi": np.full(n, 0.6, np.float32),
+    }
+    first3 = {k: v[:3] for k, v in test.items()}
+    # Batches of 2 over the first 3 images: the last batch holds one image, not two.
+    got = inference.evaluate_test_set(p, test, batch_size=2, num_images=3)
+    assert got == pytest.approx(inference.evaluate_batches(p, [first3]), rel=1e-6)
+    assert got != pytest.approx(inference.evaluate_test_set(p, test, batch_size=2, num_images=4), rel=1e-6)

@@ -155,7 +155,7 @@ def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_image
     from darswin_jax.data import open_source, test_set
     from darswin_jax.models.io import load_run
     from darswin_jax.train.evaluate import benchmark_render_options
-    from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches
+    from darswin_jax.train.inference import Predictor, data_mesh, evaluate_test_set
 
     model, config, run, step = load_run(workdir)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
@@ -165,10 +165,7 @@ def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_image
         for xi in xis:
             data = test_set(source, xi, split=split, **benchmark_render_options(run))
             n = min(num_images, len(data["xi"]))
-            batches = [
-                {k: data[k][i : min(i + 8, n)] for k in ("image", "depth", "mask", "xi")} for i in range(0, n, 8)
-            ]
-            m = evaluate_batches(predictor, batches)
+            m = evaluate_test_set(predictor, data, num_images=n)
             rows.append({"split": split, "xi": xi, "images": n, "delta1": m["delta1"], "abs_rel": m["abs_rel"]})
             print(
                 f"{split:5s} xi {xi:.2f}  {n} images  delta1 {m['delta1']:.3f}  AbsRel {m['abs_rel']:.3f}", flush=True

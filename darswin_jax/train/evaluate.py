@@ -27,7 +27,7 @@ from darswin_jax.data.floor import FLOOR_PREDICTORS
 from darswin_jax.metrics import METRIC_NAMES
 from darswin_jax.models.io import load_run
 from darswin_jax.rundir import RunConfig, load_run_config, resolve_workdir
-from darswin_jax.train.inference import BATCH_KEYS, Predictor, data_mesh, evaluate_batches
+from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches, evaluate_test_set
 
 __all__ = [
     "EvalResult",
@@ -137,9 +137,7 @@ def evaluate_run(
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
     for xi in xis:
         test = data_mod.test_set(source, xi, **render)
-        n = len(test["xi"]) if num_images is None else min(num_images, len(test["xi"]))
-        batches = [{k: np.asarray(test[k][i : i + batch_size]) for k in BATCH_KEYS} for i in range(0, n, batch_size)]
-        m = evaluate_batches(predictor, batches)
+        m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images)
         rows.append({"xi": xi, **m})
         bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
     bar.close()
@@ -163,9 +161,10 @@ def evaluate_run(
             batch_lens = _lens_batch(curve, batch_size)
             batches = []
             for i in range(0, n, batch_size):
-                b = {k: np.asarray(test[k][i : i + batch_size]) for k in ("image", "depth", "mask")}
+                end = min(i + batch_size, n)  # the first n images, not n rounded up to a batch
+                b = {k: np.asarray(test[k][i:end]) for k in ("image", "depth", "mask")}
                 if "xi" in test:  # a unified lens: its ξ set, scored exactly as the ξ rows are
-                    b["xi"] = np.asarray(test["xi"][i : i + batch_size])
+                    b["xi"] = np.asarray(test["xi"][i:end])
                 else:
                     size = len(b["image"])
                     b["xi"] = jax.tree.map(lambda v, size=size: v[:size], batch_lens)

@@ -25,7 +25,7 @@ from darswin_jax._progress import Progress
 from darswin_jax.metrics import depth_metrics, mean_metrics
 from darswin_jax.models.io import knn_tables
 
-__all__ = ["BATCH_KEYS", "ModelSpec", "Predictor", "data_mesh", "evaluate_batches", "forward"]
+__all__ = ["BATCH_KEYS", "ModelSpec", "Predictor", "data_mesh", "evaluate_batches", "evaluate_test_set", "forward"]
 
 BATCH_KEYS = ("image", "depth", "mask", "xi")
 # `release_memory=None` releases memory for models at least this large (docs/performance.md#memory-release).
@@ -161,3 +161,13 @@ def evaluate_batches(
         if progress is not None:
             progress.update(len(batch["image"]))
     return mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
+
+
+def evaluate_test_set(
+    predictor: Predictor, test: dict[str, np.ndarray], *, batch_size: int = 8, num_images: int | None = None
+) -> dict[str, float]:
+    """`evaluate_batches` over the first `num_images` (default all) of a fixed-ξ test set (`data.test_set`)."""
+    n = len(test["xi"]) if num_images is None else min(num_images, len(test["xi"]))
+    starts = range(0, n, batch_size)
+    batches = [{k: np.asarray(test[k][i : min(i + batch_size, n)]) for k in BATCH_KEYS} for i in starts]
+    return evaluate_batches(predictor, batches)
