@@ -21,6 +21,8 @@ import json
 import pathlib
 import sys
 
+from darswin_jax.experiments import write_csv
+
 BASE = ["--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "50", "--batch-size", "16", "--steps", "500",
         "--val-every", "100"]  # fmt: skip
 EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
@@ -91,12 +93,7 @@ def summarize(root: pathlib.Path, out: pathlib.Path, names: list[str]) -> pathli
                 row[f"test_abs_rel_xi{xi:g}"] = round(float(r["abs_rel"]), 4)
         rows.append(row)
         curves[name] = (val, loss)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, columns)
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out.with_suffix(".csv"), rows)
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     for i, (name, (val, loss)) in enumerate(curves.items()):
         if val:
@@ -170,12 +167,7 @@ def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_image
             print(
                 f"{split:5s} xi {xi:.2f}  {n} images  delta1 {m['delta1']:.3f}  AbsRel {m['abs_rel']:.3f}", flush=True
             )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    return out
+    return write_csv(out, rows)
 
 
 def main(argv: list[str] | None = None) -> int:

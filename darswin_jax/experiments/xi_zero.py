@@ -19,7 +19,6 @@ that only placed features by ray would give.
 from __future__ import annotations
 
 import argparse
-import csv
 import pathlib
 import sys
 
@@ -29,6 +28,7 @@ import numpy as np
 
 from darswin_jax import lens, sampling
 from darswin_jax.data import open_source, test_set
+from darswin_jax.experiments import write_csv
 from darswin_jax.models.io import load_run
 from darswin_jax.rundir import resolve_workdir
 from darswin_jax.train.evaluate import benchmark_render_options
@@ -97,13 +97,16 @@ def _pooled(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray) -> tuple[floa
     return float(np.mean(d1)), float(np.median(np.concatenate(ratios)))
 
 
-def decoder_check(model, config, sets: dict[float, dict], xi_ref: float, *, batch: int = 8) -> list[dict]:
+def decoder_check(
+    model, config, sets: dict[float, dict], preds: dict[float, np.ndarray], xi_ref: float, *, batch: int = 8
+) -> list[dict]:
     """Where a lens's error arises, in the encoder's input or in the decoder's layout on the pixels.
 
-    `sets`: {ξ: test set} of the same panoramas, including ξ_ref. Per ξ: δ1 and median pred / target of the model
-    on its own images ("own"); with the encoder fed the ξ_ref samples of the same panoramas and the decoder the ξ
-    k-NN table ("ref_samples": the rings sit at fixed θ, so both lenses' samples see the same rays and only the
-    pixel layout is the ξ lens's); and of the ξ_ref prediction warped to the ξ pixels ("ref_warped").
+    `sets`: {ξ: test set} of the same panoramas, including ξ_ref; `preds`: {ξ: the model's eval-mode prediction on
+    that set} (`Predictor.predict`). Per ξ: δ1 and median pred / target of the model on its own images ("own");
+    with the encoder fed the ξ_ref samples of the same panoramas and the decoder the ξ k-NN table ("ref_samples":
+    the rings sit at fixed θ, so both lenses' samples see the same rays and only the pixel layout is the ξ lens's);
+    and of the ξ_ref prediction warped to the ξ pixels ("ref_warped").
     """
     from flax import nnx
 
@@ -113,30 +116,25 @@ def decoder_check(model, config, sets: dict[float, dict], xi_ref: float, *, batc
     opts = config.grid_options()
     sample = jax.jit(jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts)))
     from_polar = nnx.jit(lambda m, polar, xi, table: m.from_polar(polar, xi, table))
-    own_forward = nnx.jit(lambda m, im, xi, table: m(im, xi, table))
     ref = sets[xi_ref]
 
-    def run(images, xis, polar_images=None, polar_xi=None):
+    def swapped_pred(xis):
+        """The ξ_ref samples of the reference images, decoded with the tables of the lenses `xis`."""
         out = []
         for i in range(0, len(xis), batch):
             xi = jnp.asarray(xis[i : i + batch])
-            table = knn_tables("darswin-unet", config, xi)
-            if polar_images is None:
-                out.append(np.asarray(own_forward(model, jnp.asarray(images[i : i + batch]), xi, table)))
-            else:
-                polar = sample(jnp.asarray(polar_images[i : i + batch]), jnp.full(xi.shape, polar_xi, jnp.float32))
-                out.append(np.asarray(from_polar(model, polar, xi, table)))
+            polar = sample(jnp.asarray(ref["image"][i : i + batch]), jnp.full(xi.shape, xi_ref, jnp.float32))
+            out.append(np.asarray(from_polar(model, polar, xi, knn_tables("darswin-unet", config, xi))))
         return np.concatenate(out)
 
-    ref_pred = run(ref["image"], ref["xi"])
     rows = []
     for xi, test in sets.items():
         if not np.array_equal(test["index"], ref["index"]):
             raise ValueError("decoder_check: every test set must hold the same panoramas as the ξ_ref set")
         mask = test["mask"].astype(bool)
-        own = _pooled(run(test["image"], test["xi"]), test["depth"], mask)
-        swapped = _pooled(run(test["image"], test["xi"], ref["image"], xi_ref), test["depth"], mask)
-        warped = _pooled(warp_to_lens(ref_pred, xi_ref, xi, config.fov_deg), test["depth"], mask)
+        own = _pooled(preds[xi], test["depth"], mask)
+        swapped = _pooled(swapped_pred(test["xi"]), test["depth"], mask)
+        warped = _pooled(warp_to_lens(preds[xi_ref], xi_ref, xi, config.fov_deg), test["depth"], mask)
         rows.append(
             {
                 "xi": xi, "xi_ref": xi_ref, "own_delta1": own[0], "own_median_ratio": own[1],
@@ -145,14 +143,6 @@ def decoder_check(model, config, sets: dict[float, dict], xi_ref: float, *, batc
             }
         )  # fmt: skip
     return rows
-
-
-def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def ring_roughness(images: np.ndarray, xi: float, **grid_options) -> tuple[np.ndarray, np.ndarray]:
@@ -184,12 +174,13 @@ def main(argv: list[str] | None = None) -> int:
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = open_source(run.data, **run.data_options)
     render = benchmark_render_options(run)
+    # Every test set and prediction once, for the θ bands and the decoder check alike.
+    extra = {args.decoder_check} if args.decoder_check is not None else set()
+    sets = {xi: test_set(source, xi, **render) for xi in sorted(set(args.xi) | extra)}
+    preds = {xi: predictor.predict(test["image"], test["xi"]) for xi, test in sets.items()}
     rows = []
     for xi in args.xi:
-        test = test_set(source, xi, **render)
-        pred = np.concatenate(
-            [predictor.predict(test["image"][i : i + 8], test["xi"][i : i + 8]) for i in range(0, len(test["xi"]), 8)]
-        )
+        test, pred = sets[xi], preds[xi]
         theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
         ring_theta, rough = ring_roughness(test["image"], xi, **config.grid_options())
         for r in theta_band_metrics(pred, test["depth"], test["mask"].astype(bool), theta):
@@ -203,12 +194,10 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     out = pathlib.Path(args.out) if args.out else path / "eval" / "theta_bands.csv"
-    _write_csv(out, rows)
+    write_csv(out, rows)
     print(f"wrote {out} (step {step})")
     if args.decoder_check is not None:
-        xis = sorted(set(args.xi) | {args.decoder_check})
-        sets = {xi: test_set(source, xi, **render) for xi in xis}
-        checks = decoder_check(model, config, sets, args.decoder_check)
+        checks = decoder_check(model, config, sets, preds, args.decoder_check)
         for r in checks:
             print(
                 f"xi {r['xi']:.2f}  own delta1 {r['own_delta1']:.3f} (median ratio {r['own_median_ratio']:.3f})  "
@@ -218,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         check_out = out.with_name("decoder_check.csv")
-        _write_csv(check_out, checks)
+        write_csv(check_out, checks)
         print(f"wrote {check_out}")
     return 0
 

@@ -432,8 +432,8 @@ class DarSwinUnet(nnx.Module):
         size, cin = self.config.image_size, self.config.in_chans
         placeholder = jnp.zeros((polar.shape[0], size, size, cin), polar.dtype)
         self._check_inputs(placeholder, xi, knn_idx)
-        rings, azimuths = (n * s for n, s in zip((self.config.radius_cuts, self.config.azimuth_cuts),
-                                                  self.config.samples_per_patch, strict=True))  # fmt: skip
+        cfg = self.config
+        rings, azimuths = sampling.grid_sizes(cfg.radius_cuts, cfg.azimuth_cuts, cfg.samples_per_patch)
         if polar.shape[1:] != (rings, azimuths, cin):
             raise ValueError(
                 f"DarSwinUnet.from_polar: polar must have shape (B, {rings}, {azimuths}, {cin}), got {polar.shape}"

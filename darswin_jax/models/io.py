@@ -55,7 +55,7 @@ def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
         return None
 
     def one(x: jax.Array) -> jax.Array:
-        if getattr(config, "unproject", "knn") == "cell":
+        if config.unproject == "cell":
             return knn.cell_table(x, image_size=config.image_size, **config.grid_options())
         return knn.knn_table(x, k=4, image_size=config.image_size, **config.grid_options())
 
