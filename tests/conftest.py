@@ -36,3 +36,17 @@ def lm(golden_dir):
 def as_layout():
     """(B, H, W) → itself ("bhw") or (B, H, W, 1) ("bhw1"): the two input layouts the loss and metrics accept."""
     return lambda x, layout: x if layout == "bhw" else x[..., None]
+
+
+@pytest.fixture
+def run_cli(capsys):
+    """run_cli(main, argv) → (exit code, stderr) of a command's main, argparse's own exits included."""
+
+    def run(main, argv):
+        try:
+            code = main(argv)
+        except SystemExit as exit_:  # argparse's own errors
+            code = exit_.code
+        return code, capsys.readouterr().err
+
+    return run

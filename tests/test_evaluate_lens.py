@@ -3,6 +3,7 @@ a unified lens equal to its ξ set, and clear errors for bad lenses."""
 
 import csv
 import json
+import re
 
 import cv2
 import numpy as np
@@ -17,14 +18,6 @@ from darswin_jax.train.evaluate import named_lens
 
 # TUM VI cam0 (docs/results/lens_zero_shot): a real calibration, monotone far past 175°.
 TUM_VI = "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,0.00020293673591811182"
-
-
-def run_cli(main, argv, capsys):
-    try:
-        code = main(argv)
-    except SystemExit as exit_:  # argparse's own errors
-        code = exit_.code
-    return code, capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -57,7 +50,7 @@ def test_lens_from_spec(spec, want):
     ],
 )
 def test_lens_from_spec_errors(spec, message):
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         lens.lens_from_spec(spec)
 
 
@@ -138,13 +131,13 @@ def test_evaluate_lenses_csv_plot_and_unified_equals_xi(workdir, tmp_path):
     assert img is not None and img.shape[0] > 100
 
 
-def test_evaluate_lens_errors(workdir, capsys):
-    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:0.1,0.2"], capsys)
+def test_evaluate_lens_errors(workdir, run_cli):
+    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:0.1,0.2"])
     assert code == 2 and "argument --lens" in err and "kb takes 4 comma-separated number(s), got 2" in err
-    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "fisheye"], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "fisheye"])
     assert code == 2 and "unknown lens 'fisheye'" in err
     twice = ["--lens", "equisolid", "--lens", "equisolid"]
-    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), *twice], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), *twice])
     assert code == 2 and "two test lenses share a label" in err
-    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:-0.3,0,0,0"], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:-0.3,0,0,0"])
     assert code == 2 and "is not monotone over a 175 deg field of view" in err and "folds at theta = 60.3951 deg" in err

@@ -2,6 +2,7 @@
 the loader drawing a lens per sample, and a short training run on a Kannala-Brandt family, evaluated."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -13,14 +14,6 @@ from darswin_jax.train.cli import evaluate_main, train_main
 from darswin_jax.train.run import load_run_config
 
 KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
-
-
-def run_cli(main, argv, capsys):
-    try:
-        code = main(argv)
-    except SystemExit as exit_:  # argparse's own errors
-        code = exit_.code
-    return code, capsys.readouterr().err
 
 
 def test_lens_family_from_spec():
@@ -47,7 +40,7 @@ def test_lens_family_from_spec():
     ],
 )
 def test_lens_family_errors(spec, message):
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         LensFamily.from_spec(spec)
 
 
@@ -87,13 +80,13 @@ def test_loader_draws_a_lens_per_sample(source):
         Loader(source, split="test", batch_size=2, lens_family="kb:-0.3..0,0,0,0")
 
 
-def test_train_lens_family_bad_input(tmp_path, capsys, monkeypatch):
+def test_train_lens_family_bad_input(tmp_path, run_cli, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    code, err = run_cli(train_main, ["--lens-family", "kb:-0.3..0,0,0,0"], capsys)
+    code, err = run_cli(train_main, ["--lens-family", "kb:-0.3..0,0,0,0"])
     assert code == 2 and "folds at theta" in err
-    code, err = run_cli(train_main, ["--lens-family", "fisheye"], capsys)
+    code, err = run_cli(train_main, ["--lens-family", "fisheye"])
     assert code == 2 and "unknown lens 'fisheye'" in err
-    code, err = run_cli(train_main, ["--lens-family", KB, "--xi-band", "medium"], capsys)
+    code, err = run_cli(train_main, ["--lens-family", KB, "--xi-band", "medium"])
     assert code == 2 and "not allowed with argument" in err
     # A unified family is the ξ path itself: the run trains on that ξ range.
     seen = []

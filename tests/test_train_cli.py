@@ -8,14 +8,6 @@ from darswin_jax.train.cli import evaluate_main, parse_overrides, predict_main, 
 from darswin_jax.train.run import RunConfig
 
 
-def run_cli(main, argv, capsys):
-    try:
-        code = main(argv)
-    except SystemExit as exit_:  # argparse's own errors
-        code = exit_.code
-    return code, capsys.readouterr().err
-
-
 def test_parse_overrides():
     assert parse_overrides(["embed_dim=16", "depths=2,2,4,2", "drop_path_rate=0.0", "qkv_bias=false"]) == {
         "embed_dim": 16,
@@ -47,56 +39,56 @@ def test_parse_overrides():
         (["--resume", "--workdir", "/nonexistent/run"], "does not exist"),
     ],
 )
-def test_train_bad_input(argv, message, capsys, tmp_path, monkeypatch):
+def test_train_bad_input(argv, message, run_cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    code, err = run_cli(train_main, argv, capsys)
+    code, err = run_cli(train_main, argv)
     assert code == 2 and message in err, err
 
 
-def test_train_refuses_to_overwrite_a_run_and_resume_needs_a_checkpoint(tmp_path, capsys):
+def test_train_refuses_to_overwrite_a_run_and_resume_needs_a_checkpoint(tmp_path, run_cli):
     run_dir = tmp_path / "run"
     (run_dir / "checkpoints" / "5").mkdir(parents=True)
     (run_dir / "run.json").write_text(json.dumps(RunConfig(xi_range=(0.5, 0.7)).to_json()))
-    code, err = run_cli(train_main, ["--xi-band", "medium", "--workdir", str(run_dir)], capsys)
+    code, err = run_cli(train_main, ["--xi-band", "medium", "--workdir", str(run_dir)])
     assert code == 2 and "already holds checkpoints: pass --resume" in err
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "run.json").write_text(json.dumps(RunConfig(xi_range=(0.5, 0.7)).to_json()))
-    code, err = run_cli(train_main, ["--resume", "--workdir", str(empty)], capsys)
+    code, err = run_cli(train_main, ["--resume", "--workdir", str(empty)])
     assert code == 2 and "no checkpoint in" in err
 
 
-def test_evaluate_bad_input(tmp_path, capsys, monkeypatch):
+def test_evaluate_bad_input(tmp_path, run_cli, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    code, err = run_cli(evaluate_main, [], capsys)
+    code, err = run_cli(evaluate_main, [])
     assert code == 2 and "runs/latest does not exist (train one first" in err
-    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "nope")], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "nope")])
     assert code == 2 and "does not exist" in err
     (tmp_path / "notarun").mkdir()
-    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "notarun")], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "notarun")])
     assert code == 2 and "is not a training run: it has no run.json" in err
     (tmp_path / "nockpt").mkdir()
     (tmp_path / "nockpt" / "run.json").write_text(json.dumps(RunConfig(xi_range=(0.5, 0.7)).to_json()))
-    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "nockpt")], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "nockpt")])
     assert code == 2 and "has no checkpoints/ folder" in err
-    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "nockpt"), "--xi", "0.5", "1.2"], capsys)
+    code, err = run_cli(evaluate_main, ["--workdir", str(tmp_path / "nockpt"), "--xi", "0.5", "1.2"])
     assert code == 2 and "test ξ must be in [0, 1]" in err
-    code, err = run_cli(evaluate_main, ["--all-xi", "--xi", "0.5"], capsys)
+    code, err = run_cli(evaluate_main, ["--all-xi", "--xi", "0.5"])
     assert code == 2 and "not allowed with argument" in err
 
 
-def test_predict_bad_input(tmp_path, capsys):
-    code, err = run_cli(predict_main, [str(tmp_path / "missing.png"), "--xi", "0.5"], capsys)
+def test_predict_bad_input(tmp_path, run_cli):
+    code, err = run_cli(predict_main, [str(tmp_path / "missing.png"), "--xi", "0.5"])
     assert code == 2 and "missing.png does not exist" in err
     text = tmp_path / "notes.png"
     text.write_text("not an image")
-    code, err = run_cli(predict_main, [str(text), "--xi", "0.5"], capsys)
+    code, err = run_cli(predict_main, [str(text), "--xi", "0.5"])
     assert code == 2 and "could not read" in err and "as an image" in err
-    code, err = run_cli(predict_main, [str(text), "--xi", "1.5"], capsys)
+    code, err = run_cli(predict_main, [str(text), "--xi", "1.5"])
     assert code == 2 and "--xi must be in [0, 1]" in err
-    code, err = run_cli(predict_main, [str(text), "--xi", "0", "--fov-deg", "200"], capsys)
+    code, err = run_cli(predict_main, [str(text), "--xi", "0", "--fov-deg", "200"])
     assert code == 2 and "beyond the unified lens' valid domain" in err
-    code, err = run_cli(predict_main, [str(text)], capsys)
+    code, err = run_cli(predict_main, [str(text)])
     assert code == 2 and "--xi" in err
 
 
@@ -162,9 +154,9 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
         (["--weight-decay", "2"], "--weight-decay must lie in"),
     ],
 )
-def test_train_bad_optimizer_options(argv, message, capsys, tmp_path, monkeypatch):
+def test_train_bad_optimizer_options(argv, message, run_cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    code, err = run_cli(train_main, ["--xi-band", "medium", *argv], capsys)
+    code, err = run_cli(train_main, ["--xi-band", "medium", *argv])
     assert code == 2 and message in err, err
 
 
