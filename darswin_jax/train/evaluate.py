@@ -27,7 +27,7 @@ from darswin_jax.data.floor import FLOOR_PREDICTORS
 from darswin_jax.metrics import METRIC_NAMES
 from darswin_jax.models.io import load_run
 from darswin_jax.rundir import RunConfig, load_run_config, resolve_workdir
-from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches, evaluate_test_set
+from darswin_jax.train.inference import Predictor, data_mesh, evaluate_test_set
 
 __all__ = [
     "EvalResult",
@@ -60,14 +60,6 @@ def named_lens(text: str) -> tuple[str, lens.RadialLens]:
         label, spec = "", label
     curve = lens.lens_from_spec(spec)
     return (label.strip() or spec.strip()), curve
-
-
-def _lens_batch(curve: lens.RadialLens, n: int):
-    """n copies of one lens as a batch (fields (n,) float32); a lens without parameters stays itself."""
-    params = curve.params() or {}
-    if not params:
-        return curve
-    return type(curve)(**{k: np.full(n, v, np.float32) for k, v in params.items()})
 
 
 class EvalResult(dict):
@@ -141,45 +133,35 @@ def evaluate_run(
         rows.append({"xi": xi, **m})
         bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
     bar.close()
+
+    def floor_row(curve) -> dict[str, float]:
+        """The image-blind floors of one test lens (`data.image_blind_floor`, cached), as row columns."""
+        f = data_mod.image_blind_floor(
+            source,
+            xi=curve,
+            yaws_per_panorama=FLOOR_YAWS,
+            size=render.get("size", 64),
+            render_size=render["render_size"],
+        )
+        return {f"{p}_{m}": f[p][m] for p in FLOOR_PREDICTORS for m in FLOOR_METRICS}
+
     floors = []
     if floor:
         bar = Progress(len(xis), desc="image-blind floor", unit="ξ", disable=not progress)
         for xi in xis:
-            size = render.get("size", 64)
-            f = data_mod.image_blind_floor(
-                source, xi=xi, yaws_per_panorama=FLOOR_YAWS, size=size, render_size=render["render_size"]
-            )
-            floors.append({"xi": xi, **{f"{name}_{m}": f[name][m] for name in FLOOR_PREDICTORS for m in FLOOR_METRICS}})
+            floors.append({"xi": xi, **floor_row(xi)})
             bar.update(1, xi=xi)
         bar.close()
     lens_rows = []
     if named:
         bar = Progress(len(named), desc=f"evaluate {label or run.model} on lenses", unit="lens", disable=not progress)
         for name, curve in named:
+            # A unified lens gives back its ξ set, scored exactly as the ξ rows are.
             test = data_mod.test_set(source, curve, **render)
-            n = len(test["index"]) if num_images is None else min(num_images, len(test["index"]))
-            batch_lens = _lens_batch(curve, batch_size)
-            batches = []
-            for i in range(0, n, batch_size):
-                end = min(i + batch_size, n)  # the first n images, not n rounded up to a batch
-                b = {k: np.asarray(test[k][i:end]) for k in ("image", "depth", "mask")}
-                if "xi" in test:  # a unified lens: its ξ set, scored exactly as the ξ rows are
-                    b["xi"] = np.asarray(test["xi"][i:end])
-                else:
-                    size = len(b["image"])
-                    b["xi"] = jax.tree.map(lambda v, size=size: v[:size], batch_lens)
-                batches.append(b)
-            m = evaluate_batches(predictor, batches)
+            m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images, curve=curve)
             row = {"label": name, "lens": lens.lens_spec(curve), **m}
             if floor:
-                f = data_mod.image_blind_floor(
-                    source,
-                    xi=curve,
-                    yaws_per_panorama=FLOOR_YAWS,
-                    size=render.get("size", 64),
-                    render_size=render["render_size"],
-                )
-                row.update({f"{p}_{k}": f[p][k] for p in FLOOR_PREDICTORS for k in FLOOR_METRICS})
+                row.update(floor_row(curve))
             lens_rows.append(row)
             bar.update(1, lens=name, delta1=round(m["delta1"], 3))
         bar.close()

@@ -164,10 +164,30 @@ def evaluate_batches(
 
 
 def evaluate_test_set(
-    predictor: Predictor, test: dict[str, np.ndarray], *, batch_size: int = 8, num_images: int | None = None
+    predictor: Predictor,
+    test: dict[str, np.ndarray],
+    *,
+    batch_size: int = 8,
+    num_images: int | None = None,
+    curve: lens.RadialLens | None = None,
 ) -> dict[str, float]:
-    """`evaluate_batches` over the first `num_images` (default all) of a fixed-ξ test set (`data.test_set`)."""
-    n = len(test["xi"]) if num_images is None else min(num_images, len(test["xi"]))
-    starts = range(0, n, batch_size)
-    batches = [{k: np.asarray(test[k][i : min(i + batch_size, n)]) for k in BATCH_KEYS} for i in starts]
+    """`evaluate_batches` over the first `num_images` (default all) of a fixed-lens test set (`data.test_set`): a
+    ξ set carries its "xi"; the set of another lens family does not, and `curve` is then every image's lens."""
+    n = len(test["image"]) if num_images is None else min(num_images, len(test["image"]))
+    if "xi" not in test and curve is None:
+        raise ValueError("evaluate_test_set: a test set without 'xi' needs its lens (curve=...)")
+    batches = []
+    for i in range(0, n, batch_size):
+        end = min(i + batch_size, n)  # the first n images, not n rounded up to a batch
+        batch = {k: np.asarray(test[k][i:end]) for k in ("image", "depth", "mask")}
+        batch["xi"] = np.asarray(test["xi"][i:end]) if "xi" in test else _lens_copies(curve, end - i)
+        batches.append(batch)
     return evaluate_batches(predictor, batches)
+
+
+def _lens_copies(curve: lens.RadialLens, n: int):
+    """n copies of one lens as a batch (fields (n,) float32); a lens without parameters stays itself."""
+    params = curve.params() or {}
+    if not params:
+        return curve
+    return type(curve)(**{k: np.full(n, v, np.float32) for k, v in params.items()})
