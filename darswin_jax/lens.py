@@ -588,6 +588,16 @@ def host_lens(lens) -> RadialLens:
     return next(_unbatched(lens))
 
 
+def stack_lenses(lenses) -> RadialLens:
+    """Lenses of one family (a sequence) → one batch with float32 fields of shape (n,); a family without
+    parameters (`Equidistant()`, ...) stays its one lens, which serves every image."""
+    first = lenses[0]
+    names = [f.name for f in dataclasses.fields(first)]
+    if not names:
+        return first
+    return type(first)(**{k: np.array([getattr(x, k) for x in lenses], np.float32) for k in names})
+
+
 def max_angle(fov_deg=DEFAULT_FOV_DEG) -> float:
     """θ_max = FOV/2 in rad, for a concrete FOV."""
     fov = float(fov_deg)

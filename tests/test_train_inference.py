@@ -75,3 +75,9 @@ def test_evaluate_test_set_scores_exactly_the_first_n_images():
     got = inference.evaluate_test_set(p, test, batch_size=2, num_images=3)
     assert got == pytest.approx(inference.evaluate_batches(p, [first3]), rel=1e-6)
     assert got != pytest.approx(inference.evaluate_test_set(p, test, batch_size=2, num_images=4), rel=1e-6)
+    # A set of another lens family carries no ξ: its lens is every image's, and it must be given.
+    no_xi = {k: v for k, v in test.items() if k != "xi"}
+    with pytest.raises(ValueError, match="needs its lens"):
+        inference.evaluate_test_set(p, no_xi)
+    unified = inference.evaluate_test_set(p, no_xi, batch_size=2, num_images=3, curve=lens.UnifiedLens(0.6))
+    assert unified == pytest.approx(got, rel=1e-6)

@@ -9,7 +9,6 @@ replays exactly the batches an uninterrupted run would have produced.
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import math
 import queue
 import threading
@@ -212,10 +211,7 @@ class Loader:
     def _stack_lenses(self, lenses: list):
         if self.lens_family is None:
             return np.array(lenses, dtype=np.float32)
-        names = [f.name for f in dataclasses.fields(lenses[0])]
-        if not names:  # a family without parameters: one lens for the batch
-            return lenses[0]
-        return type(lenses[0])(**{k: np.array([getattr(x, k) for x in lenses], np.float32) for k in names})
+        return lens.stack_lenses(lenses)
 
     def _sample_job(self, epoch: int, position: int, index: int):
         rng = np.random.default_rng([self.seed, _SALT_SAMPLE, epoch, position])

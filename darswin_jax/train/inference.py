@@ -180,14 +180,6 @@ def evaluate_test_set(
     for i in range(0, n, batch_size):
         end = min(i + batch_size, n)  # the first n images, not n rounded up to a batch
         batch = {k: np.asarray(test[k][i:end]) for k in ("image", "depth", "mask")}
-        batch["xi"] = np.asarray(test["xi"][i:end]) if "xi" in test else _lens_copies(curve, end - i)
+        batch["xi"] = np.asarray(test["xi"][i:end]) if "xi" in test else lens.stack_lenses([curve] * (end - i))
         batches.append(batch)
     return evaluate_batches(predictor, batches)
-
-
-def _lens_copies(curve: lens.RadialLens, n: int):
-    """n copies of one lens as a batch (fields (n,) float32); a lens without parameters stays itself."""
-    params = curve.params() or {}
-    if not params:
-        return curve
-    return type(curve)(**{k: np.full(n, v, np.float32) for k, v in params.items()})
