@@ -58,6 +58,7 @@ class RunConfig:
     data_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # open_source options
     lens_family: str | None = None  # a `data.LensFamily` text in place of the ξ range (docs/lenses.md#training)
     loader_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # Loader / test_set render options
+    init_from: str | None = None  # a pre-training run (pretrain.py) whose encoder initialises this model
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

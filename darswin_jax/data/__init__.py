@@ -6,6 +6,7 @@ depth (B, 64, 64) float32 metres (0 where invalid), mask (B, 64, 64) bool, xi (B
 
 from darswin_jax.data.augment import augment_sample, roll_polar, rotate_sample
 from darswin_jax.data.bands import TEST_XIS, XI_BANDS, LensFamily, draw_xi, resolve_xi_range
+from darswin_jax.data.classes import ImageFolderClasses, ProceduralClasses, open_class_source
 from darswin_jax.data.common import (
     MAX_DEPTH,
     RGB_MEAN,
@@ -24,6 +25,9 @@ from darswin_jax.data.split import split_names
 from darswin_jax.data.testsets import test_set, test_sets
 
 __all__ = [
+    "ImageFolderClasses",
+    "ProceduralClasses",
+    "open_class_source",
     "MAX_DEPTH",
     "RGB_MEAN",
     "RGB_STD",

@@ -74,7 +74,7 @@ class Loader:
     Each batch is a dict of numpy arrays: image (B, S, S, 3) float32 normalised with the published RGB
     statistics, depth (B, S, S) float32 metres (0 where invalid), mask (B, S, S) bool, xi (B,) float32 (with a
     lens_family: the batch's lenses, a lens batch of that family with fields (B,) float32, or the one lens of a
-    family without parameters).
+    family without parameters), and label (B,) int32 when the source is a classification source (`data.classes`).
 
     Options: split "train" | "test" | "all"; xi_range (lo, hi) or a band name (or band=); xi_mode "sample" (ξ
     drawn for every sample, the paper) or "panorama" (once per panorama, the published code); lens_family (a
@@ -201,12 +201,16 @@ class Loader:
         jobs = [self._sample_job(epoch, p, int(order[p])) for p in positions]
         results = list(pool.map(lambda job: job(), jobs)) if pool is not None else [job() for job in jobs]
         rgb = np.stack([r[0] for r in results])
-        return {
+        out = {
             "image": normalize_rgb(rgb),
             "depth": np.stack([r[1] for r in results]).astype(np.float32),
             "mask": np.stack([r[2] for r in results]),
             "xi": self._stack_lenses([r[3] for r in results]),
         }
+        labels = getattr(self.source, "labels", None)  # a classification source (`data.classes`)
+        if labels is not None:
+            out["label"] = np.asarray([labels[int(order[p])] for p in positions], dtype=np.int32)
+        return out
 
     def _stack_lenses(self, lenses: list):
         if self.lens_family is None:

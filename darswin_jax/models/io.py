@@ -1,11 +1,15 @@
 """A model directory: building a named model, and saving or loading it as run.json + orbax checkpoints.
 
+`init_from_pretrained` loads a pre-training run's encoder into a DarSwin-Unet (the published models were
+initialised from classification pre-training: encoder, and the decoder's mirrored Swin stages as in Swin-Unet).
+
 Below both training and evaluation: `train.loop` writes this layout, `train.evaluate` / `train.predict` and
 `models.load_model` read it, and `models.convert` writes converted published weights in it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -13,15 +17,30 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from darswin_jax import knn
 from darswin_jax.checkpoint import Checkpointer
+from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import ModelConfig, get_config
 from darswin_jax.models.darswin_unet import DarSwinUnet
 from darswin_jax.rundir import RunConfig, checkpoint_dir, load_run_config, resolve_workdir
 
-__all__ = ["MODELS", "build_model", "knn_tables", "load_model", "load_run", "save_model"]
+__all__ = [
+    "CLASSIFIERS",
+    "ENCODER_IRRELEVANT",
+    "MODELS",
+    "build_model",
+    "init_from_pretrained",
+    "knn_tables",
+    "load_model",
+    "load_run",
+    "model_task",
+    "require_depth_run",
+    "save_model",
+]
 
 
 def _darswin_unet(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
@@ -29,10 +48,23 @@ def _darswin_unet(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -
     return DarSwinUnet(config, rngs=rngs), config
 
 
+def _darswin_classifier(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
+    config = get_config(config_name, **overrides)
+    return DarSwinClassifier(config, rngs=rngs), config
+
+
 # Model name → (builder, needs a k-NN table). The Cartesian baselines join here.
 MODELS: dict[str, tuple[Callable[[str, dict[str, Any], nnx.Rngs], tuple[nnx.Module, Any]], bool]] = {
     "darswin-unet": (_darswin_unet, True),
+    "darswin-classifier": (_darswin_classifier, False),
 }
+# Models trained on class labels (pretrain.py) rather than depth maps.
+CLASSIFIERS = ("darswin-classifier",)
+
+
+def model_task(name: str) -> str:
+    """The task of a named model: "classify" for a classifier (pre-training), else "depth"."""
+    return "classify" if name in CLASSIFIERS else "depth"
 
 
 def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed: int) -> tuple[nnx.Module, Any]:
@@ -62,6 +94,16 @@ def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
     if not jax.tree.leaves(xi):  # nothing to map over
         return one(xi)[None]
     return jax.vmap(one)(xi)
+
+
+def require_depth_run(workdir: str | os.PathLike | None) -> None:
+    """ValueError unless `workdir` (default runs/latest) is a depth model's run (not a pre-training run)."""
+    path = resolve_workdir(workdir)
+    if model_task(load_run_config(path).model) != "depth":
+        raise ValueError(
+            f"{path} is a pre-training (classification) run; this command needs a depth model "
+            "(start one from it: python train.py --xi-band ... --init-from RUN)"
+        )
 
 
 def load_run(workdir: str | os.PathLike | None, *, step: int | None = None) -> tuple[nnx.Module, Any, RunConfig, int]:
@@ -116,3 +158,62 @@ def save_model(
 def load_model(workdir: str | pathlib.Path, *, step: int | None = None) -> DarSwinUnet:
     """The model of a workdir written by `save_model` or by training, in eval mode."""
     return load_run(workdir, step=step)[0]
+
+
+# ModelConfig fields that do not change what the encoder computes (decoder, head, task and speed options): a
+# pre-trained encoder fits a depth model whose config differs from its own only in these.
+ENCODER_IRRELEVANT = frozenset(
+    {
+        "num_classes", "head_image", "head_kernel", "unproject", "max_depth", "head_bn_eps", "head_bn_init_scale",
+        "head_bn_momentum", "fused_expansion", "fused_tile", "remat", "hand_vjp", "drop_path_rate",
+    }
+)  # fmt: skip
+
+
+def _param_state(module: nnx.Module) -> Any:
+    return nnx.state(module, nnx.Param)
+
+
+def _shapes(state: Any) -> list[tuple[str, tuple[int, ...]]]:
+    flat = jax.tree_util.tree_flatten_with_path(state)[0]
+    return [(jax.tree_util.keystr(path), tuple(np.shape(v))) for path, v in flat]
+
+
+def init_from_pretrained(model: nnx.Module, workdir: str | pathlib.Path, *, mirror_decoder: bool = True) -> str:
+    """Load a pre-training run's encoder (its latest checkpoint) into `model` (a `DarSwinUnet`), in place: the
+    encoder, the bottleneck LayerNorm, and (mirror_decoder) each decoder Swin stage from the encoder stage of its
+    geometry. ValueError when the run is not a pre-training run or its encoder config differs. → a one-line
+    summary."""
+    if not isinstance(model, DarSwinUnet):
+        raise ValueError(f"--init-from loads a pre-trained encoder into darswin-unet, not {type(model).__name__}")
+    classifier, config, run, step = load_run(workdir)
+    if model_task(run.model) != "classify":
+        raise ValueError(f"--init-from {workdir}: that run trained {run.model!r}, not a pre-training run (pretrain.py)")
+    mine, theirs = dataclasses.asdict(model.config), dataclasses.asdict(config)
+    differ = sorted(k for k in mine if k not in ENCODER_IRRELEVANT and mine[k] != theirs[k])
+    if differ:
+        detail = ", ".join(f"{k}: {theirs[k]!r} there, {mine[k]!r} here" for k in differ)
+        raise ValueError(
+            f"--init-from {workdir}: its encoder config differs from this model's ({detail}); "
+            "pass the same --config/--set for the encoder"
+        )
+    source = _param_state(classifier.encoder)
+    if _shapes(source) != _shapes(_param_state(model.encoder)):  # a guard: equal configs give equal trees
+        raise ValueError(f"--init-from {workdir}: its encoder's parameter tree does not match this model's")
+    nnx.update(model.encoder, source)
+    nnx.update(model.norm, _param_state(classifier.norm))
+    loaded = sum(int(np.size(v)) for v in jax.tree.leaves(source)) + sum(
+        int(np.size(v)) for v in jax.tree.leaves(_param_state(classifier.norm))
+    )
+    mirrored = 0
+    if mirror_decoder:
+        n = model.config.num_stages
+        for j in range(1, n):  # decoder stage j works at the geometry of encoder stage n − 1 − j
+            # Copies: a buffer shared by two parameters could not be donated to the train step.
+            stage = jax.tree.map(jnp.copy, _param_state(classifier.encoder.stages[n - 1 - j]))
+            nnx.update(model.decoder_stages[j - 1], stage)
+            mirrored += sum(int(np.size(v)) for v in jax.tree.leaves(stage))
+    return (
+        f"initialised from pre-training run {workdir} (step {step}): encoder and bottleneck norm {loaded:,} "
+        f"parameters" + (f", decoder Swin stages {mirrored:,} mirrored from the encoder" if mirror_decoder else "")
+    )

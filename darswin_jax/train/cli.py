@@ -207,6 +207,13 @@ def train_parser() -> argparse.ArgumentParser:
         help=f"training augmentation (default {QUICK['augment']} for tiny/small: a random left-right flip; published "
         "for --config paper: rot90+flip or a small rotation)",
     )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="RUN",
+        help="start from the encoder of a pre-training run (pretrain.py), also mirrored into the decoder's Swin "
+        "stages as the published model was initialised; its encoder config must equal this run's",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
     p.add_argument(
@@ -280,6 +287,14 @@ def _train(args: argparse.Namespace) -> int:
     get_config(defaults["config"], **overrides)  # validates the overrides before any work
     if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
         raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
+    init_from = None
+    if args.init_from is not None:
+        from darswin_jax.models.io import model_task
+
+        init_dir = resolve_workdir(args.init_from)
+        if model_task(load_run_config(init_dir).model) != "classify":
+            raise ValueError(f"--init-from {args.init_from}: not a pre-training run (pretrain.py)")
+        init_from = str(init_dir)
     steps = args.steps if args.steps is not None else defaults["steps"]
     # The default warm-up is at most a tenth of the run (short test runs get none).
     warmup = args.warmup_steps
@@ -313,6 +328,7 @@ def _train(args: argparse.Namespace) -> int:
         val_every=args.val_every,
         val_images=args.val_images,
         data_options={"count": args.panoramas} if args.data is None else {},
+        init_from=init_from,
         loader_options={
             "render_size": args.render_size,
             "augment": args.augment if args.augment is not None else defaults["augment"],

@@ -25,7 +25,7 @@ from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.floor import FLOOR_PREDICTORS
 from darswin_jax.metrics import METRIC_NAMES
-from darswin_jax.models.io import load_run
+from darswin_jax.models.io import load_run, require_depth_run
 from darswin_jax.rundir import RunConfig, load_run_config, resolve_workdir
 from darswin_jax.train.inference import Predictor, data_mesh, evaluate_test_set
 
@@ -117,6 +117,7 @@ def evaluate_run(
     labels_seen = [name for name, _ in named]
     if len(set(labels_seen)) != len(labels_seen):  # rows and plot points are keyed by label
         raise ValueError(f"two test lenses share a label: {labels_seen}; name them with LABEL=SPEC")
+    require_depth_run(path)
     # Every lens against the run's FOV before the model is even loaded: a bad lens fails at once.
     fov = benchmark_render_options(load_run_config(path)).get("fov_deg", lens.DEFAULT_FOV_DEG)
     for _, curve in named:

@@ -27,16 +27,19 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from darswin_jax import lens
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
-from darswin_jax.models.io import build_model
+from darswin_jax.models.io import build_model, init_from_pretrained, model_task
 from darswin_jax.rundir import RunConfig, checkpoint_dir
 from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_mesh, evaluate_batches, forward
 from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
 
 __all__ = ["Trainer", "train"]
+
+CLASS_BATCH_KEYS = ("image", "xi", "label")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +53,7 @@ class StepSpec:
     warmup_steps: int = 0
     weight_decay: float = 1e-4
     silog_lambda: float = SILOG_LAMBDA
+    task: str = "depth"  # "depth" (SILog on depth maps) or "classify" (cross-entropy on labels: pre-training)
 
     def optimizer(self) -> optax.GradientTransformation:
         return make_optimizer(
@@ -68,6 +72,8 @@ def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Arr
     def loss_fn(p):
         model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
         new_rest = nnx.split(model, nnx.Param, ...)[2]
+        if spec.task == "classify":
+            return optax.softmax_cross_entropy_with_integer_labels(pred, batch["label"]).mean(), new_rest
         return silog_loss(pred, batch["depth"], batch["mask"], lam=spec.silog_lambda), new_rest
 
     (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
@@ -108,8 +114,9 @@ class Trainer(Predictor):
         )
         self.spec = StepSpec(
             self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay),
-            float(silog_lambda),
+            float(silog_lambda), model_task(model_name),
         )  # fmt: skip
+        self.batch_keys = CLASS_BATCH_KEYS if self.spec.task == "classify" else BATCH_KEYS
         self.with_optimizer = with_optimizer
         # The optimiser state is created on first use (`opt_state`), after the training step is compiled: the
         # compiler's working memory and the state (340 MB of momentum for the paper model) are then never held at
@@ -152,7 +159,7 @@ class Trainer(Predictor):
 
     def step(self, batch: dict[str, np.ndarray]) -> jax.Array:
         self._require_optimizer()
-        batch = self.shard(batch)
+        batch = self.shard(batch, keys=self.batch_keys)
         signature = tuple(
             (k, jax.tree.structure(v), tuple((x.shape, x.dtype) for x in jax.tree.leaves(v)))
             for k, v in sorted(batch.items())
@@ -256,7 +263,8 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
     share), so the processes' shards together are the single-process run's batches."""
     from darswin_jax import data
 
-    source = data.open_source(run.data, **run.data_options)
+    classify = model_task(run.model) == "classify"
+    source = (data.open_class_source if classify else data.open_source)(run.data, **run.data_options)
     loader = data.Loader(
         source,
         split="train",
@@ -286,7 +294,8 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
         batch = next(iter(val_loader))
         _close(val_loader)
         step = min(batch_size, n_val)
-        val_batches = [{k: _rows(batch[k], i, i + step) for k in BATCH_KEYS} for i in range(0, n_val, step)]
+        keys = CLASS_BATCH_KEYS if classify else BATCH_KEYS
+        val_batches = [{k: _rows(batch[k], i, i + step) for k in keys} for i in range(0, n_val, step)]
     return source, loader, val_batches
 
 
@@ -336,6 +345,8 @@ def train(
         raise ValueError(f"steps must be >= 1, got {run.steps}")
 
     model, model_config = build_model(run.model, run.config, run.overrides, seed=run.seed)
+    if run.init_from is not None and not resume:  # a resumed run's checkpoint holds the weights already
+        _info(init_from_pretrained(model, run.init_from))
     schedule = make_schedule(run.steps, base_lr=run.base_lr, warmup_steps=run.warmup_steps)
     trainer = Trainer(
         model,
@@ -413,8 +424,12 @@ def train(
                         "elapsed_s": round(now - t0, 2),
                     }
                 if val_batches and (step % run.val_every == 0 or step == run.steps):
-                    val = evaluate_batches(trainer, val_batches)
-                    record = dict(record or {"step": step}, val_delta1=val["delta1"], val_abs_rel=val["abs_rel"])
+                    if trainer.spec.task == "classify":
+                        val = classify_batches(trainer, val_batches)
+                        record = dict(record or {"step": step}, val_top1=val["top1"], val_loss=val["loss"])
+                    else:
+                        val = evaluate_batches(trainer, val_batches)
+                        record = dict(record or {"step": step}, val_delta1=val["delta1"], val_abs_rel=val["abs_rel"])
                 if record is not None:
                     log.write(record)
                     bar.set_postfix(**_postfix(record, last_loss, lr))
@@ -439,7 +454,8 @@ def train(
         _info(
             f"done: {step} steps"
             + (f", last loss {last_loss:.4f}" if last_loss is not None else "")
-            + (f", validation δ1 {val['delta1']:.3f}" if val else "")
+            + (f", validation δ1 {val['delta1']:.3f}" if "delta1" in val else "")
+            + (f", validation top-1 {val['top1']:.3f}" if "top1" in val else "")
             + f"; checkpoint in {checkpoint_dir(workdir)}"
         )
     return {
@@ -453,6 +469,21 @@ def train(
     }
 
 
+def classify_batches(predictor: Predictor, batches: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """Top-1 accuracy and mean cross-entropy of a classifier (eval mode) over labelled `batches`."""
+    correct, losses = [], []
+    for batch in batches:
+        curve = batch["xi"]
+        curve = curve if isinstance(curve, lens.RadialLens) else np.asarray(curve, np.float32)
+        logits = np.asarray(predictor.predict(np.asarray(batch["image"]), curve), np.float64)
+        labels = np.asarray(batch["label"])
+        correct.append(logits.argmax(-1) == labels)
+        shifted = logits - logits.max(-1, keepdims=True)
+        log_p = shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
+        losses.append(-log_p[np.arange(len(labels)), labels])
+    return {"top1": float(np.concatenate(correct).mean()), "loss": float(np.concatenate(losses).mean())}
+
+
 def _postfix(record: dict[str, Any], loss: float | None, lr: float) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if loss is not None:
@@ -462,4 +493,6 @@ def _postfix(record: dict[str, Any], loss: float | None, lr: float) -> dict[str,
         out["img/s"] = round(record["images_per_s"], 1)
     if "val_delta1" in record:
         out["val_d1"] = round(record["val_delta1"], 3)
+    if "val_top1" in record:
+        out["val_top1"] = round(record["val_top1"], 3)
     return out

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from darswin_jax import lens
-from darswin_jax.models.io import load_run
+from darswin_jax.models.io import load_run, require_depth_run
 
 __all__ = ["predict_photo", "prepare_calibrated_photo", "prepare_photo", "read_photo", "save_depth"]
 
@@ -143,6 +143,7 @@ def predict_photo(
         lens.check_lens(xi, fov_deg)
     elif not isinstance(calib, lens.OpenCVCalibration):
         calib = lens.lens_from_opencv(calib)
+    require_depth_run(workdir)
     rgb = read_photo(image_path)
     model, config, run, step = load_run(workdir)
     import jax
