@@ -182,3 +182,17 @@ def test_train_exit_status_says_whether_the_run_finished(summary, status, monkey
     (old / "checkpoints" / "5").mkdir(parents=True)
     (old / "run.json").write_text(json.dumps(RunConfig(xi_range=(0.5, 0.7)).to_json()))
     assert train_main(["--resume", "--workdir", str(old), "--no-progress"]) == status
+
+
+def test_train_spacing_sets_the_model_config_field(monkeypatch, tmp_path, run_cli):
+    run = _captured_run(["--xi-band", "medium", "--spacing", "tan", "--steps", "2"], monkeypatch, tmp_path)
+    assert run.overrides["spacing"] == "tan"  # recorded in run.json, so evaluate and predict build the same grid
+    assert RunConfig.from_json(json.loads(json.dumps(run.to_json()))).overrides["spacing"] == "tan"
+    same = _captured_run(["--xi-band", "medium", "--spacing", "theta", "--set", "spacing=theta"], monkeypatch, tmp_path)
+    assert same.overrides["spacing"] == "theta"
+    code, err = run_cli(train_main, ["--xi-band", "medium", "--spacing", "cubic"])
+    assert code == 2 and "invalid choice: 'cubic'" in err
+    code, err = run_cli(train_main, ["--xi-band", "medium", "--spacing", "tan", "--set", "spacing=g"])
+    assert code == 2 and "--spacing tan contradicts --set spacing=g" in err
+    code, err = run_cli(train_main, ["--xi-band", "medium", "--set", "spacing=cubic"])
+    assert code == 2 and "ModelConfig.spacing must be one of ('g', 'theta', 'tan'), got 'cubic'" in err

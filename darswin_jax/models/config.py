@@ -11,7 +11,7 @@ import dataclasses
 import math
 from typing import NamedTuple
 
-from darswin_jax import lens
+from darswin_jax import lens, sampling
 
 __all__ = ["CONFIGS", "SHIFT_RULES", "UNPROJECTIONS", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
 
@@ -168,6 +168,8 @@ class ModelConfig:
             )
         if self.patch_embed_act not in ("none", "gelu"):
             raise ValueError(f"ModelConfig.patch_embed_act must be 'none' or 'gelu', got {self.patch_embed_act!r}")
+        if self.spacing not in sampling.SPACINGS:
+            raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
         if self.shift_rule not in SHIFT_RULES:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
         if self.unproject not in UNPROJECTIONS:

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from darswin_jax import lens
+from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
 
 __all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_exit_status", "train_main"]
@@ -148,6 +149,13 @@ def train_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="override a model config field, e.g. --set embed_dim=32 --set depths=2,2,2,2",
     )
+    p.add_argument(
+        "--spacing",
+        choices=SPACINGS,
+        default=None,
+        help="where the sample rings sit (the model config's spacing, recorded in run.json): g (the published "
+        "g(θ), the default), theta (uniform in θ) or tan (uniform in tan θ)",
+    )
     p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
     p.add_argument("--panoramas", type=_positive(), default=300, help="procedural scenes to generate (default 300)")
     p.add_argument(
@@ -277,6 +285,10 @@ def _train(args: argparse.Namespace) -> int:
     xi_range = None if family is not None else resolve_xi_range(args.xi_band, args.xi_range)
     defaults = quick_defaults(args.config)
     overrides = {**defaults["overrides"], **parse_overrides(args.overrides)}
+    if args.spacing is not None:
+        if overrides.get("spacing", args.spacing) != args.spacing:
+            raise ValueError(f"--spacing {args.spacing} contradicts --set spacing={overrides['spacing']}")
+        overrides["spacing"] = args.spacing
     get_config(defaults["config"], **overrides)  # validates the overrides before any work
     if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
         raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
