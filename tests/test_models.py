@@ -3,6 +3,7 @@
 Golden end-to-end parity with the published PyTorch model is in test_convert.py.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -646,3 +647,65 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     img_model = models.DarSwinUnet(models.get_config("tiny", head_image=True), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="head_image"):
         img_model.from_polar(polar, xi, table)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Samples per patch from two different kernels (the k-NN ablation's 8 x 4, 4 x 4, ...)
+
+
+def test_samples_per_patch_is_the_product_of_the_two_kernels():
+    assert models.get_config("paper").patch_kernels == ((5, 2), (5, 2))
+    assert models.get_config("paper").samples_per_patch == (25, 4)
+    cfg = models.get_config("tiny", patch_kernel=[4, 2], patch_kernel2=[2, 2])  # lists, as from run.json
+    assert cfg.patch_kernel2 == (2, 2) and cfg.samples_per_patch == (8, 4)
+    assert cfg.grid_options()["samples_per_patch"] == (8, 4)
+    assert models.get_config("tiny", patch_kernel=(2, 2)).samples_per_patch == (4, 4)
+    for bad in ((0, 2), (2,), (2, 2, 2), "4x2"):
+        with pytest.raises(ValueError, match=r"ModelConfig.patch_kernel2 must be two positive ints"):
+            models.get_config("tiny", patch_kernel2=bad)
+    with pytest.raises(ValueError, match=r"ModelConfig.patch_kernel must be two positive ints \(radial, azimuth\)"):
+        models.get_config("tiny", patch_kernel=(4, 0))
+
+
+@pytest.mark.parametrize("kernels", [((4, 2), (2, 2)), ((2, 1), (3, 4))])
+def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
+    k1, k2 = kernels
+    cfg = models.get_config("tiny", patch_kernel=k1, patch_kernel2=k2, fused_tile=64)
+    rings, azimuths = 16 * k1[0] * k2[0], 64 * k1[1] * k2[1]
+    polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
+    conv = lambda x, w, b: jax.lax.conv_general_dilated(  # noqa: E731
+        x, w, w.shape[:2], "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b  # fmt: skip
+    for act in ("none", "gelu"):
+        embed = du.PatchEmbed(dataclasses.replace(cfg, patch_embed_act=act), rngs=nnx.Rngs(3))
+        assert embed.proj1_kernel.shape[:2] == k1 and embed.proj2_kernel.shape[:2] == k2
+        x = conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
+        x = jax.nn.gelu(x, approximate=False) if act == "gelu" else x
+        x = conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
+        np.testing.assert_allclose(embed(polar), embed.norm(x.reshape(2, -1, 16)), atol=2e-5, err_msg=act)
+
+    expansion = du.FinalExpansion(cfg, rngs=nnx.Rngs(5))
+    assert expansion.n_kernel.shape[:2] == k2 and expansion.m_kernel.shape[:2] == k1  # the embedding mirrored
+    tokens = jax.random.normal(jax.random.key(1), (2, 1024, 16))
+    # the full path against XLA's transposed convolutions (kernel = stride: each output from one input; lax's
+    # fractionally strided correlation needs the kernel flipped to be PyTorch's ConvTranspose2d)
+    tconv = lambda x, w, b: jax.lax.conv_transpose(  # noqa: E731
+        x, w[::-1, ::-1], w.shape[:2], "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b  # fmt: skip
+    y = tconv(tokens.reshape(2, 16, 64, 16), expansion.n_kernel[...], expansion.n_bias[...])
+    y = tconv(y, expansion.m_kernel[...], expansion.m_bias[...])
+    assert y.shape == (2, rings, azimuths, 16)
+    np.testing.assert_allclose(expansion.full_samples(tokens), expansion.norm(y.reshape(2, -1, 16)), atol=2e-5)
+    xi = jnp.asarray([0.25, 0.9])
+    table = jax.vmap(lambda x: knn.knn_table(x, **cfg.grid_options()))(xi)
+    assert int(table.max()) < rings * azimuths and int(table.max()) > rings * azimuths * 0.9
+    np.testing.assert_allclose(jax.jit(expansion.fused)(tokens, table), expansion.full(tokens, table), atol=1e-5)
+
+    model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
+    model.eval()
+    image, _, _ = _inputs(2, seed=2)
+    depth = model(image, xi, table)
+    assert depth.shape == (2, 64, 64) and bool(jnp.all(jnp.isfinite(depth)))
+    from darswin_jax import sampling
+
+    polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
+    assert polar.shape == (2, rings, azimuths, 3)
+    np.testing.assert_array_equal(model.from_polar(polar, xi, table), depth)

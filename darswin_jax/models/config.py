@@ -33,10 +33,14 @@ class ModelConfig:
     layernorm_eps: float = 1e-5
     # Configured attention window (radial, azimuth) tokens; rewritten per stage to hold the same token count.
     window_size: tuple[int, int] = (1, 16)
-    # Polar tokens: radius_cuts x azimuth_cuts, each from two strided convs (kernel = stride = patch_kernel).
+    # Polar tokens: radius_cuts x azimuth_cuts, each from two strided convs (kernel = stride): the first with
+    # patch_kernel (radial, azimuth), the second with patch_kernel2 (None: patch_kernel again, as published).
+    # Samples per patch are their products per axis (`samples_per_patch`): (5, 2) twice is the published 25 x 4;
+    # patch_kernel (4, 2) with patch_kernel2 (2, 2) gives 8 x 4, (2, 2) twice 4 x 4 (the paper's table 1).
     radius_cuts: int = 16
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
+    patch_kernel2: tuple[int, int] | None = None
     # Cyclic shift of the odd blocks: "published" (the authors' rule, which reads the configured window) or "half"
     # (Swin's half of each stage's effective window, so shifted windows straddle the unshifted ones on both axes).
     shift_rule: str = "published"
@@ -93,8 +97,16 @@ class ModelConfig:
         return len(self.depths)
 
     @property
+    def patch_kernels(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        """The kernels (radial, azimuth) of the patch embedding's first and second conv (the final expansion's
+        two transposed convs mirror them: the second kernel first)."""
+        return self.patch_kernel, self.patch_kernel if self.patch_kernel2 is None else self.patch_kernel2
+
+    @property
     def samples_per_patch(self) -> tuple[int, int]:
-        return (self.patch_kernel[0] ** 2, self.patch_kernel[1] ** 2)
+        """Polar samples per token (radial, azimuth): the two kernels' product per axis."""
+        (r1, a1), (r2, a2) = self.patch_kernels
+        return (r1 * r2, a1 * a2)
 
     @property
     def theta_max(self) -> float:
@@ -144,6 +156,20 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig: stage {i} has {c} channels, not divisible by num_heads[{i}] = {h}")
         if self.embed_dim < 2 or self.embed_dim % 2:
             raise ValueError(f"ModelConfig.embed_dim must be even and >= 2, got {self.embed_dim}")
+        for name in ("patch_kernel", "patch_kernel2"):
+            kernel = getattr(self, name)
+            if name == "patch_kernel2" and kernel is None:
+                continue
+            if not (
+                isinstance(kernel, tuple)
+                and len(kernel) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in kernel)
+            ):
+                raise ValueError(
+                    f"ModelConfig.{name} must be two positive ints (radial, azimuth)"
+                    + (" or None" if name == "patch_kernel2" else "")
+                    + f", got {kernel!r}"
+                )
         if self.azimuth_cuts % (self.merge_factor ** (n - 1)):
             raise ValueError(
                 f"ModelConfig: azimuth_cuts={self.azimuth_cuts} must be divisible by "
@@ -238,8 +264,8 @@ def get_config(name: str = "tiny", **overrides) -> ModelConfig:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown ModelConfig field(s) {unknown}; known fields: {sorted(fields)}")
-    for key in ("depths", "num_heads", "window_size", "patch_kernel"):
-        if key in overrides:
+    for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2"):
+        if overrides.get(key) is not None and isinstance(overrides[key], (list, tuple)):
             overrides[key] = tuple(int(v) for v in overrides[key])
     if isinstance(overrides.get("remat"), list):  # from JSON
         overrides["remat"] = tuple(overrides["remat"])

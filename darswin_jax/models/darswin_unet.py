@@ -51,28 +51,29 @@ def _strided_patch_conv_transpose(x: jax.Array, kernel: jax.Array, bias: jax.Arr
 
 
 class PatchEmbed(nnx.Module):
-    """Radial patch embedding: two convs kernel = stride = patch_kernel on the polar sample image, then LayerNorm.
+    """Radial patch embedding: two convs kernel = stride on the polar sample image (the config's `patch_kernels`),
+    then LayerNorm.
 
     polar (B, rings, azimuths, Cin) → tokens (B, radius_cuts · azimuth_cuts, C), token index p · azimuth_cuts + q.
     """
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
-        kh, kw = config.patch_kernel
+        (kh, kw), (kh2, kw2) = config.patch_kernels
         c, cin = config.embed_dim, config.in_chans
         self.proj1_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, cin, c), cin * kh * kw))
         self.proj1_bias = nnx.Param(conv_uniform(rngs.params(), (c,), cin * kh * kw))
-        self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), c * kh * kw))
-        self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
+        self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh2, kw2, c, c), c * kh2 * kw2))
+        self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh2 * kw2))
         self.norm = LayerNorm(c, eps=config.layernorm_eps)
-        self.patch_kernel = config.patch_kernel
+        self.patch_kernels = config.patch_kernels
         self.act = config.patch_embed_act
 
     def composite(self) -> tuple[jax.Array, jax.Array]:
-        """The two linear convs as one: kernel (kh²·kw²·Cin, C) over a whole patch, bias (C,).
+        """The two linear convs as one: kernel (kh·kh2·kw·kw2·Cin, C) over a whole patch, bias (C,).
 
-        Patch rows are ordered (radial sub-index 5a + a1, azimuth sub-index 2b + b1, channel), where (a1, b1) is
-        the offset inside proj1's kernel and (a, b) inside proj2's (no activation between them,
-        docs/reference.md#network).
+        Patch rows are ordered (radial sub-index kh·a + a1, azimuth sub-index kw·b + b1, channel), where (a1, b1)
+        is the offset inside proj1's (kh, kw) kernel and (a, b) inside proj2's (published: 5a + a1, 2b + b1; no
+        activation between them, docs/reference.md#network).
         """
         w1, w2 = self.proj1_kernel[...], self.proj2_kernel[...]
         kernel = jnp.einsum("ABim,abmo->aAbBio", w1, w2).reshape(-1, w2.shape[-1])
@@ -81,12 +82,14 @@ class PatchEmbed(nnx.Module):
 
     def __call__(self, polar: jax.Array) -> jax.Array:
         b, rings, azimuths, cin = polar.shape
-        sr, sa = self.patch_kernel[0] ** 2, self.patch_kernel[1] ** 2
+        (kh, kw), (kh2, kw2) = self.patch_kernels
+        sr, sa = kh * kh2, kw * kw2
         h, w = rings // sr, azimuths // sa
         if self.act == "gelu":  # the two convs one after the other, GELU between them
-            (kh, kw), c = self.patch_kernel, self.proj2_bias.shape[0]
-            x = polar.reshape(b, h, kh, kh, w, kw, kw, cin)  # (p, a, a1, q, b, b1, i): ring 25p + 5a + a1
-            y = jnp.einsum("phAqwBi,ABio->phqwo", x.reshape(b * h, kh, kh, w, kw, kw, cin), self.proj1_kernel[...])
+            c = self.proj2_bias.shape[0]
+            # (p, a, a1, q, b, b1, i): ring sr·p + kh·a + a1 (published 25p + 5a + a1)
+            x = polar.reshape(b * h, kh2, kh, w, kw2, kw, cin)
+            y = jnp.einsum("phAqwBi,ABio->phqwo", x, self.proj1_kernel[...])
             y = gelu(y + self.proj1_bias[...])
             out = jnp.einsum("phqwo,hwoc->pqc", y, self.proj2_kernel[...]) + self.proj2_bias[...]
             return self.norm(out.reshape(b, h * w, c))
@@ -180,23 +183,24 @@ _CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: 
 
 
 class FinalExpansion(nnx.Module):
-    """Two transposed convs kernel = stride = patch_kernel (tokens → polar samples), then LayerNorm, then the k-NN.
+    """Two transposed convs kernel = stride (tokens → polar samples), then LayerNorm, then the k-NN. They mirror the
+    patch embedding: the first (n) has its second conv's kernel (kh2, kw2), the second (m) its first (kh, kw).
 
-    Each sample (i, k) is an affine function of its token (i // 25, k // 4): the first conv's output at kernel
-    position ((i//5)%5, (k//2)%2), times W_m[i%5, k%2], plus the bias. `fused` computes only the samples the k-NN
+    Each sample (i, k) is an affine function of its token (i // sr, k // sa), sr = kh·kh2, sa = kw·kw2: the first
+    conv's output at kernel position ((i//kh)%kh2, (k//kw)%kw2), times W_m[i%kh, k%kw], plus the bias (published
+    kh = kh2 = 5, kw = kw2 = 2). `fused` computes only the samples the k-NN
     table gathers; `full` builds the whole (B, 400, 256, C) tensor as the published model does. Both give the
     same (B, P, C) result.
     """
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
-        kh, kw = config.patch_kernel
+        (kh, kw), (kh2, kw2) = config.patch_kernels
         c = config.embed_dim
         self.config = config
-        fan_in = c * kh * kw
-        self.n_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), fan_in))
-        self.n_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
-        self.m_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), fan_in))
-        self.m_bias = nnx.Param(conv_uniform(rngs.params(), (c,), fan_in))
+        self.n_kernel = nnx.Param(conv_uniform(rngs.params(), (kh2, kw2, c, c), c * kh2 * kw2))
+        self.n_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh2 * kw2))
+        self.m_kernel = nnx.Param(conv_uniform(rngs.params(), (kh, kw, c, c), c * kh * kw))
+        self.m_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh * kw))
         self.norm = LayerNorm(c, eps=config.layernorm_eps)
 
     def full_samples(self, tokens: jax.Array) -> jax.Array:
@@ -214,7 +218,7 @@ class FinalExpansion(nnx.Module):
     def fused(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
         """Only the gathered samples: tokens (B, H·W, C), table (B, P, k) → (B, P, C).
 
-        Two steps, as the two transposed convs: every token's kh·kw first-conv outputs (one plain matmul, cheap),
+        Two steps, as the two transposed convs: every token's kh2·kw2 first-conv outputs (one plain matmul, cheap),
         then for each gathered (pixel, neighbour) pair its second-conv output from the right one of them. The pairs
         are grouped by the second conv's kernel position (kh·kw groups, each padded to whole tiles), one matmul per
         tile: few, large tiles (XLA:CPU runs a batch of small matmuls far below its matmul rate). The second step,
@@ -224,9 +228,10 @@ class FinalExpansion(nnx.Module):
         cfg = self.config
         b, length, c = tokens.shape
         _, pixels, k = table.shape
-        (kh, kw), (sub_r, sub_a) = cfg.patch_kernel, cfg.samples_per_patch
+        ((kh, kw), (kh2, kw2)), (sub_r, sub_a) = cfg.patch_kernels, cfg.samples_per_patch
         num_az = cfg.azimuth_cuts * sub_a
-        groups = kh * kw
+        groups = kh * kw  # kernel positions of the second conv (m)
+        first_outputs = kh2 * kw2  # of the first conv (n), per token
         count = b * pixels * k
         # Tiles of at most fused_tile rows, smaller for small batches so that padding stays a minor part.
         tile = max(8, min(cfg.fused_tile, 1 << max(0, (count // (4 * groups)).bit_length() - 1)))
@@ -242,7 +247,7 @@ class FinalExpansion(nnx.Module):
         # Radial sub-index kh·a + a2 and azimuth sub-index kw·b + b2: (a, b) the first conv's kernel position,
         # (a2, b2) the second's.
         sub_i, sub_k = ring % sub_r, az % sub_a
-        mid = token * groups + (sub_i // kh) * kw + sub_k // kw  # row of the first conv's output
+        mid = token * first_outputs + (sub_i // kh) * kw2 + sub_k // kw  # row of the first conv's output
         group = (sub_i % kh) * kw + sub_k % kw
 
         # Group the pairs by the second conv's position, in pair order within a group (a running count per group,
@@ -259,8 +264,8 @@ class FinalExpansion(nnx.Module):
         pair_pixel = jnp.arange(count, dtype=group.dtype) // k
         row_pixel = jnp.full((num_tiles * tile,), b * pixels, group.dtype).at[row_of_pair].set(pair_pixel)
 
-        wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, groups * c)  # [C, (a, b, C)]
-        first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * groups, c) + self.n_bias[...]
+        wn = jnp.moveaxis(self.n_kernel[...], 2, 0).reshape(c, first_outputs * c)  # [C, (a, b, C)]
+        first = (tokens.reshape(b * length, c) @ wn).reshape(b * length * first_outputs, c) + self.n_bias[...]
         out = expand_norm_mean(
             first, self.m_kernel[...].reshape(groups, c, c), self.m_bias[...], self.norm.scale[...],
             self.norm.bias[...], row_mid.reshape(num_chunks, per_chunk, tile),
