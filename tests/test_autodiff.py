@@ -39,11 +39,15 @@ def _train_mode_grads(config):
     return float(value), {jax.tree_util.keystr(p): np.asarray(g) for p, g in jax.tree_util.tree_leaves_with_path(grads)}
 
 
-@pytest.mark.parametrize("name", ["tiny", "small"])
-def test_hand_written_rules_match_plain_autodiff_in_train_mode(name):
+@pytest.mark.parametrize(
+    "name, options",
+    [("tiny", {}), ("small", {}), ("tiny", {"circular_azimuth": True, "shift_rule": "half"})],
+    ids=["tiny", "small", "tiny-circular"],
+)
+def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2
-    loss_hand, hand = _train_mode_grads(models.get_config(name, drop_path_rate=0.5))
-    loss_plain, plain = _train_mode_grads(models.get_config(name, drop_path_rate=0.5, hand_vjp=False))
+    loss_hand, hand = _train_mode_grads(models.get_config(name, drop_path_rate=0.5, **options))
+    loss_plain, plain = _train_mode_grads(models.get_config(name, drop_path_rate=0.5, hand_vjp=False, **options))
     assert loss_hand == pytest.approx(loss_plain, rel=1e-6)
     assert hand.keys() == plain.keys()
     scale = max(np.abs(g).max() for g in plain.values())

@@ -709,3 +709,86 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
     assert polar.shape == (2, rings, azimuths, 3)
     np.testing.assert_array_equal(model.from_polar(polar, xi, table), depth)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Circular azimuth windows: no shifted-window mask across the seam at φ = 0
+
+
+def _brute_force_shifted_attention(module, x, p, bias, circular):
+    """The shifted block's attention (after the output projection) of x (B, H·W, C), one window and one query at a
+    time in float64 on the token grid rolled by −shift: a query attends to the keys of its window that came from
+    the same side of the roll's wrap on each masked axis (radial always; azimuth unless `circular`)."""
+    geo = module.geo
+    (hh, ww), (wh, wa), (sh, sa) = geo.grid, geo.window, geo.shift
+    heads, c = geo.heads, geo.dim
+    hd = c // heads
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    x = f64(x)
+    mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    h = (x - mu) / np.sqrt(var + module.eps) * f64(p["norm1_scale"]) + f64(p["norm1_bias"])
+    qkv = (h @ f64(p["qkv_kernel"]) + f64(p["qkv_bias"])).reshape(len(x), hh, ww, 3, heads, hd)
+    bias = f64(bias)
+    out = np.zeros((len(x), hh, ww, heads, hd))
+    for wi in range(hh // wh):
+        for wj in range(ww // wa):
+            # rolled position (i, j) holds the token from (i + sh, j + sa) mod the grid
+            cells = [(wi * wh + a, wj * wa + b) for a in range(wh) for b in range(wa)]
+            src = [((i + sh) % hh, (j + sa) % ww) for i, j in cells]
+            wrapped = [(i + sh >= hh, j + sa >= ww) for i, j in cells]
+            for t, (ti, tj) in enumerate(src):
+                allowed = [
+                    wrapped[s][0] == wrapped[t][0] and (circular or wrapped[s][1] == wrapped[t][1])
+                    for s in range(len(cells))
+                ]
+                for n in range(heads):
+                    q = qkv[:, ti, tj, 0, n] * hd**-0.5
+                    logits = np.stack([(q * qkv[:, si, sj, 1, n]).sum(-1) + bias[n, t, s]
+                                       for s, (si, sj) in enumerate(src)], -1)  # fmt: skip
+                    logits = np.where(allowed, logits, -np.inf)
+                    w = np.exp(logits - logits.max(-1, keepdims=True))
+                    w /= w.sum(-1, keepdims=True)
+                    out[:, ti, tj, n] = sum(w[:, s, None] * qkv[:, si, sj, 2, n] for s, (si, sj) in enumerate(src))
+    return out.reshape(len(x), hh * ww, c) @ f64(p["proj_kernel"]) + f64(p["proj_bias"])
+
+
+@pytest.mark.parametrize("circular", [False, True])
+def test_circular_azimuth_shifted_attention_against_brute_force(circular):
+    geo = swin.StageGeometry(grid=(4, 12), dim=8, heads=2, window=(2, 4), shift=(1, 2), rows_azimuth=7,
+                             rows_radial=3, circular_azimuth=circular)  # fmt: skip
+    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
+                            radius_cuts=4, theta_max=1.5, rngs=nnx.Rngs(0))  # fmt: skip
+    keys = iter(jax.random.split(jax.random.key(1), 32))
+    for name in swin._BLOCK_PARAMS:  # large random values, so that the attention is far from uniform
+        var = getattr(module, name)
+        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
+    x = jax.random.normal(next(keys), (2, 48, 8))
+    p = jax.tree.map(lambda a: a[1], module.block_params())
+    bias = swin.relative_bias_tables(p, geo, radius_cuts=4, theta_max=1.5)
+    ours = jax.jit(lambda x: module._attention(x, p, True, bias))(x)
+    np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias, circular), atol=2e-5)
+    mask = swin.shift_window_mask(geo)
+    if circular:  # masked only between the two radial sides of the wrap
+        published = swin.shift_window_mask(geo._replace(circular_azimuth=False))
+        assert (mask != 0).sum() < (published != 0).sum() and np.all(mask[published == 0] == 0)
+        assert np.all(swin.shift_window_mask(geo._replace(shift=(2, 2), window=(1, 4), grid=(4, 12))) == 0)
+
+
+def test_circular_azimuth_model_option_keeps_the_published_masks_when_off(golden):
+    cfg = models.get_config("small")
+    assert cfg.circular_azimuth is False
+    for stage in range(4):
+        np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(cfg, stage)),
+                                      golden[f"param/swin_unet.layers.{stage}.blocks.1.attn_mask"])  # fmt: skip
+    circ = models.get_config("small", circular_azimuth=True)
+    # Stage 0 (windows one ring high): the azimuth seam was its only mask; the last stage keeps its radial one.
+    assert not swin.shift_window_mask(stage_geometry(circ, 0)).any()
+    np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(circ, 3)),
+                                  swin.shift_window_mask(stage_geometry(cfg, 3)))  # fmt: skip
+    with pytest.raises(ValueError, match="circular_azimuth must be true or false"):
+        models.get_config("small", circular_azimuth="yes")
+    model = models.DarSwinUnet(models.get_config("tiny", circular_azimuth=True), rngs=nnx.Rngs(0))
+    model.eval()
+    image, xi, _ = _inputs(1)
+    out = model(image, xi, jax.vmap(knn.knn_table)(xi))
+    assert out.shape == (1, 64, 64) and bool(jnp.all(jnp.isfinite(out)))

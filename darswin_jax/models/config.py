@@ -44,6 +44,10 @@ class ModelConfig:
     # Cyclic shift of the odd blocks: "published" (the authors' rule, which reads the configured window) or "half"
     # (Swin's half of each stage's effective window, so shifted windows straddle the unshifted ones on both axes).
     shift_rule: str = "published"
+    # The azimuth axis is periodic (φ = 0 and φ = 2π are one ray), but the published shifted windows mask attention
+    # across the seam at φ = 0 as Swin does at an image border. True: the azimuth shift is a plain roll, tokens on
+    # both sides of the seam attend to each other (the radial axis keeps its mask). Off in the published model.
+    circular_azimuth: bool = False
     # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
     abs_pos_embed: bool = False
     # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch) or
@@ -200,6 +204,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
+        if not isinstance(self.circular_azimuth, bool):
+            raise ValueError(f"ModelConfig.circular_azimuth must be true or false, got {self.circular_azimuth!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:
@@ -217,6 +223,7 @@ class StageGeometry(NamedTuple):
     shift: tuple[int, int]  # cyclic shift of the odd blocks
     rows_azimuth: int  # rows of the azimuth bias tables a_p, b_p
     rows_radial: int  # rows of the radial bias tables a_r, b_r
+    circular_azimuth: bool = False  # no shifted-window mask across the azimuth seam (ModelConfig.circular_azimuth)
 
 
 def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
@@ -243,6 +250,7 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         shift=shift,
         rows_azimuth=rows_azimuth,
         rows_radial=rows_radial,
+        circular_azimuth=config.circular_azimuth,
     )
 
 
