@@ -25,6 +25,9 @@ from darswin_jax.experiments import write_csv
 
 BASE = ["--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "50", "--batch-size", "16", "--steps", "500",
         "--val-every", "100"]  # fmt: skip
+# The second study ("d" rows): the default recipe (train.py's own defaults: the lens-invariant decoder, flip
+# augmentation) cut to 1500 steps, where runs are well past the image-blind floor and still 11 minutes each.
+BASE_DEFAULT = ["--steps", "1500", "--val-every", "250"]
 EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 
 # name → (what it changes, flags after BASE; later flags override earlier ones)
@@ -42,6 +45,17 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
     "e9_r128": ("fisheyes rendered at 128 px before the resize to 64 (not 512)", ["--render-size", "128"]),
     "e10_lam05": ("SILog λ 0.5 in the training loss (more weight on absolute scale)", ["--silog-lambda", "0.5"]),
+    "d0_base": ("default recipe at 1500 steps", []),
+    "d1_posconv": ("+ a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
+    "d2_win44": ("+ 4x4 windows with half shifts", ["--set", "window_size=4,4", "--set", "shift_rule=half"]),
+    "d3_pegelu": ("+ GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
+    "d4_headimg": ("+ the head also sees the input image (per pixel)", ["--set", "head_image=true"]),
+    "d5_c32": ("+ embed dim 32, heads 1,2,4,8", ["--set", "embed_dim=32", "--set", "num_heads=1,2,4,8"]),
+    "d6_pk3": ("+ 9x4 samples per patch (patch kernel 3,2)", ["--set", "patch_kernel=3,2"]),
+    # The sampling ablation (paper fig. 12; d0_base is its g row) and circular azimuth windows (seam.py).
+    "d7_theta": ("rings uniform in θ (spacing theta)", ["--spacing", "theta"]),
+    "d8_tan": ("rings uniform in tan θ (spacing tan)", ["--spacing", "tan"]),
+    "d9_circ": ("circular azimuth windows (no shifted-window mask across φ = 0)", ["--set", "circular_azimuth=true"]),
 }  # fmt: skip
 
 
@@ -50,11 +64,12 @@ def run_rows(names: list[str], root: pathlib.Path) -> None:
 
     for name in names:
         _, flags = ROWS[name]
+        base = BASE_DEFAULT if name.startswith("d") else BASE
         workdir = root / name
         if (workdir / "eval" / "metrics.csv").exists():
             print(f"{name}: done already ({workdir})")
             continue
-        code = train_main(["--xi-band", "medium", "--workdir", str(workdir), "--no-progress", *BASE, *flags])
+        code = train_main(["--xi-band", "medium", "--workdir", str(workdir), "--no-progress", *base, *flags])
         if code:
             raise SystemExit(f"{name}: train.py exited {code}")
         evaluate_main(["--workdir", str(workdir), "--xi", *EVAL_XIS, "--no-progress", "--no-floor"])
