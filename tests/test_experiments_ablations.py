@@ -64,6 +64,8 @@ def test_knn_ablation_rows_errors_and_markdown():
         assert r["images"] == 2 and r["ms_sample_unproject"] > 0 and r["ms_with_table"] > 0
         assert r["mae_pct_of_max"] == pytest.approx(100 * r["mae_m"] / 8.0)
     assert rows[1]["mae_pct_of_mean"] < rows[0]["mae_pct_of_mean"]  # more rings, a finer reconstruction
+    # 4x4 always has a 2 x 2 cell around a pixel; 25x4's rings crowd so that 4 rings of one azimuth are nearest
+    assert rows[0]["one_azimuth_share_middle"] == 0 and rows[1]["one_azimuth_share_middle"] > 0.5
     assert (rows[0]["paper_mae_pct"], rows[0]["paper_ms"]) == (4.09, 3.1)
     table = knn_ablation.markdown_table(rows, device="CPU")
     assert table.count("\n| 4x4 |") == 1 and "| 4.09 | 3.1 |" in table and "| 0.80 | 10.3 |" in table

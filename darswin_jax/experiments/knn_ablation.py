@@ -7,7 +7,8 @@ polar grid (`sampling.sample_polar`: bilinear, align-corners, zero outside the i
 samples per patch (16 x 64 patches, so 64 to 400 rings of 256 azimuths), then put back on the pixels by the
 k-NN unprojection (`knn.knn_table` with k = 4 and `knn.unproject`, the mean of the 4 nearest samples), as the
 model's decoder places its features. The error is taken over the valid pixels of each map and averaged over the
-maps. The paper gives its MAE "in %" without saying what it is relative to, so three normalisations are reported:
+maps (the centre, r < S/4, and the middle band, S/4 <= r < 7S/16, also apart). The paper gives its MAE "in %"
+without saying what it is relative to, so three normalisations are reported:
 
 - `mae_pct_of_mean`: mean |reconstruction − truth| / mean truth over the map's valid pixels (the primary figure:
   an MAE in units of the map's own depth scale);
@@ -108,6 +109,13 @@ def run_ablation(test: dict[str, np.ndarray], *, settings=tuple(SETTINGS), repea
         xi32 = jnp.float32(xi)
         row = {"samples_per_patch": name, "rings": 16 * spp[0], "azimuths": 64 * spp[1], "xi": xi,
                "images": len(depth), **reconstruction_errors(rec, depth, mask)}  # fmt: skip
+        # Where the error lives: the inner half of the radius and the band out to 7/8 of it, and how often a
+        # pixel's 4 nearest samples all lie on one azimuth (crowded rings) instead of around it.
+        radius = np.hypot(*np.meshgrid(np.arange(size) - (size - 1) / 2, np.arange(size) - (size - 1) / 2))
+        for band, sel in (("centre", radius < size / 4), ("middle", (radius >= size / 4) & (radius < size * 7 / 16))):
+            row[f"mae_pct_of_mean_{band}"] = reconstruction_errors(rec, depth, mask & sel[None])["mae_pct_of_mean"]
+            azimuth = np.asarray(table)[sel.ravel()] % (64 * spp[1])
+            row[f"one_azimuth_share_{band}"] = float(np.mean(np.all(azimuth == azimuth[:, :1], axis=1)))
         row["ms_sample_unproject"] = _median_ms(lambda: reconstruct(one, xi32, table, samples_per_patch=spp), repeats)  # noqa: B023
         row["ms_with_table"] = _median_ms(lambda: reconstruct(one, xi32, samples_per_patch=spp), repeats)  # noqa: B023
         paper_mae, paper_ms = PAPER.get(name, (None, None))
@@ -124,14 +132,16 @@ def markdown_table(rows: list[dict], *, device: str) -> str:
         f"k-NN reconstruction of the test depth maps at ξ = {rows[0]['xi']:g} ({rows[0]['images']} maps; ours on "
         f"{device}, the paper's on its GPU with Matterport3D)",
         "",
-        "| samples / patch | grid | MAE % of mean depth | AbsRel % | MAE % of 8 m | MAE (cm) | ms / image | "
-        "ms / image with table | paper MAE % | paper ms / image |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| samples / patch | grid | MAE % of mean depth | AbsRel % | MAE % of 8 m | MAE (cm) | centre / middle MAE % | "
+        "4-NN on one azimuth, centre / middle | ms / image | ms / image with table | paper MAE % | paper ms / image |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['samples_per_patch']} | {r['rings']} x {r['azimuths']} | {r['mae_pct_of_mean']:.2f} | "
             f"{r['rel_err_pct']:.2f} | {r['mae_pct_of_max']:.2f} | {100 * r['mae_m']:.2f} | "
+            f"{r['mae_pct_of_mean_centre']:.2f} / {r['mae_pct_of_mean_middle']:.2f} | "
+            f"{100 * r['one_azimuth_share_centre']:.0f} % / {100 * r['one_azimuth_share_middle']:.0f} % | "
             f"{r['ms_sample_unproject']:.2f} | {r['ms_with_table']:.2f} | {cell(r['paper_mae_pct'], '.2f')} | "
             f"{cell(r['paper_ms'], '.1f')} |"
         )
