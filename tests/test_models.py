@@ -698,6 +698,15 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     table = jax.vmap(lambda x: knn.knn_table(x, **cfg.grid_options()))(xi)
     assert int(table.max()) < rings * azimuths and int(table.max()) > rings * azimuths * 0.9
     np.testing.assert_allclose(jax.jit(expansion.fused)(tokens, table), expansion.full(tokens, table), atol=1e-5)
+    graphdef, state = nnx.split(expansion)
+    weights = jax.random.normal(jax.random.key(4), (2, 4096, 16))
+    grads = [
+        jax.jit(jax.grad(lambda s, t, how=how: jnp.sum(getattr(nnx.merge(graphdef, s), how)(t, table) * weights),
+                         argnums=(0, 1)))(state, tokens)
+        for how in ("fused", "full")
+    ]  # fmt: skip
+    for a, b in zip(*(jax.tree.leaves(g) for g in grads), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
 
     model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
     model.eval()
