@@ -3,6 +3,7 @@
 Golden end-to-end parity with the published PyTorch model is in test_convert.py.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -646,3 +647,157 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     img_model = models.DarSwinUnet(models.get_config("tiny", head_image=True), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="head_image"):
         img_model.from_polar(polar, xi, table)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Samples per patch from two different kernels (the k-NN ablation's 8 x 4, 4 x 4, ...)
+
+
+def test_samples_per_patch_is_the_product_of_the_two_kernels():
+    assert models.get_config("paper").patch_kernels == ((5, 2), (5, 2))
+    assert models.get_config("paper").samples_per_patch == (25, 4)
+    cfg = models.get_config("tiny", patch_kernel=[4, 2], patch_kernel2=[2, 2])  # lists, as from run.json
+    assert cfg.patch_kernel2 == (2, 2) and cfg.samples_per_patch == (8, 4)
+    assert cfg.grid_options()["samples_per_patch"] == (8, 4)
+    assert models.get_config("tiny", patch_kernel=(2, 2)).samples_per_patch == (4, 4)
+    for bad in ((0, 2), (2,), (2, 2, 2), "4x2"):
+        with pytest.raises(ValueError, match=r"ModelConfig.patch_kernel2 must be two positive ints"):
+            models.get_config("tiny", patch_kernel2=bad)
+    with pytest.raises(ValueError, match=r"ModelConfig.patch_kernel must be two positive ints \(radial, azimuth\)"):
+        models.get_config("tiny", patch_kernel=(4, 0))
+
+
+@pytest.mark.parametrize("kernels", [((4, 2), (2, 2)), ((2, 1), (3, 4))])
+def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
+    k1, k2 = kernels
+    cfg = models.get_config("tiny", patch_kernel=k1, patch_kernel2=k2, fused_tile=64)
+    rings, azimuths = 16 * k1[0] * k2[0], 64 * k1[1] * k2[1]
+    polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
+    conv = lambda x, w, b: jax.lax.conv_general_dilated(  # noqa: E731
+        x, w, w.shape[:2], "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b  # fmt: skip
+    for act in ("none", "gelu"):
+        embed = du.PatchEmbed(dataclasses.replace(cfg, patch_embed_act=act), rngs=nnx.Rngs(3))
+        assert embed.proj1_kernel.shape[:2] == k1 and embed.proj2_kernel.shape[:2] == k2
+        x = conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
+        x = jax.nn.gelu(x, approximate=False) if act == "gelu" else x
+        x = conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
+        np.testing.assert_allclose(embed(polar), embed.norm(x.reshape(2, -1, 16)), atol=2e-5, err_msg=act)
+
+    expansion = du.FinalExpansion(cfg, rngs=nnx.Rngs(5))
+    assert expansion.n_kernel.shape[:2] == k2 and expansion.m_kernel.shape[:2] == k1  # the embedding mirrored
+    tokens = jax.random.normal(jax.random.key(1), (2, 1024, 16))
+    # the full path against XLA's transposed convolutions (kernel = stride: each output from one input; lax's
+    # fractionally strided correlation needs the kernel flipped to be PyTorch's ConvTranspose2d)
+    tconv = lambda x, w, b: jax.lax.conv_transpose(  # noqa: E731
+        x, w[::-1, ::-1], w.shape[:2], "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b  # fmt: skip
+    y = tconv(tokens.reshape(2, 16, 64, 16), expansion.n_kernel[...], expansion.n_bias[...])
+    y = tconv(y, expansion.m_kernel[...], expansion.m_bias[...])
+    assert y.shape == (2, rings, azimuths, 16)
+    np.testing.assert_allclose(expansion.full_samples(tokens), expansion.norm(y.reshape(2, -1, 16)), atol=2e-5)
+    xi = jnp.asarray([0.25, 0.9])
+    table = jax.vmap(lambda x: knn.knn_table(x, **cfg.grid_options()))(xi)
+    assert int(table.max()) < rings * azimuths and int(table.max()) > rings * azimuths * 0.9
+    np.testing.assert_allclose(jax.jit(expansion.fused)(tokens, table), expansion.full(tokens, table), atol=1e-5)
+    graphdef, state = nnx.split(expansion)
+    weights = jax.random.normal(jax.random.key(4), (2, 4096, 16))
+    grads = [
+        jax.jit(jax.grad(lambda s, t, how=how: jnp.sum(getattr(nnx.merge(graphdef, s), how)(t, table) * weights),
+                         argnums=(0, 1)))(state, tokens)
+        for how in ("fused", "full")
+    ]  # fmt: skip
+    for a, b in zip(*(jax.tree.leaves(g) for g in grads), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+    model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
+    model.eval()
+    image, _, _ = _inputs(2, seed=2)
+    depth = model(image, xi, table)
+    assert depth.shape == (2, 64, 64) and bool(jnp.all(jnp.isfinite(depth)))
+    from darswin_jax import sampling
+
+    polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
+    assert polar.shape == (2, rings, azimuths, 3)
+    np.testing.assert_array_equal(model.from_polar(polar, xi, table), depth)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Circular azimuth windows: no shifted-window mask across the seam at φ = 0
+
+
+def _brute_force_shifted_attention(module, x, p, bias, circular):
+    """The shifted block's attention (after the output projection) of x (B, H·W, C), one window and one query at a
+    time in float64 on the token grid rolled by −shift: a query attends to the keys of its window that came from
+    the same side of the roll's wrap on each masked axis (radial always; azimuth unless `circular`)."""
+    geo = module.geo
+    (hh, ww), (wh, wa), (sh, sa) = geo.grid, geo.window, geo.shift
+    heads, c = geo.heads, geo.dim
+    hd = c // heads
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    x = f64(x)
+    mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    h = (x - mu) / np.sqrt(var + module.eps) * f64(p["norm1_scale"]) + f64(p["norm1_bias"])
+    qkv = (h @ f64(p["qkv_kernel"]) + f64(p["qkv_bias"])).reshape(len(x), hh, ww, 3, heads, hd)
+    bias = f64(bias)
+    out = np.zeros((len(x), hh, ww, heads, hd))
+    for wi in range(hh // wh):
+        for wj in range(ww // wa):
+            # rolled position (i, j) holds the token from (i + sh, j + sa) mod the grid
+            cells = [(wi * wh + a, wj * wa + b) for a in range(wh) for b in range(wa)]
+            src = [((i + sh) % hh, (j + sa) % ww) for i, j in cells]
+            wrapped = [(i + sh >= hh, j + sa >= ww) for i, j in cells]
+            for t, (ti, tj) in enumerate(src):
+                allowed = [
+                    wrapped[s][0] == wrapped[t][0] and (circular or wrapped[s][1] == wrapped[t][1])
+                    for s in range(len(cells))
+                ]
+                for n in range(heads):
+                    q = qkv[:, ti, tj, 0, n] * hd**-0.5
+                    logits = np.stack([(q * qkv[:, si, sj, 1, n]).sum(-1) + bias[n, t, s]
+                                       for s, (si, sj) in enumerate(src)], -1)  # fmt: skip
+                    logits = np.where(allowed, logits, -np.inf)
+                    w = np.exp(logits - logits.max(-1, keepdims=True))
+                    w /= w.sum(-1, keepdims=True)
+                    out[:, ti, tj, n] = sum(w[:, s, None] * qkv[:, si, sj, 2, n] for s, (si, sj) in enumerate(src))
+    return out.reshape(len(x), hh * ww, c) @ f64(p["proj_kernel"]) + f64(p["proj_bias"])
+
+
+@pytest.mark.parametrize("circular", [False, True])
+def test_circular_azimuth_shifted_attention_against_brute_force(circular):
+    geo = swin.StageGeometry(grid=(4, 12), dim=8, heads=2, window=(2, 4), shift=(1, 2), rows_azimuth=7,
+                             rows_radial=3, circular_azimuth=circular)  # fmt: skip
+    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
+                            radius_cuts=4, theta_max=1.5, rngs=nnx.Rngs(0))  # fmt: skip
+    keys = iter(jax.random.split(jax.random.key(1), 32))
+    for name in swin._BLOCK_PARAMS:  # large random values, so that the attention is far from uniform
+        var = getattr(module, name)
+        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
+    x = jax.random.normal(next(keys), (2, 48, 8))
+    p = jax.tree.map(lambda a: a[1], module.block_params())
+    bias = swin.relative_bias_tables(p, geo, radius_cuts=4, theta_max=1.5)
+    ours = jax.jit(lambda x: module._attention(x, p, True, bias))(x)
+    np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias, circular), atol=2e-5)
+    mask = swin.shift_window_mask(geo)
+    if circular:  # masked only between the two radial sides of the wrap
+        published = swin.shift_window_mask(geo._replace(circular_azimuth=False))
+        assert (mask != 0).sum() < (published != 0).sum() and np.all(mask[published == 0] == 0)
+        assert np.all(swin.shift_window_mask(geo._replace(shift=(2, 2), window=(1, 4), grid=(4, 12))) == 0)
+
+
+def test_circular_azimuth_model_option_keeps_the_published_masks_when_off(golden):
+    cfg = models.get_config("small")
+    assert cfg.circular_azimuth is False
+    for stage in range(4):
+        np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(cfg, stage)),
+                                      golden[f"param/swin_unet.layers.{stage}.blocks.1.attn_mask"])  # fmt: skip
+    circ = models.get_config("small", circular_azimuth=True)
+    # Stage 0 (windows one ring high): the azimuth seam was its only mask; the last stage keeps its radial one.
+    assert not swin.shift_window_mask(stage_geometry(circ, 0)).any()
+    np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(circ, 3)),
+                                  swin.shift_window_mask(stage_geometry(cfg, 3)))  # fmt: skip
+    with pytest.raises(ValueError, match="circular_azimuth must be true or false"):
+        models.get_config("small", circular_azimuth="yes")
+    model = models.DarSwinUnet(models.get_config("tiny", circular_azimuth=True), rngs=nnx.Rngs(0))
+    model.eval()
+    image, xi, _ = _inputs(1)
+    out = model(image, xi, jax.vmap(knn.knn_table)(xi))
+    assert out.shape == (1, 64, 64) and bool(jnp.all(jnp.isfinite(out)))

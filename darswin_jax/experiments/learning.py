@@ -52,6 +52,10 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "d4_headimg": ("+ the head also sees the input image (per pixel)", ["--set", "head_image=true"]),
     "d5_c32": ("+ embed dim 32, heads 1,2,4,8", ["--set", "embed_dim=32", "--set", "num_heads=1,2,4,8"]),
     "d6_pk3": ("+ 9x4 samples per patch (patch kernel 3,2)", ["--set", "patch_kernel=3,2"]),
+    # The sampling ablation (paper fig. 12; d0_base is its g row) and circular azimuth windows (seam.py).
+    "d7_theta": ("rings uniform in θ (spacing theta)", ["--spacing", "theta"]),
+    "d8_tan": ("rings uniform in tan θ (spacing tan)", ["--spacing", "tan"]),
+    "d9_circ": ("circular azimuth windows (no shifted-window mask across φ = 0)", ["--set", "circular_azimuth=true"]),
 }  # fmt: skip
 
 

@@ -1,0 +1,160 @@
+"""The ablation commands of issue 15 on minimal settings: sampling figures, k-NN reconstruction, seam error."""
+
+import csv
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from darswin_jax import knn, sampling
+from darswin_jax.experiments import knn_ablation, learning, seam
+from darswin_jax.experiments import sampling as sampling_figures
+
+# ---------------------------------------------------------------------------------------------------------------
+# python -m darswin_jax.experiments.sampling
+
+
+def test_sampling_figures_and_sparsity_csv(tmp_path, capsys):
+    assert sampling_figures.main(["--out", str(tmp_path)]) == 0
+    for name in ("samples.png", "curves.png", "sparsity.png"):
+        assert (tmp_path / name).stat().st_size > 10_000, name
+    rows = list(csv.DictReader((tmp_path / "sparsity.csv").open()))
+    assert len(rows) == 3 * 21 and {r["spacing"] for r in rows} == set(sampling.SPACINGS)
+    gap = {(r["spacing"], float(r["xi"])): float(r["max_radial_gap_px"]) for r in rows}
+    assert gap[("g", 0.0)] == pytest.approx(float(sampling.sparsity(0.0)), rel=1e-5)
+    # The paper's story (fig. 3): uniform θ leaves holes at ξ = 0, uniform tan θ at ξ = 1, g neither.
+    assert gap[("theta", 0.0)] > 3 * gap[("g", 0.0)] and gap[("tan", 1.0)] > 3 * gap[("g", 1.0)]
+    worst = {s: max(v for (sp, _), v in gap.items() if sp == s) for s in sampling.SPACINGS}
+    assert worst["g"] < min(worst["theta"], worst["tan"])
+    assert "largest ring gap" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# python -m darswin_jax.experiments.knn_ablation
+
+
+def _maps(n=2, size=64, seed=0):
+    rng = np.random.default_rng(seed)
+    u = np.linspace(-1, 1, size)
+    x, y = np.meshgrid(u, u)
+    inside = np.hypot(x, y) <= 0.9
+    freq = rng.uniform(3, 6, (n, 1, 1))
+    depth = (3 + np.sin(freq * x[None] * 3) * np.cos(freq * y[None] * 2)).astype(np.float32)
+    return {"depth": depth * inside, "mask": np.broadcast_to(inside, depth.shape).copy(),
+            "xi": np.full(n, 0.25, np.float32)}  # fmt: skip
+
+
+def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
+    depth = jnp.full((64, 64), 2.5, jnp.float32)
+    for name in ("4x4", "8x4"):  # (each setting compiles twice: a few seconds each)
+        spp = knn_ablation._samples_per_patch(name)
+        rec = np.asarray(knn_ablation.reconstruct(depth, 0.25, samples_per_patch=spp))
+        table = knn.knn_table(0.25, samples_per_patch=spp)
+        np.testing.assert_allclose(rec, knn_ablation.reconstruct(depth, 0.25, table, samples_per_patch=spp))
+        r = np.hypot(*np.meshgrid(np.arange(64) - 31.5, np.arange(64) - 31.5))
+        np.testing.assert_allclose(rec[r < 28], 2.5, rtol=1e-6, err_msg=name)
+
+
+def test_knn_ablation_rows_errors_and_markdown():
+    rows = knn_ablation.run_ablation(_maps(), settings=("4x4", "25x4"), repeats=1)
+    assert [r["samples_per_patch"] for r in rows] == ["4x4", "25x4"]
+    assert [(r["rings"], r["azimuths"]) for r in rows] == [(64, 256), (400, 256)]
+    for r in rows:
+        assert r["images"] == 2 and r["ms_sample_unproject"] > 0 and r["ms_with_table"] > 0
+        assert r["mae_pct_of_max"] == pytest.approx(100 * r["mae_m"] / 8.0)
+    assert rows[1]["mae_pct_of_mean"] < rows[0]["mae_pct_of_mean"]  # more rings, a finer reconstruction
+    # 4x4 always has a 2 x 2 cell around a pixel; 25x4's rings crowd so that 4 rings of one azimuth are nearest
+    assert rows[0]["one_azimuth_share_middle"] == 0 and rows[1]["one_azimuth_share_middle"] > 0.5
+    assert (rows[0]["paper_mae_pct"], rows[0]["paper_ms"]) == (4.09, 3.1)
+    table = knn_ablation.markdown_table(rows, device="CPU")
+    assert table.count("\n| 4x4 |") == 1 and "| 4.09 | 3.1 |" in table and "| 0.80 | 10.3 |" in table
+
+
+def test_knn_errors_normalisations():
+    depth = np.full((1, 4, 4), 2.0, np.float32)
+    mask = np.ones((1, 4, 4), bool)
+    mask[0, 0, 0] = False
+    rec = depth + 0.1
+    rec[0, 0, 0] = 100.0  # an invalid pixel does not count
+    err = knn_ablation.reconstruction_errors(rec, depth, mask)
+    assert err["mae_m"] == pytest.approx(0.1) and err["mae_pct_of_mean"] == pytest.approx(5.0)
+    assert err["rel_err_pct"] == pytest.approx(5.0) and err["mae_pct_of_max"] == pytest.approx(1.25)
+
+
+def test_knn_ablation_command(tmp_path, monkeypatch, capsys):
+    import darswin_jax.data as data
+
+    small = data.ProceduralSource(count=10, height=32, cache=tmp_path / "cache")
+    monkeypatch.setattr(data, "open_source", lambda path=None, **kw: small)
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    argv = ["--out", str(tmp_path / "out"), "--num-images", "1", "--only", "8x4", "--repeats", "1"]
+    assert knn_ablation.main([*argv, "--render-size", "64"]) == 0
+    rows = list(csv.DictReader((tmp_path / "out" / "knn_ablation.csv").open()))
+    assert [r["samples_per_patch"] for r in rows] == ["8x4"] and float(rows[0]["paper_mae_pct"]) == 2.36
+    assert "| 8x4 | 128 x 256 |" in (tmp_path / "out" / "knn_ablation.md").read_text()
+    assert "wrote" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# python -m darswin_jax.experiments.seam
+
+
+def test_pixel_azimuth_follows_the_polar_grid():
+    phi = seam.pixel_azimuth_deg(64)
+    assert abs(phi[63, 32]) < 1 and abs(phi[32, 63] - 90) < 1 and abs(abs(phi[0, 31]) - 180) < 1
+    # the grid's samples at φ_k = 0 and 90° lie down and to the right of the centre
+    grid = np.asarray(sampling.polar_grid(0.5))
+    assert grid[-1, 0, 0] > 30 and abs(grid[-1, 0, 1]) < 1e-3 and grid[-1, 64, 1] > 30
+
+
+def test_seam_metrics_see_an_error_at_the_seam_only():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1, 7, (2, 64, 64)).astype(np.float32)
+    mask = np.ones(depth.shape, bool)
+    pred = depth.copy()
+    phi = seam.pixel_azimuth_deg(64)
+    pred[:, np.abs(phi) <= 5] *= 2  # wrong by a factor 2 next to φ = 0
+    rows = {r["region"]: r for r in seam.seam_metrics(pred, depth, mask, deg=5)}
+    assert rows["seam"]["delta1"] == 0 and rows["seam"]["abs_rel"] == pytest.approx(1.0)
+    assert rows["opposite"]["delta1"] == 1 and rows["opposite"]["abs_rel"] == 0
+    assert rows["all"]["pixels"] == depth.size and 0 < rows["seam"]["pixels"] < rows["all"]["pixels"] // 20
+    assert rows["all"]["delta1"] == pytest.approx(1 - rows["seam"]["pixels"] / depth.size)
+
+
+def test_seam_command_on_a_tiny_run(tmp_path, monkeypatch, capsys):
+    from darswin_jax.models.io import build_model, save_model
+
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    overrides = {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell", "head_kernel": 1, "circular_azimuth": True}
+    model, _ = build_model("darswin-unet", "tiny", overrides, seed=0)
+    wd = save_model(model, tmp_path / "run", base="tiny")
+    run = json.loads((wd / "run.json").read_text())
+    run.update(xi_range=[0.5, 0.7], band="medium", data_options={"count": 10, "height": 32})
+    (wd / "run.json").write_text(json.dumps(run))
+    argv = ["--workdir", str(wd), "--xi", "0.6", "--num-images", "2", "--render-size", "64", "--deg", "10"]
+    assert seam.main(argv) == 0
+    rows = list(csv.DictReader((wd / "eval" / "seam.csv").open()))
+    assert [r["region"] for r in rows] == list(seam.REGIONS)
+    assert all(r["circular_azimuth"] == "True" and r["xi"] == "0.6" for r in rows)
+    assert 0 <= float(rows[1]["delta1"]) <= 1 and int(rows[1]["pixels"]) > 0
+    assert "seam" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The training rows of the ablations (run by `python -m darswin_jax.experiments.learning run --only ...`)
+
+
+@pytest.mark.parametrize("name", ["d7_theta", "d8_tan", "d9_circ"])
+def test_ablation_rows_are_valid_train_flags(name):
+    from darswin_jax.models import get_config
+    from darswin_jax.train.cli import QUICK, parse_overrides, train_parser
+
+    args = train_parser().parse_args(["--xi-band", "medium", *learning.BASE_DEFAULT, *learning.ROWS[name][1]])
+    overrides = {**QUICK["overrides"], **parse_overrides(args.overrides)}
+    if args.spacing:
+        overrides["spacing"] = args.spacing
+    cfg = get_config(QUICK["config"], **overrides)
+    assert (cfg.spacing, cfg.circular_azimuth) == {"d7_theta": ("theta", False), "d8_tan": ("tan", False),
+                                                   "d9_circ": ("g", True)}[name]  # fmt: skip
+    assert args.steps == 1500
