@@ -1,0 +1,283 @@
+"""The paper's zero-shot experiment as one command: train every (model, band) pair, evaluate each on the test ξ,
+tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
+
+    python -m darswin_jax.experiments.zero_shot --preset cpu --models darswin-unet swin-unet cnn-unet \\
+        --bands low medium high                                  # built-in data, CPU-sized configs
+    python -m darswin_jax.experiments.zero_shot --preset paper --data /data/panoramas   # published sizes
+    python -m darswin_jax.experiments.zero_shot --plot-only      # redraw from the CSVs in --out (seconds)
+
+Run folders are <root>/<model>-<band> (default root runs/zero_shot). A pair whose training finished is not trained
+again, an interrupted one resumes from its checkpoint (`train.py --resume`), and an evaluation that already holds
+every requested ξ is reused, so the command can be stopped and restarted at any point. Outputs in --out (default
+docs/results/zero_shot): zero_shot.csv and .md (model, band, ξ, δ1, AbsRel), summary.csv and .md (per pair: the
+in-band δ1 (mean over the test ξ inside the band), the worst δ1 over ξ in [0, 1], the mean out-of-band δ1, and the
+same for AbsRel), floor.csv (the image-blind floors per ξ), delta1.png and abs_rel.png (one panel per band, one
+curve per model, the band shaded, the per-pixel mean-map floor dashed).
+
+Presets: "cpu" is train.py's own default recipe (tiny configs, the same steps, batch and optimiser, hence the
+same number of training images, for every model); "paper" is --config paper with the published recipe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+import shlex
+import sys
+from collections.abc import Sequence
+
+from darswin_jax.experiments import write_csv
+
+__all__ = ["DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "summarize", "plot", "main"]
+
+DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
+PRESETS = ("cpu", "paper")
+
+
+def preset_args(preset: str) -> list[str]:
+    """train.py flags of a preset (besides --model, --xi-band and --workdir)."""
+    from darswin_jax.train.cli import QUICK
+
+    if preset == "cpu":
+        q = QUICK
+        return ["--config", "tiny", "--steps", str(q["steps"]), "--batch-size", str(q["batch_size"]),
+                "--optimizer", q["optimizer"], "--lr", str(q["lr"]), "--warmup-steps", str(q["warmup_steps"]),
+                "--augment", q["augment"]]  # fmt: skip
+    if preset == "paper":
+        return ["--config", "paper"]
+    raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
+
+
+def _train_state(workdir: pathlib.Path) -> str:
+    """ "new" (nothing usable), "partial" (checkpoints short of the run's steps) or "done"."""
+    from darswin_jax.checkpoint import latest_checkpoint_step
+    from darswin_jax.rundir import checkpoint_dir, load_run_config
+
+    if not (workdir / "run.json").is_file():
+        return "new"
+    step = latest_checkpoint_step(checkpoint_dir(workdir))
+    if step is None:
+        return "new"
+    return "done" if step >= load_run_config(workdir).steps else "partial"
+
+
+def _evaluated(metrics: pathlib.Path, xis: Sequence[float]) -> bool:
+    if not metrics.is_file():
+        return False
+    have = {round(float(r["xi"]), 4) for r in csv.DictReader(metrics.open())}
+    return all(round(x, 4) in have for x in xis)
+
+
+def run_pair(
+    model: str,
+    band: str,
+    root: pathlib.Path,
+    train_args: list[str],
+    xis: Sequence[float],
+    eval_args: Sequence[str] = (),
+    *,
+    progress: bool = True,
+) -> pathlib.Path:
+    """Train (or resume, or reuse) and evaluate one (model, band) pair; → its run folder."""
+    from darswin_jax.train.cli import evaluate_main, train_main
+
+    workdir = root / f"{model}-{band}"
+    argv = ["--model", model, "--xi-band", band, *train_args]
+    record = workdir / "zero_shot.json"
+    if record.is_file() and json.loads(record.read_text())["train_argv"] != argv:
+        raise ValueError(
+            f"{workdir} was trained with other arguments ({json.loads(record.read_text())['train_argv']}); "
+            "use another --root for this setting"
+        )
+    bar = [] if progress else ["--no-progress"]
+    state = _train_state(workdir)
+    if state != "done":
+        print(f"[zero_shot] {model} / {band}: {'resuming' if state == 'partial' else 'training'} in {workdir}",
+              flush=True)  # fmt: skip
+        if state == "new":
+            workdir.mkdir(parents=True, exist_ok=True)
+            record.write_text(json.dumps({"train_argv": argv}, indent=2) + "\n")
+            code = train_main([*argv, "--workdir", str(workdir), *bar])
+        else:
+            code = train_main(["--resume", "--workdir", str(workdir), *bar])
+        if code:
+            raise SystemExit(f"[zero_shot] {model} / {band}: train.py exited with status {code}")
+    if not _evaluated(workdir / "eval" / "metrics.csv", xis):
+        print(f"[zero_shot] {model} / {band}: evaluating on {len(xis)} test ξ", flush=True)
+        code = evaluate_main(["--workdir", str(workdir), "--xi", *(f"{x:g}" for x in xis), *eval_args, *bar])
+        if code:
+            raise SystemExit(f"[zero_shot] {model} / {band}: evaluate.py exited with status {code}")
+    else:
+        print(f"[zero_shot] {model} / {band}: finished run and evaluation reused ({workdir})", flush=True)
+    return workdir
+
+
+def _band_range(band: str) -> tuple[float, float]:
+    from darswin_jax.data.bands import XI_BANDS
+
+    return XI_BANDS[band]
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Per (model, band): in-band δ1 / AbsRel (mean over the test ξ in the band), the worst δ1 over ξ in [0, 1],
+    the mean out-of-band δ1 / AbsRel."""
+    out = []
+    pairs = dict.fromkeys((r["model"], r["band"]) for r in rows)
+    for model, band in pairs:
+        lo, hi = _band_range(band)
+        mine = [r for r in rows if r["model"] == model and r["band"] == band]
+        inside = [r for r in mine if lo - 1e-9 <= r["xi"] <= hi + 1e-9]
+        outside = [r for r in mine if not lo - 1e-9 <= r["xi"] <= hi + 1e-9]
+        unit = [r for r in mine if 0.0 <= r["xi"] <= 1.0]
+
+        def mean(rs, key):
+            return round(sum(r[key] for r in rs) / len(rs), 4) if rs else ""
+
+        worst = min(unit, key=lambda r: r["delta1"]) if unit else None
+        out.append({
+            "model": model, "band": band, "in_band_delta1": mean(inside, "delta1"),
+            "worst_delta1": round(worst["delta1"], 4) if worst else "", "worst_xi": worst["xi"] if worst else "",
+            "out_of_band_delta1": mean(outside, "delta1"), "in_band_abs_rel": mean(inside, "abs_rel"),
+            "out_of_band_abs_rel": mean(outside, "abs_rel"), "test_xis": len(mine),
+        })  # fmt: skip
+    return out
+
+
+def _markdown(path: pathlib.Path, rows: list[dict]) -> pathlib.Path:
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for r in rows:
+        cells = [f"{r.get(k, ''):.4f}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis: Sequence[float]) -> tuple:
+    """The (model, band, ξ, δ1, AbsRel) rows and the floor rows (from the first evaluated run) of finished pairs."""
+    rows, floor = [], []
+    for model in models:
+        for band in bands:
+            ev = root / f"{model}-{band}" / "eval"
+            if not (ev / "metrics.csv").is_file():
+                continue
+            for r in csv.DictReader((ev / "metrics.csv").open()):
+                xi = float(r["xi"])
+                if any(abs(xi - x) < 1e-6 for x in xis):
+                    rows.append({"model": model, "band": band, "xi": xi, "delta1": float(r["delta1"]),
+                                 "abs_rel": float(r["abs_rel"])})  # fmt: skip
+            if not floor and (ev / "floor.csv").is_file():
+                floor = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((ev / "floor.csv").open())]
+    return rows, floor
+
+
+def write_tables(out: pathlib.Path, rows: list[dict], floor: list[dict]) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "zero_shot.csv", rows)
+    _markdown(out / "zero_shot.md", rows)
+    summary = summarize(rows)
+    write_csv(out / "summary.csv", summary)
+    _markdown(out / "summary.md", summary)
+    if floor:
+        write_csv(out / "floor.csv", floor)
+    return summary
+
+
+def _read(path: pathlib.Path, numeric: Sequence[str]) -> list[dict]:
+    return [{k: (float(v) if k in numeric else v) for k, v in r.items()} for r in csv.DictReader(path.open())]
+
+
+def plot(out: pathlib.Path) -> list[pathlib.Path]:
+    """delta1.png and abs_rel.png from out/zero_shot.csv (and out/floor.csv when present), in seconds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = _read(out / "zero_shot.csv", ("xi", "delta1", "abs_rel"))
+    if not rows:
+        raise ValueError(f"{out / 'zero_shot.csv'} has no rows")
+    floor = _read(out / "floor.csv", ("xi",)) if (out / "floor.csv").is_file() else []
+    bands = list(dict.fromkeys(r["band"] for r in rows))
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    written = []
+    for metric, label, floor_key in (
+        ("delta1", "δ1 (higher is better)", "per_pixel_mean_delta1"),
+        ("abs_rel", "AbsRel (lower is better)", "per_pixel_mean_abs_rel"),
+    ):
+        fig, axes = plt.subplots(1, len(bands), figsize=(4.2 * len(bands), 3.6), dpi=110, squeeze=False, sharey=True)
+        for ax, band in zip(axes[0], bands, strict=True):
+            lo, hi = _band_range(band)
+            ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
+            for i, model in enumerate(models):
+                pts = sorted((r["xi"], r[metric]) for r in rows if r["band"] == band and r["model"] == model)
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), "o-", ms=3, color=f"C{i}", label=model)
+            if floor and floor_key in floor[0]:
+                fx = sorted((float(r["xi"]), float(r[floor_key])) for r in floor)
+                ax.plot(*zip(*fx, strict=True), "--", color="0.4", lw=1, label="image-blind floor (mean map)")
+            ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
+            ax.grid(alpha=0.3)
+        axes[0][0].set_ylabel(label)
+        axes[0][-1].legend(fontsize=7, loc="best")
+        fig.tight_layout()
+        path = out / f"{metric}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from darswin_jax.data.bands import TEST_XIS, XI_BANDS
+
+    p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.zero_shot", description=__doc__.split("\n")[0])
+    p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), help="model names (train.py --model)")
+    p.add_argument("--bands", nargs="+", default=["low", "medium", "high"], choices=list(XI_BANDS))
+    p.add_argument("--preset", choices=PRESETS, default="cpu", help="cpu (built-in data, tiny) or paper")
+    p.add_argument("--data", default=None, help="a panorama folder for every run (train.py --data)")
+    p.add_argument("--xi", nargs="+", type=float, default=list(TEST_XIS), help="test ξ (default the 21 sets)")
+    p.add_argument("--root", default="runs/zero_shot", help="folder of the run folders (default runs/zero_shot)")
+    p.add_argument(
+        "--out", default="docs/results/zero_shot", help="tables and figures (default docs/results/zero_shot)"
+    )
+    p.add_argument("--train-args", default="", help="extra train.py flags for every run, one string (quoted)")
+    p.add_argument("--eval-args", default="", help="extra evaluate.py flags for every run, one string (quoted)")
+    p.add_argument("--plot-only", action="store_true", help="only redraw the figures from the CSVs in --out")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    out = pathlib.Path(args.out)
+    try:
+        if not args.plot_only:
+            from darswin_jax.models.io import MODELS
+
+            unknown = [m for m in args.models if m not in MODELS]
+            if unknown:
+                raise ValueError(f"unknown model(s) {unknown}; choose from {sorted(MODELS)}")
+            if any(not 0.0 <= x <= 1.0 for x in args.xi):
+                raise ValueError(f"--xi values must lie in [0, 1], got {args.xi}")
+            train_args = preset_args(args.preset) + (["--data", args.data] if args.data else [])
+            train_args += shlex.split(args.train_args)
+            root = pathlib.Path(args.root)
+            for band in args.bands:
+                for model in args.models:
+                    run_pair(model, band, root, train_args, args.xi, shlex.split(args.eval_args),
+                             progress=not args.no_progress)  # fmt: skip
+            rows, floor = collect(root, args.models, args.bands, args.xi)
+            for r in write_tables(out, rows, floor):
+                print(
+                    f"{r['model']:18s} {r['band']:8s} in-band δ1 {r['in_band_delta1']}  worst δ1 {r['worst_delta1']} "
+                    f"(ξ = {r['worst_xi']})  out-of-band δ1 {r['out_of_band_delta1']}"
+                )
+        for path in plot(out):
+            print(f"wrote {path}")
+    except (ValueError, FileNotFoundError) as err:
+        print(f"zero_shot: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

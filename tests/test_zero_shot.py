@@ -1,0 +1,81 @@
+"""The zero-shot experiment driver: the summary's arithmetic, the figure from CSVs, and a minimal end-to-end run
+that trains, reuses, resumes and refuses mixed settings."""
+
+import csv
+import json
+
+import pytest
+
+from darswin_jax.experiments import write_csv, zero_shot
+
+
+def _rows():
+    # medium band [0.5, 0.7]: in band ξ = 0.5, 0.6; out of band 0, 1.0 and 1.2 (outside [0, 1]: not in "worst").
+    values = {0.0: 0.40, 0.5: 0.70, 0.6: 0.66, 1.0: 0.50, 1.2: 0.30}
+    return [{"model": "m", "band": "medium", "xi": x, "delta1": d, "abs_rel": 1 - d} for x, d in values.items()]
+
+
+def test_summary_in_band_worst_and_out_of_band():
+    (s,) = zero_shot.summarize(_rows())
+    assert s["in_band_delta1"] == pytest.approx(0.68)
+    assert s["worst_delta1"] == pytest.approx(0.40) and s["worst_xi"] == 0.0
+    assert s["out_of_band_delta1"] == pytest.approx((0.40 + 0.50 + 0.30) / 3, abs=1e-4)
+    assert s["in_band_abs_rel"] == pytest.approx(0.32) and s["test_xis"] == 5
+
+
+def test_plot_regenerates_the_figures_from_the_csvs(tmp_path):
+    write_csv(tmp_path / "zero_shot.csv", _rows())
+    write_csv(tmp_path / "floor.csv", [{"xi": x, "per_pixel_mean_delta1": 0.44, "per_pixel_mean_abs_rel": 0.45}
+                                       for x in (0.0, 0.5, 1.0)])  # fmt: skip
+    assert zero_shot.main(["--plot-only", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "delta1.png").stat().st_size > 1000 and (tmp_path / "abs_rel.png").stat().st_size > 1000
+
+
+def test_preset_cpu_is_the_default_recipe_for_every_model():
+    from darswin_jax.train.cli import QUICK
+
+    args = zero_shot.preset_args("cpu")
+    assert args[args.index("--steps") + 1] == str(QUICK["steps"]) and "--config" in args
+    with pytest.raises(ValueError, match="unknown preset"):
+        zero_shot.preset_args("gpu")
+
+
+def test_driver_end_to_end_trains_reuses_resumes(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    train = ("--steps 2 --warmup-steps 0 --batch-size 2 --panoramas 8 --render-size 64 --val-images 0 "
+             "--checkpoint-every 1 --set depths=2,2 --set num_heads=1,1")  # fmt: skip
+    argv = ["--models", "darswin-unet", "--bands", "medium", "--xi", "0.6", "1.0", "--root", str(tmp_path / "runs"),
+            "--out", str(tmp_path / "out"), "--train-args", train, "--eval-args", "--num-images 2 --render-size 64",
+            "--no-progress"]  # fmt: skip
+    assert zero_shot.main(argv) == 0
+    rows = list(csv.DictReader((tmp_path / "out" / "zero_shot.csv").open()))
+    assert [(r["model"], r["band"], float(r["xi"])) for r in rows] == [("darswin-unet", "medium", 0.6),
+                                                                       ("darswin-unet", "medium", 1.0)]  # fmt: skip
+    for name in ("summary.csv", "summary.md", "zero_shot.md", "floor.csv", "delta1.png", "abs_rel.png"):
+        assert (tmp_path / "out" / name).is_file(), name
+    run = tmp_path / "runs" / "darswin-unet-medium"
+
+    # A finished pair is reused: neither command runs again.
+    def refuse(*_a, **_k):
+        raise AssertionError("should have been reused")
+
+    monkeypatch.setattr("darswin_jax.train.cli.train_main", refuse)
+    monkeypatch.setattr("darswin_jax.train.cli.evaluate_main", refuse)
+    assert zero_shot.main(argv) == 0
+    assert "reused" in capsys.readouterr().out
+    monkeypatch.undo()
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+
+    # An interrupted pair (checkpoints short of its steps) resumes with train.py --resume.
+    cfg = json.loads((run / "run.json").read_text())
+    cfg["steps"] = 3
+    (run / "run.json").write_text(json.dumps(cfg))
+    calls = []
+    monkeypatch.setattr("darswin_jax.train.cli.train_main", lambda a: calls.append(a) or 0)
+    assert zero_shot.main(argv) == 0
+    assert calls == [["--resume", "--workdir", str(run), "--no-progress"]]
+
+    # Other arguments for the same folder are refused.
+    bad = [*argv[:-5], "--train-args", train + " --seed 3", *argv[-3:]]
+    assert zero_shot.main(bad) == 2
+    assert "other arguments" in capsys.readouterr().err
