@@ -14,7 +14,7 @@ import json
 import os
 import pathlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +23,8 @@ from flax import nnx
 
 from darswin_jax import knn
 from darswin_jax.checkpoint import Checkpointer
+from darswin_jax.models.baseline_config import baseline_config
+from darswin_jax.models.baselines import CnnUnet, SwinUnet, UperNet
 from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import ModelConfig, get_config
 from darswin_jax.models.darswin_unet import DarSwinUnet
@@ -32,15 +34,25 @@ __all__ = [
     "CLASSIFIERS",
     "ENCODER_IRRELEVANT",
     "MODELS",
+    "ModelEntry",
     "build_model",
     "init_from_pretrained",
     "knn_tables",
     "load_model",
     "load_run",
+    "model_config",
     "model_task",
     "require_depth_run",
     "save_model",
 ]
+
+
+class ModelEntry(NamedTuple):
+    """A named model: how to build it, whether it takes an unprojection table, and its configurations."""
+
+    build: Callable[[str, dict[str, Any], nnx.Rngs], tuple[nnx.Module, Any]]  # (config name, overrides, rngs)
+    needs_table: bool  # called as model(image, xi, table) (True) or model(image, xi)
+    config: Callable[..., Any]  # (config name, **overrides) → the validated config
 
 
 def _darswin_unet(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
@@ -53,10 +65,29 @@ def _darswin_classifier(config_name: str, overrides: dict[str, Any], rngs: nnx.R
     return DarSwinClassifier(config, rngs=rngs), config
 
 
-# Model name → (builder, needs a k-NN table). The Cartesian baselines join here.
-MODELS: dict[str, tuple[Callable[[str, dict[str, Any], nnx.Rngs], tuple[nnx.Module, Any]], bool]] = {
-    "darswin-unet": (_darswin_unet, True),
-    "darswin-classifier": (_darswin_classifier, False),
+def _baseline(family: str, cls: type[nnx.Module], **options: bool) -> ModelEntry:
+    """The registry entry of a baseline: `cls(config, **options)` with a config of `family` (docs/model.md)."""
+
+    def config(name: str, **overrides: Any) -> Any:
+        return baseline_config(family, name, **overrides)
+
+    def build(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
+        cfg = config(config_name, **overrides)
+        return cls(cfg, rngs=rngs, **options), cfg
+
+    return ModelEntry(build, False, config)
+
+
+# Model name → its entry. The Cartesian baselines (docs/model.md#baselines) take no table.
+MODELS: dict[str, ModelEntry] = {
+    "darswin-unet": ModelEntry(_darswin_unet, True, get_config),
+    "darswin-classifier": ModelEntry(_darswin_classifier, False, get_config),
+    "swin-unet": _baseline("swin", SwinUnet),
+    "swin-undis-unet": _baseline("swin", SwinUnet, undistort=True),
+    "swin-upernet": _baseline("swin", UperNet),
+    "swin-undis-upernet": _baseline("swin", UperNet, undistort=True),
+    "dat-upernet": _baseline("swin", UperNet, deformable=True),
+    "cnn-unet": _baseline("cnn", CnnUnet),
 }
 # Models trained on class labels (pretrain.py) rather than depth maps.
 CLASSIFIERS = ("darswin-classifier",)
@@ -67,12 +98,20 @@ def model_task(name: str) -> str:
     return "classify" if name in CLASSIFIERS else "depth"
 
 
-def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed: int) -> tuple[nnx.Module, Any]:
-    """The named model with the named config and field overrides, initialised from `seed`. → (model, config)."""
+def _entry(name: str) -> ModelEntry:
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; choose one of {sorted(MODELS)}")
-    builder, _ = MODELS[name]
-    return builder(config_name, dict(overrides), nnx.Rngs(params=seed, dropout=seed + 1))
+    return MODELS[name]
+
+
+def model_config(name: str, config_name: str, overrides: dict[str, Any]) -> Any:
+    """The validated config of the named model (ValueError for an unknown model, config name or field)."""
+    return _entry(name).config(config_name, **dict(overrides))
+
+
+def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed: int) -> tuple[nnx.Module, Any]:
+    """The named model with the named config and field overrides, initialised from `seed`. → (model, config)."""
+    return _entry(name).build(config_name, dict(overrides), nnx.Rngs(params=seed, dropout=seed + 1))
 
 
 def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
@@ -83,7 +122,7 @@ def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
 
     Pure and jit-able: computed inside the jitted step so no table crosses from the host.
     """
-    if not MODELS[model_name][1]:
+    if not MODELS[model_name].needs_table:
         return None
 
     def one(x: jax.Array) -> jax.Array:

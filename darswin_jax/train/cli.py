@@ -80,12 +80,16 @@ def _non_negative(text: str) -> int:
     return v
 
 
-def quick_defaults(config: str | None = None) -> dict[str, Any]:
+def quick_defaults(config: str | None = None, model: str = "darswin-unet") -> dict[str, Any]:
     """The recipe for a model size: the published one for "paper", else the quick CPU recipe with that config
-    (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment."""
+    (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment.
+
+    The quick recipe's model overrides are DarSwin-Unet fields (its head and unprojection): another `model` (a
+    baseline, docs/model.md#baselines) gets the same optimiser, schedule and augmentation with its config as is."""
     if config == "paper":
         return {**PUBLISHED, "overrides": dict(PUBLISHED["overrides"])}
-    return {**QUICK, "config": config or QUICK["config"], "overrides": dict(QUICK["overrides"])}
+    overrides = dict(QUICK["overrides"]) if model == "darswin-unet" else {}
+    return {**QUICK, "config": config or QUICK["config"], "overrides": overrides}
 
 
 def _given(**fields: Any) -> dict[str, Any]:
@@ -134,12 +138,18 @@ def train_parser() -> argparse.ArgumentParser:
         "uniformly per sample, e.g. kb:-0.02..0.02,0..0.01,0,0 or equisolid (docs/lenses.md#training); "
         "unified:LO..HI is --xi-range LO HI",
     )
-    p.add_argument("--model", default="darswin-unet", help="model name (default darswin-unet)")
+    p.add_argument(
+        "--model",
+        default="darswin-unet",
+        help="model name: darswin-unet (default) or a baseline of docs/model.md#baselines: cnn-unet, swin-unet, "
+        "swin-undis-unet, swin-upernet, swin-undis-upernet, dat-upernet (each with a tiny and a paper config)",
+    )
     p.add_argument(
         "--config",
         default=None,
         choices=CONFIG_NAMES,
-        help=f"model size (default {QUICK['config']}; paper = the published 84 M-parameter model and recipe)",
+        help=f"model size (default {QUICK['config']}; paper = the published 84 M-parameter model and recipe; the "
+        "baselines have tiny and paper)",
     )
     p.add_argument(
         "--set",
@@ -147,7 +157,8 @@ def train_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override a model config field, e.g. --set embed_dim=32 --set depths=2,2,2,2",
+        help="override a model config field, e.g. --set embed_dim=32 --set depths=2,2,2,2 (the fields of the "
+        "--model's config)",
     )
     p.add_argument(
         "--spacing",
@@ -276,7 +287,7 @@ def _train(args: argparse.Namespace) -> int:
         return train_exit_status(summary)
 
     from darswin_jax.data import LensFamily, resolve_xi_range
-    from darswin_jax.models import get_config
+    from darswin_jax.models.io import model_config
 
     if args.xi_band is None and args.xi_range is None and args.lens_family is None:
         raise ValueError(
@@ -290,15 +301,15 @@ def _train(args: argparse.Namespace) -> int:
         if family.family == "unified":  # the ξ path itself: the same run, loader and files as --xi-range
             args.xi_range, family = family.ranges[0], None
     xi_range = None if family is not None else resolve_xi_range(args.xi_band, args.xi_range)
-    defaults = quick_defaults(args.config)
+    if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
+        raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
+    defaults = quick_defaults(args.config, args.model)
     overrides = {**defaults["overrides"], **parse_overrides(args.overrides)}
     if args.spacing is not None:
         if overrides.get("spacing", args.spacing) != args.spacing:
             raise ValueError(f"--spacing {args.spacing} contradicts --set spacing={overrides['spacing']}")
         overrides["spacing"] = args.spacing
-    get_config(defaults["config"], **overrides)  # validates the overrides before any work
-    if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
-        raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
+    model_config(args.model, defaults["config"], overrides)  # validates the overrides before any work
     init_from = None
     if args.init_from is not None:
         from darswin_jax.models.io import model_task
