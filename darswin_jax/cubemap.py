@@ -79,15 +79,20 @@ def plane_to_ray(a: jax.Array, b: jax.Array) -> jax.Array:
     return _plane_to_ray(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32), jnp)
 
 
-def ray_to_plane(ray: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def ray_to_plane(ray: jax.Array, *, prefer_x: jax.Array | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Rays (..., 3) (any length, in front of the camera: z < 0) → plane point (a, b) and face class (FRONT, SIDE_X,
-    SIDE_Y) of the face whose perspective image shows them."""
+    SIDE_Y) of the face whose perspective image shows them.
+
+    prefer_x (...) bool: whether a ray off the front face goes to a right/left face (default |x| >= |y|). A ray on a
+    diagonal sees the cube edge between two side faces, which the net tears apart; callers on a pixel grid pass the
+    exact comparison of their pixel coordinates, so that such rays land on the same side under any float rounding.
+    """
     ray = jnp.asarray(ray, jnp.float32)
     x, y, z = ray[..., 0], ray[..., 1], ray[..., 2]
     depth = -z
     abs_x, abs_y = jnp.abs(x), jnp.abs(y)
     front = (depth >= abs_x) & (depth >= abs_y)
-    side_x = ~front & (abs_x >= abs_y)
+    side_x = ~front & ((abs_x >= abs_y) if prefer_x is None else prefer_x)
     # Each denominator is the largest coordinate of its own face, so it is > 0 where that branch is taken.
     safe = lambda d: jnp.where(d > 0, d, 1.0)  # noqa: E731
     fa, fb = x / safe(depth), -y / safe(depth)
@@ -202,7 +207,9 @@ def reproject_coords(
     every point stays on the canvas' pixel centres (so the four weights are all valid and sum to 1)."""
     t = jnp.arange(image_size, dtype=jnp.float32)
     ray = fisheye_to_ray(t[:, None], t[None, :], xi, image_size=image_size, fov_deg=fov_deg)
-    a, b, face = ray_to_plane(ray)
+    # |u| >= |v| exactly, on the integer grid (|x| >= |y| for the pixel's ray)
+    k = np.abs(2 * np.arange(image_size) - (image_size - 1))
+    a, b, face = ray_to_plane(ray, prefer_x=jnp.asarray(k[None, :] >= k[:, None]))
     row, col = plane_to_canvas(a, b, size=size, fov_deg=fov_deg)
     lo, hi = _face_box(size, fov_deg)
     out_r = (row < lo) | (row > hi)
