@@ -112,9 +112,8 @@ class SwinBaselineConfig:
             raise ValueError(f"SwinBaselineConfig.drop_path_rate must be in [0, 1), got {self.drop_path_rate}")
         if self.uper_channels < 1 or not self.pool_scales or any(s < 1 for s in self.pool_scales):
             raise ValueError("SwinBaselineConfig: uper_channels and every pool scale must be >= 1")
-        if any(not 0 <= s < n for s in self.deformable_stages):
-            raise ValueError(f"SwinBaselineConfig.deformable_stages must be stage indices in [0, {n}), got "
-                             f"{self.deformable_stages}")  # fmt: skip
+        if any(s < 0 for s in self.deformable_stages):  # (stages past the last are the encoder's to refuse)
+            raise ValueError(f"SwinBaselineConfig.deformable_stages must be >= 0, got {self.deformable_stages}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"SwinBaselineConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.head_image:

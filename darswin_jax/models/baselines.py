@@ -233,6 +233,11 @@ class SwinEncoder(nnx.Module):
 
     def __init__(self, config: SwinBaselineConfig, *, deformable: bool = False, rngs: nnx.Rngs):
         config.validate()
+        if deformable and not all(s < config.num_stages for s in config.deformable_stages):
+            raise ValueError(
+                f"SwinEncoder: deformable_stages {config.deformable_stages} must be stage indices in [0, "
+                f"{config.num_stages})"
+            )
         p = config.patch_size
         self.patch_embed = nnx.Conv(config.in_chans, config.embed_dim, (p, p), strides=(p, p), padding="VALID",
                                     rngs=rngs)  # fmt: skip
