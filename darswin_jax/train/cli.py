@@ -115,7 +115,8 @@ def train_exit_status(summary: dict[str, Any]) -> int:
 def train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train.py",
-        description="Train DarSwin-Unet for depth on fisheye images of one ξ band. With only --xi-band it trains "
+        description="Train DarSwin-Unet (or a baseline: --model) for depth on fisheye images of one ξ band. With only "
+        "--xi-band it trains "
         f"the tiny config on built-in procedural scenes in about half an hour on a 2-core CPU ({QUICK['steps']} "
         f"{QUICK['optimizer']} steps of batch {QUICK['batch_size']}, {QUICK['augment']} augmentation, a per-pixel "
         "head; --steps 400 for a quick check), "
