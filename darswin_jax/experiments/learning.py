@@ -55,6 +55,9 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     # The sampling ablation (paper fig. 12; d0_base is its g row) and circular azimuth windows (seam.py).
     "d7_theta": ("rings uniform in θ (spacing theta)", ["--spacing", "theta"]),
     "d8_tan": ("rings uniform in tan θ (spacing tan)", ["--spacing", "tan"]),
+    # Needs the pre-training run first: python pretrain.py --xi-band medium --workdir runs/pre/pt_medium
+    "d10_pre": ("+ the encoder of pretrain.py --xi-band medium (runs/pre/pt_medium)",
+                ["--init-from", "runs/pre/pt_medium"]),
     "d9_circ": ("circular azimuth windows (no shifted-window mask across φ = 0)", ["--set", "circular_azimuth=true"]),
 }  # fmt: skip
 

@@ -14,7 +14,16 @@ from darswin_jax import lens
 from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
 
-__all__ = ["evaluate_main", "parse_overrides", "predict_main", "train_exit_status", "train_main"]
+__all__ = [
+    "evaluate_main",
+    "fail",
+    "non_negative_arg",
+    "parse_overrides",
+    "positive_arg",
+    "predict_main",
+    "train_exit_status",
+    "train_main",
+]
 
 BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
@@ -57,7 +66,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def _positive(kind: type = int):
+def positive_arg(kind: type = int):
     def parse(text: str):
         try:
             v = kind(text)
@@ -70,7 +79,7 @@ def _positive(kind: type = int):
     return parse
 
 
-def _non_negative(text: str) -> int:
+def non_negative_arg(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
@@ -97,7 +106,7 @@ def _given(**fields: Any) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if v is not None}
 
 
-def _fail(prog: str, err: BaseException) -> int:
+def fail(prog: str, err: BaseException) -> int:
     print(f"{prog}: error: {err}", file=sys.stderr)
     return 2
 
@@ -169,21 +178,21 @@ def train_parser() -> argparse.ArgumentParser:
         "g(θ), the default), theta (uniform in θ) or tan (uniform in tan θ)",
     )
     p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
-    p.add_argument("--panoramas", type=_positive(), default=300, help="procedural scenes to generate (default 300)")
+    p.add_argument("--panoramas", type=positive_arg(), default=300, help="procedural scenes to generate (default 300)")
     p.add_argument(
         "--render-size",
-        type=_positive(),
+        type=positive_arg(),
         default=512,
         help="fisheye render size before the resize to 64 px (default 512, as published)",
     )
     length = p.add_mutually_exclusive_group()
     length.add_argument(
-        "--steps", type=_positive(), help=f"training steps (default {QUICK['steps']}; 300 for --config paper)"
+        "--steps", type=positive_arg(), help=f"training steps (default {QUICK['steps']}; 300 for --config paper)"
     )
-    length.add_argument("--epochs", type=_positive(), help="training epochs over the training split")
+    length.add_argument("--epochs", type=positive_arg(), help="training epochs over the training split")
     p.add_argument(
         "--batch-size",
-        type=_positive(),
+        type=positive_arg(),
         default=None,
         help=f"global batch size (default {QUICK['batch_size']}; {PUBLISHED['batch_size']} for --config paper)",
     )
@@ -196,13 +205,13 @@ def train_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--lr",
-        type=_positive(float),
+        type=positive_arg(float),
         default=None,
         help=f"base learning rate (default {QUICK['lr']:g}; for --config paper {PUBLISHED['lr']:g}, the published one)",
     )
     p.add_argument(
         "--warmup-steps",
-        type=_non_negative,
+        type=non_negative_arg,
         default=None,
         help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']}, at most a tenth of "
         "--steps; 0, as published, for --config paper)",
@@ -241,10 +250,10 @@ def train_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="continue the run in --workdir (default runs/latest) from its latest checkpoint",
     )
-    p.add_argument("--checkpoint-every", type=_positive(), default=100, help="steps between checkpoints (100)")
-    p.add_argument("--keep", type=_positive(), default=3, help="checkpoints kept (default 3)")
-    p.add_argument("--log-every", type=_positive(), default=10, help="steps between log rows (default 10)")
-    p.add_argument("--val-every", type=_positive(), default=100, help="steps between validations (default 100)")
+    p.add_argument("--checkpoint-every", type=positive_arg(), default=100, help="steps between checkpoints (100)")
+    p.add_argument("--keep", type=positive_arg(), default=3, help="checkpoints kept (default 3)")
+    p.add_argument("--log-every", type=positive_arg(), default=10, help="steps between log rows (default 10)")
+    p.add_argument("--val-every", type=positive_arg(), default=100, help="steps between validations (default 100)")
     p.add_argument("--val-images", type=int, default=16, help="held-out validation images (default 16; 0: none)")
     p.add_argument(
         "--distributed",
@@ -260,7 +269,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     try:
         return _train(args)
     except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        return _fail("train.py", err)
+        return fail("train.py", err)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -408,15 +417,15 @@ def evaluate_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
     p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
-    p.add_argument("--num-images", type=_positive(), default=None, help="only the first N test images")
-    p.add_argument("--batch-size", type=_positive(), default=8)
+    p.add_argument("--num-images", type=positive_arg(), default=None, help="only the first N test images")
+    p.add_argument("--batch-size", type=positive_arg(), default=8)
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument(
         "--out", default=None, help="folder of the plots (default: the run's eval/; runs/compare for several runs)"
     )
     p.add_argument(
         "--render-size",
-        type=_positive(),
+        type=positive_arg(),
         default=None,
         help="test fisheyes' render size before the resize to 64 px (default 512, as published, for every run)",
     )
@@ -448,7 +457,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             lenses=args.lens,
         )
     except (ValueError, FileNotFoundError) as err:
-        return _fail("evaluate.py", err)
+        return fail("evaluate.py", err)
     for res in out["results"]:
         print(f"{res['label']} (step {res['step']}):")
         floor = {f["xi"]: f for f in res.get("floor", [])}
@@ -513,7 +522,7 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
             args.image, args.xi, calib=args.calib, fov_deg=args.fov_deg, workdir=args.workdir, out=args.out
         )
     except (ValueError, FileNotFoundError) as err:
-        return _fail("predict.py", err)
+        return fail("predict.py", err)
     d = out["depth"][out["mask"]]
     print(
         f"depth {d.min():.2f}-{d.max():.2f} m (median {float(sorted(d)[len(d) // 2]):.2f} m) over "

@@ -143,8 +143,8 @@ def predict_photo(
         lens.check_lens(xi, fov_deg)
     elif not isinstance(calib, lens.OpenCVCalibration):
         calib = lens.lens_from_opencv(calib)
-    require_depth_run(workdir)
     rgb = read_photo(image_path)
+    require_depth_run(workdir)
     model, config, run, step = load_run(workdir)
     import jax
 

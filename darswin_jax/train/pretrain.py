@@ -30,7 +30,7 @@ PRETRAIN: dict[str, Any] = {
 def pretrain_parser() -> argparse.ArgumentParser:
     from darswin_jax.data.bands import XI_BANDS
     from darswin_jax.models.config import CONFIGS
-    from darswin_jax.train.cli import _non_negative, _positive
+    from darswin_jax.train.cli import non_negative_arg, positive_arg
 
     d = PRETRAIN
     p = argparse.ArgumentParser(
@@ -52,41 +52,41 @@ def pretrain_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--data", default=None, help="image-folder dataset: DATA/<class>/<image> (default: built-in)")
     p.add_argument(
-        "--photo-fov-deg", type=_positive(float), default=90.0,
+        "--photo-fov-deg", type=positive_arg(float), default=90.0,
         help="--data: horizontal field of view of the photos, degrees (default 90)",
     )  # fmt: skip
-    p.add_argument("--panoramas", type=_positive(), default=d["panoramas"], help="built-in: scenes to generate")
-    p.add_argument("--classes", type=_positive(), default=d["classes"], help="built-in: room-size classes (default 8)")
+    p.add_argument("--panoramas", type=positive_arg(), default=d["panoramas"], help="built-in: scenes to generate")
+    p.add_argument("--classes", type=positive_arg(), default=d["classes"], help="built-in: room-size classes (8)")
     p.add_argument(
-        "--render-size", type=_positive(), default=512, help="fisheye render size before the resize to 64 (512)"
+        "--render-size", type=positive_arg(), default=512, help="fisheye render size before the resize to 64 (512)"
     )
-    p.add_argument("--steps", type=_positive(), default=d["steps"], help=f"steps (default {d['steps']})")
-    p.add_argument("--batch-size", type=_positive(), default=d["batch_size"], help=f"default {d['batch_size']}")
+    p.add_argument("--steps", type=positive_arg(), default=d["steps"], help=f"steps (default {d['steps']})")
+    p.add_argument("--batch-size", type=positive_arg(), default=d["batch_size"], help=f"default {d['batch_size']}")
     p.add_argument("--optimizer", choices=("adamw", "sgd"), default=d["optimizer"])
-    p.add_argument("--lr", type=_positive(float), default=d["lr"], help=f"base learning rate (default {d['lr']:g})")
-    p.add_argument("--warmup-steps", type=_non_negative, default=None, help="warm-up (default 50, at most steps/10)")
+    p.add_argument("--lr", type=positive_arg(float), default=d["lr"], help=f"base learning rate (default {d['lr']:g})")
+    p.add_argument("--warmup-steps", type=non_negative_arg, default=None, help="warm-up (default 50, at most steps/10)")
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--augment", choices=("none", "flip", "published"), default=d["augment"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workdir", default=None, help="run folder (default runs/darswin-classifier-<band>-<UTC time>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --workdir from its latest checkpoint")
-    p.add_argument("--checkpoint-every", type=_positive(), default=100)
-    p.add_argument("--keep", type=_positive(), default=3)
-    p.add_argument("--log-every", type=_positive(), default=10)
-    p.add_argument("--val-every", type=_positive(), default=100)
+    p.add_argument("--checkpoint-every", type=positive_arg(), default=100)
+    p.add_argument("--keep", type=positive_arg(), default=3)
+    p.add_argument("--log-every", type=positive_arg(), default=10)
+    p.add_argument("--val-every", type=positive_arg(), default=100)
     p.add_argument("--val-images", type=int, default=64, help="held-out images for top-1 (default 64; 0: none)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def pretrain_main(argv: Sequence[str] | None = None) -> int:
-    from darswin_jax.train.cli import _fail
+    from darswin_jax.train.cli import fail
 
     args = pretrain_parser().parse_args(argv)
     try:
         return _pretrain(args)
     except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        return _fail("pretrain.py", err)
+        return fail("pretrain.py", err)
 
 
 def _pretrain(args: argparse.Namespace) -> int:
