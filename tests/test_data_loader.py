@@ -179,3 +179,18 @@ def test_shards_partition_the_global_batch(source):
         loader.set_state({"epoch": 0, "batch": 0, "shard": [0, 3]})
     with pytest.raises(ValueError, match="shard"):
         Loader(source, batch_size=2, xi_range="low", shard=(3, 3), **OPTS)
+
+
+def test_load_npy_from_many_threads_at_once(tmp_path):
+    # np.load parses the .npy header with ast.literal_eval, which CPython 3.11 does not make thread-safe (a
+    # SystemError seen once in a loader thread); data.common.load_npy serialises it.
+    import concurrent.futures
+
+    from darswin_jax.data.common import load_npy
+
+    arrays = [np.arange(i, i + 12, dtype=np.float32).reshape(3, 4) for i in range(8)]
+    for i, a in enumerate(arrays):
+        np.save(tmp_path / f"{i}.npy", a)
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda k: load_npy(tmp_path / f"{k % 8}.npy", mmap_mode="r"), range(2000)))
+    assert all(np.array_equal(g, arrays[k % 8]) for k, g in enumerate(got))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -45,3 +46,16 @@ def cache_dir(cache: str | os.PathLike | None = None) -> Path:
     else:
         path = Path.home() / ".cache" / "darswin_jax"
     return path.expanduser()
+
+
+# np.load parses a .npy header with ast.literal_eval, and CPython 3.11's AST constructor is not thread-safe: two
+# loader threads parsing at once raised "SystemError: AST constructor recursion depth mismatch" (seen once in a
+# 1500-step run on Python 3.11.7). The lock serialises only the header parse and memory map, not the reads.
+_NPY_LOCK = threading.Lock()
+
+
+def load_npy(path: str | os.PathLike, *, mmap_mode: str | None = None) -> np.ndarray:
+    """`np.load` of one .npy file, safe to call from several loader threads at once."""
+    with _NPY_LOCK:
+        return np.load(path, mmap_mode=mmap_mode, allow_pickle=False)
+

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from darswin_jax._atomic import atomic_path
-from darswin_jax.data.common import cache_dir
+from darswin_jax.data.common import cache_dir, load_npy
 from darswin_jax.data.split import indices_of_split, split_names
 
 __all__ = ["FolderSource", "read_depth", "read_rgb", "LAYOUTS"]
@@ -103,7 +103,7 @@ def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarra
         depth = raw.astype(np.float32) / 1000.0
     elif ext == ".npy":
         try:
-            depth = np.load(path, allow_pickle=False)
+            depth = load_npy(path)
         except Exception as err:
             raise PanoramaFileError(f"cannot read depth array {path}: {err}") from None
         if not np.issubdtype(depth.dtype, np.number):

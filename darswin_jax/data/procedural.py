@@ -22,6 +22,7 @@ import numpy as np
 from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir as _cache_dir
+from darswin_jax.data.common import load_npy
 from darswin_jax.data.fisheye import fisheye_rays, panorama_rays
 from darswin_jax.data.split import indices_of_split, split_names
 
@@ -478,4 +479,4 @@ class ProceduralSource:
         if not 0 <= index < self.count:
             raise IndexError(f"panorama index {index} out of range [0, {self.count})")
         rgb_path, depth_path = self._paths(index)
-        return np.load(rgb_path, mmap_mode="r"), np.load(depth_path, mmap_mode="r")
+        return load_npy(rgb_path, mmap_mode="r"), load_npy(depth_path, mmap_mode="r")
