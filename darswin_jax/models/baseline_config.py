@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any
 
 from darswin_jax import lens
+from darswin_jax.models.config import drop_path_schedule
 
 __all__ = ["BASELINE_CONFIGS", "CnnUnetConfig", "SwinBaselineConfig", "baseline_config"]
 
@@ -74,14 +75,7 @@ class SwinBaselineConfig:
         return self.window_size, self.window_size // 2
 
     def drop_path_rates(self) -> tuple[tuple[float, ...], ...]:
-        """Per-stage tuples of per-block rates: linspace(0, rate, sum(depths)) split by stage (timm convention)."""
-        total = sum(self.depths)
-        rates = [self.drop_path_rate * i / (total - 1) if total > 1 else 0.0 for i in range(total)]
-        out, start = [], 0
-        for d in self.depths:
-            out.append(tuple(rates[start : start + d]))
-            start += d
-        return tuple(out)
+        return drop_path_schedule(self.drop_path_rate, self.depths)
 
     def validate(self) -> SwinBaselineConfig:
         n = self.num_stages

@@ -19,6 +19,18 @@ SHIFT_RULES = ("published", "half")
 UNPROJECTIONS = ("knn", "cell")
 
 
+def drop_path_schedule(rate: float, depths: tuple[int, ...]) -> tuple[tuple[float, ...], ...]:
+    """Per-stage tuples of per-block stochastic-depth rates: linspace(0, rate, sum(depths)) split by stage (timm's
+    convention, shared by DarSwin-Unet and the Swin baselines)."""
+    total = sum(depths)
+    rates = [rate * i / (total - 1) if total > 1 else 0.0 for i in range(total)]
+    out, start = [], 0
+    for d in depths:
+        out.append(tuple(rates[start : start + d]))
+        start += d
+    return tuple(out)
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Hyper-parameters of DarSwin-Unet (defaults: the published model "exp1_64", docs/reference.md#network)."""
@@ -120,14 +132,7 @@ class ModelConfig:
         return tuple(self.embed_dim * 2**i for i in range(self.num_stages))
 
     def drop_path_rates(self) -> tuple[tuple[float, ...], ...]:
-        """Per-stage tuples of per-block rates: linspace(0, rate, sum(depths)) split by stage (timm convention)."""
-        total = sum(self.depths)
-        rates = [self.drop_path_rate * i / (total - 1) if total > 1 else 0.0 for i in range(total)]
-        out, start = [], 0
-        for d in self.depths:
-            out.append(tuple(rates[start : start + d]))
-            start += d
-        return tuple(out)
+        return drop_path_schedule(self.drop_path_rate, self.depths)
 
     def remat_stage(self, stage: int) -> bool:
         """Whether encoder stage `stage` (and the decoder stage of the same geometry) recomputes its activations."""
