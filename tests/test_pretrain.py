@@ -1,5 +1,6 @@
 """Encoder pre-training: the classification sources, labelled batches, pretrain.py, and train.py --init-from."""
 
+import csv
 import math
 
 import cv2
@@ -111,6 +112,9 @@ def test_pretrain_writes_a_classifier_run_with_top1(pretrained):
     assert len(tops) == 2 and all(t in (0.0, 0.5, 1.0) for t in tops)  # 2 held-out images
     model, config, cfg_run, step = load_run(run)
     assert cfg_run.model == "darswin-classifier" and config.num_classes == 2 and step == 4
+    with open(run / "metrics.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [float(r["val_top1"]) for r in table if r["val_top1"]] == tops
 
 
 def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(pretrained):

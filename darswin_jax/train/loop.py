@@ -193,8 +193,12 @@ class RunLog:
     resumed step, so a crash between a checkpoint and the kill leaves no duplicates."""
 
     COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_delta1", "val_abs_rel")
+    CLASS_COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_top1", "val_loss")  # pre-training
 
-    def __init__(self, workdir: pathlib.Path, *, start_step: int, enabled: bool = True):
+    def __init__(
+        self, workdir: pathlib.Path, *, start_step: int, enabled: bool = True, columns: tuple[str, ...] = COLUMNS
+    ):
+        self.columns = columns
         self.jsonl = workdir / "metrics.jsonl"
         self.csv = workdir / "metrics.csv"
         self.enabled = enabled  # only process 0 of a multi-host run writes
@@ -207,7 +211,7 @@ class RunLog:
         with open(self.jsonl, "w") as f:
             f.writelines(json.dumps(r) + "\n" for r in rows)
         with open(self.csv, "w", newline="") as f:
-            writer = csv.DictWriter(f, self.COLUMNS, extrasaction="ignore")
+            writer = csv.DictWriter(f, self.columns, extrasaction="ignore")
             writer.writeheader()
             writer.writerows(rows)
 
@@ -217,7 +221,7 @@ class RunLog:
         with open(self.jsonl, "a") as f:
             f.write(json.dumps(record) + "\n")
         with open(self.csv, "a", newline="") as f:
-            csv.DictWriter(f, self.COLUMNS, extrasaction="ignore").writerow(record)
+            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(record)
 
 
 class _StopOnSignal:
@@ -371,7 +375,8 @@ def train(
         start = int(meta["step"])
     if jax.process_index() == 0:
         (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
-    log = RunLog(workdir, start_step=start, enabled=jax.process_index() == 0)
+    columns = RunLog.CLASS_COLUMNS if trainer.spec.task == "classify" else RunLog.COLUMNS
+    log = RunLog(workdir, start_step=start, enabled=jax.process_index() == 0, columns=columns)
 
     def meta() -> dict[str, Any]:
         return {"step": step, "loader": loader.get_state(), "run": run.to_json()}
