@@ -1,13 +1,24 @@
-"""Test set-up shared by all modules: the package on the path, golden data location."""
+"""Test set-up shared by all modules: the package on the path, golden data location, one compilation cache."""
 
+import atexit
+import os
 import pathlib
+import shutil
 import sys
+import tempfile
 
 # No XLA flags: the tests run as a user's process does (docs/performance.md#slow-reduce-fusion: the YNN reduce-fusion
 # flag makes no measured difference to the package).
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+# One XLA compilation cache for this test session, fresh each run and removed at its end: the many tests that build
+# the same small model compile it once (JAX reads these variables at import; subprocesses inherit them).
+_XLA_CACHE = tempfile.mkdtemp(prefix="darswin-test-xla-")
+atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _XLA_CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import pytest  # noqa: E402
 

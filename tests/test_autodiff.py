@@ -16,6 +16,8 @@ from darswin_jax import autodiff, models
 from darswin_jax.models import ops
 from darswin_jax.train import silog_loss
 
+TWO_STAGES = {"depths": (2, 2), "num_heads": (1, 1)}
+
 
 def _batch(batch=2, seed=0):
     rng = np.random.default_rng(seed)
@@ -41,8 +43,9 @@ def _train_mode_grads(config):
 
 @pytest.mark.parametrize(
     "name, options",
-    [("tiny", {}), ("small", {}), ("tiny", {"circular_azimuth": True, "shift_rule": "half"})],
-    ids=["tiny", "small", "tiny-circular"],
+    # circular windows change only the attention masks of the shifted blocks: two stages hold every case of them
+    [("tiny", {}), ("small", {}), ("tiny", {"circular_azimuth": True, "shift_rule": "half", **TWO_STAGES})],
+    ids=["tiny", "small", "two-stage-circular"],
 )
 def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2
@@ -102,5 +105,5 @@ def test_models_honour_hand_vjp(cls, monkeypatch):
         model = getattr(models, cls)(models.get_config("tiny", hand_vjp=hand), rngs=nnx.Rngs(0))
         args = (image, xi, table) if cls == "DarSwinUnet" else (image, xi)
         model.eval()
-        model(*args)
+        nnx.eval_shape(lambda m, a=args: m(*a), model)  # tracing is what asks: no need to run it
         assert seen and all(v is (not hand) for v in seen), (hand, seen[:5])

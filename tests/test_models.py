@@ -18,6 +18,9 @@ from darswin_jax.models import ops, swin
 from darswin_jax.models.config import stage_geometry
 from darswin_jax.models.layers import BatchNorm
 
+# A two-stage tiny model: for properties of one part (the head, the embedding, a stage's option), half the compile.
+TWO_STAGES = {"depths": (2, 2), "num_heads": (1, 1)}
+
 
 def _inputs(batch, seed=0, size=64):
     rng = np.random.default_rng(seed)
@@ -582,10 +585,10 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
         lambda c, xs: (block(c, *xs), None), x, (params, aux))[0], rtol=1e-6, atol=1e-6)  # fmt: skip
 
 
-@pytest.mark.parametrize("remat", [(0,), True])
-def test_recomputed_stages_give_the_same_gradients(remat):
-    """Recomputing stages in the backward (the default recomputes stage 0 and its decoder mirror) changes no
-    result: loss and every parameter gradient equal the keep-everything model's, drop path on."""
+def test_recomputed_stages_give_the_same_gradients():
+    """Recomputing stages in the backward (the default recomputes stage 0 and its decoder mirror; True: every
+    stage) changes no result: loss and every parameter gradient equal the keep-everything model's, drop path on.
+    Two stages: recomputation is per stage, and these hold a recomputed and a kept one of each side."""
     from darswin_jax.train.losses import silog_loss
 
     rng = np.random.default_rng(0)
@@ -594,20 +597,21 @@ def test_recomputed_stages_give_the_same_gradients(remat):
     table = jnp.asarray(rng.integers(0, 102400, (2, 4096, 4)).astype(np.int32))
     depth = jnp.asarray(rng.uniform(0.5, 8, (2, 64, 64)).astype(np.float32))
     grads = []
-    for r in (False, remat):
-        model = models.DarSwinUnet(models.get_config("tiny", remat=r), rngs=nnx.Rngs(params=0, dropout=1))
-        assert [s.remat for s in model.encoder.stages] == [models.get_config("tiny", remat=r).remat_stage(i)
-                                                           for i in range(4)]  # fmt: skip
+    for r in (False, (0,), True):
+        config = models.get_config("tiny", remat=r, **TWO_STAGES)
+        model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
+        assert [s.remat for s in model.encoder.stages] == [config.remat_stage(i) for i in range(2)]
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
         def loss(p, graphdef=graphdef, rest=rest):
             return silog_loss(nnx.merge(graphdef, p, rest, copy=True)(image, xi, table), depth, depth > 0)
 
         grads.append(jax.jit(jax.value_and_grad(loss))(params))
-    (v1, g1), (v2, g2) = grads
-    np.testing.assert_allclose(v1, v2, rtol=1e-6)
-    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 + 1e-4 * float(jnp.max(jnp.abs(b))))
+    v1, g1 = grads[0]
+    for v2, g2 in grads[1:]:
+        np.testing.assert_allclose(v2, v1, rtol=1e-6)
+        for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 + 1e-4 * float(jnp.max(jnp.abs(a))))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -620,7 +624,8 @@ def test_pointwise_head_depends_only_on_each_pixels_knn_features():
     image, xi, table = _inputs(2, seed=3)
     perm = np.random.default_rng(0).permutation(64 * 64)
     for kernel, pointwise in ((1, True), (3, False)):
-        model = models.DarSwinUnet(models.get_config("tiny", head_kernel=kernel), rngs=nnx.Rngs(params=0, dropout=1))
+        config = models.get_config("tiny", head_kernel=kernel, **TWO_STAGES)  # the head is all that matters here
+        model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
         model.eval()
         out = np.asarray(model(image, xi, table)).reshape(2, -1)
         shuffled = np.asarray(model(image, xi, table[:, perm])).reshape(2, -1)
@@ -636,7 +641,7 @@ def test_pointwise_head_depends_only_on_each_pixels_knn_features():
 def test_from_polar_of_the_images_own_samples_is_the_forward():
     from darswin_jax import sampling
 
-    cfg = models.get_config("tiny", head_kernel=1)
+    cfg = models.get_config("tiny", head_kernel=1, **TWO_STAGES)
     model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
     model.eval()
     image, xi, table = _inputs(2, seed=4)
@@ -670,7 +675,8 @@ def test_samples_per_patch_is_the_product_of_the_two_kernels():
 @pytest.mark.parametrize("kernels", [((4, 2), (2, 2)), ((2, 1), (3, 4))])
 def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     k1, k2 = kernels
-    cfg = models.get_config("tiny", patch_kernel=k1, patch_kernel2=k2, fused_tile=64)
+    # two stages: the kernels shape only the embedding, the final expansion and the k-NN grid
+    cfg = models.get_config("tiny", patch_kernel=k1, patch_kernel2=k2, fused_tile=64, **TWO_STAGES)
     rings, azimuths = 16 * k1[0] * k2[0], 64 * k1[1] * k2[1]
     polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
     conv = lambda x, w, b: jax.lax.conv_general_dilated(  # noqa: E731
@@ -796,7 +802,7 @@ def test_circular_azimuth_model_option_keeps_the_published_masks_when_off(golden
                                   swin.shift_window_mask(stage_geometry(cfg, 3)))  # fmt: skip
     with pytest.raises(ValueError, match="circular_azimuth must be true or false"):
         models.get_config("small", circular_azimuth="yes")
-    model = models.DarSwinUnet(models.get_config("tiny", circular_azimuth=True), rngs=nnx.Rngs(0))
+    model = models.DarSwinUnet(models.get_config("tiny", circular_azimuth=True, **TWO_STAGES), rngs=nnx.Rngs(0))
     model.eval()
     image, xi, _ = _inputs(1)
     out = model(image, xi, jax.vmap(knn.knn_table)(xi))

@@ -43,7 +43,12 @@ def batch():
         return next(iter(loader))
 
 
-@pytest.fixture(scope="module", params=BASELINES)
+# The plain Swin models are the undistorting ones without the undistortion (the same logits network, checked by
+# test_plain_swin_models_are_the_undistorting_ones_on_the_raw_image), so these four train every parameter kind.
+FITTED = ("cnn-unet", "swin-undis-unet", "swin-undis-upernet", "dat-upernet")
+
+
+@pytest.fixture(scope="module", params=FITTED)
 def fitted(request, batch):
     """One baseline (two-stage tiny config): its first train-mode prediction and gradients, and the losses of STEPS
     AdamW steps on the fixed batch."""
@@ -108,6 +113,21 @@ def test_tiny_and_paper_configs_shapes_and_parameter_counts(name):
     assert out.shape == (2, 64, 64) and out.dtype == jnp.float32
     assert 0.5e6 <= PARAMS[name][0] <= 2e6  # the tiny size: DarSwin-Unet tiny's order (0.78 M)
     assert not MODELS[name].needs_table
+
+
+@pytest.mark.parametrize("plain, undis", [("swin-unet", "swin-undis-unet"), ("swin-upernet", "swin-undis-upernet")])
+def test_plain_swin_models_are_the_undistorting_ones_on_the_raw_image(plain, undis, batch):
+    a, _ = build_model(plain, "tiny", SMALL[plain], seed=0)
+    b, _ = build_model(undis, "tiny", SMALL[undis], seed=0)
+    assert (a.undistort, b.undistort) == (False, True)
+    pa, pb = nnx.state(a, nnx.Param), nnx.state(b, nnx.Param)
+    assert jax.tree.structure(pa) == jax.tree.structure(pb)
+    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb), strict=True):
+        np.testing.assert_array_equal(x, y)  # the same parameters from the same seed
+    a.eval(), b.eval()
+    image = jnp.asarray(batch["image"][:2])
+    out = nnx.jit(lambda m: m(image, jnp.array([0.6, 0.6])))(a)
+    np.testing.assert_allclose(out, 8.0 * jax.nn.sigmoid(nnx.jit(lambda m: m.logits(image))(b)), rtol=1e-5, atol=1e-6)
 
 
 @pytest.fixture(scope="module")
