@@ -59,6 +59,8 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "d10_pre": ("+ the encoder of pretrain.py --xi-band medium (runs/pre/pt_medium)",
                 ["--init-from", "runs/pre/pt_medium"]),
     "d9_circ": ("circular azimuth windows (no shifted-window mask across φ = 0)", ["--set", "circular_azimuth=true"]),
+    # More scenes: 1020 training panoramas instead of 255; the 85/15 split then holds 180 other test panoramas.
+    "d11_scenes": ("+ 1200 built-in panoramas (1020 train; its own 180 test panoramas)", ["--panoramas", "1200"]),
 }  # fmt: skip
 
 
