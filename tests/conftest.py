@@ -13,11 +13,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-# One XLA compilation cache for this test session, fresh each run and removed at its end: the many tests that build
-# the same small model compile it once (JAX reads these variables at import; subprocesses inherit them).
-_XLA_CACHE = tempfile.mkdtemp(prefix="darswin-test-xla-")
-atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _XLA_CACHE)
+# One XLA compilation cache for this test session, fresh each run and removed at its end by the process that made
+# it: the many tests that build the same small model compile it once (JAX reads these variables at import;
+# subprocesses and pytest-xdist workers inherit them).
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="darswin-test-xla-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import pytest  # noqa: E402
