@@ -158,3 +158,21 @@ def test_ablation_rows_are_valid_train_flags(name):
     assert (cfg.spacing, cfg.circular_azimuth) == {"d7_theta": ("theta", False), "d8_tan": ("tan", False),
                                                    "d9_circ": ("g", True)}[name]  # fmt: skip
     assert args.steps == 1500
+
+
+def test_learning_rows_resume_interrupted_runs_and_skip_scored_ones(tmp_path, monkeypatch):
+    from darswin_jax.train import cli
+
+    calls = []
+    monkeypatch.setattr(cli, "train_main", lambda argv: calls.append(("train", argv)) or 0)
+    monkeypatch.setattr(cli, "evaluate_main", lambda argv: calls.append(("evaluate", argv)) or 0)
+    (tmp_path / "d7_theta").mkdir()
+    (tmp_path / "d7_theta" / "run.json").write_text("{}")  # interrupted: a run folder without scores
+    (tmp_path / "d8_tan" / "eval").mkdir(parents=True)
+    (tmp_path / "d8_tan" / "eval" / "metrics.csv").write_text("xi\n")  # finished and scored
+    learning.run_rows(["d0_base", "d7_theta", "d8_tan"], tmp_path)
+    trains = [argv for kind, argv in calls if kind == "train"]
+    assert trains[0][:4] == ["--xi-band", "medium", "--workdir", str(tmp_path / "d0_base")]
+    assert trains[1] == ["--resume", "--workdir", str(tmp_path / "d7_theta"), "--no-progress"]
+    assert len(trains) == 2 and [argv[1] for kind, argv in calls if kind == "evaluate"] == [
+        str(tmp_path / "d0_base"), str(tmp_path / "d7_theta")]  # fmt: skip

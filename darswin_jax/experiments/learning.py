@@ -74,7 +74,10 @@ def run_rows(names: list[str], root: pathlib.Path) -> None:
         if (workdir / "eval" / "metrics.csv").exists():
             print(f"{name}: done already ({workdir})")
             continue
-        code = train_main(["--xi-band", "medium", "--workdir", str(workdir), "--no-progress", *base, *flags])
+        if (workdir / "run.json").exists():  # interrupted: continue it with its saved configuration
+            code = train_main(["--resume", "--workdir", str(workdir), "--no-progress"])
+        else:
+            code = train_main(["--xi-band", "medium", "--workdir", str(workdir), "--no-progress", *base, *flags])
         if code:
             raise SystemExit(f"{name}: train.py exited {code}")
         evaluate_main(["--workdir", str(workdir), "--xi", *EVAL_XIS, "--no-progress", "--no-floor"])
