@@ -127,7 +127,8 @@ def test_plain_swin_models_are_the_undistorting_ones_on_the_raw_image(plain, und
     a.eval(), b.eval()
     image = jnp.asarray(batch["image"][:2])
     out = nnx.jit(lambda m: m(image, jnp.array([0.6, 0.6])))(a)
-    np.testing.assert_allclose(out, 8.0 * jax.nn.sigmoid(nnx.jit(lambda m: m.logits(image))(b)), rtol=1e-5, atol=1e-6)
+    logits = nnx.jit(lambda m: m.logits(image))(b)
+    np.testing.assert_allclose(out, a.config.max_depth * jax.nn.sigmoid(logits), rtol=1e-5, atol=1e-6)
 
 
 @pytest.fixture(scope="module")
