@@ -78,6 +78,10 @@ class ModelConfig:
     # Give the head the input image beside the unprojected features (its first conv sees C + in_chans channels): a
     # full-resolution skip the published model does not have.
     head_image: bool = False
+    # Give the head each pixel's viewing ray (the unit vector of the samples its unprojection averages): where in
+    # the image a pixel is, which relative-only attention cannot see (the floor is below, the ceiling above). A
+    # function of the ray, not of the pixel, so the same for the same ray under every lens.
+    head_ray: bool = False
     # Spatial size of the head's convolutions: 3 (published) or 1 (a per-pixel MLP on the k-NN features). The head
     # is the one operation on the Cartesian pixel grid: with 1 a pixel's depth depends only on the features of the
     # samples nearest to it, so two lenses that see the same ray give it the same depth (docs/training.md).
@@ -209,6 +213,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
+        if not isinstance(self.head_ray, bool):
+            raise ValueError(f"ModelConfig.head_ray must be true or false, got {self.head_ray!r}")
         if not isinstance(self.circular_azimuth, bool):
             raise ValueError(f"ModelConfig.circular_azimuth must be true or false, got {self.circular_azimuth!r}")
         if self.head_kernel not in (1, 3):

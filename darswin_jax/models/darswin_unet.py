@@ -11,6 +11,7 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -30,6 +31,8 @@ __all__ = [
     "FinalExpansion",
     "PatchEmbed",
     "ResidualHead",
+    "pixel_rays",
+    "sample_rays",
     "unproject",
 ]
 
@@ -170,6 +173,25 @@ class DarSwinEncoder(nnx.Module):
         return x, skips
 
 
+@functools.lru_cache(maxsize=8)
+def sample_rays(config: ModelConfig) -> np.ndarray:
+    """(N, 3) float32 unit viewing ray of every polar sample (flat index ring · azimuths + azimuth): (sin θ sin φ,
+    −sin θ cos φ, cos θ) in camera axes x right, y up, z forward (φ = 0 points down the image). A model constant:
+    the ring angles do not depend on the lens."""
+    rings, azimuths = sampling.grid_sizes(config.radius_cuts, config.azimuth_cuts, config.samples_per_patch)
+    theta = sampling.ring_angles_np(config.spacing, num_rings=rings, fov_deg=config.fov_deg)[:, None]
+    phi = sampling.azimuths(azimuths)[None, :]
+    ray = np.stack(np.broadcast_arrays(np.sin(theta) * np.sin(phi), -np.sin(theta) * np.cos(phi), np.cos(theta)), -1)
+    return ray.reshape(-1, 3).astype(np.float32)
+
+
+def pixel_rays(config: ModelConfig, table: jax.Array) -> jax.Array:
+    """(B, P, 3) each pixel's viewing ray as the head sees it with `head_ray`: the mean of the rays of the samples
+    its unprojection table (B, P, k) averages (not renormalised)."""
+    rays = jnp.asarray(sample_rays(config))
+    return jnp.take(rays, jnp.clip(table, 0, rays.shape[0] - 1), axis=0).mean(axis=-2)
+
+
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
     """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
 
@@ -290,7 +312,7 @@ class ResidualHead(nnx.Module):
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         c, k = config.embed_dim, config.head_kernel
-        extra = config.in_chans if config.head_image else 0
+        extra = (config.in_chans if config.head_image else 0) + (3 if getattr(config, "head_ray", False) else 0)
         for i in range(4):
             init = kaiming_normal if i < 3 else conv_uniform
             cin = c + extra if i == 0 else c
@@ -307,9 +329,10 @@ class ResidualHead(nnx.Module):
             return x @ kernel[0, 0] + bias
         return _conv3x3(x, kernel, bias)
 
-    def __call__(self, x: jax.Array, image: jax.Array | None = None) -> jax.Array:
-        """x (B, S, S, C) features; image (B, S, S, Cin), required iff the config's head_image."""
-        first = x if image is None else jnp.concatenate([x, image.astype(x.dtype)], axis=-1)
+    def __call__(self, x: jax.Array, extra: jax.Array | None = None) -> jax.Array:
+        """x (B, S, S, C) features; extra (B, S, S, E) per-pixel inputs of the first conv (the image with
+        head_image, the ray with head_ray, in that order), required iff the config has any."""
+        first = x if extra is None else jnp.concatenate([x, extra.astype(x.dtype)], axis=-1)
         h = relu(self._conv(first, 0))
         h = self.bn0(self._conv(h, 1), relu=True)
         h = self.bn1(self._conv(h, 2), relu=True)
@@ -457,7 +480,10 @@ class DarSwinUnet(nnx.Module):
         feats = feats.reshape(feats.shape[0], size, size, -1)
         if intermediates is not None:
             intermediates["after_knn"] = feats
-        logits = self.head(feats, image if self.config.head_image else None)
+        extra = [image] if self.config.head_image else []
+        if self.config.head_ray:
+            extra.append(pixel_rays(self.config, knn_idx).reshape(feats.shape[:3] + (3,)))
+        logits = self.head(feats, jnp.concatenate(extra, axis=-1) if extra else None)
         if intermediates is not None:
             intermediates["logits"] = logits
         return self.config.max_depth * jax.nn.sigmoid(logits)
