@@ -62,6 +62,23 @@ def test_learning_summary_reads_the_logs_and_the_evaluation(tmp_path):
     assert learning.curve(run, tmp_path / "curve.png", floor_delta1=0.44).stat().st_size > 1000
 
 
+def test_scale_aligned_metrics_remove_exactly_a_per_image_scale():
+    """A prediction that is the truth times a per-image constant scores δ1 1 and AbsRel 0 once median-scaled, and
+    the ratio is that constant's inverse; as predicted, AbsRel is the mean |c − 1|."""
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 8.0, (3, 16, 16)).astype(np.float32)
+    mask = np.ones_like(depth, bool)
+    mask[:, :2] = False  # pixels outside the FOV take no part
+    scale = np.array([0.5, 1.0, 2.0], np.float32)
+    pred = depth * scale[:, None, None]
+    pred[:, :2] = 100.0
+    raw, aligned, ratio = learning.scale_aligned_metrics(pred, depth, mask)
+    np.testing.assert_allclose(ratio, 1 / scale, rtol=1e-6)
+    assert aligned["delta1"] == 1.0 and aligned["abs_rel"] < 1e-6
+    np.testing.assert_allclose(raw["abs_rel"], np.mean(np.abs(scale - 1)), rtol=1e-5)
+    np.testing.assert_allclose(raw["delta1"], 1 / 3, rtol=1e-6)
+
+
 def test_warp_to_lens_is_the_identity_for_one_lens_and_follows_the_rays():
     from darswin_jax.data.fisheye import fisheye_from_panorama
 

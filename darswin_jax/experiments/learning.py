@@ -4,6 +4,7 @@
     python -m darswin_jax.experiments.learning summary --out docs/results/learning
     python -m darswin_jax.experiments.learning curve --workdir runs/latest --out docs/results/default/curve.png
     python -m darswin_jax.experiments.learning fit --workdir runs/latest --out docs/results/default/fit.csv
+    python -m darswin_jax.experiments.learning scale --workdir runs/latest --xi 0 0.6 1   # error from scale alone
 
 Each row is `train.py --xi-band medium` with the row's flags on top of a common base (AdamW 1e-3, 50 warm-up
 steps, batch 16, 500 steps, seed 0: the same data order, so the curves are comparable), then `evaluate.py` on
@@ -20,6 +21,7 @@ import csv
 import json
 import pathlib
 import sys
+from typing import Any
 
 from darswin_jax.experiments import write_csv
 
@@ -61,6 +63,13 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "d9_circ": ("circular azimuth windows (no shifted-window mask across φ = 0)", ["--set", "circular_azimuth=true"]),
     # More scenes: 1020 training panoramas instead of 255; the 85/15 split then holds 180 other test panoramas.
     "d11_scenes": ("+ 1200 built-in panoramas (1020 train; its own 180 test panoramas)", ["--panoramas", "1200"]),
+    # The published windows see only relative positions, so the network cannot tell the floor side of the image
+    # from the ceiling side but by content; a learned embedding per token (a fixed ray: lens-invariant) can.
+    "d12_ape": ("+ learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
+    "d13_ray": ("+ the head sees each pixel's viewing ray", ["--set", "head_ray=true"]),
+    # The same recipe for two baselines: is the slow start the transformer's, or the polar tokens'?
+    "d14_swin": ("Cartesian Swin-Unet (swin-unet, tiny), same recipe", ["--model", "swin-unet"]),
+    "d15_cnn": ("plain convolutional U-Net (cnn-unet, tiny), same recipe", ["--model", "cnn-unet"]),
 }  # fmt: skip
 
 
@@ -193,9 +202,63 @@ def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_image
     return write_csv(out, rows)
 
 
+def scale_aligned_metrics(pred, depth, mask) -> tuple[dict, dict, Any]:
+    """Mean depth metrics of (B, H, W) predictions as they are and after scaling each image by median(truth) /
+    median(prediction) over its valid pixels; and that per-image ratio (B,)."""
+    import numpy as np
+
+    from darswin_jax.metrics import depth_metrics, mean_metrics, valid_pixels
+
+    pred, depth = np.asarray(pred, np.float32), np.asarray(depth, np.float32)
+    valid = np.asarray(valid_pixels(depth, np.asarray(mask)))
+    ratio = np.array([np.median(t[v]) / np.median(q[v]) for q, t, v in zip(pred, depth, valid, strict=True)])
+    aligned = (pred * ratio[:, None, None]).astype(np.float32)
+
+    def scores(p):
+        return mean_metrics({k: np.asarray(v) for k, v in depth_metrics(p, depth, mask).items()})
+
+    return scores(pred), scores(aligned), ratio
+
+
+def scale(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_images: int | None = None) -> pathlib.Path:
+    """How much of a run's test error is the scale of each image: δ1 / AbsRel as predicted and after scaling each
+    prediction by median(truth) / median(prediction) over its valid pixels (the usual scale-aligned score), and
+    the spread (std of log) of that per-image ratio. The training loss (SILog, λ = 0.85) sees only 15 % of a
+    log-scale error, while δ1 and AbsRel see all of it."""
+    import jax
+    import numpy as np
+
+    from darswin_jax.data import open_source, test_set
+    from darswin_jax.models.io import load_run
+    from darswin_jax.train.evaluate import benchmark_render_options
+    from darswin_jax.train.inference import Predictor, data_mesh
+
+    model, config, run, step = load_run(workdir)
+    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
+    source = open_source(run.data, **run.data_options)
+    rows = []
+    for xi in xis:
+        data = test_set(source, xi, split="test", **benchmark_render_options(run))
+        n = len(data["xi"]) if num_images is None else min(num_images, len(data["xi"]))
+        pred = predictor.predict(np.asarray(data["image"][:n]), np.asarray(data["xi"][:n]))
+        raw, aligned, ratio = scale_aligned_metrics(pred, np.asarray(data["depth"][:n]), np.asarray(data["mask"][:n]))
+        row = {"xi": xi, "images": n, "delta1": raw["delta1"], "abs_rel": raw["abs_rel"],
+               "delta1_median_scaled": aligned["delta1"], "abs_rel_median_scaled": aligned["abs_rel"],
+               "log_scale_ratio_mean": float(np.mean(np.log(ratio))),
+               "log_scale_ratio_std": float(np.std(np.log(ratio)))}  # fmt: skip
+        rows.append(row)
+        print(
+            f"xi {xi:.2f}  {n} images  δ1 {row['delta1']:.3f} → {row['delta1_median_scaled']:.3f} median-scaled, "
+            f"AbsRel {row['abs_rel']:.3f} → {row['abs_rel_median_scaled']:.3f}; log scale ratio "
+            f"{row['log_scale_ratio_mean']:+.3f} ± {row['log_scale_ratio_std']:.3f}",
+            flush=True,
+        )
+    return write_csv(out, rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.learning", description=__doc__.split("\n")[0])
-    p.add_argument("command", choices=["run", "summary", "curve", "fit"])
+    p.add_argument("command", choices=["run", "summary", "curve", "fit", "scale"])
     p.add_argument("--xi", nargs="+", type=float, default=[0.0, 0.6], help="fit: test ξ values (default 0 0.6)")
     p.add_argument("--num-images", type=int, default=64, help="fit: panoramas per split (default 64)")
     p.add_argument("--workdir", default="runs/latest", help="curve: the run folder (default runs/latest)")
@@ -208,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     root = pathlib.Path(args.root)
     if args.command == "run":
         run_rows(names, root)
+    elif args.command == "scale":
+        out = args.out if args.out != p.get_default("out") else pathlib.Path(args.workdir) / "eval/scale.csv"
+        print(f"wrote {scale(pathlib.Path(args.workdir), args.xi, pathlib.Path(out))}")
     elif args.command == "fit":
         out = pathlib.Path(
             args.out if args.out != p.get_default("out") else pathlib.Path(args.workdir) / "eval/fit.csv"
