@@ -833,3 +833,20 @@ def test_circular_azimuth_model_option_keeps_the_published_masks_when_off(golden
     image, xi, _ = _inputs(1)
     out = model(image, xi, jax.vmap(knn.knn_table)(xi))
     assert out.shape == (1, 64, 64) and bool(jnp.all(jnp.isfinite(out)))
+
+
+def test_conv_patch_embedding_is_equivariant_to_azimuth_rolls_across_the_seam():
+    """The "conv" stem wraps its 3x3 conv around the azimuth axis: rolling the polar image by one token's samples
+    rolls the tokens by one, seam included (a zero-padded conv would change the tokens next to φ = 0)."""
+    cfg = models.get_config("tiny", patch_embed_act="conv")
+    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(5))
+    rings, azimuths = 16 * 25, 64 * 4
+    polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
+    out = np.asarray(embed(polar)).reshape(2, 16, 64, -1)
+    rolled = np.asarray(embed(jnp.roll(polar, 4, axis=2))).reshape(2, 16, 64, -1)
+    np.testing.assert_allclose(rolled, np.roll(out, 1, axis=2), rtol=1e-5, atol=1e-5)
+    # The radial axis is not periodic: a sample of the outermost ring does not reach the innermost tokens.
+    bumped = np.asarray(embed(polar.at[:, -1].add(1.0))).reshape(2, 16, 64, -1)
+    np.testing.assert_array_equal(bumped[:, :-1], out[:, :-1])
+    assert np.abs(bumped[:, -1] - out[:, -1]).max() > 1e-3
+    assert embed.mid_kernel.shape == (3, 3, 16, 16)

@@ -67,6 +67,9 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     # from the ceiling side but by content; a learned embedding per token (a fixed ray: lens-invariant) can.
     "d12_ape": ("+ learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
     "d13_ray": ("+ the head sees each pixel's viewing ray", ["--set", "head_ray=true"]),
+    # Convolutions early help a transformer optimise (Xiao et al. 2021); here in the polar grid, so lens-invariant.
+    "d16_stem": ("+ a convolutional stem: GELU, 3x3 conv (circular in azimuth), GELU inside the patch embedding",
+                 ["--set", "patch_embed_act=conv"]),
     # The same recipe for two baselines: is the slow start the transformer's, or the polar tokens'?
     "d14_swin": ("Cartesian Swin-Unet (swin-unet, tiny), same recipe", ["--model", "swin-unet"]),
     "d15_cnn": ("plain convolutional U-Net (cnn-unet, tiny), same recipe", ["--model", "cnn-unet"]),

@@ -62,8 +62,9 @@ class ModelConfig:
     circular_azimuth: bool = False
     # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
     abs_pos_embed: bool = False
-    # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch) or
-    # "gelu" (a nonlinear embedding of each patch's sub-patches).
+    # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch),
+    # "gelu" (a nonlinear embedding of each patch's sub-patches) or "conv" (GELU, a 3x3 conv on the grid of the
+    # first conv's outputs, circular in azimuth, GELU: a convolutional stem in the lens-invariant polar grid).
     patch_embed_act: str = "none"
     # A depthwise 3x3 convolution on the token grid at the start of every stage, added to its input (a CPVT-style
     # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
@@ -205,8 +206,10 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
             )
-        if self.patch_embed_act not in ("none", "gelu"):
-            raise ValueError(f"ModelConfig.patch_embed_act must be 'none' or 'gelu', got {self.patch_embed_act!r}")
+        if self.patch_embed_act not in ("none", "gelu", "conv"):
+            raise ValueError(
+                f"ModelConfig.patch_embed_act must be 'none', 'gelu' or 'conv', got {self.patch_embed_act!r}"
+            )
         if self.spacing not in sampling.SPACINGS:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
         if self.shift_rule not in SHIFT_RULES:
