@@ -70,6 +70,9 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     # Convolutions early help a transformer optimise (Xiao et al. 2021); here in the polar grid, so lens-invariant.
     "d16_stem": ("+ a convolutional stem: GELU, 3x3 conv (circular in azimuth), GELU inside the patch embedding",
                  ["--set", "patch_embed_act=conv"]),
+    # Needs a shorter pre-training first: python pretrain.py --xi-band medium --steps 800 --workdir runs/pre/pt800
+    "d17_pre800": ("+ the encoder of pretrain.py --xi-band medium --steps 800 (runs/pre/pt800)",
+                   ["--init-from", "runs/pre/pt800"]),
     # The same recipe for two baselines: is the slow start the transformer's, or the polar tokens'?
     "d14_swin": ("Cartesian Swin-Unet (swin-unet, tiny), same recipe", ["--model", "swin-unet"]),
     "d15_cnn": ("plain convolutional U-Net (cnn-unet, tiny), same recipe", ["--model", "cnn-unet"]),
