@@ -183,18 +183,26 @@ def curve(workdir: pathlib.Path, out: pathlib.Path, *, floor_delta1: float | Non
     return out
 
 
-def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_images: int = 64) -> pathlib.Path:
-    """δ1 / AbsRel of a run on the first `num_images` panoramas of its training and of its test split at each ξ."""
+def _load_for_scoring(workdir: pathlib.Path):
+    """(predictor, run config, data source) of a run's latest checkpoint, for scoring it on rendered test sets."""
     import jax
 
-    from darswin_jax.data import open_source, test_set
+    from darswin_jax.data import open_source
     from darswin_jax.models.io import load_run
-    from darswin_jax.train.evaluate import benchmark_render_options
-    from darswin_jax.train.inference import Predictor, data_mesh, evaluate_test_set
+    from darswin_jax.train.inference import Predictor, data_mesh
 
-    model, config, run, step = load_run(workdir)
+    model, config, run, _ = load_run(workdir)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    source = open_source(run.data, **run.data_options)
+    return predictor, run, open_source(run.data, **run.data_options)
+
+
+def fit(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_images: int = 64) -> pathlib.Path:
+    """δ1 / AbsRel of a run on the first `num_images` panoramas of its training and of its test split at each ξ."""
+    from darswin_jax.data import test_set
+    from darswin_jax.train.evaluate import benchmark_render_options
+    from darswin_jax.train.inference import evaluate_test_set
+
+    predictor, run, source = _load_for_scoring(workdir)
     rows = []
     for split in ("train", "test"):
         for xi in xis:
@@ -226,28 +234,23 @@ def scale_aligned_metrics(pred, depth, mask) -> tuple[dict, dict, Any]:
     return scores(pred), scores(aligned), ratio
 
 
-def scale(workdir: pathlib.Path, xis: list[float], out: pathlib.Path, *, num_images: int | None = None) -> pathlib.Path:
+def scale(workdir: pathlib.Path, xis: list[float], out: pathlib.Path) -> pathlib.Path:
     """How much of a run's test error is the scale of each image: δ1 / AbsRel as predicted and after scaling each
     prediction by median(truth) / median(prediction) over its valid pixels (the usual scale-aligned score), and
     the spread (std of log) of that per-image ratio. The training loss (SILog, λ = 0.85) sees only 15 % of a
     log-scale error, while δ1 and AbsRel see all of it."""
-    import jax
     import numpy as np
 
-    from darswin_jax.data import open_source, test_set
-    from darswin_jax.models.io import load_run
+    from darswin_jax.data import test_set
     from darswin_jax.train.evaluate import benchmark_render_options
-    from darswin_jax.train.inference import Predictor, data_mesh
 
-    model, config, run, step = load_run(workdir)
-    predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    source = open_source(run.data, **run.data_options)
+    predictor, run, source = _load_for_scoring(workdir)
     rows = []
     for xi in xis:
         data = test_set(source, xi, split="test", **benchmark_render_options(run))
-        n = len(data["xi"]) if num_images is None else min(num_images, len(data["xi"]))
-        pred = predictor.predict(np.asarray(data["image"][:n]), np.asarray(data["xi"][:n]))
-        raw, aligned, ratio = scale_aligned_metrics(pred, np.asarray(data["depth"][:n]), np.asarray(data["mask"][:n]))
+        n = len(data["xi"])
+        pred = predictor.predict(np.asarray(data["image"]), np.asarray(data["xi"]))
+        raw, aligned, ratio = scale_aligned_metrics(pred, np.asarray(data["depth"]), np.asarray(data["mask"]))
         row = {"xi": xi, "images": n, "delta1": raw["delta1"], "abs_rel": raw["abs_rel"],
                "delta1_median_scaled": aligned["delta1"], "abs_rel_median_scaled": aligned["abs_rel"],
                "log_scale_ratio_mean": float(np.mean(np.log(ratio))),

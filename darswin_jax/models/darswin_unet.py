@@ -199,17 +199,17 @@ def sample_rays(config: ModelConfig) -> np.ndarray:
 def pixel_rays(config: ModelConfig, table: jax.Array) -> jax.Array:
     """(B, P, 3) each pixel's viewing ray as the head sees it with `head_ray`: the mean of the rays of the samples
     its unprojection table (B, P, k) averages (not renormalised)."""
-    rays = jnp.asarray(sample_rays(config))
-    return jnp.take(rays, jnp.clip(table, 0, rays.shape[0] - 1), axis=0).mean(axis=-2)
+    return unproject(jnp.asarray(sample_rays(config)), table)
 
 
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
-    """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
+    """k-NN unprojection: features (B, N, C), or (N, C) shared by every image, table (B, P, k) int32 flat sample
+    indices → (B, P, C), uniform mean.
 
     Out-of-range indices are clipped (the model validates the table shape, not its values, under jit).
     """
-    table = jnp.clip(table, 0, features.shape[1] - 1)
-    return jax.vmap(knn.unproject)(features, table)
+    table = jnp.clip(table, 0, features.shape[-2] - 1)
+    return jax.vmap(knn.unproject, in_axes=(0 if features.ndim == 3 else None, 0))(features, table)
 
 
 _CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: ~6 MB per array at C = 96
