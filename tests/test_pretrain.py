@@ -172,3 +172,31 @@ def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_
     cv2.imwrite(str(photo), np.zeros((32, 32, 3), np.uint8))
     code, err = run_cli(predict_main, [str(photo), "--xi", "0.6", "--workdir", str(run)])
     assert code == 2 and "pre-training (classification) run" in err
+
+
+def test_train_default_runs_the_cached_pre_training_first(tmp_path, monkeypatch, capsys):
+    """The real chain: `train.py --xi-band medium` pre-trains (into the cache), then trains depth from it; a second
+    run reuses the cached pre-training as it is."""
+    from darswin_jax.rundir import load_run_config
+    from darswin_jax.train.pretraining import PRETRAIN
+
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    for key, value in {"panoramas": 8, "val_images": 2, "batch_size": 4}.items():  # a minute's worth
+        monkeypatch.setitem(PRETRAIN, key, value)
+    base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
+            "--val-images", "0", "--no-progress", "--pretrain-steps", "2", *SMALL]  # fmt: skip
+    assert train_main([*base, "--workdir", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    (pre_dir,) = [p for p in (tmp_path / "cache" / "pretrain").iterdir() if p.is_dir()]
+    classifier_run = load_run_config(pre_dir)
+    assert classifier_run.model == "darswin-classifier" and classifier_run.steps == 2
+    assert classifier_run.loader_options["render_size"] == 64 and classifier_run.overrides["depths"] == [2, 2]
+    assert sorted(p.name for p in (pre_dir / "checkpoints").iterdir()) == ["2"]
+    assert load_run_config(tmp_path / "a").init_from == str(pre_dir)
+    assert f"initialised from pre-training run {pre_dir} (step 2)" in out
+    stamp = (pre_dir / "checkpoints" / "2").stat().st_mtime_ns
+    assert train_main([*base, "--workdir", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "(cached)" in out and "pre-training the encoder first" not in out
+    assert (pre_dir / "checkpoints" / "2").stat().st_mtime_ns == stamp
+    assert load_run_config(tmp_path / "b").init_from == str(pre_dir)

@@ -103,6 +103,7 @@ def _captured_run(argv, monkeypatch, tmp_path):
         return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
 
     monkeypatch.setattr(loop, "train", record)
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))  # where --init-from auto would pre-train
     assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
     return seen["run"]
 
@@ -177,7 +178,8 @@ def test_train_exit_status_says_whether_the_run_finished(summary, status, monkey
 
     assert train_exit_status(summary) == status
     monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: summary)
-    assert train_main(["--xi-band", "medium", "--workdir", str(tmp_path / "new"), "--no-progress"]) == status
+    new = ["--xi-band", "medium", "--workdir", str(tmp_path / "new"), "--no-progress", "--init-from", "none"]
+    assert train_main(new) == status
     old = tmp_path / "old"
     (old / "checkpoints" / "5").mkdir(parents=True)
     (old / "run.json").write_text(json.dumps(RunConfig(xi_range=(0.5, 0.7)).to_json()))

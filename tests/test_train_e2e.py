@@ -23,7 +23,7 @@ STEPS = 8
 COMMON = [
     "--xi-band", "medium", "--steps", str(STEPS), "--batch-size", "4", "--panoramas", "12",
     "--render-size", "64", "--log-every", "1", "--checkpoint-every", "3", "--keep", "2",
-    "--val-every", "4", "--val-images", "4", "--no-progress",
+    "--val-every", "4", "--val-images", "4", "--no-progress", "--init-from", "none",
     # Two stages instead of four: the same code paths, a third less XLA compile time.
     "--set", "depths=2,2", "--set", "num_heads=1,1",
 ]  # fmt: skip

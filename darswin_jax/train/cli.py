@@ -13,6 +13,7 @@ from typing import Any
 from darswin_jax import lens
 from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
+from darswin_jax.train.pretraining import PRETRAIN
 
 __all__ = [
     "evaluate_main",
@@ -32,12 +33,14 @@ AUGMENTS = ("published", "flip", "none")
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise.
 QUICK: dict[str, Any] = {
     "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell"}, "optimizer": "adamw", "lr": 1e-3,
-    "warmup_steps": 50, "steps": 3500, "batch_size": 16, "augment": "flip",
+    "warmup_steps": 50, "steps": 1500, "batch_size": 16, "augment": "flip", "init_from": "auto",
 }  # fmt: skip
+# --quick: a pipeline check in a few minutes (no pre-training).
+QUICK_CHECK: dict[str, Any] = {"steps": 400, "init_from": "none"}
 # The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
 PUBLISHED: dict[str, Any] = {
     "config": "paper", "overrides": {}, "optimizer": "sgd", "lr": 0.01, "warmup_steps": 0, "steps": 300,
-    "batch_size": 8, "augment": "published",
+    "batch_size": 8, "augment": "published", "init_from": "none",
 }  # fmt: skip
 
 
@@ -91,14 +94,17 @@ def non_negative_arg(text: str) -> int:
 
 def quick_defaults(config: str | None = None, model: str = "darswin-unet") -> dict[str, Any]:
     """The recipe for a model size: the published one for "paper", else the quick CPU recipe with that config
-    (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment.
+    (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment,
+    init_from ("auto": the cached built-in pre-training, or "none").
 
-    The quick recipe's model overrides are DarSwin-Unet fields (its head and unprojection): another `model` (a
-    baseline, docs/model.md#baselines) gets the same optimiser, schedule and augmentation with its config as is."""
+    The quick recipe's model overrides and pre-training are DarSwin-Unet's (its head and unprojection, its
+    encoder): another `model` (a baseline, docs/model.md#baselines) gets the same optimiser, schedule and
+    augmentation with its config as is, from scratch."""
     if config == "paper":
         return {**PUBLISHED, "overrides": dict(PUBLISHED["overrides"])}
-    overrides = dict(QUICK["overrides"]) if model == "darswin-unet" else {}
-    return {**QUICK, "config": config or QUICK["config"], "overrides": overrides}
+    if model != "darswin-unet":
+        return {**QUICK, "config": config or QUICK["config"], "overrides": {}, "init_from": "none"}
+    return {**QUICK, "config": config or QUICK["config"], "overrides": dict(QUICK["overrides"])}
 
 
 def _given(**fields: Any) -> dict[str, Any]:
@@ -126,9 +132,10 @@ def train_parser() -> argparse.ArgumentParser:
         prog="train.py",
         description="Train DarSwin-Unet (or a baseline: --model) for depth on fisheye images of one ξ band. With only "
         "--xi-band it trains "
-        f"the tiny config on built-in procedural scenes in about half an hour on a 2-core CPU ({QUICK['steps']} "
-        f"{QUICK['optimizer']} steps of batch {QUICK['batch_size']}, {QUICK['augment']} augmentation, a per-pixel "
-        "head; --steps 400 for a quick check), "
+        f"the tiny config on built-in procedural scenes in under half an hour on a 2-core CPU: first a "
+        f"{PRETRAIN['steps']}-step pre-training of its encoder (cached for later runs), then {QUICK['steps']} "
+        f"{QUICK['optimizer']} depth steps of batch {QUICK['batch_size']}, {QUICK['augment']} augmentation, a "
+        "per-pixel head (--quick for a pipeline check in a few minutes), "
         "writing runs/<model>-<band>-<time> "
         "(runs/latest points at it); --config paper is the published model and recipe (with the published "
         "augmentation).",
@@ -239,9 +246,25 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--init-from",
         default=None,
-        metavar="RUN",
+        metavar="auto|none|RUN",
         help="start from the encoder of a pre-training run (pretrain.py), also mirrored into the decoder's Swin "
-        "stages as the published model was initialised; its encoder config must equal this run's",
+        "stages as the published model was initialised; its encoder config must equal this run's. auto (the "
+        "default for darswin-unet's tiny and small configs on the built-in scenes and a ξ band or range): the "
+        "built-in pre-training of this encoder, band and seed, run first and kept under $DARSWIN_CACHE/pretrain "
+        "for later runs (--pretrain-steps, 6 min for the tiny config on a 2-core CPU); none: from scratch (the "
+        "default for --config paper and the baselines)",
+    )
+    p.add_argument(
+        "--pretrain-steps",
+        type=positive_arg(),
+        default=None,
+        help=f"length of the --init-from auto pre-training (default {PRETRAIN['steps']})",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a pipeline check in a few minutes: {QUICK_CHECK['steps']} steps and no pre-training (unless "
+        "--steps or --init-from say otherwise)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
@@ -275,10 +298,13 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 def _train(args: argparse.Namespace) -> int:
     import jax
 
+    from darswin_jax.checkpoint import latest_checkpoint_step
     from darswin_jax.train.loop import train
+    from darswin_jax.train.pretraining import cached_pretraining
     from darswin_jax.train.run import (
         MODELS,
         RunConfig,
+        checkpoint_dir,
         default_workdir,
         load_run_config,
         point_latest,
@@ -320,14 +346,19 @@ def _train(args: argparse.Namespace) -> int:
             raise ValueError(f"--spacing {args.spacing} contradicts --set spacing={overrides['spacing']}")
         overrides["spacing"] = args.spacing
     model_config(args.model, defaults["config"], overrides)  # validates the overrides before any work
+    if args.quick:
+        defaults = {**defaults, **QUICK_CHECK}
+    init_arg = args.init_from if args.init_from is not None else defaults["init_from"]
     init_from = None
-    if args.init_from is not None:
+    if init_arg not in ("auto", "none"):
         from darswin_jax.models.io import model_task
 
-        init_dir = resolve_workdir(args.init_from)
+        init_dir = resolve_workdir(init_arg)
         if model_task(load_run_config(init_dir).model) != "classify":
-            raise ValueError(f"--init-from {args.init_from}: not a pre-training run (pretrain.py)")
+            raise ValueError(f"--init-from {init_arg}: not a pre-training run (pretrain.py)")
         init_from = str(init_dir)
+    elif args.pretrain_steps is not None and init_arg != "auto":
+        raise ValueError(f"--pretrain-steps sets the length of --init-from auto, not of --init-from {init_arg}")
     steps = args.steps if args.steps is not None else defaults["steps"]
     # The default warm-up is at most a tenth of the run (short test runs get none).
     warmup = args.warmup_steps
@@ -373,10 +404,43 @@ def _train(args: argparse.Namespace) -> int:
         workdir = default_workdir(args.model, args.xi_band, xi_range, run.lens_family)
     else:
         workdir = pathlib.Path(args.workdir)
+    if init_arg == "auto":
+        if latest_checkpoint_step(checkpoint_dir(workdir)) is not None:  # as train() would, before the pre-training
+            raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
+        pre = _auto_pretraining(run, args)
+        if pre is not None:
+            pre_dir, pre_summary = cached_pretraining(pre, progress=not args.no_progress)
+            if pre_summary is not None and train_exit_status(pre_summary):  # stopped by a signal: so is this run
+                print(f"train.py: the pre-training stopped; run the same command again to resume it ({pre_dir})")
+                return train_exit_status(pre_summary)
+            run.init_from = str(pre_dir)
     summary = train(run, workdir, progress=not args.no_progress)
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
     return train_exit_status(summary)
+
+
+def _auto_pretraining(run, args: argparse.Namespace):
+    """The built-in pre-training `--init-from auto` runs first for `run`, or None (saying why not)."""
+    from darswin_jax.train.pretraining import PRETRAIN, auto_pretraining_applies, builtin_pretraining
+
+    why_not = auto_pretraining_applies(run)
+    if why_not is None and args.distributed:
+        why_not = "--distributed (pre-train with pretrain.py and pass --init-from RUN)"
+    if why_not is not None:
+        if args.pretrain_steps is not None:
+            raise ValueError(f"--pretrain-steps: there is no --init-from auto pre-training here: {why_not}")
+        print(f"no encoder pre-training: {why_not}", flush=True)
+        return None
+    return builtin_pretraining(
+        xi_range=run.xi_range,
+        band=run.band,
+        config=run.config,
+        overrides=run.overrides,
+        steps=args.pretrain_steps if args.pretrain_steps is not None else PRETRAIN["steps"],
+        seed=run.seed,
+        render_size=run.loader_options["render_size"],
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------------

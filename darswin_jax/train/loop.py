@@ -402,7 +402,8 @@ def train(
     last_loss: float | None = None
     val: dict[str, float] = {}
     interrupted = False
-    bar = Progress(run.steps, desc="train", unit="step", initial=start, disable=not progress)
+    desc = "pretrain" if trainer.spec.task == "classify" else "train"
+    bar = Progress(run.steps, desc=desc, unit="step", initial=start, disable=not progress)
     t_log, n_log, t0 = time.perf_counter(), 0, time.perf_counter()
     lr = float(schedule(start))
     batches: Iterator[dict[str, np.ndarray]] = iter(loader)

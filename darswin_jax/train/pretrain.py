@@ -12,18 +12,12 @@ import math
 import pathlib
 import sys
 from collections.abc import Sequence
-from typing import Any
 
 import jax
 
-__all__ = ["PRETRAIN", "pretrain_main", "pretrain_parser"]
+from darswin_jax.train.pretraining import PRETRAIN
 
-# The pre-training recipe (tiny config, the quick depth recipe's optimiser; the encoder alone runs about twice as
-# many images per second as the whole depth model).
-PRETRAIN: dict[str, Any] = {
-    "config": "tiny", "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 1500, "batch_size": 32,
-    "augment": "flip", "classes": 8, "panoramas": 600,
-}  # fmt: skip
+__all__ = ["PRETRAIN", "pretrain_main", "pretrain_parser"]
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -74,7 +68,10 @@ def pretrain_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", type=positive_arg(), default=3)
     p.add_argument("--log-every", type=positive_arg(), default=10)
     p.add_argument("--val-every", type=positive_arg(), default=100)
-    p.add_argument("--val-images", type=int, default=64, help="held-out images for top-1 (default 64; 0: none)")
+    p.add_argument(
+        "--val-images", type=int, default=d["val_images"],
+        help=f"held-out images for top-1 (default {d['val_images']}; 0: none)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     return p
 

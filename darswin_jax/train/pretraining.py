@@ -1,0 +1,149 @@
+"""The encoder pre-training a depth run starts from: its recipe, and the cache that `train.py` fills on its own.
+
+`pretrain.py` runs a pre-training where you ask (docs/training.md#pre-training). `train.py`'s default for the
+CPU configs (`--init-from auto`) runs the built-in one itself before the depth training, once: the finished run
+is kept under $DARSWIN_CACHE/pretrain/ (see `data.common.cache_dir`), named by everything that defines it, and
+reused by every later depth run of the same encoder, band and seed; an interrupted one resumes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import pathlib
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+from darswin_jax.rundir import RunConfig, checkpoint_dir
+
+__all__ = ["PRETRAIN", "auto_pretraining_applies", "builtin_pretraining", "cached_pretraining", "encoder_overrides"]
+
+# The pre-training recipe: the tiny config, the quick depth recipe's optimiser (the encoder alone runs about twice
+# as many images per second as the whole depth model). 800 steps: the row d17 of docs/training.md, where a
+# 1500-step pre-training had overfitted its 510 training scenes (validation loss rising after step 800).
+PRETRAIN: dict[str, Any] = {
+    "config": "tiny", "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 800, "batch_size": 32,
+    "augment": "flip", "classes": 8, "panoramas": 600, "val_images": 64,
+}  # fmt: skip
+
+
+def encoder_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """The model-config fields of a depth run that its encoder depends on (a pre-training must share them)."""
+    from darswin_jax.models.io import ENCODER_IRRELEVANT
+
+    return {k: v for k, v in overrides.items() if k not in ENCODER_IRRELEVANT}
+
+
+def builtin_pretraining(
+    *,
+    xi_range: tuple[float, float],
+    band: str | None,
+    config: str,
+    overrides: dict[str, Any],
+    steps: int,
+    seed: int,
+    render_size: int = 512,
+) -> RunConfig:
+    """The RunConfig of `pretrain.py --xi-band/--xi-range ... --steps STEPS --seed SEED` on the built-in scenes
+    with its other defaults, for a depth run's `config` and `overrides` (their encoder fields)."""
+    d = PRETRAIN
+    return RunConfig(
+        xi_range=(float(xi_range[0]), float(xi_range[1])),
+        band=band,
+        model="darswin-classifier",
+        config=config,
+        overrides={**encoder_overrides(overrides), "num_classes": d["classes"]},
+        steps=steps,
+        batch_size=d["batch_size"],
+        seed=seed,
+        base_lr=d["lr"],
+        optimizer=d["optimizer"],
+        warmup_steps=min(d["warmup_steps"], steps // 10),
+        val_images=d["val_images"],
+        data_options={"count": d["panoramas"], "num_classes": d["classes"]},
+        loader_options={"augment": d["augment"], "render_size": render_size},
+    )
+
+
+def auto_pretraining_applies(run: RunConfig) -> str | None:
+    """None when `--init-from auto` pre-trains for this depth run, else why not (one line, for the log).
+
+    It applies where it was measured to help: darswin-unet's CPU configs on the built-in data and a ξ range; the
+    published model keeps its published recipe, and a baseline has no DarSwin encoder to start."""
+    if run.model != "darswin-unet":
+        return f"{run.model} has no pre-trained encoder"
+    if run.config == "paper":
+        return "--config paper keeps the published recipe (its encoder: --init-from RUN)"
+    if run.xi_range is None:
+        return "a lens-family run (pre-train on a ξ band with pretrain.py and pass --init-from RUN)"
+    if run.data is not None:
+        return "--data: the built-in pre-training is measured on the built-in scenes only (pretrain.py --data)"
+    return None
+
+
+def _cache_root() -> pathlib.Path:
+    from darswin_jax.data.common import cache_dir
+
+    return cache_dir() / "pretrain"
+
+
+def cache_path(pre: RunConfig) -> pathlib.Path:
+    """$DARSWIN_CACHE/pretrain/<config>-<band>-<steps>steps-seed<seed>-<hash of the whole RunConfig>."""
+    text = json.dumps(pre.to_json(), sort_keys=True)
+    digest = hashlib.sha256(text.encode()).hexdigest()[:12]
+    tag = pre.band or f"xi{pre.xi_range[0]:g}-{pre.xi_range[1]:g}"
+    return _cache_root() / f"{pre.config}-{tag}-{pre.steps}steps-seed{pre.seed}-{digest}"
+
+
+@contextlib.contextmanager
+def _exclusive(lock: pathlib.Path) -> Iterator[None]:
+    """Hold an exclusive lock on `lock` (POSIX flock): two depth runs started at once pre-train only once."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock (two simultaneous first runs would then both pre-train)
+        yield
+        return
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another process's pre-training ({lock.with_suffix('')})", file=sys.stderr, flush=True)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _finished(workdir: pathlib.Path, steps: int) -> bool | None:
+    """True: a finished run; False: an interrupted one (checkpoints short of `steps`); None: nothing to resume."""
+    from darswin_jax.checkpoint import latest_checkpoint_step
+
+    have = latest_checkpoint_step(checkpoint_dir(workdir)) if (workdir / "run.json").is_file() else None
+    return None if have is None else have >= steps
+
+
+def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathlib.Path, dict[str, Any] | None]:
+    """The finished pre-training run `pre` in the cache: reused when it is there, resumed when interrupted, else
+    trained now. → (its folder, the training summary or None when it was reused as it was).
+
+    The summary says whether the pre-training was interrupted (a signal): the caller then stops too."""
+    from darswin_jax.train.loop import train
+
+    workdir = cache_path(pre)
+    with _exclusive(workdir.with_name(workdir.name + ".lock")):
+        state = _finished(workdir, pre.steps)
+        if state:
+            print(f"pre-trained encoder: {workdir} (cached)", flush=True)
+            return workdir, None
+        print(
+            f"pre-training the encoder first ({pre.steps} steps of {pre.model} on built-in scenes, ξ "
+            f"[{pre.xi_range[0]:g}, {pre.xi_range[1]:g}]; kept for later runs in {workdir}; --init-from none skips "
+            "it)",
+            flush=True,
+        )
+        summary = train(pre, workdir, resume=state is False, progress=progress)
+    return workdir, summary
