@@ -25,11 +25,13 @@ from typing import Any
 
 from darswin_jax.experiments import write_csv
 
+# Every row starts from scratch (--init-from none) unless its flags say otherwise (d10, d17).
 BASE = ["--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "50", "--batch-size", "16", "--steps", "500",
-        "--val-every", "100"]  # fmt: skip
-# The second study ("d" rows): the default recipe (train.py's own defaults: the lens-invariant decoder, flip
-# augmentation) cut to 1500 steps, where runs are well past the image-blind floor and still 11 minutes each.
-BASE_DEFAULT = ["--steps", "1500", "--val-every", "250"]
+        "--val-every", "100", "--init-from", "none"]  # fmt: skip
+# The second study ("d" rows): the quick recipe of train.py (the lens-invariant decoder, flip augmentation) at
+# 1500 steps from scratch, where runs are well past the image-blind floor and still 11 minutes each. (The
+# default is now this recipe after an 800-step encoder pre-training: row d17.)
+BASE_DEFAULT = ["--steps", "1500", "--val-every", "250", "--init-from", "none"]
 EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 
 # name → (what it changes, flags after BASE; later flags override earlier ones)

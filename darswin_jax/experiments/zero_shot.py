@@ -14,8 +14,9 @@ in-band δ1 (mean over the test ξ inside the band), the worst δ1 over ξ in [0
 same for AbsRel), floor.csv (the image-blind floors per ξ), delta1.png and abs_rel.png (one panel per band, one
 curve per model, the band shaded, the per-pixel mean-map floor dashed).
 
-Presets: "cpu" is train.py's own default recipe (tiny configs, the same steps, batch and optimiser, hence the
-same number of training images, for every model); "paper" is --config paper with the published recipe.
+Presets: "cpu" is train.py's quick recipe from scratch (tiny configs, the same steps, batch and optimiser, hence
+the same number of training images, for every model; --init-from none, because only DarSwin-Unet has a
+pre-training here, while the paper pre-trains every encoder); "paper" is --config paper with the published recipe.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def preset_args(preset: str) -> list[str]:
         q = QUICK
         return ["--config", "tiny", "--steps", str(q["steps"]), "--batch-size", str(q["batch_size"]),
                 "--optimizer", q["optimizer"], "--lr", str(q["lr"]), "--warmup-steps", str(q["warmup_steps"]),
-                "--augment", q["augment"]]  # fmt: skip
+                "--augment", q["augment"], "--init-from", "none"]  # fmt: skip
     if preset == "paper":
         return ["--config", "paper"]
     raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
