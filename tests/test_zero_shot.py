@@ -31,6 +31,37 @@ def test_plot_regenerates_the_figures_from_the_csvs(tmp_path):
     assert (tmp_path / "delta1.png").stat().st_size > 1000 and (tmp_path / "abs_rel.png").stat().st_size > 1000
 
 
+def test_collect_only_tabulates_the_evaluated_pairs_and_trains_nothing(tmp_path, monkeypatch, capsys):
+    import darswin_jax.train.cli as cli
+
+    def refuse(*_a, **_k):
+        raise AssertionError("--collect-only must not train or evaluate")
+
+    monkeypatch.setattr(cli, "train_main", refuse)
+    monkeypatch.setattr(cli, "evaluate_main", refuse)
+    root, out = tmp_path / "runs", tmp_path / "out"
+    argv = ["--collect-only", "--models", "darswin-unet", "--bands", "medium", "high", "--xi", "0.5", "0.6",
+            "--root", str(root), "--out", str(out)]  # fmt: skip
+    assert zero_shot.main(argv) == 2  # nothing evaluated yet: an error, not an empty table
+    assert "no evaluated (model, band) pair" in capsys.readouterr().err
+    ev = root / "darswin-unet-medium" / "eval"  # one pair evaluated, the other (high) still training
+    ev.mkdir(parents=True)
+    write_csv(
+        ev / "metrics.csv", [{"xi": x, "delta1": d, "abs_rel": 1 - d} for x, d in ((0.5, 0.7), (0.6, 0.66), (0.9, 0.5))]
+    )
+    write_csv(ev / "floor.csv", [{"xi": x, "per_pixel_mean_delta1": 0.44, "per_pixel_mean_abs_rel": 0.45}
+                                 for x in (0.5, 0.6)])  # fmt: skip
+    (root / "darswin-unet-high").mkdir()
+    assert zero_shot.main(argv) == 0
+    rows = list(csv.DictReader((out / "zero_shot.csv").open()))
+    assert [(r["model"], r["band"], float(r["xi"])) for r in rows] == [
+        ("darswin-unet", "medium", 0.5),
+        ("darswin-unet", "medium", 0.6),
+    ]
+    (s,) = list(csv.DictReader((out / "summary.csv").open()))
+    assert float(s["in_band_delta1"]) == pytest.approx(0.68) and (out / "delta1.png").is_file()
+
+
 def test_preset_cpu_is_the_default_recipe_for_every_model():
     from darswin_jax.train.cli import QUICK
 

@@ -5,6 +5,7 @@ tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
         --bands low medium high                                  # built-in data, CPU-sized configs
     python -m darswin_jax.experiments.zero_shot --preset paper --data /data/panoramas   # published sizes
     python -m darswin_jax.experiments.zero_shot --plot-only      # redraw from the CSVs in --out (seconds)
+    python -m darswin_jax.experiments.zero_shot --collect-only   # tabulate the pairs evaluated so far, train nothing
 
 Run folders are <root>/<model>-<band> (default root runs/zero_shot). A pair whose training finished is not trained
 again, an interrupted one resumes from its checkpoint (`train.py --resume`), and an evaluation that already holds
@@ -247,6 +248,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--train-args", default="", help="extra train.py flags for every run, one string (quoted)")
     p.add_argument("--eval-args", default="", help="extra evaluate.py flags for every run, one string (quoted)")
     p.add_argument("--plot-only", action="store_true", help="only redraw the figures from the CSVs in --out")
+    p.add_argument(
+        "--collect-only",
+        action="store_true",
+        help="tabulate and plot the pairs of --root already evaluated (while others still train); train nothing",
+    )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -262,11 +268,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             train_args = preset_args(args.preset) + (["--data", args.data] if args.data else [])
             train_args += shlex.split(args.train_args)
             root = pathlib.Path(args.root)
-            for band in args.bands:
+            for band in [] if args.collect_only else args.bands:
                 for model in args.models:
                     run_pair(model, band, root, train_args, args.xi, shlex.split(args.eval_args),
                              progress=not args.no_progress)  # fmt: skip
             rows, floor = collect(root, args.models, args.bands, args.xi)
+            if not rows:
+                raise FileNotFoundError(f"no evaluated (model, band) pair of {args.models} x {args.bands} in {root}")
             for r in write_tables(out, rows, floor):
                 print(
                     f"{r['model']:18s} {r['band']:8s} in-band δ1 {r['in_band_delta1']}  worst δ1 {r['worst_delta1']} "
