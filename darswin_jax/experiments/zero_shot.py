@@ -223,7 +223,9 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
             ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel(label)
-        axes[0][-1].legend(fontsize=7, loc="best")
+        # One legend for every panel: a model may be missing from the last band (a partial experiment).
+        entries = {lab: h for ax in axes[0] for h, lab in zip(*ax.get_legend_handles_labels(), strict=True)}
+        axes[0][-1].legend(entries.values(), entries.keys(), fontsize=7, loc="best")
         fig.tight_layout()
         path = out / f"{metric}.png"
         fig.savefig(path)
