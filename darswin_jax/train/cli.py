@@ -251,8 +251,8 @@ def train_parser() -> argparse.ArgumentParser:
         "stages as the published model was initialised; its encoder config must equal this run's. auto (the "
         "default for darswin-unet's tiny and small configs on the built-in scenes and a ξ band or range): the "
         "built-in pre-training of this encoder, band and seed, run first and kept under $DARSWIN_CACHE/pretrain "
-        "for later runs (--pretrain-steps, 6 min for the tiny config on a 2-core CPU); none: from scratch (the "
-        "default for --config paper and the baselines)",
+        "for later runs (--pretrain-steps; about 8 min with its scenes for the tiny config on a 2-core CPU); none: "
+        "from scratch (the default for --config paper and the baselines)",
     )
     p.add_argument(
         "--pretrain-steps",
