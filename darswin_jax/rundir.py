@@ -25,6 +25,7 @@ __all__ = [
     "checkpoint_dir",
     "load_run_config",
     "resolve_workdir",
+    "train_state",
 ]
 
 RUNS_DIR = pathlib.Path("runs")
@@ -91,3 +92,15 @@ def resolve_workdir(workdir: str | os.PathLike | None) -> pathlib.Path:
 def load_run_config(workdir: pathlib.Path) -> RunConfig:
     with open(workdir / "run.json") as f:
         return RunConfig.from_json(json.load(f))
+
+
+def train_state(workdir: pathlib.Path) -> str:
+    """ "new" (nothing usable), "partial" (checkpoints short of the run's steps) or "done"."""
+    from darswin_jax.checkpoint import latest_checkpoint_step  # orbax: only when asked
+
+    if not (workdir / "run.json").is_file():
+        return "new"
+    step = latest_checkpoint_step(checkpoint_dir(workdir))
+    if step is None:
+        return "new"
+    return "done" if step >= load_run_config(workdir).steps else "partial"

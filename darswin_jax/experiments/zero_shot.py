@@ -52,19 +52,6 @@ def preset_args(preset: str) -> list[str]:
     raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
 
 
-def _train_state(workdir: pathlib.Path) -> str:
-    """ "new" (nothing usable), "partial" (checkpoints short of the run's steps) or "done"."""
-    from darswin_jax.checkpoint import latest_checkpoint_step
-    from darswin_jax.rundir import checkpoint_dir, load_run_config
-
-    if not (workdir / "run.json").is_file():
-        return "new"
-    step = latest_checkpoint_step(checkpoint_dir(workdir))
-    if step is None:
-        return "new"
-    return "done" if step >= load_run_config(workdir).steps else "partial"
-
-
 def _evaluated(metrics: pathlib.Path, xis: Sequence[float]) -> bool:
     if not metrics.is_file():
         return False
@@ -83,6 +70,7 @@ def run_pair(
     progress: bool = True,
 ) -> pathlib.Path:
     """Train (or resume, or reuse) and evaluate one (model, band) pair; → its run folder."""
+    from darswin_jax.rundir import train_state
     from darswin_jax.train.cli import evaluate_main, train_main
 
     workdir = root / f"{model}-{band}"
@@ -94,7 +82,7 @@ def run_pair(
             "use another --root for this setting"
         )
     bar = [] if progress else ["--no-progress"]
-    state = _train_state(workdir)
+    state = train_state(workdir)
     if state != "done":
         print(f"[zero_shot] {model} / {band}: {'resuming' if state == 'partial' else 'training'} in {workdir}",
               flush=True)  # fmt: skip

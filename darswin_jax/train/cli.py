@@ -298,13 +298,11 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 def _train(args: argparse.Namespace) -> int:
     import jax
 
-    from darswin_jax.checkpoint import latest_checkpoint_step
-    from darswin_jax.train.loop import train
+    from darswin_jax.train.loop import check_workdir, train
     from darswin_jax.train.pretraining import cached_pretraining
     from darswin_jax.train.run import (
         MODELS,
         RunConfig,
-        checkpoint_dir,
         default_workdir,
         load_run_config,
         point_latest,
@@ -405,8 +403,7 @@ def _train(args: argparse.Namespace) -> int:
     else:
         workdir = pathlib.Path(args.workdir)
     if init_arg == "auto":
-        if latest_checkpoint_step(checkpoint_dir(workdir)) is not None:  # as train() would, before the pre-training
-            raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
+        check_workdir(workdir, resume=False)  # as train() will, but before the pre-training
         pre = _auto_pretraining(run, args)
         if pre is not None:
             pre_dir, pre_summary = cached_pretraining(pre, progress=not args.no_progress)
@@ -422,7 +419,7 @@ def _train(args: argparse.Namespace) -> int:
 
 def _auto_pretraining(run, args: argparse.Namespace):
     """The built-in pre-training `--init-from auto` runs first for `run`, or None (saying why not)."""
-    from darswin_jax.train.pretraining import PRETRAIN, auto_pretraining_applies, builtin_pretraining
+    from darswin_jax.train.pretraining import auto_pretraining_applies, builtin_pretraining
 
     why_not = auto_pretraining_applies(run)
     if why_not is None and args.distributed:

@@ -37,7 +37,7 @@ from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_m
 from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
 
-__all__ = ["Trainer", "train"]
+__all__ = ["Trainer", "check_workdir", "train"]
 
 CLASS_BATCH_KEYS = ("image", "xi", "label")
 
@@ -314,6 +314,15 @@ def _close(loader: Any) -> None:
         close()
 
 
+def check_workdir(workdir: pathlib.Path, *, resume: bool) -> None:
+    """`workdir` can take this run: with `resume` it holds a checkpoint, without it none (nothing is overwritten)."""
+    have = latest_checkpoint_step(checkpoint_dir(workdir))
+    if resume and have is None:
+        raise FileNotFoundError(f"--resume: no checkpoint in {checkpoint_dir(workdir)}")
+    if not resume and have is not None:
+        raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
+
+
 def train(
     run: RunConfig,
     workdir: str | pathlib.Path,
@@ -331,11 +340,7 @@ def train(
     None), last_loss, val (the last validation metrics).
     """
     workdir = pathlib.Path(workdir)
-    have = latest_checkpoint_step(checkpoint_dir(workdir))
-    if resume and have is None:
-        raise FileNotFoundError(f"--resume: no checkpoint in {checkpoint_dir(workdir)}")
-    if not resume and have is not None:
-        raise ValueError(f"{workdir} already holds checkpoints: pass --resume to continue it, or a new --workdir")
+    check_workdir(workdir, resume=resume)
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = data_mesh(devices)
     n_dev = mesh.devices.size

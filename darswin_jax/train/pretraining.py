@@ -16,7 +16,7 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-from darswin_jax.rundir import RunConfig, checkpoint_dir
+from darswin_jax.rundir import RunConfig, train_state
 
 __all__ = ["PRETRAIN", "auto_pretraining_applies", "builtin_pretraining", "cached_pretraining", "encoder_overrides"]
 
@@ -118,14 +118,6 @@ def _exclusive(lock: pathlib.Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def _finished(workdir: pathlib.Path, steps: int) -> bool | None:
-    """True: a finished run; False: an interrupted one (checkpoints short of `steps`); None: nothing to resume."""
-    from darswin_jax.checkpoint import latest_checkpoint_step
-
-    have = latest_checkpoint_step(checkpoint_dir(workdir)) if (workdir / "run.json").is_file() else None
-    return None if have is None else have >= steps
-
-
 def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathlib.Path, dict[str, Any] | None]:
     """The finished pre-training run `pre` in the cache: reused when it is there, resumed when interrupted, else
     trained now. → (its folder, the training summary or None when it was reused as it was).
@@ -135,8 +127,8 @@ def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathli
 
     workdir = cache_path(pre)
     with _exclusive(workdir.with_name(workdir.name + ".lock")):
-        state = _finished(workdir, pre.steps)
-        if state:
+        state = train_state(workdir)  # the folder's name hashes the whole config, its steps included
+        if state == "done":
             print(f"pre-trained encoder: {workdir} (cached)", flush=True)
             return workdir, None
         print(
@@ -145,5 +137,5 @@ def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathli
             "it)",
             flush=True,
         )
-        summary = train(pre, workdir, resume=state is False, progress=progress)
+        summary = train(pre, workdir, resume=state == "partial", progress=progress)
     return workdir, summary
