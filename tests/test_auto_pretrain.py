@@ -20,7 +20,7 @@ def recorder(monkeypatch, tmp_path):
 
     def train(run, workdir, *, resume=False, **kw):
         calls.append((run, workdir, resume))
-        if run.model == "darswin-classifier":
+        if run.model.endswith("-classifier"):
             if state["interrupt"]:
                 return {"step": 7, "steps": run.steps, "interrupted": True, "signal": state["interrupt"]}
             (workdir / "checkpoints" / str(run.steps)).mkdir(parents=True)
@@ -107,8 +107,8 @@ def test_an_interrupted_pre_training_stops_the_run_and_resumes_next_time(recorde
         (["--quick"], None),
         (["--config", "paper"], None),  # the published recipe: from scratch, as its own default
         (["--config", "paper", "--init-from", "auto"], "--config paper keeps the published recipe"),
-        (["--model", "cnn-unet"], None),
-        (["--model", "cnn-unet", "--init-from", "auto"], "cnn-unet has no pre-trained encoder"),
+        (["--model", "cnn-unet"], None),  # a baseline's default: from scratch (auto is there on request)
+        (["--model", "cnn-unet", "--config", "paper", "--init-from", "auto"], "--config paper keeps the published"),
         (["--data", "DATA"], "--data: the built-in pre-training is measured on the built-in scenes only"),
     ],
 )
@@ -137,12 +137,39 @@ def test_auto_pre_training_errors_come_before_any_work(recorder, tmp_path, run_c
     assert code == 2 and "--pretrain-steps sets the length of --init-from auto" in err
     code, err = run_cli(train_main, ["--xi-band", "medium", "--model", "cnn-unet", "--pretrain-steps", "10"])
     assert code == 2 and "--pretrain-steps sets the length of --init-from auto, not of --init-from none" in err
-    argv = ["--xi-band", "medium", "--model", "cnn-unet", "--init-from", "auto", "--pretrain-steps", "10"]
+    argv = ["--xi-band", "medium", "--model", "cnn-unet", "--config", "paper", "--init-from", "auto",
+            "--pretrain-steps", "10"]  # fmt: skip
     code, err = run_cli(train_main, argv)
-    assert code == 2 and "no --init-from auto pre-training here: cnn-unet has no pre-trained encoder" in err
+    assert code == 2 and "no --init-from auto pre-training here: --config paper keeps the published recipe" in err
     code, err = run_cli(train_main, ["--xi-band", "medium", "--pretrain-steps", "0"])
     assert code == 2 and "expected a positive int" in err
     (tmp_path / "old" / "checkpoints" / "5").mkdir(parents=True)
     code, err = run_cli(train_main, ["--xi-band", "medium", "--workdir", str(tmp_path / "old")])
     assert code == 2 and "already holds checkpoints: pass --resume" in err
     assert calls == []  # nothing trained, the pre-training included
+
+
+def test_a_baseline_pre_trains_its_own_encoder_when_asked(recorder, tmp_path):
+    """--init-from auto for a baseline: its classifier with the same recipe, its encoder fields only, in a cache
+    folder named by the classifier; swin-unet and swin-upernet share one encoder, the undistorting models another."""
+    calls, _ = recorder
+    dirs = {}
+    for model in ("cnn-unet", "swin-unet", "swin-upernet", "swin-undis-unet", "dat-upernet"):
+        calls.clear()
+        argv = ["--model", model, "--init-from", "auto", "--set", "uper_channels=16"] if "upernet" in model else [
+            "--model", model, "--init-from", "auto"]  # fmt: skip
+        assert _train(tmp_path, model, *argv) == 0
+        if model == "swin-upernet":  # swin-unet's pre-training, reused: a decoder field is not the encoder's
+            ((depth, _, _),) = calls
+            assert depth.init_from == str(dirs["swin-unet"])
+            continue
+        (pre, pre_dir, _), (depth, _, _) = calls
+        assert depth.init_from == str(pre_dir) and depth.model == model and depth.steps == QUICK["steps"]
+        assert (pre.steps, pre.batch_size, pre.data_options["count"]) == (800, 32, PRETRAIN["panoramas"])
+        assert pre.overrides == {"num_classes": PRETRAIN["classes"]}
+        assert pre_dir.name.startswith(f"{pre.model}-tiny-medium-800steps-seed0-")
+        dirs[model] = pre_dir
+    assert [load.parent.name for load in dirs.values()] == ["pretrain"] * 4
+    models = {m: json.loads((d / "run.json").read_text())["model"] for m, d in dirs.items()}
+    assert models == {"cnn-unet": "cnn-classifier", "swin-unet": "swin-classifier",
+                      "swin-undis-unet": "swin-undis-classifier", "dat-upernet": "dat-classifier"}  # fmt: skip

@@ -67,6 +67,10 @@ def test_preset_cpu_is_the_default_recipe_for_every_model():
 
     args = zero_shot.preset_args("cpu")
     assert args[args.index("--steps") + 1] == str(QUICK["steps"]) and "--config" in args
+    assert args[args.index("--init-from") + 1] == "none"
+    pre = zero_shot.preset_args("cpu-pretrained")  # the same recipe after every encoder's pre-training
+    assert pre[: pre.index("--init-from")] == args[: args.index("--init-from")]
+    assert pre[pre.index("--init-from") + 1] == "auto"
     with pytest.raises(ValueError, match="unknown preset"):
         zero_shot.preset_args("gpu")
 

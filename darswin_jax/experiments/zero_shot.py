@@ -3,11 +3,13 @@ tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
 
     python -m darswin_jax.experiments.zero_shot --preset cpu --models darswin-unet swin-unet cnn-unet \\
         --bands low medium high                                  # built-in data, CPU-sized configs
+    python -m darswin_jax.experiments.zero_shot --preset cpu-pretrained ...   # every encoder pre-trained first
     python -m darswin_jax.experiments.zero_shot --preset paper --data /data/panoramas   # published sizes
     python -m darswin_jax.experiments.zero_shot --plot-only      # redraw from the CSVs in --out (seconds)
     python -m darswin_jax.experiments.zero_shot --collect-only   # tabulate the pairs evaluated so far, train nothing
 
-Run folders are <root>/<model>-<band> (default root runs/zero_shot). A pair whose training finished is not trained
+Run folders are <root>/<model>-<band> (default root runs/zero_shot for the cpu preset, runs/zero_shot_<preset>
+for the others). A pair whose training finished is not trained
 again, an interrupted one resumes from its checkpoint (`train.py --resume`), and an evaluation that already holds
 every requested ξ is reused, so the command can be stopped and restarted at any point. Outputs in --out (default
 docs/results/zero_shot): zero_shot.csv and .md (model, band, ξ, δ1, AbsRel), summary.csv and .md (per pair: the
@@ -16,8 +18,10 @@ same for AbsRel), floor.csv (the image-blind floors per ξ), delta1.png and abs_
 curve per model, the band shaded, the per-pixel mean-map floor dashed).
 
 Presets: "cpu" is train.py's quick recipe from scratch (tiny configs, the same steps, batch and optimiser, hence
-the same number of training images, for every model; --init-from none, because only DarSwin-Unet has a
-pre-training here, while the paper pre-trains every encoder); "paper" is --config paper with the published recipe.
+the same number of training images, for every model; --init-from none); "cpu-pretrained" is the same after each
+model's encoder is pre-trained on the built-in classification scenes with one recipe (--init-from auto: the
+paper pre-trains every encoder, on ImageNet; swin-unet and swin-upernet share their cached pre-training);
+"paper" is --config paper with the published recipe.
 """
 
 from __future__ import annotations
@@ -35,18 +39,18 @@ from darswin_jax.experiments import write_csv
 __all__ = ["DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "summarize", "plot", "main"]
 
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
-PRESETS = ("cpu", "paper")
+PRESETS = ("cpu", "cpu-pretrained", "paper")
 
 
 def preset_args(preset: str) -> list[str]:
     """train.py flags of a preset (besides --model, --xi-band and --workdir)."""
     from darswin_jax.train.cli import QUICK
 
-    if preset == "cpu":
+    if preset in ("cpu", "cpu-pretrained"):
         q = QUICK
         return ["--config", "tiny", "--steps", str(q["steps"]), "--batch-size", str(q["batch_size"]),
                 "--optimizer", q["optimizer"], "--lr", str(q["lr"]), "--warmup-steps", str(q["warmup_steps"]),
-                "--augment", q["augment"], "--init-from", "none"]  # fmt: skip
+                "--augment", q["augment"], "--init-from", "none" if preset == "cpu" else "auto"]  # fmt: skip
     if preset == "paper":
         return ["--config", "paper"]
     raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
@@ -228,10 +232,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.zero_shot", description=__doc__.split("\n")[0])
     p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), help="model names (train.py --model)")
     p.add_argument("--bands", nargs="+", default=["low", "medium", "high"], choices=list(XI_BANDS))
-    p.add_argument("--preset", choices=PRESETS, default="cpu", help="cpu (built-in data, tiny) or paper")
+    p.add_argument(
+        "--preset", choices=PRESETS, default="cpu",
+        help="cpu (built-in data, tiny, from scratch), cpu-pretrained (the same, every encoder pre-trained first) "
+        "or paper",
+    )  # fmt: skip
     p.add_argument("--data", default=None, help="a panorama folder for every run (train.py --data)")
     p.add_argument("--xi", nargs="+", type=float, default=list(TEST_XIS), help="test ξ (default the 21 sets)")
-    p.add_argument("--root", default="runs/zero_shot", help="folder of the run folders (default runs/zero_shot)")
+    p.add_argument(
+        "--root", default=None,
+        help="folder of the run folders (default runs/zero_shot; runs/zero_shot_<preset> for the other presets)",
+    )  # fmt: skip
     p.add_argument(
         "--out", default="docs/results/zero_shot", help="tables and figures (default docs/results/zero_shot)"
     )
@@ -257,7 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ValueError(f"--xi values must lie in [0, 1], got {args.xi}")
             train_args = preset_args(args.preset) + (["--data", args.data] if args.data else [])
             train_args += shlex.split(args.train_args)
-            root = pathlib.Path(args.root)
+            default_root = "runs/zero_shot" if args.preset == "cpu" else f"runs/zero_shot_{args.preset}"
+            root = pathlib.Path(args.root or default_root)
             for band in [] if args.collect_only else args.bands:
                 for model in args.models:
                     run_pair(model, band, root, train_args, args.xi, shlex.split(args.eval_args),

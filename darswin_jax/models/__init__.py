@@ -2,7 +2,7 @@
 conversion; the Cartesian baselines (docs/model.md#baselines)."""
 
 from darswin_jax.models.baseline_config import CnnUnetConfig, SwinBaselineConfig, baseline_config
-from darswin_jax.models.baselines import CnnUnet, SwinUnet, UperNet
+from darswin_jax.models.baselines import CnnClassifier, CnnUnet, SwinClassifier, SwinUnet, UperNet
 from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import CONFIGS, ModelConfig, StageGeometry, get_config, stage_geometry
 from darswin_jax.models.darswin_unet import (
@@ -16,6 +16,7 @@ from darswin_jax.models.io import load_model, save_model
 
 __all__ = [
     "CONFIGS",
+    "CnnClassifier",
     "CnnUnet",
     "CnnUnetConfig",
     "DarSwinClassifier",
@@ -25,6 +26,7 @@ __all__ = [
     "ModelConfig",
     "StageGeometry",
     "SwinBaselineConfig",
+    "SwinClassifier",
     "SwinUnet",
     "UperNet",
     "baseline_config",

@@ -54,6 +54,7 @@ class SwinBaselineConfig:
     fov_deg: float = lens.DEFAULT_FOV_DEG
     # Output depth = max_depth * sigmoid(logits).
     max_depth: float = 8.0
+    num_classes: int = 8  # the classification variant's (encoder pre-training, `SwinClassifier`)
 
     @property
     def num_stages(self) -> int:
@@ -112,6 +113,8 @@ class SwinBaselineConfig:
             raise ValueError(f"SwinBaselineConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.head_image:
             raise ValueError("SwinBaselineConfig.head_image is not supported by the baselines")
+        if self.num_classes < 1:
+            raise ValueError(f"SwinBaselineConfig.num_classes must be >= 1, got {self.num_classes}")
         return self
 
 
@@ -130,8 +133,11 @@ class CnnUnetConfig:
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
     max_depth: float = 8.0
+    num_classes: int = 8  # the classification variant's (encoder pre-training, `CnnClassifier`)
 
     def validate(self) -> CnnUnetConfig:
+        if self.num_classes < 1:
+            raise ValueError(f"CnnUnetConfig.num_classes must be >= 1, got {self.num_classes}")
         if not self.widths or any(w < 1 for w in self.widths):
             raise ValueError(f"CnnUnetConfig.widths must be positive channel counts, got {self.widths}")
         if self.image_size % 2 ** (len(self.widths) - 1):

@@ -33,7 +33,16 @@ from darswin_jax.models.darswin_unet import ResidualHead
 from darswin_jax.models.layers import drop_path
 from darswin_jax.models.swin import shift_window_mask
 
-__all__ = ["CnnUnet", "DeformableAttention", "SwinEncoder", "SwinUnet", "UperNet", "WindowAttention"]
+__all__ = [
+    "CnnClassifier",
+    "CnnUnet",
+    "DeformableAttention",
+    "SwinClassifier",
+    "SwinEncoder",
+    "SwinUnet",
+    "UperNet",
+    "WindowAttention",
+]
 
 _TRUNC = nnx.initializers.truncated_normal(stddev=0.02)  # Swin's Linear init (bias zero)
 
@@ -238,7 +247,7 @@ class SwinEncoder(nnx.Module):
                 f"SwinEncoder: deformable_stages {config.deformable_stages} must be stage indices in [0, "
                 f"{config.num_stages})"
             )
-        p = config.patch_size
+        p, self.deformable = config.patch_size, deformable
         self.patch_embed = nnx.Conv(config.in_chans, config.embed_dim, (p, p), strides=(p, p), padding="VALID",
                                     rngs=rngs)  # fmt: skip
         self.embed_norm = _layer_norm(config.embed_dim, config.layernorm_eps, rngs)
@@ -275,6 +284,19 @@ def _check_inputs(name: str, config, image: jax.Array, xi) -> None:
     lens.as_lens(xi).check(config.fov_deg)
 
 
+def _per_lens(fn, batch: jax.Array, curve: lens.RadialLens) -> jax.Array:
+    """vmap `fn(item, curve)` over the batch, the lens mapped with it unless it is one lens for every image."""
+    if not dataclasses.fields(curve):  # one lens without parameters for the whole batch
+        return jax.vmap(lambda item: fn(item, curve))(batch)
+    return jax.vmap(fn)(batch, curve)
+
+
+def _canvas(config, image: jax.Array, curve: lens.RadialLens) -> jax.Array:
+    """The partial cubemap of each fisheye image under its lens, (B, S, S, C)."""
+    size, fov = config.image_size, config.fov_deg
+    return _per_lens(lambda im, c: cubemap.to_cubemap(im, c, size=size, fov_deg=fov), image, curve)
+
+
 class _DepthModel(nnx.Module):
     """(image, xi) → depth (B, S, S) = max_depth · sigmoid(logits(image)); with `undistort`, the logits network runs
     on the partial cubemap of each image under its lens and its depth is read back at the fisheye pixels."""
@@ -291,16 +313,9 @@ class _DepthModel(nnx.Module):
             return cfg.max_depth * jax.nn.sigmoid(self.logits(image))
         size, fov = cfg.image_size, cfg.fov_deg
         curve = lens.as_lens(xi)
-        if not dataclasses.fields(curve):  # one lens without parameters for the whole batch
-            canvas = jax.vmap(lambda im: cubemap.to_cubemap(im, curve, size=size, fov_deg=fov))(image)
-        else:
-            canvas = jax.vmap(lambda im, c: cubemap.to_cubemap(im, c, size=size, fov_deg=fov))(image, curve)
-        depth = cfg.max_depth * jax.nn.sigmoid(self.logits(canvas))[..., None]  # on the canvas
+        depth = cfg.max_depth * jax.nn.sigmoid(self.logits(_canvas(cfg, image, curve)))[..., None]  # on the canvas
         # Bilinear with weights that sum to 1 (`cubemap.reproject_coords`): the depth stays in (0, max_depth).
-        if not dataclasses.fields(curve):
-            out = jax.vmap(lambda d: cubemap.from_cubemap(d, curve, image_size=size, fov_deg=fov))(depth)
-        else:
-            out = jax.vmap(lambda d, c: cubemap.from_cubemap(d, c, image_size=size, fov_deg=fov))(depth, curve)
+        out = _per_lens(lambda d, c: cubemap.from_cubemap(d, c, image_size=size, fov_deg=fov), depth, curve)
         return out[..., 0]
 
 
@@ -422,6 +437,24 @@ class _DoubleConv(nnx.Module):
         return self.second(self.first(x))
 
 
+def _cnn_down(config: CnnUnetConfig, rngs: nnx.Rngs) -> nnx.List:
+    w = config.widths
+    return nnx.List(
+        [_DoubleConv(config.in_chans if i == 0 else w[i - 1], w[i], config, rngs=rngs) for i in range(len(w))]
+    )
+
+
+def _cnn_encode(down: nnx.List, image: jax.Array) -> list[jax.Array]:
+    """The U-Net's contracting path: each level's map (2x2 max pooling between levels)."""
+    maps, x = [], image
+    for i, block in enumerate(down):
+        if i:
+            x = nnx.max_pool(x, (2, 2), strides=(2, 2))
+        x = block(x)
+        maps.append(x)
+    return maps
+
+
 class CnnUnet(_DepthModel):
     """The plain U-Net: `widths` levels of two 3x3 ConvModules, 2x2 max pooling between them, 2x2 stride-2 transposed
     convs up, concatenation with the encoder's map of that level, two 3x3 ConvModules, a 1x1 conv to the logits.
@@ -431,9 +464,7 @@ class CnnUnet(_DepthModel):
         config.validate()
         self.config, self.undistort = config, False
         w = config.widths
-        self.down = nnx.List(
-            [_DoubleConv(config.in_chans if i == 0 else w[i - 1], w[i], config, rngs=rngs) for i in range(len(w))]
-        )
+        self.down = _cnn_down(config, rngs)
         self.up = nnx.List(
             [nnx.ConvTranspose(w[i + 1], w[i], (2, 2), strides=(2, 2), padding="VALID", rngs=rngs)
              for i in range(len(w) - 2, -1, -1)]
@@ -442,12 +473,56 @@ class CnnUnet(_DepthModel):
         self.out = nnx.Conv(w[0], 1, (1, 1), rngs=rngs)
 
     def logits(self, image: jax.Array) -> jax.Array:
-        skips, x = [], image
-        for i, block in enumerate(self.down):
-            if i:
-                x = nnx.max_pool(x, (2, 2), strides=(2, 2))
-            x = block(x)
-            skips.append(x)
+        skips = _cnn_encode(self.down, image)
+        x = skips[-1]
         for up, block, skip in zip(self.up, self.up_convs, skips[-2::-1], strict=True):
             x = block(jnp.concatenate([up(x), skip], axis=-1))
         return self.out(x)[..., 0]
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The classification variants (encoder pre-training, docs/training.md#pre-training)
+class _Classifier(nnx.Module):
+    """(image, xi) → class logits (B, num_classes): the encoder's last map, pooled over its grid, a linear head."""
+
+    def features(self, image: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    def __call__(self, image: jax.Array, xi) -> jax.Array:
+        image = jnp.asarray(image)
+        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
+        _check_inputs(type(self).__name__, self.config, image, xi)
+        if self.undistort:
+            image = _canvas(self.config, image, lens.as_lens(xi))
+        return self.head(jnp.mean(self.features(image), axis=(1, 2)))
+
+
+class SwinClassifier(_Classifier):
+    """The Swin (DAT with `deformable`) encoder of `SwinUnet` / `UperNet`, its last stage LayerNorm-ed (the norm of
+    `SwinUnet.norm`), mean-pooled, and a linear head; `undistort` classifies the partial cubemap of the fisheye, as
+    the undistorting baselines see it. Its `encoder` (and `norm`) load into those models (`models.io`)."""
+
+    def __init__(self, config: SwinBaselineConfig, *, deformable: bool = False, undistort: bool = False,
+                 rngs: nnx.Rngs):  # fmt: skip
+        config.validate()
+        self.config, self.undistort = config, undistort
+        dim = config.stage_dims()[-1]
+        self.encoder = SwinEncoder(config, deformable=deformable, rngs=rngs)
+        self.norm = _layer_norm(dim, config.layernorm_eps, rngs)
+        self.head = _linear(dim, config.num_classes, rngs=rngs)
+
+    def features(self, image: jax.Array) -> jax.Array:
+        return self.norm(self.encoder(image)[1][-1])
+
+
+class CnnClassifier(_Classifier):
+    """The contracting path of `CnnUnet` (its `down` levels), global average pooling, a linear head."""
+
+    def __init__(self, config: CnnUnetConfig, *, rngs: nnx.Rngs):
+        config.validate()
+        self.config, self.undistort = config, False
+        self.down = _cnn_down(config, rngs)
+        self.head = nnx.Linear(config.widths[-1], config.num_classes, rngs=rngs)
+
+    def features(self, image: jax.Array) -> jax.Array:
+        return _cnn_encode(self.down, image)[-1]

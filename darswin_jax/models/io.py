@@ -1,7 +1,8 @@
 """A model directory: building a named model, and saving or loading it as run.json + orbax checkpoints.
 
-`init_from_pretrained` loads a pre-training run's encoder into a DarSwin-Unet (the published models were
-initialised from classification pre-training: encoder, and the decoder's mirrored Swin stages as in Swin-Unet).
+`init_from_pretrained` loads a pre-training run's encoder into a depth model (the published models were
+initialised from classification pre-training: encoder, and the decoder's mirrored Swin stages as in Swin-Unet);
+every depth model has a classifier of its encoder to pre-train (`MODELS[name].pretraining`).
 
 Below both training and evaluation: `train.loop` writes this layout, `train.evaluate` / `train.predict` and
 `models.load_model` read it, and `models.convert` writes converted published weights in it.
@@ -24,7 +25,7 @@ from flax import nnx
 from darswin_jax import knn
 from darswin_jax.checkpoint import Checkpointer
 from darswin_jax.models.baseline_config import baseline_config
-from darswin_jax.models.baselines import CnnUnet, SwinUnet, UperNet
+from darswin_jax.models.baselines import CnnClassifier, CnnUnet, SwinClassifier, SwinUnet, UperNet
 from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import ModelConfig, get_config
 from darswin_jax.models.darswin_unet import DarSwinUnet
@@ -48,11 +49,15 @@ __all__ = [
 
 
 class ModelEntry(NamedTuple):
-    """A named model: how to build it, whether it takes an unprojection table, and its configurations."""
+    """A named model: how to build it, whether it takes an unprojection table, its configurations, its encoder, its
+    task, and the classifier that pre-trains its encoder."""
 
     build: Callable[[str, dict[str, Any], nnx.Rngs], tuple[nnx.Module, Any]]  # (config name, overrides, rngs)
     needs_table: bool  # called as model(image, xi, table) (True) or model(image, xi)
     config: Callable[..., Any]  # (config name, **overrides) → the validated config
+    encoder: str  # the encoder's kind: a pre-trained encoder loads into a model whose encoder is of its kind
+    task: str = "depth"  # "depth", or "classify" (a classifier: pretrain.py)
+    pretraining: str | None = None  # the classifier that `train.py --init-from auto` pre-trains (depth models)
 
 
 def _darswin_unet(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
@@ -65,8 +70,10 @@ def _darswin_classifier(config_name: str, overrides: dict[str, Any], rngs: nnx.R
     return DarSwinClassifier(config, rngs=rngs), config
 
 
-def _baseline(family: str, cls: type[nnx.Module], **options: bool) -> ModelEntry:
-    """The registry entry of a baseline: `cls(config, **options)` with a config of `family` (docs/model.md)."""
+def _baseline(family: str, cls: type[nnx.Module], encoder: str, pretraining: str | None = None, **options: bool
+              ) -> ModelEntry:  # fmt: skip
+    """The registry entry of a baseline: `cls(config, **options)` with a config of `family` (docs/model.md); a
+    classifier when it has no `pretraining` of its own."""
 
     def config(name: str, **overrides: Any) -> Any:
         return baseline_config(family, name, **overrides)
@@ -75,27 +82,34 @@ def _baseline(family: str, cls: type[nnx.Module], **options: bool) -> ModelEntry
         cfg = config(config_name, **overrides)
         return cls(cfg, rngs=rngs, **options), cfg
 
-    return ModelEntry(build, False, config)
+    task = "depth" if pretraining else "classify"
+    return ModelEntry(build, False, config, encoder, task, pretraining)
 
 
-# Model name → its entry. The Cartesian baselines (docs/model.md#baselines) take no table.
+# Model name → its entry. The Cartesian baselines (docs/model.md#baselines) take no table. The swin models share
+# one pre-training per undistortion: swin-unet and swin-upernet start from the same cached encoder.
 MODELS: dict[str, ModelEntry] = {
-    "darswin-unet": ModelEntry(_darswin_unet, True, get_config),
-    "darswin-classifier": ModelEntry(_darswin_classifier, False, get_config),
-    "swin-unet": _baseline("swin", SwinUnet),
-    "swin-undis-unet": _baseline("swin", SwinUnet, undistort=True),
-    "swin-upernet": _baseline("swin", UperNet),
-    "swin-undis-upernet": _baseline("swin", UperNet, undistort=True),
-    "dat-upernet": _baseline("swin", UperNet, deformable=True),
-    "cnn-unet": _baseline("cnn", CnnUnet),
+    "darswin-unet": ModelEntry(_darswin_unet, True, get_config, "darswin", "depth", "darswin-classifier"),
+    "swin-unet": _baseline("swin", SwinUnet, "swin", "swin-classifier"),
+    "swin-undis-unet": _baseline("swin", SwinUnet, "swin", "swin-undis-classifier", undistort=True),
+    "swin-upernet": _baseline("swin", UperNet, "swin", "swin-classifier"),
+    "swin-undis-upernet": _baseline("swin", UperNet, "swin", "swin-undis-classifier", undistort=True),
+    "dat-upernet": _baseline("swin", UperNet, "dat", "dat-classifier", deformable=True),
+    "cnn-unet": _baseline("cnn", CnnUnet, "cnn", "cnn-classifier"),
+    # Classifiers (pretrain.py --model): an encoder, pooling and a linear head, trained on class labels.
+    "darswin-classifier": ModelEntry(_darswin_classifier, False, get_config, "darswin", "classify"),
+    "swin-classifier": _baseline("swin", SwinClassifier, "swin"),
+    "swin-undis-classifier": _baseline("swin", SwinClassifier, "swin", undistort=True),
+    "dat-classifier": _baseline("swin", SwinClassifier, "dat", deformable=True),
+    "cnn-classifier": _baseline("cnn", CnnClassifier, "cnn"),
 }
 # Models trained on class labels (pretrain.py) rather than depth maps.
-CLASSIFIERS = ("darswin-classifier",)
+CLASSIFIERS = tuple(name for name, entry in MODELS.items() if entry.task == "classify")
 
 
 def model_task(name: str) -> str:
     """The task of a named model: "classify" for a classifier (pre-training), else "depth"."""
-    return "classify" if name in CLASSIFIERS else "depth"
+    return MODELS[name].task if name in MODELS else "depth"
 
 
 def _entry(name: str) -> ModelEntry:
@@ -199,13 +213,13 @@ def load_model(workdir: str | pathlib.Path, *, step: int | None = None) -> DarSw
     return load_run(workdir, step=step)[0]
 
 
-# ModelConfig fields that do not change what the encoder computes (decoder, head, task and speed options): a
-# pre-trained encoder fits a depth model whose config differs from its own only in these.
+# Config fields that do not change what the encoder computes (decoder, head, task and speed options; DarSwin-Unet's
+# and the baselines'): a pre-trained encoder fits a depth model whose config differs from its own only in these.
 ENCODER_IRRELEVANT = frozenset(
     {
         "num_classes", "head_image", "head_ray", "head_kernel", "unproject", "max_depth", "head_bn_eps",
         "head_bn_init_scale", "head_bn_momentum", "fused_expansion", "fused_tile", "remat", "hand_vjp",
-        "drop_path_rate",
+        "drop_path_rate", "uper_channels", "pool_scales",
     }
 )  # fmt: skip
 
@@ -219,41 +233,68 @@ def _shapes(state: Any) -> list[tuple[str, tuple[int, ...]]]:
     return [(jax.tree_util.keystr(path), tuple(np.shape(v))) for path, v in flat]
 
 
+def _counted(state: Any) -> int:
+    return sum(int(np.size(v)) for v in jax.tree.leaves(state))
+
+
+def _load(target: nnx.Module, source: nnx.Module, what: str, workdir: Any) -> int:
+    """Copy `source`'s parameters and batch statistics into `target` (the same tree, checked); → values copied.
+    Copies: a buffer shared by two parameters could not be donated to the train step."""
+    weights = nnx.Any(nnx.Param, nnx.BatchStat)
+    state = jax.tree.map(jnp.copy, nnx.state(source, weights))
+    if _shapes(state) != _shapes(nnx.state(target, weights)):  # equal configs give equal trees
+        raise ValueError(f"--init-from {workdir}: its {what}'s parameter tree does not match this model's")
+    nnx.update(target, state)
+    return _counted(state)
+
+
+def _encoder_kind(model: nnx.Module) -> str:
+    """The `ModelEntry.encoder` kind of a depth model."""
+    if isinstance(model, DarSwinUnet):
+        return "darswin"
+    if isinstance(model, CnnUnet):
+        return "cnn"
+    if isinstance(model, (SwinUnet, UperNet)):
+        return "dat" if model.encoder.deformable else "swin"
+    raise ValueError(f"--init-from loads a pre-trained encoder into a depth model, not {type(model).__name__}")
+
+
 def init_from_pretrained(model: nnx.Module, workdir: str | pathlib.Path, *, mirror_decoder: bool = True) -> str:
-    """Load a pre-training run's encoder (its latest checkpoint) into `model` (a `DarSwinUnet`), in place: the
-    encoder, the bottleneck LayerNorm, and (mirror_decoder) each decoder Swin stage from the encoder stage of its
-    geometry. ValueError when the run is not a pre-training run or its encoder config differs. → a one-line
-    summary."""
-    if not isinstance(model, DarSwinUnet):
-        raise ValueError(f"--init-from loads a pre-trained encoder into darswin-unet, not {type(model).__name__}")
+    """Load a pre-training run's encoder (its latest checkpoint) into the depth `model`, in place.
+
+    What loads: the encoder (and its batch statistics); the bottleneck LayerNorm for DarSwin-Unet and Swin-Unet;
+    with `mirror_decoder`, each of their decoder Swin stages from the encoder stage of its geometry (as Swin-Unet
+    initialises its decoder). UPerNet's decoder and the CNN's expanding path start fresh. ValueError when the run is
+    not a pre-training run, its encoder is of another kind or its encoder config differs. → a one-line summary."""
     classifier, config, run, step = load_run(workdir)
     if model_task(run.model) != "classify":
         raise ValueError(f"--init-from {workdir}: that run trained {run.model!r}, not a pre-training run (pretrain.py)")
+    theirs_kind, mine_kind = MODELS[run.model].encoder, _encoder_kind(model)
+    if mine_kind != theirs_kind:
+        raise ValueError(
+            f"--init-from {workdir}: it pre-trained a {theirs_kind} encoder ({run.model}), but "
+            f"{type(model).__name__} has a {mine_kind} encoder"
+        )
     mine, theirs = dataclasses.asdict(model.config), dataclasses.asdict(config)
-    differ = sorted(k for k in mine if k not in ENCODER_IRRELEVANT and mine[k] != theirs[k])
+    differ = sorted(k for k in mine if k not in ENCODER_IRRELEVANT and mine[k] != theirs.get(k))
     if differ:
-        detail = ", ".join(f"{k}: {theirs[k]!r} there, {mine[k]!r} here" for k in differ)
+        detail = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} here" for k in differ)
         raise ValueError(
             f"--init-from {workdir}: its encoder config differs from this model's ({detail}); "
             "pass the same --config/--set for the encoder"
         )
-    source = _param_state(classifier.encoder)
-    if _shapes(source) != _shapes(_param_state(model.encoder)):  # a guard: equal configs give equal trees
-        raise ValueError(f"--init-from {workdir}: its encoder's parameter tree does not match this model's")
-    nnx.update(model.encoder, source)
-    nnx.update(model.norm, _param_state(classifier.norm))
-    loaded = sum(int(np.size(v)) for v in jax.tree.leaves(source)) + sum(
-        int(np.size(v)) for v in jax.tree.leaves(_param_state(classifier.norm))
-    )
+    if isinstance(model, CnnUnet):
+        loaded = _load(model.down, classifier.down, "encoder", workdir)
+    else:
+        loaded = _load(model.encoder, classifier.encoder, "encoder", workdir)
+    if isinstance(model, (DarSwinUnet, SwinUnet)):
+        loaded += _load(model.norm, classifier.norm, "bottleneck norm", workdir)
     mirrored = 0
-    if mirror_decoder:
+    if mirror_decoder and isinstance(model, (DarSwinUnet, SwinUnet)):
         n = model.config.num_stages
         for j in range(1, n):  # decoder stage j works at the geometry of encoder stage n − 1 − j
-            # Copies: a buffer shared by two parameters could not be donated to the train step.
-            stage = jax.tree.map(jnp.copy, _param_state(classifier.encoder.stages[n - 1 - j]))
-            nnx.update(model.decoder_stages[j - 1], stage)
-            mirrored += sum(int(np.size(v)) for v in jax.tree.leaves(stage))
-    return (
-        f"initialised from pre-training run {workdir} (step {step}): encoder and bottleneck norm {loaded:,} "
-        f"parameters" + (f", decoder Swin stages {mirrored:,} mirrored from the encoder" if mirror_decoder else "")
+            mirrored += _load(model.decoder_stages[j - 1], classifier.encoder.stages[n - 1 - j], "stage", workdir)
+    with_norm = " and bottleneck norm" if isinstance(model, (DarSwinUnet, SwinUnet)) else ""
+    return f"initialised from pre-training run {workdir} (step {step}): encoder{with_norm} {loaded:,} values" + (
+        f", decoder Swin stages {mirrored:,} mirrored from the encoder" if mirrored else ""
     )

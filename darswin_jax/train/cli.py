@@ -97,9 +97,9 @@ def quick_defaults(config: str | None = None, model: str = "darswin-unet") -> di
     (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment,
     init_from ("auto": the cached built-in pre-training, or "none").
 
-    The quick recipe's model overrides and pre-training are DarSwin-Unet's (its head and unprojection, its
-    encoder): another `model` (a baseline, docs/model.md#baselines) gets the same optimiser, schedule and
-    augmentation with its config as is, from scratch."""
+    The quick recipe's model overrides are DarSwin-Unet's (its head and unprojection): another `model` (a
+    baseline, docs/model.md#baselines) gets the same optimiser, schedule and augmentation with its config as is,
+    from scratch unless `--init-from auto` asks for its encoder's pre-training (not measured as the default)."""
     if config == "paper":
         return {**PUBLISHED, "overrides": dict(PUBLISHED["overrides"])}
     if model != "darswin-unet":
@@ -251,8 +251,9 @@ def train_parser() -> argparse.ArgumentParser:
         "stages as the published model was initialised; its encoder config must equal this run's. auto (the "
         "default for darswin-unet's tiny and small configs on the built-in scenes and a ξ band or range): the "
         "built-in pre-training of this encoder, band and seed, run first and kept under $DARSWIN_CACHE/pretrain "
-        "for later runs (--pretrain-steps; about 8 min with its scenes for the tiny config on a 2-core CPU); none: "
-        "from scratch (the default for --config paper and the baselines)",
+        "for later runs (--pretrain-steps; about 8 min with its scenes for the tiny config on a 2-core CPU); the "
+        "baselines' tiny configs pre-train their own encoders with the same recipe when asked (--init-from auto); "
+        "none: from scratch (the default for --config paper and the baselines)",
     )
     p.add_argument(
         "--pretrain-steps",
@@ -430,6 +431,7 @@ def _auto_pretraining(run, args: argparse.Namespace):
         print(f"no encoder pre-training: {why_not}", flush=True)
         return None
     return builtin_pretraining(
+        model=run.model,
         xi_range=run.xi_range,
         band=run.band,
         config=run.config,

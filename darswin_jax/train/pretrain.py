@@ -1,5 +1,6 @@
-"""Encoder pre-training: `pretrain.py` trains `DarSwinClassifier` on distorted images of a classification set, and
-`train.py --init-from RUN` starts DarSwin-Unet from its encoder (docs/training.md#pre-training).
+"""Encoder pre-training: `pretrain.py` trains a classifier (`DarSwinClassifier`, or a baseline's: `--model`) on
+distorted images of a classification set, and `train.py --init-from RUN` starts a depth model from its encoder
+(docs/training.md#pre-training).
 
 The published DarSwin-Unet encoders were pre-trained for classification on distorted tiny-ImageNet; the
 loading is `models.io.init_from_pretrained`.
@@ -24,22 +25,33 @@ __all__ = ["PRETRAIN", "pretrain_main", "pretrain_parser"]
 def pretrain_parser() -> argparse.ArgumentParser:
     from darswin_jax.data.bands import XI_BANDS
     from darswin_jax.models.config import CONFIGS
+    from darswin_jax.models.io import CLASSIFIERS
     from darswin_jax.train.cli import non_negative_arg, positive_arg
 
     d = PRETRAIN
     p = argparse.ArgumentParser(
         prog="pretrain.py",
-        description="Pre-train the DarSwin encoder for classification on fisheye images of one ξ band "
-        "(DarSwinClassifier: encoder, mean pool, linear head). --data is an image-folder dataset (one subfolder "
-        "per class; each photo is seen as a pinhole view of --photo-fov-deg through the sampled lens); without it, "
+        description="Pre-train an encoder for classification on fisheye images of one ξ band (a classifier: the "
+        "encoder, mean pool, linear head; DarSwin's by default, --model for a baseline's). --data is an image-folder "
+        "dataset (one subfolder per class; each photo is seen as a pinhole view of --photo-fov-deg through the "
+        "sampled lens); without it, "
         f"built-in procedural scenes labelled by room size ({d['panoramas']} scenes, {d['classes']} classes, none "
-        "of them a scene of the depth data). Writes runs/darswin-classifier-<band>-<time> (runs/latest is left to "
+        "of them a scene of the depth data). Writes runs/<model>-<band>-<time> (runs/latest is left to "
         "depth runs); then train.py --init-from RUN starts a depth model from it.",
     )
     xi = p.add_mutually_exclusive_group()
     xi.add_argument("--xi-band", choices=list(XI_BANDS), help="ξ band of the distorted images")
     xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
-    p.add_argument("--config", default=None, choices=sorted(CONFIGS), help=f"model size (default {d['config']})")
+    p.add_argument(
+        "--model", default="darswin-classifier", choices=CLASSIFIERS,
+        help="the classifier of the encoder to pre-train: darswin-classifier (DarSwin-Unet's, the default), "
+        "swin-classifier (swin-unet's and swin-upernet's), swin-undis-classifier (on the partial cubemap: "
+        "swin-undis-unet's and swin-undis-upernet's), dat-classifier (dat-upernet's), cnn-classifier (cnn-unet's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--config", default=None,
+        help=f"model size (default {d['config']}; DarSwin: {', '.join(sorted(CONFIGS))}; a baseline: tiny, paper)",
+    )  # fmt: skip
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
         help="override a model config field (the same encoder fields as the train.py run that will load it)",
@@ -62,7 +74,7 @@ def pretrain_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--augment", choices=("none", "flip", "published"), default=d["augment"])
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workdir", default=None, help="run folder (default runs/darswin-classifier-<band>-<UTC time>)")
+    p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --workdir from its latest checkpoint")
     p.add_argument("--checkpoint-every", type=positive_arg(), default=100)
     p.add_argument("--keep", type=positive_arg(), default=3)
@@ -88,7 +100,7 @@ def pretrain_main(argv: Sequence[str] | None = None) -> int:
 
 def _pretrain(args: argparse.Namespace) -> int:
     from darswin_jax.data import ImageFolderClasses, resolve_xi_range
-    from darswin_jax.models import get_config
+    from darswin_jax.models.io import model_config
     from darswin_jax.train.cli import parse_overrides, train_exit_status
     from darswin_jax.train.loop import train
     from darswin_jax.train.run import RunConfig, default_workdir, load_run_config, resolve_workdir
@@ -112,7 +124,7 @@ def _pretrain(args: argparse.Namespace) -> int:
     loader_options["render_size"] = args.render_size
     config_name = args.config or PRETRAIN["config"]
     overrides = {**parse_overrides(args.overrides), "num_classes": int(num_classes)}
-    get_config(config_name, **overrides)  # validates before any work
+    model_config(args.model, config_name, overrides)  # validates before any work
     warmup = args.warmup_steps if args.warmup_steps is not None else min(PRETRAIN["warmup_steps"], args.steps // 10)
     if warmup >= args.steps:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {args.steps} steps")
@@ -121,7 +133,7 @@ def _pretrain(args: argparse.Namespace) -> int:
     run = RunConfig(
         xi_range=xi_range,
         band=args.xi_band,
-        model="darswin-classifier",
+        model=args.model,
         config=config_name,
         overrides=overrides,
         data=str(pathlib.Path(args.data).resolve()) if args.data else None,

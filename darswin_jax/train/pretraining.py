@@ -1,9 +1,10 @@
 """The encoder pre-training a depth run starts from: its recipe, and the cache that `train.py` fills on its own.
 
-`pretrain.py` runs a pre-training where you ask (docs/training.md#pre-training). `train.py`'s default for the
-CPU configs (`--init-from auto`) runs the built-in one itself before the depth training, once: the finished run
-is kept under $DARSWIN_CACHE/pretrain/ (see `data.common.cache_dir`), named by everything that defines it, and
-reused by every later depth run of the same encoder, band and seed; an interrupted one resumes.
+`pretrain.py` runs a pre-training where you ask (docs/training.md#pre-training). `train.py`'s default for
+DarSwin-Unet's CPU configs (`--init-from auto`; a baseline's on request) runs the built-in one itself before the
+depth training, once: the finished run is kept under $DARSWIN_CACHE/pretrain/ (see `data.common.cache_dir`), named
+by everything that defines it, and reused by every later depth run of the same encoder, band and seed; an
+interrupted one resumes.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ def encoder_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
 
 def builtin_pretraining(
     *,
+    model: str = "darswin-unet",
     xi_range: tuple[float, float],
     band: str | None,
     config: str,
@@ -46,13 +48,16 @@ def builtin_pretraining(
     seed: int,
     render_size: int = 512,
 ) -> RunConfig:
-    """The RunConfig of `pretrain.py --xi-band/--xi-range ... --steps STEPS --seed SEED` on the built-in scenes
-    with its other defaults, for a depth run's `config` and `overrides` (their encoder fields)."""
+    """The RunConfig of `pretrain.py --model CLASSIFIER --xi-band/--xi-range ... --steps STEPS --seed SEED` on the
+    built-in scenes with its other defaults, for a depth run's `model` (CLASSIFIER: the one that pre-trains its
+    encoder), `config` and `overrides` (their encoder fields)."""
+    from darswin_jax.models.io import MODELS
+
     d = PRETRAIN
     return RunConfig(
         xi_range=(float(xi_range[0]), float(xi_range[1])),
         band=band,
-        model="darswin-classifier",
+        model=MODELS[model].pretraining,
         config=config,
         overrides={**encoder_overrides(overrides), "num_classes": d["classes"]},
         steps=steps,
@@ -70,10 +75,12 @@ def builtin_pretraining(
 def auto_pretraining_applies(run: RunConfig) -> str | None:
     """None when `--init-from auto` pre-trains for this depth run, else why not (one line, for the log).
 
-    It applies where it was measured to help: darswin-unet's CPU configs on the built-in data and a ξ range; the
-    published model keeps its published recipe, and a baseline has no DarSwin encoder to start."""
-    if run.model != "darswin-unet":
-        return f"{run.model} has no pre-trained encoder"
+    It applies to the CPU configs of every depth model on the built-in data and a ξ range (the default only for
+    darswin-unet, where it was measured to help); the published sizes keep their published recipe."""
+    from darswin_jax.models.io import MODELS
+
+    if MODELS[run.model].pretraining is None:
+        return f"{run.model} is not a depth model with an encoder to pre-train"
     if run.config == "paper":
         return "--config paper keeps the published recipe (its encoder: --init-from RUN)"
     if run.xi_range is None:
@@ -90,11 +97,13 @@ def _cache_root() -> pathlib.Path:
 
 
 def cache_path(pre: RunConfig) -> pathlib.Path:
-    """$DARSWIN_CACHE/pretrain/<config>-<band>-<steps>steps-seed<seed>-<hash of the whole RunConfig>."""
+    """$DARSWIN_CACHE/pretrain/[<classifier>-]<config>-<band>-<steps>steps-seed<seed>-<hash of the whole RunConfig>
+    (no classifier name for DarSwin's, whose folders were named before the baselines had one)."""
     text = json.dumps(pre.to_json(), sort_keys=True)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     tag = pre.band or f"xi{pre.xi_range[0]:g}-{pre.xi_range[1]:g}"
-    return _cache_root() / f"{pre.config}-{tag}-{pre.steps}steps-seed{pre.seed}-{digest}"
+    prefix = "" if pre.model == "darswin-classifier" else f"{pre.model}-"
+    return _cache_root() / f"{prefix}{pre.config}-{tag}-{pre.steps}steps-seed{pre.seed}-{digest}"
 
 
 @contextlib.contextmanager
