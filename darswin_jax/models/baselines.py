@@ -284,6 +284,14 @@ def _check_inputs(name: str, config, image: jax.Array, xi) -> None:
     lens.as_lens(xi).check(config.fov_deg)
 
 
+def _inputs(model: nnx.Module, image: jax.Array, xi) -> tuple[jax.Array, jax.Array | lens.RadialLens]:
+    """(image, xi) as arrays (a lens as it is), checked against the model's config."""
+    image = jnp.asarray(image)
+    xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
+    _check_inputs(type(model).__name__, model.config, image, xi)
+    return image, xi
+
+
 def _per_lens(fn, batch: jax.Array, curve: lens.RadialLens) -> jax.Array:
     """vmap `fn(item, curve)` over the batch, the lens mapped with it unless it is one lens for every image."""
     if not dataclasses.fields(curve):  # one lens without parameters for the whole batch
@@ -305,9 +313,7 @@ class _DepthModel(nnx.Module):
         raise NotImplementedError
 
     def __call__(self, image: jax.Array, xi) -> jax.Array:
-        image = jnp.asarray(image)
-        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
-        _check_inputs(type(self).__name__, self.config, image, xi)
+        image, xi = _inputs(self, image, xi)
         cfg = self.config
         if not self.undistort:
             return cfg.max_depth * jax.nn.sigmoid(self.logits(image))
@@ -489,9 +495,7 @@ class _Classifier(nnx.Module):
         raise NotImplementedError
 
     def __call__(self, image: jax.Array, xi) -> jax.Array:
-        image = jnp.asarray(image)
-        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
-        _check_inputs(type(self).__name__, self.config, image, xi)
+        image, xi = _inputs(self, image, xi)
         if self.undistort:
             image = _canvas(self.config, image, lens.as_lens(xi))
         return self.head(jnp.mean(self.features(image), axis=(1, 2)))
