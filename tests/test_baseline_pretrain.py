@@ -158,5 +158,8 @@ def test_pretrain_a_baseline_then_train_it_from_its_encoder(tmp_path, monkeypatc
     assert train_main([*base, "--workdir", str(tmp_path / "d"), "--init-from", str(pre)]) == 0
     assert f"initialised from pre-training run {pre} (step 2)" in capsys.readouterr().out
     assert load_run_config(tmp_path / "d").init_from == str(pre)
+    code, err = run_cli(train_main, ["--model", "swin-unet", "--xi-band", "medium", "--init-from", str(pre)])
+    assert code == 2 and "it pre-trained a cnn encoder (cnn-classifier), but swin-unet has a swin encoder" in err
+    assert "pretrain.py --model swin-classifier" in err
     code, err = run_cli(pretrain_main, ["--model", "cnn-classifier", "--xi-band", "medium", "--config", "small"])
     assert code == 2 and "unknown config 'small' for a cnn baseline" in err

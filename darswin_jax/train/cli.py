@@ -353,8 +353,15 @@ def _train(args: argparse.Namespace) -> int:
         from darswin_jax.models.io import model_task
 
         init_dir = resolve_workdir(init_arg)
-        if model_task(load_run_config(init_dir).model) != "classify":
+        pre_model = load_run_config(init_dir).model
+        if model_task(pre_model) != "classify":
             raise ValueError(f"--init-from {init_arg}: not a pre-training run (pretrain.py)")
+        mine, theirs = MODELS[args.model], MODELS[pre_model]
+        if mine.encoder != theirs.encoder:  # before the data is opened; the config is checked when it loads
+            raise ValueError(
+                f"--init-from {init_arg}: it pre-trained a {theirs.encoder} encoder ({pre_model}), but {args.model} "
+                f"has a {mine.encoder} encoder (pre-train one with pretrain.py --model {mine.pretraining})"
+            )
         init_from = str(init_dir)
     elif args.pretrain_steps is not None and init_arg != "auto":
         raise ValueError(f"--pretrain-steps sets the length of --init-from auto, not of --init-from {init_arg}")
