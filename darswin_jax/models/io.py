@@ -224,17 +224,9 @@ ENCODER_IRRELEVANT = frozenset(
 )  # fmt: skip
 
 
-def _param_state(module: nnx.Module) -> Any:
-    return nnx.state(module, nnx.Param)
-
-
 def _shapes(state: Any) -> list[tuple[str, tuple[int, ...]]]:
     flat = jax.tree_util.tree_flatten_with_path(state)[0]
     return [(jax.tree_util.keystr(path), tuple(np.shape(v))) for path, v in flat]
-
-
-def _counted(state: Any) -> int:
-    return sum(int(np.size(v)) for v in jax.tree.leaves(state))
 
 
 def _load(target: nnx.Module, source: nnx.Module, what: str, workdir: Any) -> int:
@@ -245,7 +237,7 @@ def _load(target: nnx.Module, source: nnx.Module, what: str, workdir: Any) -> in
     if _shapes(state) != _shapes(nnx.state(target, weights)):  # equal configs give equal trees
         raise ValueError(f"--init-from {workdir}: its {what}'s parameter tree does not match this model's")
     nnx.update(target, state)
-    return _counted(state)
+    return sum(int(np.size(v)) for v in jax.tree.leaves(state))
 
 
 def _encoder_kind(model: nnx.Module) -> str:
