@@ -1,11 +1,13 @@
 """The zero-shot experiment driver: the summary's arithmetic, the figure from CSVs, and a minimal end-to-end run
 that trains, reuses, resumes and refuses mixed settings."""
 
+import contextlib
 import csv
 import json
 
 import pytest
 
+from darswin_jax._lock import file_lock
 from darswin_jax.experiments import write_csv, zero_shot
 
 
@@ -114,3 +116,23 @@ def test_driver_end_to_end_trains_reuses_resumes(tmp_path, monkeypatch, capsys):
     bad = [*argv[:-5], "--train-args", train + " --seed 3", *argv[-3:]]
     assert zero_shot.main(bad) == 2
     assert "other arguments" in capsys.readouterr().err
+
+
+def test_drivers_side_by_side_share_the_grid(tmp_path, monkeypatch, capsys):
+    """A pair another driver holds is skipped, then waited for after the others: each pair runs once per driver."""
+    root = tmp_path / "runs"
+    other = contextlib.ExitStack()
+    other.enter_context(file_lock(root / "a-medium.lock"))  # another driver is training a / medium
+    calls = []
+
+    def run_pair(model, band, *_a, **_k):
+        calls.append((model, band))
+        if (model, band) == ("b", "high"):
+            other.close()  # ... and finishes while this one trains its last free pair
+        return root / f"{model}-{band}"
+
+    monkeypatch.setattr(zero_shot, "run_pair", run_pair)
+    done = zero_shot.run_grid(["a", "b"], ["medium", "high"], root, [], [0.6])
+    assert calls == [("b", "medium"), ("a", "high"), ("b", "high"), ("a", "medium")]
+    assert done == [root / f"{m}-{b}" for m, b in calls]
+    assert "a / medium: another driver holds it" in capsys.readouterr().out

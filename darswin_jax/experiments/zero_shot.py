@@ -11,7 +11,8 @@ tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
 Run folders are <root>/<model>-<band> (default root runs/zero_shot for the cpu preset, runs/zero_shot_<preset>
 for the others). A pair whose training finished is not trained
 again, an interrupted one resumes from its checkpoint (`train.py --resume`), and an evaluation that already holds
-every requested ξ is reused, so the command can be stopped and restarted at any point. Outputs in --out (default
+every requested ξ is reused, so the command can be stopped and restarted at any point. Drivers started side by
+side on one root share the grid out (each pair is locked while it runs). Outputs in --out (default
 docs/results/zero_shot): zero_shot.csv and .md (model, band, ξ, δ1, AbsRel), summary.csv and .md (per pair: the
 in-band δ1 (mean over the test ξ inside the band), the worst δ1 over ξ in [0, 1], the mean out-of-band δ1, and the
 same for AbsRel), floor.csv (the image-blind floors per ξ), delta1.png and abs_rel.png (one panel per band, one
@@ -34,9 +35,10 @@ import shlex
 import sys
 from collections.abc import Sequence
 
+from darswin_jax._lock import file_lock
 from darswin_jax.experiments import write_csv
 
-__all__ = ["DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "summarize", "plot", "main"]
+__all__ = ["DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "run_grid", "summarize", "plot", "main"]
 
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
 PRESETS = ("cpu", "cpu-pretrained", "paper")
@@ -106,6 +108,36 @@ def run_pair(
     else:
         print(f"[zero_shot] {model} / {band}: finished run and evaluation reused ({workdir})", flush=True)
     return workdir
+
+
+def run_grid(
+    models: Sequence[str],
+    bands: Sequence[str],
+    root: pathlib.Path,
+    train_args: list[str],
+    xis: Sequence[float],
+    eval_args: Sequence[str] = (),
+    *,
+    progress: bool = True,
+) -> list[pathlib.Path]:
+    """`run_pair` for every (model, band), band by band; → the run folders.
+
+    Each pair is locked (<root>/<model>-<band>.lock) while it trains, so drivers started side by side on one root
+    share out the grid: a pair another driver holds is skipped, and waited for once every other pair is done."""
+    deferred, done = [], []
+    for band in bands:
+        for model in models:
+            with file_lock(root / f"{model}-{band}.lock", blocking=False) as held:
+                if held:
+                    done.append(run_pair(model, band, root, train_args, xis, eval_args, progress=progress))
+                    continue
+            print(f"[zero_shot] {model} / {band}: another driver holds it; back to it after the others", flush=True)
+            deferred.append((model, band))
+    for model, band in deferred:  # another driver's: wait for it, then reuse (or resume, had that driver died)
+        with file_lock(root / f"{model}-{band}.lock", waiting=f"[zero_shot] {model} / {band}: waiting for the "
+                       "driver that holds it"):  # fmt: skip
+            done.append(run_pair(model, band, root, train_args, xis, eval_args, progress=progress))
+    return done
 
 
 def _band_range(band: str) -> tuple[float, float]:
@@ -270,10 +302,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             train_args += shlex.split(args.train_args)
             default_root = "runs/zero_shot" if args.preset == "cpu" else f"runs/zero_shot_{args.preset}"
             root = pathlib.Path(args.root or default_root)
-            for band in [] if args.collect_only else args.bands:
-                for model in args.models:
-                    run_pair(model, band, root, train_args, args.xi, shlex.split(args.eval_args),
-                             progress=not args.no_progress)  # fmt: skip
+            if not args.collect_only:
+                run_grid(args.models, args.bands, root, train_args, args.xi, shlex.split(args.eval_args),
+                         progress=not args.no_progress)  # fmt: skip
             rows, floor = collect(root, args.models, args.bands, args.xi)
             if not rows:
                 raise FileNotFoundError(f"no evaluated (model, band) pair of {args.models} x {args.bands} in {root}")

@@ -9,14 +9,12 @@ interrupted one resumes.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import pathlib
-import sys
-from collections.abc import Iterator
 from typing import Any
 
+from darswin_jax._lock import file_lock
 from darswin_jax.rundir import RunConfig, train_state
 
 __all__ = ["PRETRAIN", "auto_pretraining_applies", "builtin_pretraining", "cached_pretraining", "encoder_overrides"]
@@ -106,27 +104,6 @@ def cache_path(pre: RunConfig) -> pathlib.Path:
     return _cache_root() / f"{prefix}{pre.config}-{tag}-{pre.steps}steps-seed{pre.seed}-{digest}"
 
 
-@contextlib.contextmanager
-def _exclusive(lock: pathlib.Path) -> Iterator[None]:
-    """Hold an exclusive lock on `lock` (POSIX flock): two depth runs started at once pre-train only once."""
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: no lock (two simultaneous first runs would then both pre-train)
-        yield
-        return
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock, "a") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(f"waiting for another process's pre-training ({lock.with_suffix('')})", file=sys.stderr, flush=True)
-            fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathlib.Path, dict[str, Any] | None]:
     """The finished pre-training run `pre` in the cache: reused when it is there, resumed when interrupted, else
     trained now. → (its folder, the training summary or None when it was reused as it was).
@@ -135,7 +112,8 @@ def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathli
     from darswin_jax.train.loop import train
 
     workdir = cache_path(pre)
-    with _exclusive(workdir.with_name(workdir.name + ".lock")):
+    lock = workdir.with_name(workdir.name + ".lock")  # two depth runs started at once pre-train only once
+    with file_lock(lock, waiting=f"waiting for another process's pre-training ({workdir})"):
         state = train_state(workdir)  # the folder's name hashes the whole config, its steps included
         if state == "done":
             print(f"pre-trained encoder: {workdir} (cached)", flush=True)
