@@ -101,7 +101,7 @@ def test_init_from_copies_the_encoder_and_leaves_the_decoder(depth, classifier, 
     workdir, source = _classifier_run(tmp_path, classifier, {**overrides, "num_classes": 3})
     model, _ = build_model(depth, "tiny", {**overrides, "head_kernel": 1} if overrides is SWIN else overrides, seed=0)
     before = _flat(model)
-    message = init_from_pretrained(model, workdir)
+    message = init_from_pretrained(model, depth, workdir)
     assert f"initialised from pre-training run {workdir} (step 5)" in message
     enc, src = (model.down, source.down) if depth == "cnn-unet" else (model.encoder, source.encoder)
     assert _same(_flat(enc, nnx.Param, nnx.BatchStat), _flat(src, nnx.Param, nnx.BatchStat))
@@ -123,16 +123,20 @@ def test_init_from_copies_the_encoder_and_leaves_the_decoder(depth, classifier, 
 def test_init_from_refuses_another_encoder_kind_or_config(tmp_path):
     swin, _ = _classifier_run(tmp_path, "swin-classifier", SWIN)
     cnn, _ = _classifier_run(tmp_path, "cnn-classifier", CNN)
-    with pytest.raises(ValueError, match="pre-trained a cnn encoder .* SwinUnet has a swin encoder"):
-        init_from_pretrained(build_model("swin-unet", "tiny", SWIN, seed=0)[0], cnn)
-    with pytest.raises(ValueError, match="pre-trained a swin encoder .* UperNet has a dat encoder"):
-        init_from_pretrained(build_model("dat-upernet", "tiny", SWIN, seed=0)[0], swin)
+
+    def load(name, overrides, run):
+        return init_from_pretrained(build_model(name, "tiny", overrides, seed=0)[0], name, run)
+
+    with pytest.raises(ValueError, match="cnn encoder .* swin-unet has a swin encoder .*--model swin-classifier"):
+        load("swin-unet", SWIN, cnn)
+    with pytest.raises(ValueError, match="pre-trained a swin encoder .* dat-upernet has a dat encoder"):
+        load("dat-upernet", SWIN, swin)
     with pytest.raises(ValueError, match="embed_dim: 16 there, 8 here"):
-        init_from_pretrained(build_model("swin-upernet", "tiny", {**SWIN, "embed_dim": 8}, seed=0)[0], swin)
+        load("swin-upernet", {**SWIN, "embed_dim": 8}, swin)
     with pytest.raises(ValueError, match="widths"):
-        init_from_pretrained(build_model("cnn-unet", "tiny", {"widths": [8, 16, 64]}, seed=0)[0], cnn)
+        load("cnn-unet", {"widths": [8, 16, 64]}, cnn)
     # A decoder field is not the encoder's: UPerNet's channels may differ.
-    init_from_pretrained(build_model("swin-upernet", "tiny", {**SWIN, "uper_channels": 8}, seed=0)[0], swin)
+    load("swin-upernet", {**SWIN, "uper_channels": 8}, swin)
 
 
 def test_pretrain_a_baseline_then_train_it_from_its_encoder(tmp_path, monkeypatch, run_cli, capsys):

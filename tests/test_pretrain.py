@@ -124,7 +124,7 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
     unet = DarSwinUnet(unet_config, rngs=nnx.Rngs(5))
     fresh_head = nnx.state(unet.head, nnx.Param)
     fresh_head = {str(k): np.asarray(v) for k, v in nnx.to_flat_state(fresh_head)}
-    message = init_from_pretrained(unet, run)
+    message = init_from_pretrained(unet, "darswin-unet", run)
     assert "mirrored" in message
 
     def flat(module):
@@ -142,7 +142,7 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
 
     other = DarSwinUnet(get_config("tiny", depths=(2, 2), num_heads=(1, 1), embed_dim=8), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="embed_dim: 16 there, 8 here"):
-        init_from_pretrained(other, run)
+        init_from_pretrained(other, "darswin-unet", run)
 
 
 def test_train_init_from_cli(pretrained, run_cli, monkeypatch):

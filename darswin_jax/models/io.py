@@ -37,6 +37,7 @@ __all__ = [
     "MODELS",
     "ModelEntry",
     "build_model",
+    "check_pretraining_run",
     "init_from_pretrained",
     "knn_tables",
     "load_model",
@@ -240,33 +241,32 @@ def _load(target: nnx.Module, source: nnx.Module, what: str, workdir: Any) -> in
     return sum(int(np.size(v)) for v in jax.tree.leaves(state))
 
 
-def _encoder_kind(model: nnx.Module) -> str:
-    """The `ModelEntry.encoder` kind of a depth model."""
-    if isinstance(model, DarSwinUnet):
-        return "darswin"
-    if isinstance(model, CnnUnet):
-        return "cnn"
-    if isinstance(model, (SwinUnet, UperNet)):
-        return "dat" if model.encoder.deformable else "swin"
-    raise ValueError(f"--init-from loads a pre-trained encoder into a depth model, not {type(model).__name__}")
+def check_pretraining_run(name: str, workdir: str | os.PathLike) -> RunConfig:
+    """The run config of `workdir` when it is a pre-training run whose encoder is of the kind the depth model
+    `name` has (reading run.json only: train.py checks before it opens any data); else ValueError."""
+    run = load_run_config(resolve_workdir(workdir))
+    if model_task(run.model) != "classify":
+        raise ValueError(f"--init-from {workdir}: that run trained {run.model!r}, not a pre-training run (pretrain.py)")
+    mine, theirs = _entry(name), MODELS[run.model]
+    if mine.encoder != theirs.encoder:
+        raise ValueError(
+            f"--init-from {workdir}: it pre-trained a {theirs.encoder} encoder ({run.model}), but {name} has a "
+            f"{mine.encoder} encoder (pre-train one with pretrain.py --model {mine.pretraining})"
+        )
+    return run
 
 
-def init_from_pretrained(model: nnx.Module, workdir: str | pathlib.Path, *, mirror_decoder: bool = True) -> str:
-    """Load a pre-training run's encoder (its latest checkpoint) into the depth `model`, in place.
+def init_from_pretrained(
+    model: nnx.Module, name: str, workdir: str | pathlib.Path, *, mirror_decoder: bool = True
+) -> str:
+    """Load a pre-training run's encoder (its latest checkpoint) into the depth `model` (registry `name`), in place.
 
     What loads: the encoder (and its batch statistics); the bottleneck LayerNorm for DarSwin-Unet and Swin-Unet;
     with `mirror_decoder`, each of their decoder Swin stages from the encoder stage of its geometry (as Swin-Unet
     initialises its decoder). UPerNet's decoder and the CNN's expanding path start fresh. ValueError when the run is
     not a pre-training run, its encoder is of another kind or its encoder config differs. → a one-line summary."""
-    classifier, config, run, step = load_run(workdir)
-    if model_task(run.model) != "classify":
-        raise ValueError(f"--init-from {workdir}: that run trained {run.model!r}, not a pre-training run (pretrain.py)")
-    theirs_kind, mine_kind = MODELS[run.model].encoder, _encoder_kind(model)
-    if mine_kind != theirs_kind:
-        raise ValueError(
-            f"--init-from {workdir}: it pre-trained a {theirs_kind} encoder ({run.model}), but "
-            f"{type(model).__name__} has a {mine_kind} encoder"
-        )
+    check_pretraining_run(name, workdir)
+    classifier, config, _, step = load_run(workdir)
     mine, theirs = dataclasses.asdict(model.config), dataclasses.asdict(config)
     differ = sorted(k for k in mine if k not in ENCODER_IRRELEVANT and mine[k] != theirs.get(k))
     if differ:

@@ -350,18 +350,10 @@ def _train(args: argparse.Namespace) -> int:
     init_arg = args.init_from if args.init_from is not None else defaults["init_from"]
     init_from = None
     if init_arg not in ("auto", "none"):
-        from darswin_jax.models.io import model_task
+        from darswin_jax.models.io import check_pretraining_run
 
         init_dir = resolve_workdir(init_arg)
-        pre_model = load_run_config(init_dir).model
-        if model_task(pre_model) != "classify":
-            raise ValueError(f"--init-from {init_arg}: not a pre-training run (pretrain.py)")
-        mine, theirs = MODELS[args.model], MODELS[pre_model]
-        if mine.encoder != theirs.encoder:  # before the data is opened; the config is checked when it loads
-            raise ValueError(
-                f"--init-from {init_arg}: it pre-trained a {theirs.encoder} encoder ({pre_model}), but {args.model} "
-                f"has a {mine.encoder} encoder (pre-train one with pretrain.py --model {mine.pretraining})"
-            )
+        check_pretraining_run(args.model, init_dir)  # before the data is opened; the config is checked when it loads
         init_from = str(init_dir)
     elif args.pretrain_steps is not None and init_arg != "auto":
         raise ValueError(f"--pretrain-steps sets the length of --init-from auto, not of --init-from {init_arg}")

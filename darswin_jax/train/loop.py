@@ -355,7 +355,7 @@ def train(
 
     model, model_config = build_model(run.model, run.config, run.overrides, seed=run.seed)
     if run.init_from is not None and not resume:  # a resumed run's checkpoint holds the weights already
-        _info(init_from_pretrained(model, run.init_from))
+        _info(init_from_pretrained(model, run.model, run.init_from))
     schedule = make_schedule(run.steps, base_lr=run.base_lr, warmup_steps=run.warmup_steps)
     trainer = Trainer(
         model,
