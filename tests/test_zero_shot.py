@@ -23,6 +23,22 @@ def test_summary_in_band_worst_and_out_of_band():
     assert s["worst_delta1"] == pytest.approx(0.40) and s["worst_xi"] == 0.0
     assert s["out_of_band_delta1"] == pytest.approx((0.40 + 0.50 + 0.30) / 3, abs=1e-4)
     assert s["in_band_abs_rel"] == pytest.approx(0.32) and s["test_xis"] == 5
+    assert s["worst_minus_in_band"] == pytest.approx(0.40 - 0.68)
+
+
+def test_readable_table_orders_by_band_and_bolds_the_best_of_each_band():
+    # A second model on medium, worse in band and in AbsRel but better at ξ = 0, in the worst case and flatter.
+    values = {0.0: 0.50, 0.5: 0.60, 0.6: 0.56, 1.0: 0.45, 1.2: 0.20}
+    other = [{"model": "n", "band": "medium", "xi": x, "delta1": d, "abs_rel": 1 - d} for x, d in values.items()]
+    high = [{**r, "band": "high"} for r in _rows()]  # alone in its band: nothing to beat
+    rows = high + _rows() + other
+    lines = zero_shot.readable_table(rows, zero_shot.summarize(rows)).splitlines()
+    assert lines[0] == ("| model | band | in-band δ1 | AbsRel | δ1 at ξ = 0 | δ1 at ξ = 0.3 | δ1 at ξ = 0.6 | "
+                        "δ1 at ξ = 1 | worst δ1 over [0, 1] | worst − in band |").replace(" δ1 at ξ = 0.3 |", "")
+    # ξ = 0.3 was not evaluated: no column. Medium first (bands in XI_BANDS order), models in their order.
+    assert lines[2] == "| m | medium | **0.680** | **0.320** | 0.400 | **0.660** | **0.500** | 0.400 | −0.280 |"
+    assert lines[3] == "| n | medium | 0.580 | 0.420 | **0.500** | 0.560 | 0.450 | **0.450** | **−0.130** |"
+    assert lines[4] == "| m | high | 0.500 | 0.500 | 0.400 | 0.660 | 0.500 | 0.400 | −0.100 |"
 
 
 def test_plot_regenerates_the_figures_from_the_csvs(tmp_path):
@@ -31,6 +47,7 @@ def test_plot_regenerates_the_figures_from_the_csvs(tmp_path):
                                        for x in (0.0, 0.5, 1.0)])  # fmt: skip
     assert zero_shot.main(["--plot-only", "--out", str(tmp_path)]) == 0
     assert (tmp_path / "delta1.png").stat().st_size > 1000 and (tmp_path / "abs_rel.png").stat().st_size > 1000
+    assert "| m | medium | 0.680 | 0.320 |" in (tmp_path / "table.md").read_text()
 
 
 def test_collect_only_tabulates_the_evaluated_pairs_and_trains_nothing(tmp_path, monkeypatch, capsys):

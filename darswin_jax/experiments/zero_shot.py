@@ -5,7 +5,7 @@ tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
         --bands low medium high                                  # built-in data, CPU-sized configs
     python -m darswin_jax.experiments.zero_shot --preset cpu-pretrained ...   # every encoder pre-trained first
     python -m darswin_jax.experiments.zero_shot --preset paper --data /data/panoramas   # published sizes
-    python -m darswin_jax.experiments.zero_shot --plot-only      # redraw from the CSVs in --out (seconds)
+    python -m darswin_jax.experiments.zero_shot --plot-only      # redraw figures and table.md from the CSVs in --out
     python -m darswin_jax.experiments.zero_shot --collect-only   # tabulate the pairs evaluated so far, train nothing
 
 Run folders are <root>/<model>-<band> (default root runs/zero_shot for the cpu preset, runs/zero_shot_<preset>
@@ -14,8 +14,9 @@ again, an interrupted one resumes from its checkpoint (`train.py --resume`), and
 every requested ξ is reused, so the command can be stopped and restarted at any point. Drivers started side by
 side on one root share the grid out (each pair is locked while it runs). Outputs in --out (default
 docs/results/zero_shot): zero_shot.csv and .md (model, band, ξ, δ1, AbsRel), summary.csv and .md (per pair: the
-in-band δ1 (mean over the test ξ inside the band), the worst δ1 over ξ in [0, 1], the mean out-of-band δ1, and the
-same for AbsRel), floor.csv (the image-blind floors per ξ), delta1.png and abs_rel.png (one panel per band, one
+in-band δ1 (mean over the test ξ inside the band), the worst δ1 over ξ in [0, 1] and its drop from in band, the
+mean out-of-band δ1, and the same for AbsRel), table.md (the README's table: in band, four ξ, worst; the best of
+each band in bold), floor.csv (the image-blind floors per ξ), delta1.png and abs_rel.png (one panel per band, one
 curve per model, the band shaded, the per-pixel mean-map floor dashed).
 
 Presets: "cpu" is train.py's quick recipe from scratch (tiny configs, the same steps, batch and optimiser, hence
@@ -147,8 +148,8 @@ def _band_range(band: str) -> tuple[float, float]:
 
 
 def summarize(rows: list[dict]) -> list[dict]:
-    """Per (model, band): in-band δ1 / AbsRel (mean over the test ξ in the band), the worst δ1 over ξ in [0, 1],
-    the mean out-of-band δ1 / AbsRel."""
+    """Per (model, band): in-band δ1 / AbsRel (mean over the test ξ in the band), the worst δ1 over ξ in [0, 1]
+    and its drop from in band, the mean out-of-band δ1 / AbsRel."""
     out = []
     pairs = dict.fromkeys((r["model"], r["band"]) for r in rows)
     for model, band in pairs:
@@ -159,14 +160,19 @@ def summarize(rows: list[dict]) -> list[dict]:
         unit = [r for r in mine if 0.0 <= r["xi"] <= 1.0]
 
         def mean(rs, key):
-            return round(sum(r[key] for r in rs) / len(rs), 4) if rs else ""
+            return sum(r[key] for r in rs) / len(rs) if rs else ""
+
+        def r4(v):
+            return round(v, 4) if v != "" else ""
 
         worst = min(unit, key=lambda r: r["delta1"]) if unit else None
+        drop = worst["delta1"] - mean(inside, "delta1") if worst and inside else ""
         out.append({
-            "model": model, "band": band, "in_band_delta1": mean(inside, "delta1"),
+            "model": model, "band": band, "in_band_delta1": r4(mean(inside, "delta1")),
             "worst_delta1": round(worst["delta1"], 4) if worst else "", "worst_xi": worst["xi"] if worst else "",
-            "out_of_band_delta1": mean(outside, "delta1"), "in_band_abs_rel": mean(inside, "abs_rel"),
-            "out_of_band_abs_rel": mean(outside, "abs_rel"), "test_xis": len(mine),
+            "worst_minus_in_band": r4(drop),
+            "out_of_band_delta1": r4(mean(outside, "delta1")), "in_band_abs_rel": r4(mean(inside, "abs_rel")),
+            "out_of_band_abs_rel": r4(mean(outside, "abs_rel")), "test_xis": len(mine),
         })  # fmt: skip
     return out
 
@@ -179,6 +185,48 @@ def _markdown(path: pathlib.Path, rows: list[dict]) -> pathlib.Path:
         lines.append("| " + " | ".join(cells) + " |")
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+# The readable table's columns: the paper's four lenses of its figure at a glance, besides the summary.
+TABLE_XIS = (0.0, 0.3, 0.6, 1.0)
+LABELS = {"swin-unet": "swin-unet (Cartesian)", "swin-undis-unet": "swin-undis-unet (cubemap)"}
+
+
+def readable_table(rows: list[dict], summary: list[dict]) -> str:
+    """The Markdown table of the README: per pair, band by band, in-band δ1 and AbsRel, δ1 at `TABLE_XIS` (those
+    evaluated), the worst δ1 over [0, 1] and worst − in band; bold the best of its band in each column (the
+    flattest for the last)."""
+    at = {(r["model"], r["band"], round(r["xi"], 4)): r["delta1"] for r in rows}
+    xis = [x for x in TABLE_XIS if any(k[2] == x for k in at)]
+    head = ["model", "band", "in-band δ1", "AbsRel", *(f"δ1 at ξ = {x:g}" for x in xis), "worst δ1 over [0, 1]",
+            "worst − in band"]  # fmt: skip
+    table = []
+    for s in summary:
+        m, b = s["model"], s["band"]
+        values = [s["in_band_delta1"], s["in_band_abs_rel"], *(at.get((m, b, x), "") for x in xis),
+                  s["worst_delta1"], s["worst_minus_in_band"]]  # fmt: skip
+        table.append((m, b, values))
+    order = {band: i for i, band in enumerate(_bands())}
+    table.sort(key=lambda t: order.get(t[1], len(order)))  # stable: models keep their order within a band
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, b, values in table:
+        cells = []
+        for j, v in enumerate(values):
+            if v == "":
+                cells.append("")
+                continue
+            sign = -1.0 if j == 1 else 1.0  # AbsRel: lower is better
+            column = [sign * t[2][j] for t in table if t[1] == b and t[2][j] != ""]
+            text = f"{v:.3f}".replace("-", "−")
+            cells.append(f"**{text}**" if len(column) > 1 and sign * v == max(column) else text)
+        lines.append(f"| {LABELS.get(m, m)} | {b} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _bands() -> list[str]:
+    from darswin_jax.data.bands import XI_BANDS
+
+    return list(XI_BANDS)
 
 
 def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis: Sequence[float]) -> tuple:
@@ -213,6 +261,14 @@ def write_tables(out: pathlib.Path, rows: list[dict], floor: list[dict]) -> list
 
 def _read(path: pathlib.Path, numeric: Sequence[str]) -> list[dict]:
     return [{k: (float(v) if k in numeric else v) for k, v in r.items()} for r in csv.DictReader(path.open())]
+
+
+def write_readable_table(out: pathlib.Path) -> pathlib.Path:
+    """out/table.md (`readable_table`) from out/zero_shot.csv, in seconds."""
+    rows = _read(out / "zero_shot.csv", ("xi", "delta1", "abs_rel"))
+    path = out / "table.md"
+    path.write_text(readable_table(rows, summarize(rows)))
+    return path
 
 
 def plot(out: pathlib.Path) -> list[pathlib.Path]:
@@ -280,7 +336,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--train-args", default="", help="extra train.py flags for every run, one string (quoted)")
     p.add_argument("--eval-args", default="", help="extra evaluate.py flags for every run, one string (quoted)")
-    p.add_argument("--plot-only", action="store_true", help="only redraw the figures from the CSVs in --out")
+    p.add_argument(
+        "--plot-only", action="store_true", help="only redraw the figures and table.md from the CSVs in --out"
+    )
     p.add_argument(
         "--collect-only",
         action="store_true",
@@ -313,7 +371,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"{r['model']:18s} {r['band']:8s} in-band δ1 {r['in_band_delta1']}  worst δ1 {r['worst_delta1']} "
                     f"(ξ = {r['worst_xi']})  out-of-band δ1 {r['out_of_band_delta1']}"
                 )
-        for path in plot(out):
+        for path in [write_readable_table(out), *plot(out)]:
             print(f"wrote {path}")
     except (ValueError, FileNotFoundError) as err:
         print(f"zero_shot: error: {err}", file=sys.stderr)
