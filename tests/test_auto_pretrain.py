@@ -173,3 +173,20 @@ def test_a_baseline_pre_trains_its_own_encoder_when_asked(recorder, tmp_path):
     models = {m: json.loads((d / "run.json").read_text())["model"] for m, d in dirs.items()}
     assert models == {"cnn-unet": "cnn-classifier", "swin-unet": "swin-classifier",
                       "swin-undis-unet": "swin-undis-classifier", "dat-upernet": "dat-classifier"}  # fmt: skip
+
+
+@pytest.mark.parametrize("depth", ["darswin-unet", "swin-unet", "swin-undis-upernet", "dat-upernet", "cnn-unet"])
+def test_builtin_pretraining_is_pretrain_py_with_its_defaults(recorder, tmp_path, depth):
+    """The cache's run is the one `pretrain.py --model CLASSIFIER --xi-band medium` trains: the two build their
+    RunConfig apart, and a field that drifted would silently train (and cache) another recipe."""
+    from darswin_jax.models.io import MODELS
+    from darswin_jax.train.pretrain import pretrain_main
+
+    calls, _ = recorder
+    classifier = MODELS[depth].pretraining
+    assert pretrain_main(["--model", classifier, "--xi-band", "medium", "--workdir", str(tmp_path / "p"),
+                          "--no-progress"]) == 0  # fmt: skip
+    (by_cli, _, _), = calls
+    built = builtin_pretraining(model=depth, xi_range=(0.5, 0.7), band="medium", config="tiny", overrides={},
+                                steps=PRETRAIN["steps"], seed=0)  # fmt: skip
+    assert built.to_json() == by_cli.to_json() and built.model == classifier
