@@ -289,7 +289,8 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
         ("delta1", "δ1 (higher is better)", "per_pixel_mean_delta1"),
         ("abs_rel", "AbsRel (lower is better)", "per_pixel_mean_abs_rel"),
     ):
-        fig, axes = plt.subplots(1, len(bands), figsize=(4.2 * len(bands), 3.6), dpi=110, squeeze=False, sharey=True)
+        size = (4.2 * len(bands) + 1.6, 3.6)  # + the legend's column
+        fig, axes = plt.subplots(1, len(bands), figsize=size, dpi=110, squeeze=False, sharey=True)
         for ax, band in zip(axes[0], bands, strict=True):
             lo, hi = _band_range(band)
             ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
@@ -305,10 +306,11 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
         axes[0][0].set_ylabel(label)
         # One legend for every panel: a model may be missing from the last band (a partial experiment).
         entries = {lab: h for ax in axes[0] for h, lab in zip(*ax.get_legend_handles_labels(), strict=True)}
-        axes[0][-1].legend(entries.values(), entries.keys(), fontsize=7, loc="best")
+        # Beside the last panel, not on it: seven curves leave no free corner.
+        axes[0][-1].legend(entries.values(), entries.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
         fig.tight_layout()
         path = out / f"{metric}.png"
-        fig.savefig(path)
+        fig.savefig(path, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
     return written
