@@ -125,26 +125,34 @@ def run_grid(
 
     Each pair is locked (<root>/<model>-<band>.lock) while it trains, so drivers started side by side on one root
     share out the grid: a pair another driver holds is skipped, and waited for once every other pair is done."""
+
+    def lock(model: str, band: str) -> pathlib.Path:
+        return root / f"{model}-{band}.lock"  # beside the pair's run folder
+
     deferred, done = [], []
     for band in bands:
         for model in models:
-            with file_lock(root / f"{model}-{band}.lock", blocking=False) as held:
+            with file_lock(lock(model, band), blocking=False) as held:
                 if held:
                     done.append(run_pair(model, band, root, train_args, xis, eval_args, progress=progress))
                     continue
             print(f"[zero_shot] {model} / {band}: another driver holds it; back to it after the others", flush=True)
             deferred.append((model, band))
     for model, band in deferred:  # another driver's: wait for it, then reuse (or resume, had that driver died)
-        with file_lock(root / f"{model}-{band}.lock", waiting=f"[zero_shot] {model} / {band}: waiting for the "
-                       "driver that holds it"):  # fmt: skip
+        waiting = f"[zero_shot] {model} / {band}: waiting for the driver that holds it"
+        with file_lock(lock(model, band), waiting=waiting):
             done.append(run_pair(model, band, root, train_args, xis, eval_args, progress=progress))
     return done
 
 
-def _band_range(band: str) -> tuple[float, float]:
+def _xi_bands() -> dict[str, tuple[float, float]]:
     from darswin_jax.data.bands import XI_BANDS
 
-    return XI_BANDS[band]
+    return XI_BANDS
+
+
+def _band_range(band: str) -> tuple[float, float]:
+    return _xi_bands()[band]
 
 
 def summarize(rows: list[dict]) -> list[dict]:
@@ -166,9 +174,10 @@ def summarize(rows: list[dict]) -> list[dict]:
             return round(v, 4) if v != "" else ""
 
         worst = min(unit, key=lambda r: r["delta1"]) if unit else None
-        drop = worst["delta1"] - mean(inside, "delta1") if worst and inside else ""
+        in_band = mean(inside, "delta1")
+        drop = worst["delta1"] - in_band if worst and inside else ""
         out.append({
-            "model": model, "band": band, "in_band_delta1": r4(mean(inside, "delta1")),
+            "model": model, "band": band, "in_band_delta1": r4(in_band),
             "worst_delta1": round(worst["delta1"], 4) if worst else "", "worst_xi": worst["xi"] if worst else "",
             "worst_minus_in_band": r4(drop),
             "out_of_band_delta1": r4(mean(outside, "delta1")), "in_band_abs_rel": r4(mean(inside, "abs_rel")),
@@ -206,7 +215,7 @@ def readable_table(rows: list[dict], summary: list[dict]) -> str:
         values = [s["in_band_delta1"], s["in_band_abs_rel"], *(at.get((m, b, x), "") for x in xis),
                   s["worst_delta1"], s["worst_minus_in_band"]]  # fmt: skip
         table.append((m, b, values))
-    order = {band: i for i, band in enumerate(_bands())}
+    order = {band: i for i, band in enumerate(_xi_bands())}
     table.sort(key=lambda t: order.get(t[1], len(order)))  # stable: models keep their order within a band
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, b, values in table:
@@ -221,12 +230,6 @@ def readable_table(rows: list[dict], summary: list[dict]) -> str:
             cells.append(f"**{text}**" if len(column) > 1 and sign * v == max(column) else text)
         lines.append(f"| {LABELS.get(m, m)} | {b} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-def _bands() -> list[str]:
-    from darswin_jax.data.bands import XI_BANDS
-
-    return list(XI_BANDS)
 
 
 def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis: Sequence[float]) -> tuple:
