@@ -81,6 +81,25 @@ def test_collect_only_tabulates_the_evaluated_pairs_and_trains_nothing(tmp_path,
     assert float(s["in_band_delta1"]) == pytest.approx(0.68) and (out / "delta1.png").is_file()
 
 
+def test_training_curves_of_the_evaluated_pairs_only(tmp_path):
+    root = tmp_path / "runs"
+    log = [{"step": 10, "loss": 0.5, "val_delta1": ""}, {"step": 20, "loss": 0.4, "val_delta1": 0.55},
+           {"step": 20, "loss": 0.38, "val_delta1": 0.57}]  # step 20 logged again after a resume: the last counts
+    for pair, evaluated in (("darswin-unet-medium", True), ("cnn-unet-medium", False)):
+        write_csv(root / pair / "metrics.csv", log)
+        if evaluated:
+            write_csv(root / pair / "eval" / "metrics.csv", [{"xi": 0.6, "delta1": 0.6, "abs_rel": 0.3}])
+    curves = zero_shot.collect_curves(root, ["darswin-unet", "cnn-unet"], ["medium"])
+    assert curves == [
+        {"model": "darswin-unet", "band": "medium", "step": 10, "loss": 0.5, "val_delta1": ""},
+        {"model": "darswin-unet", "band": "medium", "step": 20, "loss": 0.38, "val_delta1": 0.57},
+    ]  # cnn-unet still trains: not drawn until it is evaluated, as in the δ1 figure
+    write_csv(tmp_path / "out" / "training.csv", curves)
+    write_csv(tmp_path / "out" / "zero_shot.csv", _rows())
+    assert zero_shot.main(["--plot-only", "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "training.png").stat().st_size > 1000
+
+
 def test_preset_cpu_is_the_default_recipe_for_every_model():
     from darswin_jax.train.cli import QUICK
 
@@ -105,9 +124,12 @@ def test_driver_end_to_end_trains_reuses_resumes(tmp_path, monkeypatch, capsys):
     rows = list(csv.DictReader((tmp_path / "out" / "zero_shot.csv").open()))
     assert [(r["model"], r["band"], float(r["xi"])) for r in rows] == [("darswin-unet", "medium", 0.6),
                                                                        ("darswin-unet", "medium", 1.0)]  # fmt: skip
-    for name in ("summary.csv", "summary.md", "zero_shot.md", "floor.csv", "delta1.png", "abs_rel.png"):
+    for name in ("summary.csv", "summary.md", "zero_shot.md", "floor.csv", "delta1.png", "abs_rel.png", "training.png"):
         assert (tmp_path / "out" / name).is_file(), name
     run = tmp_path / "runs" / "darswin-unet-medium"
+    logged = [int(r["step"]) for r in csv.DictReader((run / "metrics.csv").open())]
+    curves = list(csv.DictReader((tmp_path / "out" / "training.csv").open()))
+    assert logged and [int(r["step"]) for r in curves] == logged  # the run's own log, pair by pair
 
     # A finished pair is reused: neither command runs again.
     def refuse(*_a, **_k):

@@ -17,7 +17,8 @@ docs/results/zero_shot): zero_shot.csv and .md (model, band, ξ, δ1, AbsRel), s
 in-band δ1 (mean over the test ξ inside the band), the worst δ1 over ξ in [0, 1] and its drop from in band, the
 mean out-of-band δ1, and the same for AbsRel), table.md (the README's table: in band, four ξ, worst; the best of
 each band in bold), floor.csv (the image-blind floors per ξ), delta1.png and abs_rel.png (one panel per band, one
-curve per model, the band shaded, the per-pixel mean-map floor dashed).
+curve per model, the band shaded, the per-pixel mean-map floor dashed), training.csv and training.png (each
+evaluated pair's training loss and validation δ1 against the step, from its metrics.csv).
 
 Presets: "cpu" is train.py's quick recipe from scratch (tiny configs, the same steps, batch and optimiser, hence
 the same number of training images, for every model; --init-from none); "cpu-pretrained" is the same after each
@@ -39,7 +40,9 @@ from collections.abc import Sequence
 from darswin_jax._lock import file_lock
 from darswin_jax.experiments import write_csv
 
-__all__ = ["DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "run_grid", "summarize", "plot", "main"]
+__all__ = [
+    "DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "run_grid", "summarize", "collect_curves", "plot", "main",
+]  # fmt: skip
 
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
 PRESETS = ("cpu", "cpu-pretrained", "paper")
@@ -250,6 +253,24 @@ def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis
     return rows, floor
 
 
+def collect_curves(root: pathlib.Path, models: Sequence[str], bands: Sequence[str]) -> list[dict]:
+    """The training curves of the evaluated pairs: (model, band, step, loss, val_delta1) rows from each run's
+    metrics.csv, one per logged step (the last, were a step logged twice); val_delta1 empty between validations."""
+    rows = []
+    for model in models:
+        for band in bands:
+            run = root / f"{model}-{band}"
+            if not (run / "eval" / "metrics.csv").is_file() or not (run / "metrics.csv").is_file():
+                continue
+            steps = {}
+            for r in csv.DictReader((run / "metrics.csv").open()):
+                val = r.get("val_delta1") or ""
+                steps[int(r["step"])] = {"model": model, "band": band, "step": int(r["step"]),
+                                         "loss": float(r["loss"]), "val_delta1": float(val) if val else ""}  # fmt: skip
+            rows += [steps[k] for k in sorted(steps)]
+    return rows
+
+
 def write_tables(out: pathlib.Path, rows: list[dict], floor: list[dict]) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "zero_shot.csv", rows)
@@ -316,7 +337,43 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
         fig.savefig(path, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
+    if (out / "training.csv").is_file():
+        written.append(_plot_curves(out, plt))
     return written
+
+
+def _plot_curves(out: pathlib.Path, plt) -> pathlib.Path:
+    """training.png from out/training.csv: validation δ1 (top) and training loss (bottom) per band, one curve per
+    model, colours as in delta1.png."""
+    rows = _read(out / "training.csv", ("step", "loss"))
+    models = list(dict.fromkeys(r["model"] for r in _read(out / "zero_shot.csv", ())))
+    models += [m for m in dict.fromkeys(r["model"] for r in rows) if m not in models]
+    bands = list(dict.fromkeys(r["band"] for r in rows))
+    fig, axes = plt.subplots(2, len(bands), figsize=(4.2 * len(bands) + 1.6, 6.4), dpi=110, squeeze=False,
+                             sharex=True, sharey="row")  # fmt: skip
+    for col, band in enumerate(bands):
+        for i, model in enumerate(models):
+            mine = [r for r in rows if r["band"] == band and r["model"] == model]
+            if not mine:
+                continue
+            val = [(r["step"], float(r["val_delta1"])) for r in mine if r["val_delta1"] != ""]
+            if val:
+                axes[0][col].plot(*zip(*val, strict=True), "o-", ms=2, color=f"C{i}", label=model)
+            axes[1][col].plot([r["step"] for r in mine], [r["loss"] for r in mine], color=f"C{i}", lw=0.8)
+        lo, hi = _band_range(band)
+        axes[0][col].set_title(f"trained on {band} [{lo:g}, {hi:g}]")
+        axes[1][col].set_xlabel("step")
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("validation δ1 (in band)")
+    axes[1][0].set_ylabel("training loss")
+    entries = {lab: h for ax in axes[0] for h, lab in zip(*ax.get_legend_handles_labels(), strict=True)}
+    axes[0][-1].legend(entries.values(), entries.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
+    fig.tight_layout()
+    path = out / "training.png"
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -371,6 +428,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows, floor = collect(root, args.models, args.bands, args.xi)
             if not rows:
                 raise FileNotFoundError(f"no evaluated (model, band) pair of {args.models} x {args.bands} in {root}")
+            curves = collect_curves(root, args.models, args.bands)
+            if curves:
+                write_csv(out / "training.csv", curves)
             for r in write_tables(out, rows, floor):
                 print(
                     f"{r['model']:18s} {r['band']:8s} in-band δ1 {r['in_band_delta1']}  worst δ1 {r['worst_delta1']} "
