@@ -328,15 +328,7 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
             ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel(label)
-        # One legend for every panel: a model may be missing from the last band (a partial experiment).
-        entries = {lab: h for ax in axes[0] for h, lab in zip(*ax.get_legend_handles_labels(), strict=True)}
-        # Beside the last panel, not on it: seven curves leave no free corner.
-        axes[0][-1].legend(entries.values(), entries.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
-        fig.tight_layout()
-        path = out / f"{metric}.png"
-        fig.savefig(path, bbox_inches="tight")
-        plt.close(fig)
-        written.append(path)
+        written.append(_save_with_legend(fig, axes[0], out / f"{metric}.png", plt))
     if (out / "training.csv").is_file():
         written.append(_plot_curves(out, plt))
     return written
@@ -367,10 +359,15 @@ def _plot_curves(out: pathlib.Path, plt) -> pathlib.Path:
             ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("validation δ1 (in band)")
     axes[1][0].set_ylabel("training loss")
-    entries = {lab: h for ax in axes[0] for h, lab in zip(*ax.get_legend_handles_labels(), strict=True)}
-    axes[0][-1].legend(entries.values(), entries.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
+    return _save_with_legend(fig, axes[0], out / "training.png", plt)
+
+
+def _save_with_legend(fig, row, path: pathlib.Path, plt) -> pathlib.Path:
+    """One legend for the panels of `row` (a model may be missing from a band: a partial experiment), beside the
+    last panel, not on it (seven curves leave no free corner); then save and close."""
+    entries = {lab: h for ax in row for h, lab in zip(*ax.get_legend_handles_labels(), strict=True)}
+    row[-1].legend(entries.values(), entries.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
     fig.tight_layout()
-    path = out / "training.png"
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
     return path
