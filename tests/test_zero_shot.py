@@ -89,15 +89,21 @@ def test_training_curves_of_the_evaluated_pairs_only(tmp_path):
         write_csv(root / pair / "metrics.csv", log)
         if evaluated:
             write_csv(root / pair / "eval" / "metrics.csv", [{"xi": 0.6, "delta1": 0.6, "abs_rel": 0.3}])
-    curves = zero_shot.collect_curves(root, ["darswin-unet", "cnn-unet"], ["medium"])
+    out = tmp_path / "out"
+    argv = ["--collect-only", "--models", "darswin-unet", "cnn-unet", "--bands", "medium", "--xi", "0.6",
+            "--root", str(root), "--out", str(out)]  # fmt: skip
+    assert zero_shot.main(argv) == 0
+    curves = [{**r, "step": int(r["step"]), "loss": float(r["loss"]),
+               "val_delta1": float(r["val_delta1"]) if r["val_delta1"] else ""}
+              for r in csv.DictReader((out / "training.csv").open())]  # fmt: skip
     assert curves == [
         {"model": "darswin-unet", "band": "medium", "step": 10, "loss": 0.5, "val_delta1": ""},
         {"model": "darswin-unet", "band": "medium", "step": 20, "loss": 0.38, "val_delta1": 0.57},
     ]  # cnn-unet still trains: not drawn until it is evaluated, as in the δ1 figure
-    write_csv(tmp_path / "out" / "training.csv", curves)
-    write_csv(tmp_path / "out" / "zero_shot.csv", _rows())
-    assert zero_shot.main(["--plot-only", "--out", str(tmp_path / "out")]) == 0
-    assert (tmp_path / "out" / "training.png").stat().st_size > 1000
+    assert (out / "training.png").stat().st_size > 1000
+    (out / "training.png").unlink()
+    assert zero_shot.main(["--plot-only", "--out", str(out)]) == 0  # redrawn from the CSVs
+    assert (out / "training.png").stat().st_size > 1000
 
 
 def test_preset_cpu_is_the_default_recipe_for_every_model():

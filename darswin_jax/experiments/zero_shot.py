@@ -35,7 +35,7 @@ import json
 import pathlib
 import shlex
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from darswin_jax._lock import file_lock
 from darswin_jax.experiments import write_csv
@@ -253,21 +253,21 @@ def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis
     return rows, floor
 
 
-def collect_curves(root: pathlib.Path, models: Sequence[str], bands: Sequence[str]) -> list[dict]:
-    """The training curves of the evaluated pairs: (model, band, step, loss, val_delta1) rows from each run's
-    metrics.csv, one per logged step (the last, were a step logged twice); val_delta1 empty between validations."""
+def collect_curves(root: pathlib.Path, pairs: Iterable[tuple[str, str]]) -> list[dict]:
+    """The training curves of (model, band) pairs (main: those `collect` found evaluated): (model, band, step, loss,
+    val_delta1) rows from each run's metrics.csv, one per logged step (the last, were a step logged twice);
+    val_delta1 empty between validations."""
     rows = []
-    for model in models:
-        for band in bands:
-            run = root / f"{model}-{band}"
-            if not (run / "eval" / "metrics.csv").is_file() or not (run / "metrics.csv").is_file():
-                continue
-            steps = {}
-            for r in csv.DictReader((run / "metrics.csv").open()):
-                val = r.get("val_delta1") or ""
-                steps[int(r["step"])] = {"model": model, "band": band, "step": int(r["step"]),
-                                         "loss": float(r["loss"]), "val_delta1": float(val) if val else ""}  # fmt: skip
-            rows += [steps[k] for k in sorted(steps)]
+    for model, band in pairs:
+        log = root / f"{model}-{band}" / "metrics.csv"
+        if not log.is_file():
+            continue
+        steps = {}
+        for r in csv.DictReader(log.open()):
+            step, val = int(r["step"]), r.get("val_delta1") or ""
+            steps[step] = {"model": model, "band": band, "step": step, "loss": float(r["loss"]),
+                           "val_delta1": float(val) if val else ""}  # fmt: skip
+        rows += [steps[k] for k in sorted(steps)]
     return rows
 
 
@@ -330,16 +330,15 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
         axes[0][0].set_ylabel(label)
         written.append(_save_with_legend(fig, axes[0], out / f"{metric}.png", plt))
     if (out / "training.csv").is_file():
-        written.append(_plot_curves(out, plt))
+        written.append(_plot_curves(out, models, plt))
     return written
 
 
-def _plot_curves(out: pathlib.Path, plt) -> pathlib.Path:
+def _plot_curves(out: pathlib.Path, models: Sequence[str], plt) -> pathlib.Path:
     """training.png from out/training.csv: validation δ1 (top) and training loss (bottom) per band, one curve per
-    model, colours as in delta1.png."""
+    model, colours as in delta1.png (`models`: its order)."""
     rows = _read(out / "training.csv", ("step", "loss"))
-    models = list(dict.fromkeys(r["model"] for r in _read(out / "zero_shot.csv", ())))
-    models += [m for m in dict.fromkeys(r["model"] for r in rows) if m not in models]
+    models = [*models, *(m for m in dict.fromkeys(r["model"] for r in rows) if m not in models)]
     bands = list(dict.fromkeys(r["band"] for r in rows))
     fig, axes = plt.subplots(2, len(bands), figsize=(4.2 * len(bands) + 1.6, 6.4), dpi=110, squeeze=False,
                              sharex=True, sharey="row")  # fmt: skip
@@ -425,7 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows, floor = collect(root, args.models, args.bands, args.xi)
             if not rows:
                 raise FileNotFoundError(f"no evaluated (model, band) pair of {args.models} x {args.bands} in {root}")
-            curves = collect_curves(root, args.models, args.bands)
+            curves = collect_curves(root, dict.fromkeys((r["model"], r["band"]) for r in rows))
             if curves:
                 write_csv(out / "training.csv", curves)
             for r in write_tables(out, rows, floor):
