@@ -181,3 +181,13 @@ def test_drivers_side_by_side_share_the_grid(tmp_path, monkeypatch, capsys):
     assert calls == [("b", "medium"), ("a", "high"), ("b", "high"), ("a", "medium")]
     assert done == [root / f"{m}-{b}" for m, b in calls]
     assert "a / medium: another driver holds it" in capsys.readouterr().out
+
+
+def test_a_model_keeps_its_colour_whichever_models_are_drawn():
+    everything = zero_shot.model_colours(["darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet", "dat-upernet"])
+    alone = zero_shot.model_colours(["cnn-unet", "darswin-unet"])
+    assert alone == {"cnn-unet": everything["cnn-unet"], "darswin-unet": everything["darswin-unet"]}
+    assert len(set(everything.values())) == 5  # distinct colours
+    # An unregistered name takes a colour no registered model uses.
+    other = zero_shot.model_colours(["mine", "cnn-unet"])
+    assert other["mine"] not in everything.values() and other["cnn-unet"] == everything["cnn-unet"]

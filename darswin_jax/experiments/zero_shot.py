@@ -41,10 +41,13 @@ from darswin_jax._lock import file_lock
 from darswin_jax.experiments import write_csv
 
 __all__ = [
-    "DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "run_grid", "summarize", "collect_curves", "plot", "main",
+    "DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "run_grid", "summarize", "collect_curves", "plot",
+    "model_colours", "main",
 ]  # fmt: skip
 
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
+# Every depth model in a fixed order, so that a model has one colour in every figure, whichever others are drawn.
+_COLOUR_ORDER = (*DEFAULT_MODELS, "swin-upernet", "swin-undis-upernet", "dat-upernet")
 PRESETS = ("cpu", "cpu-pretrained", "paper")
 
 
@@ -308,6 +311,7 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
     floor = _read(out / "floor.csv", ("xi",)) if (out / "floor.csv").is_file() else []
     bands = list(dict.fromkeys(r["band"] for r in rows))
     models = list(dict.fromkeys(r["model"] for r in rows))
+    colours = model_colours(models)
     written = []
     for metric, label, floor_key in (
         ("delta1", "δ1 (higher is better)", "per_pixel_mean_delta1"),
@@ -318,10 +322,10 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
         for ax, band in zip(axes[0], bands, strict=True):
             lo, hi = _band_range(band)
             ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
-            for i, model in enumerate(models):
+            for model in models:
                 pts = sorted((r["xi"], r[metric]) for r in rows if r["band"] == band and r["model"] == model)
                 if pts:
-                    ax.plot(*zip(*pts, strict=True), "o-", ms=3, color=f"C{i}", label=model)
+                    ax.plot(*zip(*pts, strict=True), "o-", ms=3, color=colours[model], label=model)
             if floor and floor_key in floor[0]:
                 fx = sorted((float(r["xi"]), float(r[floor_key])) for r in floor)
                 ax.plot(*zip(*fx, strict=True), "--", color="0.4", lw=1, label="image-blind floor (mean map)")
@@ -334,23 +338,32 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
     return written
 
 
+def model_colours(models: Sequence[str]) -> dict[str, str]:
+    """A matplotlib colour per model: each registered depth model has its own in every figure; other names take C7,
+    C8, … in their order in `models`."""
+    fixed = {m: f"C{i}" for i, m in enumerate(_COLOUR_ORDER)}
+    spare = iter(f"C{i}" for i in range(len(_COLOUR_ORDER), 10**6))
+    return {m: fixed[m] if m in fixed else next(spare) for m in dict.fromkeys(models)}
+
+
 def _plot_curves(out: pathlib.Path, models: Sequence[str], plt) -> pathlib.Path:
     """training.png from out/training.csv: validation δ1 (top) and training loss (bottom) per band, one curve per
-    model, colours as in delta1.png (`models`: its order)."""
+    model, colours as in delta1.png (`model_colours`)."""
     rows = _read(out / "training.csv", ("step", "loss"))
     models = [*models, *(m for m in dict.fromkeys(r["model"] for r in rows) if m not in models)]
+    colours = model_colours(models)
     bands = list(dict.fromkeys(r["band"] for r in rows))
     fig, axes = plt.subplots(2, len(bands), figsize=(4.2 * len(bands) + 1.6, 6.4), dpi=110, squeeze=False,
                              sharex=True, sharey="row")  # fmt: skip
     for col, band in enumerate(bands):
-        for i, model in enumerate(models):
+        for model in models:
             mine = [r for r in rows if r["band"] == band and r["model"] == model]
             if not mine:
                 continue
             val = [(r["step"], float(r["val_delta1"])) for r in mine if r["val_delta1"] != ""]
             if val:
-                axes[0][col].plot(*zip(*val, strict=True), "o-", ms=2, color=f"C{i}", label=model)
-            axes[1][col].plot([r["step"] for r in mine], [r["loss"] for r in mine], color=f"C{i}", lw=0.8)
+                axes[0][col].plot(*zip(*val, strict=True), "o-", ms=2, color=colours[model], label=model)
+            axes[1][col].plot([r["step"] for r in mine], [r["loss"] for r in mine], color=colours[model], lw=0.8)
         lo, hi = _band_range(band)
         axes[0][col].set_title(f"trained on {band} [{lo:g}, {hi:g}]")
         axes[1][col].set_xlabel("step")
