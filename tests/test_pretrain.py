@@ -117,6 +117,28 @@ def test_pretrain_writes_a_classifier_run_with_top1(pretrained):
     assert [float(r["val_top1"]) for r in table if r["val_top1"]] == tops
 
 
+def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_path, capsys):
+    import os
+    import signal
+
+    from darswin_jax.train.loop import train
+    from darswin_jax.train.run import load_run_config
+
+    _, run = pretrained
+    workdir = tmp_path / "stopped"
+
+    def sigterm_at_2(step, loss):
+        if step == 2:
+            os.kill(os.getpid(), signal.SIGTERM)  # the real handler: checkpoint, then a clean return
+
+    summary = train(load_run_config(run), workdir, on_step=sigterm_at_2, progress=False)
+    assert summary["interrupted"] and summary["step"] == 2
+    advice = f"python pretrain.py --resume --workdir {workdir}"
+    assert advice in capsys.readouterr().out
+    assert pretrain_main(advice.split()[2:] + ["--no-progress"]) == 0  # the advice, as given, finishes it
+    assert load_run(workdir)[3] == 4
+
+
 def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(pretrained):
     _, run = pretrained
     classifier, config, _, _ = load_run(run)

@@ -123,6 +123,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(runs, resumed):
     assert summary["interrupted"] and summary["step"] == 5 and summary["signal"] == signal.SIGTERM
     assert train_exit_status(summary) == 128 + signal.SIGTERM  # what train.py would exit with
     assert "stopped at step 5/8" in stopped["stdout"]
+    assert f"python train.py --resume --workdir {b}" in stopped["stdout"]
     assert stopped["checkpoints"] == [3, 5]
     assert resumed["resume_status"] == 0
     seq, _ = losses(b)

@@ -459,7 +459,7 @@ def train(
     if interrupted:
         _info(
             f"stopped at step {step}/{run.steps}; checkpoint saved. Continue with: "
-            f"python train.py --resume --workdir {workdir}"
+            f"python {'pretrain.py' if trainer.spec.task == 'classify' else 'train.py'} --resume --workdir {workdir}"
         )
     else:
         _info(
