@@ -191,3 +191,11 @@ def test_a_model_keeps_its_colour_whichever_models_are_drawn():
     # An unregistered name takes a colour no registered model uses.
     other = zero_shot.model_colours(["mine", "cnn-unet"])
     assert other["mine"] not in everything.values() and other["cnn-unet"] == everything["cnn-unet"]
+
+
+def test_the_readable_table_rounds_once():
+    # 0.65453 rounds to 0.655; rounded to 4 digits first (0.6545) it would print 0.654 beside its own ξ = 1 cell.
+    rows = [{**r, "delta1": 0.65453 if r["xi"] == 1.0 else max(r["delta1"], 0.7)} for r in _rows()]
+    line = zero_shot.readable_table(rows, zero_shot.summarize(rows)).splitlines()[2]
+    cells = [c.strip().strip("*") for c in line.strip("|").split("|")]
+    assert cells[-3] == cells[-2] == "0.655"  # δ1 at ξ = 1 and the worst δ1 (at ξ = 1)

@@ -163,7 +163,7 @@ def _band_range(band: str) -> tuple[float, float]:
 
 def summarize(rows: list[dict]) -> list[dict]:
     """Per (model, band): in-band δ1 / AbsRel (mean over the test ξ in the band), the worst δ1 over ξ in [0, 1]
-    and its drop from in band, the mean out-of-band δ1 / AbsRel."""
+    and its drop from in band, the mean out-of-band δ1 / AbsRel; unrounded."""
     out = []
     pairs = dict.fromkeys((r["model"], r["band"]) for r in rows)
     for model, band in pairs:
@@ -176,20 +176,23 @@ def summarize(rows: list[dict]) -> list[dict]:
         def mean(rs, key):
             return sum(r[key] for r in rs) / len(rs) if rs else ""
 
-        def r4(v):
-            return round(v, 4) if v != "" else ""
-
         worst = min(unit, key=lambda r: r["delta1"]) if unit else None
         in_band = mean(inside, "delta1")
         drop = worst["delta1"] - in_band if worst and inside else ""
         out.append({
-            "model": model, "band": band, "in_band_delta1": r4(in_band),
-            "worst_delta1": round(worst["delta1"], 4) if worst else "", "worst_xi": worst["xi"] if worst else "",
-            "worst_minus_in_band": r4(drop),
-            "out_of_band_delta1": r4(mean(outside, "delta1")), "in_band_abs_rel": r4(mean(inside, "abs_rel")),
-            "out_of_band_abs_rel": r4(mean(outside, "abs_rel")), "test_xis": len(mine),
+            "model": model, "band": band, "in_band_delta1": in_band,
+            "worst_delta1": worst["delta1"] if worst else "", "worst_xi": worst["xi"] if worst else "",
+            "worst_minus_in_band": drop,
+            "out_of_band_delta1": mean(outside, "delta1"), "in_band_abs_rel": mean(inside, "abs_rel"),
+            "out_of_band_abs_rel": mean(outside, "abs_rel"), "test_xis": len(mine),
         })  # fmt: skip
     return out
+
+
+def _rounded(row: dict, digits: int = 4) -> dict:
+    """`row` with its floats rounded, for summary.csv; the tables format the unrounded values (no double rounding:
+    0.65453 is 0.655, not 0.6545 then 0.654)."""
+    return {k: round(v, digits) if isinstance(v, float) else v for k, v in row.items()}
 
 
 def _markdown(path: pathlib.Path, rows: list[dict]) -> pathlib.Path:
@@ -279,7 +282,7 @@ def write_tables(out: pathlib.Path, rows: list[dict], floor: list[dict]) -> list
     write_csv(out / "zero_shot.csv", rows)
     _markdown(out / "zero_shot.md", rows)
     summary = summarize(rows)
-    write_csv(out / "summary.csv", summary)
+    write_csv(out / "summary.csv", [_rounded(r) for r in summary])
     _markdown(out / "summary.md", summary)
     if floor:
         write_csv(out / "floor.csv", floor)
@@ -440,7 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             curves = collect_curves(root, dict.fromkeys((r["model"], r["band"]) for r in rows))
             if curves:
                 write_csv(out / "training.csv", curves)
-            for r in write_tables(out, rows, floor):
+            for r in map(_rounded, write_tables(out, rows, floor)):
                 print(
                     f"{r['model']:18s} {r['band']:8s} in-band δ1 {r['in_band_delta1']}  worst δ1 {r['worst_delta1']} "
                     f"(ξ = {r['worst_xi']})  out-of-band δ1 {r['out_of_band_delta1']}"
