@@ -191,6 +191,10 @@ def test_a_model_keeps_its_colour_whichever_models_are_drawn():
     # An unregistered name takes a colour no registered model uses.
     other = zero_shot.model_colours(["mine", "cnn-unet"])
     assert other["mine"] not in everything.values() and other["cnn-unet"] == everything["cnn-unet"]
+    # The fixed order names exactly the registry's depth models (kept literal: --plot-only does not import JAX).
+    from darswin_jax.models.io import MODELS
+
+    assert sorted(zero_shot._COLOUR_ORDER) == sorted(n for n, e in MODELS.items() if e.task == "depth")
 
 
 def test_the_readable_table_rounds_once():

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import pathlib
 import shlex
@@ -46,7 +47,8 @@ __all__ = [
 ]  # fmt: skip
 
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
-# Every depth model in a fixed order, so that a model has one colour in every figure, whichever others are drawn.
+# Every depth model of the registry (models.io.MODELS; literal so that plotting needs no JAX) in a fixed order, so
+# that a model has one colour in every figure, whichever others are drawn.
 _COLOUR_ORDER = (*DEFAULT_MODELS, "swin-upernet", "swin-undis-upernet", "dat-upernet")
 PRESETS = ("cpu", "cpu-pretrained", "paper")
 
@@ -345,7 +347,7 @@ def model_colours(models: Sequence[str]) -> dict[str, str]:
     """A matplotlib colour per model: each registered depth model has its own in every figure; other names take C7,
     C8, … in their order in `models`."""
     fixed = {m: f"C{i}" for i, m in enumerate(_COLOUR_ORDER)}
-    spare = iter(f"C{i}" for i in range(len(_COLOUR_ORDER), 10**6))
+    spare = (f"C{i}" for i in itertools.count(len(_COLOUR_ORDER)))
     return {m: fixed[m] if m in fixed else next(spare) for m in dict.fromkeys(models)}
 
 

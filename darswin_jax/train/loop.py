@@ -380,7 +380,8 @@ def train(
         start = int(meta["step"])
     if jax.process_index() == 0:
         (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
-    columns = RunLog.CLASS_COLUMNS if trainer.spec.task == "classify" else RunLog.COLUMNS
+    classify = trainer.spec.task == "classify"  # a pre-training run (pretrain.py)
+    columns = RunLog.CLASS_COLUMNS if classify else RunLog.COLUMNS
     log = RunLog(workdir, start_step=start, enabled=jax.process_index() == 0, columns=columns)
 
     def meta() -> dict[str, Any]:
@@ -407,7 +408,7 @@ def train(
     last_loss: float | None = None
     val: dict[str, float] = {}
     interrupted = False
-    desc = "pretrain" if trainer.spec.task == "classify" else "train"
+    desc = "pretrain" if classify else "train"
     bar = Progress(run.steps, desc=desc, unit="step", initial=start, disable=not progress)
     t_log, n_log, t0 = time.perf_counter(), 0, time.perf_counter()
     lr = float(schedule(start))
@@ -435,7 +436,7 @@ def train(
                         "elapsed_s": round(now - t0, 2),
                     }
                 if val_batches and (step % run.val_every == 0 or step == run.steps):
-                    if trainer.spec.task == "classify":
+                    if classify:
                         val = classify_batches(trainer, val_batches)
                         record = dict(record or {"step": step}, val_top1=val["top1"], val_loss=val["loss"])
                     else:
@@ -459,7 +460,7 @@ def train(
     if interrupted:
         _info(
             f"stopped at step {step}/{run.steps}; checkpoint saved. Continue with: "
-            f"python {'pretrain.py' if trainer.spec.task == 'classify' else 'train.py'} --resume --workdir {workdir}"
+            f"python {'pretrain.py' if classify else 'train.py'} --resume --workdir {workdir}"
         )
     else:
         _info(
