@@ -99,3 +99,18 @@ def test_warp_to_lens_is_the_identity_for_one_lens_and_follows_the_rays():
     valid = (renders[0.0] > 0) & (warped > 0)
     assert valid.mean() > 0.6
     assert np.median(np.abs(warped[valid] / renders[0.0][valid] - 1)) < 0.02
+
+
+def test_output_path_fits_depth_maps_below_the_image_blind_floor(tmp_path):
+    """The output path (free tokens → final expansion → cell unprojection → head) fits given depth maps: within a
+    few hundred Adam steps its SILog falls far below that of the maps' own per-pixel mean (which no image-blind
+    output beats) and δ1 rises above the mean map's."""
+    from darswin_jax.data import open_source
+
+    source = open_source(None, count=12, height=64, cache=tmp_path / "cache", progress=False)
+    rows = learning.fit_output_path(0.6, num_images=3, steps=200, lr=1e-2, log_every=100, source=source,
+                                    render_size=128)  # fmt: skip
+    assert [r["step"] for r in rows] == [0, 100, 200]
+    first, last = rows[0], rows[-1]
+    assert last["silog"] < 0.5 * last["floor_silog"] < first["silog"]
+    assert last["delta1"] > max(0.9, last["floor_delta1"])

@@ -5,13 +5,16 @@
     python -m darswin_jax.experiments.learning curve --workdir runs/latest --out docs/results/default/curve.png
     python -m darswin_jax.experiments.learning fit --workdir runs/latest --out docs/results/default/fit.csv
     python -m darswin_jax.experiments.learning scale --workdir runs/latest --xi 0 0.6 1   # error from scale alone
+    python -m darswin_jax.experiments.learning output-path --xi 0.6 --out docs/results/output_path/fit.csv
 
 Each row is `train.py --xi-band medium` with the row's flags on top of a common base (AdamW 1e-3, 50 warm-up
 steps, batch 16, 500 steps, seed 0: the same data order, so the curves are comparable), then `evaluate.py` on
 ξ = 0, 0.3, 0.6, 0.9, 1.0. The summary writes <out>.csv (one line per row: validation δ1 at each logged step's
 end, test δ1 / AbsRel per ξ, images per second) and <out>.png (validation δ1 and smoothed training loss against
 step for every row). `fit` scores a run on its own training panoramas and on the test panoramas, rendered alike
-(fixed ξ, yaw 0): the gap between the two is how much the model overfits its training scenes.
+(fixed ξ, yaw 0): the gap between the two is how much the model overfits its training scenes. `output-path` bounds
+what DarSwin-Unet's decoder output can express: free decoder tokens per image, fitted with the final expansion, the
+unprojection and the head of the default config to given depth maps (no encoder, no image).
 """
 
 from __future__ import annotations
@@ -267,11 +270,93 @@ def scale(workdir: pathlib.Path, xis: list[float], out: pathlib.Path) -> pathlib
     return write_csv(out, rows)
 
 
+def fit_output_path(
+    xi: float,
+    *,
+    num_images: int = 32,
+    steps: int = 1000,
+    lr: float = 3e-3,
+    log_every: int = 100,
+    overrides: dict | None = None,
+    seed: int = 0,
+    source=None,
+    render_size: int = 512,
+) -> list[dict]:
+    """How low DarSwin-Unet's output path can bring the training loss: per image a free (H·W, C) grid of decoder
+    tokens, fitted by Adam together with the final expansion, the unprojection and the head of the default config
+    (tiny, per-pixel head, polar-cell unprojection; `overrides` on top) to the depth maps of the first `num_images`
+    training panoramas at ξ (yaw 0). Rows: the SILog every `log_every` steps, then the fitted maps' δ1 and AbsRel,
+    beside the SILog and δ1 of the images' per-pixel mean depth map (the image-blind floor of the same maps).
+    `source`: the panoramas (default the built-in scenes of the depth runs)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from flax import nnx
+
+    from darswin_jax.data import open_source, test_set
+    from darswin_jax.metrics import depth_metrics, mean_metrics
+    from darswin_jax.models.config import get_config
+    from darswin_jax.models.darswin_unet import FinalExpansion, ResidualHead
+    from darswin_jax.models.io import knn_tables
+    from darswin_jax.train.cli import QUICK
+    from darswin_jax.train.losses import silog_loss
+
+    cfg = get_config(QUICK["config"], **{**QUICK["overrides"], **(overrides or {})})
+    source = open_source(None, count=300) if source is None else source
+    maps = test_set(source, xi, split="train", render_size=render_size)
+    n = min(num_images, len(maps["xi"]))
+    depth, mask = jnp.asarray(maps["depth"][:n]), jnp.asarray(maps["mask"][:n])
+    table = knn_tables("darswin-unet", cfg, jnp.full((n,), xi, jnp.float32))
+    size, c = cfg.image_size, cfg.embed_dim
+
+    class OutputPath(nnx.Module):
+        def __init__(self, rngs: nnx.Rngs):
+            shape = (n, cfg.radius_cuts * cfg.azimuth_cuts, c)
+            self.tokens = nnx.Param(jax.random.normal(rngs.params(), shape))
+            self.expansion = FinalExpansion(cfg, rngs=rngs)
+            self.head = ResidualHead(cfg, rngs=rngs)
+
+        def __call__(self):
+            feats = self.expansion(self.tokens[...], table).reshape(n, size, size, c)
+            return cfg.max_depth * jax.nn.sigmoid(self.head(feats))
+
+    path = OutputPath(nnx.Rngs(params=seed))
+    path.train()
+    opt = nnx.Optimizer(path, optax.adam(lr), wrt=nnx.Param)
+
+    @nnx.jit
+    def step(path, opt):
+        loss, grads = nnx.value_and_grad(lambda m: silog_loss(m(), depth, mask))(path)
+        opt.update(path, grads)
+        return loss
+
+    mean_map = jnp.broadcast_to(jnp.sum(depth * mask, 0) / jnp.maximum(jnp.sum(mask, 0), 1), depth.shape).clip(1e-3)
+    floor = {"silog": float(silog_loss(mean_map, depth, mask)), **mean_metrics(depth_metrics(mean_map, depth, mask))}
+    rows = []
+    for i in range(steps + 1):
+        loss = float(step(path, opt)) if i < steps else float(silog_loss(path(), depth, mask))
+        if i % log_every == 0 or i == steps:
+            rows.append({"xi": xi, "images": n, "step": i, "silog": loss, "floor_silog": floor["silog"]})
+            print(f"xi {xi:.2f}  step {i:5d}  SILog {loss:.4f}  (mean-map floor {floor['silog']:.4f})", flush=True)
+    path.eval()
+    scores = mean_metrics(depth_metrics(path(), depth, mask))
+    rows[-1].update(delta1=scores["delta1"], abs_rel=scores["abs_rel"], floor_delta1=floor["delta1"])
+    print(f"xi {xi:.2f}  fitted δ1 {scores['delta1']:.4f}  AbsRel {scores['abs_rel']:.4f}  "
+          f"(mean-map floor δ1 {floor['delta1']:.4f})", flush=True)  # fmt: skip
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.learning", description=__doc__.split("\n")[0])
-    p.add_argument("command", choices=["run", "summary", "curve", "fit", "scale"])
+    p.add_argument("command", choices=["run", "summary", "curve", "fit", "scale", "output-path"])
     p.add_argument("--xi", nargs="+", type=float, default=[0.0, 0.6], help="fit: test ξ values (default 0 0.6)")
-    p.add_argument("--num-images", type=int, default=64, help="fit: panoramas per split (default 64)")
+    p.add_argument(
+        "--num-images",
+        type=int,
+        default=None,
+        help="fit: panoramas per split (default 64); output-path: depth maps fitted (default 32)",
+    )
+    p.add_argument("--steps", type=int, default=1000, help="output-path: Adam steps (default 1000)")
     p.add_argument("--workdir", default="runs/latest", help="curve: the run folder (default runs/latest)")
     p.add_argument("--floor", type=float, default=None, help="curve: a δ1 floor to draw as a reference line")
     p.add_argument("--only", nargs="+", choices=list(ROWS), default=None, help="only these rows")
@@ -289,7 +374,12 @@ def main(argv: list[str] | None = None) -> int:
         out = pathlib.Path(
             args.out if args.out != p.get_default("out") else pathlib.Path(args.workdir) / "eval/fit.csv"
         )
-        print(f"wrote {fit(pathlib.Path(args.workdir), args.xi, out, num_images=args.num_images)}")
+        print(f"wrote {fit(pathlib.Path(args.workdir), args.xi, out, num_images=args.num_images or 64)}")
+    elif args.command == "output-path":
+        if args.out == p.get_default("out"):
+            p.error("output-path: give --out, the CSV to write")
+        rows = [r for xi in args.xi for r in fit_output_path(xi, num_images=args.num_images or 32, steps=args.steps)]
+        print(f"wrote {write_csv(pathlib.Path(args.out), rows)}")
     elif args.command == "curve":
         print(f"wrote {curve(pathlib.Path(args.workdir), pathlib.Path(args.out), floor_delta1=args.floor)}")
     else:
