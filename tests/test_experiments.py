@@ -114,3 +114,26 @@ def test_output_path_fits_depth_maps_below_the_image_blind_floor(tmp_path):
     first, last = rows[0], rows[-1]
     assert last["silog"] < 0.5 * last["floor_silog"] < first["silog"]
     assert last["delta1"] > max(0.9, last["floor_delta1"])
+
+
+def test_theta_bands_of_a_baseline_run(tmp_path, monkeypatch, capsys):
+    """xi_zero's θ-band breakdown reads any depth model's run (here the CNN U-Net's): the bands hold every valid
+    pixel, and the roughness column, which needs a polar grid, is empty; the decoder check, which needs
+    DarSwin-Unet's encoder, is refused by name."""
+    from darswin_jax.train.cli import train_main
+
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / "cnn"
+    argv = ["--model", "cnn-unet", "--xi-band", "medium", "--steps", "2", "--batch-size", "2", "--panoramas", "12",
+            "--render-size", "64", "--val-images", "0", "--no-progress", "--init-from", "none",
+            "--workdir", str(run)]  # fmt: skip
+    assert train_main(argv) == 0
+    out = tmp_path / "bands.csv"
+    assert xi_zero.main(["--workdir", str(run), "--xi", "0.6", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert [float(r["theta_lo"]) for r in rows] == list(xi_zero.THETA_BANDS_DEG[:-1])
+    assert sum(float(r["pixel_share"]) for r in rows) == pytest.approx(1.0)
+    assert all(r["sample_roughness"] == "nan" for r in rows)
+    with pytest.raises(SystemExit):
+        xi_zero.main(["--workdir", str(run), "--xi", "0.6", "--out", str(out), "--decoder-check", "0.6"])
+    assert "is a cnn-unet run" in capsys.readouterr().err

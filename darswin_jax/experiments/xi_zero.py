@@ -171,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     path = resolve_workdir(args.workdir)
     model, config, run, step = load_run(path)
+    if args.decoder_check is not None and not hasattr(model, "from_polar"):
+        p.error(f"--decoder-check feeds a DarSwin-Unet encoder other polar samples; {path} is a {run.model} run")
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = open_source(run.data, **run.data_options)
     render = benchmark_render_options(run)
@@ -182,10 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     for xi in args.xi:
         test, pred = sets[xi], preds[xi]
         theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
-        ring_theta, rough = ring_roughness(test["image"], xi, **config.grid_options())
+        # The roughness column reads the model's polar grid; a baseline has none (the column is left NaN).
+        grid = config.grid_options() if hasattr(config, "grid_options") else None
+        ring_theta, rough = ring_roughness(test["image"], xi, **grid) if grid else (None, None)
         for r in theta_band_metrics(pred, test["depth"], test["mask"].astype(bool), theta):
-            band = (ring_theta >= r["theta_lo"]) & (ring_theta < r["theta_hi"])
-            r["sample_roughness"] = float(rough[band].mean()) if band.any() else float("nan")
+            band = None if grid is None else (ring_theta >= r["theta_lo"]) & (ring_theta < r["theta_hi"])
+            r["sample_roughness"] = float(rough[band].mean()) if band is not None and band.any() else float("nan")
             rows.append({"xi": xi, **r})
             print(
                 f"xi {xi:.2f}  theta {r['theta_lo']:4.1f}-{r['theta_hi']:4.1f}  share {r['pixel_share']:.3f}  "
