@@ -374,11 +374,13 @@ def main(argv: list[str] | None = None) -> int:
         out = pathlib.Path(
             args.out if args.out != p.get_default("out") else pathlib.Path(args.workdir) / "eval/fit.csv"
         )
-        print(f"wrote {fit(pathlib.Path(args.workdir), args.xi, out, num_images=args.num_images or 64)}")
+        num_images = 64 if args.num_images is None else args.num_images
+        print(f"wrote {fit(pathlib.Path(args.workdir), args.xi, out, num_images=num_images)}")
     elif args.command == "output-path":
         if args.out == p.get_default("out"):
             p.error("output-path: give --out, the CSV to write")
-        rows = [r for xi in args.xi for r in fit_output_path(xi, num_images=args.num_images or 32, steps=args.steps)]
+        num_images = 32 if args.num_images is None else args.num_images
+        rows = [r for xi in args.xi for r in fit_output_path(xi, num_images=num_images, steps=args.steps)]
         print(f"wrote {write_csv(pathlib.Path(args.out), rows)}")
     elif args.command == "curve":
         print(f"wrote {curve(pathlib.Path(args.workdir), pathlib.Path(args.out), floor_delta1=args.floor)}")

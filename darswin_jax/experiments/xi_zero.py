@@ -184,12 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     for xi in args.xi:
         test, pred = sets[xi], preds[xi]
         theta = pixel_theta(xi, size=pred.shape[-1], fov_deg=config.fov_deg)
-        # The roughness column reads the model's polar grid; a baseline has none (the column is left NaN).
-        grid = config.grid_options() if hasattr(config, "grid_options") else None
-        ring_theta, rough = ring_roughness(test["image"], xi, **grid) if grid else (None, None)
+        # The roughness column reads the model's polar grid; a baseline has none (no rings: the column is NaN).
+        if hasattr(config, "grid_options"):
+            ring_theta, rough = ring_roughness(test["image"], xi, **config.grid_options())
+        else:
+            ring_theta, rough = np.empty(0), np.empty(0)
         for r in theta_band_metrics(pred, test["depth"], test["mask"].astype(bool), theta):
-            band = None if grid is None else (ring_theta >= r["theta_lo"]) & (ring_theta < r["theta_hi"])
-            r["sample_roughness"] = float(rough[band].mean()) if band is not None and band.any() else float("nan")
+            band = (ring_theta >= r["theta_lo"]) & (ring_theta < r["theta_hi"])
+            r["sample_roughness"] = float(rough[band].mean()) if band.any() else float("nan")
             rows.append({"xi": xi, **r})
             print(
                 f"xi {xi:.2f}  theta {r['theta_lo']:4.1f}-{r['theta_hi']:4.1f}  share {r['pixel_share']:.3f}  "
