@@ -13,9 +13,19 @@ from typing import NamedTuple
 
 from darswin_jax import lens, sampling
 
-__all__ = ["CONFIGS", "SHIFT_RULES", "UNPROJECTIONS", "ModelConfig", "StageGeometry", "get_config", "stage_geometry"]
+__all__ = [
+    "CONFIGS",
+    "ODD_BLOCKS",
+    "SHIFT_RULES",
+    "UNPROJECTIONS",
+    "ModelConfig",
+    "StageGeometry",
+    "get_config",
+    "stage_geometry",
+]
 
 SHIFT_RULES = ("published", "half")
+ODD_BLOCKS = ("shifted", "ray")
 UNPROJECTIONS = ("knn", "cell")
 
 
@@ -60,6 +70,12 @@ class ModelConfig:
     # across the seam at φ = 0 as Swin does at an image border. True: the azimuth shift is a plain roll, tokens on
     # both sides of the seam attend to each other (the radial axis keeps its mask). Off in the published model.
     circular_azimuth: bool = False
+    # What the odd block of a stage with windows one ring high attends over: "shifted" (published: its ring windows
+    # cyclically shifted) or "ray" (every token of its ray, centre to rim, with the radial bias over ring offsets).
+    # The published grid mixes rings only after two merges, when a token is a quarter of the image wide; rays are
+    # lens-invariant like rings, and a ring block then a ray block reach every token of the stage. A ray holds
+    # radius_cuts tokens, so window_size[1] must equal radius_cuts. Stages with taller windows keep shifted ones.
+    odd_blocks: str = "shifted"
     # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
     abs_pos_embed: bool = False
     # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch),
@@ -214,6 +230,13 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
         if self.shift_rule not in SHIFT_RULES:
             raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
+        if self.odd_blocks not in ODD_BLOCKS:
+            raise ValueError(f"ModelConfig.odd_blocks must be one of {ODD_BLOCKS}, got {self.odd_blocks!r}")
+        if self.odd_blocks == "ray" and self.window_size[1] != self.radius_cuts:
+            raise ValueError(
+                f"ModelConfig.odd_blocks='ray' needs window_size[1] == radius_cuts (a ray window holds as many tokens "
+                f"as a ring window), got window_size={self.window_size} and radius_cuts={self.radius_cuts}"
+            )
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
         if not isinstance(self.head_ray, bool):
@@ -238,6 +261,7 @@ class StageGeometry(NamedTuple):
     rows_azimuth: int  # rows of the azimuth bias tables a_p, b_p
     rows_radial: int  # rows of the radial bias tables a_r, b_r
     circular_azimuth: bool = False  # no shifted-window mask across the azimuth seam (ModelConfig.circular_azimuth)
+    ray_odd: bool = False  # odd blocks attend along rays, window (H, 1), unshifted (ModelConfig.odd_blocks)
 
 
 def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
@@ -255,7 +279,8 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
     else:  # the published rule reads the configured (unadjusted) window
         shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
     rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1
-    rows_radial = 2 * window[0] - 1
+    ray_odd = config.odd_blocks == "ray" and window == (1, height)
+    rows_radial = 2 * (height if ray_odd else window[0]) - 1
     return StageGeometry(
         grid=(height, width),
         dim=config.embed_dim * 2**stage,
@@ -265,6 +290,7 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         rows_azimuth=rows_azimuth,
         rows_radial=rows_radial,
         circular_azimuth=config.circular_azimuth,
+        ray_odd=ray_odd,
     )
 
 
