@@ -974,3 +974,42 @@ def test_ray_blocks_model_trains_and_its_classifier_shares_the_encoder():
     unet = nnx.eval_shape(lambda: models.DarSwinUnet(ray, rngs=nnx.Rngs(0)))
     shapes = lambda m: jax.tree.map(lambda v: v.shape, nnx.to_pure_dict(nnx.state(m.encoder, nnx.Param)))  # noqa: E731
     assert shapes(classifier) == shapes(unet)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Convolutional MLP (mlp_conv): a depthwise 3x3 token-grid conv inside every block's MLP
+
+
+def test_mlp_conv_block_against_brute_force():
+    from scipy.special import erf
+
+    geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
+                             rows_radial=1)  # fmt: skip
+    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
+                            radius_cuts=3, theta_max=1.5, rngs=nnx.Rngs(0), mlp_conv=True)  # fmt: skip
+    assert module.mlp_conv_kernel.shape == (2, 3, 3, 8) and module.mlp_conv_bias.shape == (2, 8)
+    keys = iter(jax.random.split(jax.random.key(5), 32))
+    for name in (*swin._BLOCK_PARAMS, *swin._MLP_CONV_PARAMS):
+        var = getattr(module, name)
+        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
+    x = jax.random.normal(next(keys), (2, 24, 4))
+    p = jax.tree.map(lambda a: a[0], module.block_params())
+    bias = swin.relative_bias_tables(p, geo, radius_cuts=3, theta_max=1.5)
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    x1 = f64(x) + f64(module._attention(x, p, False, bias))  # the attention branch is checked elsewhere
+    mu, var = x1.mean(-1, keepdims=True), x1.var(-1, keepdims=True)
+    h = ((x1 - mu) / np.sqrt(var + 1e-5) * f64(p["norm2_scale"]) + f64(p["norm2_bias"])) @ f64(p["fc1_kernel"])
+    h = (h + f64(p["fc1_bias"])).reshape(2, 3, 8, 8)
+    k, conv = f64(p["mlp_conv_kernel"]), np.zeros_like(h) + f64(p["mlp_conv_bias"])
+    for r in range(3):
+        for a in range(8):
+            for dr in (-1, 0, 1):
+                for da in (-1, 0, 1):
+                    if 0 <= r + dr < 3:  # zero beyond the centre and the rim; the azimuth wraps around
+                        conv[:, r, a] += h[:, r + dr, (a + da) % 8] * k[dr + 1, da + 1]
+    h = (h + conv).reshape(2, 24, 8)
+    h = 0.5 * h * (1 + erf(h / np.sqrt(2)))
+    ref = x1 + h @ f64(p["fc2_kernel"]) + f64(p["fc2_bias"])
+    np.testing.assert_allclose(jax.jit(lambda x: module.block(x, 0))(x), ref, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="mlp_conv must be true or false"):
+        models.get_config("tiny", mlp_conv="yes")

@@ -86,6 +86,10 @@ class ModelConfig:
     # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
     # rim; the azimuth wraps around). Off in the published model.
     pos_conv: bool = False
+    # A depthwise 3x3 convolution on the token grid inside every block's MLP, after its first linear layer and added
+    # to it (PVTv2's convolutional feed-forward; same padding as pos_conv): local 2-D mixing in every block, where
+    # pos_conv mixes once per stage. Off in the published model.
+    mlp_conv: bool = False
     # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
     merge_factor: int = 4
     image_size: int = 64
@@ -241,6 +245,9 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
         if not isinstance(self.head_ray, bool):
             raise ValueError(f"ModelConfig.head_ray must be true or false, got {self.head_ray!r}")
+        for name in ("pos_conv", "mlp_conv"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.circular_azimuth, bool):
             raise ValueError(f"ModelConfig.circular_azimuth must be true or false, got {self.circular_azimuth!r}")
         if self.head_kernel not in (1, 3):

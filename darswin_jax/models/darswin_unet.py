@@ -142,6 +142,7 @@ class DarSwinEncoder(nnx.Module):
                     rngs=rngs,
                     remat=config.remat_stage(i),
                     pos_conv=config.pos_conv,
+                    mlp_conv=config.mlp_conv,
                 )
                 for i in range(config.num_stages)
             ]
@@ -392,6 +393,7 @@ class DarSwinUnet(nnx.Module):
                     rngs=rngs,
                     remat=config.remat_stage(n - 1 - j),
                     pos_conv=config.pos_conv,
+                    mlp_conv=config.mlp_conv,
                 )
                 for j in range(1, n)
             ]
