@@ -203,3 +203,29 @@ def test_the_readable_table_rounds_once():
     line = zero_shot.readable_table(rows, zero_shot.summarize(rows)).splitlines()[2]
     cells = [c.strip().strip("*") for c in line.strip("|").split("|")]
     assert cells[-3] == cells[-2] == "0.655"  # δ1 at ξ = 1 and the worst δ1 (at ξ = 1)
+
+
+def test_pairs_from_an_earlier_output_folder_fill_in_what_root_lacks(tmp_path, capsys):
+    earlier, root, out = tmp_path / "earlier", tmp_path / "runs", tmp_path / "out"
+    old = [{"model": m, "band": "medium", "xi": x, "delta1": d, "abs_rel": 1 - d}
+           for m, d in (("darswin-unet", 0.6), ("cnn-unet", 0.75), ("swin-unet", 0.5)) for x in (0.5, 0.6, 0.9)]
+    write_csv(earlier / "zero_shot.csv", old)
+    write_csv(earlier / "training.csv", [{"model": m, "band": "medium", "step": 10, "loss": 0.3, "val_delta1": ""}
+                                         for m in ("darswin-unet", "cnn-unet")])
+    write_csv(earlier / "floor.csv", [{"xi": 0.6, "per_pixel_mean_delta1": 0.44, "per_pixel_mean_abs_rel": 0.45}])
+    write_csv(root / "darswin-unet-medium" / "eval" / "metrics.csv",
+              [{"xi": x, "delta1": 0.7, "abs_rel": 0.2} for x in (0.5, 0.6, 0.9)])
+    write_csv(root / "darswin-unet-medium" / "metrics.csv", [{"step": 10, "loss": 0.2, "val_delta1": 0.7}])
+    argv = ["--collect-only", "--models", "cnn-unet", "darswin-unet", "--bands", "medium", "--xi", "0.5", "0.6",
+            "--root", str(root), "--out", str(out), "--pairs-from", str(earlier)]  # fmt: skip
+    assert zero_shot.main(argv) == 0
+    rows = [(r["model"], float(r["xi"]), float(r["delta1"])) for r in csv.DictReader((out / "zero_shot.csv").open())]
+    # --root's darswin-unet replaces the earlier one; cnn-unet comes from the earlier folder; swin-unet is not asked
+    # for, and ξ = 0.9 is not in --xi. In --models order.
+    assert rows == [("cnn-unet", 0.5, 0.75), ("cnn-unet", 0.6, 0.75), ("darswin-unet", 0.5, 0.7),
+                    ("darswin-unet", 0.6, 0.7)]  # fmt: skip
+    curves = [(r["model"], float(r["loss"])) for r in csv.DictReader((out / "training.csv").open())]
+    assert curves == [("cnn-unet", 0.3), ("darswin-unet", 0.2)]
+    assert (out / "floor.csv").is_file() and (out / "delta1.png").is_file()
+    assert zero_shot.main([*argv[:-1], str(tmp_path / "nowhere")]) == 2
+    assert "no zero_shot.csv there" in capsys.readouterr().err

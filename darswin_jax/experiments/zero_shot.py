@@ -7,6 +7,8 @@ tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
     python -m darswin_jax.experiments.zero_shot --preset paper --data /data/panoramas   # published sizes
     python -m darswin_jax.experiments.zero_shot --plot-only      # redraw figures and table.md from the CSVs in --out
     python -m darswin_jax.experiments.zero_shot --collect-only   # tabulate the pairs evaluated so far, train nothing
+    python -m darswin_jax.experiments.zero_shot --collect-only --root runs/variant --pairs-from docs/results/X
+                                      # the variant's pairs beside the others of an earlier output folder
 
 Run folders are <root>/<model>-<band> (default root runs/zero_shot for the cpu preset, runs/zero_shot_<preset>
 for the others). A pair whose training finished is not trained
@@ -261,6 +263,42 @@ def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis
     return rows, floor
 
 
+def pairs_from(
+    folder: pathlib.Path,
+    have: Iterable[tuple[str, str]],
+    models: Sequence[str],
+    bands: Sequence[str],
+    xis: Sequence[float],
+) -> tuple[list[dict], list[dict], list[dict]]:
+    """The zero_shot.csv rows (at the ξ of `xis`), training.csv curves and floor.csv rows of an earlier output
+    folder, for its (model, band) pairs with a model of `models` and a band of `bands` that are not in `have`."""
+    table = folder / "zero_shot.csv"
+    if not table.is_file():
+        raise FileNotFoundError(f"--pairs-from {folder}: no zero_shot.csv there")
+    have = set(have)
+
+    def wanted(r):
+        return r["model"] in models and r["band"] in bands and (r["model"], r["band"]) not in have
+
+    rows = [
+        r for r in _read(table, ("xi", "delta1", "abs_rel")) if wanted(r) and any(abs(r["xi"] - x) < 1e-6 for x in xis)
+    ]
+    curves = []
+    if (folder / "training.csv").is_file():
+        for r in csv.DictReader((folder / "training.csv").open()):
+            if wanted(r):
+                curves.append({"model": r["model"], "band": r["band"], "step": int(r["step"]),
+                               "loss": float(r["loss"]), "val_delta1": float(r["val_delta1"]) if r["val_delta1"]
+                               else ""})  # fmt: skip
+    floor = _read(folder / "floor.csv", ()) if (folder / "floor.csv").is_file() else []
+    return rows, curves, [{k: float(v) for k, v in r.items()} for r in floor]
+
+
+def _in_order(rows: list[dict], models: Sequence[str], bands: Sequence[str]) -> list[dict]:
+    """`rows` sorted by model and band in the order given (stable within a pair)."""
+    return sorted(rows, key=lambda r: (models.index(r["model"]), bands.index(r["band"])))
+
+
 def collect_curves(root: pathlib.Path, pairs: Iterable[tuple[str, str]]) -> list[dict]:
     """The training curves of (model, band) pairs (main: those `collect` found evaluated): (model, band, step, loss,
     val_delta1) rows from each run's metrics.csv, one per logged step (the last, were a step logged twice);
@@ -420,6 +458,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="tabulate and plot the pairs of --root already evaluated (while others still train); train nothing",
     )
+    p.add_argument(
+        "--pairs-from",
+        metavar="DIR",
+        help="an earlier output folder: its (model, band) pairs of --models x --bands that --root has not evaluated "
+        "are tabulated and drawn beside --root's, from its zero_shot.csv and training.csv (and its floor.csv when "
+        "--root has none): a variant of one model against baselines trained before, without retraining them",
+    )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -440,9 +485,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                 run_grid(args.models, args.bands, root, train_args, args.xi, shlex.split(args.eval_args),
                          progress=not args.no_progress)  # fmt: skip
             rows, floor = collect(root, args.models, args.bands, args.xi)
+            pairs = dict.fromkeys((r["model"], r["band"]) for r in rows)
+            curves = collect_curves(root, pairs)
+            if args.pairs_from:
+                more, more_curves, more_floor = pairs_from(pathlib.Path(args.pairs_from), pairs, args.models,
+                                                           args.bands, args.xi)  # fmt: skip
+                rows = _in_order(rows + more, args.models, args.bands)
+                curves = _in_order(curves + more_curves, args.models, args.bands)
+                floor = floor or more_floor
             if not rows:
                 raise FileNotFoundError(f"no evaluated (model, band) pair of {args.models} x {args.bands} in {root}")
-            curves = collect_curves(root, dict.fromkeys((r["model"], r["band"]) for r in rows))
             if curves:
                 write_csv(out / "training.csv", curves)
             for r in map(_rounded, write_tables(out, rows, floor)):
