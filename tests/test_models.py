@@ -980,13 +980,15 @@ def test_ray_blocks_model_trains_and_its_classifier_shares_the_encoder():
 # Convolutional MLP (mlp_conv): a depthwise 3x3 token-grid conv inside every block's MLP
 
 
-def test_mlp_conv_block_against_brute_force():
+@pytest.mark.parametrize("centre", ["zero", "across"])
+def test_mlp_conv_block_against_brute_force(centre):
     from scipy.special import erf
 
     geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=1)  # fmt: skip
     module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
-                            radius_cuts=3, theta_max=1.5, rngs=nnx.Rngs(0), mlp_conv=True)  # fmt: skip
+                            radius_cuts=3, theta_max=1.5, rngs=nnx.Rngs(0), mlp_conv=True,
+                            conv_centre=centre)  # fmt: skip
     assert module.mlp_conv_kernel.shape == (2, 3, 3, 8) and module.mlp_conv_bias.shape == (2, 8)
     keys = iter(jax.random.split(jax.random.key(5), 32))
     for name in (*swin._BLOCK_PARAMS, *swin._MLP_CONV_PARAMS):
@@ -1005,11 +1007,16 @@ def test_mlp_conv_block_against_brute_force():
         for a in range(8):
             for dr in (-1, 0, 1):
                 for da in (-1, 0, 1):
-                    if 0 <= r + dr < 3:  # zero beyond the centre and the rim; the azimuth wraps around
+                    if 0 <= r + dr < 3:  # the azimuth wraps around
                         conv[:, r, a] += h[:, r + dr, (a + da) % 8] * k[dr + 1, da + 1]
+                    elif r + dr < 0 and centre == "across":  # radius −r at φ is radius r at φ + π
+                        conv[:, r, a] += h[:, 0, (a + da + 4) % 8] * k[dr + 1, da + 1]
+                    # zero beyond the rim, and beyond the centre with "zero"
     h = (h + conv).reshape(2, 24, 8)
     h = 0.5 * h * (1 + erf(h / np.sqrt(2)))
     ref = x1 + h @ f64(p["fc2_kernel"]) + f64(p["fc2_bias"])
     np.testing.assert_allclose(jax.jit(lambda x: module.block(x, 0))(x), ref, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="mlp_conv must be true or false"):
         models.get_config("tiny", mlp_conv="yes")
+    with pytest.raises(ValueError, match="conv_centre must be one of"):
+        models.get_config("tiny", conv_centre="mirror")

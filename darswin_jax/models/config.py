@@ -15,6 +15,7 @@ from darswin_jax import lens, sampling
 
 __all__ = [
     "CONFIGS",
+    "CONV_CENTRES",
     "ODD_BLOCKS",
     "SHIFT_RULES",
     "UNPROJECTIONS",
@@ -26,6 +27,7 @@ __all__ = [
 
 SHIFT_RULES = ("published", "half")
 ODD_BLOCKS = ("shifted", "ray")
+CONV_CENTRES = ("zero", "across")
 UNPROJECTIONS = ("knn", "cell")
 
 
@@ -90,6 +92,10 @@ class ModelConfig:
     # to it (PVTv2's convolutional feed-forward; same padding as pos_conv): local 2-D mixing in every block, where
     # pos_conv mixes once per stage. Off in the published model.
     mlp_conv: bool = False
+    # What those two token-grid convs see inward of the innermost ring: "zero" (padding) or "across" (the innermost
+    # ring half a turn round, the tokens that lie just across the image centre: radius −r at azimuth φ is radius r
+    # at φ + π). The rim is zero-padded either way.
+    conv_centre: str = "zero"
     # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
     merge_factor: int = 4
     image_size: int = 64
@@ -248,6 +254,8 @@ class ModelConfig:
         for name in ("pos_conv", "mlp_conv"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        if self.conv_centre not in CONV_CENTRES:
+            raise ValueError(f"ModelConfig.conv_centre must be one of {CONV_CENTRES}, got {self.conv_centre!r}")
         if not isinstance(self.circular_azimuth, bool):
             raise ValueError(f"ModelConfig.circular_azimuth must be true or false, got {self.circular_azimuth!r}")
         if self.head_kernel not in (1, 3):

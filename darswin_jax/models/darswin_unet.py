@@ -143,6 +143,7 @@ class DarSwinEncoder(nnx.Module):
                     remat=config.remat_stage(i),
                     pos_conv=config.pos_conv,
                     mlp_conv=config.mlp_conv,
+                    conv_centre=config.conv_centre,
                 )
                 for i in range(config.num_stages)
             ]
@@ -394,6 +395,7 @@ class DarSwinUnet(nnx.Module):
                     remat=config.remat_stage(n - 1 - j),
                     pos_conv=config.pos_conv,
                     mlp_conv=config.mlp_conv,
+                    conv_centre=config.conv_centre,
                 )
                 for j in range(1, n)
             ]

@@ -189,6 +189,7 @@ class SwinStage(nnx.Module):
         remat: bool = False,
         pos_conv: bool = False,
         mlp_conv: bool = False,
+        conv_centre: str = "zero",
     ):
         if depth % 2:
             raise ValueError(f"SwinStage: depth must be even (unshifted/shifted pairs), got {depth}")
@@ -199,6 +200,7 @@ class SwinStage(nnx.Module):
         self.theta_max = theta_max
         self.drop_rates = tuple(float(r) for r in drop_rates)
         self.remat = remat
+        self.across = conv_centre == "across"
         self.deterministic = False
         c, heads, hidden = geo.dim, geo.heads, int(geo.dim * mlp_ratio)
 
@@ -286,7 +288,7 @@ class SwinStage(nnx.Module):
         x = x + h
         if "mlp_conv_kernel" in p:
             h = ln_linear(x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], self.eps)
-            h = h + _grid_conv(h, geo.grid, p["mlp_conv_kernel"], p["mlp_conv_bias"])
+            h = h + _grid_conv(h, geo.grid, p["mlp_conv_kernel"], p["mlp_conv_bias"], across=self.across)
             h = linear(gelu(h), p["fc2_kernel"], p["fc2_bias"])
         else:
             h = ln_mlp(
@@ -303,8 +305,8 @@ class SwinStage(nnx.Module):
         return self._block(x, p, odd=bool(index % 2), rate=0.0, key=None)
 
     def position_conv(self, x: jax.Array) -> jax.Array:
-        """x + depthwise 3x3 conv of x on the (radial, azimuth) grid: zero padding radially, circular in azimuth."""
-        return x + _grid_conv(x, self.geo.grid, self.pos_kernel[...], self.pos_bias[...])
+        """x + depthwise 3x3 conv of x on the (radial, azimuth) grid (`_grid_conv`)."""
+        return x + _grid_conv(x, self.geo.grid, self.pos_kernel[...], self.pos_bias[...], across=self.across)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.pos_kernel is not None:
@@ -325,13 +327,15 @@ class SwinStage(nnx.Module):
         return scan_blocks(lambda x, p, a: body(x, (p, *a))[0], x, params, (odd, rates, keys))
 
 
-def _grid_conv(x: jax.Array, grid, kernel: jax.Array, bias: jax.Array) -> jax.Array:
-    """Depthwise 3x3 conv (kernel (3, 3, C), bias (C,)) of x (B, H·W, C) on the (radial, azimuth) grid: zero
-    padding radially (centre and rim), circular in azimuth."""
+def _grid_conv(x: jax.Array, grid, kernel: jax.Array, bias: jax.Array, *, across: bool = False) -> jax.Array:
+    """Depthwise 3x3 conv (kernel (3, 3, C), bias (C,)) of x (B, H·W, C) on the (radial, azimuth) grid: circular in
+    azimuth, zero-padded at the rim, and at the centre zero-padded or (`across`) padded with the innermost ring
+    rolled by half a turn, the tokens across the centre."""
     (height, width), c = grid, x.shape[-1]
     g = x.reshape(x.shape[0], height, width, c)
+    inner = jnp.roll(g[:, :1], width // 2, axis=2) if across else jnp.zeros_like(g[:, :1])
+    g = jnp.concatenate([inner, g, jnp.zeros_like(g[:, :1])], axis=1)
     g = jnp.concatenate([g[:, :, -1:], g, g[:, :, :1]], axis=2)
-    g = jnp.pad(g, ((0, 0), (1, 1), (0, 0), (0, 0)))
     out = sum(g[:, i : i + height, j : j + width] * kernel[i, j] for i in range(3) for j in range(3))
     return (out + bias).reshape(x.shape)
 
