@@ -30,9 +30,11 @@ BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("tiny", "small", "paper")
 AUGMENTS = ("published", "flip", "none")
 # The CPU default for the tiny/small configs, chosen by the controlled runs of docs/training.md ("A default that
-# learns"); `overrides` are model-config fields it sets unless --set says otherwise.
+# learns"); `overrides` are model-config fields it sets unless --set says otherwise (pos_conv: docs/training.md
+# point 9, better at both seeds and on every band once the encoder is pre-trained).
 QUICK: dict[str, Any] = {
-    "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell"}, "optimizer": "adamw", "lr": 1e-3,
+    "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell", "pos_conv": True}, "optimizer": "adamw",
+    "lr": 1e-3,
     "warmup_steps": 50, "steps": 1500, "batch_size": 16, "augment": "flip", "init_from": "auto",
 }  # fmt: skip
 # --quick: a pipeline check in a few minutes (no pre-training).
@@ -135,7 +137,7 @@ def train_parser() -> argparse.ArgumentParser:
         f"the tiny config on built-in procedural scenes in under half an hour on a 2-core CPU: first a "
         f"{PRETRAIN['steps']}-step pre-training of its encoder (cached for later runs), then {QUICK['steps']} "
         f"{QUICK['optimizer']} depth steps of batch {QUICK['batch_size']}, {QUICK['augment']} augmentation, a "
-        "per-pixel head (--quick for a pipeline check in a few minutes), "
+        "per-pixel head and a token-grid convolution per stage (--quick for a pipeline check in a few minutes), "
         "writing runs/<model>-<band>-<time> "
         "(runs/latest points at it); --config paper is the published model and recipe (with the published "
         "augmentation).",
