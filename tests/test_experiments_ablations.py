@@ -158,6 +158,7 @@ def test_ablation_rows_are_valid_train_flags(name):
     assert (cfg.spacing, cfg.circular_azimuth) == {"d7_theta": ("theta", False), "d8_tan": ("tan", False),
                                                    "d9_circ": ("g", True)}[name]  # fmt: skip
     assert args.steps == 1500
+    assert cfg.pos_conv is False  # the recipe the rows were measured at, before pos_conv joined the default
 
 
 def test_learning_rows_resume_interrupted_runs_and_skip_scored_ones(tmp_path, monkeypatch):

@@ -34,7 +34,8 @@ BASE = ["--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "50", "--batch
 # The second study ("d" rows): the quick recipe of train.py (the lens-invariant decoder, flip augmentation) at
 # 1500 steps from scratch, where runs are well past the image-blind floor and still 11 minutes each. (The
 # default is now this recipe after an 800-step encoder pre-training: row d17.)
-BASE_DEFAULT = ["--steps", "1500", "--val-every", "250", "--init-from", "none"]
+# pos_conv pinned off: the rows were measured before it joined the default (docs/training.md point 9).
+BASE_DEFAULT = ["--steps", "1500", "--val-every", "250", "--init-from", "none", "--set", "pos_conv=false"]
 EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 
 # name → (what it changes, flags after BASE; later flags override earlier ones)
