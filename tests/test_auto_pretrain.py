@@ -40,10 +40,12 @@ def test_the_default_pre_trains_the_encoder_first_and_starts_from_it(recorder, t
     calls, _ = recorder
     assert _train(tmp_path, "a") == 0
     (pre, pre_dir, resumed), (depth, depth_dir, _) = calls
-    # The pre-training: pretrain.py's recipe for this band and seed, its encoder fields only (the head's are not).
+    # The pre-training: pretrain.py's recipe for this band and seed, the encoder fields of the default's overrides
+    # only (pos_conv; not the head's head_kernel and unproject).
     assert (pre.model, pre.config, pre.xi_range, pre.band, pre.seed) == ("darswin-classifier", "tiny", (0.5, 0.7),
                                                                           "medium", 0)  # fmt: skip
-    assert pre.overrides == {"num_classes": PRETRAIN["classes"]} and pre.steps == PRETRAIN["steps"] == 800
+    assert pre.overrides == {"pos_conv": True, "num_classes": PRETRAIN["classes"]} and pre.steps == PRETRAIN["steps"]
+    assert PRETRAIN["steps"] == 800
     assert (pre.batch_size, pre.data, pre.data_options["count"]) == (32, None, PRETRAIN["panoramas"])
     assert not resumed and pre_dir.parent == tmp_path / "cache" / "pretrain"
     # The depth run starts from it, with the default recipe.

@@ -170,8 +170,9 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
 def test_train_init_from_cli(pretrained, run_cli, monkeypatch):
     root, run = pretrained
     monkeypatch.setenv("DARSWIN_CACHE", str(root / "cache"))
+    # pos_conv off: the fixture's pre-training has none (with it on, the default, the encoders would not match)
     base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
-            "--val-images", "0", "--no-progress", *SMALL]  # fmt: skip
+            "--val-images", "0", "--no-progress", *SMALL, "--set", "pos_conv=false"]  # fmt: skip
     code, err = run_cli(train_main, [*base, "--workdir", str(root / "d1"), "--init-from", str(root / "nowhere")])
     assert code == 2 and "does not exist" in err
     code, err = run_cli(
