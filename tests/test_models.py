@@ -756,6 +756,17 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
 # Circular azimuth windows: no shifted-window mask across the seam at φ = 0
 
 
+def _qkv64(module, x, p):
+    """LayerNorm + qkv projection of x (B, H·W, C) in float64 → (B, H, W, 3, heads, head dim)."""
+    (hh, ww), heads = module.geo.grid, module.geo.heads
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    x = f64(x)
+    mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    h = (x - mu) / np.sqrt(var + module.eps) * f64(p["norm1_scale"]) + f64(p["norm1_bias"])
+    qkv = h @ f64(p["qkv_kernel"]) + f64(p["qkv_bias"])
+    return qkv.reshape(len(x), hh, ww, 3, heads, module.geo.dim // heads)
+
+
 def _brute_force_shifted_attention(module, x, p, bias, circular):
     """The shifted block's attention (after the output projection) of x (B, H·W, C), one window and one query at a
     time in float64 on the token grid rolled by −shift: a query attends to the keys of its window that came from
@@ -765,10 +776,7 @@ def _brute_force_shifted_attention(module, x, p, bias, circular):
     heads, c = geo.heads, geo.dim
     hd = c // heads
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-    x = f64(x)
-    mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
-    h = (x - mu) / np.sqrt(var + module.eps) * f64(p["norm1_scale"]) + f64(p["norm1_bias"])
-    qkv = (h @ f64(p["qkv_kernel"]) + f64(p["qkv_bias"])).reshape(len(x), hh, ww, 3, heads, hd)
+    qkv = _qkv64(module, x, p)
     bias = f64(bias)
     out = np.zeros((len(x), hh, ww, heads, hd))
     for wi in range(hh // wh):
@@ -793,16 +801,24 @@ def _brute_force_shifted_attention(module, x, p, bias, circular):
     return out.reshape(len(x), hh * ww, c) @ f64(p["proj_kernel"]) + f64(p["proj_bias"])
 
 
+def _small_stage(geo, seed, **options):
+    """A depth-2 SwinStage on `geo` whose parameters all carry large random values (so that the attention is far
+    from uniform), and a key iterator for its inputs."""
+    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
+                            radius_cuts=geo.grid[0], theta_max=1.5, rngs=nnx.Rngs(0), **options)  # fmt: skip
+    keys = iter(jax.random.split(jax.random.key(seed), 32))
+    for name in (*swin._BLOCK_PARAMS, *swin._MLP_CONV_PARAMS):
+        var = getattr(module, name)
+        if var is not None:
+            var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
+    return module, keys
+
+
 @pytest.mark.parametrize("circular", [False, True])
 def test_circular_azimuth_shifted_attention_against_brute_force(circular):
     geo = swin.StageGeometry(grid=(4, 12), dim=8, heads=2, window=(2, 4), shift=(1, 2), rows_azimuth=7,
                              rows_radial=3, circular_azimuth=circular)  # fmt: skip
-    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
-                            radius_cuts=4, theta_max=1.5, rngs=nnx.Rngs(0))  # fmt: skip
-    keys = iter(jax.random.split(jax.random.key(1), 32))
-    for name in swin._BLOCK_PARAMS:  # large random values, so that the attention is far from uniform
-        var = getattr(module, name)
-        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
+    module, keys = _small_stage(geo, 1)
     x = jax.random.normal(next(keys), (2, 48, 8))
     p = jax.tree.map(lambda a: a[1], module.block_params())
     bias = swin.relative_bias_tables(p, geo, radius_cuts=4, theta_max=1.5)
@@ -873,12 +889,7 @@ def test_ray_blocks_geometry_and_errors():
 def _ray_stage():
     geo = swin.StageGeometry(grid=(4, 8), dim=8, heads=2, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=7, ray_odd=True)  # fmt: skip
-    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
-                            radius_cuts=4, theta_max=1.5, rngs=nnx.Rngs(0))  # fmt: skip
-    keys = iter(jax.random.split(jax.random.key(3), 32))
-    for name in swin._BLOCK_PARAMS:  # large random values, so that the attention is far from uniform
-        var = getattr(module, name)
-        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
+    module, keys = _small_stage(geo, 3)
     return module, jax.random.normal(next(keys), (2, 32, 8))
 
 
@@ -888,10 +899,7 @@ def _brute_force_window_attention(module, x, p, windows, bias):
     (hh, ww), heads, c = module.geo.grid, module.geo.heads, module.geo.dim
     hd = c // heads
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-    x = f64(x)
-    mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
-    h = (x - mu) / np.sqrt(var + module.eps) * f64(p["norm1_scale"]) + f64(p["norm1_bias"])
-    qkv = (h @ f64(p["qkv_kernel"]) + f64(p["qkv_bias"])).reshape(len(x), hh, ww, 3, heads, hd)
+    qkv = _qkv64(module, x, p)
     out = np.zeros((len(x), hh, ww, heads, hd))
     for cells in windows:
         for t, (ti, tj) in enumerate(cells):
@@ -986,14 +994,8 @@ def test_mlp_conv_block_against_brute_force(centre):
 
     geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=1)  # fmt: skip
-    module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
-                            radius_cuts=3, theta_max=1.5, rngs=nnx.Rngs(0), mlp_conv=True,
-                            conv_centre=centre)  # fmt: skip
+    module, keys = _small_stage(geo, 5, mlp_conv=True, conv_centre=centre)
     assert module.mlp_conv_kernel.shape == (2, 3, 3, 8) and module.mlp_conv_bias.shape == (2, 8)
-    keys = iter(jax.random.split(jax.random.key(5), 32))
-    for name in (*swin._BLOCK_PARAMS, *swin._MLP_CONV_PARAMS):
-        var = getattr(module, name)
-        var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
     x = jax.random.normal(next(keys), (2, 24, 4))
     p = jax.tree.map(lambda a: a[0], module.block_params())
     bias = swin.relative_bias_tables(p, geo, radius_cuts=3, theta_max=1.5)
