@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The README main command, alone, from an empty cache (scene rendering and pre-training included), timed.
 set -uo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/../../.."
+mkdir -p runs/final
 export DARSWIN_CACHE=/work/cache_fresh_$(date +%s)
 echo "cache $DARSWIN_CACHE" > runs/final/env.txt
 date -u +%FT%TZ > runs/final/start.txt

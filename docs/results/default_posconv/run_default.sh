@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The README main command, alone, from an empty cache (scene rendering and pre-training included), timed.
 set -uo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/../../.."
 out=runs/final_posconv
 mkdir -p "$out"
 export DARSWIN_CACHE=/work/cache_fresh_$(date +%s)
