@@ -112,6 +112,26 @@ class PatchEmbed(nnx.Module):
         return self.norm(patches @ kernel + bias)
 
 
+def _swin_stage(config: ModelConfig, stage: int, *, rngs: nnx.Rngs) -> SwinStage:
+    """The Swin stage of encoder stage `stage`'s geometry, depth and drop rates (its mirrored decoder stage is built
+    the same way)."""
+    return SwinStage(
+        stage_geometry(config, stage),
+        config.depths[stage],
+        mlp_ratio=config.mlp_ratio,
+        qkv_bias=config.qkv_bias,
+        drop_rates=config.drop_path_rates()[stage],
+        layernorm_eps=config.layernorm_eps,
+        radius_cuts=config.radius_cuts,
+        theta_max=config.theta_max,
+        rngs=rngs,
+        remat=config.remat_stage(stage),
+        pos_conv=config.pos_conv,
+        mlp_conv=config.mlp_conv,
+        conv_centre=config.conv_centre,
+    )
+
+
 class DarSwinEncoder(nnx.Module):
     """Polar sampling + patch embedding + the Swin encoder stages with azimuth patch merging between them.
 
@@ -127,27 +147,7 @@ class DarSwinEncoder(nnx.Module):
         self.pos_embed = (
             nnx.Param(trunc_normal(rngs.params(), (1, tokens, config.embed_dim))) if config.abs_pos_embed else None
         )
-        rates = config.drop_path_rates()
-        self.stages = nnx.List(
-            [
-                SwinStage(
-                    stage_geometry(config, i),
-                    config.depths[i],
-                    mlp_ratio=config.mlp_ratio,
-                    qkv_bias=config.qkv_bias,
-                    drop_rates=rates[i],
-                    layernorm_eps=config.layernorm_eps,
-                    radius_cuts=config.radius_cuts,
-                    theta_max=config.theta_max,
-                    rngs=rngs,
-                    remat=config.remat_stage(i),
-                    pos_conv=config.pos_conv,
-                    mlp_conv=config.mlp_conv,
-                    conv_centre=config.conv_centre,
-                )
-                for i in range(config.num_stages)
-            ]
-        )
+        self.stages = nnx.List([_swin_stage(config, i, rngs=rngs) for i in range(config.num_stages)])
         self.merges = nnx.List(
             [
                 PatchMerging(
@@ -369,7 +369,6 @@ class DarSwinUnet(nnx.Module):
         self.encoder = DarSwinEncoder(config, rngs=rngs)
         n = config.num_stages
         geos = [stage_geometry(config, i) for i in range(n)]
-        rates = config.drop_path_rates()
         eps = config.layernorm_eps
         self.norm = LayerNorm(geos[-1].dim, eps=eps)
         # Decoder step j = 1..n-1 works at the resolution of encoder stage s = n-1-j.
@@ -382,21 +381,7 @@ class DarSwinUnet(nnx.Module):
         )
         self.decoder_stages = nnx.List(
             [
-                SwinStage(
-                    geos[n - 1 - j],
-                    config.depths[n - 1 - j],
-                    mlp_ratio=config.mlp_ratio,
-                    qkv_bias=config.qkv_bias,
-                    drop_rates=rates[n - 1 - j],
-                    layernorm_eps=eps,
-                    radius_cuts=config.radius_cuts,
-                    theta_max=config.theta_max,
-                    rngs=rngs,
-                    remat=config.remat_stage(n - 1 - j),
-                    pos_conv=config.pos_conv,
-                    mlp_conv=config.mlp_conv,
-                    conv_centre=config.conv_centre,
-                )
+                _swin_stage(config, n - 1 - j, rngs=rngs)  # the geometry of encoder stage n - 1 - j
                 for j in range(1, n)
             ]
         )
