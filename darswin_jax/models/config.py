@@ -249,15 +249,11 @@ class ModelConfig:
             )
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
-        if not isinstance(self.head_ray, bool):
-            raise ValueError(f"ModelConfig.head_ray must be true or false, got {self.head_ray!r}")
-        for name in ("pos_conv", "mlp_conv"):
+        for name in ("head_ray", "circular_azimuth", "pos_conv", "mlp_conv"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.conv_centre not in CONV_CENTRES:
             raise ValueError(f"ModelConfig.conv_centre must be one of {CONV_CENTRES}, got {self.conv_centre!r}")
-        if not isinstance(self.circular_azimuth, bool):
-            raise ValueError(f"ModelConfig.circular_azimuth must be true or false, got {self.circular_azimuth!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:
