@@ -285,11 +285,8 @@ def pairs_from(
     ]
     curves = []
     if (folder / "training.csv").is_file():
-        for r in csv.DictReader((folder / "training.csv").open()):
-            if wanted(r):
-                curves.append({"model": r["model"], "band": r["band"], "step": int(r["step"]),
-                               "loss": float(r["loss"]), "val_delta1": float(r["val_delta1"]) if r["val_delta1"]
-                               else ""})  # fmt: skip
+        curves = [_curve_row(r["model"], r["band"], r) for r in csv.DictReader((folder / "training.csv").open())
+                  if wanted(r)]  # fmt: skip
     floor = _read(folder / "floor.csv", ()) if (folder / "floor.csv").is_file() else []
     return rows, curves, [{k: float(v) for k, v in r.items()} for r in floor]
 
@@ -310,11 +307,16 @@ def collect_curves(root: pathlib.Path, pairs: Iterable[tuple[str, str]]) -> list
             continue
         steps = {}
         for r in csv.DictReader(log.open()):
-            step, val = int(r["step"]), r.get("val_delta1") or ""
-            steps[step] = {"model": model, "band": band, "step": step, "loss": float(r["loss"]),
-                           "val_delta1": float(val) if val else ""}  # fmt: skip
+            steps[int(r["step"])] = _curve_row(model, band, r)
         rows += [steps[k] for k in sorted(steps)]
     return rows
+
+
+def _curve_row(model: str, band: str, r: dict) -> dict:
+    """A training-curve row from a CSV record with step, loss and val_delta1 (empty between validations)."""
+    val = r.get("val_delta1") or ""
+    return {"model": model, "band": band, "step": int(r["step"]), "loss": float(r["loss"]),
+            "val_delta1": float(val) if val else ""}  # fmt: skip
 
 
 def write_tables(out: pathlib.Path, rows: list[dict], floor: list[dict]) -> list[dict]:
