@@ -33,9 +33,9 @@ AUGMENTS = ("published", "flip", "none")
 # learns"); `overrides` are model-config fields it sets unless --set says otherwise (pos_conv: docs/training.md
 # point 9, better at both seeds and on every band once the encoder is pre-trained).
 QUICK: dict[str, Any] = {
-    "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell", "pos_conv": True}, "optimizer": "adamw",
-    "lr": 1e-3,
-    "warmup_steps": 50, "steps": 1500, "batch_size": 16, "augment": "flip", "init_from": "auto",
+    "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell", "pos_conv": True},
+    "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 1500, "batch_size": 16, "augment": "flip",
+    "init_from": "auto",
 }  # fmt: skip
 # --quick: a pipeline check in a few minutes (no pre-training).
 QUICK_CHECK: dict[str, Any] = {"steps": 400, "init_from": "none"}
