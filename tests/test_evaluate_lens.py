@@ -131,6 +131,21 @@ def test_evaluate_lenses_csv_plot_and_unified_equals_xi(workdir, tmp_path):
     assert img is not None and img.shape[0] > 100
 
 
+def test_stereographic_scores_as_unified_xi_1(workdir, tmp_path):
+    # Up to scale, which the model never sees, the stereographic lens is the unified lens at ξ = 1: its test set,
+    # sampled through its own curve, must score as the ξ = 1 set does (to the float rounding of the two curves),
+    # also after another parameter-free lens has been compiled and scored in the same process.
+    argv = ["--workdir", str(workdir), "--xi", "1.0", "--num-images", "2", "--render-size", "64", "--no-progress"]
+    argv += ["--lens", "equidistant", "--lens", "stereographic", "--no-floor", "--out", str(tmp_path)]
+    assert evaluate_main(argv) == 0
+    res = json.loads((workdir / "eval" / "metrics.json").read_text())
+    (xi_row,) = res["rows"]
+    rows = {r["label"]: r for r in res["lenses"]}
+    for k in ("abs_rel", "rmse", "rmse_log", "silog"):
+        assert rows["stereographic"][k] == pytest.approx(xi_row[k], rel=1e-3), k
+    assert rows["equidistant"]["abs_rel"] != pytest.approx(xi_row["abs_rel"], rel=1e-3)
+
+
 def test_evaluate_lens_errors(workdir, run_cli):
     code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:0.1,0.2"])
     assert code == 2 and "argument --lens" in err and "kb takes 4 comma-separated number(s), got 2" in err
