@@ -305,7 +305,29 @@ def _check_radius(lens: RadialLens, radius) -> None:
             )
 
 
-@jax.tree_util.register_dataclass
+def _lens_pytree(cls):
+    """Register a frozen-dataclass lens as a pytree whose fields are its leaves, as a custom node keyed by its class.
+
+    Not `jax.tree_util.register_dataclass`: under this JAX (0.10.2) two such classes with the same field names have
+    equal tree structures (`Equidistant()` and `Stereographic()` compare equal), so a jitted function could reuse one
+    lens' compilation for another whenever their hashes met in its cache. Custom nodes compare by type.
+    """
+    names = tuple(f.name for f in dataclasses.fields(cls))
+
+    def flatten_with_keys(lens):
+        return [(jax.tree_util.GetAttrKey(n), getattr(lens, n)) for n in names], None
+
+    def flatten(lens):
+        return [getattr(lens, n) for n in names], None
+
+    def unflatten(_, children):
+        return cls(*children)
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    return cls
+
+
+@_lens_pytree
 @dataclasses.dataclass(frozen=True)
 class UnifiedLens(RadialLens):
     """The unified camera model with parameter ξ (a pytree: ξ may be traced and vmapped)."""
@@ -350,7 +372,7 @@ class UnifiedLens(RadialLens):
         return scale * (sin_t * (cos_n + xi)) / (sin_n * (cos_t + xi))
 
 
-@jax.tree_util.register_dataclass
+@_lens_pytree
 @dataclasses.dataclass(frozen=True)
 class Equidistant(RadialLens):
     """The equidistant (f-θ) fisheye: r = θ."""
@@ -370,7 +392,7 @@ class Equidistant(RadialLens):
         return _float_np(radius) / focal
 
 
-@jax.tree_util.register_dataclass
+@_lens_pytree
 @dataclasses.dataclass(frozen=True)
 class Equisolid(RadialLens):
     """The equisolid-angle (equal-area) fisheye: r = 2 sin(θ/2), inverse θ = 2 asin(r/2); r <= 2."""
@@ -390,7 +412,7 @@ class Equisolid(RadialLens):
         return 2 * np.arcsin(np.minimum(_float_np(radius) / focal / 2, 1))
 
 
-@jax.tree_util.register_dataclass
+@_lens_pytree
 @dataclasses.dataclass(frozen=True)
 class Stereographic(RadialLens):
     """The stereographic fisheye: r = 2 tan(θ/2), inverse θ = 2 atan(r/2) (the unified lens at ξ = 1, times 2)."""
@@ -482,7 +504,7 @@ def _kb_angle_jvp(primals, tangents):
     return theta, (d_radius - d_curve) / _kb_slope(theta, *k)
 
 
-@jax.tree_util.register_dataclass
+@_lens_pytree
 @dataclasses.dataclass(frozen=True)
 class KannalaBrandt(RadialLens):
     """OpenCV's fisheye model (`cv2.fisheye`, Kannala-Brandt with four coefficients): r = θ_d in focal units,

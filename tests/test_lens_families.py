@@ -338,3 +338,24 @@ def test_a_new_family_plugs_in_with_three_methods():
     t = np.linspace(-1.0, 1.0, 33)
     r = np.hypot(t[None, :], t[:, None])
     np.testing.assert_allclose(np.sin(np.arccos(-rays[..., 2]))[inside], (r * np.sin(theta[-1]))[inside], atol=1e-6)
+
+
+def test_lens_classes_have_distinct_tree_structures():
+    # jit caches compilations by tree structure: two lens families must never share one. (Under JAX 0.10.2
+    # `register_dataclass` made Equidistant() and Stereographic() structures compare equal, and evaluate.py then,
+    # now and again, scored the stereographic set with the equidistant compilation.)
+    lenses = [dj.Equidistant(), dj.Equisolid(), dj.Stereographic(), dj.UnifiedLens(0.5), dj.KannalaBrandt(0.1, 0, 0, 0)]
+    for i, a in enumerate(lenses):
+        for b in lenses[i + 1 :]:
+            assert jax.tree.structure(a) != jax.tree.structure(b), (a, b)
+    # a jitted function of the lens sees each family's own curve, called in turn and again
+    f = jax.jit(lambda curve: curve.radius(jnp.float32(1.0)))
+    want = {type(c).__name__: float(c.radius_np(np.float64(1.0))) for c in lenses}
+    for _ in range(2):
+        for c in lenses:
+            assert float(f(c)) == pytest.approx(want[type(c).__name__], rel=1e-6), c
+    # leaves, key paths and vmap are as before
+    assert jax.tree.leaves(dj.KannalaBrandt(0.1, 0.2, 0.3, 0.4)) == [0.1, 0.2, 0.3, 0.4]
+    assert jax.tree.leaves(dj.Stereographic()) == []
+    ((path, _),) = jax.tree_util.tree_flatten_with_path(dj.UnifiedLens(0.5))[0]
+    assert path == (jax.tree_util.GetAttrKey("xi"),)
