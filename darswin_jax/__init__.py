@@ -32,6 +32,7 @@ from darswin_jax.lens import (  # noqa: E402
     check_lens,
     focal_for_fov,
     lens_from_opencv,
+    register_lens,
     unified_angle,
     unified_radius,
 )
@@ -72,6 +73,7 @@ __all__ = [
     "knn_table",
     "lens_from_opencv",
     "polar_grid",
+    "register_lens",
     "ring_angles",
     "ring_radii",
     "sample_gaps",

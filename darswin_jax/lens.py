@@ -305,8 +305,10 @@ def _check_radius(lens: RadialLens, radius) -> None:
             )
 
 
-def _lens_pytree(cls):
+def register_lens(cls):
     """Register a frozen-dataclass lens as a pytree whose fields are its leaves, as a custom node keyed by its class.
+
+    Every family is registered with it, a new one too: `@register_lens` above `@dataclasses.dataclass(frozen=True)`.
 
     Not `jax.tree_util.register_dataclass`: under this JAX (0.10.2) two such classes with the same field names have
     equal tree structures (`Equidistant()` and `Stereographic()` compare equal), so a jitted function could reuse one
@@ -327,7 +329,7 @@ def _lens_pytree(cls):
     return cls
 
 
-@_lens_pytree
+@register_lens
 @dataclasses.dataclass(frozen=True)
 class UnifiedLens(RadialLens):
     """The unified camera model with parameter ξ (a pytree: ξ may be traced and vmapped)."""
@@ -372,7 +374,7 @@ class UnifiedLens(RadialLens):
         return scale * (sin_t * (cos_n + xi)) / (sin_n * (cos_t + xi))
 
 
-@_lens_pytree
+@register_lens
 @dataclasses.dataclass(frozen=True)
 class Equidistant(RadialLens):
     """The equidistant (f-θ) fisheye: r = θ."""
@@ -392,7 +394,7 @@ class Equidistant(RadialLens):
         return _float_np(radius) / focal
 
 
-@_lens_pytree
+@register_lens
 @dataclasses.dataclass(frozen=True)
 class Equisolid(RadialLens):
     """The equisolid-angle (equal-area) fisheye: r = 2 sin(θ/2), inverse θ = 2 asin(r/2); r <= 2."""
@@ -412,7 +414,7 @@ class Equisolid(RadialLens):
         return 2 * np.arcsin(np.minimum(_float_np(radius) / focal / 2, 1))
 
 
-@_lens_pytree
+@register_lens
 @dataclasses.dataclass(frozen=True)
 class Stereographic(RadialLens):
     """The stereographic fisheye: r = 2 tan(θ/2), inverse θ = 2 atan(r/2) (the unified lens at ξ = 1, times 2)."""
@@ -504,7 +506,7 @@ def _kb_angle_jvp(primals, tangents):
     return theta, (d_radius - d_curve) / _kb_slope(theta, *k)
 
 
-@_lens_pytree
+@register_lens
 @dataclasses.dataclass(frozen=True)
 class KannalaBrandt(RadialLens):
     """OpenCV's fisheye model (`cv2.fisheye`, Kannala-Brandt with four coefficients): r = θ_d in focal units,

@@ -311,7 +311,7 @@ def test_lens_from_opencv_cuts_the_fov_at_a_fold_and_refuses_bad_calibrations(tm
             dj.lens_from_opencv(str(tmp_path / "missing.yaml"))
 
 
-@jax.tree_util.register_dataclass
+@dj.register_lens
 @dataclasses.dataclass(frozen=True)
 class _Orthographic(dj.RadialLens):
     """A family written outside the package: r = sin θ, up to 90°; everything else from the base class."""
@@ -345,6 +345,7 @@ def test_lens_classes_have_distinct_tree_structures():
     # `register_dataclass` made Equidistant() and Stereographic() structures compare equal, and evaluate.py then,
     # now and again, scored the stereographic set with the equidistant compilation.)
     lenses = [dj.Equidistant(), dj.Equisolid(), dj.Stereographic(), dj.UnifiedLens(0.5), dj.KannalaBrandt(0.1, 0, 0, 0)]
+    lenses.append(_Orthographic())  # a family registered outside the package, as docs/lenses.md says
     for i, a in enumerate(lenses):
         for b in lenses[i + 1 :]:
             assert jax.tree.structure(a) != jax.tree.structure(b), (a, b)
