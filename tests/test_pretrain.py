@@ -11,7 +11,8 @@ from flax import nnx
 from darswin_jax import data
 from darswin_jax.data.classes import ImageFolderClasses, photo_panorama, room_size_class
 from darswin_jax.models import DarSwinUnet, get_config
-from darswin_jax.models.io import init_from_pretrained, load_run
+from darswin_jax.models.io import check_pretraining_run, init_from_pretrained, load_run
+from darswin_jax.rundir import load_run_config
 from darswin_jax.train.cli import train_main
 from darswin_jax.train.pretrain import pretrain_main
 
@@ -181,8 +182,41 @@ def test_train_init_from_cli(pretrained, run_cli, monkeypatch):
     assert code == 2 and "embed_dim" in err
     code, _ = run_cli(train_main, [*base, "--workdir", str(root / "d3"), "--init-from", str(run)])
     assert code == 0
-    code, err = run_cli(train_main, [*base, "--workdir", str(root / "d4"), "--init-from", str(root / "d3")])
-    assert code == 2 and "not a pre-training run" in err
+    # A depth run starts another run of its model (fine-tuning), on other scenes here, and no other model.
+    code, _ = run_cli(train_main, [*base, "--workdir", str(root / "d4"), "--init-from", str(root / "d3"),
+                                   "--scene-seed", "1"])  # fmt: skip
+    assert code == 0
+    assert load_run_config(root / "d4").data_options == {"count": 6, "seed": 1}
+    assert load_run_config(root / "d3").data_options == {"count": 6}  # seed 0 is written as before the option
+    with pytest.raises(ValueError, match="that depth run trained 'darswin-unet'"):
+        check_pretraining_run("cnn-unet", root / "d3")
+    code, err = run_cli(train_main, [*base, "--workdir", str(root / "d6"), "--init-from", str(root / "d3"),
+                                     "--set", "head_kernel=3"])  # fmt: skip
+    assert code == 2 and "model config differs" in err and "head_kernel: 1 there, 3 here" in err
+    code, err = run_cli(train_main, [*base, "--workdir", str(root / "d7"), "--data", str(root / "ds"),
+                                     "--scene-seed", "1"])  # fmt: skip
+    assert code == 2 and "do not apply with --data" in err
+
+
+def test_init_from_a_depth_run_loads_every_weight(tmp_path):
+    from darswin_jax.models.io import build_model
+
+    argv = ["--xi-band", "medium", "--steps", "2", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
+            "--val-images", "0", "--no-progress", "--init-from", "none", *SMALL]  # fmt: skip
+    assert train_main([*argv, "--workdir", str(tmp_path / "a")]) == 0
+    trained = load_run(tmp_path / "a")[0]
+    fresh, _ = build_model("darswin-unet", "tiny", load_run_config(tmp_path / "a").overrides, seed=7)
+    weights = nnx.Any(nnx.Param, nnx.BatchStat)
+
+    def flat(module):
+        return {str(k): np.asarray(v) for k, v in nnx.to_flat_state(nnx.state(module, weights))}
+
+    before = flat(fresh)
+    message = init_from_pretrained(fresh, "darswin-unet", tmp_path / "a")
+    want, got = flat(trained), flat(fresh)
+    assert "the whole model" in message and f"{sum(v.size for v in want.values()):,} values" in message
+    assert want.keys() == got.keys() and all(np.array_equal(want[k], got[k]) for k in want)
+    assert any(not np.array_equal(before[k], got[k]) for k in got)  # it did change the fresh model
 
 
 def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_path):

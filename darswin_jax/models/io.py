@@ -2,7 +2,8 @@
 
 `init_from_pretrained` loads a pre-training run's encoder into a depth model (the published models were
 initialised from classification pre-training: encoder, and the decoder's mirrored Swin stages as in Swin-Unet);
-every depth model has a classifier of its encoder to pre-train (`MODELS[name].pretraining`).
+every depth model has a classifier of its encoder to pre-train (`MODELS[name].pretraining`). It also starts a
+depth model from a finished depth run of the same model (every weight: fine-tuning).
 
 Below both training and evaluation: `train.loop` writes this layout, `train.evaluate` / `train.predict` and
 `models.load_model` read it, and `models.convert` writes converted published weights in it.
@@ -34,6 +35,7 @@ from darswin_jax.rundir import RunConfig, checkpoint_dir, load_run_config, resol
 __all__ = [
     "CLASSIFIERS",
     "ENCODER_IRRELEVANT",
+    "FINE_TUNE_IRRELEVANT",
     "MODELS",
     "ModelEntry",
     "build_model",
@@ -223,6 +225,10 @@ ENCODER_IRRELEVANT = frozenset(
         "drop_path_rate", "uper_channels", "pool_scales",
     }
 )  # fmt: skip
+# Config fields a depth run may change from the depth run it starts from: training and speed options only.
+FINE_TUNE_IRRELEVANT = frozenset(
+    {"fused_expansion", "fused_tile", "remat", "hand_vjp", "drop_path_rate", "head_bn_momentum"}
+)  # fmt: skip
 
 
 def _shapes(state: Any) -> list[tuple[str, tuple[int, ...]]]:
@@ -242,11 +248,17 @@ def _load(target: nnx.Module, source: nnx.Module, what: str, workdir: Any) -> in
 
 
 def check_pretraining_run(name: str, workdir: str | os.PathLike) -> RunConfig:
-    """The run config of `workdir` when it is a pre-training run whose encoder is of the kind the depth model
-    `name` has (reading run.json only: train.py checks before it opens any data); else ValueError."""
+    """The run config of `workdir` when a depth model `name` can start from it (reading run.json only: train.py
+    checks before it opens any data): a pre-training run whose encoder is of the kind `name` has, or a depth run of
+    `name` itself; else ValueError."""
     run = load_run_config(resolve_workdir(workdir))
-    if model_task(run.model) != "classify":
-        raise ValueError(f"--init-from {workdir}: that run trained {run.model!r}, not a pre-training run (pretrain.py)")
+    if model_task(run.model) == "depth":
+        if run.model != name:
+            raise ValueError(
+                f"--init-from {workdir}: that depth run trained {run.model!r}; a depth run starts only a run of the "
+                f"same model ({name!r} here), a pre-training run (pretrain.py) any model of its encoder"
+            )
+        return run
     mine, theirs = _entry(name), MODELS[run.model]
     if mine.encoder != theirs.encoder:
         raise ValueError(
@@ -264,10 +276,23 @@ def init_from_pretrained(
     What loads: the encoder (and its batch statistics); the bottleneck LayerNorm for DarSwin-Unet and Swin-Unet;
     with `mirror_decoder`, each of their decoder Swin stages from the encoder stage of its geometry (as Swin-Unet
     initialises its decoder). UPerNet's decoder and the CNN's expanding path start fresh. ValueError when the run is
-    not a pre-training run, its encoder is of another kind or its encoder config differs. → a one-line summary."""
-    check_pretraining_run(name, workdir)
-    classifier, config, _, step = load_run(workdir)
+    not a pre-training run, its encoder is of another kind or its encoder config differs. → a one-line summary.
+
+    From a depth run of the same model (fine-tuning), every parameter and batch statistic loads; its config must
+    equal this model's but for training and speed options (`FINE_TUNE_IRRELEVANT`)."""
+    source = check_pretraining_run(name, workdir)
+    trained, config, _, step = load_run(workdir)
     mine, theirs = dataclasses.asdict(model.config), dataclasses.asdict(config)
+    if model_task(source.model) == "depth":
+        differ = sorted(k for k in mine if k not in FINE_TUNE_IRRELEVANT and mine[k] != theirs.get(k))
+        if differ:
+            detail = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} here" for k in differ)
+            raise ValueError(
+                f"--init-from {workdir}: its model config differs from this model's ({detail}); pass the same "
+                "--config/--set as that run"
+            )
+        loaded = _load(model, trained, "model", workdir)
+        return f"initialised from depth run {workdir} (step {step}): the whole model, {loaded:,} values"
     differ = sorted(k for k in mine if k not in ENCODER_IRRELEVANT and mine[k] != theirs.get(k))
     if differ:
         detail = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} here" for k in differ)
@@ -276,16 +301,16 @@ def init_from_pretrained(
             "pass the same --config/--set for the encoder"
         )
     if isinstance(model, CnnUnet):
-        loaded = _load(model.down, classifier.down, "encoder", workdir)
+        loaded = _load(model.down, trained.down, "encoder", workdir)
     else:
-        loaded = _load(model.encoder, classifier.encoder, "encoder", workdir)
+        loaded = _load(model.encoder, trained.encoder, "encoder", workdir)
     if isinstance(model, (DarSwinUnet, SwinUnet)):
-        loaded += _load(model.norm, classifier.norm, "bottleneck norm", workdir)
+        loaded += _load(model.norm, trained.norm, "bottleneck norm", workdir)
     mirrored = 0
     if mirror_decoder and isinstance(model, (DarSwinUnet, SwinUnet)):
         n = model.config.num_stages
         for j in range(1, n):  # decoder stage j works at the geometry of encoder stage n − 1 − j
-            mirrored += _load(model.decoder_stages[j - 1], classifier.encoder.stages[n - 1 - j], "stage", workdir)
+            mirrored += _load(model.decoder_stages[j - 1], trained.encoder.stages[n - 1 - j], "stage", workdir)
     with_norm = " and bottleneck norm" if isinstance(model, (DarSwinUnet, SwinUnet)) else ""
     return f"initialised from pre-training run {workdir} (step {step}): encoder{with_norm} {loaded:,} values" + (
         f", decoder Swin stages {mirrored:,} mirrored from the encoder" if mirrored else ""

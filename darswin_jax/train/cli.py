@@ -189,6 +189,14 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
     p.add_argument("--panoramas", type=positive_arg(), default=300, help="procedural scenes to generate (default 300)")
     p.add_argument(
+        "--scene-seed",
+        type=int,
+        default=0,
+        help="seed of the built-in procedural scenes (default 0, the depth data every result here uses; the built-in "
+        "pre-training's scenes are seed 1, so a depth run on them shares no scene with the seed-0 test panoramas); "
+        "evaluate.py scores a run on the test split of its own scenes",
+    )
+    p.add_argument(
         "--render-size",
         type=positive_arg(),
         default=512,
@@ -255,7 +263,8 @@ def train_parser() -> argparse.ArgumentParser:
         "built-in pre-training of this encoder, band and seed, run first and kept under $DARSWIN_CACHE/pretrain "
         "for later runs (--pretrain-steps; about 8 min with its scenes for the tiny config on a 2-core CPU); the "
         "baselines' tiny configs pre-train their own encoders with the same recipe when asked (--init-from auto); "
-        "none: from scratch (the default for --config paper and the baselines)",
+        "none: from scratch (the default for --config paper and the baselines); a finished depth run of the same "
+        "--model and config: every weight of it (fine-tuning, e.g. on other scenes or another band)",
     )
     p.add_argument(
         "--pretrain-steps",
@@ -391,7 +400,7 @@ def _train(args: argparse.Namespace) -> int:
         log_every=args.log_every,
         val_every=args.val_every,
         val_images=args.val_images,
-        data_options={"count": args.panoramas} if args.data is None else {},
+        data_options=_scene_options(args),
         init_from=init_from,
         loader_options={
             "render_size": args.render_size,
@@ -417,6 +426,16 @@ def _train(args: argparse.Namespace) -> int:
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
     return train_exit_status(summary)
+
+
+def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The data options of the built-in scenes ({} for --data); the seed only when not 0, so that the run.json of a
+    seed-0 run reads as before the option existed."""
+    if args.data is not None:
+        if args.scene_seed != 0 or args.panoramas != 300:
+            raise ValueError("--scene-seed and --panoramas choose the built-in scenes; they do not apply with --data")
+        return {}
+    return {"count": args.panoramas, **({"seed": args.scene_seed} if args.scene_seed else {})}
 
 
 def _auto_pretraining(run, args: argparse.Namespace):
