@@ -268,6 +268,14 @@ def check_pretraining_run(name: str, workdir: str | os.PathLike) -> RunConfig:
     return run
 
 
+def _require_equal(mine: dict, theirs: dict, ignore: frozenset, what: str, advice: str) -> None:
+    """ValueError naming every config field outside `ignore` where `theirs` (a trained run's) differs from `mine`."""
+    differ = sorted(k for k in mine if k not in ignore and mine[k] != theirs.get(k))
+    if differ:
+        detail = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} here" for k in differ)
+        raise ValueError(f"{what} differs from this model's ({detail}); pass the same --config/--set {advice}")
+
+
 def init_from_pretrained(
     model: nnx.Module, name: str, workdir: str | pathlib.Path, *, mirror_decoder: bool = True
 ) -> str:
@@ -284,22 +292,10 @@ def init_from_pretrained(
     trained, config, _, step = load_run(workdir)
     mine, theirs = dataclasses.asdict(model.config), dataclasses.asdict(config)
     if model_task(source.model) == "depth":
-        differ = sorted(k for k in mine if k not in FINE_TUNE_IRRELEVANT and mine[k] != theirs.get(k))
-        if differ:
-            detail = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} here" for k in differ)
-            raise ValueError(
-                f"--init-from {workdir}: its model config differs from this model's ({detail}); pass the same "
-                "--config/--set as that run"
-            )
+        _require_equal(mine, theirs, FINE_TUNE_IRRELEVANT, f"--init-from {workdir}: its model config", "as that run")
         loaded = _load(model, trained, "model", workdir)
         return f"initialised from depth run {workdir} (step {step}): the whole model, {loaded:,} values"
-    differ = sorted(k for k in mine if k not in ENCODER_IRRELEVANT and mine[k] != theirs.get(k))
-    if differ:
-        detail = ", ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} here" for k in differ)
-        raise ValueError(
-            f"--init-from {workdir}: its encoder config differs from this model's ({detail}); "
-            "pass the same --config/--set for the encoder"
-        )
+    _require_equal(mine, theirs, ENCODER_IRRELEVANT, f"--init-from {workdir}: its encoder config", "for the encoder")
     if isinstance(model, CnnUnet):
         loaded = _load(model.down, trained.down, "encoder", workdir)
     else:
