@@ -187,11 +187,11 @@ def train_parser() -> argparse.ArgumentParser:
         "g(θ), the default), theta (uniform in θ) or tan (uniform in tan θ)",
     )
     p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
-    p.add_argument("--panoramas", type=positive_arg(), default=300, help="procedural scenes to generate (default 300)")
+    p.add_argument("--panoramas", type=positive_arg(), default=None, help="procedural scenes to generate (default 300)")
     p.add_argument(
         "--scene-seed",
         type=int,
-        default=0,
+        default=None,
         help="seed of the built-in procedural scenes (default 0, the depth data every result here uses; the built-in "
         "pre-training's scenes are seed 1, so a depth run on them shares no scene with the seed-0 test panoramas); "
         "evaluate.py scores a run on the test split of its own scenes",
@@ -432,10 +432,11 @@ def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
     """The data options of the built-in scenes ({} for --data); the seed only when not 0, so that the run.json of a
     seed-0 run reads as before the option existed."""
     if args.data is not None:
-        if args.scene_seed != 0 or args.panoramas != 300:
+        if args.scene_seed is not None or args.panoramas is not None:
             raise ValueError("--scene-seed and --panoramas choose the built-in scenes; they do not apply with --data")
         return {}
-    return {"count": args.panoramas, **({"seed": args.scene_seed} if args.scene_seed else {})}
+    count = 300 if args.panoramas is None else args.panoramas
+    return {"count": count, **({"seed": args.scene_seed} if args.scene_seed else {})}
 
 
 def _auto_pretraining(run, args: argparse.Namespace):
