@@ -2,12 +2,15 @@
 
     python benchmarks/bench_baselines.py                          # every model, tiny config, batch 16
     python benchmarks/bench_baselines.py --models cnn-unet swin-unet --repeats 10
+    python benchmarks/bench_baselines.py --models darswin-unet cnn-unet --set radius_cuts=32   # + a variant row
 
 Each model is trained as train.py trains it (`train.loop.Trainer`: the jitted, donated train step with the quick
 recipe's AdamW; DarSwin-Unet with the quick recipe's model overrides) on one fixed batch of built-in fisheyes.
-Keys: model, config, params, compile_s (the train step), step_ms (median wall time of a step), step_cpu_ms (its
-process CPU time, all threads: less disturbed by other jobs on a shared machine), images_per_s (batch / median
-step).
+`--set FIELD=VALUE` (train.py's) adds a row for DarSwin-Unet with those fields overridden too, timed in the same
+process as the rest, so the two rows' step times compare side by side.
+Keys: model, config, overrides (the --set fields, on a variant row only), params, compile_s (the train step),
+step_ms (median wall time of a step), step_cpu_ms (its process CPU time, all threads: less disturbed by other jobs
+on a shared machine), images_per_s (batch / median step).
 """
 
 from __future__ import annotations
@@ -24,14 +27,14 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 
 from darswin_jax import data  # noqa: E402
-from darswin_jax.train.cli import quick_defaults  # noqa: E402
+from darswin_jax.train.cli import parse_overrides, quick_defaults  # noqa: E402
 from darswin_jax.train.loop import Trainer  # noqa: E402
 from darswin_jax.train.run import MODELS, build_model  # noqa: E402
 
 
-def bench(name: str, config: str, batch: dict, *, repeats: int) -> dict:
+def bench(name: str, config: str, batch: dict, *, repeats: int, overrides: dict | None = None) -> dict:
     recipe = quick_defaults(config, name)
-    model, model_config = build_model(name, recipe["config"], recipe["overrides"], seed=0)
+    model, model_config = build_model(name, recipe["config"], {**recipe["overrides"], **(overrides or {})}, seed=0)
     trainer = Trainer(model, name, model_config, max_steps=10_000, base_lr=recipe["lr"], optimizer=recipe["optimizer"])
     t = time.perf_counter()
     jax.block_until_ready(trainer.step(batch))  # compiles
@@ -46,6 +49,7 @@ def bench(name: str, config: str, batch: dict, *, repeats: int) -> dict:
     return {
         "model": name,
         "config": recipe["config"],
+        **({"overrides": overrides} if overrides else {}),
         "params": trainer.num_params(),
         "compile_s": round(compile_s, 1),
         "step_ms": round(step_ms, 1),
@@ -60,7 +64,15 @@ def main(argv=None) -> None:
     parser.add_argument("--config", default="tiny")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE",
+        help="also time DarSwin-Unet with this config field overridden (repeatable; train.py's --set)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as err:
+        parser.error(str(err))
     source = data.open_source(None, count=40)
     with data.Loader(
         source, split="train", batch_size=args.batch_size, xi_range=(0.5, 0.7), seed=0, render_size=64
@@ -68,6 +80,9 @@ def main(argv=None) -> None:
         batch = next(iter(loader))
     for name in args.models:
         print(json.dumps(bench(name, args.config, batch, repeats=args.repeats)), flush=True)
+    if overrides:
+        row = bench("darswin-unet", args.config, batch, repeats=args.repeats, overrides=overrides)
+        print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":
