@@ -27,6 +27,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 
 from darswin_jax import data  # noqa: E402
+from darswin_jax.models.io import model_config  # noqa: E402
 from darswin_jax.train.cli import parse_overrides, quick_defaults  # noqa: E402
 from darswin_jax.train.loop import Trainer  # noqa: E402
 from darswin_jax.train.run import MODELS, build_model  # noqa: E402
@@ -69,8 +70,10 @@ def main(argv=None) -> None:
         help="also time DarSwin-Unet with this config field overridden (repeatable; train.py's --set)",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    try:
+    try:  # a bad field fails here, before any model is timed
         overrides = parse_overrides(args.set)
+        if overrides:
+            model_config("darswin-unet", args.config, {**quick_defaults(args.config)["overrides"], **overrides})
     except ValueError as err:
         parser.error(str(err))
     source = data.open_source(None, count=40)
