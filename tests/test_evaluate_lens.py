@@ -4,6 +4,7 @@ a unified lens equal to its ξ set, and clear errors for bad lenses."""
 import csv
 import json
 import re
+import shutil
 
 import cv2
 import numpy as np
@@ -139,7 +140,7 @@ def test_stereographic_scores_as_unified_xi_1(workdir, tmp_path):
     argv += ["--lens", "equidistant", "--lens", "stereographic", "--no-floor", "--out", str(tmp_path)]
     assert evaluate_main(argv) == 0
     res = json.loads((workdir / "eval" / "metrics.json").read_text())
-    (xi_row,) = res["rows"]
+    (xi_row,) = [r for r in res["rows"] if r["xi"] == 1.0]  # the file also keeps the other tests' ξ (same options)
     rows = {r["label"]: r for r in res["lenses"]}
     for k in ("abs_rel", "rmse", "rmse_log", "silog"):
         assert rows["stereographic"][k] == pytest.approx(xi_row[k], rel=1e-3), k
@@ -156,3 +157,31 @@ def test_evaluate_lens_errors(workdir, run_cli):
     assert code == 2 and "two test lenses share a label" in err
     code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:-0.3,0,0,0"])
     assert code == 2 and "is not monotone over a 175 deg field of view" in err and "folds at theta = 60.3951 deg" in err
+
+
+def test_evaluating_a_few_xi_keeps_the_others_scores(workdir, tmp_path):
+    # A second evaluation of other ξ must not drop the first one's scores from the run's eval/ files, as long as
+    # both scored the same checkpoint the same way; scored another way (here fewer images), the file is replaced.
+    wd = tmp_path / "run"
+    shutil.copytree(workdir, wd, ignore=shutil.ignore_patterns("eval"))
+    base = ["--workdir", str(wd), "--num-images", "2", "--render-size", "64", "--no-progress"]
+
+    def scored() -> dict:
+        return {r["xi"]: r for r in json.loads((wd / "eval" / "metrics.json").read_text())["rows"]}
+
+    assert evaluate_main([*base, "--xi", "0.3"]) == 0
+    first = scored()
+    assert list(first) == [0.3]
+    assert evaluate_main([*base, "--xi", "0.9", "0.0", "--no-floor"]) == 0
+    both = scored()
+    assert list(both) == [0.0, 0.3, 0.9] and both[0.3] == first[0.3]
+    with open(wd / "eval" / "metrics.csv") as f:
+        assert [float(r["xi"]) for r in csv.DictReader(f)] == [0.0, 0.3, 0.9]
+    with open(wd / "eval" / "floor.csv") as f:  # the first evaluation's floor stays with its ξ
+        assert [float(r["xi"]) for r in csv.DictReader(f)] == [0.3]
+    # Re-scoring a ξ replaces its row: the same checkpoint and options give the same numbers.
+    assert evaluate_main([*base, "--xi", "0.3", "--no-floor"]) == 0
+    assert scored() == both
+    assert evaluate_main([*base[:2], "--num-images", "1", *base[4:], "--xi", "0.9", "--no-floor"]) == 0
+    only = scored()
+    assert list(only) == [0.9] and only[0.9]["n_images"] == 1

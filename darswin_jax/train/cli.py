@@ -478,7 +478,9 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
         description="Evaluate trained runs on the fixed-ξ test sets (ξ = 0, 0.05, ..., 1): writes "
-        "<workdir>/eval/metrics.csv, metrics.json, delta1_vs_xi.png and abs_rel_vs_xi.png (training band shaded).",
+        "<workdir>/eval/metrics.csv, metrics.json, delta1_vs_xi.png and abs_rel_vs_xi.png (training band shaded). "
+        "The metrics files keep the scores of ξ not evaluated this time if they came from the same checkpoint and "
+        "options.",
     )
     p.add_argument(
         "--workdir",

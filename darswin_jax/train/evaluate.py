@@ -66,7 +66,7 @@ class EvalResult(dict):
     """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...],
     "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel}, ...],
     "lenses": [{label, lens, abs_rel, ..., n_images, constant_delta1, ...}, ...] (with lenses only),
-    "lens_family" (for a run trained on one)}."""
+    "lens_family" (for a run trained on one), "options": {"data", "num_images", "render_size"} (what was scored)}."""
 
 
 def _check_xis(xis: Sequence[float]) -> list[float]:
@@ -174,6 +174,7 @@ def evaluate_run(
         band=run.band,
         rows=rows,
         floor=floors,
+        options={"data": data, "num_images": num_images, "render_size": render["render_size"]},
     )
     # Only when used, so that a ξ-only evaluation writes the metrics.json it always has.
     if run.lens_family is not None:
@@ -231,6 +232,32 @@ def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathl
             writer.writeheader()
             writer.writerows(result["lenses"])
     return csv_path, json_path
+
+
+def _keep_previous(result: EvalResult, out_dir: pathlib.Path) -> EvalResult:
+    """`result` with the rows of the metrics.json already in `out_dir` that it does not replace (other ξ, floors,
+    lenses), when that file scored the same checkpoint step with the same options: evaluating a few ξ then leaves the
+    others' scores in place. Otherwise (another step, data, image count or render size; or no file) `result`."""
+    path = out_dir / "metrics.json"
+    try:
+        previous = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return result
+    if not isinstance(previous, dict) or (previous.get("step"), previous.get("options")) != (
+        result["step"],
+        result["options"],
+    ):
+        return result
+
+    def merged(key: str, name: str) -> list[dict]:
+        new = {r[name]: r for r in result.get(key, [])}
+        rows = {r[name]: r for r in previous.get(key, []) if r[name] not in new} | new
+        return [rows[k] for k in sorted(rows)] if name == "xi" else list(rows.values())
+
+    out = EvalResult(result, rows=merged("rows", "xi"), floor=merged("floor", "xi"))
+    if result.get("lenses") or previous.get("lenses"):
+        out["lenses"] = merged("lenses", "label")
+    return out
 
 
 def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> list[pathlib.Path]:
@@ -336,7 +363,10 @@ def evaluate_runs(
     **options: Any,
 ) -> dict[str, Any]:
     """Evaluate each run, write its metrics in <workdir>/eval/, and the plots in `out_dir` (default: the single
-    run's eval/ folder; required when comparing several runs). → {"results": [...], "plots": [...]}."""
+    run's eval/ folder; required when comparing several runs). → {"results": [...], "plots": [...]}.
+
+    A run's eval/ files keep the scores of the ξ values and lenses not evaluated this time when they were made from
+    the same checkpoint step with the same options (`_keep_previous`); the results and plots are this evaluation's."""
     workdirs = list(workdirs) or [None]
     if labels is not None and len(labels) != len(workdirs):
         raise ValueError(f"{len(labels)} labels for {len(workdirs)} workdirs")
@@ -344,8 +374,9 @@ def evaluate_runs(
     for i, wd in enumerate(workdirs):
         res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)
         own = pathlib.Path(res["workdir"]) / "eval"
-        written.extend(write_metrics(res, own))
-        if res.get("lenses"):
+        kept = _keep_previous(res, own)
+        written.extend(write_metrics(kept, own))
+        if kept.get("lenses"):
             written.append(own / "lens_metrics.csv")
         results.append(res)
     if out_dir is None:
