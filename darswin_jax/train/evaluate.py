@@ -243,20 +243,19 @@ def _keep_previous(result: EvalResult, out_dir: pathlib.Path) -> EvalResult:
         previous = json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return result
-    if not isinstance(previous, dict) or (previous.get("step"), previous.get("options")) != (
-        result["step"],
-        result["options"],
-    ):
+    same = isinstance(previous, dict) and all(previous.get(k) == result[k] for k in ("step", "options"))
+    if not same:
         return result
 
-    def merged(key: str, name: str) -> list[dict]:
+    def merged(key: str, name: str) -> dict:
+        """{row[name]: row}: the previous rows this evaluation did not replace, then its own."""
         new = {r[name]: r for r in result.get(key, [])}
-        rows = {r[name]: r for r in previous.get(key, []) if r[name] not in new} | new
-        return [rows[k] for k in sorted(rows)] if name == "xi" else list(rows.values())
+        return {r[name]: r for r in previous.get(key, []) if r[name] not in new} | new
 
-    out = EvalResult(result, rows=merged("rows", "xi"), floor=merged("floor", "xi"))
+    by_xi = {key: [row for _, row in sorted(merged(key, "xi").items())] for key in ("rows", "floor")}
+    out = EvalResult(result, **by_xi)
     if result.get("lenses") or previous.get("lenses"):
-        out["lenses"] = merged("lenses", "label")
+        out["lenses"] = list(merged("lenses", "label").values())
     return out
 
 
