@@ -229,3 +229,77 @@ def test_pairs_from_an_earlier_output_folder_fill_in_what_root_lacks(tmp_path, c
     assert (out / "floor.csv").is_file() and (out / "delta1.png").is_file()
     assert zero_shot.main([*argv[:-1], str(tmp_path / "nowhere")]) == 2
     assert "no zero_shot.csv there" in capsys.readouterr().err
+
+
+def _seed_rows(model, band, in_band, worst, worst_xi=0.0):
+    # Two in-band ξ of the band at in_band ± 0.01 (mean in_band), the worst at worst_xi, one more ξ above worst.
+    lo, hi = {"medium": (0.5, 0.7), "high": (0.85, 1.0)}[band]
+    values = {lo: in_band - 0.01, hi: in_band + 0.01, worst_xi: worst, 0.3: worst + 0.05}
+    return [{"model": model, "band": band, "xi": x, "delta1": d, "abs_rel": 1 - d} for x, d in values.items()]
+
+
+def test_over_seeds_averages_each_seeds_statistics_and_judges_the_goal_on_the_means(tmp_path):
+    # Seed 0 holds three models on medium and one pair on high; seed 1 holds the medium darswin/cnn pair; a third
+    # folder the subject alone (a seed whose baseline run lives elsewhere, or is missing).
+    seed0 = (_seed_rows("darswin-unet", "medium", 0.73, 0.70) + _seed_rows("cnn-unet", "medium", 0.76, 0.64)
+             + _seed_rows("swin-unet", "medium", 0.70, 0.665) + _seed_rows("darswin-unet", "high", 0.70, 0.69)
+             + _seed_rows("cnn-unet", "high", 0.72, 0.58))  # fmt: skip
+    seed1 = _seed_rows("darswin-unet", "medium", 0.69, 0.66) + _seed_rows("cnn-unet", "medium", 0.74, 0.60)
+    seed2 = _seed_rows("darswin-unet", "medium", 0.71, 0.68, worst_xi=1.0)
+    folders = []
+    for i, rows in enumerate((seed0, seed1, seed2)):
+        write_csv(tmp_path / f"s{i}" / "zero_shot.csv", rows)
+        folders.append(tmp_path / f"s{i}")
+    xi_rows, summary, goal = zero_shot.over_seeds(folders)
+    s = {(r["model"], r["band"]): r for r in summary}
+    d = s[("darswin-unet", "medium")]
+    assert d["seeds"] == 3
+    assert d["in_band_delta1_mean"] == pytest.approx(0.71) and d["in_band_delta1_min"] == pytest.approx(0.69)
+    assert d["in_band_delta1_max"] == pytest.approx(0.73)
+    assert d["worst_delta1_mean"] == pytest.approx((0.70 + 0.66 + 0.68) / 3)  # each seed's own worst
+    assert s[("cnn-unet", "medium")]["seeds"] == 2 and s[("swin-unet", "medium")]["seeds"] == 1
+    at = {(r["model"], r["band"], r["xi"]): r for r in xi_rows}
+    zero = at[("darswin-unet", "medium", 0.0)]  # seeds 0 and 1 at ξ = 0 (seed 2's worst is at ξ = 1)
+    assert zero["seeds"] == 2 and zero["delta1_mean"] == pytest.approx(0.68) and zero["delta1_max"] == 0.70
+    g = {r["band"]: r for r in goal}
+    # medium: the CNN is the best baseline in band (0.75 over 2 seeds, the Swin-Unet 0.70) and the toughest in the
+    # worst case is the Swin-Unet (0.665, one seed; the CNN 0.62): gap 0.71 − 0.75, lead 0.68 − 0.665; per-seed
+    # gaps only where both ran.
+    m = g["medium"]
+    assert m["best_baseline"] == "cnn-unet" and m["in_band_gap"] == pytest.approx(-0.04)
+    assert m["paired_in_band_gaps"] == pytest.approx([-0.03, -0.05])
+    assert m["in_band_within_margin"] == "no"
+    assert m["toughest_baseline"] == "swin-unet" and m["worst_lead"] == pytest.approx(0.015)
+    assert m["worst_above_every_baseline"] == "yes"
+    h = g["high"]
+    assert h["in_band_gap"] == pytest.approx(-0.02) and h["in_band_within_margin"] == "yes"
+    assert h["worst_lead"] == pytest.approx(0.11) and h["subject_seeds"] == 1
+    # Only the models asked for: without the Swin-Unet the CNN is the toughest in the worst case too.
+    _, _, goal = zero_shot.over_seeds(folders, models=["darswin-unet", "cnn-unet"], bands=["medium"])
+    assert [(r["band"], r["toughest_baseline"]) for r in goal] == [("medium", "cnn-unet")]
+    assert goal[0]["worst_lead"] == pytest.approx(0.68 - 0.62)
+
+
+def test_over_seeds_command_writes_its_tables_and_figure_and_refuses_bad_folders(tmp_path, capsys):
+    for i, (a, b) in enumerate(((0.73, 0.76), (0.69, 0.74))):
+        write_csv(tmp_path / f"s{i}" / "zero_shot.csv",
+                  _seed_rows("darswin-unet", "medium", a, 0.65) + _seed_rows("cnn-unet", "medium", b, 0.6))
+    write_csv(tmp_path / "s0" / "floor.csv", [{"xi": x, "per_pixel_mean_delta1": 0.44, "per_pixel_mean_abs_rel": 0.45}
+                                              for x in (0.0, 0.5, 1.0)])  # fmt: skip
+    out = tmp_path / "out"
+    assert zero_shot.main(["--over-seeds", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)]) == 0
+    lines = (out / "seeds.md").read_text().splitlines()
+    assert lines[2] == "| darswin-unet | medium | 2 | 0.710 (0.690–0.730) | 0.650 (0.650–0.650) |"
+    assert lines[-1] == ("| medium | 0.710 (2) | cnn-unet 0.750 (2) | −0.040 | −0.030 −0.050 | no | 0.650 | "
+                         "cnn-unet 0.600 | +0.050 | yes |")  # fmt: skip
+    goal = list(csv.DictReader((out / "goal.csv").open()))
+    assert goal[0]["paired_in_band_gaps"] == "-0.0300 -0.0500" and goal[0]["in_band_within_margin"] == "no"
+    assert len(list(csv.DictReader((out / "seeds_xi.csv").open()))) == 8  # 2 models x 4 ξ
+    assert (out / "seeds_delta1.png").stat().st_size > 1000
+    capsys.readouterr()
+    assert zero_shot.main(["--over-seeds", str(tmp_path / "s0"), str(tmp_path / "s0"), "--out", str(out)]) == 2
+    assert "is given twice" in capsys.readouterr().err
+    assert zero_shot.main(["--over-seeds", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert "no zero_shot.csv there" in capsys.readouterr().err
+    assert zero_shot.main(["--over-seeds", str(tmp_path / "s0"), "--models", "swin-unet", "--out", str(out)]) == 2
+    assert "no rows of the models and bands asked for" in capsys.readouterr().err

@@ -9,6 +9,8 @@ tabulate, and draw the paper's figure (fig. 9 for δ1, fig. 1 for AbsRel).
     python -m darswin_jax.experiments.zero_shot --collect-only   # tabulate the pairs evaluated so far, train nothing
     python -m darswin_jax.experiments.zero_shot --collect-only --root runs/variant --pairs-from docs/results/X
                                       # the variant's pairs beside the others of an earlier output folder
+    python -m darswin_jax.experiments.zero_shot --over-seeds docs/results/A docs/results/B --out docs/results/C
+                                      # mean and spread over seeds (one output folder per seed), and the goal
 
 Run folders are <root>/<model>-<band> (default root runs/zero_shot for the cpu preset, runs/zero_shot_<preset>
 for the others). A pair whose training finished is not trained
@@ -45,7 +47,7 @@ from darswin_jax.experiments import write_csv
 
 __all__ = [
     "DEFAULT_MODELS", "PRESETS", "preset_args", "run_pair", "run_grid", "summarize", "collect_curves", "plot",
-    "model_colours", "main",
+    "model_colours", "over_seeds", "write_over_seeds", "GOAL_SUBJECT", "GOAL_IN_BAND_MARGIN", "main",
 ]  # fmt: skip
 
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "swin-undis-unet", "cnn-unet")
@@ -430,12 +432,181 @@ def _save_with_legend(fig, row, path: pathlib.Path, plt) -> pathlib.Path:
     return path
 
 
+# The experiment's goal: the subject's worst δ1 over ξ in [0, 1] above every baseline's, and its in-band δ1 within
+# this much of the best baseline's.
+GOAL_SUBJECT = "darswin-unet"
+GOAL_IN_BAND_MARGIN = 0.03
+
+
+def over_seeds(
+    folders: Sequence[pathlib.Path], models: Sequence[str] | None = None, bands: Sequence[str] | None = None
+) -> tuple[list[dict], list[dict], list[dict]]:
+    """Means and spreads over training seeds, each of `folders` one seed's output folder (its zero_shot.csv): →
+    (per (model, band, ξ) rows: the mean, min and max δ1 and the mean AbsRel over the folders holding the pair;
+    per (model, band): the number of seeds and the mean, min and max of the in-band and of the worst δ1; per band
+    with `GOAL_SUBJECT` and a baseline: the goal's two verdicts on the means, with the per-seed in-band gaps of the
+    folders that hold both the subject and the best baseline).
+
+    A pair's statistic is taken per seed, then averaged: the mean worst δ1 is the mean of each seed's worst."""
+    seen, per_folder = set(), []
+    for folder in map(pathlib.Path, folders):
+        if folder.resolve() in seen:
+            raise ValueError(f"--over-seeds: {folder} is given twice (one folder per seed)")
+        seen.add(folder.resolve())
+        table = folder / "zero_shot.csv"
+        if not table.is_file():
+            raise FileNotFoundError(f"--over-seeds {folder}: no zero_shot.csv there")
+        rows = [r for r in _read(table, ("xi", "delta1", "abs_rel"))
+                if (models is None or r["model"] in models) and (bands is None or r["band"] in bands)]  # fmt: skip
+        per_folder.append((rows, {(s["model"], s["band"]): s for s in summarize(rows)}))
+    if not any(rows for rows, _ in per_folder):
+        raise ValueError(f"--over-seeds: no rows of the models and bands asked for in {[str(f) for f in folders]}")
+
+    def stats(values: list[float], name: str) -> dict:
+        return {f"{name}_mean": sum(values) / len(values), f"{name}_min": min(values), f"{name}_max": max(values)}
+
+    curves: dict[tuple, list[dict]] = {}
+    for rows, _ in per_folder:
+        for r in rows:
+            curves.setdefault((r["model"], r["band"], round(r["xi"], 4)), []).append(r)
+    xi_rows = [{"model": m, "band": b, "xi": x, "seeds": len(rs), **stats([r["delta1"] for r in rs], "delta1"),
+                "abs_rel_mean": sum(r["abs_rel"] for r in rs) / len(rs)}
+               for (m, b, x), rs in curves.items()]  # fmt: skip
+    pairs: dict[tuple, list[dict]] = {}
+    for _, summary in per_folder:
+        for key, s in summary.items():
+            pairs.setdefault(key, []).append(s)
+    summary = [{"model": m, "band": b, "seeds": len(ss), **stats([s["in_band_delta1"] for s in ss], "in_band_delta1"),
+                **stats([s["worst_delta1"] for s in ss], "worst_delta1"),
+                "in_band_abs_rel_mean": sum(s["in_band_abs_rel"] for s in ss) / len(ss)}
+               for (m, b), ss in pairs.items()]  # fmt: skip
+    return xi_rows, summary, _goal(summary, [s for _, s in per_folder])
+
+
+def _goal(summary: list[dict], per_folder: list[dict]) -> list[dict]:
+    """`over_seeds`' verdict rows, one per band that has the subject and at least one baseline."""
+    goal = []
+    for band in dict.fromkeys(s["band"] for s in summary):
+        mine = {s["model"]: s for s in summary if s["band"] == band}
+        subject = mine.pop(GOAL_SUBJECT, None)
+        if subject is None or not mine:
+            continue
+        best = max(mine.values(), key=lambda s: s["in_band_delta1_mean"])
+        toughest = max(mine.values(), key=lambda s: s["worst_delta1_mean"])
+        paired = [f[(GOAL_SUBJECT, band)]["in_band_delta1"] - f[(best["model"], band)]["in_band_delta1"]
+                  for f in per_folder if (GOAL_SUBJECT, band) in f and (best["model"], band) in f]  # fmt: skip
+        gap = subject["in_band_delta1_mean"] - best["in_band_delta1_mean"]
+        lead = subject["worst_delta1_mean"] - toughest["worst_delta1_mean"]
+        goal.append({
+            "band": band, "subject_seeds": subject["seeds"], "subject_in_band_delta1": subject["in_band_delta1_mean"],
+            "best_baseline": best["model"], "best_baseline_seeds": best["seeds"],
+            "best_baseline_in_band_delta1": best["in_band_delta1_mean"], "in_band_gap": gap,
+            "paired_in_band_gaps": paired,
+            "in_band_within_margin": "yes" if gap >= -GOAL_IN_BAND_MARGIN else "no",
+            "subject_worst_delta1": subject["worst_delta1_mean"], "toughest_baseline": toughest["model"],
+            "toughest_baseline_worst_delta1": toughest["worst_delta1_mean"], "worst_lead": lead,
+            "worst_above_every_baseline": "yes" if lead > 0 else "no",
+        })  # fmt: skip
+    return goal
+
+
+def seeds_tables(summary: list[dict], goal: list[dict]) -> str:
+    """seeds.md: per pair the mean (min–max) in-band and worst δ1 over seeds; per band the goal's verdicts."""
+
+    def spread(s: dict, name: str) -> str:
+        mean = f"{s[name + '_mean']:.3f}"
+        return mean if s["seeds"] == 1 else f"{mean} ({s[name + '_min']:.3f}–{s[name + '_max']:.3f})"
+
+    def signed(v: float) -> str:
+        return f"{v:+.3f}".replace("-", "−")
+
+    def row(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(cells) + " |"
+
+    order = {band: i for i, band in enumerate(_xi_bands())}
+    head = ["model", "band", "seeds", "in-band δ1, mean (min–max)", "worst δ1 over [0, 1], mean (min–max)"]
+    lines = [row(head), "|" + "---|" * len(head)]
+    for s in sorted(summary, key=lambda s: order.get(s["band"], len(order))):
+        lines.append(row([LABELS.get(s["model"], s["model"]), s["band"], str(s["seeds"]),
+                          spread(s, "in_band_delta1"), spread(s, "worst_delta1")]))  # fmt: skip
+    if goal:
+        head = ["band", f"{GOAL_SUBJECT} in band (seeds)", "best baseline in band (seeds)", "gap", "per-seed gaps",
+                f"within {GOAL_IN_BAND_MARGIN:g}", f"{GOAL_SUBJECT} worst", "toughest baseline worst", "lead",
+                "above every baseline"]  # fmt: skip
+        lines += ["", row(head), "|" + "---|" * len(head)]
+        for g in sorted(goal, key=lambda g: order.get(g["band"], len(order))):
+            lines.append(row([
+                g["band"], f"{g['subject_in_band_delta1']:.3f} ({g['subject_seeds']})",
+                f"{g['best_baseline']} {g['best_baseline_in_band_delta1']:.3f} ({g['best_baseline_seeds']})",
+                signed(g["in_band_gap"]), " ".join(map(signed, g["paired_in_band_gaps"])), g["in_band_within_margin"],
+                f"{g['subject_worst_delta1']:.3f}",
+                f"{g['toughest_baseline']} {g['toughest_baseline_worst_delta1']:.3f}", signed(g["worst_lead"]),
+                g["worst_above_every_baseline"],
+            ]))  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = ()) -> pathlib.Path:
+    """seeds_delta1.png: per band, each model's mean δ1 over seeds against the test ξ, its min-max shaded; the
+    image-blind floor (`floor`: floor.csv rows) dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bands = list(dict.fromkeys(r["band"] for r in xi_rows))
+    models = list(dict.fromkeys(r["model"] for r in xi_rows))
+    colours = model_colours(models)
+    fig, axes = plt.subplots(1, len(bands), figsize=(4.2 * len(bands) + 1.6, 3.6), dpi=110, squeeze=False,
+                             sharey=True)  # fmt: skip
+    for ax, band in zip(axes[0], bands, strict=True):
+        lo, hi = _band_range(band)
+        ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
+        for model in models:
+            pts = sorted((r["xi"], r["delta1_mean"], r["delta1_min"], r["delta1_max"], r["seeds"])
+                         for r in xi_rows if r["band"] == band and r["model"] == model)  # fmt: skip
+            if not pts:
+                continue
+            xs, mean, low, high, n = zip(*pts, strict=True)
+            label = f"{model} ({min(n)} seed{'s' if min(n) > 1 else ''})"
+            ax.plot(xs, mean, "o-", ms=3, color=colours[model], label=label)
+            ax.fill_between(xs, low, high, color=colours[model], alpha=0.2, lw=0)
+        if floor:
+            fx = sorted((float(r["xi"]), float(r["per_pixel_mean_delta1"])) for r in floor)
+            ax.plot(*zip(*fx, strict=True), "--", color="0.4", lw=1, label="image-blind floor (mean map)")
+        ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("δ1, mean over seeds (min-max shaded)")
+    return _save_with_legend(fig, axes[0], out / "seeds_delta1.png", plt)
+
+
+def write_over_seeds(out: pathlib.Path, folders: Sequence[pathlib.Path], models=None, bands=None) -> list[dict]:
+    """`over_seeds` written to out: seeds_xi.csv, seeds.csv, goal.csv, seeds.md and seeds_delta1.png; → the goal
+    rows."""
+    xi_rows, summary, goal = over_seeds(folders, models, bands)
+    write_csv(out / "seeds_xi.csv", [_rounded(r) for r in xi_rows])
+    write_csv(out / "seeds.csv", [_rounded(r) for r in summary])
+    if goal:
+        flat = [{**g, "paired_in_band_gaps": " ".join(f"{v:.4f}" for v in g["paired_in_band_gaps"])} for g in goal]
+        write_csv(out / "goal.csv", [_rounded(r) for r in flat])
+    (out / "seeds.md").write_text(seeds_tables(summary, goal))
+    floors = [pathlib.Path(f) / "floor.csv" for f in folders if (pathlib.Path(f) / "floor.csv").is_file()]
+    plot_seeds(out, xi_rows, _read(floors[0], ()) if floors else ())
+    return goal
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from darswin_jax.data.bands import TEST_XIS, XI_BANDS
 
     p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.zero_shot", description=__doc__.split("\n")[0])
-    p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), help="model names (train.py --model)")
-    p.add_argument("--bands", nargs="+", default=["low", "medium", "high"], choices=list(XI_BANDS))
+    p.add_argument(
+        "--models", nargs="+", default=None,
+        help=f"model names (train.py --model; default {' '.join(DEFAULT_MODELS)}; with --over-seeds, every model)",
+    )  # fmt: skip
+    p.add_argument(
+        "--bands", nargs="+", default=None, choices=list(XI_BANDS),
+        help="training bands (default low medium high; with --over-seeds, every band)",
+    )  # fmt: skip
     p.add_argument(
         "--preset", choices=PRESETS, default="cpu",
         help="cpu (built-in data, tiny, from scratch), cpu-pretrained (the same, every encoder pre-trained first) "
@@ -467,10 +638,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "are tabulated and drawn beside --root's, from its zero_shot.csv and training.csv (and its floor.csv when "
         "--root has none): a variant of one model against baselines trained before, without retraining them",
     )
+    p.add_argument(
+        "--over-seeds", nargs="+", metavar="DIR",
+        help="output folders, one per training seed (each with its zero_shot.csv): write the mean and spread over "
+        "seeds of every pair and the goal's verdicts on the means to --out (seeds.md, seeds.csv, seeds_xi.csv, "
+        "goal.csv, seeds_delta1.png); train nothing",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     try:
+        if args.over_seeds:
+            goal = write_over_seeds(out, [pathlib.Path(f) for f in args.over_seeds], args.models, args.bands)
+            print((out / "seeds.md").read_text(), end="")
+            print(f"wrote {out / 'seeds.md'} and {out / 'seeds_delta1.png'}" + (" with the goal" if goal else ""))
+            return 0
+        args.models = args.models or list(DEFAULT_MODELS)
+        args.bands = args.bands or ["low", "medium", "high"]
         if not args.plot_only:
             from darswin_jax.models.io import MODELS
 
