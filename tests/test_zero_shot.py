@@ -232,9 +232,10 @@ def test_pairs_from_an_earlier_output_folder_fill_in_what_root_lacks(tmp_path, c
 
 
 def _seed_rows(model, band, in_band, worst, worst_xi=0.0):
-    # Two in-band ξ of the band at in_band ± 0.01 (mean in_band), the worst at worst_xi, one more ξ above worst.
+    # The test ξ 0, 0.3 and 1 at worst + 0.05 but the worst at worst_xi; two in-band ξ at in_band ± 0.01.
     lo, hi = {"medium": (0.5, 0.7), "high": (0.85, 1.0)}[band]
-    values = {lo: in_band - 0.01, hi: in_band + 0.01, worst_xi: worst, 0.3: worst + 0.05}
+    values = {0.0: worst + 0.05, 0.3: worst + 0.05, 1.0: worst + 0.05, lo: in_band - 0.01, hi: in_band + 0.01}
+    values[worst_xi] = worst
     return [{"model": model, "band": band, "xi": x, "delta1": d, "abs_rel": 1 - d} for x, d in values.items()]
 
 
@@ -259,8 +260,9 @@ def test_over_seeds_averages_each_seeds_statistics_and_judges_the_goal_on_the_me
     assert d["worst_delta1_mean"] == pytest.approx((0.70 + 0.66 + 0.68) / 3)  # each seed's own worst
     assert s[("cnn-unet", "medium")]["seeds"] == 2 and s[("swin-unet", "medium")]["seeds"] == 1
     at = {(r["model"], r["band"], r["xi"]): r for r in xi_rows}
-    zero = at[("darswin-unet", "medium", 0.0)]  # seeds 0 and 1 at ξ = 0 (seed 2's worst is at ξ = 1)
-    assert zero["seeds"] == 2 and zero["delta1_mean"] == pytest.approx(0.68) and zero["delta1_max"] == 0.70
+    zero = at[("darswin-unet", "medium", 0.0)]  # seeds 0 and 1 have their worst there, seed 2 at ξ = 1
+    assert zero["seeds"] == 3 and zero["delta1_mean"] == pytest.approx((0.70 + 0.66 + 0.73) / 3)
+    assert zero["delta1_min"] == pytest.approx(0.66) and zero["delta1_max"] == pytest.approx(0.73)
     g = {r["band"]: r for r in goal}
     # medium: the CNN is the best baseline in band (0.75 over 2 seeds, the Swin-Unet 0.70) and the toughest in the
     # worst case is the Swin-Unet (0.665, one seed; the CNN 0.62): gap 0.71 − 0.75, lead 0.68 − 0.665; per-seed
@@ -294,7 +296,7 @@ def test_over_seeds_command_writes_its_tables_and_figure_and_refuses_bad_folders
                          "cnn-unet 0.600 | +0.050 | yes |")  # fmt: skip
     goal = list(csv.DictReader((out / "goal.csv").open()))
     assert goal[0]["paired_in_band_gaps"] == "-0.0300 -0.0500" and goal[0]["in_band_within_margin"] == "no"
-    assert len(list(csv.DictReader((out / "seeds_xi.csv").open()))) == 8  # 2 models x 4 ξ
+    assert len(list(csv.DictReader((out / "seeds_xi.csv").open()))) == 10  # 2 models x 5 ξ
     assert (out / "seeds_delta1.png").stat().st_size > 1000
     capsys.readouterr()
     assert zero_shot.main(["--over-seeds", str(tmp_path / "s0"), str(tmp_path / "s0"), "--out", str(out)]) == 2
@@ -303,3 +305,10 @@ def test_over_seeds_command_writes_its_tables_and_figure_and_refuses_bad_folders
     assert "no zero_shot.csv there" in capsys.readouterr().err
     assert zero_shot.main(["--over-seeds", str(tmp_path / "s0"), "--models", "swin-unet", "--out", str(out)]) == 2
     assert "no rows of the models and bands asked for" in capsys.readouterr().err
+    # A seed evaluated at other lenses would average another statistic; one with no ξ in the band has none.
+    write_csv(tmp_path / "s2" / "zero_shot.csv", _seed_rows("cnn-unet", "medium", 0.7, 0.6)[1:])  # no ξ = 0
+    assert zero_shot.main(["--over-seeds", str(tmp_path / "s0"), str(tmp_path / "s2"), "--out", str(out)]) == 2
+    assert "cnn-unet / medium was evaluated at other test ξ in" in capsys.readouterr().err
+    write_csv(tmp_path / "s3" / "zero_shot.csv", _seed_rows("cnn-unet", "medium", 0.7, 0.6)[:3])  # none in band
+    assert zero_shot.main(["--over-seeds", str(tmp_path / "s3"), "--out", str(out)]) == 2
+    assert "has no test ξ of cnn-unet / medium inside its band" in capsys.readouterr().err

@@ -473,8 +473,17 @@ def over_seeds(
                 "abs_rel_mean": sum(r["abs_rel"] for r in rs) / len(rs)}
                for (m, b, x), rs in curves.items()]  # fmt: skip
     pairs: dict[tuple, list[dict]] = {}
-    for _, summary in per_folder:
+    test_xis: dict[tuple, tuple[pathlib.Path, set]] = {}
+    for folder, (rows, summary) in zip(folders, per_folder, strict=True):
         for key, s in summary.items():
+            if s["in_band_delta1"] == "" or s["worst_delta1"] == "":
+                raise ValueError(f"--over-seeds: {folder} has no test ξ of {key[0]} / {key[1]} inside its band "
+                                 f"{_band_range(key[1])} or none in [0, 1]; evaluate it there")  # fmt: skip
+            xis = {round(r["xi"], 4) for r in rows if (r["model"], r["band"]) == key}
+            first, have = test_xis.setdefault(key, (folder, xis))
+            if xis != have:  # a mean over other lenses is another statistic
+                raise ValueError(f"--over-seeds: {key[0]} / {key[1]} was evaluated at other test ξ in {folder} than "
+                                 f"in {first}: {sorted(xis ^ have)}")  # fmt: skip
             pairs.setdefault(key, []).append(s)
     summary = [{"model": m, "band": b, "seeds": len(ss), **stats([s["in_band_delta1"] for s in ss], "in_band_delta1"),
                 **stats([s["worst_delta1"] for s in ss], "worst_delta1"),
