@@ -441,7 +441,8 @@ GOAL_IN_BAND_MARGIN = 0.03
 def over_seeds(
     folders: Sequence[pathlib.Path], models: Sequence[str] | None = None, bands: Sequence[str] | None = None
 ) -> tuple[list[dict], list[dict], list[dict]]:
-    """Means and spreads over training seeds, each of `folders` one seed's output folder (its zero_shot.csv): →
+    """Means and spreads over training seeds, each of `folders` an output folder (its zero_shot.csv) of one seed's pairs
+    (a pair in k folders has k seeds): →
     (per (model, band, ξ) rows: the mean, min and max δ1 and the mean AbsRel over the folders holding the pair;
     per (model, band): the number of seeds and the mean, min and max of the in-band and of the worst δ1; per band
     with `GOAL_SUBJECT` and a baseline: the goal's two verdicts on the means, with the per-seed in-band gaps of the
@@ -451,7 +452,7 @@ def over_seeds(
     seen, per_folder = set(), []
     for folder in map(pathlib.Path, folders):
         if folder.resolve() in seen:
-            raise ValueError(f"--over-seeds: {folder} is given twice (one folder per seed)")
+            raise ValueError(f"--over-seeds: {folder} is given twice (its pairs would count as two seeds)")
         seen.add(folder.resolve())
         table = folder / "zero_shot.csv"
         if not table.is_file():
@@ -649,8 +650,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument(
         "--over-seeds", nargs="+", metavar="DIR",
-        help="output folders, one per training seed (each with its zero_shot.csv): write the mean and spread over "
-        "seeds of every pair and the goal's verdicts on the means to --out (seeds.md, seeds.csv, seeds_xi.csv, "
+        help="output folders (their zero_shot.csv), each holding pairs of one training seed (a seed's pairs may be "
+        "spread over several folders): write the mean and spread over seeds of every pair and the goal's verdicts "
+        "on the means to --out (seeds.md, seeds.csv, seeds_xi.csv, "
         "goal.csv, seeds_delta1.png); train nothing",
     )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
