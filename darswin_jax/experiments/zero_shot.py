@@ -364,25 +364,40 @@ def plot(out: pathlib.Path) -> list[pathlib.Path]:
         ("delta1", "δ1 (higher is better)", "per_pixel_mean_delta1"),
         ("abs_rel", "AbsRel (lower is better)", "per_pixel_mean_abs_rel"),
     ):
-        size = (4.2 * len(bands) + 1.6, 3.6)  # + the legend's column
-        fig, axes = plt.subplots(1, len(bands), figsize=size, dpi=110, squeeze=False, sharey=True)
-        for ax, band in zip(axes[0], bands, strict=True):
-            lo, hi = _band_range(band)
-            ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
+        fig, axes = _xi_panels(plt, bands)
+        for ax, band in zip(axes, bands, strict=True):
             for model in models:
                 pts = sorted((r["xi"], r[metric]) for r in rows if r["band"] == band and r["model"] == model)
                 if pts:
                     ax.plot(*zip(*pts, strict=True), "o-", ms=3, color=colours[model], label=model)
-            if floor and floor_key in floor[0]:
-                fx = sorted((float(r["xi"]), float(r[floor_key])) for r in floor)
-                ax.plot(*zip(*fx, strict=True), "--", color="0.4", lw=1, label="image-blind floor (mean map)")
-            ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
-            ax.grid(alpha=0.3)
-        axes[0][0].set_ylabel(label)
-        written.append(_save_with_legend(fig, axes[0], out / f"{metric}.png", plt))
+            _finish_xi_panel(ax, band, floor, floor_key)
+        axes[0].set_ylabel(label)
+        written.append(_save_with_legend(fig, axes, out / f"{metric}.png", plt))
     if (out / "training.csv").is_file():
         written.append(_plot_curves(out, models, plt))
     return written
+
+
+def _xi_panels(plt, bands: Sequence[str]) -> tuple:
+    """A figure of one panel per training band against the test ξ, sharing the y axis, each band's ξ range shaded
+    (drawn first, so that it heads the legend): → (figure, the row of axes)."""
+    size = (4.2 * len(bands) + 1.6, 3.6)  # + the legend's column
+    fig, axes = plt.subplots(1, len(bands), figsize=size, dpi=110, squeeze=False, sharey=True)
+    for ax, band in zip(axes[0], bands, strict=True):
+        lo, hi = _band_range(band)
+        ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
+    return fig, axes[0]
+
+
+def _finish_xi_panel(ax, band: str, floor: Sequence[dict], floor_key: str) -> None:
+    """After a `_xi_panels` panel's curves: the image-blind floor dashed (floor.csv rows, when they hold
+    `floor_key`), the band as its title, the grid."""
+    if floor and floor_key in floor[0]:
+        fx = sorted((float(r["xi"]), float(r[floor_key])) for r in floor)
+        ax.plot(*zip(*fx, strict=True), "--", color="0.4", lw=1, label="image-blind floor (mean map)")
+    lo, hi = _band_range(band)
+    ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
+    ax.grid(alpha=0.3)
 
 
 def model_colours(models: Sequence[str]) -> dict[str, str]:
@@ -567,11 +582,8 @@ def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = (
     bands = list(dict.fromkeys(r["band"] for r in xi_rows))
     models = list(dict.fromkeys(r["model"] for r in xi_rows))
     colours = model_colours(models)
-    fig, axes = plt.subplots(1, len(bands), figsize=(4.2 * len(bands) + 1.6, 3.6), dpi=110, squeeze=False,
-                             sharey=True)  # fmt: skip
-    for ax, band in zip(axes[0], bands, strict=True):
-        lo, hi = _band_range(band)
-        ax.axvspan(lo - 0.01, hi + 0.01, color="0.9", zorder=0, label="training band")
+    fig, axes = _xi_panels(plt, bands)
+    for ax, band in zip(axes, bands, strict=True):
         for model in models:
             pts = sorted((r["xi"], r["delta1_mean"], r["delta1_min"], r["delta1_max"], r["seeds"])
                          for r in xi_rows if r["band"] == band and r["model"] == model)  # fmt: skip
@@ -581,13 +593,9 @@ def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = (
             label = f"{model} ({min(n)} seed{'s' if min(n) > 1 else ''})"
             ax.plot(xs, mean, "o-", ms=3, color=colours[model], label=label)
             ax.fill_between(xs, low, high, color=colours[model], alpha=0.2, lw=0)
-        if floor:
-            fx = sorted((float(r["xi"]), float(r["per_pixel_mean_delta1"])) for r in floor)
-            ax.plot(*zip(*fx, strict=True), "--", color="0.4", lw=1, label="image-blind floor (mean map)")
-        ax.set(title=f"trained on {band} [{lo:g}, {hi:g}]", xlabel="test ξ")
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("δ1, mean over seeds (min-max shaded)")
-    return _save_with_legend(fig, axes[0], out / "seeds_delta1.png", plt)
+        _finish_xi_panel(ax, band, floor, "per_pixel_mean_delta1")
+    axes[0].set_ylabel("δ1, mean over seeds (min-max shaded)")
+    return _save_with_legend(fig, axes, out / "seeds_delta1.png", plt)
 
 
 def write_over_seeds(out: pathlib.Path, folders: Sequence[pathlib.Path], models=None, bands=None) -> list[dict]:
