@@ -312,3 +312,9 @@ def test_over_seeds_command_writes_its_tables_and_figure_and_refuses_bad_folders
     write_csv(tmp_path / "s3" / "zero_shot.csv", _seed_rows("cnn-unet", "medium", 0.7, 0.6)[:3])  # none in band
     assert zero_shot.main(["--over-seeds", str(tmp_path / "s3"), "--out", str(out)]) == 2
     assert "has no test ξ of cnn-unet / medium inside its band" in capsys.readouterr().err
+
+
+def test_seed_labels_name_each_model_once_with_its_seed_counts_over_all_bands():
+    rows = [{"model": "darswin-unet", "band": b, "seeds": n} for b, n in (("low", 3), ("medium", 2), ("high", 3))]
+    rows += [{"model": "cnn-unet", "band": b, "seeds": 1} for b in ("low", "medium")]
+    assert zero_shot._seed_labels(rows) == {"darswin-unet": "darswin-unet (2-3 seeds)", "cnn-unet": "cnn-unet (1 seed)"}

@@ -571,6 +571,19 @@ def seeds_tables(summary: list[dict], goal: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _seed_labels(xi_rows: list[dict]) -> dict[str, str]:
+    """Each model's legend label with its seed count over all bands ("cnn-unet (3 seeds)", or "(2-3 seeds)" where
+    the bands differ), one label per model so that the shared legend lists it once."""
+    counts: dict[str, set[int]] = {}
+    for r in xi_rows:
+        counts.setdefault(r["model"], set()).add(int(r["seeds"]))
+    labels = {}
+    for model, n in counts.items():
+        lo, hi = min(n), max(n)
+        labels[model] = f"{model} ({lo if lo == hi else f'{lo}-{hi}'} seed{'s' if hi > 1 else ''})"
+    return labels
+
+
 def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = ()) -> pathlib.Path:
     """seeds_delta1.png: per band, each model's mean δ1 over seeds against the test ξ, its min-max shaded; the
     image-blind floor (`floor`: floor.csv rows) dashed."""
@@ -582,6 +595,7 @@ def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = (
     bands = list(dict.fromkeys(r["band"] for r in xi_rows))
     models = list(dict.fromkeys(r["model"] for r in xi_rows))
     colours = model_colours(models)
+    labels = _seed_labels(xi_rows)
     fig, axes = _xi_panels(plt, bands)
     for ax, band in zip(axes, bands, strict=True):
         for model in models:
@@ -589,9 +603,8 @@ def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = (
                          for r in xi_rows if r["band"] == band and r["model"] == model)  # fmt: skip
             if not pts:
                 continue
-            xs, mean, low, high, n = zip(*pts, strict=True)
-            label = f"{model} ({min(n)} seed{'s' if min(n) > 1 else ''})"
-            ax.plot(xs, mean, "o-", ms=3, color=colours[model], label=label)
+            xs, mean, low, high, _ = zip(*pts, strict=True)
+            ax.plot(xs, mean, "o-", ms=3, color=colours[model], label=labels[model])
             ax.fill_between(xs, low, high, color=colours[model], alpha=0.2, lw=0)
         _finish_xi_panel(ax, band, floor, "per_pixel_mean_delta1")
     axes[0].set_ylabel("δ1, mean over seeds (min-max shaded)")
