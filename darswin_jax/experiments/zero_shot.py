@@ -599,11 +599,11 @@ def plot_seeds(out: pathlib.Path, xi_rows: list[dict], floor: Sequence[dict] = (
     fig, axes = _xi_panels(plt, bands)
     for ax, band in zip(axes, bands, strict=True):
         for model in models:
-            pts = sorted((r["xi"], r["delta1_mean"], r["delta1_min"], r["delta1_max"], r["seeds"])
+            pts = sorted((r["xi"], r["delta1_mean"], r["delta1_min"], r["delta1_max"])
                          for r in xi_rows if r["band"] == band and r["model"] == model)  # fmt: skip
             if not pts:
                 continue
-            xs, mean, low, high, _ = zip(*pts, strict=True)
+            xs, mean, low, high = zip(*pts, strict=True)
             ax.plot(xs, mean, "o-", ms=3, color=colours[model], label=labels[model])
             ax.fill_between(xs, low, high, color=colours[model], alpha=0.2, lw=0)
         _finish_xi_panel(ax, band, floor, "per_pixel_mean_delta1")
