@@ -50,6 +50,7 @@ class RunConfig:
     optimizer: str = "sgd"  # "sgd" (published) or "adamw"
     warmup_steps: int = 0  # linear warm-up before the poly decay (0: the published schedule)
     weight_decay: float = 1e-4
+    encoder_lr_scale: float = 1.0  # the encoder learns at this factor × the schedule's learning rate
     silog_lambda: float = SILOG_LAMBDA  # λ of the training loss (the published value; metrics always use it)
     checkpoint_every: int = 100
     keep: int = 3

@@ -138,10 +138,10 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
     assert got == ("adamw", 1e-3, 0, "none", 0.05)
     # A run.json written before these fields existed still loads, with the published optimiser.
     old = RunConfig(xi_range=(0.5, 0.7)).to_json()
-    for key in ("optimizer", "warmup_steps", "weight_decay"):
+    for key in ("optimizer", "warmup_steps", "weight_decay", "encoder_lr_scale"):
         old.pop(key)
     back = RunConfig.from_json(old)
-    assert (back.optimizer, back.warmup_steps, back.weight_decay) == ("sgd", 0, 1e-4)
+    assert (back.optimizer, back.warmup_steps, back.weight_decay, back.encoder_lr_scale) == ("sgd", 0, 1e-4, 1.0)
 
 
 @pytest.mark.parametrize(
@@ -153,6 +153,8 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
         (["--warmup-steps", "50", "--steps", "50"], "--warmup-steps 50 must be smaller than the 50 training steps"),
         (["--lr", "0"], "expected a positive float"),
         (["--weight-decay", "2"], "--weight-decay must lie in"),
+        (["--encoder-lr-scale", "-0.5"], "--encoder-lr-scale must be finite and >= 0, got -0.5"),
+        (["--encoder-lr-scale", "nan"], "--encoder-lr-scale must be finite and >= 0, got nan"),
     ],
 )
 def test_train_bad_optimizer_options(argv, message, run_cli, tmp_path, monkeypatch):

@@ -40,6 +40,7 @@ __all__ = [
     "ModelEntry",
     "build_model",
     "check_pretraining_run",
+    "encoder_field",
     "init_from_pretrained",
     "knn_tables",
     "load_model",
@@ -108,6 +109,11 @@ MODELS: dict[str, ModelEntry] = {
 }
 # Models trained on class labels (pretrain.py) rather than depth maps.
 CLASSIFIERS = tuple(name for name, entry in MODELS.items() if entry.task == "classify")
+
+
+def encoder_field(name: str) -> str:
+    """The top-level field of a named model that holds its encoder (what a pre-training initialises)."""
+    return "down" if _entry(name).encoder == "cnn" else "encoder"
 
 
 def model_task(name: str) -> str:
@@ -296,10 +302,8 @@ def init_from_pretrained(
         loaded = _load(model, trained, "model", workdir)
         return f"initialised from depth run {workdir} (step {step}): the whole model, {loaded:,} values"
     _require_equal(mine, theirs, ENCODER_IRRELEVANT, f"--init-from {workdir}: its encoder config", "for the encoder")
-    if isinstance(model, CnnUnet):
-        loaded = _load(model.down, trained.down, "encoder", workdir)
-    else:
-        loaded = _load(model.encoder, trained.encoder, "encoder", workdir)
+    field = encoder_field(name)
+    loaded = _load(getattr(model, field), getattr(trained, field), "encoder", workdir)
     if isinstance(model, (DarSwinUnet, SwinUnet)):
         loaded += _load(model.norm, trained.norm, "bottleneck norm", workdir)
     mirrored = 0

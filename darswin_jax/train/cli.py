@@ -240,6 +240,14 @@ def train_parser() -> argparse.ArgumentParser:
         help="weight decay (default 1e-4, the published value; decoupled for adamw, added to the gradient for sgd)",
     )
     p.add_argument(
+        "--encoder-lr-scale",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the encoder learns at S x the learning rate, the rest of the model at 1x (default 1; e.g. 0.3 to "
+        "fine-tune a pre-trained encoder more gently, 0 to freeze it)",
+    )
+    p.add_argument(
         "--silog-lambda",
         type=float,
         default=None,
@@ -377,6 +385,10 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(f"--silog-lambda must lie in [0, 1], got {args.silog_lambda}")
     if args.weight_decay is not None and not (0.0 <= args.weight_decay < 1.0 and math.isfinite(args.weight_decay)):
         raise ValueError(f"--weight-decay must lie in [0, 1), got {args.weight_decay}")
+    if args.encoder_lr_scale is not None and not (
+        math.isfinite(args.encoder_lr_scale) and args.encoder_lr_scale >= 0.0
+    ):
+        raise ValueError(f"--encoder-lr-scale must be finite and >= 0, got {args.encoder_lr_scale}")
     if args.epochs is None and warmup >= steps:
         raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
@@ -393,7 +405,9 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         base_lr=args.lr if args.lr is not None else defaults["lr"],
         optimizer=args.optimizer if args.optimizer is not None else defaults["optimizer"],
-        **_given(silog_lambda=args.silog_lambda, weight_decay=args.weight_decay),
+        **_given(
+            silog_lambda=args.silog_lambda, weight_decay=args.weight_decay, encoder_lr_scale=args.encoder_lr_scale
+        ),
         warmup_steps=warmup,
         checkpoint_every=args.checkpoint_every,
         keep=args.keep,
