@@ -14,6 +14,8 @@ import json
 import sys
 import time
 
+from darswin_jax.data.procedural import PANORAMAS
+
 
 def _source(args, *, progress: bool = True):
     from darswin_jax.data import open_source
@@ -41,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--data", default=None, help="a real panorama folder (default: built-in procedural scenes)"
     )
-    parser.add_argument("--count", type=int, default=300, help="procedural panoramas (default 300)")
+    parser.add_argument("--count", type=int, default=PANORAMAS, help=f"procedural panoramas (default {PANORAMAS})")
     parser.add_argument(
         "--height", type=int, default=512, help="procedural panorama height; width = 2 x height"
     )

@@ -28,6 +28,7 @@ from darswin_jax.data.split import indices_of_split, split_names
 
 __all__ = [
     "GENERATOR_VERSION",
+    "PANORAMAS",
     "Box",
     "Material",
     "Pillar",
@@ -42,6 +43,8 @@ __all__ = [
 
 # Bump when the generator's output changes, so that old caches are not reused.
 GENERATOR_VERSION = 1
+# The built-in scene set's size: 255 training and 45 test panoramas after the 85/15 split.
+PANORAMAS = 300
 
 
 @dataclasses.dataclass(frozen=True)
@@ -409,7 +412,7 @@ class ProceduralSource:
 
     def __init__(
         self,
-        count: int = 300,
+        count: int = PANORAMAS,
         *,
         height: int = 512,
         seed: int = 0,

@@ -10,7 +10,8 @@ __all__ = ["open_source"]
 def open_source(path: str | os.PathLike | None = None, **options):
     """A panorama source: built-in procedural scenes when `path` is None, else a real panorama folder.
 
-    Procedural options: count (300), height (512; width 2·height), seed, cache, split_seed, progress.
+    Procedural options: count (`procedural.PANORAMAS`, 300), height (512; width 2·height), seed, cache, split_seed,
+    progress.
     Folder options: see `folders.FolderSource` (layout "auto" | "published" | "plain", split_seed, on_error
     "raise" | "skip", manifest).
     Every source has `names`, `key` (a string naming its content, for caches), `split_indices(split)`,

@@ -303,7 +303,7 @@ def fit_output_path(
     from darswin_jax.train.losses import silog_loss
 
     cfg = get_config(QUICK["config"], **{**QUICK["overrides"], **(overrides or {})})
-    source = open_source(None, count=300) if source is None else source
+    source = open_source(None) if source is None else source  # the built-in scene set
     maps = test_set(source, xi, split="train", render_size=render_size)
     n = min(num_images, len(maps["xi"]))
     depth, mask = jnp.asarray(maps["depth"][:n]), jnp.asarray(maps["mask"][:n])

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from darswin_jax import lens
+from darswin_jax.data.procedural import PANORAMAS
 from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
 from darswin_jax.train.pretraining import PRETRAIN
@@ -187,7 +188,9 @@ def train_parser() -> argparse.ArgumentParser:
         "g(θ), the default), theta (uniform in θ) or tan (uniform in tan θ)",
     )
     p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
-    p.add_argument("--panoramas", type=positive_arg(), default=None, help="procedural scenes to generate (default 300)")
+    p.add_argument(
+        "--panoramas", type=positive_arg(), default=None, help=f"procedural scenes to generate (default {PANORAMAS})"
+    )
     p.add_argument(
         "--scene-seed",
         type=int,
@@ -449,7 +452,7 @@ def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
         if args.scene_seed is not None or args.panoramas is not None:
             raise ValueError("--scene-seed and --panoramas choose the built-in scenes; they do not apply with --data")
         return {}
-    count = 300 if args.panoramas is None else args.panoramas
+    count = PANORAMAS if args.panoramas is None else args.panoramas
     return {"count": count, **({"seed": args.scene_seed} if args.scene_seed else {})}
 
 
