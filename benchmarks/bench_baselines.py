@@ -33,9 +33,14 @@ from darswin_jax.train.loop import Trainer  # noqa: E402
 from darswin_jax.train.run import MODELS, build_model  # noqa: E402
 
 
+def recipe_overrides(config: str, name: str, overrides: dict | None = None) -> dict:
+    """The model fields train.py would use: the quick recipe's own for this model, then the --set ones."""
+    return {**quick_defaults(config, name)["overrides"], **(overrides or {})}
+
+
 def bench(name: str, config: str, batch: dict, *, repeats: int, overrides: dict | None = None) -> dict:
     recipe = quick_defaults(config, name)
-    model, model_config = build_model(name, recipe["config"], {**recipe["overrides"], **(overrides or {})}, seed=0)
+    model, model_config = build_model(name, recipe["config"], recipe_overrides(config, name, overrides), seed=0)
     trainer = Trainer(model, name, model_config, max_steps=10_000, base_lr=recipe["lr"], optimizer=recipe["optimizer"])
     t = time.perf_counter()
     jax.block_until_ready(trainer.step(batch))  # compiles
@@ -73,7 +78,7 @@ def main(argv=None) -> None:
     try:  # a bad field fails here, before any model is timed
         overrides = parse_overrides(args.set)
         if overrides:
-            model_config("darswin-unet", args.config, {**quick_defaults(args.config)["overrides"], **overrides})
+            model_config("darswin-unet", args.config, recipe_overrides(args.config, "darswin-unet", overrides))
     except ValueError as err:
         parser.error(str(err))
     source = data.open_source(None, count=40)

@@ -11,7 +11,7 @@ from flax import nnx
 from darswin_jax import data
 from darswin_jax.data.classes import ImageFolderClasses, photo_panorama, room_size_class
 from darswin_jax.models import DarSwinUnet, get_config
-from darswin_jax.models.io import check_pretraining_run, init_from_pretrained, load_run
+from darswin_jax.models.io import check_init_run, init_from_pretrained, load_run
 from darswin_jax.rundir import load_run_config
 from darswin_jax.train.cli import train_main
 from darswin_jax.train.pretrain import pretrain_main
@@ -189,7 +189,7 @@ def test_train_init_from_cli(pretrained, run_cli, monkeypatch):
     assert load_run_config(root / "d4").data_options == {"count": 6, "seed": 1}
     assert load_run_config(root / "d3").data_options == {"count": 6}  # seed 0 is written as before the option
     with pytest.raises(ValueError, match="that depth run trained 'darswin-unet'"):
-        check_pretraining_run("cnn-unet", root / "d3")
+        check_init_run("cnn-unet", root / "d3")
     code, err = run_cli(train_main, [*base, "--workdir", str(root / "d6"), "--init-from", str(root / "d3"),
                                      "--set", "head_kernel=3"])  # fmt: skip
     assert code == 2 and "model config differs" in err and "head_kernel: 1 there, 3 here" in err

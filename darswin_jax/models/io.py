@@ -39,7 +39,7 @@ __all__ = [
     "MODELS",
     "ModelEntry",
     "build_model",
-    "check_pretraining_run",
+    "check_init_run",
     "encoder_field",
     "init_from_pretrained",
     "knn_tables",
@@ -253,7 +253,7 @@ def _load(target: nnx.Module, source: nnx.Module, what: str, workdir: Any) -> in
     return sum(int(np.size(v)) for v in jax.tree.leaves(state))
 
 
-def check_pretraining_run(name: str, workdir: str | os.PathLike) -> RunConfig:
+def check_init_run(name: str, workdir: str | os.PathLike) -> RunConfig:
     """The run config of `workdir` when a depth model `name` can start from it (reading run.json only: train.py
     checks before it opens any data): a pre-training run whose encoder is of the kind `name` has, or a depth run of
     `name` itself; else ValueError."""
@@ -294,7 +294,7 @@ def init_from_pretrained(
 
     From a depth run of the same model (fine-tuning), every parameter and batch statistic loads; its config must
     equal this model's but for training and speed options (`FINE_TUNE_IRRELEVANT`)."""
-    source = check_pretraining_run(name, workdir)
+    source = check_init_run(name, workdir)
     trained, config, _, step = load_run(workdir)
     mine, theirs = dataclasses.asdict(model.config), dataclasses.asdict(config)
     if model_task(source.model) == "depth":

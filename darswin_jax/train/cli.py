@@ -372,10 +372,10 @@ def _train(args: argparse.Namespace) -> int:
     init_arg = args.init_from if args.init_from is not None else defaults["init_from"]
     init_from = None
     if init_arg not in ("auto", "none"):
-        from darswin_jax.models.io import check_pretraining_run
+        from darswin_jax.models.io import check_init_run
 
         init_dir = resolve_workdir(init_arg)
-        check_pretraining_run(args.model, init_dir)  # before the data is opened; the config is checked when it loads
+        check_init_run(args.model, init_dir)  # before the data is opened; the config is checked when it loads
         init_from = str(init_dir)
     elif args.pretrain_steps is not None and init_arg != "auto":
         raise ValueError(f"--pretrain-steps sets the length of --init-from auto, not of --init-from {init_arg}")
