@@ -406,8 +406,9 @@ def train(
         f"  steps {start}→{run.steps}, batch {run.batch_size} over {n_dev} device(s) "
         f"({jax.devices()[0].platform}), {run.optimizer} lr {run.base_lr:g}"
         + (f" (warm-up {run.warmup_steps} steps)" if run.warmup_steps else "")
-        + (f", encoder at {run.encoder_lr_scale:g}x" if run.encoder_lr_scale != 1.0 else "")
-        + f" poly 0.9, checkpoints every {run.checkpoint_every} "
+        + " poly 0.9"
+        + (f" (the encoder at {run.encoder_lr_scale:g}x)" if run.encoder_lr_scale != 1.0 else "")
+        + f", checkpoints every {run.checkpoint_every} "
         f"steps in {checkpoint_dir(workdir)}\n  log: {log.jsonl}"
     )
 
