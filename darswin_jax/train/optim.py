@@ -102,4 +102,5 @@ def scale_fields(scales: dict[str, float]) -> optax.GradientTransformation:
         return jax.tree_util.tree_map_with_path(lambda path, _: _field(path) if _field(path) in scales else "", tree)
 
     transforms = {name: optax.scale(factor) for name, factor in scales.items()}
+    # "" labels the unscaled rest: no field can be named so, so it never collides with one.
     return optax.multi_transform({**transforms, "": optax.identity()}, labels)
