@@ -995,7 +995,7 @@ def test_global_stage_geometry_and_errors():
     assert (geos[2].rows_azimuth, geos[2].rows_radial) == (4, 31)  # whole-circle azimuth offsets wrap: W rows
     assert geos[:2] + geos[3:] == published[:2] + published[3:]
     assert swin.executed_shift(geos[2]) == (0, 0) and not swin.shift_window_mask(geos[2]).any()
-    for bad in ((4,), (-1,), 4):
+    for bad in ((4,), (-1,), 4, True):
         with pytest.raises(ValueError, match="global_stages must be a tuple of stage indices in \\[0, 4\\)"):
             models.get_config("tiny", global_stages=bad)
     with pytest.raises(ValueError, match="global_stages must be a tuple"):

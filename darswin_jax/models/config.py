@@ -336,7 +336,8 @@ def get_config(name: str = "tiny", **overrides) -> ModelConfig:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown ModelConfig field(s) {unknown}; known fields: {sorted(fields)}")
-    if isinstance(overrides.get("global_stages"), int):  # `--set global_stages=2`
+    stages = overrides.get("global_stages")
+    if isinstance(stages, int) and not isinstance(stages, bool):  # `--set global_stages=2`
         overrides["global_stages"] = (overrides["global_stages"],)
     for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2", "global_stages"):
         if overrides.get(key) is not None and isinstance(overrides[key], (list, tuple)):
