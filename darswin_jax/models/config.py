@@ -338,7 +338,7 @@ def get_config(name: str = "tiny", **overrides) -> ModelConfig:
         raise ValueError(f"unknown ModelConfig field(s) {unknown}; known fields: {sorted(fields)}")
     stages = overrides.get("global_stages")
     if isinstance(stages, int) and not isinstance(stages, bool):  # `--set global_stages=2`
-        overrides["global_stages"] = (overrides["global_stages"],)
+        overrides["global_stages"] = (stages,)
     for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2", "global_stages"):
         if overrides.get(key) is not None and isinstance(overrides[key], (list, tuple)):
             overrides[key] = tuple(int(v) for v in overrides[key])
