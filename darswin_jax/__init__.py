@@ -19,6 +19,7 @@ import warnings
 # imported; runpy's warning about that is harmless here.
 warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modules", category=RuntimeWarning)
 
+from darswin_jax.calibration import lens_from_opencv  # noqa: E402
 from darswin_jax.gather import bilinear  # noqa: E402
 from darswin_jax.knn import cell_table, knn_table, unproject  # noqa: E402
 from darswin_jax.lens import (  # noqa: E402
@@ -31,7 +32,6 @@ from darswin_jax.lens import (  # noqa: E402
     as_lens,
     check_lens,
     focal_for_fov,
-    lens_from_opencv,
     register_lens,
     unified_angle,
     unified_radius,

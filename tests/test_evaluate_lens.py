@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 from darswin_jax.data import ProceduralSource, fisheye_from_panorama
 from darswin_jax.data import test_set as build_test_set
 from darswin_jax.models.io import build_model, save_model
@@ -32,9 +32,9 @@ TUM_VI = "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,
     ],
 )
 def test_lens_from_spec(spec, want):
-    got = lens.lens_from_spec(spec)
+    got = lens_text.lens_from_spec(spec)
     assert got == want
-    assert lens.lens_from_spec(lens.lens_spec(got)) == got  # the text form reads back to the same lens
+    assert lens_text.lens_from_spec(lens_text.lens_spec(got)) == got  # the text form reads back to the same lens
 
 
 @pytest.mark.parametrize(
@@ -52,18 +52,18 @@ def test_lens_from_spec(spec, want):
 )
 def test_lens_from_spec_errors(spec, message):
     with pytest.raises(ValueError, match=re.escape(message)):
-        lens.lens_from_spec(spec)
+        lens_text.lens_from_spec(spec)
 
 
 def test_named_lens():
     assert named_lens("equisolid") == ("equisolid", lens.Equisolid())
-    assert named_lens(f"TUM VI={TUM_VI}") == ("TUM VI", lens.lens_from_spec(TUM_VI))
+    assert named_lens(f"TUM VI={TUM_VI}") == ("TUM VI", lens_text.lens_from_spec(TUM_VI))
 
 
 def test_lens_test_set_contents_and_cache(tmp_path):
     source = ProceduralSource(10, height=16, cache=tmp_path, progress=False)
     opts = dict(size=16, render_size=32, cache=tmp_path)
-    kb = lens.lens_from_spec(TUM_VI)
+    kb = lens_text.lens_from_spec(TUM_VI)
     ts = build_test_set(source, kb, **opts)
     assert set(ts) == {"image", "depth", "mask", "index", "lens_k1", "lens_k2", "lens_k3", "lens_k4"}
     assert np.all(ts["lens_k1"] == np.float32(kb.k1))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from darswin_jax import lens, models
+from darswin_jax import calibration, models
 from darswin_jax.train.cli import predict_main
 from darswin_jax.train.predict import prepare_calibrated_photo
 
@@ -29,7 +29,7 @@ def _photo(calib, width, height):
 
 @pytest.mark.parametrize("scale", [1.0, 0.5])
 def test_each_output_pixel_sees_the_ray_the_lens_puts_there(scale):
-    calib = lens.lens_from_opencv(K, D, SIZE)
+    calib = calibration.lens_from_opencv(K, D, SIZE)
     photo = _photo(calib, round(SIZE[0] * scale), round(SIZE[1] * scale))
     canvas, mask = prepare_calibrated_photo(photo, calib, size=64)
     t = np.linspace(-1.0, 1.0, 64)
@@ -49,11 +49,11 @@ def test_each_output_pixel_sees_the_ray_the_lens_puts_there(scale):
 
 
 def test_bad_calibrated_photos():
-    calib = lens.lens_from_opencv(K, D, SIZE)
+    calib = calibration.lens_from_opencv(K, D, SIZE)
     with pytest.raises(ValueError, match="aspect"):
         prepare_calibrated_photo(np.zeros((240, 240, 3), np.float32), calib)
     with pytest.warns(UserWarning, match="FOV is cut"):
-        folding = lens.lens_from_opencv(K, [-0.3, 0.0, 0.0, 0.0], SIZE)
+        folding = calibration.lens_from_opencv(K, [-0.3, 0.0, 0.0, 0.0], SIZE)
     with pytest.raises(ValueError, match="folds at theta"):
         prepare_calibrated_photo(np.zeros((240, 320, 3), np.float32), folding)
 
@@ -71,7 +71,7 @@ def test_predict_cli_with_a_calibration_file(tmp_path, capsys):
     fs.write("image_height", SIZE[1])
     fs.release()
     photo = tmp_path / "photo.png"
-    cv2.imwrite(str(photo), (_photo(lens.lens_from_opencv(K, D, SIZE), *SIZE) * 255).astype(np.uint8))
+    cv2.imwrite(str(photo), (_photo(calibration.lens_from_opencv(K, D, SIZE), *SIZE) * 255).astype(np.uint8))
     out = tmp_path / "depth"
     code = predict_main([str(photo), "--calib", calib_path, "--workdir", str(run), "--out", str(out)])
     assert code == 0

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 
 __all__ = ["XI_BANDS", "TEST_XIS", "LensFamily", "resolve_xi_range", "draw_xi"]
 
@@ -72,12 +72,12 @@ class LensFamily:
     @classmethod
     def from_spec(cls, spec: str) -> LensFamily:
         text = str(spec).strip()
-        family, parts = lens.split_lens_spec(text)
+        family, parts = lens_text.split_lens_spec(text)
         ranges = []
         for part in parts:
             lo, sep, hi = part.partition("..")
-            lo = lens.spec_number(lo, text)
-            hi = lens.spec_number(hi, text) if sep else lo
+            lo = lens_text.spec_number(lo, text)
+            hi = lens_text.spec_number(hi, text) if sep else lo
             if lo > hi:
                 raise ValueError(f"lens family {text!r}: a range LO..HI needs LO <= HI, got {part!r}")
             ranges.append((lo, hi))
@@ -92,7 +92,7 @@ class LensFamily:
         return f"{self.family}:" + ",".join(repr(lo) if lo == hi else f"{lo!r}..{hi!r}" for lo, hi in self.ranges)
 
     def _lens(self, values) -> lens.RadialLens:
-        return lens.lens_class(self.family)(*(float(np.float32(v)) for v in values))
+        return lens_text.lens_class(self.family)(*(float(np.float32(v)) for v in values))
 
     def corners(self) -> list[lens.RadialLens]:
         """The lenses at the corners of the parameter box (one per distinct corner)."""

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir
 from darswin_jax.data.loader import render_sample
@@ -97,7 +97,7 @@ def image_blind_floor(
         raise ValueError(f"yaws_per_panorama must be >= 1, got {yaws_per_panorama}")
     xi = lens_key(xi)
     # A ξ keeps the key (and cache file) it always had; another lens is keyed by its text.
-    which = dict(lens=lens.lens_spec(xi)) if isinstance(xi, lens.RadialLens) else dict(xi=round(float(xi), 6))
+    which = dict(lens=lens_text.lens_spec(xi)) if isinstance(xi, lens.RadialLens) else dict(xi=round(float(xi), 6))
     settings = dict(**which, yaws=int(yaws_per_panorama), seed=int(seed), size=int(size),
                     render_size=int(render_size))  # fmt: skip
     path = _cache_file(source, settings, cache) if use_cache else None

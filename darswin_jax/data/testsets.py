@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 from darswin_jax._atomic import atomic_path
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.common import MAX_DEPTH, cache_dir, normalize_rgb
@@ -36,7 +36,7 @@ def _cache_path(source, curve: float | lens.RadialLens, settings: dict, cache) -
     if key is None:
         return None
     if isinstance(curve, lens.RadialLens):
-        spec = lens.lens_spec(curve)
+        spec = lens_text.lens_spec(curve)
         blob = json.dumps({"source": key, "lens": spec, "v": _TESTSET_VERSION, **settings}, sort_keys=True)
         digest = hashlib.sha1(blob.encode()).hexdigest()[:16]
         return cache_dir(cache) / "testsets" / f"lens_{spec.partition(':')[0]}_{digest}.npz"
@@ -64,7 +64,7 @@ def test_set(
 
     xi may be any one `lens.RadialLens`: a `UnifiedLens` is its ξ set (the same file and arrays); another lens's set
     has, instead of xi, its parameters as `lens_<field>` (N,) float32 arrays (none for a lens without parameters),
-    keyed in the cache by `lens.lens_spec`."""
+    keyed in the cache by `lens_text.lens_spec`."""
     from darswin_jax._progress import Progress
     from darswin_jax.lens import check_lens
 
@@ -89,7 +89,7 @@ def test_set(
         raise ValueError(f"split {split!r} of the source is empty")
     is_lens = isinstance(xi, lens.RadialLens)
     xi32 = xi if is_lens else float(np.float32(xi))
-    desc = f"test set {lens.lens_spec(xi)}" if is_lens else f"test set xi={xi:.2f}"
+    desc = f"test set {lens_text.lens_spec(xi)}" if is_lens else f"test set xi={xi:.2f}"
     rgbs, depths, masks = [], [], []
     bar = Progress(len(indices), desc=desc, unit="img", disable=not progress)
     for i in indices:

@@ -10,10 +10,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import calibration, lens
 from darswin_jax.models.io import load_run, require_depth_run
 
 __all__ = ["predict_photo", "prepare_calibrated_photo", "prepare_photo", "read_photo", "save_depth"]
+
 
 def read_photo(path: str | os.PathLike) -> np.ndarray:
     """An image file → (H, W, 3) float32 RGB in [0, 1]. Grey images are repeated to 3 channels, alpha is dropped,
@@ -82,7 +83,7 @@ def prepare_photo(
 
 
 def prepare_calibrated_photo(
-    rgb: np.ndarray, calib: lens.OpenCVCalibration, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64
+    rgb: np.ndarray, calib: calibration.OpenCVCalibration, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64
 ) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 3) RGB in [0, 1] of a photo with an OpenCV fisheye calibration → the model's (size, size, 3) RGB and
     (size, size) bool mask, in the calibrated lens itself (no resampling to another lens).
@@ -120,7 +121,7 @@ def predict_photo(
     image_path: str | os.PathLike,
     xi: float | None = None,
     *,
-    calib: str | os.PathLike | lens.OpenCVCalibration | None = None,
+    calib: str | os.PathLike | calibration.OpenCVCalibration | None = None,
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     workdir: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
@@ -129,7 +130,7 @@ def predict_photo(
     (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory.
 
     The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: an OpenCV fisheye calibration
-    (`lens.lens_from_opencv`, or the path of its cv2.FileStorage file), which gives the photo's own centre, focal
+    (`calibration.lens_from_opencv`, or the path of its cv2.FileStorage file), which gives the photo's own centre, focal
     length and lens; the model then samples the photo through that Kannala-Brandt lens."""
     from darswin_jax import data
     from darswin_jax.train.inference import Predictor, data_mesh
@@ -141,8 +142,8 @@ def predict_photo(
         if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
             raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
         lens.check_lens(xi, fov_deg)
-    elif not isinstance(calib, lens.OpenCVCalibration):
-        calib = lens.lens_from_opencv(calib)
+    elif not isinstance(calib, calibration.OpenCVCalibration):
+        calib = calibration.lens_from_opencv(calib)
     rgb = read_photo(image_path)
     require_depth_run(workdir)
     model, config, run, step = load_run(workdir)
