@@ -25,7 +25,7 @@ import json, sys, time
 import numpy as np
 from darswin_jax.train.inference import Predictor
 from darswin_jax.train.loop import Trainer
-from darswin_jax.train.run import build_model
+from darswin_jax.models.io import build_model
 
 config_name, batch, repeats = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 rng = np.random.default_rng(0)

@@ -1,5 +1,5 @@
-"""A run directory on disk: its configuration (run.json) and its layout. A leaf module that training, the model
-directory I/O (`models.io`), evaluation and prediction all read.
+"""A run directory on disk: its configuration (run.json), its layout, its name. A leaf module that training, the
+model directory I/O (`models.io`), evaluation and prediction all read.
 
 Layout (written by `darswin_jax.train.loop.train`, or by `models.save_model` for converted weights):
     <workdir>/run.json          the RunConfig (model, config, overrides, ξ range, data, steps, ...)
@@ -14,8 +14,10 @@ import dataclasses
 import json
 import os
 import pathlib
+import time
 from typing import Any
 
+from darswin_jax._atomic import atomic_path
 from darswin_jax.metrics import SILOG_LAMBDA
 
 __all__ = [
@@ -23,7 +25,9 @@ __all__ = [
     "RUNS_DIR",
     "RunConfig",
     "checkpoint_dir",
+    "default_workdir",
     "load_run_config",
+    "point_latest",
     "resolve_workdir",
     "train_state",
 ]
@@ -105,3 +109,27 @@ def train_state(workdir: pathlib.Path) -> str:
     if step is None:
         return "new"
     return "done" if step >= load_run_config(workdir).steps else "partial"
+
+
+def default_workdir(
+    model: str, band: str | None, xi_range: tuple[float, float] | None, lens_family: str | None = None
+) -> pathlib.Path:
+    """runs/<model>-<band>-<UTC time>, e.g. runs/darswin-unet-medium-20261212-171500 (the family's name, e.g.
+    runs/darswin-unet-kb-..., for a lens-family run)."""
+    if lens_family is not None:
+        tag = lens_family.partition(":")[0]
+    else:
+        tag = band if band else f"xi{xi_range[0]:g}-{xi_range[1]:g}"
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    path = RUNS_DIR / f"{model}-{tag}-{stamp}"
+    n = 1
+    while path.exists():
+        path = RUNS_DIR / f"{model}-{tag}-{stamp}-{n}"
+        n += 1
+    return path
+
+
+def point_latest(workdir: pathlib.Path) -> None:
+    """Make <parent>/latest a relative symlink to `workdir` (atomically: a temporary link renamed over it)."""
+    with atomic_path(workdir.parent / LATEST) as tmp:
+        tmp.symlink_to(workdir.name)

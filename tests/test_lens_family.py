@@ -9,9 +9,9 @@ import pytest
 
 from darswin_jax import lens
 from darswin_jax.data import LensFamily, Loader, ProceduralSource, render_sample
+from darswin_jax.rundir import load_run_config
 from darswin_jax.train import loop
 from darswin_jax.train.cli import evaluate_main, train_main
-from darswin_jax.train.run import load_run_config
 
 KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 

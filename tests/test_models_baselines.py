@@ -177,8 +177,8 @@ def test_configs_and_inputs_fail_clearly():
 def test_train_and_evaluate_a_baseline_from_the_command_line(tmp_path, monkeypatch, run_cli):
     import json
 
+    from darswin_jax.models.io import load_run
     from darswin_jax.train.cli import evaluate_main, train_main
-    from darswin_jax.train.run import load_run
 
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
     monkeypatch.chdir(tmp_path)

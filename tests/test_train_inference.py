@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from darswin_jax import lens
+from darswin_jax.models.io import build_model
 from darswin_jax.train import inference, loop
-from darswin_jax.train.run import build_model
 
 OVERRIDES = {"depths": (2, 2), "num_heads": (1, 1)}
 

@@ -21,7 +21,7 @@ SCRIPT = textwrap.dedent(
     from darswin_jax import data
     from darswin_jax.train.inference import data_mesh
     from darswin_jax.train.loop import Trainer, _train_step
-    from darswin_jax.train.run import build_model
+    from darswin_jax.models.io import build_model
 
     devices = jax.devices()
     assert len(devices) == 4, devices
@@ -93,8 +93,8 @@ def test_processes_shards_together_are_the_single_process_batches(tmp_path, monk
     import jax
     import numpy as np
 
+    from darswin_jax.rundir import RunConfig
     from darswin_jax.train import loop
-    from darswin_jax.train.run import RunConfig
 
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
     run = RunConfig(

@@ -131,10 +131,9 @@ def test_trainer_encoder_lr_scale_scales_exactly_the_pre_trained_encoder(name, f
     initialises) unmoved and moves the rest."""
     from flax import nnx
 
-    from darswin_jax.models.io import encoder_field
+    from darswin_jax.models.io import build_model, encoder_field
     from darswin_jax.train.cli import quick_defaults
     from darswin_jax.train.loop import Trainer
-    from darswin_jax.train.run import build_model
 
     recipe = quick_defaults("tiny", name)
     model, config = build_model(name, recipe["config"], recipe["overrides"], seed=0)
