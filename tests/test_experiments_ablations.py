@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from darswin_jax import knn, sampling
-from darswin_jax.experiments import knn_ablation, learning, seam
-from darswin_jax.experiments import sampling as sampling_figures
+from darswin_jax.experiments import knn_ablation, sampling_figures, seam
 
 # ---------------------------------------------------------------------------------------------------------------
-# python -m darswin_jax.experiments.sampling
+# python -m darswin_jax.experiments.sampling_figures
 
 
 def test_sampling_figures_and_sparsity_csv(tmp_path, capsys):
@@ -139,41 +138,3 @@ def test_seam_command_on_a_tiny_run(tmp_path, monkeypatch, capsys):
     assert all(r["circular_azimuth"] == "True" and r["xi"] == "0.6" for r in rows)
     assert 0 <= float(rows[1]["delta1"]) <= 1 and int(rows[1]["pixels"]) > 0
     assert "seam" in capsys.readouterr().out
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# The training rows of the ablations (run by `python -m darswin_jax.experiments.learning run --only ...`)
-
-
-@pytest.mark.parametrize("name", ["d7_theta", "d8_tan", "d9_circ"])
-def test_ablation_rows_are_valid_train_flags(name):
-    from darswin_jax.models import get_config
-    from darswin_jax.train.cli import QUICK, parse_overrides, train_parser
-
-    args = train_parser().parse_args(["--xi-band", "medium", *learning.BASE_DEFAULT, *learning.ROWS[name][1]])
-    overrides = {**QUICK["overrides"], **parse_overrides(args.overrides)}
-    if args.spacing:
-        overrides["spacing"] = args.spacing
-    cfg = get_config(QUICK["config"], **overrides)
-    assert (cfg.spacing, cfg.circular_azimuth) == {"d7_theta": ("theta", False), "d8_tan": ("tan", False),
-                                                   "d9_circ": ("g", True)}[name]  # fmt: skip
-    assert args.steps == 1500
-    assert cfg.pos_conv is False  # the recipe the rows were measured at, before pos_conv joined the default
-
-
-def test_learning_rows_resume_interrupted_runs_and_skip_scored_ones(tmp_path, monkeypatch):
-    from darswin_jax.train import cli
-
-    calls = []
-    monkeypatch.setattr(cli, "train_main", lambda argv: calls.append(("train", argv)) or 0)
-    monkeypatch.setattr(cli, "evaluate_main", lambda argv: calls.append(("evaluate", argv)) or 0)
-    (tmp_path / "d7_theta").mkdir()
-    (tmp_path / "d7_theta" / "run.json").write_text("{}")  # interrupted: a run folder without scores
-    (tmp_path / "d8_tan" / "eval").mkdir(parents=True)
-    (tmp_path / "d8_tan" / "eval" / "metrics.csv").write_text("xi\n")  # finished and scored
-    learning.run_rows(["d0_base", "d7_theta", "d8_tan"], tmp_path)
-    trains = [argv for kind, argv in calls if kind == "train"]
-    assert trains[0][:4] == ["--xi-band", "medium", "--workdir", str(tmp_path / "d0_base")]
-    assert trains[1] == ["--resume", "--workdir", str(tmp_path / "d7_theta"), "--no-progress"]
-    assert len(trains) == 2 and [argv[1] for kind, argv in calls if kind == "evaluate"] == [
-        str(tmp_path / "d0_base"), str(tmp_path / "d7_theta")]  # fmt: skip

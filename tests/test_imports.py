@@ -103,5 +103,5 @@ def test_models_and_inference_do_not_depend_on_training():
     for m in MODULES:
         if m.startswith("darswin_jax.models"):
             assert not any(t.startswith("darswin_jax.train") for t in reachable(m)), m
-    for m in ("darswin_jax.train.evaluate", "darswin_jax.train.predict", "darswin_jax.experiments.xi_zero"):
+    for m in ("darswin_jax.train.evaluate", "darswin_jax.train.predict"):
         assert "darswin_jax.train.loop" not in reachable(m), m

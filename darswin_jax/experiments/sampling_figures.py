@@ -1,6 +1,6 @@
 """Where the three spacings put the samples (the paper's sampling ablation, figs. 3 and 4): pure geometry, seconds.
 
-    python -m darswin_jax.experiments.sampling --out docs/results/sampling
+    python -m darswin_jax.experiments.sampling_figures --out docs/results/sampling
 
 Writes into --out:
 - samples.png: the polar sample positions on the 64 px image at ξ = 0 and ξ = 1 for the spacings "g" (the
@@ -142,7 +142,9 @@ def write_figures(out: pathlib.Path, *, image_size: int = 64) -> list[pathlib.Pa
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.sampling", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m darswin_jax.experiments.sampling_figures", description=__doc__.split("\n")[0]
+    )
     p.add_argument("--out", default="docs/results/sampling", help="output folder (default docs/results/sampling)")
     args = p.parse_args(argv)
     paths = write_figures(pathlib.Path(args.out))

@@ -24,7 +24,7 @@ each band in bold), floor.csv (the image-blind floors per ξ), delta1.png and ab
 curve per model, the band shaded, the per-pixel mean-map floor dashed), training.csv and training.png (each
 evaluated pair's training loss and validation δ1 against the step, from its metrics.csv).
 
-Presets: "cpu" is train.py's quick recipe from scratch (tiny configs, the same steps, batch and optimiser, hence
+Presets: "cpu" is train.py's default recipe from scratch (the CPU configs, the same steps, batch and optimiser, hence
 the same number of training images, for every model; --init-from none); "cpu-pretrained" is the same after each
 model's encoder is pre-trained on the built-in classification scenes with one recipe (--init-from auto: the
 paper pre-trains every encoder, on ImageNet; swin-unet and swin-upernet share their cached pre-training);
@@ -58,14 +58,15 @@ PRESETS = ("cpu", "cpu-pretrained", "paper")
 
 
 def preset_args(preset: str) -> list[str]:
-    """train.py flags of a preset (besides --model, --xi-band and --workdir)."""
-    from darswin_jax.train.cli import QUICK
+    """train.py flags of a preset (besides --model, --xi-band and --workdir): "cpu" and "cpu-pretrained" are the
+    default recipe (`train.recipes.DEFAULT`; each model's own CPU config: DarSwin-Unet's `default`, a baseline's
+    `tiny`) from scratch or after each encoder's pre-training, "paper" the published model and recipe."""
+    from darswin_jax.train.recipes import DEFAULT as q
 
     if preset in ("cpu", "cpu-pretrained"):
-        q = QUICK
-        return ["--config", "tiny", "--steps", str(q["steps"]), "--batch-size", str(q["batch_size"]),
-                "--optimizer", q["optimizer"], "--lr", str(q["lr"]), "--warmup-steps", str(q["warmup_steps"]),
-                "--augment", q["augment"], "--init-from", "none" if preset == "cpu" else "auto"]  # fmt: skip
+        return ["--steps", str(q.steps), "--batch-size", str(q.batch_size), "--optimizer", q.optimizer,
+                "--lr", str(q.lr), "--warmup-steps", str(q.warmup_steps), "--augment", q.augment,
+                "--init-from", "none" if preset == "cpu" else "auto"]  # fmt: skip
     if preset == "paper":
         return ["--config", "paper"]
     raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")

@@ -3,7 +3,8 @@ plots; and over fixed-lens test sets of other lens families (docs/lenses.md#eval
 
 For each run: rebuild the model from its checkpoint, predict every image of the test set at each ξ (yaw 0), average
 the per-image metrics over images with valid pixels, write <workdir>/eval/metrics.csv and metrics.json (one row per
-ξ) and plot δ1 and AbsRel against ξ with the training band shaded. Several runs go on one plot to compare them.
+ξ) and plot δ1 and AbsRel against ξ with the training band shaded, and the run's learning curve (eval/curve.png).
+Several runs go on one plot to compare them.
 With `lenses`, each lens gets its test set too (rendered like the ξ sets), scored and floored alike, written to
 <workdir>/eval/lens_metrics.csv (and metrics.json's "lenses") and drawn in lens_delta1.png.
 """
@@ -20,7 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
 from darswin_jax.data.floor import FLOOR_PREDICTORS
@@ -37,6 +38,7 @@ __all__ = [
     "named_lens",
     "plot_lens_metrics",
     "plot_metrics",
+    "plot_training_curve",
     "write_metrics",
 ]
 
@@ -54,11 +56,11 @@ LENS_COLUMNS = ("label", "lens", *METRIC_NAMES, "n_images", *FLOOR_COLUMNS[1:])
 
 
 def named_lens(text: str) -> tuple[str, lens.RadialLens]:
-    """`[LABEL=]SPEC` → (label, lens): SPEC as `lens.lens_from_spec` reads it, the label defaulting to SPEC."""
+    """`[LABEL=]SPEC` → (label, lens): SPEC as `lens_text.lens_from_spec` reads it, the label defaulting to SPEC."""
     label, sep, spec = str(text).partition("=")
     if not sep:
         label, spec = "", label
-    curve = lens.lens_from_spec(spec)
+    curve = lens_text.lens_from_spec(spec)
     return (label.strip() or spec.strip()), curve
 
 
@@ -160,7 +162,7 @@ def evaluate_run(
             # A unified lens gives back its ξ set, scored exactly as the ξ rows are.
             test = data_mod.test_set(source, curve, **render)
             m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images, curve=curve)
-            row = {"label": name, "lens": lens.lens_spec(curve), **m}
+            row = {"label": name, "lens": lens_text.lens_spec(curve), **m}
             if floor:
                 row.update(floor_row(curve))
             lens_rows.append(row)
@@ -191,7 +193,7 @@ def _named(item) -> tuple[str, lens.RadialLens]:
         name, curve = item
         return str(name), lens.host_lens(curve)
     curve = lens.host_lens(item)
-    return lens.lens_spec(curve), curve
+    return lens_text.lens_spec(curve), curve
 
 
 def benchmark_render_options(run: RunConfig, render_size: int | None = None) -> dict[str, Any]:
@@ -256,6 +258,53 @@ def _keep_previous(result: EvalResult, out_dir: pathlib.Path) -> EvalResult:
     out = EvalResult(result, **by_xi)
     if result.get("lenses") or previous.get("lenses"):
         out["lenses"] = list(merged("lenses", "label").values())
+    return out
+
+
+def _in_band_floor(result: EvalResult) -> float | None:
+    """The per-pixel mean-map floor δ1 at the evaluated ξ nearest the middle of the run's training band."""
+    xi_range = load_run_config(pathlib.Path(result["workdir"])).xi_range
+    floors = result.get("floor") or []
+    if xi_range is None or not floors:
+        return None
+    mid = (xi_range[0] + xi_range[1]) / 2
+    return min(floors, key=lambda f: abs(f["xi"] - mid))["per_pixel_mean_delta1"]
+
+
+def plot_training_curve(
+    workdir: str | os.PathLike, out: str | os.PathLike, *, floor_delta1: float | None = None
+) -> pathlib.Path | None:
+    """A run's learning curve into `out`: validation δ1 and AbsRel, and the training loss (logged batches and a
+    running mean), against step, from its metrics.jsonl (None when it has no validation rows)."""
+    records = pathlib.Path(workdir) / "metrics.jsonl"
+    recs = [json.loads(line) for line in records.read_text().splitlines() if line.strip()] if records.is_file() else []
+    val = np.asarray([(r["step"], r["val_delta1"], r["val_abs_rel"]) for r in recs if "val_delta1" in r])
+    loss = np.asarray([(r["step"], r["loss"]) for r in recs if "loss" in r])
+    if not len(val) or not len(loss):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    a.plot(val[:, 0], val[:, 1], "o-", ms=3, label="validation δ1")
+    a.plot(val[:, 0], val[:, 2], "s-", ms=3, label="validation AbsRel")
+    if floor_delta1 is not None:
+        a.axhline(floor_delta1, ls="--", color="0.4", label="δ1 of the per-pixel mean map (in-band test ξ)")
+    k = min(20, len(loss))
+    b.plot(loss[:, 0], loss[:, 1], color="0.8", lw=0.8, label="logged batch")
+    b.plot(loss[k - 1 :, 0], np.convolve(loss[:, 1], np.ones(k) / k, "valid"), label=f"running mean of {k}")
+    a.set(xlabel="step", title="validation (held-out fisheyes in the band)")
+    b.set(xlabel="step", ylabel="training SILog", title="training loss")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = pathlib.Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
     return out
 
 
@@ -369,7 +418,7 @@ def evaluate_runs(
     workdirs = list(workdirs) or [None]
     if labels is not None and len(labels) != len(workdirs):
         raise ValueError(f"{len(labels)} labels for {len(workdirs)} workdirs")
-    results, written = [], []
+    results, written, curves = [], [], []
     for i, wd in enumerate(workdirs):
         res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)
         own = pathlib.Path(res["workdir"]) / "eval"
@@ -377,6 +426,8 @@ def evaluate_runs(
         written.extend(write_metrics(kept, own))
         if kept.get("lenses"):
             written.append(own / "lens_metrics.csv")
+        curve = plot_training_curve(res["workdir"], own / "curve.png", floor_delta1=_in_band_floor(res))
+        curves += [] if curve is None else [curve]
         results.append(res)
     if out_dir is None:
         out_dir = pathlib.Path(results[0]["workdir"]) / "eval" if len(results) == 1 else pathlib.Path("runs/compare")
@@ -384,7 +435,7 @@ def evaluate_runs(
         combined = pathlib.Path(out_dir)
         combined.mkdir(parents=True, exist_ok=True)
         (combined / "metrics.json").write_text(json.dumps([dict(r) for r in results], indent=2) + "\n")
-    plots = plot_metrics(results, out_dir)
+    plots = curves + plot_metrics(results, out_dir)
     if any(r.get("lenses") for r in results):
         plots.append(plot_lens_metrics(results, out_dir))
     return {"results": results, "metrics_files": written, "plots": plots}
