@@ -2,7 +2,7 @@
 
 import sys
 
-from darswin_jax.train.pretrain import pretrain_main
+from darswin_jax.train.cli import pretrain_main
 
 if __name__ == "__main__":
     sys.exit(pretrain_main())

@@ -1,11 +1,11 @@
 """Parameters and training speed of the baselines (docs/model.md#baselines) beside DarSwin-Unet: one JSON line each.
 
-    python benchmarks/bench_baselines.py                          # every model, tiny config, batch 16
+    python benchmarks/bench_baselines.py        # every model at its CPU config (DarSwin-Unet: default), batch 16
     python benchmarks/bench_baselines.py --models cnn-unet swin-unet --repeats 10
     python benchmarks/bench_baselines.py --models darswin-unet cnn-unet --set radius_cuts=32   # + a variant row
 
 Each model is trained as train.py trains it (`train.loop.Trainer`: the jitted, donated train step with the quick
-recipe's AdamW; DarSwin-Unet with the quick recipe's model overrides) on one fixed batch of built-in fisheyes.
+recipe's AdamW, `train.recipes.DEFAULT`; DarSwin-Unet as its `default` config) on one fixed batch of built-in fisheyes.
 `--set FIELD=VALUE` (train.py's) adds a row for DarSwin-Unet with those fields overridden too, timed in the same
 process as the rest, so the two rows' step times compare side by side.
 Keys: model, config, overrides (the --set fields, on a variant row only), params, compile_s (the train step),
@@ -27,21 +27,20 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 
 from darswin_jax import data  # noqa: E402
-from darswin_jax.models.io import model_config  # noqa: E402
-from darswin_jax.train.cli import parse_overrides, quick_defaults  # noqa: E402
+from darswin_jax.models.io import (  # noqa: E402
+    MODELS,
+    build_model,
+    model_config,  # noqa: E402
+)
+from darswin_jax.train.cli import parse_overrides  # noqa: E402
 from darswin_jax.train.loop import Trainer  # noqa: E402
-from darswin_jax.train.run import MODELS, build_model  # noqa: E402
-
-
-def recipe_overrides(config: str, name: str, overrides: dict | None = None) -> dict:
-    """The model fields train.py would use: the quick recipe's own for this model, then the --set ones."""
-    return {**quick_defaults(config, name)["overrides"], **(overrides or {})}
+from darswin_jax.train.recipes import recipe_for  # noqa: E402
 
 
 def bench(name: str, config: str, batch: dict, *, repeats: int, overrides: dict | None = None) -> dict:
-    recipe = quick_defaults(config, name)
-    model, model_config = build_model(name, recipe["config"], recipe_overrides(config, name, overrides), seed=0)
-    trainer = Trainer(model, name, model_config, max_steps=10_000, base_lr=recipe["lr"], optimizer=recipe["optimizer"])
+    recipe = recipe_for(name, config)
+    model, model_config = build_model(name, recipe.config, dict(overrides or {}), seed=0)
+    trainer = Trainer(model, name, model_config, max_steps=10_000, base_lr=recipe.lr, optimizer=recipe.optimizer)
     t = time.perf_counter()
     jax.block_until_ready(trainer.step(batch))  # compiles
     compile_s = time.perf_counter() - t
@@ -54,7 +53,7 @@ def bench(name: str, config: str, batch: dict, *, repeats: int, overrides: dict 
     step_ms = statistics.median(wall)
     return {
         "model": name,
-        "config": recipe["config"],
+        "config": recipe.config,
         **({"overrides": overrides} if overrides else {}),
         "params": trainer.num_params(),
         "compile_s": round(compile_s, 1),
@@ -67,7 +66,11 @@ def bench(name: str, config: str, batch: dict, *, repeats: int, overrides: dict 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
-    parser.add_argument("--config", default="tiny")
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="model config (default: as train.py: default for DarSwin-Unet, tiny for a baseline)",
+    )
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument(
@@ -78,7 +81,7 @@ def main(argv=None) -> None:
     try:  # a bad field fails here, before any model is timed
         overrides = parse_overrides(args.set)
         if overrides:
-            model_config("darswin-unet", args.config, recipe_overrides(args.config, "darswin-unet", overrides))
+            model_config("darswin-unet", recipe_for("darswin-unet", args.config).config, overrides)
     except ValueError as err:
         parser.error(str(err))
     source = data.open_source(None, count=40)

@@ -7,8 +7,9 @@ import json
 import pytest
 
 from darswin_jax.train import loop
-from darswin_jax.train.cli import QUICK, QUICK_CHECK, train_main
-from darswin_jax.train.pretraining import PRETRAIN, builtin_pretraining, cache_path
+from darswin_jax.train.cli import train_main
+from darswin_jax.train.pretraining import builtin_pretraining, cache_path
+from darswin_jax.train.recipes import DEFAULT, PRETRAIN, QUICK
 
 
 @pytest.fixture
@@ -40,17 +41,15 @@ def test_the_default_pre_trains_the_encoder_first_and_starts_from_it(recorder, t
     calls, _ = recorder
     assert _train(tmp_path, "a") == 0
     (pre, pre_dir, resumed), (depth, depth_dir, _) = calls
-    # The pre-training: pretrain.py's recipe for this band and seed, the encoder fields of the default's overrides
-    # only (pos_conv; not the head's head_kernel and unproject).
-    assert (pre.model, pre.config, pre.xi_range, pre.band, pre.seed) == ("darswin-classifier", "tiny", (0.5, 0.7),
+    # The pre-training: pretrain.py's recipe for this band and seed, of the default model's encoder.
+    assert (pre.model, pre.config, pre.xi_range, pre.band, pre.seed) == ("darswin-classifier", "default", (0.5, 0.7),
                                                                           "medium", 0)  # fmt: skip
-    assert pre.overrides == {"pos_conv": True, "num_classes": PRETRAIN["classes"]} and pre.steps == PRETRAIN["steps"]
-    assert PRETRAIN["steps"] == 800
-    assert (pre.batch_size, pre.data, pre.data_options["count"]) == (32, None, PRETRAIN["panoramas"])
+    assert pre.overrides == {"num_classes": PRETRAIN.classes} and pre.steps == PRETRAIN.steps == 800
+    assert (pre.batch_size, pre.data, pre.data_options["count"]) == (32, None, PRETRAIN.panoramas)
     assert not resumed and pre_dir.parent == tmp_path / "cache" / "pretrain"
     # The depth run starts from it, with the default recipe.
     assert depth.init_from == str(pre_dir) and depth_dir == tmp_path / "a"
-    assert (depth.model, depth.steps, depth.overrides) == ("darswin-unet", QUICK["steps"], QUICK["overrides"])
+    assert (depth.model, depth.config, depth.steps, depth.overrides) == ("darswin-unet", "default", DEFAULT.steps, {})
     assert "pre-training the encoder first (800 steps" in capsys.readouterr().out
 
     # A second run of the same encoder, band and seed reuses it: only the depth training runs.
@@ -124,7 +123,7 @@ def test_where_it_does_not_apply_the_run_starts_from_scratch(argv, reason, recor
     out = capsys.readouterr().out
     assert (reason is None and "pre-train" not in out) or (reason is not None and reason in out)
     if "--quick" in argv:
-        assert run.steps == QUICK_CHECK["steps"]
+        assert run.steps == QUICK.steps
 
 
 def test_a_lens_family_run_has_no_auto_pre_training(recorder, tmp_path, capsys):
@@ -166,9 +165,9 @@ def test_a_baseline_pre_trains_its_own_encoder_when_asked(recorder, tmp_path):
             assert depth.init_from == str(dirs["swin-unet"])
             continue
         (pre, pre_dir, _), (depth, _, _) = calls
-        assert depth.init_from == str(pre_dir) and depth.model == model and depth.steps == QUICK["steps"]
-        assert (pre.steps, pre.batch_size, pre.data_options["count"]) == (800, 32, PRETRAIN["panoramas"])
-        assert pre.overrides == {"num_classes": PRETRAIN["classes"]}
+        assert depth.init_from == str(pre_dir) and depth.model == model and depth.steps == DEFAULT.steps
+        assert (pre.steps, pre.batch_size, pre.data_options["count"]) == (800, 32, PRETRAIN.panoramas)
+        assert pre.overrides == {"num_classes": PRETRAIN.classes}
         assert pre_dir.name.startswith(f"{pre.model}-tiny-medium-800steps-seed0-")
         dirs[model] = pre_dir
     assert [load.parent.name for load in dirs.values()] == ["pretrain"] * 4
@@ -182,13 +181,13 @@ def test_builtin_pretraining_is_pretrain_py_with_its_defaults(recorder, tmp_path
     """The cache's run is the one `pretrain.py --model CLASSIFIER --xi-band medium` trains: the two build their
     RunConfig apart, and a field that drifted would silently train (and cache) another recipe."""
     from darswin_jax.models.io import MODELS
-    from darswin_jax.train.pretrain import pretrain_main
+    from darswin_jax.train.cli import pretrain_main
 
     calls, _ = recorder
     classifier = MODELS[depth].pretraining
     assert pretrain_main(["--model", classifier, "--xi-band", "medium", "--workdir", str(tmp_path / "p"),
                           "--no-progress"]) == 0  # fmt: skip
-    (by_cli, _, _), = calls
+    ((by_cli, _, _),) = calls
     built = builtin_pretraining(model=depth, xi_range=(0.5, 0.7), band="medium", config="tiny", overrides={},
-                                steps=PRETRAIN["steps"], seed=0)  # fmt: skip
+                                steps=PRETRAIN.steps, seed=0)  # fmt: skip
     assert built.to_json() == by_cli.to_json() and built.model == classifier

@@ -143,8 +143,7 @@ def test_pretrain_a_baseline_then_train_it_from_its_encoder(tmp_path, monkeypatc
     """The real chain for cnn-unet: pretrain.py --model cnn-classifier, train.py --init-from RUN; and a classifier
     of another kind is refused before any training."""
     from darswin_jax.rundir import load_run_config
-    from darswin_jax.train.cli import train_main
-    from darswin_jax.train.pretrain import pretrain_main
+    from darswin_jax.train.cli import pretrain_main, train_main
 
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
     sets = ["--set", "widths=8,16,32"]

@@ -13,8 +13,7 @@ from darswin_jax.data.classes import ImageFolderClasses, photo_panorama, room_si
 from darswin_jax.models import DarSwinUnet, get_config
 from darswin_jax.models.io import check_init_run, init_from_pretrained, load_run
 from darswin_jax.rundir import load_run_config
-from darswin_jax.train.cli import train_main
-from darswin_jax.train.pretrain import pretrain_main
+from darswin_jax.train.cli import pretrain_main, train_main
 
 SMALL = ["--set", "depths=2,2", "--set", "num_heads=1,1"]  # two stages: the same code paths, less compile time
 
@@ -122,8 +121,8 @@ def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_pa
     import os
     import signal
 
+    from darswin_jax.rundir import load_run_config
     from darswin_jax.train.loop import train
-    from darswin_jax.train.run import load_run_config
 
     _, run = pretrained
     workdir = tmp_path / "stopped"
@@ -234,12 +233,14 @@ def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_
 def test_train_default_runs_the_cached_pre_training_first(tmp_path, monkeypatch, capsys):
     """The real chain: `train.py --xi-band medium` pre-trains (into the cache), then trains depth from it; a second
     run reuses the cached pre-training as it is."""
+    import dataclasses
+
     from darswin_jax.rundir import load_run_config
-    from darswin_jax.train.pretraining import PRETRAIN
+    from darswin_jax.train import pretraining
 
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
-    for key, value in {"panoramas": 8, "val_images": 2, "batch_size": 4}.items():  # a minute's worth
-        monkeypatch.setitem(PRETRAIN, key, value)
+    small = dataclasses.replace(pretraining.PRETRAIN, panoramas=8, val_images=2, batch_size=4)  # a minute's worth
+    monkeypatch.setattr(pretraining, "PRETRAIN", small)
     base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
             "--val-images", "0", "--no-progress", "--pretrain-steps", "2", *SMALL]  # fmt: skip
     assert train_main([*base, "--workdir", str(tmp_path / "a")]) == 0

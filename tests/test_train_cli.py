@@ -4,8 +4,8 @@ import json
 
 import pytest
 
+from darswin_jax.rundir import RunConfig
 from darswin_jax.train.cli import evaluate_main, parse_overrides, predict_main, train_main
-from darswin_jax.train.run import RunConfig
 
 
 def test_parse_overrides():
@@ -108,41 +108,51 @@ def _captured_run(argv, monkeypatch, tmp_path):
     return seen["run"]
 
 
-def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(monkeypatch, tmp_path):
-    from darswin_jax.train.cli import QUICK
+def test_the_named_recipes_reach_the_run_config(monkeypatch, tmp_path):
+    from darswin_jax.models import get_config
+    from darswin_jax.train.recipes import DEFAULT, PAPER, QUICK
 
-    quick = _captured_run(["--xi-band", "medium"], monkeypatch, tmp_path)
-    got = (quick.config, quick.overrides, quick.optimizer, quick.base_lr, quick.steps, quick.batch_size)
-    assert got == (QUICK["config"], QUICK["overrides"], QUICK["optimizer"], QUICK["lr"], QUICK["steps"], 16)
-    assert quick.warmup_steps == min(QUICK["warmup_steps"], QUICK["steps"] // 10)
-    assert quick.loader_options["augment"] == QUICK["augment"]
-    # --config small keeps the quick recipe (and its model overrides) with the small network; --set wins
+    # The shipped recipe: the `default` model (tiny's size, per-pixel head, polar cells, pos_conv), AdamW.
+    default = _captured_run(["--xi-band", "medium"], monkeypatch, tmp_path)
+    got = (default.config, default.overrides, default.optimizer, default.base_lr, default.steps, default.batch_size)
+    assert got == ("default", {}, DEFAULT.optimizer, DEFAULT.lr, DEFAULT.steps, DEFAULT.batch_size)
+    assert default.warmup_steps == min(DEFAULT.warmup_steps, DEFAULT.steps // 10)
+    assert default.loader_options["augment"] == DEFAULT.augment == "flip"
+    shipped = get_config("default")
+    assert (shipped.embed_dim, shipped.head_kernel, shipped.unproject, shipped.pos_conv) == (16, 1, "cell", True)
+    assert shipped == get_config("tiny", head_kernel=1, unproject="cell", pos_conv=True)
+    # --quick: the same model and optimiser, 400 steps, from scratch
+    quick = _captured_run(["--xi-band", "medium", "--quick"], monkeypatch, tmp_path)
+    assert (quick.config, quick.steps, quick.init_from, quick.optimizer) == ("default", QUICK.steps, None, "adamw")
+    # --config small: the plain small network with the default recipe; --set wins
     small = _captured_run(["--xi-band", "medium", "--config", "small", "--set", "drop_path_rate=0.3"], monkeypatch,
                           tmp_path)  # fmt: skip
-    assert small.config == "small" and small.optimizer == QUICK["optimizer"]
-    assert small.overrides == {**QUICK["overrides"], "drop_path_rate": 0.3}
+    assert small.config == "small" and small.optimizer == DEFAULT.optimizer
+    assert small.overrides == {"drop_path_rate": 0.3}
     # The published model and recipe exactly: SGD 0.01, no warm-up, 300 steps of batch 8, published augmentation,
     # no model override, the published SILog λ
     paper = _captured_run(["--xi-band", "medium", "--config", "paper"], monkeypatch, tmp_path)
     got = (paper.config, paper.overrides, paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps)
-    assert got == ("paper", {}, "sgd", 0.01, 0, 300)
+    assert got == ("paper", {}, "sgd", 0.01, 0, 300) == (PAPER.config, {}, PAPER.optimizer, PAPER.lr, 0, PAPER.steps)
     assert paper.batch_size == 8 and paper.loader_options["augment"] == "published" and paper.silog_lambda == 0.85
-    assert paper.weight_decay == quick.weight_decay == 1e-4
+    assert paper.weight_decay == default.weight_decay == 1e-4
+    # A baseline trains its tiny config with the default recipe, from scratch
+    cnn = _captured_run(["--xi-band", "medium", "--model", "cnn-unet"], monkeypatch, tmp_path)
+    assert (cnn.config, cnn.optimizer, cnn.steps, cnn.init_from) == ("tiny", "adamw", DEFAULT.steps, None)
     mine = _captured_run(
         ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "none",
-         "--weight-decay", "0.05", "--encoder-lr-scale", "0.3"],
+         "--weight-decay", "0.05"],
         monkeypatch,
         tmp_path,
     )  # fmt: skip
     got = (mine.optimizer, mine.base_lr, mine.warmup_steps, mine.loader_options["augment"], mine.weight_decay)
-    assert got == ("adamw", 1e-3, 0, "none", 0.05) and mine.encoder_lr_scale == 0.3
-    assert quick.encoder_lr_scale == paper.encoder_lr_scale == 1.0
+    assert got == ("adamw", 1e-3, 0, "none", 0.05)
     # A run.json written before these fields existed still loads, with the published optimiser.
     old = RunConfig(xi_range=(0.5, 0.7)).to_json()
-    for key in ("optimizer", "warmup_steps", "weight_decay", "encoder_lr_scale"):
+    for key in ("optimizer", "warmup_steps", "weight_decay"):
         old.pop(key)
     back = RunConfig.from_json(old)
-    assert (back.optimizer, back.warmup_steps, back.weight_decay, back.encoder_lr_scale) == ("sgd", 0, 1e-4, 1.0)
+    assert (back.optimizer, back.warmup_steps, back.weight_decay) == ("sgd", 0, 1e-4)
 
 
 @pytest.mark.parametrize(
@@ -154,8 +164,6 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
         (["--warmup-steps", "50", "--steps", "50"], "--warmup-steps 50 must be smaller than the 50 training steps"),
         (["--lr", "0"], "expected a positive float"),
         (["--weight-decay", "2"], "--weight-decay must lie in"),
-        (["--encoder-lr-scale", "-0.5"], "--encoder-lr-scale must be finite and >= 0, got -0.5"),
-        (["--encoder-lr-scale", "nan"], "--encoder-lr-scale must be finite and >= 0, got nan"),
     ],
 )
 def test_train_bad_optimizer_options(argv, message, run_cli, tmp_path, monkeypatch):

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from darswin_jax import data
-from darswin_jax.train.cli import evaluate_main, predict_main, quick_defaults, train_exit_status, train_main
+from darswin_jax.rundir import load_run_config
+from darswin_jax.train.cli import evaluate_main, predict_main, train_exit_status, train_main
 from darswin_jax.train.evaluate import TEST_RENDER_SIZE
 from darswin_jax.train.loop import train
-from darswin_jax.train.run import load_run_config
+from darswin_jax.train.recipes import DEFAULT
 
 STEPS = 8
 COMMON = [
@@ -65,21 +66,20 @@ def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     assert sorted(int(p.name) for p in (a / "checkpoints").iterdir() if p.name.isdigit()) == [6, 8]
     run = load_run_config(a)
     assert run.xi_range == (0.5, 0.7) and run.band == "medium" and run.steps == STEPS
-    quick = quick_defaults()
-    assert run.config == "tiny" and run.overrides == {**quick["overrides"], "depths": [2, 2], "num_heads": [1, 1]}
+    assert run.config == DEFAULT.config == "default" and run.overrides == {"depths": [2, 2], "num_heads": [1, 1]}
     lr = [r["lr"] for r in rows if "lr" in r]
-    # The quick default recipe; its warm-up is at most a tenth of the run, so none in 8 steps: the poly decay from
+    # The default recipe; its warm-up is at most a tenth of the run, so none in 8 steps: the poly decay from
     # the start, steps 0 and 1 both at the base rate.
-    assert (run.base_lr, run.optimizer, run.loader_options["augment"]) == (quick["lr"], quick["optimizer"], "flip")
+    assert (run.base_lr, run.optimizer, run.loader_options["augment"]) == (DEFAULT.lr, DEFAULT.optimizer, "flip")
     assert run.warmup_steps == 0
-    base = quick["lr"]
+    base = DEFAULT.lr
     np.testing.assert_allclose(lr[:3], [base, base, base * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
 
 
 def test_training_reduces_the_loss_on_a_fixed_batch(runs):
     # Loss falls: the same train step, repeated on one batch, fits it step after step.
+    from darswin_jax.models.io import build_model
     from darswin_jax.train.loop import Trainer
-    from darswin_jax.train.run import build_model
 
     run = load_run_config(runs / "a")
     source = data.open_source(None, count=12)
@@ -147,8 +147,8 @@ def test_evaluate_two_xi_and_plots(runs):
         img = cv2.imread(str(a / "eval" / name))
         assert img is not None and img.shape[0] > 100
     # Independent check of one value: the checkpoint's predictions on the same test images, metrics by hand.
+    from darswin_jax.models.io import load_run
     from darswin_jax.train.loop import Trainer
-    from darswin_jax.train.run import load_run
 
     model, config, run, _ = load_run(a)
     # evaluate.py renders the test sets at the benchmark's fixed size, not the run's training render size
@@ -177,8 +177,8 @@ def test_predict_on_a_photo(runs, tmp_path):
     assert np.all(depth[~inside] == 0) and np.all((depth[inside] > 0) & (depth[inside] < 8))
     assert cv2.imread(str(out.with_suffix(".png"))) is not None
     # The photo path reproduces the direct prediction on the test image it was made from (up to resampling).
+    from darswin_jax.models.io import load_run
     from darswin_jax.train.loop import Trainer
-    from darswin_jax.train.run import load_run
 
     model, config, run, _ = load_run(runs / "a")
     direct = Trainer(model, run.model, config).predict(test["image"][:1], test["xi"][:1])[0]

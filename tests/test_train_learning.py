@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from darswin_jax import data
+from darswin_jax.models.io import build_model
 from darswin_jax.train import silog_loss
-from darswin_jax.train.cli import quick_defaults
 from darswin_jax.train.loop import Trainer
-from darswin_jax.train.run import build_model
+from darswin_jax.train.recipes import DEFAULT
 
 IMAGES = 32
 BATCH = 8
@@ -56,16 +56,16 @@ def _silog_per_batch(pred, batch):
 
 
 def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(fisheyes):
-    recipe = quick_defaults("tiny")
-    model, config = build_model("darswin-unet", recipe["config"], recipe["overrides"], seed=0)
+    recipe = DEFAULT
+    model, config = build_model("darswin-unet", recipe.config, {}, seed=0)
     trainer = Trainer(
         model,
         "darswin-unet",
         config,
         max_steps=STEPS,
-        base_lr=recipe["lr"],
-        optimizer=recipe["optimizer"],
-        warmup_steps=min(recipe["warmup_steps"], STEPS // 10),
+        base_lr=recipe.lr,
+        optimizer=recipe.optimizer,
+        warmup_steps=min(recipe.warmup_steps, STEPS // 10),
     )
     losses = []
     for step in range(STEPS):

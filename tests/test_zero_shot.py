@@ -107,10 +107,10 @@ def test_training_curves_of_the_evaluated_pairs_only(tmp_path):
 
 
 def test_preset_cpu_is_the_default_recipe_for_every_model():
-    from darswin_jax.train.cli import QUICK
+    from darswin_jax.train.recipes import DEFAULT
 
-    args = zero_shot.preset_args("cpu")
-    assert args[args.index("--steps") + 1] == str(QUICK["steps"]) and "--config" in args
+    args = zero_shot.preset_args("cpu")  # no --config: each model's own CPU config (DarSwin-Unet's default)
+    assert args[args.index("--steps") + 1] == str(DEFAULT.steps) and "--config" not in args
     assert args[args.index("--init-from") + 1] == "none"
     pre = zero_shot.preset_args("cpu-pretrained")  # the same recipe after every encoder's pre-training
     assert pre[: pre.index("--init-from")] == args[: args.index("--init-from")]

@@ -326,10 +326,14 @@ CONFIGS: dict[str, ModelConfig] = {
     # Smallest useful network for tests and smoke runs.
     "tiny": ModelConfig(embed_dim=16, depths=(2, 2, 2, 2), num_heads=(1, 1, 2, 4), drop_path_rate=0.1),
 }
+# The shipped model (train.py's default, docs/training.md#the-default-recipe): tiny's size with a decoder that is
+# lens-invariant by construction (a per-pixel head over the polar cell of each pixel's ray) and a token-grid
+# convolution per stage.
+CONFIGS["default"] = dataclasses.replace(CONFIGS["tiny"], head_kernel=1, unproject="cell", pos_conv=True)
 
 
-def get_config(name: str = "tiny", **overrides) -> ModelConfig:
-    """The named configuration ("paper", "small", "tiny") with any field overridden; validated."""
+def get_config(name: str = "default", **overrides) -> ModelConfig:
+    """The named configuration ("default", "tiny", "small", "paper") with any field overridden; validated."""
     if name not in CONFIGS:
         raise ValueError(f"unknown model config {name!r}; choose one of {sorted(CONFIGS)}")
     fields = {f.name for f in dataclasses.fields(ModelConfig)}

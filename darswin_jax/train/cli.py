@@ -1,4 +1,6 @@
-"""Command-line parsing of train.py, evaluate.py and predict.py (the scripts only call these `main`s)."""
+"""Command-line parsing of train.py, pretrain.py, evaluate.py and predict.py (the scripts only call these `main`s).
+
+The training CLIs parse their flags into a named recipe (`train.recipes`) and a `RunConfig`; nothing else."""
 
 from __future__ import annotations
 
@@ -10,11 +12,11 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 from darswin_jax.data.procedural import PANORAMAS
 from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
-from darswin_jax.train.pretraining import PRETRAIN
+from darswin_jax.train.recipes import PAPER, PRETRAIN, QUICK, Recipe, recipe_for
 
 __all__ = [
     "evaluate_main",
@@ -23,28 +25,15 @@ __all__ = [
     "parse_overrides",
     "positive_arg",
     "predict_main",
+    "pretrain_main",
+    "pretrain_parser",
     "train_exit_status",
     "train_main",
 ]
 
 BANDS = ("very-low", "low", "medium", "high")
-CONFIG_NAMES = ("tiny", "small", "paper")
+CONFIG_NAMES = ("default", "tiny", "small", "paper")
 AUGMENTS = ("published", "flip", "none")
-# The CPU default for the tiny/small configs, chosen by the controlled runs of docs/training.md ("A default that
-# learns"); `overrides` are model-config fields it sets unless --set says otherwise (pos_conv: docs/training.md
-# point 9, better at both seeds and on every band once the encoder is pre-trained).
-QUICK: dict[str, Any] = {
-    "config": "tiny", "overrides": {"head_kernel": 1, "unproject": "cell", "pos_conv": True},
-    "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 1500, "batch_size": 16, "augment": "flip",
-    "init_from": "auto",
-}  # fmt: skip
-# --quick: a pipeline check in a few minutes (no pre-training).
-QUICK_CHECK: dict[str, Any] = {"steps": 400, "init_from": "none"}
-# The published recipe (docs/reference.md#training), the default for --config paper: the published model unchanged.
-PUBLISHED: dict[str, Any] = {
-    "config": "paper", "overrides": {}, "optimizer": "sgd", "lr": 0.01, "warmup_steps": 0, "steps": 300,
-    "batch_size": 8, "augment": "published", "init_from": "none",
-}  # fmt: skip
 
 
 def _value(text: str) -> Any:
@@ -95,26 +84,6 @@ def non_negative_arg(text: str) -> int:
     return v
 
 
-def quick_defaults(config: str | None = None, model: str = "darswin-unet") -> dict[str, Any]:
-    """The recipe for a model size: the published one for "paper", else the quick CPU recipe with that config
-    (None: the quick recipe's own). Keys: config, overrides, optimizer, lr, warmup_steps, steps, batch_size, augment,
-    init_from ("auto": the cached built-in pre-training, or "none").
-
-    The quick recipe's model overrides are DarSwin-Unet's (its head and unprojection): another `model` (a
-    baseline, docs/model.md#baselines) gets the same optimiser, schedule and augmentation with its config as is,
-    from scratch unless `--init-from auto` asks for its encoder's pre-training (not measured as the default)."""
-    if config == "paper":
-        return {**PUBLISHED, "overrides": dict(PUBLISHED["overrides"])}
-    if model != "darswin-unet":
-        return {**QUICK, "config": config or QUICK["config"], "overrides": {}, "init_from": "none"}
-    return {**QUICK, "config": config or QUICK["config"], "overrides": dict(QUICK["overrides"])}
-
-
-def _given(**fields: Any) -> dict[str, Any]:
-    """The fields that are not None (None leaves RunConfig's own default)."""
-    return {k: v for k, v in fields.items() if v is not None}
-
-
 def fail(prog: str, err: BaseException) -> int:
     print(f"{prog}: error: {err}", file=sys.stderr)
     return 2
@@ -130,18 +99,125 @@ def train_exit_status(summary: dict[str, Any]) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
+# The flags train.py and pretrain.py share, and their one assembly into RunConfig fields.
+
+
+def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, prog_model: str, val_images: int) -> None:
+    """The model, optimisation, run-folder and logging flags of a training CLI (defaults None: the recipe's)."""
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a model config field, e.g. --set embed_dim=32 --set depths=2,2,2,2 (the fields of the "
+        "--model's config, docs/model.md)",
+    )
+    p.add_argument(
+        "--render-size",
+        type=positive_arg(),
+        default=512,
+        help="fisheye render size before the resize to 64 px (default 512, as published)",
+    )
+    p.add_argument(
+        "--batch-size", type=positive_arg(), default=None, help=f"global batch size (default {recipe.batch_size})"
+    )
+    p.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        default=None,
+        help=f"adamw (optax.adamw, decoupled weight decay) or sgd (the published SGD, momentum 0.9, weight decay "
+        f"added to the gradient); default {recipe.optimizer}",
+    )
+    p.add_argument("--lr", type=positive_arg(float), default=None, help=f"base learning rate (default {recipe.lr:g})")
+    p.add_argument(
+        "--warmup-steps",
+        type=non_negative_arg,
+        default=None,
+        help=f"linear warm-up steps before the poly decay (default {recipe.warmup_steps}, at most a tenth of --steps)",
+    )
+    p.add_argument("--weight-decay", type=float, default=None, help="weight decay (default 1e-4, the published value)")
+    p.add_argument(
+        "--augment", choices=AUGMENTS, default=None, help=f"training augmentation (default {recipe.augment})"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workdir", default=None, help=f"run folder (default runs/{prog_model}-<band>-<UTC time>)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --workdir (default runs/latest) from its latest checkpoint, with its saved "
+        "configuration (--steps extends it)",
+    )
+    p.add_argument("--checkpoint-every", type=positive_arg(), default=100, help="steps between checkpoints (100)")
+    p.add_argument("--keep", type=positive_arg(), default=3, help="checkpoints kept (default 3)")
+    p.add_argument("--log-every", type=positive_arg(), default=10, help="steps between log rows (default 10)")
+    p.add_argument("--val-every", type=positive_arg(), default=100, help="steps between validations (default 100)")
+    p.add_argument(
+        "--val-images",
+        type=int,
+        default=val_images,
+        help=f"held-out validation images (default {val_images}; 0: none)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_fields(args: argparse.Namespace, recipe: Recipe | Any, *, epochs: int | None = None) -> dict[str, Any]:
+    """The RunConfig fields of the shared flags over `recipe` (ValueError naming a bad value)."""
+    steps = args.steps if args.steps is not None else recipe.steps
+    warmup = args.warmup_steps
+    if warmup is None:  # at most a tenth of the run (short test runs get none)
+        warmup = recipe.warmup_steps if epochs is not None else min(recipe.warmup_steps, steps // 10)
+    if args.weight_decay is not None and not (0.0 <= args.weight_decay < 1.0 and math.isfinite(args.weight_decay)):
+        raise ValueError(f"--weight-decay must lie in [0, 1), got {args.weight_decay}")
+    if epochs is None and warmup >= steps:
+        raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
+    fields = dict(
+        steps=steps,
+        batch_size=args.batch_size if args.batch_size is not None else recipe.batch_size,
+        seed=args.seed,
+        base_lr=args.lr if args.lr is not None else recipe.lr,
+        optimizer=args.optimizer if args.optimizer is not None else recipe.optimizer,
+        warmup_steps=warmup,
+        checkpoint_every=args.checkpoint_every,
+        keep=args.keep,
+        log_every=args.log_every,
+        val_every=args.val_every,
+        val_images=args.val_images,
+    )
+    if args.weight_decay is not None:
+        fields["weight_decay"] = args.weight_decay
+    return fields
+
+
+def _augment(args: argparse.Namespace, recipe: Recipe | Any) -> str:
+    return args.augment if args.augment is not None else recipe.augment
+
+
+def _resume(args: argparse.Namespace) -> int:
+    """--resume: the run in --workdir (default runs/latest) continued with its run.json (--steps extends it)."""
+    from darswin_jax.rundir import load_run_config, resolve_workdir
+    from darswin_jax.train.loop import train
+
+    workdir = resolve_workdir(args.workdir)
+    run = load_run_config(workdir)
+    if args.steps is not None:
+        run.steps = args.steps
+    print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
+    return train_exit_status(train(run, workdir, resume=True, progress=not args.no_progress))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
 def train_parser() -> argparse.ArgumentParser:
+    from darswin_jax.train.recipes import DEFAULT
+
     p = argparse.ArgumentParser(
         prog="train.py",
         description="Train DarSwin-Unet (or a baseline: --model) for depth on fisheye images of one ξ band. With only "
-        "--xi-band it trains "
-        f"the tiny config on built-in procedural scenes in under half an hour on a 2-core CPU: first a "
-        f"{PRETRAIN['steps']}-step pre-training of its encoder (cached for later runs), then {QUICK['steps']} "
-        f"{QUICK['optimizer']} depth steps of batch {QUICK['batch_size']}, {QUICK['augment']} augmentation, a "
-        "per-pixel head and a token-grid convolution per stage (--quick for a pipeline check in a few minutes), "
-        "writing runs/<model>-<band>-<time> "
-        "(runs/latest points at it); --config paper is the published model and recipe (with the published "
-        "augmentation).",
+        f"--xi-band it trains the shipped `{DEFAULT.config}` model on built-in procedural scenes in about 20 minutes "
+        f"on a 2-core CPU: first a {PRETRAIN.steps}-step pre-training of its encoder (cached for later runs), then "
+        f"{DEFAULT.steps} {DEFAULT.optimizer} depth steps of batch {DEFAULT.batch_size} (the recipe "
+        "darswin_jax.train.recipes.DEFAULT; --quick for a pipeline check in a few minutes), writing "
+        "runs/<model>-<band>-<time> (runs/latest points at it); --config paper is the published model and recipe.",
     )
     xi = p.add_mutually_exclusive_group()
     xi.add_argument(
@@ -168,17 +244,9 @@ def train_parser() -> argparse.ArgumentParser:
         "--config",
         default=None,
         choices=CONFIG_NAMES,
-        help=f"model size (default {QUICK['config']}; paper = the published 84 M-parameter model and recipe; the "
-        "baselines have tiny and paper)",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a model config field, e.g. --set embed_dim=32 --set depths=2,2,2,2 (the fields of the "
-        "--model's config)",
+        help=f"model configuration (default {DEFAULT.config}: the shipped model, tiny's size with a per-pixel head, "
+        "polar-cell unprojection and a token-grid convolution per stage; tiny, small: plain sizes trained with the "
+        "same recipe; paper: the published 84 M-parameter model and recipe; the baselines have tiny and paper)",
     )
     p.add_argument(
         "--spacing",
@@ -187,7 +255,7 @@ def train_parser() -> argparse.ArgumentParser:
         help="where the sample rings sit (the model config's spacing, recorded in run.json): g (the published "
         "g(θ), the default), theta (uniform in θ) or tan (uniform in tan θ)",
     )
-    p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes)")
+    p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes; docs/data.md)")
     p.add_argument(
         "--panoramas", type=positive_arg(), default=None, help=f"procedural scenes to generate (default {PANORAMAS})"
     )
@@ -199,57 +267,14 @@ def train_parser() -> argparse.ArgumentParser:
         "pre-training's scenes are seed 1, so a depth run on them shares no scene with the seed-0 test panoramas); "
         "evaluate.py scores a run on the test split of its own scenes",
     )
-    p.add_argument(
-        "--render-size",
-        type=positive_arg(),
-        default=512,
-        help="fisheye render size before the resize to 64 px (default 512, as published)",
-    )
     length = p.add_mutually_exclusive_group()
     length.add_argument(
-        "--steps", type=positive_arg(), help=f"training steps (default {QUICK['steps']}; 300 for --config paper)"
+        "--steps",
+        type=positive_arg(),
+        help=f"training steps (default {DEFAULT.steps}; {PAPER.steps} for --config paper)",
     )
     length.add_argument("--epochs", type=positive_arg(), help="training epochs over the training split")
-    p.add_argument(
-        "--batch-size",
-        type=positive_arg(),
-        default=None,
-        help=f"global batch size (default {QUICK['batch_size']}; {PUBLISHED['batch_size']} for --config paper)",
-    )
-    p.add_argument(
-        "--optimizer",
-        choices=OPTIMIZERS,
-        default=None,
-        help=f"adamw (optax.adamw, decoupled weight decay 1e-4) or sgd (the published SGD, momentum 0.9, weight decay "
-        f"1e-4); default {QUICK['optimizer']}, {PUBLISHED['optimizer']} for --config paper",
-    )
-    p.add_argument(
-        "--lr",
-        type=positive_arg(float),
-        default=None,
-        help=f"base learning rate (default {QUICK['lr']:g}; for --config paper {PUBLISHED['lr']:g}, the published one)",
-    )
-    p.add_argument(
-        "--warmup-steps",
-        type=non_negative_arg,
-        default=None,
-        help=f"linear warm-up steps before the poly decay (default {QUICK['warmup_steps']}, at most a tenth of "
-        "--steps; 0, as published, for --config paper)",
-    )
-    p.add_argument(
-        "--weight-decay",
-        type=float,
-        default=None,
-        help="weight decay (default 1e-4, the published value; decoupled for adamw, added to the gradient for sgd)",
-    )
-    p.add_argument(
-        "--encoder-lr-scale",
-        type=float,
-        default=None,
-        metavar="S",
-        help="the encoder learns at S x the learning rate, the rest of the model at 1x (default 1; e.g. 0.3 to "
-        "fine-tune a pre-trained encoder more gently, 0 to freeze it)",
-    )
+    _add_run_arguments(p, recipe=DEFAULT, prog_model="<model>", val_images=16)
     p.add_argument(
         "--silog-lambda",
         type=float,
@@ -258,55 +283,35 @@ def train_parser() -> argparse.ArgumentParser:
         "use that)",
     )
     p.add_argument(
-        "--augment",
-        choices=AUGMENTS,
-        default=None,
-        help=f"training augmentation (default {QUICK['augment']} for tiny/small: a random left-right flip; published "
-        "for --config paper: rot90+flip or a small rotation)",
-    )
-    p.add_argument(
         "--init-from",
         default=None,
         metavar="auto|none|RUN",
         help="start from the encoder of a pre-training run (pretrain.py), also mirrored into the decoder's Swin "
         "stages as the published model was initialised; its encoder config must equal this run's. auto (the "
-        "default for darswin-unet's tiny and small configs on the built-in scenes and a ξ band or range): the "
-        "built-in pre-training of this encoder, band and seed, run first and kept under $DARSWIN_CACHE/pretrain "
-        "for later runs (--pretrain-steps; about 8 min with its scenes for the tiny config on a 2-core CPU); the "
-        "baselines' tiny configs pre-train their own encoders with the same recipe when asked (--init-from auto); "
-        "none: from scratch (the default for --config paper and the baselines); a finished depth run of the same "
-        "--model and config: every weight of it (fine-tuning, e.g. on other scenes or another band)",
+        "default for darswin-unet's CPU configs on the built-in scenes and a ξ band or range): the built-in "
+        "pre-training of this encoder, band and seed, run first and kept under $DARSWIN_CACHE/pretrain for later "
+        "runs (--pretrain-steps; about 5 min with its scenes for the default model on a 2-core CPU); a baseline "
+        "pre-trains its own encoder with the same recipe when asked (--init-from auto); none: from scratch (the "
+        "default for --config paper and the baselines); a finished depth run of the same --model and config: every "
+        "weight of it (fine-tuning, e.g. on other scenes or another band)",
     )
     p.add_argument(
         "--pretrain-steps",
         type=positive_arg(),
         default=None,
-        help=f"length of the --init-from auto pre-training (default {PRETRAIN['steps']})",
+        help=f"length of the --init-from auto pre-training (default {PRETRAIN.steps})",
     )
     p.add_argument(
         "--quick",
         action="store_true",
-        help=f"a pipeline check in a few minutes: {QUICK_CHECK['steps']} steps and no pre-training (unless "
-        "--steps or --init-from say otherwise)",
+        help=f"a pipeline check in a few minutes: {QUICK.steps} steps and no pre-training (unless --steps or "
+        "--init-from say otherwise)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run in --workdir (default runs/latest) from its latest checkpoint",
-    )
-    p.add_argument("--checkpoint-every", type=positive_arg(), default=100, help="steps between checkpoints (100)")
-    p.add_argument("--keep", type=positive_arg(), default=3, help="checkpoints kept (default 3)")
-    p.add_argument("--log-every", type=positive_arg(), default=10, help="steps between log rows (default 10)")
-    p.add_argument("--val-every", type=positive_arg(), default=100, help="steps between validations (default 100)")
-    p.add_argument("--val-images", type=int, default=16, help="held-out validation images (default 16; 0: none)")
     p.add_argument(
         "--distributed",
         action="store_true",
         help="call jax.distributed.initialize() first (multi-host; Slurm/MPI auto-detected)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
@@ -321,27 +326,15 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 def _train(args: argparse.Namespace) -> int:
     import jax
 
+    from darswin_jax.models.io import MODELS
+    from darswin_jax.rundir import RunConfig, default_workdir, point_latest, resolve_workdir
     from darswin_jax.train.loop import check_workdir, train
     from darswin_jax.train.pretraining import cached_pretraining
-    from darswin_jax.train.run import (
-        MODELS,
-        RunConfig,
-        default_workdir,
-        load_run_config,
-        point_latest,
-        resolve_workdir,
-    )
 
     if args.distributed:
         jax.distributed.initialize()
     if args.resume:
-        workdir = resolve_workdir(args.workdir)
-        run = load_run_config(workdir)
-        if args.steps is not None:
-            run.steps = args.steps
-        print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
-        summary = train(run, workdir, resume=True, progress=not args.no_progress)
-        return train_exit_status(summary)
+        return _resume(args)
 
     from darswin_jax.data import LensFamily, resolve_xi_range
     from darswin_jax.models.io import model_config
@@ -360,16 +353,14 @@ def _train(args: argparse.Namespace) -> int:
     xi_range = None if family is not None else resolve_xi_range(args.xi_band, args.xi_range)
     if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
         raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
-    defaults = quick_defaults(args.config, args.model)
-    overrides = {**defaults["overrides"], **parse_overrides(args.overrides)}
+    recipe = recipe_for(args.model, args.config, quick=args.quick)
+    overrides = parse_overrides(args.overrides)
     if args.spacing is not None:
         if overrides.get("spacing", args.spacing) != args.spacing:
             raise ValueError(f"--spacing {args.spacing} contradicts --set spacing={overrides['spacing']}")
         overrides["spacing"] = args.spacing
-    model_config(args.model, defaults["config"], overrides)  # validates the overrides before any work
-    if args.quick:
-        defaults = {**defaults, **QUICK_CHECK}
-    init_arg = args.init_from if args.init_from is not None else defaults["init_from"]
+    model_config(args.model, recipe.config, overrides)  # validates the overrides before any work
+    init_arg = args.init_from if args.init_from is not None else recipe.init_from
     init_from = None
     if init_arg not in ("auto", "none"):
         from darswin_jax.models.io import check_init_run
@@ -379,50 +370,22 @@ def _train(args: argparse.Namespace) -> int:
         init_from = str(init_dir)
     elif args.pretrain_steps is not None and init_arg != "auto":
         raise ValueError(f"--pretrain-steps sets the length of --init-from auto, not of --init-from {init_arg}")
-    steps = args.steps if args.steps is not None else defaults["steps"]
-    # The default warm-up is at most a tenth of the run (short test runs get none).
-    warmup = args.warmup_steps
-    if warmup is None:
-        warmup = defaults["warmup_steps"] if args.epochs is not None else min(defaults["warmup_steps"], steps // 10)
     if args.silog_lambda is not None and not 0.0 <= args.silog_lambda <= 1.0:
         raise ValueError(f"--silog-lambda must lie in [0, 1], got {args.silog_lambda}")
-    if args.weight_decay is not None and not (0.0 <= args.weight_decay < 1.0 and math.isfinite(args.weight_decay)):
-        raise ValueError(f"--weight-decay must lie in [0, 1), got {args.weight_decay}")
-    if args.encoder_lr_scale is not None and not (
-        math.isfinite(args.encoder_lr_scale) and args.encoder_lr_scale >= 0.0
-    ):
-        raise ValueError(f"--encoder-lr-scale must be finite and >= 0, got {args.encoder_lr_scale}")
-    if args.epochs is None and warmup >= steps:
-        raise ValueError(f"--warmup-steps {warmup} must be smaller than the {steps} training steps")
     run = RunConfig(
         xi_range=xi_range,
         lens_family=None if family is None else family.spec(),
         band=args.xi_band,
         model=args.model,
-        config=defaults["config"],
+        config=recipe.config,
         overrides=overrides,
         data=str(pathlib.Path(args.data).resolve()) if args.data else None,
-        steps=steps,
         epochs=args.epochs,
-        batch_size=args.batch_size if args.batch_size is not None else defaults["batch_size"],
-        seed=args.seed,
-        base_lr=args.lr if args.lr is not None else defaults["lr"],
-        optimizer=args.optimizer if args.optimizer is not None else defaults["optimizer"],
-        **_given(
-            silog_lambda=args.silog_lambda, weight_decay=args.weight_decay, encoder_lr_scale=args.encoder_lr_scale
-        ),
-        warmup_steps=warmup,
-        checkpoint_every=args.checkpoint_every,
-        keep=args.keep,
-        log_every=args.log_every,
-        val_every=args.val_every,
-        val_images=args.val_images,
+        **_run_fields(args, recipe, epochs=args.epochs),
+        **({} if args.silog_lambda is None else {"silog_lambda": args.silog_lambda}),
         data_options=_scene_options(args),
         init_from=init_from,
-        loader_options={
-            "render_size": args.render_size,
-            "augment": args.augment if args.augment is not None else defaults["augment"],
-        },
+        loader_options={"render_size": args.render_size, "augment": _augment(args, recipe)},
     )
     if args.data is not None and not pathlib.Path(args.data).is_dir():
         raise FileNotFoundError(f"--data {args.data} is not a folder")
@@ -446,8 +409,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The data options of the built-in scenes ({} for --data); the seed only when not 0, so that the run.json of a
-    seed-0 run reads as before the option existed."""
+    """The data options of the built-in scenes ({} for --data); the seed only when not 0, so that a seed-0 run's
+    run.json and its cached pre-training keep one name."""
     if args.data is not None:
         if args.scene_seed is not None or args.panoramas is not None:
             raise ValueError("--scene-seed and --panoramas choose the built-in scenes; they do not apply with --data")
@@ -474,10 +437,105 @@ def _auto_pretraining(run, args: argparse.Namespace):
         band=run.band,
         config=run.config,
         overrides=run.overrides,
-        steps=args.pretrain_steps if args.pretrain_steps is not None else PRETRAIN["steps"],
+        steps=args.pretrain_steps if args.pretrain_steps is not None else PRETRAIN.steps,
         seed=run.seed,
         render_size=run.loader_options["render_size"],
     )
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+def pretrain_parser() -> argparse.ArgumentParser:
+    from darswin_jax.models.io import CLASSIFIERS
+
+    d = PRETRAIN
+    p = argparse.ArgumentParser(
+        prog="pretrain.py",
+        description="Pre-train an encoder for classification on fisheye images of one ξ band (a classifier: the "
+        "encoder, mean pool, linear head; DarSwin's by default, --model for a baseline's). --data is an image-folder "
+        "dataset (one subfolder per class; each photo is seen as a pinhole view of --photo-fov-deg through the "
+        f"sampled lens); without it, built-in procedural scenes labelled by room size ({d.panoramas} scenes, "
+        f"{d.classes} classes, none of them a scene of the depth data). The recipe is "
+        "darswin_jax.train.recipes.PRETRAIN, for train.py's default model. Writes runs/<model>-<band>-<time> "
+        "(runs/latest is left to depth runs); then train.py --init-from RUN starts a depth model from it.",
+    )
+    xi = p.add_mutually_exclusive_group()
+    xi.add_argument("--xi-band", choices=BANDS, help="ξ band of the distorted images")
+    xi.add_argument("--xi-range", nargs=2, type=float, metavar=("LO", "HI"), help="a custom ξ range in [0, 1]")
+    p.add_argument(
+        "--model", default="darswin-classifier", choices=CLASSIFIERS,
+        help="the classifier of the encoder to pre-train: darswin-classifier (DarSwin-Unet's, the default), "
+        "swin-classifier (swin-unet's and swin-upernet's), swin-undis-classifier (on the partial cubemap: "
+        "swin-undis-unet's and swin-undis-upernet's), dat-classifier (dat-upernet's), cnn-classifier (cnn-unet's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--config", default=None, choices=CONFIG_NAMES,
+        help=f"model configuration (default {d.config}, train.py's default, for DarSwin; tiny for a baseline, "
+        "which has tiny and paper); it must be the config of the train.py run that will load it",
+    )  # fmt: skip
+    p.add_argument("--data", default=None, help="image-folder dataset: DATA/<class>/<image> (default: built-in)")
+    p.add_argument(
+        "--photo-fov-deg", type=positive_arg(float), default=90.0,
+        help="--data: horizontal field of view of the photos, degrees (default 90)",
+    )  # fmt: skip
+    p.add_argument("--panoramas", type=positive_arg(), default=d.panoramas, help="built-in: scenes to generate")
+    p.add_argument(
+        "--classes", type=positive_arg(), default=d.classes, help=f"built-in: room-size classes ({d.classes})"
+    )
+    p.add_argument("--steps", type=positive_arg(), default=None, help=f"steps (default {d.steps})")
+    _add_run_arguments(p, recipe=d, prog_model="<model>", val_images=d.val_images)
+    return p
+
+
+def pretrain_main(argv: Sequence[str] | None = None) -> int:
+    args = pretrain_parser().parse_args(argv)
+    try:
+        return _pretrain(args)
+    except (ValueError, FileNotFoundError, FloatingPointError) as err:
+        return fail("pretrain.py", err)
+
+
+def _pretrain(args: argparse.Namespace) -> int:
+    import jax
+
+    from darswin_jax.data import ImageFolderClasses, resolve_xi_range
+    from darswin_jax.models.io import model_config
+    from darswin_jax.rundir import RunConfig, default_workdir
+    from darswin_jax.train.loop import train
+
+    if args.resume:
+        return _resume(args)
+    if args.xi_band is None and args.xi_range is None:
+        raise ValueError("choose the ξ of the distorted images with --xi-band or --xi-range LO HI")
+    xi_range = resolve_xi_range(args.xi_band, args.xi_range)
+    recipe = PRETRAIN
+    config = args.config or (recipe.config if args.model == "darswin-classifier" else "tiny")
+    if args.data is not None:
+        classes = ImageFolderClasses(args.data, photo_fov_deg=args.photo_fov_deg)  # validates the folder now
+        num_classes, data_options = classes.num_classes, {"photo_fov_deg": args.photo_fov_deg}
+        loader_options = {"augment": _augment(args, recipe), "random_yaw": False}  # the photo is in front
+    else:
+        num_classes = args.classes
+        data_options = {"count": args.panoramas, "num_classes": args.classes}
+        loader_options = {"augment": _augment(args, recipe)}
+    loader_options["render_size"] = args.render_size
+    overrides = {**parse_overrides(args.overrides), "num_classes": int(num_classes)}
+    model_config(args.model, config, overrides)  # validates before any work
+    run = RunConfig(
+        xi_range=xi_range,
+        band=args.xi_band,
+        model=args.model,
+        config=config,
+        overrides=overrides,
+        data=str(pathlib.Path(args.data).resolve()) if args.data else None,
+        **_run_fields(args, recipe),
+        data_options=data_options,
+        loader_options=loader_options,
+    )
+    workdir = pathlib.Path(args.workdir) if args.workdir else default_workdir(run.model, args.xi_band, xi_range, None)
+    summary = train(run, workdir, progress=not args.no_progress)
+    if summary["step"] >= summary["steps"] and jax.process_index() == 0:  # runs/latest stays the last depth run
+        print(f"start a depth model from it: python train.py --xi-band ... --init-from {workdir}", flush=True)
+    return train_exit_status(summary)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -516,7 +574,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
         type=_lens_spec,
         metavar="[LABEL=]SPEC",
         help="also a test set through this lens (repeatable), scored and floored like the ξ sets, into "
-        f"eval/lens_metrics.csv and lens_delta1.png: {lens.LENS_SPEC_HELP}",
+        f"eval/lens_metrics.csv and lens_delta1.png: {lens_text.LENS_SPEC_HELP}",
     )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
     p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")

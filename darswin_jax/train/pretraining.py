@@ -16,17 +16,9 @@ from typing import Any
 
 from darswin_jax._lock import file_lock
 from darswin_jax.rundir import RunConfig, train_state
+from darswin_jax.train.recipes import PRETRAIN
 
-__all__ = ["PRETRAIN", "auto_pretraining_applies", "builtin_pretraining", "cached_pretraining", "encoder_overrides"]
-
-# The pre-training recipe: the tiny config, the quick depth recipe's optimiser (the encoder alone runs about twice
-# as many images per second as the whole depth model). 800 steps: the row d17 of docs/training.md, where a
-# 1500-step pre-training had overfitted its 510 training scenes (validation loss rising after step 800).
-PRETRAIN: dict[str, Any] = {
-    "config": "tiny", "optimizer": "adamw", "lr": 1e-3, "warmup_steps": 50, "steps": 800, "batch_size": 32,
-    "augment": "flip", "classes": 8, "panoramas": 600, "val_images": 64,
-}  # fmt: skip
-
+__all__ = ["auto_pretraining_applies", "builtin_pretraining", "cached_pretraining", "encoder_overrides"]
 
 def encoder_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
     """The model-config fields of a depth run that its encoder depends on (a pre-training must share them)."""
@@ -57,16 +49,16 @@ def builtin_pretraining(
         band=band,
         model=MODELS[model].pretraining,
         config=config,
-        overrides={**encoder_overrides(overrides), "num_classes": d["classes"]},
+        overrides={**encoder_overrides(overrides), "num_classes": d.classes},
         steps=steps,
-        batch_size=d["batch_size"],
+        batch_size=d.batch_size,
         seed=seed,
-        base_lr=d["lr"],
-        optimizer=d["optimizer"],
-        warmup_steps=min(d["warmup_steps"], steps // 10),
-        val_images=d["val_images"],
-        data_options={"count": d["panoramas"], "num_classes": d["classes"]},
-        loader_options={"augment": d["augment"], "render_size": render_size},
+        base_lr=d.lr,
+        optimizer=d.optimizer,
+        warmup_steps=min(d.warmup_steps, steps // 10),
+        val_images=d.val_images,
+        data_options={"count": d.panoramas, "num_classes": d.classes},
+        loader_options={"augment": d.augment, "render_size": render_size},
     )
 
 
