@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax import gather, lens
+from darswin_jax import gather
+from darswin_jax.lens import DEFAULT_FOV_DEG, RadialLens, as_lens
 
 __all__ = [
     "FRONT",
@@ -52,7 +53,7 @@ __all__ = [
 FRONT, SIDE_X, SIDE_Y = 0, 1, 2
 
 
-def canvas_extent(fov_deg: float = lens.DEFAULT_FOV_DEG) -> float:
+def canvas_extent(fov_deg: float = DEFAULT_FOV_DEG) -> float:
     """A = 2 − cot θ_max: the canvas spans a, b in [−A, A] (the side faces cropped where they reach the rim)."""
     theta_max = math.radians(fov_deg) / 2
     if not 0 < theta_max < math.pi / 2:
@@ -104,28 +105,28 @@ def ray_to_plane(ray: jax.Array, *, prefer_x: jax.Array | None = None) -> tuple[
     return a, b, face
 
 
-def canvas_to_plane(row, col, *, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG):
+def canvas_to_plane(row, col, *, size: int = 64, fov_deg: float = DEFAULT_FOV_DEG):
     """Canvas pixel coordinates (row, col) (pixel centres at integers) → plane point (a, b)."""
     extent = canvas_extent(fov_deg)
     scale = 2 * extent / size
     return -extent + (jnp.asarray(col) + 0.5) * scale, -extent + (jnp.asarray(row) + 0.5) * scale
 
 
-def plane_to_canvas(a, b, *, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG):
+def plane_to_canvas(a, b, *, size: int = 64, fov_deg: float = DEFAULT_FOV_DEG):
     """Plane point (a, b) → canvas pixel coordinates (row, col); the inverse of `canvas_to_plane`."""
     extent = canvas_extent(fov_deg)
     scale = size / (2 * extent)
     return (jnp.asarray(b) + extent) * scale - 0.5, (jnp.asarray(a) + extent) * scale - 0.5
 
 
-def _rim_radius(curve: lens.RadialLens, fov_deg: float) -> jax.Array:
+def _rim_radius(curve: RadialLens, fov_deg: float) -> jax.Array:
     return curve.radius(jnp.float32(math.radians(fov_deg) / 2))
 
 
-def fisheye_to_ray(row, col, xi, *, image_size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG) -> jax.Array:
+def fisheye_to_ray(row, col, lens, *, image_size: int = 64, fov_deg: float = DEFAULT_FOV_DEG) -> jax.Array:
     """Fisheye pixel coordinates (row, col) → unit camera-frame rays (..., 3) through the lens `xi` (ξ or a
     `lens.RadialLens`). Beyond the FOV circle (r > 1) a pixel gets the rim ray of its azimuth, as in the data."""
-    curve = lens.as_lens(xi)
+    curve = as_lens(lens)
     half = (image_size - 1) / 2
     u = jnp.asarray(col, jnp.float32) / half - 1
     v = jnp.asarray(row, jnp.float32) / half - 1
@@ -137,10 +138,10 @@ def fisheye_to_ray(row, col, xi, *, image_size: int = 64, fov_deg: float = lens.
     return jnp.stack([st * cos_phi, -st * sin_phi, -jnp.cos(theta)], axis=-1)
 
 
-def ray_to_fisheye(ray, xi, *, image_size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG):
+def ray_to_fisheye(ray, lens, *, image_size: int = 64, fov_deg: float = DEFAULT_FOV_DEG):
     """Camera-frame rays (..., 3) → fisheye pixel coordinates (row, col) through the lens `xi`; rays beyond θ_max
     land on the rim (their angle is clamped, keeping every lens inside its domain)."""
-    curve = lens.as_lens(xi)
+    curve = as_lens(lens)
     ray = jnp.asarray(ray, jnp.float32)
     x, y, z = ray[..., 0], ray[..., 1], ray[..., 2]
     sin_part = jnp.hypot(x, y)
@@ -154,7 +155,7 @@ def ray_to_fisheye(ray, xi, *, image_size: int = 64, fov_deg: float = lens.DEFAU
 
 
 @functools.lru_cache(maxsize=8)
-def canvas_mask(size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG) -> np.ndarray:
+def canvas_mask(size: int = 64, fov_deg: float = DEFAULT_FOV_DEG) -> np.ndarray:
     """(size, size) bool, read-only: the canvas pixels a fisheye of `fov_deg` sees (inside the cross of faces and
     within θ_max). The same for every lens: the canvas is a function of the ray only."""
     extent = canvas_extent(fov_deg)
@@ -169,7 +170,7 @@ def canvas_mask(size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG) -> np.nda
 
 
 def undistort_coords(
-    xi, *, image_size: int = 64, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG
+    xi, *, image_size: int = 64, size: int = 64, fov_deg: float = DEFAULT_FOV_DEG
 ) -> tuple[jax.Array, jax.Array]:
     """The fisheye pixel coordinates (row, col) (size, size) of every canvas pixel centre under the lens `xi`."""
     t = jnp.arange(size, dtype=jnp.float32)
@@ -177,13 +178,13 @@ def undistort_coords(
     return ray_to_fisheye(plane_to_ray(a, b), xi, image_size=image_size, fov_deg=fov_deg)
 
 
-def to_cubemap(image: jax.Array, xi, *, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG) -> jax.Array:
+def to_cubemap(image: jax.Array, lens, *, size: int = 64, fov_deg: float = DEFAULT_FOV_DEG) -> jax.Array:
     """The partial cubemap (size, size, C) of a fisheye image (S, S, C) through its lens `xi`: bilinear (align
     corners, zero outside the image), zero outside the valid canvas (`canvas_mask`)."""
     image = jnp.asarray(image)
     if image.ndim != 3 or image.shape[0] != image.shape[1]:
         raise ValueError(f"to_cubemap takes one square image (S, S, C), got shape {image.shape}; vmap over a batch")
-    row, col = undistort_coords(xi, image_size=image.shape[0], size=size, fov_deg=fov_deg)
+    row, col = undistort_coords(lens, image_size=image.shape[0], size=size, fov_deg=fov_deg)
     out = gather.bilinear_rc(image, row, col)
     return out * jnp.asarray(canvas_mask(size, fov_deg), out.dtype)[..., None]
 
@@ -198,7 +199,7 @@ def _face_box(size: int, fov_deg: float) -> tuple[float, float]:
 
 
 def reproject_coords(
-    xi, *, image_size: int = 64, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG
+    xi, *, image_size: int = 64, size: int = 64, fov_deg: float = DEFAULT_FOV_DEG
 ) -> tuple[jax.Array, jax.Array]:
     """The canvas coordinates (row, col) (image_size, image_size) of every fisheye pixel's ray under the lens `xi`,
     clamped so that no bilinear tap leaves the cross of faces: a side-face point keeps its coordinate along the
@@ -220,11 +221,11 @@ def reproject_coords(
     return jnp.clip(row, 0.0, size - 1.0), jnp.clip(col, 0.0, size - 1.0)
 
 
-def from_cubemap(canvas: jax.Array, xi, *, image_size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG) -> jax.Array:
+def from_cubemap(canvas: jax.Array, lens, *, image_size: int = 64, fov_deg: float = DEFAULT_FOV_DEG) -> jax.Array:
     """A canvas (N, N, C) (e.g. a depth map predicted on the cubemap) back on the fisheye pixels (image_size,
     image_size, C) of the lens `xi`: each pixel reads its ray's canvas point bilinearly (`reproject_coords`)."""
     canvas = jnp.asarray(canvas)
     if canvas.ndim != 3 or canvas.shape[0] != canvas.shape[1]:
         raise ValueError(f"from_cubemap takes one square canvas (N, N, C), got shape {canvas.shape}; vmap over a batch")
-    row, col = reproject_coords(xi, image_size=image_size, size=canvas.shape[0], fov_deg=fov_deg)
+    row, col = reproject_coords(lens, image_size=image_size, size=canvas.shape[0], fov_deg=fov_deg)
     return gather.bilinear_rc(canvas, row, col)

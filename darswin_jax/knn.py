@@ -47,8 +47,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from darswin_jax import lens, sampling
+from darswin_jax import sampling
 from darswin_jax.autodiff import hand_vjp
+from darswin_jax.lens import DEFAULT_FOV_DEG, as_lens, lens_shape
 
 __all__ = ["cell_table", "knn_search", "knn_search_host", "knn_table", "knn_table_host", "unproject"]
 
@@ -259,22 +260,20 @@ def _top_k(d2, idx, k):
     return -neg, jnp.take_along_axis(idx.reshape(idx.shape[0], -1), sel, axis=1).astype(jnp.int32)
 
 
-def _check_table_args(name: str, xi, k, image_size, fov_deg) -> int:
+def _check_table_args(name: str, lens, k, image_size, fov_deg) -> int:
     """Validate the arguments shared by `knn_table` and `knn_table_host`; → k as an int."""
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
     if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 1:
         raise ValueError(f"image_size must be a positive integer, got {image_size!r}")
-    if lens.lens_shape(xi) != ():
-        raise ValueError(
-            f"{name} takes one lens: xi must be a scalar, got shape {lens.lens_shape(xi)}; vmap over a batch"
-        )
-    lens.as_lens(xi).check(fov_deg)  # concrete values only; under jit the caller owns the range
+    if lens_shape(lens) != ():
+        raise ValueError(f"{name} takes one lens, got a batch of shape {lens_shape(lens)}; vmap over a batch")
+    as_lens(lens).check(fov_deg)  # concrete values only; under jit the caller owns the range
     return int(k)
 
 
 def knn_table(
-    xi,
+    lens,
     *,
     k: int = 4,
     image_size: int = 64,
@@ -282,7 +281,7 @@ def knn_table(
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     return_distances: bool = False,
     **ring_options,
 ):
@@ -295,33 +294,33 @@ def knn_table(
     (table, d2), d2 (S², k) float32 the squared distances in the published model's normalised units
     ((px / (S/2))²). Pure jnp: jit with the lens traced, ``jax.vmap`` over a batch of lenses.
     """
-    k = _check_table_args("knn_table", xi, k, image_size, fov_deg)
+    k = _check_table_args("knn_table", lens, k, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     idx, d2 = _knn_table(
-        xi, k, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
+        lens, k, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
     )
     return (idx, d2) if return_distances else idx
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6, 7))
-def _knn_table(xi, k, image_size, spacing, num_rings, num_az, fov_deg, ring_options):
+def _knn_table(lens, k, image_size, spacing, num_rings, num_az, fov_deg, ring_options):
     # Jitted so that a plain (eager) call costs one compile per configuration, not a dispatch per op.
     radii = sampling.ring_radii(
-        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **dict(ring_options)
+        lens, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **dict(ring_options)
     )
     d2, idx = knn_search(radii, jnp.asarray(azimuth_table(num_az)), jnp.asarray(pixel_offsets(image_size)), k=k)
     return idx, d2 / (image_size / 2) ** 2
 
 
 def cell_table(
-    xi,
+    lens,
     *,
     image_size: int = 64,
     spacing: str = "g",
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     **ring_options,
 ) -> jax.Array:
     """The polar cell of each pixel: (image_size², 4) int32 flat sample indices i · N_φ + j of the 2 x 2 samples
@@ -334,17 +333,17 @@ def cell_table(
     radius image_size / 2 in grid units); pixels past the last ring take the outermost cell. Pure jnp: jit with ξ
     traced, `jax.vmap` over a batch of ξ.
     """
-    _check_table_args("cell_table", xi, 4, image_size, fov_deg)
+    _check_table_args("cell_table", lens, 4, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     return _cell_table(
-        xi, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
+        lens, int(image_size), spacing, num_rings, num_az, float(fov_deg), tuple(sorted(ring_options.items()))
     )
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6))
-def _cell_table(xi, image_size, spacing, num_rings, num_az, fov_deg, ring_options):
+def _cell_table(lens, image_size, spacing, num_rings, num_az, fov_deg, ring_options):
     radii = sampling.ring_radii(
-        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **dict(ring_options)
+        lens, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **dict(ring_options)
     )
     # Pixel centres in grid units: the border centres at ±image_size / 2 (`sampling.grid_to_pixels` inverted).
     off = jnp.asarray(pixel_offsets(image_size) * (image_size / (image_size - 1)))
@@ -404,7 +403,7 @@ def knn_search_host(radii, cos_sin, points, *, k: int = 4, inner_rings: int = _I
 
 
 def knn_table_host(
-    xi,
+    lens,
     *,
     k: int = 4,
     image_size: int = 64,
@@ -412,16 +411,16 @@ def knn_table_host(
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     return_distances: bool = False,
     **ring_options,
 ):
     """``knn_table`` computed on the host with numpy (one concrete lens): a numpy (S², k) int32 table."""
-    k = _check_table_args("knn_table_host", xi, k, image_size, fov_deg)
+    k = _check_table_args("knn_table_host", lens, k, image_size, fov_deg)
     num_rings, num_az = sampling.grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     radii = np.asarray(
         sampling.ring_radii(
-            xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **ring_options
+            lens, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, **ring_options
         )
     )
     d2, idx = knn_search_host(radii, azimuth_table(num_az), pixel_offsets(image_size), k=int(k))

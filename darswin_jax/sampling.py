@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax import gather, lens, native
+from darswin_jax import gather, native
+from darswin_jax.lens import DEFAULT_FOV_DEG, as_lens, max_angle, unified_radius_np
 
 SPACINGS = ("g", "theta", "tan")
 INVERSES = ("reference", "exact")
@@ -88,7 +89,7 @@ def _torch_linspace_f32(start: float, end: float, steps: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _ring_angles_np(spacing: str, num_rings: int, fov_deg: float, inverse: str, params: GParams) -> np.ndarray:
-    theta_max = lens.max_angle(fov_deg)
+    theta_max = max_angle(fov_deg)
     # "theta" and "tan": evenly spaced, both ends included; the published code forms the quotient i/(N-1) in float32.
     quotient = (np.arange(num_rings, dtype=np.float32) / np.float32(max(num_rings - 1, 1))).astype(np.float64)
     if spacing == "theta":
@@ -133,14 +134,14 @@ def ring_angles_np(
     spacing: str = "g",
     *,
     num_rings: int = 400,
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
 ) -> np.ndarray:
     """`ring_angles` as a float64 numpy array (host side)."""
     _validate_spacing(spacing, inverse)
     _check_counts(num_rings=num_rings)
-    lens.max_angle(fov_deg)  # validates the FOV
+    max_angle(fov_deg)  # validates the FOV
     return _ring_angles_np(spacing, int(num_rings), float(fov_deg), inverse, _resolve_params(params)).copy()
 
 
@@ -148,7 +149,7 @@ def ring_angles(
     spacing: str = "g",
     *,
     num_rings: int = 400,
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
 ) -> jax.Array:
@@ -162,11 +163,11 @@ def ring_angles(
 
 
 def ring_radii(
-    xi,
+    lens,
     *,
     spacing: str = "g",
     num_rings: int = 400,
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     image_size: int = 64,
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
@@ -178,11 +179,11 @@ def ring_radii(
     R = image_size / 2. As published, the g spacing normalises by its last ring θ_{N−1} (not θ_max); "theta" and
     "tan" normalise by θ_max.
     """
-    curve = lens.as_lens(xi)
+    curve = as_lens(lens)
     curve.check(fov_deg)
     _check_counts(image_size=image_size)
     theta = ring_angles_np(spacing, num_rings=num_rings, fov_deg=fov_deg, inverse=inverse, params=params)
-    theta_norm = theta[-1] if spacing == "g" else lens.max_angle(fov_deg)
+    theta_norm = theta[-1] if spacing == "g" else max_angle(fov_deg)
     return curve.radius_ratio(theta, theta_norm, scale=image_size / 2)
 
 
@@ -207,32 +208,38 @@ def grid_sizes(radius_cuts: int, azimuth_cuts: int, samples_per_patch) -> tuple[
     return radius_cuts * n_r, azimuth_cuts * n_a
 
 
-def _grid_radii(xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params):
+def _grid_radii(lens, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params):
     """The ring radii (px) of a polar grid and its azimuth count."""
     num_rings, num_az = grid_sizes(radius_cuts, azimuth_cuts, samples_per_patch)
     r = ring_radii(
-        xi, spacing=spacing, num_rings=num_rings, fov_deg=fov_deg, image_size=image_size, inverse=inverse, params=params
+        lens,
+        spacing=spacing,
+        num_rings=num_rings,
+        fov_deg=fov_deg,
+        image_size=image_size,
+        inverse=inverse,
+        params=params,
     )
     return r, num_az
 
 
-def _polar_axes(xi, **grid_options):
+def _polar_axes(lens, **grid_options):
     """The two factors of `polar_grid` (same options and defaults): radii (num_rings,) px, azimuths (num_az, 2)."""
-    bound = inspect.signature(polar_grid).bind(xi, **grid_options)
+    bound = inspect.signature(polar_grid).bind(lens, **grid_options)
     bound.apply_defaults()
     r, num_az = _grid_radii(**bound.arguments)
     return r, jnp.asarray(azimuth_table(num_az))
 
 
 def polar_grid(
-    xi,
+    lens,
     *,
     image_size: int = 64,
     spacing: str = "g",
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
 ) -> jax.Array:
@@ -243,7 +250,7 @@ def polar_grid(
     Sample (i, k) sits at r_i · (cos φ_k, sin φ_k). Patch (p, q) is rings 25p..25p+24 × azimuths 4q..4q+3.
     """
     r, num_az = _grid_radii(
-        xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
+        lens, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
     )
     return r[:, None, None] * jnp.asarray(azimuth_table(num_az))[None, :, :]
 
@@ -261,7 +268,7 @@ def grid_to_pixels(offsets, image_size: int = 64):
 IMPLS = ("auto", "xla", "native")
 
 
-def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
+def sample_polar(image, lens, *, impl: str = "auto", **grid_options) -> jax.Array:
     """The image gathered on the polar grid of a lens (ξ or a `lens.RadialLens`): (H, W, C) → (num_rings,
     num_azimuths, C).
 
@@ -290,7 +297,7 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
     size = grid_options.pop("image_size", height)
     if size != height:
         raise ValueError(f"image_size={size} does not match the image's {height}x{width}")
-    r, cos_sin = _polar_axes(xi, image_size=size, **grid_options)
+    r, cos_sin = _polar_axes(lens, image_size=size, **grid_options)
     if impl == "xla" or jnp.result_type(image.dtype, r.dtype) != jnp.float32:
         if impl == "native":
             raise ValueError(f"sample_polar: the native kernel computes in float32, got an image of {image.dtype}")
@@ -348,7 +355,7 @@ def _objective_terms(theta_max: float, num_theta: int):
     dp = []
     for xi in (0.0, 1.0):
         drho = (1 + xi * np.cos(theta)) / (np.cos(theta) + xi) ** 2  # d/dθ of sin θ / (cos θ + ξ)
-        rho_max = lens.unified_radius_np(theta_max, xi)
+        rho_max = unified_radius_np(theta_max, xi)
         dp.append(drho / rho_max)
     return theta, np.stack(dp)  # [T], [2, T]
 
@@ -363,7 +370,7 @@ def _g_derivative_parts(theta, theta_max, m, n):
 
 
 def g_objective(
-    params: GParams | str = G_PUBLISHED, *, fov_deg: float = lens.DEFAULT_FOV_DEG, num_theta: int = 4001
+    params: GParams | str = G_PUBLISHED, *, fov_deg: float = DEFAULT_FOV_DEG, num_theta: int = 4001
 ) -> float:
     """The paper's eq. 6 for one constant set: max_θ dP/dg at ξ = 0 plus max_θ dP/dg at ξ = 1.
 
@@ -372,7 +379,7 @@ def g_objective(
     About 3.31 for G_PUBLISHED and 4.43 for G_PAPER.
     """
     lam, m, n, b = _resolve_params(params)
-    theta_max = lens.max_angle(fov_deg)
+    theta_max = max_angle(fov_deg)
     theta, dp_lens = _objective_terms(theta_max, num_theta)
     dp, dq = _g_derivative_parts(theta, theta_max, m, n)
     # 0 · ∞ (λ = 0 with n < 1 at θ = 0, or λ = 1 with m < 1 at θ_max) is a term that is absent, not NaN.
@@ -421,7 +428,7 @@ def _search_kernel(lam, b, dp, dq, dp_lens):
 def search_g_params(
     *,
     b_steps: int = 20,
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     num_theta: int = 1001,
     grid: dict | None = None,
 ) -> GSearchResult:
@@ -435,7 +442,7 @@ def search_g_params(
         if unknown:
             raise ValueError(f"unknown search axes {sorted(unknown)}; use lam, m, n, b")
         axes.update({k: np.asarray(v, np.float64) for k, v in grid.items()})
-    theta_max = lens.max_angle(fov_deg)
+    theta_max = max_angle(fov_deg)
     theta, dp_lens = _objective_terms(theta_max, num_theta)
     dp, _ = _g_derivative_parts(theta[None], theta_max, 1.0, axes["n"][:, None])
     _, dq = _g_derivative_parts(theta[None], theta_max, axes["m"][:, None], 1.0)
@@ -460,14 +467,14 @@ def search_g_params(
 
 
 def sample_gaps(
-    xi,
+    lens,
     *,
     spacing: str = "g",
     image_size: int = 64,
     radius_cuts: int = 16,
     azimuth_cuts: int = 64,
     samples_per_patch: tuple[int, int] = (25, 4),
-    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fov_deg: float = DEFAULT_FOV_DEG,
     inverse: str = "reference",
     params: GParams | str = G_PUBLISHED,
 ) -> dict[str, jax.Array]:
@@ -478,16 +485,16 @@ def sample_gaps(
     sparsity story (fig. 3): large holes where the lens compresses the samples' spread.
     """
     r, num_az = _grid_radii(
-        xi, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
+        lens, image_size, spacing, radius_cuts, azimuth_cuts, samples_per_patch, fov_deg, inverse, params
     )
     radial = jnp.max(jnp.diff(r))
     azimuthal = 2 * r[-1] * jnp.sin(jnp.pi / num_az)
     return {"radial": radial, "azimuthal": azimuthal, "max": jnp.maximum(radial, azimuthal)}
 
 
-def sparsity(xi, **options) -> jax.Array:
+def sparsity(lens, **options) -> jax.Array:
     """The largest radial gap (px) between neighbouring sample rings of lens ξ (see `sample_gaps`)."""
-    return sample_gaps(xi, **options)["radial"]
+    return sample_gaps(lens, **options)["radial"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -505,7 +512,7 @@ def _main(argv: list[str] | None = None) -> int:
         choices=(20, 40),
         help="steps of the b axis: 20 (the grid both constant sets lie on) or 40 (the paper's text)",
     )
-    search.add_argument("--fov-deg", type=float, default=lens.DEFAULT_FOV_DEG)
+    search.add_argument("--fov-deg", type=float, default=DEFAULT_FOV_DEG)
     search.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     args = parser.parse_args(argv)
 

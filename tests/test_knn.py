@@ -174,23 +174,23 @@ def test_plain_jit_vmap_agree():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(xi=np.zeros(2)), "scalar"),
-        (dict(xi=0.5, k=0), "k must"),
-        (dict(xi=0.5, k=2.0), "k must"),
-        (dict(xi=0.5, image_size=0), "image_size"),
-        (dict(xi=-0.1), "xi"),
-        (dict(xi=0.5, radius_cuts=0), "radius_cuts"),
-        (dict(xi=0.5, samples_per_patch=(25,)), "samples_per_patch"),
-        (dict(xi=0.5, spacing="cubic"), "spacing"),
-        (dict(xi=0.0, fov_deg=190.0), "field of view"),
-        (dict(xi=0.5, k=10, radius_cuts=1, azimuth_cuts=1, samples_per_patch=(2, 2)), "exceeds"),
+        (dict(lens=np.zeros(2)), "one lens, got a batch"),
+        (dict(lens=0.5, k=0), "k must"),
+        (dict(lens=0.5, k=2.0), "k must"),
+        (dict(lens=0.5, image_size=0), "image_size"),
+        (dict(lens=-0.1), "xi"),
+        (dict(lens=0.5, radius_cuts=0), "radius_cuts"),
+        (dict(lens=0.5, samples_per_patch=(25,)), "samples_per_patch"),
+        (dict(lens=0.5, spacing="cubic"), "spacing"),
+        (dict(lens=0.0, fov_deg=190.0), "field of view"),
+        (dict(lens=0.5, k=10, radius_cuts=1, azimuth_cuts=1, samples_per_patch=(2, 2)), "exceeds"),
     ],
 )
 def test_knn_table_errors(kwargs, match):
     kwargs = dict(kwargs)
-    xi = kwargs.pop("xi")
+    lens = kwargs.pop("lens")
     with pytest.raises(ValueError, match=match):
-        knn.knn_table(xi, **kwargs)
+        knn.knn_table(lens, **kwargs)
 
 
 def test_knn_search_errors():
@@ -295,7 +295,7 @@ def test_table_argument_errors_are_the_same_on_host_and_device(fn):
         fn(0.5, k=0)
     with pytest.raises(ValueError, match="image_size must be a positive integer"):
         fn(0.5, image_size=0)
-    with pytest.raises(ValueError, match="must be a scalar"):
+    with pytest.raises(ValueError, match="takes one lens, got a batch of shape"):
         fn(np.array([0.1, 0.2]))
     with pytest.raises(ValueError, match="xi must be >= 0"):
         fn(-0.3)

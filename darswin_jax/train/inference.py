@@ -19,9 +19,9 @@ from flax import nnx
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from darswin_jax import lens
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
+from darswin_jax.lens import RadialLens, stack_lenses
 from darswin_jax.metrics import depth_metrics, mean_metrics
 from darswin_jax.models.io import knn_tables
 
@@ -49,20 +49,20 @@ class ModelSpec:
     mesh: jax.sharding.Mesh
 
 
-def forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, image: jax.Array, xi: jax.Array):
+def forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, image: jax.Array, lens):
     """The merged model and its prediction for (image, ξ); k-NN tables from ξ. → (model, pred)."""
     # copy=True: the variables merged here belong to this trace, so BatchNorm may update them under grad.
     model = nnx.merge(graphdef, params, rest, copy=True)
-    table = knn_tables(spec.model_name, spec.model_config, xi)
+    table = knn_tables(spec.model_name, spec.model_config, lens)
     if table is not None and table.shape[0] != image.shape[0]:  # one lens without parameters for the whole batch
         table = jnp.broadcast_to(table, (image.shape[0], *table.shape[1:]))
-    pred = model(image, xi, table) if table is not None else model(image, xi)
+    pred = model(image, lens, table) if table is not None else model(image, lens)
     return model, pred
 
 
 @functools.partial(jax.jit, static_argnames="spec")
-def _predict(params: Any, rest: Any, image: jax.Array, xi: jax.Array, *, spec: ModelSpec) -> jax.Array:
-    pred = forward(spec, spec.eval_graphdef, params, rest, image, xi)[1]
+def _predict(params: Any, rest: Any, image: jax.Array, lens, *, spec: ModelSpec) -> jax.Array:
+    pred = forward(spec, spec.eval_graphdef, params, rest, image, lens)[1]
     return jax.lax.with_sharding_constraint(pred, NamedSharding(spec.mesh, P("data")))
 
 
@@ -119,13 +119,13 @@ class Predictor:
 
         return {k: jax.tree.map(put, batch[k]) for k in keys}
 
-    def predict(self, image: np.ndarray, xi) -> np.ndarray:
+    def predict(self, image: np.ndarray, lens) -> np.ndarray:
         """(B, H, W, 3) normalised images, (B,) ξ or a `lens.RadialLens` batch of that shape (or one lens without
         parameters, for every image) → (B, H, W) depth in metres, eval mode (one compilation for every B and lens
         family: the images go through in chunks of predict_batch, the last one padded)."""
         image = np.asarray(image, np.float32)
         # A lens batch is a pytree of (B,) parameter arrays: each leaf is chunked, padded and sharded like ξ.
-        leaves, tree = jax.tree.flatten(xi if isinstance(xi, lens.RadialLens) else np.asarray(xi, np.float32))
+        leaves, tree = jax.tree.flatten(lens if isinstance(lens, RadialLens) else np.asarray(lens, np.float32))
         leaves = [np.asarray(v, np.float32) for v in leaves]
         if any(v.shape != image.shape[:1] for v in leaves):
             raise ValueError(f"predict: xi must have shape ({len(image)},) (or be a lens batch of that shape)")
@@ -153,7 +153,7 @@ def evaluate_batches(
     per_image: dict[str, list[np.ndarray]] = {}
     for batch in batches:
         curve = batch["xi"]  # ξ (B,), or a lens batch / one lens without parameters (Predictor.predict)
-        curve = curve if isinstance(curve, lens.RadialLens) else np.asarray(curve, np.float32)
+        curve = curve if isinstance(curve, RadialLens) else np.asarray(curve, np.float32)
         pred = predictor.predict(np.asarray(batch["image"]), curve)
         m = depth_metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
         for k, v in m.items():
@@ -169,7 +169,7 @@ def evaluate_test_set(
     *,
     batch_size: int = 8,
     num_images: int | None = None,
-    curve: lens.RadialLens | None = None,
+    curve: RadialLens | None = None,
 ) -> dict[str, float]:
     """`evaluate_batches` over the first `num_images` (default all) of a fixed-lens test set (`data.test_set`): a
     ξ set carries its "xi"; the set of another lens family does not, and `curve` is then every image's lens."""
@@ -180,6 +180,6 @@ def evaluate_test_set(
     for i in range(0, n, batch_size):
         end = min(i + batch_size, n)  # the first n images, not n rounded up to a batch
         batch = {k: np.asarray(test[k][i:end]) for k in ("image", "depth", "mask")}
-        batch["xi"] = np.asarray(test["xi"][i:end]) if "xi" in test else lens.stack_lenses([curve] * (end - i))
+        batch["xi"] = np.asarray(test["xi"][i:end]) if "xi" in test else stack_lenses([curve] * (end - i))
         batches.append(batch)
     return evaluate_batches(predictor, batches)
