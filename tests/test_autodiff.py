@@ -44,7 +44,7 @@ def _train_mode_grads(config):
 @pytest.mark.parametrize(
     "name, options",
     # circular windows change only the attention masks of the shifted blocks: two stages hold every case of them
-    [("tiny", {}), ("small", {}), ("tiny", {"circular_azimuth": True, "shift_rule": "half", **TWO_STAGES}),
+    [("tiny", {}), ("small", {}), ("tiny", {"circular_azimuth": True, **TWO_STAGES}),
      ("tiny", {"odd_blocks": "ray", "mlp_conv": True, "pos_conv": True, "conv_centre": "across", **TWO_STAGES})],
     ids=["tiny", "small", "two-stage-circular", "two-stage-ray-convs"],
 )

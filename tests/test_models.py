@@ -15,7 +15,7 @@ from flax import nnx
 from darswin_jax import knn, lens, models
 from darswin_jax.models import darswin_unet as du
 from darswin_jax.models import ops, swin
-from darswin_jax.models.config import stage_geometry
+from darswin_jax.models.config import REMOVED_FIELDS, stage_geometry
 from darswin_jax.models.layers import BatchNorm
 
 # A two-stage tiny model: for properties of one part (the head, the embedding, a stage's option), half the compile.
@@ -63,6 +63,37 @@ def test_get_config_overrides_and_errors():
     for bad in ((4,), "all", (0.5,)):
         with pytest.raises(ValueError, match="ModelConfig.remat"):
             models.get_config("tiny", remat=bad)
+
+
+@pytest.mark.parametrize("field", sorted(REMOVED_FIELDS))
+def test_removed_fields_load_from_old_runs_at_their_old_default_only(field):
+    from darswin_jax.models.io import model_config
+
+    default = REMOVED_FIELDS[field]
+    with pytest.raises(ValueError, match="unknown ModelConfig field"):
+        models.get_config("tiny", **{field: default})
+    # An old run.json's overrides (JSON: a list for a tuple) with the field at its old default load without it.
+    old = {"head_kernel": 1, field: list(default) if isinstance(default, tuple) else default}
+    assert model_config("darswin-unet", "tiny", old) == models.get_config("tiny", head_kernel=1)
+    assert field in old  # the caller's dict is left alone
+    message = rf"ModelConfig.{field} was removed \(it measured level or worse, docs/training.md\); `git checkout a41ef"
+    with pytest.raises(ValueError, match=message):
+        model_config("darswin-unet", "tiny", {field: 7})  # any other value
+
+
+def test_an_old_run_with_a_removed_field_at_its_default_loads(tmp_path):
+    from darswin_jax.models.io import load_run, save_model
+
+    model = models.DarSwinUnet(models.get_config("tiny", **TWO_STAGES), rngs=nnx.Rngs(0))
+    workdir = save_model(model, tmp_path / "run", base="tiny")
+    run = json.loads((workdir / "run.json").read_text())
+    run["overrides"].update({field: default for field, default in REMOVED_FIELDS.items()})
+    (workdir / "run.json").write_text(json.dumps(run))
+    loaded, config, _, _ = load_run(workdir)
+    assert config == model.config
+    params = [jax.tree.leaves(nnx.state(m, nnx.Param)) for m in (loaded, model)]
+    for a, b in zip(*params, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_stage_geometry_published_rules():

@@ -42,8 +42,6 @@ EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 ROWS: dict[str, tuple[str, list[str]]] = {
     "e0_base": ("base: tiny, AdamW 1e-3, warm-up 50, batch 16", []),
     "e0_seed1": ("base, seed 1 (run-to-run spread)", ["--seed", "1"]),
-    "e1_win44": ("4x4 windows with half shifts (radial mixing from stage 0)",
-                 ["--set", "window_size=4,4", "--set", "shift_rule=half"]),
     "e2_ape": ("learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
     "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
     "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
@@ -55,7 +53,6 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e10_lam05": ("SILog λ 0.5 in the training loss (more weight on absolute scale)", ["--silog-lambda", "0.5"]),
     "d0_base": ("default recipe at 1500 steps", []),
     "d1_posconv": ("+ a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
-    "d2_win44": ("+ 4x4 windows with half shifts", ["--set", "window_size=4,4", "--set", "shift_rule=half"]),
     "d3_pegelu": ("+ GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
     "d4_headimg": ("+ the head also sees the input image (per pixel)", ["--set", "head_image=true"]),
     "d5_c32": ("+ embed dim 32, heads 1,2,4,8", ["--set", "embed_dim=32", "--set", "num_heads=1,2,4,8"]),

@@ -17,7 +17,7 @@ __all__ = [
     "CONFIGS",
     "CONV_CENTRES",
     "ODD_BLOCKS",
-    "SHIFT_RULES",
+    "REMOVED_FIELDS",
     "UNPROJECTIONS",
     "ModelConfig",
     "StageGeometry",
@@ -25,10 +25,16 @@ __all__ = [
     "stage_geometry",
 ]
 
-SHIFT_RULES = ("published", "half")
 ODD_BLOCKS = ("shifted", "ray")
 CONV_CENTRES = ("zero", "across")
 UNPROJECTIONS = ("knn", "cell")
+# The commit that last has the removed fields below.
+REMOVED_AT = "a41ef73"
+# ModelConfig fields that measured level or worse (docs/training.md) and were removed, with their old defaults: a
+# run's overrides may still carry one at that default (`models.io.model_config` drops it), any other value is refused.
+REMOVED_FIELDS: dict[str, object] = {
+    "shift_rule": "published",
+}
 
 
 def drop_path_schedule(rate: float, depths: tuple[int, ...]) -> tuple[tuple[float, ...], ...]:
@@ -65,9 +71,6 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # Cyclic shift of the odd blocks: "published" (the authors' rule, which reads the configured window) or "half"
-    # (Swin's half of each stage's effective window, so shifted windows straddle the unshifted ones on both axes).
-    shift_rule: str = "published"
     # The azimuth axis is periodic (φ = 0 and φ = 2π are one ray), but the published shifted windows mask attention
     # across the seam at φ = 0 as Swin does at an image border. True: the azimuth shift is a plain roll, tokens on
     # both sides of the seam attend to each other (the radial axis keeps its mask). Off in the published model.
@@ -249,8 +252,6 @@ class ModelConfig:
             )
         if self.spacing not in sampling.SPACINGS:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
-        if self.shift_rule not in SHIFT_RULES:
-            raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
         if self.odd_blocks not in ODD_BLOCKS:
             raise ValueError(f"ModelConfig.odd_blocks must be one of {ODD_BLOCKS}, got {self.odd_blocks!r}")
         if self.odd_blocks == "ray" and self.window_size[1] != self.radius_cuts:
@@ -298,8 +299,6 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         window = (wr, wa)
     if stage in config.global_stages:  # one window, nothing to shift
         window, shift = (height, width), (0, 0)
-    elif config.shift_rule == "half":
-        shift = (max(1, window[0] // 2), max(1, window[1] // 2))
     else:  # the published rule reads the configured (unadjusted) window
         shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
     rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1

@@ -28,7 +28,7 @@ from darswin_jax.checkpoint import Checkpointer
 from darswin_jax.models.baseline_config import baseline_config
 from darswin_jax.models.baselines import CnnClassifier, CnnUnet, SwinClassifier, SwinUnet, UperNet
 from darswin_jax.models.classifier import DarSwinClassifier
-from darswin_jax.models.config import ModelConfig, get_config
+from darswin_jax.models.config import REMOVED_AT, REMOVED_FIELDS, ModelConfig, get_config
 from darswin_jax.models.darswin_unet import DarSwinUnet
 from darswin_jax.rundir import RunConfig, checkpoint_dir, load_run_config, resolve_workdir
 
@@ -127,14 +127,32 @@ def _entry(name: str) -> ModelEntry:
     return MODELS[name]
 
 
+def _current(overrides: dict[str, Any]) -> dict[str, Any]:
+    """A run's overrides less its removed fields (`config.REMOVED_FIELDS`): one at its old default is dropped (old
+    run.json files carry such), any other value is a ValueError."""
+    out = dict(overrides)
+    for field, default in REMOVED_FIELDS.items():
+        if field not in out:
+            continue
+        value = out.pop(field)
+        if (tuple(value) if isinstance(value, list) else value) != default:  # a JSON list for a tuple default
+            raise ValueError(
+                f"ModelConfig.{field} was removed (it measured level or worse, docs/training.md); "
+                f"`git checkout {REMOVED_AT}` has it (this run sets it to {value!r})"
+            )
+    return out
+
+
 def model_config(name: str, config_name: str, overrides: dict[str, Any]) -> Any:
-    """The validated config of the named model (ValueError for an unknown model, config name or field)."""
-    return _entry(name).config(config_name, **dict(overrides))
+    """The validated config of the named model (ValueError for an unknown model, config name or field, or a removed
+    field away from its old default)."""
+    return _entry(name).config(config_name, **_current(overrides))
 
 
 def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed: int) -> tuple[nnx.Module, Any]:
-    """The named model with the named config and field overrides, initialised from `seed`. → (model, config)."""
-    return _entry(name).build(config_name, dict(overrides), nnx.Rngs(params=seed, dropout=seed + 1))
+    """The named model with the named config and field overrides (as `model_config`), initialised from `seed`.
+    → (model, config)."""
+    return _entry(name).build(config_name, _current(overrides), nnx.Rngs(params=seed, dropout=seed + 1))
 
 
 def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
