@@ -1,14 +1,13 @@
-"""The ablation commands of issue 15 on minimal settings: sampling figures, k-NN reconstruction, seam error."""
+"""The ablation commands of issue 15 on minimal settings: sampling figures, k-NN reconstruction."""
 
 import csv
-import json
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from darswin_jax import knn, sampling
-from darswin_jax.experiments import knn_ablation, learning, seam
+from darswin_jax.experiments import knn_ablation, learning
 from darswin_jax.experiments import sampling as sampling_figures
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -94,51 +93,6 @@ def test_knn_ablation_command(tmp_path, monkeypatch, capsys):
     assert [r["samples_per_patch"] for r in rows] == ["8x4"] and float(rows[0]["paper_mae_pct"]) == 2.36
     assert "| 8x4 | 128 x 256 |" in (tmp_path / "out" / "knn_ablation.md").read_text()
     assert "wrote" in capsys.readouterr().out
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# python -m darswin_jax.experiments.seam
-
-
-def test_pixel_azimuth_follows_the_polar_grid():
-    phi = seam.pixel_azimuth_deg(64)
-    assert abs(phi[63, 32]) < 1 and abs(phi[32, 63] - 90) < 1 and abs(abs(phi[0, 31]) - 180) < 1
-    # the grid's samples at φ_k = 0 and 90° lie down and to the right of the centre
-    grid = np.asarray(sampling.polar_grid(0.5))
-    assert grid[-1, 0, 0] > 30 and abs(grid[-1, 0, 1]) < 1e-3 and grid[-1, 64, 1] > 30
-
-
-def test_seam_metrics_see_an_error_at_the_seam_only():
-    rng = np.random.default_rng(0)
-    depth = rng.uniform(1, 7, (2, 64, 64)).astype(np.float32)
-    mask = np.ones(depth.shape, bool)
-    pred = depth.copy()
-    phi = seam.pixel_azimuth_deg(64)
-    pred[:, np.abs(phi) <= 5] *= 2  # wrong by a factor 2 next to φ = 0
-    rows = {r["region"]: r for r in seam.seam_metrics(pred, depth, mask, deg=5)}
-    assert rows["seam"]["delta1"] == 0 and rows["seam"]["abs_rel"] == pytest.approx(1.0)
-    assert rows["opposite"]["delta1"] == 1 and rows["opposite"]["abs_rel"] == 0
-    assert rows["all"]["pixels"] == depth.size and 0 < rows["seam"]["pixels"] < rows["all"]["pixels"] // 20
-    assert rows["all"]["delta1"] == pytest.approx(1 - rows["seam"]["pixels"] / depth.size)
-
-
-def test_seam_command_on_a_tiny_run(tmp_path, monkeypatch, capsys):
-    from darswin_jax.models.io import build_model, save_model
-
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
-    overrides = {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell", "head_kernel": 1, "circular_azimuth": True}
-    model, _ = build_model("darswin-unet", "tiny", overrides, seed=0)
-    wd = save_model(model, tmp_path / "run", base="tiny")
-    run = json.loads((wd / "run.json").read_text())
-    run.update(xi_range=[0.5, 0.7], band="medium", data_options={"count": 10, "height": 32})
-    (wd / "run.json").write_text(json.dumps(run))
-    argv = ["--workdir", str(wd), "--xi", "0.6", "--num-images", "2", "--render-size", "64", "--deg", "10"]
-    assert seam.main(argv) == 0
-    rows = list(csv.DictReader((wd / "eval" / "seam.csv").open()))
-    assert [r["region"] for r in rows] == list(seam.REGIONS)
-    assert all(r["circular_azimuth"] == "True" and r["xi"] == "0.6" for r in rows)
-    assert 0 <= float(rows[1]["delta1"]) <= 1 and int(rows[1]["pixels"]) > 0
-    assert "seam" in capsys.readouterr().out
 
 
 # ---------------------------------------------------------------------------------------------------------------
