@@ -43,10 +43,9 @@ def _train_mode_grads(config):
 
 @pytest.mark.parametrize(
     "name, options",
-    # circular windows change only the attention masks of the shifted blocks: two stages hold every case of them
-    [("tiny", {}), ("small", {}), ("tiny", {"circular_azimuth": True, **TWO_STAGES}),
+    [("tiny", {}), ("small", {}),
      ("tiny", {"odd_blocks": "ray", "mlp_conv": True, "pos_conv": True, "conv_centre": "across", **TWO_STAGES})],
-    ids=["tiny", "small", "two-stage-circular", "two-stage-ray-convs"],
+    ids=["tiny", "small", "two-stage-ray-convs"],
 )
 def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2

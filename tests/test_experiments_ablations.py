@@ -99,7 +99,7 @@ def test_knn_ablation_command(tmp_path, monkeypatch, capsys):
 # The training rows of the ablations (run by `python -m darswin_jax.experiments.learning run --only ...`)
 
 
-@pytest.mark.parametrize("name", ["d7_theta", "d8_tan", "d9_circ"])
+@pytest.mark.parametrize("name", ["d7_theta", "d8_tan"])
 def test_ablation_rows_are_valid_train_flags(name):
     from darswin_jax.models import get_config
     from darswin_jax.train.cli import QUICK, parse_overrides, train_parser
@@ -109,8 +109,7 @@ def test_ablation_rows_are_valid_train_flags(name):
     if args.spacing:
         overrides["spacing"] = args.spacing
     cfg = get_config(QUICK["config"], **overrides)
-    assert (cfg.spacing, cfg.circular_azimuth) == {"d7_theta": ("theta", False), "d8_tan": ("tan", False),
-                                                   "d9_circ": ("g", True)}[name]  # fmt: skip
+    assert cfg.spacing == {"d7_theta": "theta", "d8_tan": "tan"}[name]
     assert args.steps == 1500
     assert cfg.pos_conv is False  # the recipe the rows were measured at, before pos_conv joined the default
 

@@ -784,7 +784,7 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Circular azimuth windows: no shifted-window mask across the seam at φ = 0
+# Window attention against brute force, one window and one query at a time
 
 
 def _qkv64(module, x, p):
@@ -798,10 +798,10 @@ def _qkv64(module, x, p):
     return qkv.reshape(len(x), hh, ww, 3, heads, module.geo.dim // heads)
 
 
-def _brute_force_shifted_attention(module, x, p, bias, circular):
+def _brute_force_shifted_attention(module, x, p, bias):
     """The shifted block's attention (after the output projection) of x (B, H·W, C), one window and one query at a
     time in float64 on the token grid rolled by −shift: a query attends to the keys of its window that came from
-    the same side of the roll's wrap on each masked axis (radial always; azimuth unless `circular`)."""
+    the same side of the roll's wrap on each axis."""
     geo = module.geo
     (hh, ww), (wh, wa), (sh, sa) = geo.grid, geo.window, geo.shift
     heads, c = geo.heads, geo.dim
@@ -817,10 +817,7 @@ def _brute_force_shifted_attention(module, x, p, bias, circular):
             src = [((i + sh) % hh, (j + sa) % ww) for i, j in cells]
             wrapped = [(i + sh >= hh, j + sa >= ww) for i, j in cells]
             for t, (ti, tj) in enumerate(src):
-                allowed = [
-                    wrapped[s][0] == wrapped[t][0] and (circular or wrapped[s][1] == wrapped[t][1])
-                    for s in range(len(cells))
-                ]
+                allowed = [wrapped[s] == wrapped[t] for s in range(len(cells))]
                 for n in range(heads):
                     q = qkv[:, ti, tj, 0, n] * hd**-0.5
                     logits = np.stack([(q * qkv[:, si, sj, 1, n]).sum(-1) + bias[n, t, s]
@@ -845,41 +842,15 @@ def _small_stage(geo, seed, **options):
     return module, keys
 
 
-@pytest.mark.parametrize("circular", [False, True])
-def test_circular_azimuth_shifted_attention_against_brute_force(circular):
+def test_shifted_attention_against_brute_force():
     geo = swin.StageGeometry(grid=(4, 12), dim=8, heads=2, window=(2, 4), shift=(1, 2), rows_azimuth=7,
-                             rows_radial=3, circular_azimuth=circular)  # fmt: skip
+                             rows_radial=3)  # fmt: skip
     module, keys = _small_stage(geo, 1)
     x = jax.random.normal(next(keys), (2, 48, 8))
     p = jax.tree.map(lambda a: a[1], module.block_params())
     bias = swin.relative_bias_tables(p, geo, radius_cuts=4, theta_max=1.5)
     ours = jax.jit(lambda x: module._attention(x, p, True, bias))(x)
-    np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias, circular), atol=2e-5)
-    mask = swin.shift_window_mask(geo)
-    if circular:  # masked only between the two radial sides of the wrap
-        published = swin.shift_window_mask(geo._replace(circular_azimuth=False))
-        assert (mask != 0).sum() < (published != 0).sum() and np.all(mask[published == 0] == 0)
-        assert np.all(swin.shift_window_mask(geo._replace(shift=(2, 2), window=(1, 4), grid=(4, 12))) == 0)
-
-
-def test_circular_azimuth_model_option_keeps_the_published_masks_when_off(golden):
-    cfg = models.get_config("small")
-    assert cfg.circular_azimuth is False
-    for stage in range(4):
-        np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(cfg, stage)),
-                                      golden[f"param/swin_unet.layers.{stage}.blocks.1.attn_mask"])  # fmt: skip
-    circ = models.get_config("small", circular_azimuth=True)
-    # Stage 0 (windows one ring high): the azimuth seam was its only mask; the last stage keeps its radial one.
-    assert not swin.shift_window_mask(stage_geometry(circ, 0)).any()
-    np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(circ, 3)),
-                                  swin.shift_window_mask(stage_geometry(cfg, 3)))  # fmt: skip
-    with pytest.raises(ValueError, match="circular_azimuth must be true or false"):
-        models.get_config("small", circular_azimuth="yes")
-    model = models.DarSwinUnet(models.get_config("tiny", circular_azimuth=True, **TWO_STAGES), rngs=nnx.Rngs(0))
-    model.eval()
-    image, xi, _ = _inputs(1)
-    out = model(image, xi, jax.vmap(knn.knn_table)(xi))
-    assert out.shape == (1, 64, 64) and bool(jnp.all(jnp.isfinite(out)))
+    np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias), atol=2e-5)
 
 
 def test_conv_patch_embedding_is_equivariant_to_azimuth_rolls_across_the_seam():

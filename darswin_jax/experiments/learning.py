@@ -57,13 +57,12 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "d4_headimg": ("+ the head also sees the input image (per pixel)", ["--set", "head_image=true"]),
     "d5_c32": ("+ embed dim 32, heads 1,2,4,8", ["--set", "embed_dim=32", "--set", "num_heads=1,2,4,8"]),
     "d6_pk3": ("+ 9x4 samples per patch (patch kernel 3,2)", ["--set", "patch_kernel=3,2"]),
-    # The sampling ablation (paper fig. 12; d0_base is its g row) and circular azimuth windows (seam.py).
+    # The sampling ablation (paper fig. 12; d0_base is its g row).
     "d7_theta": ("rings uniform in θ (spacing theta)", ["--spacing", "theta"]),
     "d8_tan": ("rings uniform in tan θ (spacing tan)", ["--spacing", "tan"]),
     # Needs the pre-training run first: python pretrain.py --xi-band medium --workdir runs/pre/pt_medium
     "d10_pre": ("+ the encoder of pretrain.py --xi-band medium (runs/pre/pt_medium)",
                 ["--init-from", "runs/pre/pt_medium"]),
-    "d9_circ": ("circular azimuth windows (no shifted-window mask across φ = 0)", ["--set", "circular_azimuth=true"]),
     # More scenes: 1020 training panoramas instead of 255; the 85/15 split then holds 180 other test panoramas.
     "d11_scenes": ("+ 1200 built-in panoramas (1020 train; its own 180 test panoramas)", ["--panoramas", "1200"]),
     # The published windows see only relative positions, so the network cannot tell the floor side of the image

@@ -34,6 +34,7 @@ REMOVED_AT = "a41ef73"
 # run's overrides may still carry one at that default (`models.io.model_config` drops it), any other value is refused.
 REMOVED_FIELDS: dict[str, object] = {
     "shift_rule": "published",
+    "circular_azimuth": False,
 }
 
 
@@ -71,10 +72,6 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # The azimuth axis is periodic (φ = 0 and φ = 2π are one ray), but the published shifted windows mask attention
-    # across the seam at φ = 0 as Swin does at an image border. True: the azimuth shift is a plain roll, tokens on
-    # both sides of the seam attend to each other (the radial axis keeps its mask). Off in the published model.
-    circular_azimuth: bool = False
     # What the odd block of a stage with windows one ring high attends over: "shifted" (published: its ring windows
     # cyclically shifted) or "ray" (every token of its ray, centre to rim, with the radial bias over ring offsets).
     # The published grid mixes rings only after two merges, when a token is a quarter of the image wide; rays are
@@ -261,7 +258,7 @@ class ModelConfig:
             )
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
-        for name in ("head_ray", "circular_azimuth", "pos_conv", "mlp_conv"):
+        for name in ("head_ray", "pos_conv", "mlp_conv"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.conv_centre not in CONV_CENTRES:
@@ -283,7 +280,6 @@ class StageGeometry(NamedTuple):
     shift: tuple[int, int]  # cyclic shift of the odd blocks
     rows_azimuth: int  # rows of the azimuth bias tables a_p, b_p
     rows_radial: int  # rows of the radial bias tables a_r, b_r
-    circular_azimuth: bool = False  # no shifted-window mask across the azimuth seam (ModelConfig.circular_azimuth)
     ray_odd: bool = False  # odd blocks attend along rays, window (H, 1), unshifted (ModelConfig.odd_blocks)
 
 
@@ -312,7 +308,6 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         shift=shift,
         rows_azimuth=rows_azimuth,
         rows_radial=rows_radial,
-        circular_azimuth=config.circular_azimuth,
         ray_odd=ray_odd,
     )
 

@@ -17,7 +17,6 @@ set to the published value (= embed_dim).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 from collections.abc import Mapping
@@ -246,11 +245,9 @@ def _expected(config: ModelConfig) -> dict[str, tuple[tuple, str, tuple[int, ...
 
 
 def _mask_names(config: ModelConfig) -> dict[str, np.ndarray]:
-    """The published attn_mask buffers we recompute: torch name → expected (nW, T, T) mask (the published mask,
-    also when the converted model is asked for `circular_azimuth`, which the buffers cannot have)."""
+    """The published attn_mask buffers we recompute: torch name → expected (nW, T, T) mask."""
     n = config.num_stages
     out = {}
-    config = dataclasses.replace(config, circular_azimuth=False)
     for i in range(n):
         mask = shift_window_mask(stage_geometry(config, i))
         for b in range(1, config.depths[i], 2):

@@ -57,18 +57,15 @@ def shift_window_mask(geo: StageGeometry, *, executed: tuple[int, int] | None = 
     """Additive attention mask (nW, T, T) of the shifted block: 0 within a Swin slice, −100 across slices.
 
     The published mask labels the grid after the full cyclic roll by −shift with Swin's three slices per axis
-    (not circular). With `geo.circular_azimuth` the azimuth axis is one slice: only the radial axis, which has real
-    borders (centre and rim), is masked. `executed` is the roll actually performed (default: the full shift); the
-    labels are mapped to that frame so that the same tokens meet the same mask. Windows in row-major order of the
-    window grid.
+    (not circular). `executed` is the roll actually performed (default: the full shift); the labels are mapped to
+    that frame so that the same tokens meet the same mask. Windows in row-major order of the window grid.
     """
     (height, width), (wh, ww), (sh, sw) = geo.grid, geo.window, geo.shift
     eh, ew = (sh, sw) if executed is None else executed
     labels = np.zeros((height, width), np.int64)
     count = 0
-    azimuth_slices = (slice(None),) if geo.circular_azimuth else (slice(0, -ww), slice(-ww, -sw), slice(-sw, None))
     for hs in (slice(0, -wh), slice(-wh, -sh), slice(-sh, None)):
-        for ws in azimuth_slices:
+        for ws in (slice(0, -ww), slice(-ww, -sw), slice(-sw, None)):
             labels[hs, ws] = count
             count += 1
     # Token at executed-frame position (a, b) sits at (a + eh − sh, b + ew − sw) in the fully rolled frame.
