@@ -44,8 +44,8 @@ def _train_mode_grads(config):
 @pytest.mark.parametrize(
     "name, options",
     [("tiny", {}), ("small", {}),
-     ("tiny", {"odd_blocks": "ray", "mlp_conv": True, "pos_conv": True, "conv_centre": "across", **TWO_STAGES})],
-    ids=["tiny", "small", "two-stage-ray-convs"],
+     ("tiny", {"mlp_conv": True, "pos_conv": True, "conv_centre": "across", **TWO_STAGES})],
+    ids=["tiny", "small", "two-stage-convs"],
 )
 def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2

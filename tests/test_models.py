@@ -870,31 +870,6 @@ def test_conv_patch_embedding_is_equivariant_to_azimuth_rolls_across_the_seam():
     assert embed.mid_kernel.shape == (3, 3, 16, 16)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Ray blocks (odd_blocks="ray"): the odd block of a stage with windows one ring high attends along rays
-
-
-def test_ray_blocks_geometry_and_errors():
-    published = [stage_geometry(models.get_config("paper"), i) for i in range(4)]
-    assert not any(g.ray_odd for g in published)
-    geos = [stage_geometry(models.get_config("paper", odd_blocks="ray"), i) for i in range(4)]
-    assert [g.ray_odd for g in geos] == [True, True, False, False]
-    assert [(g.rows_azimuth, g.rows_radial) for g in geos] == [(31, 31), (31, 31), (7, 7), (1, 31)]
-    assert [g._replace(ray_odd=False, rows_radial=0) for g in geos] == [g._replace(rows_radial=0) for g in published]
-    assert swin.ray_geometry(geos[0]).window == (16, 1)
-    with pytest.raises(ValueError, match=r"odd_blocks='ray' needs window_size\[1\] == radius_cuts"):
-        models.get_config("tiny", odd_blocks="ray", window_size=(1, 8))
-    with pytest.raises(ValueError, match="odd_blocks must be one of"):
-        models.get_config("tiny", odd_blocks="rays")
-
-
-def _ray_stage():
-    geo = swin.StageGeometry(grid=(4, 8), dim=8, heads=2, window=(1, 4), shift=(1, 1), rows_azimuth=7,
-                             rows_radial=7, ray_odd=True)  # fmt: skip
-    module, keys = _small_stage(geo, 3)
-    return module, jax.random.normal(next(keys), (2, 32, 8))
-
-
 def _brute_force_window_attention(module, x, p, windows, bias):
     """Attention (after the output projection) of x (B, H·W, C) in float64, one window (a list of (ring, azimuth)
     cells, in the order the bias rows index) and one query at a time."""
@@ -915,20 +890,12 @@ def _brute_force_window_attention(module, x, p, windows, bias):
     return out.reshape(len(x), hh * ww, c) @ f64(p["proj_kernel"]) + f64(p["proj_bias"])
 
 
-def test_ray_block_attends_along_each_ray_with_the_radial_bias():
-    module, x = _ray_stage()
+def test_unshifted_block_attends_within_ring_windows_with_the_azimuth_bias():
+    geo = swin.StageGeometry(grid=(4, 8), dim=8, heads=2, window=(1, 4), shift=(1, 1), rows_azimuth=7,
+                             rows_radial=1)  # fmt: skip
+    module, keys = _small_stage(geo, 3)
+    x = jax.random.normal(next(keys), (2, 32, 8))
     (hh, ww), theta_max = module.geo.grid, module.theta_max
-    p = jax.tree.map(lambda a: np.asarray(a[1], np.float64), module.block_params())
-    # The radial bias in closed form: a_r[Δr]·cos(Δr·θmax/H) + b_r[Δr]·sin(Δr·θmax/H), Δr = ring of query − key.
-    d = np.arange(hh)[:, None] - np.arange(hh)[None, :]
-    phase = d * theta_max / hh
-    bias = np.stack([p["a_r"][d % 7, n] * np.cos(phase) + p["b_r"][d % 7, n] * np.sin(phase) for n in range(2)])
-    rays = [[(i, j) for i in range(hh)] for j in range(ww)]
-    p1 = jax.tree.map(lambda a: a[1], module.block_params())
-    ray_bias = swin.relative_bias_tables(p1, swin.ray_geometry(module.geo), radius_cuts=hh, theta_max=theta_max)
-    ours = module._attention(x, p1, False, ray_bias, ray=True)
-    np.testing.assert_allclose(ours, _brute_force_window_attention(module, x, p, rays, bias), atol=2e-5)
-    # The even block keeps plain ring windows of 4 azimuth tokens with the azimuth bias.
     p0 = jax.tree.map(lambda a: np.asarray(a[0], np.float64), module.block_params())
     d = np.arange(4)[:, None] - np.arange(4)[None, :]
     phase = 2 * np.pi * d / ww
@@ -938,52 +905,6 @@ def test_ray_block_attends_along_each_ray_with_the_radial_bias():
     ours0 = module._attention(x, p0j, False, swin.relative_bias_tables(p0j, module.geo, radius_cuts=hh,
                                                                          theta_max=theta_max))  # fmt: skip
     np.testing.assert_allclose(ours0, _brute_force_window_attention(module, x, p0, rings, bias0), atol=2e-5)
-
-
-def test_ray_stage_scan_equals_its_blocks_in_turn_with_gradients():
-    """The scanned stage selects ring or ray attention by a traced parity: the same as block 0 then block 1."""
-    module, x = _ray_stage()
-    module.deterministic = True
-    w = jax.random.normal(jax.random.key(9), x.shape)
-    graphdef, params = nnx.split(module)
-
-    def scanned(params, x):
-        return jnp.sum(nnx.merge(graphdef, params)(x) * w)
-
-    def in_turn(params, x):
-        m = nnx.merge(graphdef, params)
-        return jnp.sum(m.block(m.block(x, 0), 1) * w)
-
-    (v1, g1), (v2, g2) = (jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(params, x) for f in (scanned, in_turn))
-    np.testing.assert_allclose(v1, v2, rtol=1e-5)
-    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g1), jax.tree.leaves(g2), strict=True):
-        scale = max(float(np.abs(b).max()), 1.0)
-        np.testing.assert_allclose(a, b, atol=2e-5 * scale, err_msg=jax.tree_util.keystr(path))
-    # The ray block's radial table has a gradient; the ring block's (one ring high) is dead, exactly zero.
-    grads = nnx.to_pure_dict(g1[0])
-    assert np.abs(grads["a_r"][1]).max() > 1e-4 and np.all(grads["a_r"][0] == 0)
-    assert np.abs(grads["a_p"][0]).max() > 1e-4 and np.all(grads["a_p"][1] == 0)
-
-
-def test_ray_blocks_model_trains_and_its_classifier_shares_the_encoder():
-    cfg = models.get_config("tiny", odd_blocks="ray", **TWO_STAGES)
-    model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(0))
-    image, xi, table = _inputs(2)
-    depth = jax.random.uniform(jax.random.key(4), (2, 64, 64), minval=0.5, maxval=6.0)
-
-    def loss(model):
-        return jnp.mean((model(image, xi, table) - depth) ** 2)
-
-    value, grads = nnx.value_and_grad(loss)(model)
-    assert np.isfinite(float(value))
-    leaves = jax.tree.leaves(nnx.to_pure_dict(grads))
-    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
-    assert model.encoder.stages[0].a_r.shape == model.decoder_stages[0].a_r.shape == (2, 31, 1)
-    ray = models.get_config("tiny", odd_blocks="ray", num_classes=4)
-    classifier = nnx.eval_shape(lambda: models.DarSwinClassifier(ray, rngs=nnx.Rngs(0)))
-    unet = nnx.eval_shape(lambda: models.DarSwinUnet(ray, rngs=nnx.Rngs(0)))
-    shapes = lambda m: jax.tree.map(lambda v: v.shape, nnx.to_pure_dict(nnx.state(m.encoder, nnx.Param)))  # noqa: E731
-    assert shapes(classifier) == shapes(unet)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -16,7 +16,6 @@ from darswin_jax import lens, sampling
 __all__ = [
     "CONFIGS",
     "CONV_CENTRES",
-    "ODD_BLOCKS",
     "REMOVED_FIELDS",
     "UNPROJECTIONS",
     "ModelConfig",
@@ -25,7 +24,6 @@ __all__ = [
     "stage_geometry",
 ]
 
-ODD_BLOCKS = ("shifted", "ray")
 CONV_CENTRES = ("zero", "across")
 UNPROJECTIONS = ("knn", "cell")
 # The commit that last has the removed fields below.
@@ -35,6 +33,7 @@ REMOVED_AT = "a41ef73"
 REMOVED_FIELDS: dict[str, object] = {
     "shift_rule": "published",
     "circular_azimuth": False,
+    "odd_blocks": "shifted",
 }
 
 
@@ -72,12 +71,6 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # What the odd block of a stage with windows one ring high attends over: "shifted" (published: its ring windows
-    # cyclically shifted) or "ray" (every token of its ray, centre to rim, with the radial bias over ring offsets).
-    # The published grid mixes rings only after two merges, when a token is a quarter of the image wide; rays are
-    # lens-invariant like rings, and a ring block then a ray block reach every token of the stage. A ray holds
-    # radius_cuts tokens, so window_size[1] must equal radius_cuts. Stages with taller windows keep shifted ones.
-    odd_blocks: str = "shifted"
     # Stages whose attention window is their whole token grid, unshifted: every token of the stage attends to every
     # other (published: none). At stage 2 of the default grid (16 rings x 4 azimuths) that lets the image centre
     # see the rim before the last merge folds each ring into one token.
@@ -249,13 +242,6 @@ class ModelConfig:
             )
         if self.spacing not in sampling.SPACINGS:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
-        if self.odd_blocks not in ODD_BLOCKS:
-            raise ValueError(f"ModelConfig.odd_blocks must be one of {ODD_BLOCKS}, got {self.odd_blocks!r}")
-        if self.odd_blocks == "ray" and self.window_size[1] != self.radius_cuts:
-            raise ValueError(
-                f"ModelConfig.odd_blocks='ray' needs window_size[1] == radius_cuts (a ray window holds as many tokens "
-                f"as a ring window), got window_size={self.window_size} and radius_cuts={self.radius_cuts}"
-            )
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
         for name in ("head_ray", "pos_conv", "mlp_conv"):
@@ -280,7 +266,6 @@ class StageGeometry(NamedTuple):
     shift: tuple[int, int]  # cyclic shift of the odd blocks
     rows_azimuth: int  # rows of the azimuth bias tables a_p, b_p
     rows_radial: int  # rows of the radial bias tables a_r, b_r
-    ray_odd: bool = False  # odd blocks attend along rays, window (H, 1), unshifted (ModelConfig.odd_blocks)
 
 
 def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
@@ -298,8 +283,7 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
     else:  # the published rule reads the configured (unadjusted) window
         shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
     rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1
-    ray_odd = config.odd_blocks == "ray" and window == (1, height)
-    rows_radial = 2 * (height if ray_odd else window[0]) - 1
+    rows_radial = 2 * window[0] - 1
     return StageGeometry(
         grid=(height, width),
         dim=config.embed_dim * 2**stage,
@@ -308,7 +292,6 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         shift=shift,
         rows_azimuth=rows_azimuth,
         rows_radial=rows_radial,
-        ray_odd=ray_odd,
     )
 
 

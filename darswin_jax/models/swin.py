@@ -9,10 +9,6 @@ the stacked parameters exactly as stored: autodiff then reads them directly in t
 saving a per-block copy of every weight (about 380 MB for the paper model at batch 8), and the gradients come out
 already stacked.
 
-With `StageGeometry.ray_odd` (ModelConfig.odd_blocks = "ray") the odd blocks are not shifted: they attend along
-rays, one window per azimuth column of the grid. They run the same code on the transposed token grid, whose
-consecutive runs of H tokens are the rays, as a ring window's are its W-runs; only the bias differs.
-
 Work the published model does that changes nothing is skipped here (each skip is exact):
 - a relative-bias table whose window extent is 1 on its axis is constant per head inside every window, so
   softmax cancels it (radial tables of windows one ring high, azimuth tables of windows one token wide); the
@@ -37,7 +33,6 @@ __all__ = [
     "PatchMerging",
     "SwinStage",
     "executed_shift",
-    "ray_geometry",
     "relative_bias_tables",
     "shift_window_mask",
 ]
@@ -124,11 +119,6 @@ def relative_bias_tables(
         ta, tb = tables[a][index], tables[b][index]  # [T, T, heads]
         bias = bias + jnp.moveaxis(ta * cos[..., None] + tb * sin[..., None], -1, 0).astype(jnp.float32)
     return bias
-
-
-def ray_geometry(geo: StageGeometry) -> StageGeometry:
-    """The geometry the ray blocks of a `ray_odd` stage attend with: one window (H, 1) per azimuth column."""
-    return geo._replace(window=(geo.grid[0], 1))
 
 
 def _partition(x: jax.Array, grid, window) -> jax.Array:
@@ -237,13 +227,11 @@ class SwinStage(nnx.Module):
                 out[name] = var[...]
         return out
 
-    def _attention(self, x: jax.Array, p: dict, shifted, bias: jax.Array, ray=False) -> jax.Array:
-        """LayerNorm + window attention of x (B, H·W, C); `shifted` and `ray` are Python bools or traced booleans.
+    def _attention(self, x: jax.Array, p: dict, shifted, bias: jax.Array) -> jax.Array:
+        """LayerNorm + window attention of x (B, H·W, C); `shifted` is a Python bool or a traced boolean.
 
         The qkv and output projections act per token, so they run on the token grid (before the roll and window
-        partition, after the merge and roll back), where the fused LayerNorm + matmul applies. With `ray` (only
-        in a `ray_odd` stage, whose windows are (1, H)) the grid is transposed first, so that the same (1, H)
-        partition cuts it into rays; `bias` must then be the ray bias.
+        partition, after the merge and roll back), where the fused LayerNorm + matmul applies.
         """
         geo = self.geo
         heads, c = geo.heads, geo.dim
@@ -251,7 +239,7 @@ class SwinStage(nnx.Module):
         shift = executed_shift(geo)
         qkv_bias = p["qkv_bias"] if "qkv_bias" in p else jnp.zeros((3 * c,), x.dtype)
         qkv = ln_linear(x, p["norm1_scale"], p["norm1_bias"], p["qkv_kernel"], qkv_bias, self.eps)
-        qkv = _select_transpose(_select_roll(qkv, geo.grid, shift, -1, shifted), geo.grid, ray, inverse=False)
+        qkv = _select_roll(qkv, geo.grid, shift, -1, shifted)
         qkv = _partition(qkv, geo.grid, geo.window)  # [B, nW, T, 3C]
         b, nw, t, _ = qkv.shape
         qkv = qkv.reshape(b, nw, t, 3, heads, hd)
@@ -265,21 +253,14 @@ class SwinStage(nnx.Module):
             logits = logits + (mask if shifted is True else jax.lax.select_n(shifted, jnp.zeros_like(mask), mask))
         attn = softmax(logits)
         out = jnp.einsum("bwhts,bwshd->bwthd", attn, v).reshape(b, nw, t, c)
-        out = _select_transpose(_merge(out, geo.grid, geo.window), geo.grid, ray, inverse=True)
-        out = _select_roll(out, geo.grid, shift, +1, shifted)
+        out = _select_roll(_merge(out, geo.grid, geo.window), geo.grid, shift, +1, shifted)
         return linear(out, p["proj_kernel"], p["proj_bias"])
 
     def _block(self, x, p, odd, rate, key):
-        """One block; `odd` (a Python bool or traced boolean) shifts its windows, or in a `ray_odd` stage turns
-        them into rays."""
-        geo, options = self.geo, dict(radius_cuts=self.radius_cuts, theta_max=self.theta_max)
-        bias = relative_bias_tables(p, geo, **options)
-        if geo.ray_odd:
-            rays = relative_bias_tables(p, ray_geometry(geo), **options)
-            bias = rays if odd is True else bias if odd is False else jax.lax.select_n(odd, bias, rays)
-            h = self._attention(x, p, False, bias, ray=odd)
-        else:
-            h = self._attention(x, p, odd, bias)
+        """One block; `odd` (a Python bool or traced boolean) shifts its windows."""
+        geo = self.geo
+        bias = relative_bias_tables(p, geo, radius_cuts=self.radius_cuts, theta_max=self.theta_max)
+        h = self._attention(x, p, odd, bias)
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 0))
         x = x + h
@@ -343,17 +324,6 @@ def _select_roll(x: jax.Array, grid, shift, sign: int, shifted) -> jax.Array:
         return x
     rolled = _roll(x, grid, shift, sign)
     return rolled if shifted is True else jax.lax.select_n(shifted, x, rolled)  # a scalar predicate: nothing saved
-
-
-def _select_transpose(x: jax.Array, grid, ray, *, inverse: bool) -> jax.Array:
-    """(B, H·W, C) on grid (H, W) → the same tokens column-major (a ray after a ray) when `ray` (a Python bool or
-    a traced boolean); `inverse` undoes it."""
-    if ray is False:
-        return x
-    b, _, c = x.shape
-    shape = grid[::-1] if inverse else grid
-    t = x.reshape(b, *shape, c).swapaxes(1, 2).reshape(x.shape)
-    return t if ray is True else jax.lax.select_n(ray, x, t)
 
 
 class PatchMerging(nnx.Module):
