@@ -908,65 +908,6 @@ def test_unshifted_block_attends_within_ring_windows_with_the_azimuth_bias():
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Global stages (global_stages): one window over the whole token grid of a stage, unshifted
-
-
-def test_global_stage_geometry_and_errors():
-    published = [stage_geometry(models.get_config("paper"), i) for i in range(4)]
-    geos = [stage_geometry(models.get_config("paper", global_stages=2), i) for i in range(4)]
-    assert geos[2].window == geos[2].grid == (16, 4) and geos[2].shift == (0, 0)
-    assert (geos[2].rows_azimuth, geos[2].rows_radial) == (4, 31)  # whole-circle azimuth offsets wrap: W rows
-    assert geos[:2] + geos[3:] == published[:2] + published[3:]
-    assert swin.executed_shift(geos[2]) == (0, 0) and not swin.shift_window_mask(geos[2]).any()
-    for bad in ((4,), (-1,), 4, True):
-        with pytest.raises(ValueError, match="global_stages must be a tuple of stage indices in \\[0, 4\\)"):
-            models.get_config("tiny", global_stages=bad)
-    with pytest.raises(ValueError, match="global_stages must be a tuple"):
-        dataclasses.replace(models.get_config("tiny"), global_stages=(True,)).validate()
-
-
-@pytest.mark.parametrize("index", [0, 1])
-def test_global_block_is_full_attention_with_the_angular_bias(index):
-    """Both blocks of a global stage (the odd one too: nothing is shifted or masked) attend from every token to
-    every token, with the closed-form bias a_p[Δa mod W]·cos(2πΔa/W) + … + a_r[Δr]·cos(Δr·θmax/H) + …"""
-    config = models.get_config("tiny", radius_cuts=4, azimuth_cuts=16, depths=(2, 2, 2), num_heads=(1, 1, 2),
-                               window_size=(1, 4), global_stages=(1,))  # fmt: skip
-    geo = stage_geometry(config, 1)
-    assert geo.grid == geo.window == (4, 4)
-    module, keys = _small_stage(geo, 5)
-    x = jax.random.normal(next(keys), (2, 16, geo.dim))
-    p = jax.tree.map(lambda a: np.asarray(a[index], np.float64), module.block_params())
-    (hh, ww), theta_max = geo.grid, module.theta_max
-    cells = [(i, j) for i in range(hh) for j in range(ww)]
-    dr = np.array([[a[0] - b[0] for b in cells] for a in cells])
-    da = np.array([[a[1] - b[1] for b in cells] for a in cells])
-    ra, pa = 2 * np.pi * da / ww, dr * theta_max / hh
-    bias = np.stack([p["a_p"][da % ww, n] * np.cos(ra) + p["b_p"][da % ww, n] * np.sin(ra)
-                     + p["a_r"][dr % 7, n] * np.cos(pa) + p["b_r"][dr % 7, n] * np.sin(pa)
-                     for n in range(geo.heads)])  # fmt: skip
-    pj = jax.tree.map(lambda a: a[index], module.block_params())
-    ours = module._attention(x, pj, bool(index), swin.relative_bias_tables(pj, geo, radius_cuts=hh,
-                                                                            theta_max=theta_max))  # fmt: skip
-    truth = _brute_force_window_attention(module, x, p, [cells], bias)
-    np.testing.assert_allclose(ours, truth, atol=1e-5 * np.abs(truth).max())  # float32 against float64
-
-
-def test_global_stage_lets_the_centre_see_the_rim():
-    """Within stage 2 of the tiny model, an innermost token's output depends on the outermost ring with a global
-    window, and not with the published 4-ring windows."""
-
-    def reach(config):
-        stage = du._swin_stage(config, 2, rngs=nnx.Rngs(0))
-        stage.deterministic = True
-        x = jax.random.normal(jax.random.key(1), (1, 64, stage.geo.dim))
-        grad = jax.grad(lambda x: stage(x)[0, 0].sum())(x).reshape(16, 4, -1)
-        return float(np.abs(grad[-1]).max())
-
-    assert reach(models.get_config("tiny", global_stages=2)) > 1e-4
-    assert reach(models.get_config("tiny")) == 0.0
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # Convolutional MLP (mlp_conv): a depthwise 3x3 token-grid conv inside every block's MLP
 
 

@@ -34,6 +34,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "shift_rule": "published",
     "circular_azimuth": False,
     "odd_blocks": "shifted",
+    "global_stages": (),
 }
 
 
@@ -71,10 +72,6 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # Stages whose attention window is their whole token grid, unshifted: every token of the stage attends to every
-    # other (published: none). At stage 2 of the default grid (16 rings x 4 azimuths) that lets the image centre
-    # see the rim before the last merge folds each ring into one token.
-    global_stages: tuple[int, ...] = ()
     # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
     abs_pos_embed: bool = False
     # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch),
@@ -207,13 +204,6 @@ class ModelConfig:
                     + (" or None" if name == "patch_kernel2" else "")
                     + f", got {kernel!r}"
                 )
-        if not (
-            isinstance(self.global_stages, tuple)
-            and all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in self.global_stages)
-        ):
-            raise ValueError(
-                f"ModelConfig.global_stages must be a tuple of stage indices in [0, {n}), got {self.global_stages!r}"
-            )
         if self.azimuth_cuts % (self.merge_factor ** (n - 1)):
             raise ValueError(
                 f"ModelConfig: azimuth_cuts={self.azimuth_cuts} must be divisible by "
@@ -278,10 +268,8 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         window = (wr * scale, wa // scale)
     else:
         window = (wr, wa)
-    if stage in config.global_stages:  # one window, nothing to shift
-        window, shift = (height, width), (0, 0)
-    else:  # the published rule reads the configured (unadjusted) window
-        shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
+    # the published rule reads the configured (unadjusted) window
+    shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
     rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1
     rows_radial = 2 * window[0] - 1
     return StageGeometry(
@@ -313,10 +301,7 @@ def get_config(name: str = "tiny", **overrides) -> ModelConfig:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown ModelConfig field(s) {unknown}; known fields: {sorted(fields)}")
-    stages = overrides.get("global_stages")
-    if isinstance(stages, int) and not isinstance(stages, bool):  # `--set global_stages=2`
-        overrides["global_stages"] = (stages,)
-    for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2", "global_stages"):
+    for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2"):
         if overrides.get(key) is not None and isinstance(overrides[key], (list, tuple)):
             overrides[key] = tuple(int(v) for v in overrides[key])
     if isinstance(overrides.get("remat"), list):  # from JSON
