@@ -42,7 +42,6 @@ EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 ROWS: dict[str, tuple[str, list[str]]] = {
     "e0_base": ("base: tiny, AdamW 1e-3, warm-up 50, batch 16", []),
     "e0_seed1": ("base, seed 1 (run-to-run spread)", ["--seed", "1"]),
-    "e2_ape": ("learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
     "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
     "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
     "e5_dp0": ("no drop path", ["--set", "drop_path_rate=0"]),
@@ -65,9 +64,6 @@ ROWS: dict[str, tuple[str, list[str]]] = {
                 ["--init-from", "runs/pre/pt_medium"]),
     # More scenes: 1020 training panoramas instead of 255; the 85/15 split then holds 180 other test panoramas.
     "d11_scenes": ("+ 1200 built-in panoramas (1020 train; its own 180 test panoramas)", ["--panoramas", "1200"]),
-    # The published windows see only relative positions, so the network cannot tell the floor side of the image
-    # from the ceiling side but by content; a learned embedding per token (a fixed ray: lens-invariant) can.
-    "d12_ape": ("+ learned absolute position embedding per token", ["--set", "abs_pos_embed=true"]),
     "d13_ray": ("+ the head sees each pixel's viewing ray", ["--set", "head_ray=true"]),
     # Convolutions early help a transformer optimise (Xiao et al. 2021); here in the polar grid, so lens-invariant.
     "d16_stem": ("+ a convolutional stem: GELU, 3x3 conv (circular in azimuth), GELU inside the patch embedding",

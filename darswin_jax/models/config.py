@@ -35,6 +35,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "circular_azimuth": False,
     "odd_blocks": "shifted",
     "global_stages": (),
+    "abs_pos_embed": False,
 }
 
 
@@ -72,8 +73,6 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
-    abs_pos_embed: bool = False
     # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch),
     # "gelu" (a nonlinear embedding of each patch's sub-patches) or "conv" (GELU, a 3x3 conv on the grid of the
     # first conv's outputs, circular in azimuth, GELU: a convolutional stem in the lens-invariant polar grid).

@@ -21,7 +21,7 @@ from flax import nnx
 
 from darswin_jax import autodiff, knn, lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal, trunc_normal
+from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal
 from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, gelu, relu
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
@@ -143,10 +143,6 @@ class DarSwinEncoder(nnx.Module):
         config.validate()
         self.config = config
         self.patch_embed = PatchEmbed(config, rngs=rngs)
-        tokens = config.radius_cuts * config.azimuth_cuts
-        self.pos_embed = (
-            nnx.Param(trunc_normal(rngs.params(), (1, tokens, config.embed_dim))) if config.abs_pos_embed else None
-        )
         self.stages = nnx.List([_swin_stage(config, i, rngs=rngs) for i in range(config.num_stages)])
         self.merges = nnx.List(
             [
@@ -171,8 +167,6 @@ class DarSwinEncoder(nnx.Module):
     def __call__(self, image: jax.Array, xi, *, polar: jax.Array | None = None, intermediates: dict | None = None):
         """`polar` (B, rings, azimuths, Cin), when given, replaces the samples of `image` (which is then unused)."""
         x = self.patch_embed(self.sample(image, xi) if polar is None else polar)
-        if self.pos_embed is not None:
-            x = x + self.pos_embed[...]
         if intermediates is not None:
             intermediates["after_patch_embed"] = x
         skips = []
