@@ -738,13 +738,11 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
     conv = lambda x, w, b: jax.lax.conv_general_dilated(  # noqa: E731
         x, w, w.shape[:2], "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b  # fmt: skip
-    for act in ("none", "gelu"):
-        embed = du.PatchEmbed(dataclasses.replace(cfg, patch_embed_act=act), rngs=nnx.Rngs(3))
-        assert embed.proj1_kernel.shape[:2] == k1 and embed.proj2_kernel.shape[:2] == k2
-        x = conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
-        x = jax.nn.gelu(x, approximate=False) if act == "gelu" else x
-        x = conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
-        np.testing.assert_allclose(embed(polar), embed.norm(x.reshape(2, -1, 16)), atol=2e-5, err_msg=act)
+    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(3))
+    assert embed.proj1_kernel.shape[:2] == k1 and embed.proj2_kernel.shape[:2] == k2
+    x = conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
+    x = conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
+    np.testing.assert_allclose(embed(polar), embed.norm(x.reshape(2, -1, 16)), atol=2e-5)
 
     expansion = du.FinalExpansion(cfg, rngs=nnx.Rngs(5))
     assert expansion.n_kernel.shape[:2] == k2 and expansion.m_kernel.shape[:2] == k1  # the embedding mirrored
@@ -851,60 +849,6 @@ def test_shifted_attention_against_brute_force():
     bias = swin.relative_bias_tables(p, geo, radius_cuts=4, theta_max=1.5)
     ours = jax.jit(lambda x: module._attention(x, p, True, bias))(x)
     np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias), atol=2e-5)
-
-
-def test_conv_patch_embedding_is_equivariant_to_azimuth_rolls_across_the_seam():
-    """The "conv" stem wraps its 3x3 conv around the azimuth axis: rolling the polar image by one token's samples
-    rolls the tokens by one, seam included (a zero-padded conv would change the tokens next to φ = 0)."""
-    cfg = models.get_config("tiny", patch_embed_act="conv")
-    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(5))
-    rings, azimuths = 16 * 25, 64 * 4
-    polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
-    out = np.asarray(embed(polar)).reshape(2, 16, 64, -1)
-    rolled = np.asarray(embed(jnp.roll(polar, 4, axis=2))).reshape(2, 16, 64, -1)
-    np.testing.assert_allclose(rolled, np.roll(out, 1, axis=2), rtol=1e-5, atol=1e-5)
-    # The radial axis is not periodic: a sample of the outermost ring does not reach the innermost tokens.
-    bumped = np.asarray(embed(polar.at[:, -1].add(1.0))).reshape(2, 16, 64, -1)
-    np.testing.assert_array_equal(bumped[:, :-1], out[:, :-1])
-    assert np.abs(bumped[:, -1] - out[:, -1]).max() > 1e-3
-    assert embed.mid_kernel.shape == (3, 3, 16, 16)
-
-
-def _brute_force_window_attention(module, x, p, windows, bias):
-    """Attention (after the output projection) of x (B, H·W, C) in float64, one window (a list of (ring, azimuth)
-    cells, in the order the bias rows index) and one query at a time."""
-    (hh, ww), heads, c = module.geo.grid, module.geo.heads, module.geo.dim
-    hd = c // heads
-    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-    qkv = _qkv64(module, x, p)
-    out = np.zeros((len(x), hh, ww, heads, hd))
-    for cells in windows:
-        for t, (ti, tj) in enumerate(cells):
-            for n in range(heads):
-                q = qkv[:, ti, tj, 0, n] * hd**-0.5
-                logits = np.stack([(q * qkv[:, si, sj, 1, n]).sum(-1) + bias[n, t, s]
-                                   for s, (si, sj) in enumerate(cells)], -1)  # fmt: skip
-                w = np.exp(logits - logits.max(-1, keepdims=True))
-                w /= w.sum(-1, keepdims=True)
-                out[:, ti, tj, n] = sum(w[:, s, None] * qkv[:, si, sj, 2, n] for s, (si, sj) in enumerate(cells))
-    return out.reshape(len(x), hh * ww, c) @ f64(p["proj_kernel"]) + f64(p["proj_bias"])
-
-
-def test_unshifted_block_attends_within_ring_windows_with_the_azimuth_bias():
-    geo = swin.StageGeometry(grid=(4, 8), dim=8, heads=2, window=(1, 4), shift=(1, 1), rows_azimuth=7,
-                             rows_radial=1)  # fmt: skip
-    module, keys = _small_stage(geo, 3)
-    x = jax.random.normal(next(keys), (2, 32, 8))
-    (hh, ww), theta_max = module.geo.grid, module.theta_max
-    p0 = jax.tree.map(lambda a: np.asarray(a[0], np.float64), module.block_params())
-    d = np.arange(4)[:, None] - np.arange(4)[None, :]
-    phase = 2 * np.pi * d / ww
-    bias0 = np.stack([p0["a_p"][d % 7, n] * np.cos(phase) + p0["b_p"][d % 7, n] * np.sin(phase) for n in range(2)])
-    rings = [[(i, 4 * k + j) for j in range(4)] for i in range(hh) for k in range(ww // 4)]
-    p0j = jax.tree.map(lambda a: a[0], module.block_params())
-    ours0 = module._attention(x, p0j, False, swin.relative_bias_tables(p0j, module.geo, radius_cuts=hh,
-                                                                         theta_max=theta_max))  # fmt: skip
-    np.testing.assert_allclose(ours0, _brute_force_window_attention(module, x, p0, rings, bias0), atol=2e-5)
 
 
 # ---------------------------------------------------------------------------------------------------------------

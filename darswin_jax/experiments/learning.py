@@ -45,14 +45,11 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
     "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
     "e5_dp0": ("no drop path", ["--set", "drop_path_rate=0"]),
-    # Stopped at step 300 in the measured set (to free the CPU for the default run), so not in docs/results.
-    "e6_pegelu": ("GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
     "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
     "e9_r128": ("fisheyes rendered at 128 px before the resize to 64 (not 512)", ["--render-size", "128"]),
     "e10_lam05": ("SILog λ 0.5 in the training loss (more weight on absolute scale)", ["--silog-lambda", "0.5"]),
     "d0_base": ("default recipe at 1500 steps", []),
     "d1_posconv": ("+ a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
-    "d3_pegelu": ("+ GELU between the patch embedding's two convs", ["--set", "patch_embed_act=gelu"]),
     "d4_headimg": ("+ the head also sees the input image (per pixel)", ["--set", "head_image=true"]),
     "d5_c32": ("+ embed dim 32, heads 1,2,4,8", ["--set", "embed_dim=32", "--set", "num_heads=1,2,4,8"]),
     "d6_pk3": ("+ 9x4 samples per patch (patch kernel 3,2)", ["--set", "patch_kernel=3,2"]),
@@ -65,9 +62,6 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     # More scenes: 1020 training panoramas instead of 255; the 85/15 split then holds 180 other test panoramas.
     "d11_scenes": ("+ 1200 built-in panoramas (1020 train; its own 180 test panoramas)", ["--panoramas", "1200"]),
     "d13_ray": ("+ the head sees each pixel's viewing ray", ["--set", "head_ray=true"]),
-    # Convolutions early help a transformer optimise (Xiao et al. 2021); here in the polar grid, so lens-invariant.
-    "d16_stem": ("+ a convolutional stem: GELU, 3x3 conv (circular in azimuth), GELU inside the patch embedding",
-                 ["--set", "patch_embed_act=conv"]),
     # Needs a shorter pre-training first: python pretrain.py --xi-band medium --steps 800 --workdir runs/pre/pt800
     "d17_pre800": ("+ the encoder of pretrain.py --xi-band medium --steps 800 (runs/pre/pt800)",
                    ["--init-from", "runs/pre/pt800"]),

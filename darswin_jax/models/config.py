@@ -36,6 +36,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "odd_blocks": "shifted",
     "global_stages": (),
     "abs_pos_embed": False,
+    "patch_embed_act": "none",
 }
 
 
@@ -73,10 +74,6 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch),
-    # "gelu" (a nonlinear embedding of each patch's sub-patches) or "conv" (GELU, a 3x3 conv on the grid of the
-    # first conv's outputs, circular in azimuth, GELU: a convolutional stem in the lens-invariant polar grid).
-    patch_embed_act: str = "none"
     # A depthwise 3x3 convolution on the token grid at the start of every stage, added to its input (a CPVT-style
     # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
     # rim; the azimuth wraps around). Off in the published model.
@@ -224,10 +221,6 @@ class ModelConfig:
         ):
             raise ValueError(
                 f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
-            )
-        if self.patch_embed_act not in ("none", "gelu", "conv"):
-            raise ValueError(
-                f"ModelConfig.patch_embed_act must be 'none', 'gelu' or 'conv', got {self.patch_embed_act!r}"
             )
         if self.spacing not in sampling.SPACINGS:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")

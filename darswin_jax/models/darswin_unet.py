@@ -22,7 +22,7 @@ from flax import nnx
 from darswin_jax import autodiff, knn, lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal
-from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, gelu, relu
+from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, relu
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
 __all__ = [
@@ -67,12 +67,8 @@ class PatchEmbed(nnx.Module):
         self.proj1_bias = nnx.Param(conv_uniform(rngs.params(), (c,), cin * kh * kw))
         self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh2, kw2, c, c), c * kh2 * kw2))
         self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh2 * kw2))
-        if config.patch_embed_act == "conv":  # a 3x3 conv on the grid of proj1's outputs, between two GELUs
-            self.mid_kernel = nnx.Param(kaiming_normal(rngs.params(), (3, 3, c, c), 9 * c))
-            self.mid_bias = nnx.Param(conv_uniform(rngs.params(), (c,), 9 * c))
         self.norm = LayerNorm(c, eps=config.layernorm_eps)
         self.patch_kernels = config.patch_kernels
-        self.act = config.patch_embed_act
 
     def composite(self) -> tuple[jax.Array, jax.Array]:
         """The two linear convs as one: kernel (kh·kh2·kw·kw2·Cin, C) over a whole patch, bias (C,).
@@ -91,22 +87,6 @@ class PatchEmbed(nnx.Module):
         (kh, kw), (kh2, kw2) = self.patch_kernels
         sr, sa = kh * kh2, kw * kw2
         h, w = rings // sr, azimuths // sa
-        if self.act == "conv":
-            y = gelu(_strided_patch_conv(polar, self.proj1_kernel[...], self.proj1_bias[...]))
-            # The azimuth axis wraps around (one column of the other side on each edge); the radial axis is
-            # zero-padded, at the centre and at the rim.
-            wrapped = jnp.concatenate([y[:, :, -1:], y, y[:, :, :1]], axis=2)
-            y = gelu(conv3x3_nobias(wrapped, self.mid_kernel[...])[:, :, 1:-1] + self.mid_bias[...])
-            out = _strided_patch_conv(y, self.proj2_kernel[...], self.proj2_bias[...])
-            return self.norm(out.reshape(b, h * w, -1))
-        if self.act == "gelu":  # the two convs one after the other, GELU between them
-            c = self.proj2_bias.shape[0]
-            # (p, a, a1, q, b, b1, i): ring sr·p + kh·a + a1 (published 25p + 5a + a1)
-            x = polar.reshape(b * h, kh2, kh, w, kw2, kw, cin)
-            y = jnp.einsum("phAqwBi,ABio->phqwo", x, self.proj1_kernel[...])
-            y = gelu(y + self.proj1_bias[...])
-            out = jnp.einsum("phqwo,hwoc->pqc", y, self.proj2_kernel[...]) + self.proj2_bias[...]
-            return self.norm(out.reshape(b, h * w, c))
         patches = polar.reshape(b, h, sr, w, sa, cin).transpose(0, 1, 3, 2, 4, 5).reshape(b, h * w, -1)
         kernel, bias = self.composite()
         return self.norm(patches @ kernel + bias)
