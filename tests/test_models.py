@@ -549,8 +549,8 @@ def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
     assert [k for k in live if not np.any(flat[k] != 0)] == []
 
 
-def test_layer_norm_and_gelu_gradients_equal_autodiff():
-    from darswin_jax.models.ops import gelu, layer_norm
+def test_layer_norm_gradients_equal_autodiff():
+    from darswin_jax.models.ops import layer_norm
 
     x = jax.random.normal(jax.random.key(0), (3, 5, 24)) * 2 + 1
     s = 1 + 0.1 * jax.random.normal(jax.random.key(1), (24,))
@@ -566,10 +566,6 @@ def test_layer_norm_and_gelu_gradients_equal_autodiff():
     ref = jax.grad(f(plain_ln), argnums=(0, 1, 2))(x, s, b)
     for a, r in zip(ours, ref, strict=True):
         np.testing.assert_allclose(a, r, rtol=1e-5, atol=1e-5)
-    g = lambda act: lambda x: jnp.sum(act(x) * w)  # noqa: E731
-    np.testing.assert_allclose(gelu(x), jax.nn.gelu(x, approximate=False), atol=1e-7)
-    np.testing.assert_allclose(jax.grad(g(gelu))(x), jax.grad(g(lambda v: jax.nn.gelu(v, approximate=False)))(x),
-                               rtol=1e-5, atol=1e-6)  # fmt: skip
 
 
 def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
@@ -833,7 +829,7 @@ def _small_stage(geo, seed, **options):
     module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
                             radius_cuts=geo.grid[0], theta_max=1.5, rngs=nnx.Rngs(0), **options)  # fmt: skip
     keys = iter(jax.random.split(jax.random.key(seed), 32))
-    for name in (*swin._BLOCK_PARAMS, *swin._MLP_CONV_PARAMS):
+    for name in (*swin._BLOCK_PARAMS, "pos_kernel", "pos_bias"):
         var = getattr(module, name)
         if var is not None:
             var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
@@ -852,26 +848,19 @@ def test_shifted_attention_against_brute_force():
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Convolutional MLP (mlp_conv): a depthwise 3x3 token-grid conv inside every block's MLP
+# Position convolution (pos_conv): a depthwise 3x3 token-grid conv at the start of every stage
 
 
 @pytest.mark.parametrize("centre", ["zero", "across"])
-def test_mlp_conv_block_against_brute_force(centre):
-    from scipy.special import erf
-
+def test_position_conv_against_brute_force(centre):
     geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=1)  # fmt: skip
-    module, keys = _small_stage(geo, 5, mlp_conv=True, conv_centre=centre)
-    assert module.mlp_conv_kernel.shape == (2, 3, 3, 8) and module.mlp_conv_bias.shape == (2, 8)
+    module, keys = _small_stage(geo, 5, pos_conv=True, conv_centre=centre)
+    assert module.pos_kernel.shape == (3, 3, 4) and module.pos_bias.shape == (4,)
     x = jax.random.normal(next(keys), (2, 24, 4))
-    p = jax.tree.map(lambda a: a[0], module.block_params())
-    bias = swin.relative_bias_tables(p, geo, radius_cuts=3, theta_max=1.5)
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-    x1 = f64(x) + f64(module._attention(x, p, False, bias))  # the attention branch is checked elsewhere
-    mu, var = x1.mean(-1, keepdims=True), x1.var(-1, keepdims=True)
-    h = ((x1 - mu) / np.sqrt(var + 1e-5) * f64(p["norm2_scale"]) + f64(p["norm2_bias"])) @ f64(p["fc1_kernel"])
-    h = (h + f64(p["fc1_bias"])).reshape(2, 3, 8, 8)
-    k, conv = f64(p["mlp_conv_kernel"]), np.zeros_like(h) + f64(p["mlp_conv_bias"])
+    h = f64(x).reshape(2, 3, 8, 4)
+    k, conv = f64(module.pos_kernel[...]), np.zeros_like(h) + f64(module.pos_bias[...])
     for r in range(3):
         for a in range(8):
             for dr in (-1, 0, 1):
@@ -881,11 +870,9 @@ def test_mlp_conv_block_against_brute_force(centre):
                     elif r + dr < 0 and centre == "across":  # radius −r at φ is radius r at φ + π
                         conv[:, r, a] += h[:, 0, (a + da + 4) % 8] * k[dr + 1, da + 1]
                     # zero beyond the rim, and beyond the centre with "zero"
-    h = (h + conv).reshape(2, 24, 8)
-    h = 0.5 * h * (1 + erf(h / np.sqrt(2)))
-    ref = x1 + h @ f64(p["fc2_kernel"]) + f64(p["fc2_bias"])
-    np.testing.assert_allclose(jax.jit(lambda x: module.block(x, 0))(x), ref, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ValueError, match="mlp_conv must be true or false"):
-        models.get_config("tiny", mlp_conv="yes")
+    ref = (h + conv).reshape(2, 24, 4)
+    np.testing.assert_allclose(jax.jit(module.position_conv)(x), ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="pos_conv must be true or false"):
+        models.get_config("tiny", pos_conv="yes")
     with pytest.raises(ValueError, match="conv_centre must be one of"):
         models.get_config("tiny", conv_centre="mirror")

@@ -37,6 +37,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "global_stages": (),
     "abs_pos_embed": False,
     "patch_embed_act": "none",
+    "mlp_conv": False,
 }
 
 
@@ -78,11 +79,7 @@ class ModelConfig:
     # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
     # rim; the azimuth wraps around). Off in the published model.
     pos_conv: bool = False
-    # A depthwise 3x3 convolution on the token grid inside every block's MLP, after its first linear layer and added
-    # to it (PVTv2's convolutional feed-forward; same padding as pos_conv): local 2-D mixing in every block, where
-    # pos_conv mixes once per stage. Off in the published model.
-    mlp_conv: bool = False
-    # What those two token-grid convs see inward of the innermost ring: "zero" (padding) or "across" (the innermost
+    # What that token-grid conv sees inward of the innermost ring: "zero" (padding) or "across" (the innermost
     # ring half a turn round, the tokens that lie just across the image centre: radius −r at azimuth φ is radius r
     # at φ + π). The rim is zero-padded either way.
     conv_centre: str = "zero"
@@ -226,7 +223,7 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
-        for name in ("head_ray", "pos_conv", "mlp_conv"):
+        for name in ("head_ray", "pos_conv"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.conv_centre not in CONV_CENTRES:

@@ -18,7 +18,7 @@ memory", docs/performance.md):
   matmuls with q/k/v split: −55 ms.
 - `softmax` (saves its output only), `batch_norm_train` (BatchNorm with the ReLU fused in; saves its input and two
   statistics), together with drop path as a per-sample scale (`layers.drop_path`): residuals 1057 → 785 MB.
-- `gelu` (recomputes Φ(x) + x·φ(x) from x), `relu` (saves its output only): not measured on their own.
+- `relu` (saves its output only): not measured on its own.
 - `scan_blocks` (a Swin stage's blocks; residual and gradient buffers from zeros that depend on the stage's data):
   step memory 1048 → 732 MB; autodiff of `lax.scan` had 0.3-0.45 GB of early-materialised buffers live at the peak.
 - `expand_norm_mean` (the fused final expansion's second conv, LayerNorm and k-mean in chunks, recomputed in the
@@ -44,7 +44,6 @@ __all__ = [
     "colsum",
     "conv3x3_nobias",
     "expand_norm_mean",
-    "gelu",
     "layer_norm",
     "linear",
     "ln_input_grad",
@@ -83,30 +82,12 @@ layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
 layer_norm = hand_vjp(layer_norm)
 
 
-@jax.custom_vjp
-def gelu(x: jax.Array) -> jax.Array:
-    """Exact (erf) GELU, as torch.nn.GELU(); its VJP recomputes Φ(x) + x·φ(x) from x."""
-    return jax.nn.gelu(x, approximate=False)
-
-
-def _gelu_fwd(x):
-    return gelu(x), x
-
-
-def _gelu_bwd(x, dy):
-    cdf, pdf = _normal_cdf_pdf(x)
-    return (dy * (cdf + x * pdf),)
-
-
 def _normal_cdf_pdf(x):
     """Φ(x) and φ(x) of the standard normal: GELU(x) = x·Φ(x), GELU'(x) = Φ(x) + x·φ(x)."""
     cdf = 0.5 * (1.0 + jax.lax.erf(x * (1.0 / math.sqrt(2.0))))
     pdf = jnp.exp(-0.5 * x * x) * (1.0 / math.sqrt(2.0 * math.pi))
     return cdf, pdf
 
-
-gelu.defvjp(_gelu_fwd, _gelu_bwd)
-gelu = hand_vjp(gelu)
 
 
 # Fused transformer pieces with hand-written VJPs. They compute exactly what the plain expressions compute; the

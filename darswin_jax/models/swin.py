@@ -26,7 +26,7 @@ from flax import nnx
 
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.layers import drop_path, trunc_normal
-from darswin_jax.models.ops import gelu, layer_norm, linear, ln_linear, ln_mlp, scan_blocks, softmax
+from darswin_jax.models.ops import layer_norm, linear, ln_linear, ln_mlp, scan_blocks, softmax
 
 __all__ = [
     "PatchExpanding",
@@ -152,7 +152,6 @@ _BLOCK_PARAMS = (
     "norm1_scale", "norm1_bias", "qkv_kernel", "qkv_bias", "a_p", "b_p", "a_r", "b_r", "proj_kernel",
     "proj_bias", "norm2_scale", "norm2_bias", "fc1_kernel", "fc1_bias", "fc2_kernel", "fc2_bias",
 )  # fmt: skip
-_MLP_CONV_PARAMS = ("mlp_conv_kernel", "mlp_conv_bias")  # present with mlp_conv only
 
 
 class SwinStage(nnx.Module):
@@ -175,7 +174,6 @@ class SwinStage(nnx.Module):
         rngs: nnx.Rngs,
         remat: bool = False,
         pos_conv: bool = False,
-        mlp_conv: bool = False,
         conv_centre: str = "zero",
     ):
         if depth % 2:
@@ -206,11 +204,6 @@ class SwinStage(nnx.Module):
         self.norm2_scale, self.norm2_bias = const((c,), 1.0), const((c,), 0.0)
         self.fc1_kernel, self.fc1_bias = normal((c, hidden)), const((hidden,), 0.0)
         self.fc2_kernel, self.fc2_bias = normal((hidden, c)), const((c,), 0.0)
-        if mlp_conv:  # stacked per block like the rest, so the scan slices it
-            self.mlp_conv_kernel = normal((3, 3, hidden))
-            self.mlp_conv_bias = const((hidden,), 0.0)
-        else:
-            self.mlp_conv_kernel = self.mlp_conv_bias = None
         self.rngs = rngs.dropout.fork() if any(r > 0 for r in self.drop_rates) else None
         if pos_conv:
             self.pos_kernel = nnx.Param(trunc_normal(rngs.params(), (3, 3, c)))
@@ -221,7 +214,7 @@ class SwinStage(nnx.Module):
     def block_params(self) -> dict[str, jax.Array]:
         """The stacked parameters as a dict of (depth, ...) arrays (qkv_bias absent when disabled)."""
         out = {}
-        for name in (*_BLOCK_PARAMS, *_MLP_CONV_PARAMS):
+        for name in _BLOCK_PARAMS:
             var = getattr(self, name)
             if var is not None:
                 out[name] = var[...]
@@ -264,15 +257,10 @@ class SwinStage(nnx.Module):
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 0))
         x = x + h
-        if "mlp_conv_kernel" in p:
-            h = ln_linear(x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], self.eps)
-            h = h + _grid_conv(h, geo.grid, p["mlp_conv_kernel"], p["mlp_conv_bias"], across=self.across)
-            h = linear(gelu(h), p["fc2_kernel"], p["fc2_bias"])
-        else:
-            h = ln_mlp(
-                x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], p["fc2_kernel"],
-                p["fc2_bias"], self.eps,
-            )  # fmt: skip
+        h = ln_mlp(
+            x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], p["fc2_kernel"], p["fc2_bias"],
+            self.eps,
+        )  # fmt: skip
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 1))
         return x + h
