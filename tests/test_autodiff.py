@@ -44,7 +44,7 @@ def _train_mode_grads(config):
 @pytest.mark.parametrize(
     "name, options",
     [("tiny", {}), ("small", {}),
-     ("tiny", {"pos_conv": True, "conv_centre": "across", **TWO_STAGES})],
+     ("tiny", {"pos_conv": True, **TWO_STAGES})],
     ids=["tiny", "small", "two-stage-convs"],
 )
 def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):

@@ -851,11 +851,10 @@ def test_shifted_attention_against_brute_force():
 # Position convolution (pos_conv): a depthwise 3x3 token-grid conv at the start of every stage
 
 
-@pytest.mark.parametrize("centre", ["zero", "across"])
-def test_position_conv_against_brute_force(centre):
+def test_position_conv_against_brute_force():
     geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=1)  # fmt: skip
-    module, keys = _small_stage(geo, 5, pos_conv=True, conv_centre=centre)
+    module, keys = _small_stage(geo, 5, pos_conv=True)
     assert module.pos_kernel.shape == (3, 3, 4) and module.pos_bias.shape == (4,)
     x = jax.random.normal(next(keys), (2, 24, 4))
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
@@ -865,14 +864,9 @@ def test_position_conv_against_brute_force(centre):
         for a in range(8):
             for dr in (-1, 0, 1):
                 for da in (-1, 0, 1):
-                    if 0 <= r + dr < 3:  # the azimuth wraps around
+                    if 0 <= r + dr < 3:  # the azimuth wraps around; zero beyond the centre and the rim
                         conv[:, r, a] += h[:, r + dr, (a + da) % 8] * k[dr + 1, da + 1]
-                    elif r + dr < 0 and centre == "across":  # radius −r at φ is radius r at φ + π
-                        conv[:, r, a] += h[:, 0, (a + da + 4) % 8] * k[dr + 1, da + 1]
-                    # zero beyond the rim, and beyond the centre with "zero"
     ref = (h + conv).reshape(2, 24, 4)
     np.testing.assert_allclose(jax.jit(module.position_conv)(x), ref, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="pos_conv must be true or false"):
         models.get_config("tiny", pos_conv="yes")
-    with pytest.raises(ValueError, match="conv_centre must be one of"):
-        models.get_config("tiny", conv_centre="mirror")

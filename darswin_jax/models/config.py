@@ -15,7 +15,6 @@ from darswin_jax import lens, sampling
 
 __all__ = [
     "CONFIGS",
-    "CONV_CENTRES",
     "REMOVED_FIELDS",
     "UNPROJECTIONS",
     "ModelConfig",
@@ -24,7 +23,6 @@ __all__ = [
     "stage_geometry",
 ]
 
-CONV_CENTRES = ("zero", "across")
 UNPROJECTIONS = ("knn", "cell")
 # The commit that last has the removed fields below.
 REMOVED_AT = "a41ef73"
@@ -38,6 +36,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "abs_pos_embed": False,
     "patch_embed_act": "none",
     "mlp_conv": False,
+    "conv_centre": "zero",
 }
 
 
@@ -79,10 +78,6 @@ class ModelConfig:
     # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
     # rim; the azimuth wraps around). Off in the published model.
     pos_conv: bool = False
-    # What that token-grid conv sees inward of the innermost ring: "zero" (padding) or "across" (the innermost
-    # ring half a turn round, the tokens that lie just across the image centre: radius −r at azimuth φ is radius r
-    # at φ + π). The rim is zero-padded either way.
-    conv_centre: str = "zero"
     # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
     merge_factor: int = 4
     image_size: int = 64
@@ -226,8 +221,6 @@ class ModelConfig:
         for name in ("head_ray", "pos_conv"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
-        if self.conv_centre not in CONV_CENTRES:
-            raise ValueError(f"ModelConfig.conv_centre must be one of {CONV_CENTRES}, got {self.conv_centre!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:

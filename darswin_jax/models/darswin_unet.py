@@ -107,7 +107,6 @@ def _swin_stage(config: ModelConfig, stage: int, *, rngs: nnx.Rngs) -> SwinStage
         rngs=rngs,
         remat=config.remat_stage(stage),
         pos_conv=config.pos_conv,
-        conv_centre=config.conv_centre,
     )
 
 

@@ -174,7 +174,6 @@ class SwinStage(nnx.Module):
         rngs: nnx.Rngs,
         remat: bool = False,
         pos_conv: bool = False,
-        conv_centre: str = "zero",
     ):
         if depth % 2:
             raise ValueError(f"SwinStage: depth must be even (unshifted/shifted pairs), got {depth}")
@@ -185,7 +184,6 @@ class SwinStage(nnx.Module):
         self.theta_max = theta_max
         self.drop_rates = tuple(float(r) for r in drop_rates)
         self.remat = remat
-        self.across = conv_centre == "across"
         self.deterministic = False
         c, heads, hidden = geo.dim, geo.heads, int(geo.dim * mlp_ratio)
 
@@ -272,7 +270,7 @@ class SwinStage(nnx.Module):
 
     def position_conv(self, x: jax.Array) -> jax.Array:
         """x + depthwise 3x3 conv of x on the (radial, azimuth) grid (`_grid_conv`)."""
-        return x + _grid_conv(x, self.geo.grid, self.pos_kernel[...], self.pos_bias[...], across=self.across)
+        return x + _grid_conv(x, self.geo.grid, self.pos_kernel[...], self.pos_bias[...])
 
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.pos_kernel is not None:
@@ -293,14 +291,12 @@ class SwinStage(nnx.Module):
         return scan_blocks(lambda x, p, a: body(x, (p, *a))[0], x, params, (odd, rates, keys))
 
 
-def _grid_conv(x: jax.Array, grid, kernel: jax.Array, bias: jax.Array, *, across: bool = False) -> jax.Array:
+def _grid_conv(x: jax.Array, grid, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     """Depthwise 3x3 conv (kernel (3, 3, C), bias (C,)) of x (B, H·W, C) on the (radial, azimuth) grid: circular in
-    azimuth, zero-padded at the rim, and at the centre zero-padded or (`across`) padded with the innermost ring
-    rolled by half a turn, the tokens across the centre."""
+    azimuth, zero-padded at the centre and the rim."""
     (height, width), c = grid, x.shape[-1]
     g = x.reshape(x.shape[0], height, width, c)
-    inner = jnp.roll(g[:, :1], width // 2, axis=2) if across else jnp.zeros_like(g[:, :1])
-    g = jnp.concatenate([inner, g, jnp.zeros_like(g[:, :1])], axis=1)
+    g = jnp.concatenate([jnp.zeros_like(g[:, :1]), g, jnp.zeros_like(g[:, :1])], axis=1)
     g = jnp.concatenate([g[:, :, -1:], g, g[:, :, :1]], axis=2)
     out = sum(g[:, i : i + height, j : j + width] * kernel[i, j] for i in range(3) for j in range(3))
     return (out + bias).reshape(x.shape)
