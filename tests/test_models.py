@@ -676,9 +676,6 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
     with pytest.raises(ValueError, match="polar must have shape"):
         model.from_polar(polar[:, :-1], xi, table)
-    img_model = models.DarSwinUnet(models.get_config("tiny", head_image=True), rngs=nnx.Rngs(0))
-    with pytest.raises(ValueError, match="head_image"):
-        img_model.from_polar(polar, xi, table)
 
 
 @pytest.mark.parametrize("xi", [0.0, 0.6, 1.0])

@@ -161,6 +161,10 @@ def test_configs_and_inputs_fail_clearly():
         model_config("swin-upernet", "tiny", {"radius_cuts": 16})
     with pytest.raises(ValueError, match="unknown CnnUnetConfig field"):
         model_config("cnn-unet", "tiny", {"embed_dim": 16})
+    # head_image (removed): an old run's at its default (off) loads, any other value is refused
+    assert model_config("swin-unet", "tiny", {"head_image": False}) == baseline_config("swin", "tiny")
+    with pytest.raises(ValueError, match=r"ModelConfig.head_image was removed"):
+        model_config("swin-unet", "tiny", {"head_image": True})
     with pytest.raises(ValueError, match="divisible by num_heads"):
         model_config("swin-unet", "tiny", {"num_heads": (3, 1, 2, 4)})
     with pytest.raises(ValueError, match="must be divisible by 2"):

@@ -42,7 +42,6 @@ EVAL_XIS = ("0.0", "0.3", "0.6", "0.9", "1.0")
 ROWS: dict[str, tuple[str, list[str]]] = {
     "e0_base": ("base: tiny, AdamW 1e-3, warm-up 50, batch 16", []),
     "e0_seed1": ("base, seed 1 (run-to-run spread)", ["--seed", "1"]),
-    "e3_headimg": ("the head also sees the input image", ["--set", "head_image=true"]),
     "e4_lr3": ("AdamW lr 3e-3", ["--lr", "3e-3"]),
     "e5_dp0": ("no drop path", ["--set", "drop_path_rate=0"]),
     "e8_posconv": ("a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
@@ -50,7 +49,6 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "e10_lam05": ("SILog λ 0.5 in the training loss (more weight on absolute scale)", ["--silog-lambda", "0.5"]),
     "d0_base": ("default recipe at 1500 steps", []),
     "d1_posconv": ("+ a depthwise 3x3 token-grid conv at the start of every stage", ["--set", "pos_conv=true"]),
-    "d4_headimg": ("+ the head also sees the input image (per pixel)", ["--set", "head_image=true"]),
     "d5_c32": ("+ embed dim 32, heads 1,2,4,8", ["--set", "embed_dim=32", "--set", "num_heads=1,2,4,8"]),
     "d6_pk3": ("+ 9x4 samples per patch (patch kernel 3,2)", ["--set", "patch_kernel=3,2"]),
     # The sampling ablation (paper fig. 12; d0_base is its g row).

@@ -48,7 +48,6 @@ class SwinBaselineConfig:
     head_bn_eps: float = 1e-5
     head_bn_init_scale: float = 1.0
     head_bn_momentum: float = 0.1
-    head_image: bool = False  # (the residual head's option; the baselines do not use it)
     image_size: int = 64
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
@@ -111,8 +110,6 @@ class SwinBaselineConfig:
             raise ValueError(f"SwinBaselineConfig.deformable_stages must be >= 0, got {self.deformable_stages}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"SwinBaselineConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
-        if self.head_image:
-            raise ValueError("SwinBaselineConfig.head_image is not supported by the baselines")
         if self.num_classes < 1:
             raise ValueError(f"SwinBaselineConfig.num_classes must be >= 1, got {self.num_classes}")
         return self

@@ -37,6 +37,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "patch_embed_act": "none",
     "mlp_conv": False,
     "conv_centre": "zero",
+    "head_image": False,
 }
 
 
@@ -84,9 +85,6 @@ class ModelConfig:
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
     spacing: str = "g"
-    # Give the head the input image beside the unprojected features (its first conv sees C + in_chans channels): a
-    # full-resolution skip the published model does not have.
-    head_image: bool = False
     # Give the head each pixel's viewing ray (the unit vector of the samples its unprojection averages): where in
     # the image a pixel is, which relative-only attention cannot see (the floor is below, the ceiling above). A
     # function of the ray, not of the pixel, so the same for the same ray under every lens.

@@ -297,7 +297,7 @@ class ResidualHead(nnx.Module):
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         c, k = config.embed_dim, config.head_kernel
-        extra = (config.in_chans if config.head_image else 0) + (3 if getattr(config, "head_ray", False) else 0)
+        extra = 3 if getattr(config, "head_ray", False) else 0
         for i in range(4):
             init = kaiming_normal if i < 3 else conv_uniform
             cin = c + extra if i == 0 else c
@@ -315,8 +315,8 @@ class ResidualHead(nnx.Module):
         return _conv3x3(x, kernel, bias)
 
     def __call__(self, x: jax.Array, extra: jax.Array | None = None) -> jax.Array:
-        """x (B, S, S, C) features; extra (B, S, S, E) per-pixel inputs of the first conv (the image with
-        head_image, the ray with head_ray, in that order), required iff the config has any."""
+        """x (B, S, S, C) features; extra (B, S, S, E) per-pixel inputs of the first conv (the ray with head_ray),
+        required iff the config has any."""
         first = x if extra is None else jnp.concatenate([x, extra.astype(x.dtype)], axis=-1)
         h = relu(self._conv(first, 0))
         h = self.bn0(self._conv(h, 1), relu=True)
@@ -424,9 +424,7 @@ class DarSwinUnet(nnx.Module):
         """Depth from given polar samples (B, rings, azimuths, Cin) instead of an image's own: the encoder reads
         `polar`, the k-NN table `knn_idx` places its features on the pixels. With the samples of one lens and the
         table of another, this separates what the encoder sees from how the decoder lays it out (used by
-        `darswin_jax.experiments.xi_zero`). Not for `head_image` configs, whose head needs the image."""
-        if self.config.head_image:
-            raise ValueError("DarSwinUnet.from_polar: a head_image config needs the image itself")
+        `darswin_jax.experiments.xi_zero`)."""
         polar, knn_idx = jnp.asarray(polar), jnp.asarray(knn_idx)
         xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
         size, cin = self.config.image_size, self.config.in_chans
@@ -452,7 +450,7 @@ class DarSwinUnet(nnx.Module):
         feats = feats.reshape(feats.shape[0], size, size, -1)
         if intermediates is not None:
             intermediates["after_knn"] = feats
-        extra = [image] if self.config.head_image else []
+        extra = []
         if self.config.head_ray:
             extra.append(pixel_rays(self.config, knn_idx).reshape(feats.shape[:3] + (3,)))
         logits = self.head(feats, jnp.concatenate(extra, axis=-1) if extra else None)
