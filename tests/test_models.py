@@ -3,7 +3,6 @@
 Golden end-to-end parity with the published PyTorch model is in test_convert.py.
 """
 
-import dataclasses
 import json
 
 import jax
@@ -676,32 +675,6 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
     with pytest.raises(ValueError, match="polar must have shape"):
         model.from_polar(polar[:, :-1], xi, table)
-
-
-@pytest.mark.parametrize("xi", [0.0, 0.6, 1.0])
-def test_head_ray_is_each_pixels_viewing_ray_under_its_lens(xi):
-    """The ray the head sees (mean of the pixel's polar cell's sample rays) against the ray the lens gives the
-    pixel centre in closed form: r / R = ρ(θ) / ρ(θ_last ring), ρ = sin θ / (cos θ + ξ); φ = 0 down, 90° right."""
-    from darswin_jax import knn, lens, sampling
-    from darswin_jax.models.darswin_unet import pixel_rays
-
-    cfg = models.get_config("tiny", head_kernel=1, unproject="cell", head_ray=True)
-    table = knn.cell_table(xi, **cfg.grid_options())
-    got = np.asarray(pixel_rays(cfg, table[None]))[0]
-    size = cfg.image_size
-    off = knn.pixel_offsets(size).astype(np.float64) * (size / (size - 1))
-    r = np.hypot(off[:, 0], off[:, 1])
-    theta_last = sampling.ring_angles_np("g", num_rings=400, fov_deg=cfg.fov_deg)[-1]
-    rho_last = np.sin(theta_last) / (np.cos(theta_last) + xi)
-    inside = r < 0.98 * size / 2
-    theta = np.asarray(lens.unified_angle_np(r[inside] / (size / 2) * rho_last, xi))
-    phi = np.arctan2(off[inside, 1], off[inside, 0])
-    want = np.stack([np.sin(theta) * np.sin(phi), -np.sin(theta) * np.cos(phi), np.cos(theta)], -1)
-    cos = np.sum(got[inside] * want, -1) / np.linalg.norm(got[inside], axis=-1)
-    # A cell spans 1.4° of azimuth and < 0.5° of θ: its mean ray is within a degree of any ray inside it.
-    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 1.0
-    model = models.DarSwinUnet(dataclasses.replace(cfg, **TWO_STAGES), rngs=nnx.Rngs(0))
-    assert model.head.conv0_kernel.shape == (1, 1, 16 + 3, 16)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -59,7 +59,6 @@ ROWS: dict[str, tuple[str, list[str]]] = {
                 ["--init-from", "runs/pre/pt_medium"]),
     # More scenes: 1020 training panoramas instead of 255; the 85/15 split then holds 180 other test panoramas.
     "d11_scenes": ("+ 1200 built-in panoramas (1020 train; its own 180 test panoramas)", ["--panoramas", "1200"]),
-    "d13_ray": ("+ the head sees each pixel's viewing ray", ["--set", "head_ray=true"]),
     # Needs a shorter pre-training first: python pretrain.py --xi-band medium --steps 800 --workdir runs/pre/pt800
     "d17_pre800": ("+ the encoder of pretrain.py --xi-band medium --steps 800 (runs/pre/pt800)",
                    ["--init-from", "runs/pre/pt800"]),

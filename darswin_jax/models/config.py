@@ -38,6 +38,7 @@ REMOVED_FIELDS: dict[str, object] = {
     "mlp_conv": False,
     "conv_centre": "zero",
     "head_image": False,
+    "head_ray": False,
 }
 
 
@@ -85,10 +86,6 @@ class ModelConfig:
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
     spacing: str = "g"
-    # Give the head each pixel's viewing ray (the unit vector of the samples its unprojection averages): where in
-    # the image a pixel is, which relative-only attention cannot see (the floor is below, the ceiling above). A
-    # function of the ray, not of the pixel, so the same for the same ray under every lens.
-    head_ray: bool = False
     # Spatial size of the head's convolutions: 3 (published) or 1 (a per-pixel MLP on the k-NN features). The head
     # is the one operation on the Cartesian pixel grid: with 1 a pixel's depth depends only on the features of the
     # samples nearest to it, so two lenses that see the same ray give it the same depth (docs/training.md).
@@ -216,9 +213,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
-        for name in ("head_ray", "pos_conv"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        if not isinstance(self.pos_conv, bool):
+            raise ValueError(f"ModelConfig.pos_conv must be true or false, got {self.pos_conv!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:

@@ -11,7 +11,6 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -31,8 +30,6 @@ __all__ = [
     "FinalExpansion",
     "PatchEmbed",
     "ResidualHead",
-    "pixel_rays",
-    "sample_rays",
     "unproject",
 ]
 
@@ -158,32 +155,13 @@ class DarSwinEncoder(nnx.Module):
         return x, skips
 
 
-@functools.lru_cache(maxsize=8)
-def sample_rays(config: ModelConfig) -> np.ndarray:
-    """(N, 3) float32 unit viewing ray of every polar sample (flat index ring · azimuths + azimuth): (sin θ sin φ,
-    −sin θ cos φ, cos θ) in camera axes x right, y up, z forward (φ = 0 points down the image). A model constant:
-    the ring angles do not depend on the lens."""
-    rings, azimuths = sampling.grid_sizes(config.radius_cuts, config.azimuth_cuts, config.samples_per_patch)
-    theta = sampling.ring_angles_np(config.spacing, num_rings=rings, fov_deg=config.fov_deg)[:, None]
-    phi = sampling.azimuths(azimuths)[None, :]
-    ray = np.stack(np.broadcast_arrays(np.sin(theta) * np.sin(phi), -np.sin(theta) * np.cos(phi), np.cos(theta)), -1)
-    return ray.reshape(-1, 3).astype(np.float32)
-
-
-def pixel_rays(config: ModelConfig, table: jax.Array) -> jax.Array:
-    """(B, P, 3) each pixel's viewing ray as the head sees it with `head_ray`: the mean of the rays of the samples
-    its unprojection table (B, P, k) averages (not renormalised)."""
-    return unproject(jnp.asarray(sample_rays(config)), table)
-
-
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
-    """k-NN unprojection: features (B, N, C), or (N, C) shared by every image, table (B, P, k) int32 flat sample
-    indices → (B, P, C), uniform mean.
+    """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
 
     Out-of-range indices are clipped (the model validates the table shape, not its values, under jit).
     """
-    table = jnp.clip(table, 0, features.shape[-2] - 1)
-    return jax.vmap(knn.unproject, in_axes=(0 if features.ndim == 3 else None, 0))(features, table)
+    table = jnp.clip(table, 0, features.shape[1] - 1)
+    return jax.vmap(knn.unproject, in_axes=(0, 0))(features, table)
 
 
 _CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: ~6 MB per array at C = 96
@@ -297,12 +275,10 @@ class ResidualHead(nnx.Module):
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         c, k = config.embed_dim, config.head_kernel
-        extra = 3 if getattr(config, "head_ray", False) else 0
         for i in range(4):
             init = kaiming_normal if i < 3 else conv_uniform
-            cin = c + extra if i == 0 else c
-            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (k, k, cin, c), k * k * cin)))
-            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), k * k * cin)))
+            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (k, k, c, c), k * k * c)))
+            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), k * k * c)))
         bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
         self.bn0 = BatchNorm(c, **bn)
         self.bn1 = BatchNorm(c, **bn)
@@ -314,11 +290,9 @@ class ResidualHead(nnx.Module):
             return x @ kernel[0, 0] + bias
         return _conv3x3(x, kernel, bias)
 
-    def __call__(self, x: jax.Array, extra: jax.Array | None = None) -> jax.Array:
-        """x (B, S, S, C) features; extra (B, S, S, E) per-pixel inputs of the first conv (the ray with head_ray),
-        required iff the config has any."""
-        first = x if extra is None else jnp.concatenate([x, extra.astype(x.dtype)], axis=-1)
-        h = relu(self._conv(first, 0))
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x (B, S, S, C) features."""
+        h = relu(self._conv(x, 0))
         h = self.bn0(self._conv(h, 1), relu=True)
         h = self.bn1(self._conv(h, 2), relu=True)
         y = x + self._conv(h, 3)
@@ -450,10 +424,7 @@ class DarSwinUnet(nnx.Module):
         feats = feats.reshape(feats.shape[0], size, size, -1)
         if intermediates is not None:
             intermediates["after_knn"] = feats
-        extra = []
-        if self.config.head_ray:
-            extra.append(pixel_rays(self.config, knn_idx).reshape(feats.shape[:3] + (3,)))
-        logits = self.head(feats, jnp.concatenate(extra, axis=-1) if extra else None)
+        logits = self.head(feats)
         if intermediates is not None:
             intermediates["logits"] = logits
         return self.config.max_depth * jax.nn.sigmoid(logits)

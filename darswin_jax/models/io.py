@@ -244,7 +244,7 @@ def load_model(workdir: str | pathlib.Path, *, step: int | None = None) -> DarSw
 # and the baselines'): a pre-trained encoder fits a depth model whose config differs from its own only in these.
 ENCODER_IRRELEVANT = frozenset(
     {
-        "num_classes", "head_ray", "head_kernel", "unproject", "max_depth", "head_bn_eps",
+        "num_classes", "head_kernel", "unproject", "max_depth", "head_bn_eps",
         "head_bn_init_scale", "head_bn_momentum", "fused_expansion", "fused_tile", "remat", "hand_vjp",
         "drop_path_rate", "uper_channels", "pool_scales",
     }
