@@ -50,7 +50,6 @@ class RunConfig:
     optimizer: str = "sgd"  # "sgd" (published) or "adamw"
     warmup_steps: int = 0  # linear warm-up before the poly decay (0: the published schedule)
     weight_decay: float = 1e-4
-    encoder_lr_scale: float = 1.0  # the encoder learns at this factor × the schedule's learning rate
     silog_lambda: float = SILOG_LAMBDA  # λ of the training loss (the published value; metrics always use it)
     checkpoint_every: int = 100
     keep: int = 3
@@ -69,6 +68,13 @@ class RunConfig:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> RunConfig:
+        """The RunConfig of a run.json (keys it does not know are dropped; a removed option away from its old
+        default is a ValueError)."""
+        if d.get("encoder_lr_scale", 1.0) != 1.0:  # train.py --encoder-lr-scale, removed; 1.0 (off) is dropped below
+            raise ValueError(
+                f"this run.json sets encoder_lr_scale = {d['encoder_lr_scale']!r}: that option was removed; "
+                "`git checkout a41ef73` has it"
+            )
         known = {f.name for f in dataclasses.fields(cls)}
         d = {k: v for k, v in d.items() if k in known}
         d["xi_range"] = None if d.get("xi_range") is None else tuple(float(v) for v in d["xi_range"])

@@ -23,10 +23,10 @@ class Tiny(nnx.Module):
         return self.drop(self.bn(self.lin(x)))
 
 
-def make_state(seed, lr_scales=()):
+def make_state(seed):
     model = Tiny(nnx.Rngs(params=seed, dropout=seed + 100))
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    tx = make_optimizer(10, lr_scales=lr_scales)
+    tx = make_optimizer(10)
     return graphdef, tx, {"params": params, "rest": rest, "opt": tx.init(params)}
 
 
@@ -51,9 +51,8 @@ def leaves_equal(a, b):
     return all(jax.tree.leaves(jax.tree.map(eq, a, b)))
 
 
-@pytest.mark.parametrize("lr_scales", [(), (("lin", 0.3),)], ids=["plain", "field-lr-scale"])
-def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path, lr_scales):
-    graphdef, tx, state = make_state(0, lr_scales)
+def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path):
+    graphdef, tx, state = make_state(0)
     step = jax.jit(lambda s, x: train_step(graphdef, tx, s, x))
     x = jax.random.normal(jax.random.key(1), (8, 3))
     for _ in range(3):
@@ -66,7 +65,7 @@ def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path, 
         s, loss = step(s, x)
         continued.append(float(loss))
 
-    _, _, fresh = make_state(7, lr_scales)  # a different init: everything must come from the checkpoint
+    _, _, fresh = make_state(7)  # a different init: everything must come from the checkpoint
     assert not leaves_equal(fresh["params"], state["params"])
     with Checkpointer(tmp_path / "ckpt") as ck:
         restored, meta = ck.restore({"state": fresh})

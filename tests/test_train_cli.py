@@ -130,19 +130,18 @@ def test_quick_defaults_for_small_configs_and_the_published_recipe_for_paper(mon
     assert paper.weight_decay == quick.weight_decay == 1e-4
     mine = _captured_run(
         ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "none",
-         "--weight-decay", "0.05", "--encoder-lr-scale", "0.3"],
+         "--weight-decay", "0.05"],
         monkeypatch,
         tmp_path,
     )  # fmt: skip
     got = (mine.optimizer, mine.base_lr, mine.warmup_steps, mine.loader_options["augment"], mine.weight_decay)
-    assert got == ("adamw", 1e-3, 0, "none", 0.05) and mine.encoder_lr_scale == 0.3
-    assert quick.encoder_lr_scale == paper.encoder_lr_scale == 1.0
+    assert got == ("adamw", 1e-3, 0, "none", 0.05)
     # A run.json written before these fields existed still loads, with the published optimiser.
     old = RunConfig(xi_range=(0.5, 0.7)).to_json()
-    for key in ("optimizer", "warmup_steps", "weight_decay", "encoder_lr_scale"):
+    for key in ("optimizer", "warmup_steps", "weight_decay"):
         old.pop(key)
     back = RunConfig.from_json(old)
-    assert (back.optimizer, back.warmup_steps, back.weight_decay, back.encoder_lr_scale) == ("sgd", 0, 1e-4, 1.0)
+    assert (back.optimizer, back.warmup_steps, back.weight_decay) == ("sgd", 0, 1e-4)
 
 
 @pytest.mark.parametrize(

@@ -75,76 +75,14 @@ def test_adamw_option_is_optax_adamw_and_unknown_optimizers_are_refused(sgd):
         make_optimizer(10, optimizer="lion")
 
 
-@pytest.mark.parametrize("optimizer", ["adamw", "sgd"])
-def test_field_lr_scale_equals_a_separate_optimiser_at_the_scaled_rate(optimizer):
-    """lr_scales (("encoder", s),) trains the encoder exactly as the same optimiser at s × the schedule would, and
-    the rest as the unscaled one; s = 0 freezes the encoder."""
-    k = jax.random.split(jax.random.key(0), 4)
-    params = {"encoder": {"w": jax.random.normal(k[0], (4, 3))}, "head": {"w": jax.random.normal(k[1], (3,))}}
-    grads = [jax.tree.map(lambda x, i=i: jax.random.normal(jax.random.fold_in(k[2], i), x.shape), params)
-             for i in range(4)]  # fmt: skip
+def test_a_run_json_of_the_removed_encoder_lr_scale_loads_only_at_1(tmp_path):
+    import json
 
-    def reference(scale):
-        schedule = poly_schedule(10, base_lr=1e-2)
-        if optimizer == "adamw":
-            return optax.adamw(lambda t: scale * schedule(t), weight_decay=1e-2)
-        return optax.chain(optax.add_decayed_weights(1e-2), optax.sgd(lambda t: scale * schedule(t), momentum=0.9))
+    from darswin_jax.rundir import RunConfig, load_run_config
 
-    for scale in (0.3, 0.0):
-        tx = make_optimizer(10, base_lr=1e-2, optimizer=optimizer, weight_decay=1e-2, lr_scales=(("encoder", scale),))
-        refs = {"encoder": reference(scale), "head": reference(1.0)}
-        w, state = params, tx.init(params)
-        wr = dict(params)
-        sr = {f: refs[f].init(params[f]) for f in refs}
-        for g in grads:
-            u, state = tx.update(g, state, w)
-            w = optax.apply_updates(w, u)
-            for f in refs:
-                ur, sr[f] = refs[f].update(g[f], sr[f], wr[f])
-                wr[f] = optax.apply_updates(wr[f], ur)
-        for f in refs:
-            np.testing.assert_allclose(np.asarray(w[f]["w"]), np.asarray(wr[f]["w"]), rtol=1e-6, atol=1e-7)
-        assert not np.allclose(np.asarray(w["head"]["w"]), np.asarray(params["head"]["w"]))
-        moved = not np.array_equal(np.asarray(w["encoder"]["w"]), np.asarray(params["encoder"]["w"]))
-        assert moved == (scale > 0)
-
-
-def test_field_lr_scales_are_checked_and_leave_the_plain_state_alone():
-    params = {"encoder": {"w": jnp.ones(3)}, "head": {"w": jnp.ones(2)}}
-    plain = make_optimizer(10, optimizer="adamw")
-    assert jax.tree.structure(make_optimizer(10, optimizer="adamw", lr_scales=()).init(params)) == jax.tree.structure(
-        plain.init(params)
-    )  # earlier runs' checkpoints restore
-    named = r"no parameters under \['encodr'\]; the model's fields are \['encoder', 'head'\]"
-    with pytest.raises(ValueError, match=named):
-        make_optimizer(10, lr_scales=(("encodr", 0.5),)).init(params)
-    for bad in (-0.1, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="learning-rate factor of 'encoder' must be finite and >= 0"):
-            make_optimizer(10, lr_scales=(("encoder", bad),))
-
-
-@pytest.mark.parametrize(
-    "name, field", [("darswin-unet", "encoder"), ("cnn-unet", "down"), ("swin-upernet", "encoder")]
-)
-def test_trainer_encoder_lr_scale_scales_exactly_the_pre_trained_encoder(name, field):
-    """On a real model's parameter tree, --encoder-lr-scale 0 leaves every encoder weight (the field a pre-training
-    initialises) unmoved and moves the rest."""
-    from flax import nnx
-
-    from darswin_jax.models.io import encoder_field
-    from darswin_jax.train.cli import quick_defaults
-    from darswin_jax.train.loop import Trainer
-    from darswin_jax.train.run import build_model
-
-    recipe = quick_defaults("tiny", name)
-    model, config = build_model(name, recipe["config"], recipe["overrides"], seed=0)
-    assert encoder_field(name) == field and hasattr(model, field)
-    trainer = Trainer(model, name, config, max_steps=10, optimizer="adamw", encoder_lr_scale=0.0)
-    assert trainer.spec.lr_scales == ((field, 0.0),)
-    assert Trainer(model, name, config, max_steps=10).spec.lr_scales == ()
-    params = nnx.split(model, nnx.Param, ...)[1]
-    grads = jax.tree.map(jnp.ones_like, params)
-    tx = trainer.spec.optimizer()
-    updates, _ = tx.update(grads, tx.init(params), params)
-    for path, u in jax.tree_util.tree_leaves_with_path(updates):
-        assert (float(jnp.abs(u).max()) == 0.0) == (path[0].key == field), path
+    run = RunConfig(xi_range=(0.5, 0.7)).to_json()
+    (tmp_path / "run.json").write_text(json.dumps({**run, "encoder_lr_scale": 1.0}))
+    assert load_run_config(tmp_path) == RunConfig(xi_range=(0.5, 0.7))
+    (tmp_path / "run.json").write_text(json.dumps({**run, "encoder_lr_scale": 0.3}))
+    with pytest.raises(ValueError, match=r"encoder_lr_scale = 0.3: that option was removed; `git checkout a41ef73`"):
+        load_run_config(tmp_path)

@@ -31,7 +31,7 @@ from darswin_jax import lens
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
-from darswin_jax.models.io import build_model, encoder_field, init_from_pretrained, model_task
+from darswin_jax.models.io import build_model, init_from_pretrained, model_task
 from darswin_jax.rundir import RunConfig, checkpoint_dir
 from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_mesh, evaluate_batches, forward
 from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
@@ -54,7 +54,6 @@ class StepSpec:
     weight_decay: float = 1e-4
     silog_lambda: float = SILOG_LAMBDA
     task: str = "depth"  # "depth" (SILog on depth maps) or "classify" (cross-entropy on labels: pre-training)
-    lr_scales: tuple[tuple[str, float], ...] = ()  # (top-level field, learning-rate factor), see make_optimizer
 
     def optimizer(self) -> optax.GradientTransformation:
         return make_optimizer(
@@ -63,7 +62,6 @@ class StepSpec:
             optimizer=self.optimizer_name,
             warmup_steps=self.warmup_steps,
             weight_decay=self.weight_decay,
-            lr_scales=self.lr_scales,
         )
 
 
@@ -90,7 +88,6 @@ class Trainer(Predictor):
 
     The state lives replicated on the mesh; `step(batch)` advances it by one step of `make_optimizer(max_steps,
     base_lr=..., optimizer=..., warmup_steps=..., weight_decay=...)` and returns the loss (a device scalar).
-    encoder_lr_scale: the encoder's parameters learn at this factor × the schedule's rate (1: as the rest).
     with_optimizer=False builds a Trainer without optimiser state (a `Predictor` is the plain way to predict).
     release_memory: see `Predictor`.
     """
@@ -107,7 +104,6 @@ class Trainer(Predictor):
         warmup_steps: int = 0,
         weight_decay: float = 1e-4,
         silog_lambda: float = SILOG_LAMBDA,
-        encoder_lr_scale: float = 1.0,
         mesh: jax.sharding.Mesh | None = None,
         predict_batch: int = 8,
         with_optimizer: bool = True,
@@ -119,7 +115,6 @@ class Trainer(Predictor):
         self.spec = StepSpec(
             self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay),
             float(silog_lambda), model_task(model_name),
-            () if encoder_lr_scale == 1.0 else ((encoder_field(model_name), float(encoder_lr_scale)),),
         )  # fmt: skip
         self.batch_keys = CLASS_BATCH_KEYS if self.spec.task == "classify" else BATCH_KEYS
         self.with_optimizer = with_optimizer
@@ -372,7 +367,6 @@ def train(
         warmup_steps=run.warmup_steps,
         weight_decay=run.weight_decay,
         silog_lambda=run.silog_lambda,
-        encoder_lr_scale=run.encoder_lr_scale,
         mesh=mesh,
     )
     del model
@@ -407,7 +401,6 @@ def train(
         f"({jax.devices()[0].platform}), {run.optimizer} lr {run.base_lr:g}"
         + (f" (warm-up {run.warmup_steps} steps)" if run.warmup_steps else "")
         + " poly 0.9"
-        + (f" (the encoder at {run.encoder_lr_scale:g}x)" if run.encoder_lr_scale != 1.0 else "")
         + f", checkpoints every {run.checkpoint_every} "
         f"steps in {checkpoint_dir(workdir)}\n  log: {log.jsonl}"
     )

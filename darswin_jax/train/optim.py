@@ -1,16 +1,12 @@
 """Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule;
 docs/reference.md#training; also the quick CPU default) and AdamW (`--optimizer adamw`, a deviation, see
-docs/training.md), both with an optional linear warm-up and per-field learning-rate factors."""
+docs/training.md), both with an optional linear warm-up."""
 
 from __future__ import annotations
 
-import math
-from typing import Any
-
-import jax
 import optax
 
-__all__ = ["OPTIMIZERS", "make_optimizer", "make_schedule", "poly_schedule", "scale_fields"]
+__all__ = ["OPTIMIZERS", "make_optimizer", "make_schedule", "poly_schedule"]
 
 OPTIMIZERS = ("sgd", "adamw")
 
@@ -55,7 +51,6 @@ def make_optimizer(
     power: float = 0.9,
     optimizer: str = "sgd",
     warmup_steps: int = 0,
-    lr_scales: tuple[tuple[str, float], ...] = (),
 ) -> optax.GradientTransformation:
     """The training optimiser over `make_schedule(max_steps, base_lr, power, warmup_steps)`.
 
@@ -64,43 +59,13 @@ def make_optimizer(
     decoupled weight decay w -= lr · weight_decay · w; `momentum` is ignored.
     Weight decay applies to every parameter it is given (the published trainer decays all of them); BatchNorm
     statistics are not parameters and must not be passed in.
-    `lr_scales` ((field, factor), ...): the parameters under each named top-level field of the model learn at
-    factor × the schedule's rate (`scale_fields`; e.g. a pre-trained encoder fine-tuned more gently).
     """
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {list(OPTIMIZERS)}")
     schedule = make_schedule(max_steps, base_lr=base_lr, power=power, warmup_steps=warmup_steps)
     if optimizer == "adamw":
-        base = optax.adamw(schedule, weight_decay=weight_decay)
-    else:
-        base = optax.chain(
-            optax.add_decayed_weights(weight_decay),
-            optax.sgd(schedule, momentum=momentum),
-        )
-    # Without factors the state keeps its plain structure, so the checkpoints of earlier runs still restore.
-    return optax.chain(base, scale_fields(dict(lr_scales))) if lr_scales else base
-
-
-def _field(path: tuple) -> str:
-    key = path[0]
-    return str(getattr(key, "key", getattr(key, "name", key)))
-
-
-def scale_fields(scales: dict[str, float]) -> optax.GradientTransformation:
-    """Multiply the updates of the parameters under each top-level field named in `scales` by its factor (others
-    unchanged). Chained after an optimiser whose update is linear in its learning rate (SGD, AdamW with its
-    decoupled decay), this is that field's learning rate times the factor; 0 freezes the field."""
-    for name, factor in scales.items():
-        if not (math.isfinite(factor) and factor >= 0.0):
-            raise ValueError(f"the learning-rate factor of {name!r} must be finite and >= 0, got {factor}")
-
-    def labels(tree: Any) -> Any:
-        fields = {_field(path) for path, _ in jax.tree_util.tree_leaves_with_path(tree)}
-        missing = sorted(set(scales) - fields)
-        if missing:  # a factor that scales nothing is a typo, never what was meant
-            raise ValueError(f"no parameters under {missing}; the model's fields are {sorted(fields)}")
-        return jax.tree_util.tree_map_with_path(lambda path, _: _field(path) if _field(path) in scales else "", tree)
-
-    transforms = {name: optax.scale(factor) for name, factor in scales.items()}
-    # "" labels the unscaled rest: no field can be named so, so it never collides with one.
-    return optax.multi_transform({**transforms, "": optax.identity()}, labels)
+        return optax.adamw(schedule, weight_decay=weight_decay)
+    return optax.chain(
+        optax.add_decayed_weights(weight_decay),
+        optax.sgd(schedule, momentum=momentum),
+    )
