@@ -40,16 +40,19 @@ def test_every_depth_model_names_a_classifier_of_its_own_encoder_kind():
 def test_classifier_logits_and_gradients(name, batch):
     image, xi, labels = batch
     model, config = build_model(name, "tiny", {**SMALL[name], "num_classes": 5}, seed=0)
-    logits = model(image, xi)
-    assert logits.shape == (2, 5) and bool(jnp.isfinite(logits).all())
     model.eval()  # (BatchNorm's running statistics, not mutated under the gradient's trace)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
-    def loss(p):
-        out = nnx.merge(graphdef, p, rest)(image, xi)
-        return -jnp.mean(jnp.take_along_axis(jax.nn.log_softmax(out), labels[:, None], axis=1))
+    @jax.jit  # one compiled program: op-by-op dispatch of the deformable model costs minutes
+    def loss_and_grads(p):
+        def loss(p):
+            out = nnx.merge(graphdef, p, rest)(image, xi)
+            return -jnp.mean(jnp.take_along_axis(jax.nn.log_softmax(out), labels[:, None], axis=1)), out
 
-    grads = jax.grad(loss)(params)
+        return jax.grad(loss, has_aux=True)(p)
+
+    grads, logits = loss_and_grads(params)
+    assert logits.shape == (2, 5) and bool(jnp.isfinite(logits).all())
     leaves = jax.tree_util.tree_flatten_with_path(grads)[0]
     assert all(bool(jnp.isfinite(g).all()) for _, g in leaves)
     # Every parameter moves the loss: the encoder's first layer and the head alike.

@@ -3,7 +3,6 @@
 Golden end-to-end parity with the published PyTorch model is in test_convert.py.
 """
 
-import dataclasses
 import json
 
 import jax
@@ -15,7 +14,7 @@ from flax import nnx
 from darswin_jax import knn, lens, models
 from darswin_jax.models import darswin_unet as du
 from darswin_jax.models import ops, swin
-from darswin_jax.models.config import stage_geometry
+from darswin_jax.models.config import REMOVED_FIELDS, stage_geometry
 from darswin_jax.models.layers import BatchNorm
 
 # A two-stage tiny model: for properties of one part (the head, the embedding, a stage's option), half the compile.
@@ -63,6 +62,37 @@ def test_get_config_overrides_and_errors():
     for bad in ((4,), "all", (0.5,)):
         with pytest.raises(ValueError, match="ModelConfig.remat"):
             models.get_config("tiny", remat=bad)
+
+
+@pytest.mark.parametrize("field", sorted(REMOVED_FIELDS))
+def test_removed_fields_load_from_old_runs_at_their_old_default_only(field):
+    from darswin_jax.models.io import model_config
+
+    default = REMOVED_FIELDS[field]
+    with pytest.raises(ValueError, match="unknown ModelConfig field"):
+        models.get_config("tiny", **{field: default})
+    # An old run.json's overrides (JSON: a list for a tuple) with the field at its old default load without it.
+    old = {"head_kernel": 1, field: list(default) if isinstance(default, tuple) else default}
+    assert model_config("darswin-unet", "tiny", old) == models.get_config("tiny", head_kernel=1)
+    assert field in old  # the caller's dict is left alone
+    message = rf"ModelConfig.{field} was removed \(it measured level or worse, docs/training.md\); `git checkout a41ef"
+    with pytest.raises(ValueError, match=message):
+        model_config("darswin-unet", "tiny", {field: 7})  # any other value
+
+
+def test_an_old_run_with_a_removed_field_at_its_default_loads(tmp_path):
+    from darswin_jax.models.io import load_run, save_model
+
+    model = models.DarSwinUnet(models.get_config("tiny", **TWO_STAGES), rngs=nnx.Rngs(0))
+    workdir = save_model(model, tmp_path / "run", base="tiny")
+    run = json.loads((workdir / "run.json").read_text())
+    run["overrides"].update({field: default for field, default in REMOVED_FIELDS.items()})
+    (workdir / "run.json").write_text(json.dumps(run))
+    loaded, config, _, _ = load_run(workdir)
+    assert config == model.config
+    params = [jax.tree.leaves(nnx.state(m, nnx.Param)) for m in (loaded, model)]
+    for a, b in zip(*params, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_stage_geometry_published_rules():
@@ -518,8 +548,8 @@ def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
     assert [k for k in live if not np.any(flat[k] != 0)] == []
 
 
-def test_layer_norm_and_gelu_gradients_equal_autodiff():
-    from darswin_jax.models.ops import gelu, layer_norm
+def test_layer_norm_gradients_equal_autodiff():
+    from darswin_jax.models.ops import layer_norm
 
     x = jax.random.normal(jax.random.key(0), (3, 5, 24)) * 2 + 1
     s = 1 + 0.1 * jax.random.normal(jax.random.key(1), (24,))
@@ -535,10 +565,6 @@ def test_layer_norm_and_gelu_gradients_equal_autodiff():
     ref = jax.grad(f(plain_ln), argnums=(0, 1, 2))(x, s, b)
     for a, r in zip(ours, ref, strict=True):
         np.testing.assert_allclose(a, r, rtol=1e-5, atol=1e-5)
-    g = lambda act: lambda x: jnp.sum(act(x) * w)  # noqa: E731
-    np.testing.assert_allclose(gelu(x), jax.nn.gelu(x, approximate=False), atol=1e-7)
-    np.testing.assert_allclose(jax.grad(g(gelu))(x), jax.grad(g(lambda v: jax.nn.gelu(v, approximate=False)))(x),
-                               rtol=1e-5, atol=1e-6)  # fmt: skip
 
 
 def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
@@ -649,35 +675,6 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
     with pytest.raises(ValueError, match="polar must have shape"):
         model.from_polar(polar[:, :-1], xi, table)
-    img_model = models.DarSwinUnet(models.get_config("tiny", head_image=True), rngs=nnx.Rngs(0))
-    with pytest.raises(ValueError, match="head_image"):
-        img_model.from_polar(polar, xi, table)
-
-
-@pytest.mark.parametrize("xi", [0.0, 0.6, 1.0])
-def test_head_ray_is_each_pixels_viewing_ray_under_its_lens(xi):
-    """The ray the head sees (mean of the pixel's polar cell's sample rays) against the ray the lens gives the
-    pixel centre in closed form: r / R = ρ(θ) / ρ(θ_last ring), ρ = sin θ / (cos θ + ξ); φ = 0 down, 90° right."""
-    from darswin_jax import knn, lens, sampling
-    from darswin_jax.models.darswin_unet import pixel_rays
-
-    cfg = models.get_config("tiny", head_kernel=1, unproject="cell", head_ray=True)
-    table = knn.cell_table(xi, **cfg.grid_options())
-    got = np.asarray(pixel_rays(cfg, table[None]))[0]
-    size = cfg.image_size
-    off = knn.pixel_offsets(size).astype(np.float64) * (size / (size - 1))
-    r = np.hypot(off[:, 0], off[:, 1])
-    theta_last = sampling.ring_angles_np("g", num_rings=400, fov_deg=cfg.fov_deg)[-1]
-    rho_last = np.sin(theta_last) / (np.cos(theta_last) + xi)
-    inside = r < 0.98 * size / 2
-    theta = np.asarray(lens.unified_angle_np(r[inside] / (size / 2) * rho_last, xi))
-    phi = np.arctan2(off[inside, 1], off[inside, 0])
-    want = np.stack([np.sin(theta) * np.sin(phi), -np.sin(theta) * np.cos(phi), np.cos(theta)], -1)
-    cos = np.sum(got[inside] * want, -1) / np.linalg.norm(got[inside], axis=-1)
-    # A cell spans 1.4° of azimuth and < 0.5° of θ: its mean ray is within a degree of any ray inside it.
-    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 1.0
-    model = models.DarSwinUnet(dataclasses.replace(cfg, **TWO_STAGES), rngs=nnx.Rngs(0))
-    assert model.head.conv0_kernel.shape == (1, 1, 16 + 3, 16)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -707,13 +704,11 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
     conv = lambda x, w, b: jax.lax.conv_general_dilated(  # noqa: E731
         x, w, w.shape[:2], "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b  # fmt: skip
-    for act in ("none", "gelu"):
-        embed = du.PatchEmbed(dataclasses.replace(cfg, patch_embed_act=act), rngs=nnx.Rngs(3))
-        assert embed.proj1_kernel.shape[:2] == k1 and embed.proj2_kernel.shape[:2] == k2
-        x = conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
-        x = jax.nn.gelu(x, approximate=False) if act == "gelu" else x
-        x = conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
-        np.testing.assert_allclose(embed(polar), embed.norm(x.reshape(2, -1, 16)), atol=2e-5, err_msg=act)
+    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(3))
+    assert embed.proj1_kernel.shape[:2] == k1 and embed.proj2_kernel.shape[:2] == k2
+    x = conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
+    x = conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
+    np.testing.assert_allclose(embed(polar), embed.norm(x.reshape(2, -1, 16)), atol=2e-5)
 
     expansion = du.FinalExpansion(cfg, rngs=nnx.Rngs(5))
     assert expansion.n_kernel.shape[:2] == k2 and expansion.m_kernel.shape[:2] == k1  # the embedding mirrored
@@ -753,7 +748,7 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Circular azimuth windows: no shifted-window mask across the seam at φ = 0
+# Window attention against brute force, one window and one query at a time
 
 
 def _qkv64(module, x, p):
@@ -767,10 +762,10 @@ def _qkv64(module, x, p):
     return qkv.reshape(len(x), hh, ww, 3, heads, module.geo.dim // heads)
 
 
-def _brute_force_shifted_attention(module, x, p, bias, circular):
+def _brute_force_shifted_attention(module, x, p, bias):
     """The shifted block's attention (after the output projection) of x (B, H·W, C), one window and one query at a
     time in float64 on the token grid rolled by −shift: a query attends to the keys of its window that came from
-    the same side of the roll's wrap on each masked axis (radial always; azimuth unless `circular`)."""
+    the same side of the roll's wrap on each axis."""
     geo = module.geo
     (hh, ww), (wh, wa), (sh, sa) = geo.grid, geo.window, geo.shift
     heads, c = geo.heads, geo.dim
@@ -786,10 +781,7 @@ def _brute_force_shifted_attention(module, x, p, bias, circular):
             src = [((i + sh) % hh, (j + sa) % ww) for i, j in cells]
             wrapped = [(i + sh >= hh, j + sa >= ww) for i, j in cells]
             for t, (ti, tj) in enumerate(src):
-                allowed = [
-                    wrapped[s][0] == wrapped[t][0] and (circular or wrapped[s][1] == wrapped[t][1])
-                    for s in range(len(cells))
-                ]
+                allowed = [wrapped[s] == wrapped[t] for s in range(len(cells))]
                 for n in range(heads):
                     q = qkv[:, ti, tj, 0, n] * hd**-0.5
                     logits = np.stack([(q * qkv[:, si, sj, 1, n]).sum(-1) + bias[n, t, s]
@@ -807,277 +799,44 @@ def _small_stage(geo, seed, **options):
     module = swin.SwinStage(geo, 2, mlp_ratio=2.0, qkv_bias=True, drop_rates=(0.0, 0.0), layernorm_eps=1e-5,
                             radius_cuts=geo.grid[0], theta_max=1.5, rngs=nnx.Rngs(0), **options)  # fmt: skip
     keys = iter(jax.random.split(jax.random.key(seed), 32))
-    for name in (*swin._BLOCK_PARAMS, *swin._MLP_CONV_PARAMS):
+    for name in (*swin._BLOCK_PARAMS, "pos_kernel", "pos_bias"):
         var = getattr(module, name)
         if var is not None:
             var[...] = var[...] + jax.random.normal(next(keys), var.shape) * 0.5
     return module, keys
 
 
-@pytest.mark.parametrize("circular", [False, True])
-def test_circular_azimuth_shifted_attention_against_brute_force(circular):
+def test_shifted_attention_against_brute_force():
     geo = swin.StageGeometry(grid=(4, 12), dim=8, heads=2, window=(2, 4), shift=(1, 2), rows_azimuth=7,
-                             rows_radial=3, circular_azimuth=circular)  # fmt: skip
+                             rows_radial=3)  # fmt: skip
     module, keys = _small_stage(geo, 1)
     x = jax.random.normal(next(keys), (2, 48, 8))
     p = jax.tree.map(lambda a: a[1], module.block_params())
     bias = swin.relative_bias_tables(p, geo, radius_cuts=4, theta_max=1.5)
     ours = jax.jit(lambda x: module._attention(x, p, True, bias))(x)
-    np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias, circular), atol=2e-5)
-    mask = swin.shift_window_mask(geo)
-    if circular:  # masked only between the two radial sides of the wrap
-        published = swin.shift_window_mask(geo._replace(circular_azimuth=False))
-        assert (mask != 0).sum() < (published != 0).sum() and np.all(mask[published == 0] == 0)
-        assert np.all(swin.shift_window_mask(geo._replace(shift=(2, 2), window=(1, 4), grid=(4, 12))) == 0)
-
-
-def test_circular_azimuth_model_option_keeps_the_published_masks_when_off(golden):
-    cfg = models.get_config("small")
-    assert cfg.circular_azimuth is False
-    for stage in range(4):
-        np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(cfg, stage)),
-                                      golden[f"param/swin_unet.layers.{stage}.blocks.1.attn_mask"])  # fmt: skip
-    circ = models.get_config("small", circular_azimuth=True)
-    # Stage 0 (windows one ring high): the azimuth seam was its only mask; the last stage keeps its radial one.
-    assert not swin.shift_window_mask(stage_geometry(circ, 0)).any()
-    np.testing.assert_array_equal(swin.shift_window_mask(stage_geometry(circ, 3)),
-                                  swin.shift_window_mask(stage_geometry(cfg, 3)))  # fmt: skip
-    with pytest.raises(ValueError, match="circular_azimuth must be true or false"):
-        models.get_config("small", circular_azimuth="yes")
-    model = models.DarSwinUnet(models.get_config("tiny", circular_azimuth=True, **TWO_STAGES), rngs=nnx.Rngs(0))
-    model.eval()
-    image, xi, _ = _inputs(1)
-    out = model(image, xi, jax.vmap(knn.knn_table)(xi))
-    assert out.shape == (1, 64, 64) and bool(jnp.all(jnp.isfinite(out)))
-
-
-def test_conv_patch_embedding_is_equivariant_to_azimuth_rolls_across_the_seam():
-    """The "conv" stem wraps its 3x3 conv around the azimuth axis: rolling the polar image by one token's samples
-    rolls the tokens by one, seam included (a zero-padded conv would change the tokens next to φ = 0)."""
-    cfg = models.get_config("tiny", patch_embed_act="conv")
-    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(5))
-    rings, azimuths = 16 * 25, 64 * 4
-    polar = jax.random.normal(jax.random.key(0), (2, rings, azimuths, 3))
-    out = np.asarray(embed(polar)).reshape(2, 16, 64, -1)
-    rolled = np.asarray(embed(jnp.roll(polar, 4, axis=2))).reshape(2, 16, 64, -1)
-    np.testing.assert_allclose(rolled, np.roll(out, 1, axis=2), rtol=1e-5, atol=1e-5)
-    # The radial axis is not periodic: a sample of the outermost ring does not reach the innermost tokens.
-    bumped = np.asarray(embed(polar.at[:, -1].add(1.0))).reshape(2, 16, 64, -1)
-    np.testing.assert_array_equal(bumped[:, :-1], out[:, :-1])
-    assert np.abs(bumped[:, -1] - out[:, -1]).max() > 1e-3
-    assert embed.mid_kernel.shape == (3, 3, 16, 16)
+    np.testing.assert_allclose(ours, _brute_force_shifted_attention(module, x, p, bias), atol=2e-5)
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Ray blocks (odd_blocks="ray"): the odd block of a stage with windows one ring high attends along rays
+# Position convolution (pos_conv): a depthwise 3x3 token-grid conv at the start of every stage
 
 
-def test_ray_blocks_geometry_and_errors():
-    published = [stage_geometry(models.get_config("paper"), i) for i in range(4)]
-    assert not any(g.ray_odd for g in published)
-    geos = [stage_geometry(models.get_config("paper", odd_blocks="ray"), i) for i in range(4)]
-    assert [g.ray_odd for g in geos] == [True, True, False, False]
-    assert [(g.rows_azimuth, g.rows_radial) for g in geos] == [(31, 31), (31, 31), (7, 7), (1, 31)]
-    assert [g._replace(ray_odd=False, rows_radial=0) for g in geos] == [g._replace(rows_radial=0) for g in published]
-    assert swin.ray_geometry(geos[0]).window == (16, 1)
-    with pytest.raises(ValueError, match=r"odd_blocks='ray' needs window_size\[1\] == radius_cuts"):
-        models.get_config("tiny", odd_blocks="ray", window_size=(1, 8))
-    with pytest.raises(ValueError, match="odd_blocks must be one of"):
-        models.get_config("tiny", odd_blocks="rays")
-
-
-def _ray_stage():
-    geo = swin.StageGeometry(grid=(4, 8), dim=8, heads=2, window=(1, 4), shift=(1, 1), rows_azimuth=7,
-                             rows_radial=7, ray_odd=True)  # fmt: skip
-    module, keys = _small_stage(geo, 3)
-    return module, jax.random.normal(next(keys), (2, 32, 8))
-
-
-def _brute_force_window_attention(module, x, p, windows, bias):
-    """Attention (after the output projection) of x (B, H·W, C) in float64, one window (a list of (ring, azimuth)
-    cells, in the order the bias rows index) and one query at a time."""
-    (hh, ww), heads, c = module.geo.grid, module.geo.heads, module.geo.dim
-    hd = c // heads
-    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-    qkv = _qkv64(module, x, p)
-    out = np.zeros((len(x), hh, ww, heads, hd))
-    for cells in windows:
-        for t, (ti, tj) in enumerate(cells):
-            for n in range(heads):
-                q = qkv[:, ti, tj, 0, n] * hd**-0.5
-                logits = np.stack([(q * qkv[:, si, sj, 1, n]).sum(-1) + bias[n, t, s]
-                                   for s, (si, sj) in enumerate(cells)], -1)  # fmt: skip
-                w = np.exp(logits - logits.max(-1, keepdims=True))
-                w /= w.sum(-1, keepdims=True)
-                out[:, ti, tj, n] = sum(w[:, s, None] * qkv[:, si, sj, 2, n] for s, (si, sj) in enumerate(cells))
-    return out.reshape(len(x), hh * ww, c) @ f64(p["proj_kernel"]) + f64(p["proj_bias"])
-
-
-def test_ray_block_attends_along_each_ray_with_the_radial_bias():
-    module, x = _ray_stage()
-    (hh, ww), theta_max = module.geo.grid, module.theta_max
-    p = jax.tree.map(lambda a: np.asarray(a[1], np.float64), module.block_params())
-    # The radial bias in closed form: a_r[Δr]·cos(Δr·θmax/H) + b_r[Δr]·sin(Δr·θmax/H), Δr = ring of query − key.
-    d = np.arange(hh)[:, None] - np.arange(hh)[None, :]
-    phase = d * theta_max / hh
-    bias = np.stack([p["a_r"][d % 7, n] * np.cos(phase) + p["b_r"][d % 7, n] * np.sin(phase) for n in range(2)])
-    rays = [[(i, j) for i in range(hh)] for j in range(ww)]
-    p1 = jax.tree.map(lambda a: a[1], module.block_params())
-    ray_bias = swin.relative_bias_tables(p1, swin.ray_geometry(module.geo), radius_cuts=hh, theta_max=theta_max)
-    ours = module._attention(x, p1, False, ray_bias, ray=True)
-    np.testing.assert_allclose(ours, _brute_force_window_attention(module, x, p, rays, bias), atol=2e-5)
-    # The even block keeps plain ring windows of 4 azimuth tokens with the azimuth bias.
-    p0 = jax.tree.map(lambda a: np.asarray(a[0], np.float64), module.block_params())
-    d = np.arange(4)[:, None] - np.arange(4)[None, :]
-    phase = 2 * np.pi * d / ww
-    bias0 = np.stack([p0["a_p"][d % 7, n] * np.cos(phase) + p0["b_p"][d % 7, n] * np.sin(phase) for n in range(2)])
-    rings = [[(i, 4 * k + j) for j in range(4)] for i in range(hh) for k in range(ww // 4)]
-    p0j = jax.tree.map(lambda a: a[0], module.block_params())
-    ours0 = module._attention(x, p0j, False, swin.relative_bias_tables(p0j, module.geo, radius_cuts=hh,
-                                                                         theta_max=theta_max))  # fmt: skip
-    np.testing.assert_allclose(ours0, _brute_force_window_attention(module, x, p0, rings, bias0), atol=2e-5)
-
-
-def test_ray_stage_scan_equals_its_blocks_in_turn_with_gradients():
-    """The scanned stage selects ring or ray attention by a traced parity: the same as block 0 then block 1."""
-    module, x = _ray_stage()
-    module.deterministic = True
-    w = jax.random.normal(jax.random.key(9), x.shape)
-    graphdef, params = nnx.split(module)
-
-    def scanned(params, x):
-        return jnp.sum(nnx.merge(graphdef, params)(x) * w)
-
-    def in_turn(params, x):
-        m = nnx.merge(graphdef, params)
-        return jnp.sum(m.block(m.block(x, 0), 1) * w)
-
-    (v1, g1), (v2, g2) = (jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(params, x) for f in (scanned, in_turn))
-    np.testing.assert_allclose(v1, v2, rtol=1e-5)
-    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g1), jax.tree.leaves(g2), strict=True):
-        scale = max(float(np.abs(b).max()), 1.0)
-        np.testing.assert_allclose(a, b, atol=2e-5 * scale, err_msg=jax.tree_util.keystr(path))
-    # The ray block's radial table has a gradient; the ring block's (one ring high) is dead, exactly zero.
-    grads = nnx.to_pure_dict(g1[0])
-    assert np.abs(grads["a_r"][1]).max() > 1e-4 and np.all(grads["a_r"][0] == 0)
-    assert np.abs(grads["a_p"][0]).max() > 1e-4 and np.all(grads["a_p"][1] == 0)
-
-
-def test_ray_blocks_model_trains_and_its_classifier_shares_the_encoder():
-    cfg = models.get_config("tiny", odd_blocks="ray", **TWO_STAGES)
-    model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(0))
-    image, xi, table = _inputs(2)
-    depth = jax.random.uniform(jax.random.key(4), (2, 64, 64), minval=0.5, maxval=6.0)
-
-    def loss(model):
-        return jnp.mean((model(image, xi, table) - depth) ** 2)
-
-    value, grads = nnx.value_and_grad(loss)(model)
-    assert np.isfinite(float(value))
-    leaves = jax.tree.leaves(nnx.to_pure_dict(grads))
-    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
-    assert model.encoder.stages[0].a_r.shape == model.decoder_stages[0].a_r.shape == (2, 31, 1)
-    ray = models.get_config("tiny", odd_blocks="ray", num_classes=4)
-    classifier = nnx.eval_shape(lambda: models.DarSwinClassifier(ray, rngs=nnx.Rngs(0)))
-    unet = nnx.eval_shape(lambda: models.DarSwinUnet(ray, rngs=nnx.Rngs(0)))
-    shapes = lambda m: jax.tree.map(lambda v: v.shape, nnx.to_pure_dict(nnx.state(m.encoder, nnx.Param)))  # noqa: E731
-    assert shapes(classifier) == shapes(unet)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Global stages (global_stages): one window over the whole token grid of a stage, unshifted
-
-
-def test_global_stage_geometry_and_errors():
-    published = [stage_geometry(models.get_config("paper"), i) for i in range(4)]
-    geos = [stage_geometry(models.get_config("paper", global_stages=2), i) for i in range(4)]
-    assert geos[2].window == geos[2].grid == (16, 4) and geos[2].shift == (0, 0)
-    assert (geos[2].rows_azimuth, geos[2].rows_radial) == (4, 31)  # whole-circle azimuth offsets wrap: W rows
-    assert geos[:2] + geos[3:] == published[:2] + published[3:]
-    assert swin.executed_shift(geos[2]) == (0, 0) and not swin.shift_window_mask(geos[2]).any()
-    for bad in ((4,), (-1,), 4, True):
-        with pytest.raises(ValueError, match="global_stages must be a tuple of stage indices in \\[0, 4\\)"):
-            models.get_config("tiny", global_stages=bad)
-    with pytest.raises(ValueError, match="global_stages must be a tuple"):
-        dataclasses.replace(models.get_config("tiny"), global_stages=(True,)).validate()
-
-
-@pytest.mark.parametrize("index", [0, 1])
-def test_global_block_is_full_attention_with_the_angular_bias(index):
-    """Both blocks of a global stage (the odd one too: nothing is shifted or masked) attend from every token to
-    every token, with the closed-form bias a_p[Δa mod W]·cos(2πΔa/W) + … + a_r[Δr]·cos(Δr·θmax/H) + …"""
-    config = models.get_config("tiny", radius_cuts=4, azimuth_cuts=16, depths=(2, 2, 2), num_heads=(1, 1, 2),
-                               window_size=(1, 4), global_stages=(1,))  # fmt: skip
-    geo = stage_geometry(config, 1)
-    assert geo.grid == geo.window == (4, 4)
-    module, keys = _small_stage(geo, 5)
-    x = jax.random.normal(next(keys), (2, 16, geo.dim))
-    p = jax.tree.map(lambda a: np.asarray(a[index], np.float64), module.block_params())
-    (hh, ww), theta_max = geo.grid, module.theta_max
-    cells = [(i, j) for i in range(hh) for j in range(ww)]
-    dr = np.array([[a[0] - b[0] for b in cells] for a in cells])
-    da = np.array([[a[1] - b[1] for b in cells] for a in cells])
-    ra, pa = 2 * np.pi * da / ww, dr * theta_max / hh
-    bias = np.stack([p["a_p"][da % ww, n] * np.cos(ra) + p["b_p"][da % ww, n] * np.sin(ra)
-                     + p["a_r"][dr % 7, n] * np.cos(pa) + p["b_r"][dr % 7, n] * np.sin(pa)
-                     for n in range(geo.heads)])  # fmt: skip
-    pj = jax.tree.map(lambda a: a[index], module.block_params())
-    ours = module._attention(x, pj, bool(index), swin.relative_bias_tables(pj, geo, radius_cuts=hh,
-                                                                            theta_max=theta_max))  # fmt: skip
-    truth = _brute_force_window_attention(module, x, p, [cells], bias)
-    np.testing.assert_allclose(ours, truth, atol=1e-5 * np.abs(truth).max())  # float32 against float64
-
-
-def test_global_stage_lets_the_centre_see_the_rim():
-    """Within stage 2 of the tiny model, an innermost token's output depends on the outermost ring with a global
-    window, and not with the published 4-ring windows."""
-
-    def reach(config):
-        stage = du._swin_stage(config, 2, rngs=nnx.Rngs(0))
-        stage.deterministic = True
-        x = jax.random.normal(jax.random.key(1), (1, 64, stage.geo.dim))
-        grad = jax.grad(lambda x: stage(x)[0, 0].sum())(x).reshape(16, 4, -1)
-        return float(np.abs(grad[-1]).max())
-
-    assert reach(models.get_config("tiny", global_stages=2)) > 1e-4
-    assert reach(models.get_config("tiny")) == 0.0
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Convolutional MLP (mlp_conv): a depthwise 3x3 token-grid conv inside every block's MLP
-
-
-@pytest.mark.parametrize("centre", ["zero", "across"])
-def test_mlp_conv_block_against_brute_force(centre):
-    from scipy.special import erf
-
+def test_position_conv_against_brute_force():
     geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=1)  # fmt: skip
-    module, keys = _small_stage(geo, 5, mlp_conv=True, conv_centre=centre)
-    assert module.mlp_conv_kernel.shape == (2, 3, 3, 8) and module.mlp_conv_bias.shape == (2, 8)
+    module, keys = _small_stage(geo, 5, pos_conv=True)
+    assert module.pos_kernel.shape == (3, 3, 4) and module.pos_bias.shape == (4,)
     x = jax.random.normal(next(keys), (2, 24, 4))
-    p = jax.tree.map(lambda a: a[0], module.block_params())
-    bias = swin.relative_bias_tables(p, geo, radius_cuts=3, theta_max=1.5)
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
-    x1 = f64(x) + f64(module._attention(x, p, False, bias))  # the attention branch is checked elsewhere
-    mu, var = x1.mean(-1, keepdims=True), x1.var(-1, keepdims=True)
-    h = ((x1 - mu) / np.sqrt(var + 1e-5) * f64(p["norm2_scale"]) + f64(p["norm2_bias"])) @ f64(p["fc1_kernel"])
-    h = (h + f64(p["fc1_bias"])).reshape(2, 3, 8, 8)
-    k, conv = f64(p["mlp_conv_kernel"]), np.zeros_like(h) + f64(p["mlp_conv_bias"])
+    h = f64(x).reshape(2, 3, 8, 4)
+    k, conv = f64(module.pos_kernel[...]), np.zeros_like(h) + f64(module.pos_bias[...])
     for r in range(3):
         for a in range(8):
             for dr in (-1, 0, 1):
                 for da in (-1, 0, 1):
-                    if 0 <= r + dr < 3:  # the azimuth wraps around
+                    if 0 <= r + dr < 3:  # the azimuth wraps around; zero beyond the centre and the rim
                         conv[:, r, a] += h[:, r + dr, (a + da) % 8] * k[dr + 1, da + 1]
-                    elif r + dr < 0 and centre == "across":  # radius −r at φ is radius r at φ + π
-                        conv[:, r, a] += h[:, 0, (a + da + 4) % 8] * k[dr + 1, da + 1]
-                    # zero beyond the rim, and beyond the centre with "zero"
-    h = (h + conv).reshape(2, 24, 8)
-    h = 0.5 * h * (1 + erf(h / np.sqrt(2)))
-    ref = x1 + h @ f64(p["fc2_kernel"]) + f64(p["fc2_bias"])
-    np.testing.assert_allclose(jax.jit(lambda x: module.block(x, 0))(x), ref, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ValueError, match="mlp_conv must be true or false"):
-        models.get_config("tiny", mlp_conv="yes")
-    with pytest.raises(ValueError, match="conv_centre must be one of"):
-        models.get_config("tiny", conv_centre="mirror")
+    ref = (h + conv).reshape(2, 24, 4)
+    np.testing.assert_allclose(jax.jit(module.position_conv)(x), ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="pos_conv must be true or false"):
+        models.get_config("tiny", pos_conv="yes")

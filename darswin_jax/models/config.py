@@ -15,9 +15,7 @@ from darswin_jax import lens, sampling
 
 __all__ = [
     "CONFIGS",
-    "CONV_CENTRES",
-    "ODD_BLOCKS",
-    "SHIFT_RULES",
+    "REMOVED_FIELDS",
     "UNPROJECTIONS",
     "ModelConfig",
     "StageGeometry",
@@ -25,10 +23,23 @@ __all__ = [
     "stage_geometry",
 ]
 
-SHIFT_RULES = ("published", "half")
-ODD_BLOCKS = ("shifted", "ray")
-CONV_CENTRES = ("zero", "across")
 UNPROJECTIONS = ("knn", "cell")
+# The commit that last has the removed fields below.
+REMOVED_AT = "a41ef73"
+# ModelConfig fields that measured level or worse (docs/training.md) and were removed, with their old defaults: a
+# run's overrides may still carry one at that default (`models.io.model_config` drops it), any other value is refused.
+REMOVED_FIELDS: dict[str, object] = {
+    "shift_rule": "published",
+    "circular_azimuth": False,
+    "odd_blocks": "shifted",
+    "global_stages": (),
+    "abs_pos_embed": False,
+    "patch_embed_act": "none",
+    "mlp_conv": False,
+    "conv_centre": "zero",
+    "head_image": False,
+    "head_ray": False,
+}
 
 
 def drop_path_schedule(rate: float, depths: tuple[int, ...]) -> tuple[tuple[float, ...], ...]:
@@ -65,54 +76,16 @@ class ModelConfig:
     azimuth_cuts: int = 64
     patch_kernel: tuple[int, int] = (5, 2)
     patch_kernel2: tuple[int, int] | None = None
-    # Cyclic shift of the odd blocks: "published" (the authors' rule, which reads the configured window) or "half"
-    # (Swin's half of each stage's effective window, so shifted windows straddle the unshifted ones on both axes).
-    shift_rule: str = "published"
-    # The azimuth axis is periodic (φ = 0 and φ = 2π are one ray), but the published shifted windows mask attention
-    # across the seam at φ = 0 as Swin does at an image border. True: the azimuth shift is a plain roll, tokens on
-    # both sides of the seam attend to each other (the radial axis keeps its mask). Off in the published model.
-    circular_azimuth: bool = False
-    # What the odd block of a stage with windows one ring high attends over: "shifted" (published: its ring windows
-    # cyclically shifted) or "ray" (every token of its ray, centre to rim, with the radial bias over ring offsets).
-    # The published grid mixes rings only after two merges, when a token is a quarter of the image wide; rays are
-    # lens-invariant like rings, and a ring block then a ray block reach every token of the stage. A ray holds
-    # radius_cuts tokens, so window_size[1] must equal radius_cuts. Stages with taller windows keep shifted ones.
-    odd_blocks: str = "shifted"
-    # Stages whose attention window is their whole token grid, unshifted: every token of the stage attends to every
-    # other (published: none). At stage 2 of the default grid (16 rings x 4 azimuths) that lets the image centre
-    # see the rim before the last merge folds each ring into one token.
-    global_stages: tuple[int, ...] = ()
-    # A learned absolute position embedding per token (Swin's `ape`; off in the published model).
-    abs_pos_embed: bool = False
-    # Activation between the patch embedding's two strided convs: "none" (published: one linear map per patch),
-    # "gelu" (a nonlinear embedding of each patch's sub-patches) or "conv" (GELU, a 3x3 conv on the grid of the
-    # first conv's outputs, circular in azimuth, GELU: a convolutional stem in the lens-invariant polar grid).
-    patch_embed_act: str = "none"
     # A depthwise 3x3 convolution on the token grid at the start of every stage, added to its input (a CPVT-style
     # position encoding generator: local radial and azimuth mixing, and position from the zero-padded centre and
     # rim; the azimuth wraps around). Off in the published model.
     pos_conv: bool = False
-    # A depthwise 3x3 convolution on the token grid inside every block's MLP, after its first linear layer and added
-    # to it (PVTv2's convolutional feed-forward; same padding as pos_conv): local 2-D mixing in every block, where
-    # pos_conv mixes once per stage. Off in the published model.
-    mlp_conv: bool = False
-    # What those two token-grid convs see inward of the innermost ring: "zero" (padding) or "across" (the innermost
-    # ring half a turn round, the tokens that lie just across the image centre: radius −r at azimuth φ is radius r
-    # at φ + π). The rim is zero-padded either way.
-    conv_centre: str = "zero"
     # Token count merged into one by patch merging (and produced by expanding), along the azimuth.
     merge_factor: int = 4
     image_size: int = 64
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
     spacing: str = "g"
-    # Give the head the input image beside the unprojected features (its first conv sees C + in_chans channels): a
-    # full-resolution skip the published model does not have.
-    head_image: bool = False
-    # Give the head each pixel's viewing ray (the unit vector of the samples its unprojection averages): where in
-    # the image a pixel is, which relative-only attention cannot see (the floor is below, the ceiling above). A
-    # function of the ray, not of the pixel, so the same for the same ray under every lens.
-    head_ray: bool = False
     # Spatial size of the head's convolutions: 3 (published) or 1 (a per-pixel MLP on the k-NN features). The head
     # is the one operation on the Cartesian pixel grid: with 1 a pixel's depth depends only on the features of the
     # samples nearest to it, so two lenses that see the same ray give it the same depth (docs/training.md).
@@ -214,13 +187,6 @@ class ModelConfig:
                     + (" or None" if name == "patch_kernel2" else "")
                     + f", got {kernel!r}"
                 )
-        if not (
-            isinstance(self.global_stages, tuple)
-            and all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in self.global_stages)
-        ):
-            raise ValueError(
-                f"ModelConfig.global_stages must be a tuple of stage indices in [0, {n}), got {self.global_stages!r}"
-            )
         if self.azimuth_cuts % (self.merge_factor ** (n - 1)):
             raise ValueError(
                 f"ModelConfig: azimuth_cuts={self.azimuth_cuts} must be divisible by "
@@ -243,28 +209,12 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
             )
-        if self.patch_embed_act not in ("none", "gelu", "conv"):
-            raise ValueError(
-                f"ModelConfig.patch_embed_act must be 'none', 'gelu' or 'conv', got {self.patch_embed_act!r}"
-            )
         if self.spacing not in sampling.SPACINGS:
             raise ValueError(f"ModelConfig.spacing must be one of {sampling.SPACINGS}, got {self.spacing!r}")
-        if self.shift_rule not in SHIFT_RULES:
-            raise ValueError(f"ModelConfig.shift_rule must be one of {SHIFT_RULES}, got {self.shift_rule!r}")
-        if self.odd_blocks not in ODD_BLOCKS:
-            raise ValueError(f"ModelConfig.odd_blocks must be one of {ODD_BLOCKS}, got {self.odd_blocks!r}")
-        if self.odd_blocks == "ray" and self.window_size[1] != self.radius_cuts:
-            raise ValueError(
-                f"ModelConfig.odd_blocks='ray' needs window_size[1] == radius_cuts (a ray window holds as many tokens "
-                f"as a ring window), got window_size={self.window_size} and radius_cuts={self.radius_cuts}"
-            )
         if self.unproject not in UNPROJECTIONS:
             raise ValueError(f"ModelConfig.unproject must be one of {UNPROJECTIONS}, got {self.unproject!r}")
-        for name in ("head_ray", "circular_azimuth", "pos_conv", "mlp_conv"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"ModelConfig.{name} must be true or false, got {getattr(self, name)!r}")
-        if self.conv_centre not in CONV_CENTRES:
-            raise ValueError(f"ModelConfig.conv_centre must be one of {CONV_CENTRES}, got {self.conv_centre!r}")
+        if not isinstance(self.pos_conv, bool):
+            raise ValueError(f"ModelConfig.pos_conv must be true or false, got {self.pos_conv!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
         if self.fused_tile < 1:
@@ -282,8 +232,6 @@ class StageGeometry(NamedTuple):
     shift: tuple[int, int]  # cyclic shift of the odd blocks
     rows_azimuth: int  # rows of the azimuth bias tables a_p, b_p
     rows_radial: int  # rows of the radial bias tables a_r, b_r
-    circular_azimuth: bool = False  # no shifted-window mask across the azimuth seam (ModelConfig.circular_azimuth)
-    ray_odd: bool = False  # odd blocks attend along rays, window (H, 1), unshifted (ModelConfig.odd_blocks)
 
 
 def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
@@ -296,15 +244,10 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         window = (wr * scale, wa // scale)
     else:
         window = (wr, wa)
-    if stage in config.global_stages:  # one window, nothing to shift
-        window, shift = (height, width), (0, 0)
-    elif config.shift_rule == "half":
-        shift = (max(1, window[0] // 2), max(1, window[1] // 2))
-    else:  # the published rule reads the configured (unadjusted) window
-        shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
+    # the published rule reads the configured (unadjusted) window
+    shift = (wr, wa // 4) if width >= 4 else (wa // 4, wr)
     rows_azimuth = window[1] if (height, width) == window else 2 * window[1] - 1
-    ray_odd = config.odd_blocks == "ray" and window == (1, height)
-    rows_radial = 2 * (height if ray_odd else window[0]) - 1
+    rows_radial = 2 * window[0] - 1
     return StageGeometry(
         grid=(height, width),
         dim=config.embed_dim * 2**stage,
@@ -313,8 +256,6 @@ def stage_geometry(config: ModelConfig, stage: int) -> StageGeometry:
         shift=shift,
         rows_azimuth=rows_azimuth,
         rows_radial=rows_radial,
-        circular_azimuth=config.circular_azimuth,
-        ray_odd=ray_odd,
     )
 
 
@@ -340,10 +281,7 @@ def get_config(name: str = "default", **overrides) -> ModelConfig:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown ModelConfig field(s) {unknown}; known fields: {sorted(fields)}")
-    stages = overrides.get("global_stages")
-    if isinstance(stages, int) and not isinstance(stages, bool):  # `--set global_stages=2`
-        overrides["global_stages"] = (stages,)
-    for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2", "global_stages"):
+    for key in ("depths", "num_heads", "window_size", "patch_kernel", "patch_kernel2"):
         if overrides.get(key) is not None and isinstance(overrides[key], (list, tuple)):
             overrides[key] = tuple(int(v) for v in overrides[key])
     if isinstance(overrides.get("remat"), list):  # from JSON

@@ -11,7 +11,6 @@ enters only through the polar sample grid (`darswin_jax.sampling.sample_polar`) 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -21,8 +20,8 @@ from flax import nnx
 
 from darswin_jax import autodiff, knn, lens, sampling
 from darswin_jax.models.config import ModelConfig, stage_geometry
-from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal, trunc_normal
-from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, gelu, relu
+from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal
+from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, relu
 from darswin_jax.models.swin import PatchExpanding, PatchMerging, SwinStage
 
 __all__ = [
@@ -31,8 +30,6 @@ __all__ = [
     "FinalExpansion",
     "PatchEmbed",
     "ResidualHead",
-    "pixel_rays",
-    "sample_rays",
     "unproject",
 ]
 
@@ -67,12 +64,8 @@ class PatchEmbed(nnx.Module):
         self.proj1_bias = nnx.Param(conv_uniform(rngs.params(), (c,), cin * kh * kw))
         self.proj2_kernel = nnx.Param(conv_uniform(rngs.params(), (kh2, kw2, c, c), c * kh2 * kw2))
         self.proj2_bias = nnx.Param(conv_uniform(rngs.params(), (c,), c * kh2 * kw2))
-        if config.patch_embed_act == "conv":  # a 3x3 conv on the grid of proj1's outputs, between two GELUs
-            self.mid_kernel = nnx.Param(kaiming_normal(rngs.params(), (3, 3, c, c), 9 * c))
-            self.mid_bias = nnx.Param(conv_uniform(rngs.params(), (c,), 9 * c))
         self.norm = LayerNorm(c, eps=config.layernorm_eps)
         self.patch_kernels = config.patch_kernels
-        self.act = config.patch_embed_act
 
     def composite(self) -> tuple[jax.Array, jax.Array]:
         """The two linear convs as one: kernel (kh·kh2·kw·kw2·Cin, C) over a whole patch, bias (C,).
@@ -91,22 +84,6 @@ class PatchEmbed(nnx.Module):
         (kh, kw), (kh2, kw2) = self.patch_kernels
         sr, sa = kh * kh2, kw * kw2
         h, w = rings // sr, azimuths // sa
-        if self.act == "conv":
-            y = gelu(_strided_patch_conv(polar, self.proj1_kernel[...], self.proj1_bias[...]))
-            # The azimuth axis wraps around (one column of the other side on each edge); the radial axis is
-            # zero-padded, at the centre and at the rim.
-            wrapped = jnp.concatenate([y[:, :, -1:], y, y[:, :, :1]], axis=2)
-            y = gelu(conv3x3_nobias(wrapped, self.mid_kernel[...])[:, :, 1:-1] + self.mid_bias[...])
-            out = _strided_patch_conv(y, self.proj2_kernel[...], self.proj2_bias[...])
-            return self.norm(out.reshape(b, h * w, -1))
-        if self.act == "gelu":  # the two convs one after the other, GELU between them
-            c = self.proj2_bias.shape[0]
-            # (p, a, a1, q, b, b1, i): ring sr·p + kh·a + a1 (published 25p + 5a + a1)
-            x = polar.reshape(b * h, kh2, kh, w, kw2, kw, cin)
-            y = jnp.einsum("phAqwBi,ABio->phqwo", x, self.proj1_kernel[...])
-            y = gelu(y + self.proj1_bias[...])
-            out = jnp.einsum("phqwo,hwoc->pqc", y, self.proj2_kernel[...]) + self.proj2_bias[...]
-            return self.norm(out.reshape(b, h * w, c))
         patches = polar.reshape(b, h, sr, w, sa, cin).transpose(0, 1, 3, 2, 4, 5).reshape(b, h * w, -1)
         kernel, bias = self.composite()
         return self.norm(patches @ kernel + bias)
@@ -127,8 +104,6 @@ def _swin_stage(config: ModelConfig, stage: int, *, rngs: nnx.Rngs) -> SwinStage
         rngs=rngs,
         remat=config.remat_stage(stage),
         pos_conv=config.pos_conv,
-        mlp_conv=config.mlp_conv,
-        conv_centre=config.conv_centre,
     )
 
 
@@ -143,10 +118,6 @@ class DarSwinEncoder(nnx.Module):
         config.validate()
         self.config = config
         self.patch_embed = PatchEmbed(config, rngs=rngs)
-        tokens = config.radius_cuts * config.azimuth_cuts
-        self.pos_embed = (
-            nnx.Param(trunc_normal(rngs.params(), (1, tokens, config.embed_dim))) if config.abs_pos_embed else None
-        )
         self.stages = nnx.List([_swin_stage(config, i, rngs=rngs) for i in range(config.num_stages)])
         self.merges = nnx.List(
             [
@@ -171,8 +142,6 @@ class DarSwinEncoder(nnx.Module):
     def __call__(self, image: jax.Array, xi, *, polar: jax.Array | None = None, intermediates: dict | None = None):
         """`polar` (B, rings, azimuths, Cin), when given, replaces the samples of `image` (which is then unused)."""
         x = self.patch_embed(self.sample(image, xi) if polar is None else polar)
-        if self.pos_embed is not None:
-            x = x + self.pos_embed[...]
         if intermediates is not None:
             intermediates["after_patch_embed"] = x
         skips = []
@@ -186,32 +155,13 @@ class DarSwinEncoder(nnx.Module):
         return x, skips
 
 
-@functools.lru_cache(maxsize=8)
-def sample_rays(config: ModelConfig) -> np.ndarray:
-    """(N, 3) float32 unit viewing ray of every polar sample (flat index ring · azimuths + azimuth): (sin θ sin φ,
-    −sin θ cos φ, cos θ) in camera axes x right, y up, z forward (φ = 0 points down the image). A model constant:
-    the ring angles do not depend on the lens."""
-    rings, azimuths = sampling.grid_sizes(config.radius_cuts, config.azimuth_cuts, config.samples_per_patch)
-    theta = sampling.ring_angles_np(config.spacing, num_rings=rings, fov_deg=config.fov_deg)[:, None]
-    phi = sampling.azimuths(azimuths)[None, :]
-    ray = np.stack(np.broadcast_arrays(np.sin(theta) * np.sin(phi), -np.sin(theta) * np.cos(phi), np.cos(theta)), -1)
-    return ray.reshape(-1, 3).astype(np.float32)
-
-
-def pixel_rays(config: ModelConfig, table: jax.Array) -> jax.Array:
-    """(B, P, 3) each pixel's viewing ray as the head sees it with `head_ray`: the mean of the rays of the samples
-    its unprojection table (B, P, k) averages (not renormalised)."""
-    return unproject(jnp.asarray(sample_rays(config)), table)
-
-
 def unproject(features: jax.Array, table: jax.Array) -> jax.Array:
-    """k-NN unprojection: features (B, N, C), or (N, C) shared by every image, table (B, P, k) int32 flat sample
-    indices → (B, P, C), uniform mean.
+    """k-NN unprojection: features (B, N, C), table (B, P, k) int32 flat sample indices → (B, P, C), uniform mean.
 
     Out-of-range indices are clipped (the model validates the table shape, not its values, under jit).
     """
-    table = jnp.clip(table, 0, features.shape[-2] - 1)
-    return jax.vmap(knn.unproject, in_axes=(0 if features.ndim == 3 else None, 0))(features, table)
+    table = jnp.clip(table, 0, features.shape[1] - 1)
+    return jax.vmap(knn.unproject, in_axes=(0, 0))(features, table)
 
 
 _CHUNK_ROWS = 16384  # rows of (pair, C) work per chunk of the fused expansion: ~6 MB per array at C = 96
@@ -325,12 +275,10 @@ class ResidualHead(nnx.Module):
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         c, k = config.embed_dim, config.head_kernel
-        extra = (config.in_chans if config.head_image else 0) + (3 if getattr(config, "head_ray", False) else 0)
         for i in range(4):
             init = kaiming_normal if i < 3 else conv_uniform
-            cin = c + extra if i == 0 else c
-            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (k, k, cin, c), k * k * cin)))
-            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), k * k * cin)))
+            setattr(self, f"conv{i}_kernel", nnx.Param(init(rngs.params(), (k, k, c, c), k * k * c)))
+            setattr(self, f"conv{i}_bias", nnx.Param(conv_uniform(rngs.params(), (c,), k * k * c)))
         bn = dict(eps=config.head_bn_eps, momentum=config.head_bn_momentum, init_scale=config.head_bn_init_scale)
         self.bn0 = BatchNorm(c, **bn)
         self.bn1 = BatchNorm(c, **bn)
@@ -342,11 +290,9 @@ class ResidualHead(nnx.Module):
             return x @ kernel[0, 0] + bias
         return _conv3x3(x, kernel, bias)
 
-    def __call__(self, x: jax.Array, extra: jax.Array | None = None) -> jax.Array:
-        """x (B, S, S, C) features; extra (B, S, S, E) per-pixel inputs of the first conv (the image with
-        head_image, the ray with head_ray, in that order), required iff the config has any."""
-        first = x if extra is None else jnp.concatenate([x, extra.astype(x.dtype)], axis=-1)
-        h = relu(self._conv(first, 0))
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x (B, S, S, C) features."""
+        h = relu(self._conv(x, 0))
         h = self.bn0(self._conv(h, 1), relu=True)
         h = self.bn1(self._conv(h, 2), relu=True)
         y = x + self._conv(h, 3)
@@ -452,9 +398,7 @@ class DarSwinUnet(nnx.Module):
         """Depth from given polar samples (B, rings, azimuths, Cin) instead of an image's own: the encoder reads
         `polar`, the k-NN table `knn_idx` places its features on the pixels. With the samples of one lens and the
         table of another, this separates what the encoder sees from how the decoder lays it out (used by
-        `darswin_jax.experiments.xi_zero`). Not for `head_image` configs, whose head needs the image."""
-        if self.config.head_image:
-            raise ValueError("DarSwinUnet.from_polar: a head_image config needs the image itself")
+        `darswin_jax.experiments.xi_zero`)."""
         polar, knn_idx = jnp.asarray(polar), jnp.asarray(knn_idx)
         xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
         size, cin = self.config.image_size, self.config.in_chans
@@ -480,10 +424,7 @@ class DarSwinUnet(nnx.Module):
         feats = feats.reshape(feats.shape[0], size, size, -1)
         if intermediates is not None:
             intermediates["after_knn"] = feats
-        extra = [image] if self.config.head_image else []
-        if self.config.head_ray:
-            extra.append(pixel_rays(self.config, knn_idx).reshape(feats.shape[:3] + (3,)))
-        logits = self.head(feats, jnp.concatenate(extra, axis=-1) if extra else None)
+        logits = self.head(feats)
         if intermediates is not None:
             intermediates["logits"] = logits
         return self.config.max_depth * jax.nn.sigmoid(logits)

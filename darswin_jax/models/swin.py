@@ -9,10 +9,6 @@ the stacked parameters exactly as stored: autodiff then reads them directly in t
 saving a per-block copy of every weight (about 380 MB for the paper model at batch 8), and the gradients come out
 already stacked.
 
-With `StageGeometry.ray_odd` (ModelConfig.odd_blocks = "ray") the odd blocks are not shifted: they attend along
-rays, one window per azimuth column of the grid. They run the same code on the transposed token grid, whose
-consecutive runs of H tokens are the rays, as a ring window's are its W-runs; only the bias differs.
-
 Work the published model does that changes nothing is skipped here (each skip is exact):
 - a relative-bias table whose window extent is 1 on its axis is constant per head inside every window, so
   softmax cancels it (radial tables of windows one ring high, azimuth tables of windows one token wide); the
@@ -30,14 +26,13 @@ from flax import nnx
 
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.layers import drop_path, trunc_normal
-from darswin_jax.models.ops import gelu, layer_norm, linear, ln_linear, ln_mlp, scan_blocks, softmax
+from darswin_jax.models.ops import layer_norm, linear, ln_linear, ln_mlp, scan_blocks, softmax
 
 __all__ = [
     "PatchExpanding",
     "PatchMerging",
     "SwinStage",
     "executed_shift",
-    "ray_geometry",
     "relative_bias_tables",
     "shift_window_mask",
 ]
@@ -57,18 +52,15 @@ def shift_window_mask(geo: StageGeometry, *, executed: tuple[int, int] | None = 
     """Additive attention mask (nW, T, T) of the shifted block: 0 within a Swin slice, −100 across slices.
 
     The published mask labels the grid after the full cyclic roll by −shift with Swin's three slices per axis
-    (not circular). With `geo.circular_azimuth` the azimuth axis is one slice: only the radial axis, which has real
-    borders (centre and rim), is masked. `executed` is the roll actually performed (default: the full shift); the
-    labels are mapped to that frame so that the same tokens meet the same mask. Windows in row-major order of the
-    window grid.
+    (not circular). `executed` is the roll actually performed (default: the full shift); the labels are mapped to
+    that frame so that the same tokens meet the same mask. Windows in row-major order of the window grid.
     """
     (height, width), (wh, ww), (sh, sw) = geo.grid, geo.window, geo.shift
     eh, ew = (sh, sw) if executed is None else executed
     labels = np.zeros((height, width), np.int64)
     count = 0
-    azimuth_slices = (slice(None),) if geo.circular_azimuth else (slice(0, -ww), slice(-ww, -sw), slice(-sw, None))
     for hs in (slice(0, -wh), slice(-wh, -sh), slice(-sh, None)):
-        for ws in azimuth_slices:
+        for ws in (slice(0, -ww), slice(-ww, -sw), slice(-sw, None)):
             labels[hs, ws] = count
             count += 1
     # Token at executed-frame position (a, b) sits at (a + eh − sh, b + ew − sw) in the fully rolled frame.
@@ -129,11 +121,6 @@ def relative_bias_tables(
     return bias
 
 
-def ray_geometry(geo: StageGeometry) -> StageGeometry:
-    """The geometry the ray blocks of a `ray_odd` stage attend with: one window (H, 1) per azimuth column."""
-    return geo._replace(window=(geo.grid[0], 1))
-
-
 def _partition(x: jax.Array, grid, window) -> jax.Array:
     """(B, H·W, C) → (B, nW, T, C) windows in row-major order of the window grid."""
     (height, width), (wh, ww) = grid, window
@@ -165,7 +152,6 @@ _BLOCK_PARAMS = (
     "norm1_scale", "norm1_bias", "qkv_kernel", "qkv_bias", "a_p", "b_p", "a_r", "b_r", "proj_kernel",
     "proj_bias", "norm2_scale", "norm2_bias", "fc1_kernel", "fc1_bias", "fc2_kernel", "fc2_bias",
 )  # fmt: skip
-_MLP_CONV_PARAMS = ("mlp_conv_kernel", "mlp_conv_bias")  # present with mlp_conv only
 
 
 class SwinStage(nnx.Module):
@@ -188,8 +174,6 @@ class SwinStage(nnx.Module):
         rngs: nnx.Rngs,
         remat: bool = False,
         pos_conv: bool = False,
-        mlp_conv: bool = False,
-        conv_centre: str = "zero",
     ):
         if depth % 2:
             raise ValueError(f"SwinStage: depth must be even (unshifted/shifted pairs), got {depth}")
@@ -200,7 +184,6 @@ class SwinStage(nnx.Module):
         self.theta_max = theta_max
         self.drop_rates = tuple(float(r) for r in drop_rates)
         self.remat = remat
-        self.across = conv_centre == "across"
         self.deterministic = False
         c, heads, hidden = geo.dim, geo.heads, int(geo.dim * mlp_ratio)
 
@@ -219,11 +202,6 @@ class SwinStage(nnx.Module):
         self.norm2_scale, self.norm2_bias = const((c,), 1.0), const((c,), 0.0)
         self.fc1_kernel, self.fc1_bias = normal((c, hidden)), const((hidden,), 0.0)
         self.fc2_kernel, self.fc2_bias = normal((hidden, c)), const((c,), 0.0)
-        if mlp_conv:  # stacked per block like the rest, so the scan slices it
-            self.mlp_conv_kernel = normal((3, 3, hidden))
-            self.mlp_conv_bias = const((hidden,), 0.0)
-        else:
-            self.mlp_conv_kernel = self.mlp_conv_bias = None
         self.rngs = rngs.dropout.fork() if any(r > 0 for r in self.drop_rates) else None
         if pos_conv:
             self.pos_kernel = nnx.Param(trunc_normal(rngs.params(), (3, 3, c)))
@@ -234,19 +212,17 @@ class SwinStage(nnx.Module):
     def block_params(self) -> dict[str, jax.Array]:
         """The stacked parameters as a dict of (depth, ...) arrays (qkv_bias absent when disabled)."""
         out = {}
-        for name in (*_BLOCK_PARAMS, *_MLP_CONV_PARAMS):
+        for name in _BLOCK_PARAMS:
             var = getattr(self, name)
             if var is not None:
                 out[name] = var[...]
         return out
 
-    def _attention(self, x: jax.Array, p: dict, shifted, bias: jax.Array, ray=False) -> jax.Array:
-        """LayerNorm + window attention of x (B, H·W, C); `shifted` and `ray` are Python bools or traced booleans.
+    def _attention(self, x: jax.Array, p: dict, shifted, bias: jax.Array) -> jax.Array:
+        """LayerNorm + window attention of x (B, H·W, C); `shifted` is a Python bool or a traced boolean.
 
         The qkv and output projections act per token, so they run on the token grid (before the roll and window
-        partition, after the merge and roll back), where the fused LayerNorm + matmul applies. With `ray` (only
-        in a `ray_odd` stage, whose windows are (1, H)) the grid is transposed first, so that the same (1, H)
-        partition cuts it into rays; `bias` must then be the ray bias.
+        partition, after the merge and roll back), where the fused LayerNorm + matmul applies.
         """
         geo = self.geo
         heads, c = geo.heads, geo.dim
@@ -254,7 +230,7 @@ class SwinStage(nnx.Module):
         shift = executed_shift(geo)
         qkv_bias = p["qkv_bias"] if "qkv_bias" in p else jnp.zeros((3 * c,), x.dtype)
         qkv = ln_linear(x, p["norm1_scale"], p["norm1_bias"], p["qkv_kernel"], qkv_bias, self.eps)
-        qkv = _select_transpose(_select_roll(qkv, geo.grid, shift, -1, shifted), geo.grid, ray, inverse=False)
+        qkv = _select_roll(qkv, geo.grid, shift, -1, shifted)
         qkv = _partition(qkv, geo.grid, geo.window)  # [B, nW, T, 3C]
         b, nw, t, _ = qkv.shape
         qkv = qkv.reshape(b, nw, t, 3, heads, hd)
@@ -268,33 +244,21 @@ class SwinStage(nnx.Module):
             logits = logits + (mask if shifted is True else jax.lax.select_n(shifted, jnp.zeros_like(mask), mask))
         attn = softmax(logits)
         out = jnp.einsum("bwhts,bwshd->bwthd", attn, v).reshape(b, nw, t, c)
-        out = _select_transpose(_merge(out, geo.grid, geo.window), geo.grid, ray, inverse=True)
-        out = _select_roll(out, geo.grid, shift, +1, shifted)
+        out = _select_roll(_merge(out, geo.grid, geo.window), geo.grid, shift, +1, shifted)
         return linear(out, p["proj_kernel"], p["proj_bias"])
 
     def _block(self, x, p, odd, rate, key):
-        """One block; `odd` (a Python bool or traced boolean) shifts its windows, or in a `ray_odd` stage turns
-        them into rays."""
-        geo, options = self.geo, dict(radius_cuts=self.radius_cuts, theta_max=self.theta_max)
-        bias = relative_bias_tables(p, geo, **options)
-        if geo.ray_odd:
-            rays = relative_bias_tables(p, ray_geometry(geo), **options)
-            bias = rays if odd is True else bias if odd is False else jax.lax.select_n(odd, bias, rays)
-            h = self._attention(x, p, False, bias, ray=odd)
-        else:
-            h = self._attention(x, p, odd, bias)
+        """One block; `odd` (a Python bool or traced boolean) shifts its windows."""
+        geo = self.geo
+        bias = relative_bias_tables(p, geo, radius_cuts=self.radius_cuts, theta_max=self.theta_max)
+        h = self._attention(x, p, odd, bias)
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 0))
         x = x + h
-        if "mlp_conv_kernel" in p:
-            h = ln_linear(x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], self.eps)
-            h = h + _grid_conv(h, geo.grid, p["mlp_conv_kernel"], p["mlp_conv_bias"], across=self.across)
-            h = linear(gelu(h), p["fc2_kernel"], p["fc2_bias"])
-        else:
-            h = ln_mlp(
-                x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], p["fc2_kernel"],
-                p["fc2_bias"], self.eps,
-            )  # fmt: skip
+        h = ln_mlp(
+            x, p["norm2_scale"], p["norm2_bias"], p["fc1_kernel"], p["fc1_bias"], p["fc2_kernel"], p["fc2_bias"],
+            self.eps,
+        )  # fmt: skip
         if key is not None:
             h = drop_path(h, rate, jax.random.fold_in(key, 1))
         return x + h
@@ -306,7 +270,7 @@ class SwinStage(nnx.Module):
 
     def position_conv(self, x: jax.Array) -> jax.Array:
         """x + depthwise 3x3 conv of x on the (radial, azimuth) grid (`_grid_conv`)."""
-        return x + _grid_conv(x, self.geo.grid, self.pos_kernel[...], self.pos_bias[...], across=self.across)
+        return x + _grid_conv(x, self.geo.grid, self.pos_kernel[...], self.pos_bias[...])
 
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.pos_kernel is not None:
@@ -327,14 +291,12 @@ class SwinStage(nnx.Module):
         return scan_blocks(lambda x, p, a: body(x, (p, *a))[0], x, params, (odd, rates, keys))
 
 
-def _grid_conv(x: jax.Array, grid, kernel: jax.Array, bias: jax.Array, *, across: bool = False) -> jax.Array:
+def _grid_conv(x: jax.Array, grid, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     """Depthwise 3x3 conv (kernel (3, 3, C), bias (C,)) of x (B, H·W, C) on the (radial, azimuth) grid: circular in
-    azimuth, zero-padded at the rim, and at the centre zero-padded or (`across`) padded with the innermost ring
-    rolled by half a turn, the tokens across the centre."""
+    azimuth, zero-padded at the centre and the rim."""
     (height, width), c = grid, x.shape[-1]
     g = x.reshape(x.shape[0], height, width, c)
-    inner = jnp.roll(g[:, :1], width // 2, axis=2) if across else jnp.zeros_like(g[:, :1])
-    g = jnp.concatenate([inner, g, jnp.zeros_like(g[:, :1])], axis=1)
+    g = jnp.concatenate([jnp.zeros_like(g[:, :1]), g, jnp.zeros_like(g[:, :1])], axis=1)
     g = jnp.concatenate([g[:, :, -1:], g, g[:, :, :1]], axis=2)
     out = sum(g[:, i : i + height, j : j + width] * kernel[i, j] for i in range(3) for j in range(3))
     return (out + bias).reshape(x.shape)
@@ -346,17 +308,6 @@ def _select_roll(x: jax.Array, grid, shift, sign: int, shifted) -> jax.Array:
         return x
     rolled = _roll(x, grid, shift, sign)
     return rolled if shifted is True else jax.lax.select_n(shifted, x, rolled)  # a scalar predicate: nothing saved
-
-
-def _select_transpose(x: jax.Array, grid, ray, *, inverse: bool) -> jax.Array:
-    """(B, H·W, C) on grid (H, W) → the same tokens column-major (a ray after a ray) when `ray` (a Python bool or
-    a traced boolean); `inverse` undoes it."""
-    if ray is False:
-        return x
-    b, _, c = x.shape
-    shape = grid[::-1] if inverse else grid
-    t = x.reshape(b, *shape, c).swapaxes(1, 2).reshape(x.shape)
-    return t if ray is True else jax.lax.select_n(ray, x, t)
 
 
 class PatchMerging(nnx.Module):
