@@ -1,4 +1,5 @@
-"""Model configurations: the published DarSwin-Unet ("paper", docs/reference.md#network), small variants for CPU.
+"""Model configurations: the published DarSwin-Unet ("paper", docs/reference.md#network), the shipped model
+("default") and small sizes for CPU ("tiny", "small").
 
 Every field can be overridden: ``get_config("small", embed_dim=48, depths=(2, 2, 4, 2))``. The stage geometry
 (token grid, window, shift, relative-bias table sizes) is derived here once, so that the modules, the weight
@@ -56,7 +57,8 @@ def drop_path_schedule(rate: float, depths: tuple[int, ...]) -> tuple[tuple[floa
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Hyper-parameters of DarSwin-Unet (defaults: the published model "exp1_64", docs/reference.md#network)."""
+    """Hyper-parameters of DarSwin-Unet. The defaults are the published model "exp1_64" (docs/reference.md#network);
+    the options it does not have (head_kernel=1, unproject="cell", pos_conv) default to off."""
 
     embed_dim: int = 96
     depths: tuple[int, ...] = (2, 2, 18, 2)

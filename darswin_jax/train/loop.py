@@ -1,4 +1,4 @@
-"""The training loop: a jitted, data-parallel SGD step on the split NNX model, checkpoints, logs, validation.
+"""The training loop: a jitted, data-parallel optimiser step on the split NNX model, checkpoints, logs, validation.
 
 The step is a pure function of (params, rest, opt_state, batch) after `nnx.split`, compiled once with its state
 buffers donated. Data parallelism uses `jax.sharding`: the batch is sharded over a 1-D 'data' mesh of all devices
@@ -67,7 +67,7 @@ class StepSpec:
 
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=(0, 1, 2))
 def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Array], *, spec: StepSpec):
-    """One SGD step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state stays replicated."""
+    """One optimiser step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state stays replicated."""
 
     def loss_fn(p):
         model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])

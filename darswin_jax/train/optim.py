@@ -1,5 +1,5 @@
 """Optimisers: the published trainer's SGD (momentum, coupled weight decay, poly schedule;
-docs/reference.md#training; also the quick CPU default) and AdamW (`--optimizer adamw`, a deviation, see
+docs/reference.md#training; the `paper` recipe's) and AdamW (the default recipe's, a deviation, see
 docs/training.md), both with an optional linear warm-up."""
 
 from __future__ import annotations
