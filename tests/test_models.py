@@ -161,7 +161,7 @@ def test_bad_inputs_raise_clear_errors():
     image, xi, table = _inputs(2)
     with pytest.raises(ValueError, match="image must have shape"):
         model(image[:, :32], xi, table)
-    with pytest.raises(ValueError, match="xi must have shape"):
+    with pytest.raises(ValueError, match="the lens must have shape"):
         model(image, xi[:1], table)
     with pytest.raises(ValueError, match="knn_idx must have shape"):
         model(image, xi, table[:, :100])
@@ -488,7 +488,7 @@ def test_lens_batches_are_traced_inputs(tiny):
     np.testing.assert_allclose(
         tiny(image, lens.Equidistant(), table), forward(params, rest, image, kb(0.0), table), rtol=1e-5, atol=1e-5
     )
-    with pytest.raises(ValueError, match=r"xi must have shape \(2,\)"):
+    with pytest.raises(ValueError, match=r"the lens must have shape \(2,\)"):
         tiny(image, lens.KannalaBrandt(*(jnp.zeros(3),) * 4), _inputs(2)[2])
     with pytest.raises(ValueError, match="folds at theta"):
         tiny(image, lens.KannalaBrandt(jnp.asarray([-0.3, 0.0]), *(jnp.zeros(2),) * 3), _inputs(2)[2])

@@ -174,7 +174,7 @@ def test_configs_and_inputs_fail_clearly():
     model, _ = build_model("cnn-unet", "tiny", SMALL["cnn-unet"], seed=0)
     with pytest.raises(ValueError, match=r"image must have shape \(B, 64, 64, 3\)"):
         model(jnp.zeros((1, 32, 32, 3)), jnp.zeros(1))
-    with pytest.raises(ValueError, match=r"xi must have shape \(2,\)"):
+    with pytest.raises(ValueError, match=r"the lens must have shape \(2,\)"):
         model(jnp.zeros((2, 64, 64, 3)), jnp.zeros(3))
 
 

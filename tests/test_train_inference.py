@@ -50,7 +50,7 @@ def test_predict_takes_a_lens_batch():
     xi = np.array([0.2, 0.5, 0.9], np.float32)
     # The lens' parameters are chunked, padded and sharded like ξ: the unified lens predicts exactly what ξ does.
     np.testing.assert_array_equal(p.predict(image, lens.UnifiedLens(xi)), p.predict(image, xi))
-    with pytest.raises(ValueError, match=r"xi must have shape \(3,\)"):
+    with pytest.raises(ValueError, match=r"the lens must have shape \(3,\)"):
         p.predict(image, lens.UnifiedLens(xi[:2]))
     # A lens without parameters serves every image (its one table broadcast): equidistant is zero Kannala-Brandt.
     zero = np.zeros(3, np.float32)

@@ -1,7 +1,7 @@
 """The Cartesian baselines of the paper's experiments (docs/model.md#baselines), built from Flax NNX layers.
 
     model = SwinUnet(baseline_config("swin", "tiny"), rngs=nnx.Rngs(params=0, dropout=1))
-    depth = model(image, xi)   # (B, 64, 64, 3) normalised, (B,) ξ or a lens batch → (B, 64, 64) metres
+    depth = model(image, lens)   # (B, 64, 64, 3) normalised, (B,) ξ or a lens batch → (B, 64, 64) metres
 
 - `SwinUnet`: Swin-Unet (Cao et al. 2021) on the Cartesian pixel grid: 2x2 patches, 4x4 windows (shifted in every
   other block), patch merging down and patch expanding up with skip connections, a final 2x patch expanding and
@@ -12,7 +12,7 @@
   `undistort=True` as above.
 - `CnnUnet`: a plain convolutional U-Net (Ronneberger et al. 2015).
 
-Every model takes (image, xi) like DarSwin-Unet minus the k-NN table: only the undistorting models read the lens, to
+Every model takes (image, lens) like DarSwin-Unet minus the k-NN table: only the undistorting models read the lens, to
 build their undistortion and re-projection grids inside the forward (traced: one compilation serves every lens).
 Outputs are max_depth · sigmoid(logits), in (0, max_depth) metres. Feature maps are (B, H, W, C) channels-last.
 """
@@ -26,7 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from darswin_jax import cubemap, gather, lens
+from darswin_jax import cubemap, gather
+from darswin_jax.lens import RadialLens, as_lens, lens_shape
 from darswin_jax.models.baseline_config import CnnUnetConfig, SwinBaselineConfig
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.darswin_unet import ResidualHead
@@ -271,54 +272,54 @@ class SwinEncoder(nnx.Module):
 
 # ---------------------------------------------------------------------------------------------------------------------
 # The models
-def _check_inputs(name: str, config, image: jax.Array, xi) -> None:
+def _check_inputs(name: str, config, image: jax.Array, lens) -> None:
     size, cin = config.image_size, config.in_chans
     if image.ndim != 4 or image.shape[1:] != (size, size, cin):
         raise ValueError(f"{name}: image must have shape (B, {size}, {size}, {cin}), got {tuple(image.shape)}")
-    fixed = isinstance(xi, lens.RadialLens) and not dataclasses.fields(xi)  # one lens for every image
-    if not fixed and lens.lens_shape(xi) != (image.shape[0],):
+    fixed = isinstance(lens, RadialLens) and not dataclasses.fields(lens)  # one lens for every image
+    if not fixed and lens_shape(lens) != (image.shape[0],):
         raise ValueError(
-            f"{name}: xi must have shape ({image.shape[0]},) (or be a lens batch of that shape), got "
-            f"{lens.lens_shape(xi)}"
+            f"{name}: the lens must have shape ({image.shape[0]},) (or be a lens batch of that shape), got "
+            f"{lens_shape(lens)}"
         )
-    lens.as_lens(xi).check(config.fov_deg)
+    as_lens(lens).check(config.fov_deg)
 
 
-def _inputs(model: nnx.Module, image: jax.Array, xi) -> tuple[jax.Array, jax.Array | lens.RadialLens]:
-    """(image, xi) as arrays (a lens as it is), checked against the model's config."""
+def _inputs(model: nnx.Module, image: jax.Array, lens) -> tuple[jax.Array, jax.Array | RadialLens]:
+    """(image, lens) as arrays (a lens as it is), checked against the model's config."""
     image = jnp.asarray(image)
-    xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
-    _check_inputs(type(model).__name__, model.config, image, xi)
-    return image, xi
+    lens = lens if isinstance(lens, RadialLens) else jnp.asarray(lens)
+    _check_inputs(type(model).__name__, model.config, image, lens)
+    return image, lens
 
 
-def _per_lens(fn, batch: jax.Array, curve: lens.RadialLens) -> jax.Array:
+def _per_lens(fn, batch: jax.Array, curve: RadialLens) -> jax.Array:
     """vmap `fn(item, curve)` over the batch, the lens mapped with it unless it is one lens for every image."""
     if not dataclasses.fields(curve):  # one lens without parameters for the whole batch
         return jax.vmap(lambda item: fn(item, curve))(batch)
     return jax.vmap(fn)(batch, curve)
 
 
-def _canvas(config, image: jax.Array, curve: lens.RadialLens) -> jax.Array:
+def _canvas(config, image: jax.Array, curve: RadialLens) -> jax.Array:
     """The partial cubemap of each fisheye image under its lens, (B, S, S, C)."""
     size, fov = config.image_size, config.fov_deg
     return _per_lens(lambda im, c: cubemap.to_cubemap(im, c, size=size, fov_deg=fov), image, curve)
 
 
 class _DepthModel(nnx.Module):
-    """(image, xi) → depth (B, S, S) = max_depth · sigmoid(logits(image)); with `undistort`, the logits network runs
+    """(image, lens) → depth (B, S, S) = max_depth · sigmoid(logits(image)); with `undistort`, the logits network runs
     on the partial cubemap of each image under its lens and its depth is read back at the fisheye pixels."""
 
     def logits(self, image: jax.Array) -> jax.Array:
         raise NotImplementedError
 
-    def __call__(self, image: jax.Array, xi) -> jax.Array:
-        image, xi = _inputs(self, image, xi)
+    def __call__(self, image: jax.Array, lens) -> jax.Array:
+        image, lens = _inputs(self, image, lens)
         cfg = self.config
         if not self.undistort:
             return cfg.max_depth * jax.nn.sigmoid(self.logits(image))
         size, fov = cfg.image_size, cfg.fov_deg
-        curve = lens.as_lens(xi)
+        curve = as_lens(lens)
         depth = cfg.max_depth * jax.nn.sigmoid(self.logits(_canvas(cfg, image, curve)))[..., None]  # on the canvas
         # Bilinear with weights that sum to 1 (`cubemap.reproject_coords`): the depth stays in (0, max_depth).
         out = _per_lens(lambda d, c: cubemap.from_cubemap(d, c, image_size=size, fov_deg=fov), depth, curve)
@@ -326,7 +327,7 @@ class _DepthModel(nnx.Module):
 
 
 class SwinUnet(_DepthModel):
-    """Swin-Unet on the Cartesian grid (or, with `undistort`, on the partial cubemap): Call (image, xi) → depth."""
+    """Swin-Unet on the Cartesian grid (or, with `undistort`, on the partial cubemap): Call (image, lens) → depth."""
 
     def __init__(self, config: SwinBaselineConfig, *, undistort: bool = False, rngs: nnx.Rngs):
         config.validate()
@@ -386,7 +387,7 @@ def _resize(x: jax.Array, size: int) -> jax.Array:
 
 class UperNet(_DepthModel):
     """A Swin (DAT with `deformable`) encoder with a UPerNet decoder and DarSwin-Unet's depth head; `undistort` as
-    for `SwinUnet`. Call (image, xi) → depth (B, S, S).
+    for `SwinUnet`. Call (image, lens) → depth (B, S, S).
 
     UPerNet: the last stage's map through a pyramid pooling module (average pooling to each of `pool_scales`, 1x1
     ConvModule, bilinear back up, concatenated with the map, 3x3 ConvModule); 1x1 lateral ConvModules on the other
@@ -464,7 +465,7 @@ def _cnn_encode(down: nnx.List, image: jax.Array) -> list[jax.Array]:
 class CnnUnet(_DepthModel):
     """The plain U-Net: `widths` levels of two 3x3 ConvModules, 2x2 max pooling between them, 2x2 stride-2 transposed
     convs up, concatenation with the encoder's map of that level, two 3x3 ConvModules, a 1x1 conv to the logits.
-    Call (image, xi) → depth (B, S, S); xi is checked, not used."""
+    Call (image, lens) → depth (B, S, S); the lens is checked, not used."""
 
     def __init__(self, config: CnnUnetConfig, *, rngs: nnx.Rngs):
         config.validate()
@@ -489,15 +490,15 @@ class CnnUnet(_DepthModel):
 # ---------------------------------------------------------------------------------------------------------------------
 # The classification variants (encoder pre-training, docs/training.md#pre-training)
 class _Classifier(nnx.Module):
-    """(image, xi) → class logits (B, num_classes): the encoder's last map, pooled over its grid, a linear head."""
+    """(image, lens) → class logits (B, num_classes): the encoder's last map, pooled over its grid, a linear head."""
 
     def features(self, image: jax.Array) -> jax.Array:
         raise NotImplementedError
 
-    def __call__(self, image: jax.Array, xi) -> jax.Array:
-        image, xi = _inputs(self, image, xi)
+    def __call__(self, image: jax.Array, lens) -> jax.Array:
+        image, lens = _inputs(self, image, lens)
         if self.undistort:
-            image = _canvas(self.config, image, lens.as_lens(xi))
+            image = _canvas(self.config, image, as_lens(lens))
         return self.head(jnp.mean(self.features(image), axis=(1, 2)))
 
 

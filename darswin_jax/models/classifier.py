@@ -11,7 +11,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from darswin_jax import autodiff, lens
+from darswin_jax import autodiff
+from darswin_jax.lens import RadialLens, lens_shape
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.darswin_unet import DarSwinEncoder
 from darswin_jax.models.layers import Dense, LayerNorm
@@ -31,17 +32,17 @@ class DarSwinClassifier(nnx.Module):
         self.norm = LayerNorm(dim, eps=config.layernorm_eps)
         self.head = Dense(dim, config.num_classes, use_bias=True, rngs=rngs)
 
-    def __call__(self, image: jax.Array, xi) -> jax.Array:
+    def __call__(self, image: jax.Array, lens) -> jax.Array:
         image = jnp.asarray(image)
-        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
+        lens = lens if isinstance(lens, RadialLens) else jnp.asarray(lens)
         size, cin = self.config.image_size, self.config.in_chans
         if image.ndim != 4 or image.shape[1:] != (size, size, cin):
             raise ValueError(f"DarSwinClassifier: image must be (B, {size}, {size}, {cin}), got {tuple(image.shape)}")
-        if lens.lens_shape(xi) != image.shape[:1]:
+        if lens_shape(lens) != image.shape[:1]:
             raise ValueError(
-                f"DarSwinClassifier: xi must have shape ({image.shape[0]},) (or be a lens batch of that shape), "
-                f"got {lens.lens_shape(xi)}"
+                f"DarSwinClassifier: the lens must have shape ({image.shape[0]},) (or be a lens batch of that shape), "
+                f"got {lens_shape(lens)}"
             )
         with autodiff.for_config(self.config.hand_vjp):
-            x, _ = self.encoder(image, xi)
+            x, _ = self.encoder(image, lens)
             return self.head(jnp.mean(self.norm(x), axis=1))

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from darswin_jax import autodiff, knn, lens, sampling
+from darswin_jax import autodiff, knn, sampling
+from darswin_jax.lens import RadialLens, as_lens, lens_shape
 from darswin_jax.models.config import ModelConfig, stage_geometry
 from darswin_jax.models.layers import BatchNorm, Dense, LayerNorm, conv_uniform, kaiming_normal
 from darswin_jax.models.ops import conv3x3_nobias, expand_norm_mean, relu
@@ -131,17 +132,17 @@ class DarSwinEncoder(nnx.Module):
             ]
         )
 
-    def sample(self, image: jax.Array, xi) -> jax.Array:
+    def sample(self, image: jax.Array, lens) -> jax.Array:
         """The polar sample image (B, rings, azimuths, Cin) of each image under its own lens: ξ (B,) or a
         `lens.RadialLens` batch whose fields have shape (B,)."""
         opts = self.config.grid_options()
         # The XLA gather (not the CPU kernel of `darswin_jax.native`): it fuses into the step and shards with the
         # batch, and the kernel's gain is small beside the forward.
-        return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, xi)
+        return jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **opts))(image, lens)
 
-    def __call__(self, image: jax.Array, xi, *, polar: jax.Array | None = None, intermediates: dict | None = None):
+    def __call__(self, image: jax.Array, lens, *, polar: jax.Array | None = None, intermediates: dict | None = None):
         """`polar` (B, rings, azimuths, Cin), when given, replaces the samples of `image` (which is then unused)."""
-        x = self.patch_embed(self.sample(image, xi) if polar is None else polar)
+        x = self.patch_embed(self.sample(image, lens) if polar is None else polar)
         if intermediates is not None:
             intermediates["after_patch_embed"] = x
         skips = []
@@ -300,7 +301,7 @@ class ResidualHead(nnx.Module):
 
 
 class DarSwinUnet(nnx.Module):
-    """The published DarSwin-Unet. Call (image, xi, knn_idx) → depth (B, S, S) in (0, max_depth) metres.
+    """The published DarSwin-Unet. Call (image, lens, knn_idx) → depth (B, S, S) in (0, max_depth) metres.
 
     image (B, S, S, Cin) float32 normalised, xi (B,) float (the unified lens per image) or any `lens.RadialLens`
     batch with fields of shape (B,) (a traced input: one compilation serves every lens of a family), or one lens
@@ -335,7 +336,7 @@ class DarSwinUnet(nnx.Module):
         self.expansion = FinalExpansion(config, rngs=rngs)
         self.head = ResidualHead(config, rngs=rngs)
 
-    def _check_inputs(self, image, xi, knn_idx) -> None:
+    def _check_inputs(self, image, lens, knn_idx) -> None:
         cfg = self.config
         size = cfg.image_size
         if image.ndim != 4 or image.shape[1:] != (size, size, cfg.in_chans):
@@ -344,11 +345,11 @@ class DarSwinUnet(nnx.Module):
             )
         batch = image.shape[0]
         # A lens without parameters (Equidistant(), ...) has no batch axis: it is every image's lens.
-        fixed = isinstance(xi, lens.RadialLens) and not dataclasses.fields(xi)
-        if lens.lens_shape(xi) != (batch,) and not fixed:
+        fixed = isinstance(lens, RadialLens) and not dataclasses.fields(lens)
+        if lens_shape(lens) != (batch,) and not fixed:
             raise ValueError(
-                f"DarSwinUnet: xi must have shape ({batch},) (or be a lens batch of that shape), "
-                f"got {lens.lens_shape(xi)}"
+                f"DarSwinUnet: the lens must have shape ({batch},) (or be a lens batch of that shape), "
+                f"got {lens_shape(lens)}"
             )
         if knn_idx.ndim != 3 or knn_idx.shape[:2] != (batch, size * size) or knn_idx.shape[2] < 1:
             raise ValueError(
@@ -365,7 +366,7 @@ class DarSwinUnet(nnx.Module):
                 raise ValueError(
                     f"DarSwinUnet: knn_idx values must be flat sample indices in [0, {num_samples}), got [{lo}, {hi}]"
                 )
-        lens.as_lens(xi).check(cfg.fov_deg)
+        as_lens(lens).check(cfg.fov_deg)
 
     def decode(self, x: jax.Array, skips: list[jax.Array], *, intermediates: dict | None = None) -> jax.Array:
         """Bottleneck tokens (B, H·W_last, C_last) and encoder skips → decoder tokens (B, H·W_0, C) after norm_up."""
@@ -387,23 +388,23 @@ class DarSwinUnet(nnx.Module):
             intermediates["decoder_output"] = x
         return x
 
-    def __call__(self, image: jax.Array, xi, knn_idx: jax.Array, *, intermediates: dict | None = None) -> jax.Array:
+    def __call__(self, image: jax.Array, lens, knn_idx: jax.Array, *, intermediates: dict | None = None) -> jax.Array:
         image, knn_idx = jnp.asarray(image), jnp.asarray(knn_idx)
-        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
-        self._check_inputs(image, xi, knn_idx)
+        lens = lens if isinstance(lens, RadialLens) else jnp.asarray(lens)
+        self._check_inputs(image, lens, knn_idx)
         with autodiff.for_config(self.config.hand_vjp):
-            return self._forward(image, xi, knn_idx, intermediates)
+            return self._forward(image, lens, knn_idx, intermediates)
 
-    def from_polar(self, polar: jax.Array, xi, knn_idx: jax.Array) -> jax.Array:
+    def from_polar(self, polar: jax.Array, lens, knn_idx: jax.Array) -> jax.Array:
         """Depth from given polar samples (B, rings, azimuths, Cin) instead of an image's own: the encoder reads
         `polar`, the k-NN table `knn_idx` places its features on the pixels. With the samples of one lens and the
         table of another, this separates what the encoder sees from how the decoder lays it out (used by
         `darswin_jax.experiments.xi_zero`)."""
         polar, knn_idx = jnp.asarray(polar), jnp.asarray(knn_idx)
-        xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
+        lens = lens if isinstance(lens, RadialLens) else jnp.asarray(lens)
         size, cin = self.config.image_size, self.config.in_chans
         placeholder = jnp.zeros((polar.shape[0], size, size, cin), polar.dtype)
-        self._check_inputs(placeholder, xi, knn_idx)
+        self._check_inputs(placeholder, lens, knn_idx)
         cfg = self.config
         rings, azimuths = sampling.grid_sizes(cfg.radius_cuts, cfg.azimuth_cuts, cfg.samples_per_patch)
         if polar.shape[1:] != (rings, azimuths, cin):
@@ -411,10 +412,10 @@ class DarSwinUnet(nnx.Module):
                 f"DarSwinUnet.from_polar: polar must have shape (B, {rings}, {azimuths}, {cin}), got {polar.shape}"
             )
         with autodiff.for_config(self.config.hand_vjp):
-            return self._forward(placeholder, xi, knn_idx, None, polar=polar)
+            return self._forward(placeholder, lens, knn_idx, None, polar=polar)
 
-    def _forward(self, image, xi, knn_idx, intermediates, polar=None):
-        x, skips = self.encoder(image, xi, polar=polar, intermediates=intermediates)
+    def _forward(self, image, lens, knn_idx, intermediates, polar=None):
+        x, skips = self.encoder(image, lens, polar=polar, intermediates=intermediates)
         x = self.norm(x)
         if intermediates is not None:
             intermediates["bottleneck"] = x

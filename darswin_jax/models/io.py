@@ -57,7 +57,7 @@ class ModelEntry(NamedTuple):
     task, and the classifier that pre-trains its encoder."""
 
     build: Callable[[str, dict[str, Any], nnx.Rngs], tuple[nnx.Module, Any]]  # (config name, overrides, rngs)
-    needs_table: bool  # called as model(image, xi, table) (True) or model(image, xi)
+    needs_table: bool  # called as model(image, lens, table) (True) or model(image, lens)
     config: Callable[..., Any]  # (config name, **overrides) → the validated config
     encoder: str  # the encoder's kind: a pre-trained encoder loads into a model whose encoder is of its kind
     task: str = "depth"  # "depth", or "classify" (a classifier: pretrain.py)
@@ -155,7 +155,7 @@ def build_model(name: str, config_name: str, overrides: dict[str, Any], *, seed:
     return _entry(name).build(config_name, _current(overrides), nnx.Rngs(params=seed, dropout=seed + 1))
 
 
-def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
+def knn_tables(model_name: str, config: Any, lens: jax.Array) -> jax.Array | None:
     """(B,) ξ (or a lens batch with fields of shape (B,)) → (B, image_size², 4) int32 unprojection tables for the
     model: the k-NN tables, or the polar cells of `config.unproject="cell"` (None for models without an
     unprojection step). A lens without parameters (`lens.Equidistant()`, ...) is one lens for every image: its
@@ -171,9 +171,9 @@ def knn_tables(model_name: str, config: Any, xi: jax.Array) -> jax.Array | None:
             return knn.cell_table(x, image_size=config.image_size, **config.grid_options())
         return knn.knn_table(x, k=4, image_size=config.image_size, **config.grid_options())
 
-    if not jax.tree.leaves(xi):  # nothing to map over
-        return one(xi)[None]
-    return jax.vmap(one)(xi)
+    if not jax.tree.leaves(lens):  # nothing to map over
+        return one(lens)[None]
+    return jax.vmap(one)(lens)
 
 
 def require_depth_run(workdir: str | os.PathLike | None) -> None:

@@ -98,5 +98,3 @@ class BatchNorm(nnx.Module):
         self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
         self.var[...] = (1 - m) * self.var[...] + m * unbiased
         return y
-
-

@@ -89,7 +89,6 @@ def _normal_cdf_pdf(x):
     return cdf, pdf
 
 
-
 # Fused transformer pieces with hand-written VJPs. They compute exactly what the plain expressions compute; the
 # backward passes are written so that XLA:CPU runs them fast and a scan over blocks saves little:
 # - parameter gradients summed over tokens are matmuls (a ones-row, or xᵀ·dy), never reductions that XLA:CPU

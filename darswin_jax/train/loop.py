@@ -67,7 +67,7 @@ class StepSpec:
 
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=(0, 1, 2))
 def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Array], *, spec: StepSpec):
-    """One optimiser step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state stays replicated."""
+    """One optimiser step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state replicated."""
 
     def loss_fn(p):
         model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
