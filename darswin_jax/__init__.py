@@ -1,8 +1,9 @@
 """darswin-jax: DarSwin-Unet (WACV 2025) in JAX / Flax NNX.
 
 The geometric core is importable on its own: lens curves (the unified model's ξ or any `RadialLens`: equidistant,
-equisolid, stereographic, OpenCV's Kannala-Brandt fisheye), g(θ) sample rings, the polar sample grid, the bilinear
-image gather and the exact k-NN unprojection tables. All are pure, jit-compiled and vmap over a batch of lenses.
+equisolid, stereographic, OpenCV's Kannala-Brandt fisheye, the radial parts of the MEI and WoodScape models), g(θ)
+sample rings, the polar sample grid, the bilinear image gather and the exact k-NN unprojection tables. All are pure,
+jit-compiled and vmap over a batch of lenses.
 
     >>> import jax, darswin_jax as dj
     >>> grid = dj.polar_grid(0.5)                       # (400, 256, 2) px offsets (row, col)
@@ -28,7 +29,9 @@ from darswin_jax.lens import (  # noqa: E402
     KannalaBrandt,
     RadialLens,
     Stereographic,
+    ThetaPolynomial,
     UnifiedLens,
+    UnifiedPolynomial,
     as_lens,
     check_lens,
     focal_for_fov,
@@ -62,7 +65,9 @@ __all__ = [
     "KannalaBrandt",
     "RadialLens",
     "Stereographic",
+    "ThetaPolynomial",
     "UnifiedLens",
+    "UnifiedPolynomial",
     "as_lens",
     "bilinear",
     "cell_table",

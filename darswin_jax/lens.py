@@ -1,6 +1,7 @@
 """Radially symmetric lens curves (docs/lenses.md): the unified camera model (docs/reference.md#lens), the
-equidistant, equisolid and stereographic fisheyes and OpenCV's Kannala-Brandt fisheye model, all behind one
-interface, `RadialLens`. Their text form is `lens_text`; an OpenCV calibration file as a lens is `calibration`.
+equidistant, equisolid and stereographic fisheyes, OpenCV's Kannala-Brandt fisheye model and the radial parts of
+the MEI (KITTI-360) and WoodScape models (`UnifiedPolynomial`, `ThetaPolynomial`), all behind one interface,
+`RadialLens`. Their text form is `lens_text`; an OpenCV calibration file as a lens is `calibration`.
 
 Conventions: θ is the angle of incidence from the optical axis (rad); a lens maps it to an image radius r(θ) in units
 of its focal length (times `focal`). The unified model is r(θ) = f · sin θ / (cos θ + ξ): ξ = 0 is perspective,
@@ -200,6 +201,11 @@ class RadialLens(abc.ABC):
         π). Concrete, scalar parameters only. The field of view must stay below twice this angle."""
         return math.pi
 
+    def max_radius(self) -> float:
+        """The largest image radius (focal units) the lens reaches on its increasing branch, r(`max_angle()`), or
+        inf where r grows without bound towards the end of its domain. Concrete, scalar parameters only."""
+        return float(self.radius_np(np.float64(self.max_angle())))
+
     def params(self) -> dict[str, np.ndarray] | None:
         """The concrete parameters as float64 numpy arrays, validated (finite, one shape); None when traced."""
         return _lens_params(self)
@@ -296,7 +302,7 @@ def _check_radius(lens: RadialLens, radius) -> None:
     if params is not None and all(v.ndim == 0 for v in params.values()):
         one = next(_unbatched(lens))
         limit = one.max_angle()
-        r_max = float(one.radius_np(np.float64(limit)))
+        r_max = one.max_radius()
         if np.any(r > r_max * (1 + 1e-6)):
             raise ValueError(
                 f"image radius {float(np.max(r)):.6g} is beyond the largest radius {r_max:.6g} of {one!r} "
@@ -455,32 +461,60 @@ def _kb_slope(theta, k1, k2, k3, k4):
     return 1 + u * (3 * k1 + u * (5 * k2 + u * (7 * k3 + u * (9 * k4))))
 
 
-def _kb_invert(radius, k, xp):
-    """θ with θ_d(θ) = radius on the increasing branch [0, fold], in radius' dtype: fixed steps, numpy or jnp."""
+def _invert_table(radius, curve, slope, xp, end=math.pi):
+    """θ in [0, fold] with curve(θ) = radius, in radius' dtype: fixed steps (numpy or jnp), for a curve rising from
+    curve(0) = 0 up to its first fold (the first zero of `slope`, its derivative) or `end`, the end of its domain
+    (a Python float, or an array for a traced lens). Kannala-Brandt and the polynomial families share it."""
     dtype = radius.dtype
-    k = [xp.asarray(c, dtype) for c in k]
-    grid = xp.asarray(np.linspace(0.0, math.pi, _KB_TABLE), dtype)
+    if isinstance(end, float):
+        grid = xp.asarray(np.linspace(0.0, end, _KB_TABLE), dtype)
+    else:
+        end = xp.asarray(end, dtype)
+        grid = xp.asarray(np.linspace(0.0, 1.0, _KB_TABLE), dtype) * end
     # The fold: the first grid angle where r' <= 0 ends the cell that holds it; bisection finds it there.
-    slope = _kb_slope(grid, *k)
-    first = xp.argmax(slope <= 0)  # 0 when r' > 0 everywhere (r'(0) = 1): no fold before π
-    hi = xp.where(first > 0, grid[first], math.pi)
-    lo = xp.where(first > 0, grid[xp.maximum(first - 1, 0)], math.pi)
+    first = xp.argmax(slope(grid) <= 0)  # 0 when r' > 0 everywhere (r'(0) = 1): no fold before the end
+    hi = xp.where(first > 0, grid[first], end)
+    lo = xp.where(first > 0, grid[xp.maximum(first - 1, 0)], end)
     for _ in range(_KB_FOLD_STEPS):
         mid = (lo + hi) / 2
-        rising = _kb_slope(mid, *k) > 0
+        rising = slope(mid) > 0
         lo, hi = xp.where(rising, mid, lo), xp.where(rising, hi, mid)
     # Angles past the fold collapse onto it, so that the tabled curve is non-decreasing and its cells bracket roots.
     table_theta = xp.minimum(grid, lo)
-    table_r = _kb_radius(table_theta, *k)
+    table_r = curve(table_theta)
     j = xp.clip(xp.searchsorted(table_r, radius, side="left"), 1, _KB_TABLE - 1)
     a, b = table_theta[j - 1], table_theta[j]
     ra, rb = table_r[j - 1], table_r[j]
     width = rb - ra
     theta = a + (b - a) * xp.where(width > 0, (radius - ra) / xp.where(width > 0, width, 1), 0)
     for _ in range(_KB_NEWTON_STEPS):
-        step = (_kb_radius(theta, *k) - radius) / _kb_slope(theta, *k)
+        step = (curve(theta) - radius) / slope(theta)
         theta = xp.clip(theta - xp.where(xp.isfinite(step), step, 0), a, b)
     return theta
+
+
+def _kb_invert(radius, k, xp):
+    """θ with θ_d(θ) = radius on the increasing branch [0, fold], in radius' dtype: fixed steps, numpy or jnp."""
+    k = [xp.asarray(c, radius.dtype) for c in k]
+    return _invert_table(radius, lambda t: _kb_radius(t, *k), lambda t: _kb_slope(t, *k), xp)
+
+
+def _check_inverse(lens: RadialLens, fov_deg) -> None:
+    """Near a fold r' is small and Newton converges slowly: verify (in float64) that the fixed steps of
+    `_invert_table` reach a residual below float32 resolution over the whole FOV."""
+    fov = _concrete(fov_deg)
+    if lens.params() is None or fov is None:
+        return
+    for one in _unbatched(lens):
+        theta = np.linspace(0.0, float(np.max(fov)) * math.pi / 360, 2001)
+        r = one.radius_np(theta)
+        exact = np.abs(one.radius_np(one.angle_np(r)) - r) <= _KB_RESIDUAL * np.maximum(r, 1e-3)
+        if not np.all(exact):
+            bad = theta[np.argmin(exact)]
+            raise ValueError(
+                f"{one!r}: the inverse is not exact at theta = {math.degrees(bad):.6g} deg, too close to the fold "
+                f"at {math.degrees(one.max_angle()):.6g} deg; use a smaller field of view"
+            )
 
 
 @jax.custom_jvp
@@ -565,21 +599,239 @@ class KannalaBrandt(RadialLens):
 
     def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
         super().check(fov_deg)
-        fov = _concrete(fov_deg)
-        if self.params() is None or fov is None:
-            return
-        # Near a fold r' is small and Newton converges slowly: verify (in float64) that the fixed steps reach a
-        # residual below float32 resolution over the whole FOV.
-        for one in _unbatched(self):
-            theta = np.linspace(0.0, float(np.max(fov)) * math.pi / 360, 2001)
-            r = one.radius_np(theta)
-            exact = np.abs(one.radius_np(one.angle_np(r)) - r) <= _KB_RESIDUAL * np.maximum(r, 1e-3)
-            if not np.all(exact):
-                bad = theta[np.argmin(exact)]
-                raise ValueError(
-                    f"{one!r}: the inverse is not exact at theta = {math.degrees(bad):.6g} deg, too close to the fold "
-                    f"at {math.degrees(one.max_angle()):.6g} deg; use a smaller field of view"
-                )
+        _check_inverse(self, fov_deg)
+
+
+# The unified lens with a radial polynomial (the radial part of the MEI model of camodocal and KITTI-360): with
+# m = sin θ / (cos θ + ξ), r = m (1 + k1 m² + k2 m⁴). Its inverse stays this far (in cos θ) inside the end of the
+# unified domain cos θ = −ξ (ξ <= 1), where r is infinite and a table could not hold it.
+_UP_DOMAIN_MARGIN = 1e-5
+
+
+def _up_radius(theta, xi, k1, k2, xp):
+    """r = m (1 + k1 m² + k2 m⁴) with m = sin θ / (cos θ + ξ) (numpy or jnp)."""
+    m = xp.sin(theta) / (xp.cos(theta) + xi)
+    u = m * m
+    return m * (1 + u * (k1 + u * k2))
+
+
+def _up_slope(theta, xi, k1, k2, xp):
+    """dr/dθ = (1 + 3 k1 m² + 5 k2 m⁴) · dm/dθ, dm/dθ = (1 + ξ cos θ) / (cos θ + ξ)²."""
+    c = xp.cos(theta)
+    m = xp.sin(theta) / (c + xi)
+    u = m * m
+    return (1 + u * (3 * k1 + u * (5 * k2))) * (1 + xi * c) / ((c + xi) * (c + xi))
+
+
+def _up_end(xi, xp):
+    """The last angle the inverse tables: just inside cos θ = −ξ for ξ < 1, just short of π otherwise (where a
+    ξ > 1 lens has folded long before)."""
+    return xp.arccos(xp.maximum(-xi, -1.0) + _UP_DOMAIN_MARGIN)
+
+
+def _up_invert(radius, xi, k1, k2, xp):
+    xi, k1, k2 = (xp.asarray(c, radius.dtype) for c in (xi, k1, k2))
+    return _invert_table(
+        radius,
+        lambda t: _up_radius(t, xi, k1, k2, xp),
+        lambda t: _up_slope(t, xi, k1, k2, xp),
+        xp,
+        end=_up_end(xi, xp),
+    )
+
+
+@jax.custom_jvp
+def _up_angle(radius, xi, k1, k2):
+    """The unified-polynomial inverse in jnp (radius a float array; the parameters scalars)."""
+    if any(jnp.ndim(c) for c in (xi, k1, k2)):
+        raise ValueError("UnifiedPolynomial.angle takes one lens (scalar parameters); vmap over a batch")
+    return _up_invert(radius.reshape(-1), xi, k1, k2, jnp).reshape(radius.shape)
+
+
+@_up_angle.defjvp
+def _up_angle_jvp(primals, tangents):
+    # The implicit function theorem on r(θ; ξ, k1, k2) = radius, as for Kannala-Brandt: ∂r/∂ξ = −P'(m) m / (cos θ + ξ)
+    # with P(m) = m (1 + k1 m² + k2 m⁴), ∂r/∂k1 = m³, ∂r/∂k2 = m⁵.
+    radius, xi, k1, k2 = primals
+    d_radius, d_xi, d_k1, d_k2 = tangents
+    theta = _up_angle(radius, xi, k1, k2)
+    c = jnp.cos(theta)
+    m = jnp.sin(theta) / (c + xi)
+    u = m * m
+    d_poly = 1 + u * (3 * k1 + u * (5 * k2))
+    d_curve = -d_poly * m / (c + xi) * d_xi + m * u * (d_k1 + u * d_k2)
+    return theta, (d_radius - d_curve) / _up_slope(theta, xi, k1, k2, jnp)
+
+
+@register_lens
+@dataclasses.dataclass(frozen=True)
+class UnifiedPolynomial(RadialLens):
+    """The unified lens with a radial polynomial, the radial part of the MEI model (camodocal, KITTI-360 fisheyes):
+    r = m (1 + k1 m² + k2 m⁴), m = sin θ / (cos θ + ξ), in units of the focal length (MEI's γ). k1 = k2 = 0 is
+    `UnifiedLens(ξ)`. Any ξ >= 0: for ξ > 1 (KITTI-360: 2.2 and 2.6) m folds at cos θ = −1/ξ, and negative k1, k2
+    can fold the curve earlier, where dr/dm = 1 + 3 k1 m² + 5 k2 m⁴ reaches 0.
+
+    The inverse is Kannala-Brandt's (bracketed Newton on a table cut at the fold), differentiable through the
+    implicit function (`jax.custom_jvp`), jit-able and vmappable over a batch of parameters.
+    """
+
+    xi: jax.Array | float = 0.0
+    k1: jax.Array | float = 0.0
+    k2: jax.Array | float = 0.0
+
+    def params(self) -> dict[str, np.ndarray] | None:
+        values = _lens_params(self)
+        if values is not None and np.any(values["xi"] < 0):
+            raise ValueError(f"UnifiedPolynomial parameter xi must be >= 0, got {values['xi']!r}")
+        return values
+
+    def radius(self, theta):
+        _check_theta(self, theta)
+        theta = _float(theta)
+        th, xi = _concrete(theta), _concrete(self.xi)
+        if th is not None and xi is not None and np.any(np.cos(th) + xi <= 0):
+            raise ValueError(
+                f"incidence angle {float(np.max(th)):.6g} rad is outside the unified lens' domain at xi="
+                f"{float(np.min(xi)):g} (needs cos(theta) + xi > 0)"
+            )
+        return _up_radius(theta, *(jnp.asarray(c, theta.dtype) for c in (self.xi, self.k1, self.k2)), jnp)
+
+    def angle(self, radius):
+        _check_radius(self, radius)
+        radius = _float(radius)
+        return _up_angle(radius, *(jnp.asarray(c, radius.dtype) for c in (self.xi, self.k1, self.k2)))
+
+    def radius_np(self, theta, focal=1.0):
+        theta = _float_np(theta)
+        return focal * _up_radius(theta, *(np.asarray(c, theta.dtype) for c in (self.xi, self.k1, self.k2)), np)
+
+    def angle_np(self, radius, focal=1.0):
+        radius = _float_np(radius) / focal
+        return _up_invert(radius.reshape(-1), self.xi, self.k1, self.k2, np).reshape(radius.shape)
+
+    def plane_radius_np(self, theta):
+        """m = sin θ / (cos θ + ξ), the radius on MEI's normalised plane before the polynomial (numpy)."""
+        theta = _float_np(theta)
+        return np.sin(theta) / (np.cos(theta) + np.asarray(self.xi, theta.dtype))
+
+    def _plane_limits(self) -> tuple[float, float, bool]:
+        """(θ, m) where the curve stops increasing, and whether that is the domain end (r → ∞) rather than a fold."""
+        p = self.params()
+        xi, k1, k2 = (float(p[k]) for k in ("xi", "k1", "k2"))
+        # The domain ends at cos θ = −ξ (ξ <= 1, r → ∞ there); for ξ > 1, m(θ) peaks at cos θ = −1/ξ.
+        theta = math.acos(-xi) if xi <= 1 else math.acos(-1.0 / xi)
+        m_end = math.inf if xi <= 1 else 1.0 / math.sqrt(xi * xi - 1.0)
+        # dr/dm = 1 + 3 k1 u + 5 k2 u², u = m²: its smallest positive root folds the curve where m reaches it.
+        roots = np.roots([5 * k2, 3 * k1, 1.0])
+        real = roots.real[(np.abs(roots.imag) <= 1e-12 * np.maximum(1.0, np.abs(roots))) & (roots.real > 0)]
+        if real.size and math.sqrt(float(real.min())) < m_end:
+            m_fold = math.sqrt(float(real.min()))
+            return float(unified_angle_np(m_fold, xi)), m_fold, False
+        return min(theta, math.pi), m_end, xi <= 1
+
+    def max_angle(self) -> float:
+        return self._plane_limits()[0]
+
+    def max_plane_radius(self) -> float:
+        """m at `max_angle()` (inf at the end of the domain): the largest plane radius with a unique ray."""
+        return self._plane_limits()[1]
+
+    def max_radius(self) -> float:
+        theta, _, domain_end = self._plane_limits()
+        return math.inf if domain_end else float(self.radius_np(np.float64(theta)))
+
+    def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
+        super().check(fov_deg)
+        _check_inverse(self, fov_deg)
+
+
+# WoodScape's radial_poly in units of its first coefficient (the focal length f = k1 px / rad):
+# r = θ + a2 θ² + a3 θ³ + a4 θ⁴ with a_i = k_i / k1.
+
+
+def _tp_radius(theta, a2, a3, a4):
+    """r = θ (1 + a2 θ + a3 θ² + a4 θ³), by Horner's rule (numpy or jnp)."""
+    return theta * (1 + theta * (a2 + theta * (a3 + theta * a4)))
+
+
+def _tp_slope(theta, a2, a3, a4):
+    """dr/dθ = 1 + 2 a2 θ + 3 a3 θ² + 4 a4 θ³."""
+    return 1 + theta * (2 * a2 + theta * (3 * a3 + theta * (4 * a4)))
+
+
+def _tp_invert(radius, a, xp):
+    a = [xp.asarray(c, radius.dtype) for c in a]
+    return _invert_table(radius, lambda t: _tp_radius(t, *a), lambda t: _tp_slope(t, *a), xp)
+
+
+@jax.custom_jvp
+def _tp_angle(radius, a2, a3, a4):
+    """The θ-polynomial inverse in jnp (radius a float array; the coefficients scalars)."""
+    if any(jnp.ndim(c) for c in (a2, a3, a4)):
+        raise ValueError("ThetaPolynomial.angle takes one lens (scalar coefficients); vmap over a batch")
+    return _tp_invert(radius.reshape(-1), (a2, a3, a4), jnp).reshape(radius.shape)
+
+
+@_tp_angle.defjvp
+def _tp_angle_jvp(primals, tangents):
+    # The implicit function theorem: ∂r/∂a_i = θ^i.
+    radius, *a = primals
+    d_radius, *d_a = tangents
+    theta = _tp_angle(radius, *a)
+    d_curve = theta * theta * (d_a[0] + theta * (d_a[1] + theta * d_a[2]))
+    return theta, (d_radius - d_curve) / _tp_slope(theta, *a)
+
+
+@register_lens
+@dataclasses.dataclass(frozen=True)
+class ThetaPolynomial(RadialLens):
+    """A polynomial in θ, WoodScape's `radial_poly` normalised by its first coefficient: ρ = k1 θ + k2 θ² + k3 θ³ +
+    k4 θ⁴ px is f · r(θ) with f = k1 and r = θ + a2 θ² + a3 θ³ + a4 θ⁴, a_i = k_i / k1 (`from_woodscape`). All zero
+    is the equidistant lens. Its inverse, derivatives and checks are Kannala-Brandt's.
+    """
+
+    a2: jax.Array | float = 0.0
+    a3: jax.Array | float = 0.0
+    a4: jax.Array | float = 0.0
+
+    @classmethod
+    def from_woodscape(cls, k1: float, k2: float, k3: float, k4: float) -> tuple[ThetaPolynomial, float]:
+        """WoodScape's k1..k4 (px) → (the lens, its focal length k1 px). k1 must be > 0."""
+        if not (math.isfinite(k1) and k1 > 0):
+            raise ValueError(f"WoodScape's k1 (the focal length, px / rad) must be finite and > 0, got {k1!r}")
+        return cls(k2 / k1, k3 / k1, k4 / k1), float(k1)
+
+    def coeffs(self):
+        return (self.a2, self.a3, self.a4)
+
+    def radius(self, theta):
+        _check_theta(self, theta)
+        theta = _float(theta)
+        return _tp_radius(theta, *(jnp.asarray(c, theta.dtype) for c in self.coeffs()))
+
+    def angle(self, radius):
+        _check_radius(self, radius)
+        radius = _float(radius)
+        return _tp_angle(radius, *(jnp.asarray(c, radius.dtype) for c in self.coeffs()))
+
+    def radius_np(self, theta, focal=1.0):
+        theta = _float_np(theta)
+        return focal * _tp_radius(theta, *(np.asarray(c, theta.dtype) for c in self.coeffs()))
+
+    def angle_np(self, radius, focal=1.0):
+        radius = _float_np(radius) / focal
+        return _tp_invert(radius.reshape(-1), self.coeffs(), np).reshape(radius.shape)
+
+    def max_angle(self) -> float:
+        a = self.params()
+        # r'(θ) is a cubic; its smallest positive real root is the first fold.
+        roots = np.roots([4 * a["a4"], 3 * a["a3"], 2 * a["a2"], 1.0])
+        real = roots.real[(np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))) & (roots.real > 0)]
+        return min(math.pi, float(real.min())) if real.size else math.pi
+
+    def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
+        super().check(fov_deg)
+        _check_inverse(self, fov_deg)
 
 
 def as_lens(lens) -> RadialLens:

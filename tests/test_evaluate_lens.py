@@ -29,6 +29,8 @@ TUM_VI = "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,
         ("stereographic", lens.Stereographic()),
         ("unified:0.6", lens.UnifiedLens(0.6)),
         ("kb:0.1, -0.02,0.003,-4e-4", lens.KannalaBrandt(0.1, -0.02, 0.003, -4e-4)),
+        ("unified-poly:2.2134,0.0168,1.6549", lens.UnifiedPolynomial(2.2134, 0.0168, 1.6549)),
+        ("theta-poly:-0.094,0.142,-0.0212", lens.ThetaPolynomial(-0.094, 0.142, -0.0212)),
     ],
 )
 def test_lens_from_spec(spec, want):
@@ -48,6 +50,9 @@ def test_lens_from_spec(spec, want):
         ("kb:0.1,x,0,0", "parameters must be numbers"),
         ("kb:nan,0,0,0", "parameters must be finite"),
         ("unified:-0.5", "xi must be >= 0"),
+        ("unified-poly:0.5,0.1", "unified-poly takes 3 comma-separated number(s), got 2"),
+        ("unified-poly:-1,0,0", "xi must be >= 0"),
+        ("theta-poly:0,0,0,0", "theta-poly takes 3 comma-separated number(s), got 4"),
     ],
 )
 def test_lens_from_spec_errors(spec, message):

@@ -1,5 +1,6 @@
-"""The radial lens families: closed forms, exact inverses, OpenCV's fisheye model, the unified lens through the
-generic interface (bit-identical to the ξ path), synthesis read back through the same lens, and the errors."""
+"""The radial lens families: closed forms, exact inverses, OpenCV's fisheye model, the radial parts of the MEI
+(KITTI-360) and WoodScape models, the unified lens through the generic interface (bit-identical to the ξ path),
+synthesis read back through the same lens, and the errors."""
 
 import dataclasses
 import math
@@ -21,6 +22,12 @@ KB_LENSES = (
     dj.KannalaBrandt(-0.05, 0.004, -0.0002, 0.0),
     dj.KannalaBrandt(0.08, -0.02, 0.003, -0.0002),
 )
+# The radial part of KITTI-360's image_02 (calibration/image_02.yaml: xi, k1, k2), a unified polynomial below ξ = 1
+# with a fold of its own (k2 < 0), and WoodScape's FV camera (scripts/calibration/front.json of valeoai/WoodScape:
+# k1..k4 = 339.749, -31.988, 48.275, -7.201 px) over its k1.
+KITTI_02 = dj.UnifiedPolynomial(2.2134047507854890, 1.6798235660113681e-02, 1.6548773243373522)
+WOODSCAPE_FV = dj.ThetaPolynomial(-31.988 / 339.749, 48.275 / 339.749, -7.201 / 339.749)
+POLY_LENSES = (KITTI_02, dj.UnifiedPolynomial(0.8, 0.05, -0.004), WOODSCAPE_FV, dj.ThetaPolynomial(0.05, -0.08, 0.005))
 # (lens, field of view in degrees over which it is tested)
 LENSES = (
     (dj.UnifiedLens(0.6), 175.0),
@@ -28,6 +35,10 @@ LENSES = (
     (dj.Equisolid(), 340.0),
     (dj.Stereographic(), 340.0),
     *((kb, 200.0) for kb in KB_LENSES),
+    (KITTI_02, 220.0),
+    (POLY_LENSES[1], 200.0),
+    (WOODSCAPE_FV, 340.0),
+    (POLY_LENSES[3], 200.0),
 )
 IDS = [f"{type(c).__name__}-{i}" for i, (c, _) in enumerate(LENSES)]
 
@@ -345,6 +356,7 @@ def test_lens_classes_have_distinct_tree_structures():
     # `register_dataclass` made Equidistant() and Stereographic() structures compare equal, and evaluate.py then,
     # now and again, scored the stereographic set with the equidistant compilation.)
     lenses = [dj.Equidistant(), dj.Equisolid(), dj.Stereographic(), dj.UnifiedLens(0.5), dj.KannalaBrandt(0.1, 0, 0, 0)]
+    lenses += [dj.UnifiedPolynomial(0.5, 0.0, 0.0), dj.ThetaPolynomial(0.1, 0.0, 0.0)]
     lenses.append(_Orthographic())  # a family registered outside the package, as docs/lenses.md says
     for i, a in enumerate(lenses):
         for b in lenses[i + 1 :]:
@@ -360,3 +372,121 @@ def test_lens_classes_have_distinct_tree_structures():
     assert jax.tree.leaves(dj.Stereographic()) == []
     ((path, _),) = jax.tree_util.tree_flatten_with_path(dj.UnifiedLens(0.5))[0]
     assert path == (jax.tree_util.GetAttrKey("xi"),)
+
+
+def test_polynomial_families_closed_forms():
+    theta = np.linspace(0.0, math.radians(110), 300)
+    # MEI's radial part from the sphere, as camodocal projects: x_s = (sin θ, 0, cos θ), m = x_s / (z_s + ξ), then
+    # the radial factor 1 + k1 m² + k2 m⁴ (CataCamera::spaceToPlane and distortion, without p1 p2).
+    xi, k1, k2 = 2.2134047507854890, 1.6798235660113681e-02, 1.6548773243373522
+    m = np.sin(theta) / (np.cos(theta) + xi)
+    np.testing.assert_allclose(KITTI_02.radius_np(theta), m * (1 + k1 * m**2 + k2 * m**4), rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(KITTI_02.radius(theta)), m * (1 + k1 * m**2 + k2 * m**4), rtol=2e-6)
+    np.testing.assert_allclose(KITTI_02.plane_radius_np(theta), m, rtol=1e-15)
+    # WoodScape's rho(theta) = k1 θ + k2 θ² + k3 θ³ + k4 θ⁴ px (calibration_readme.txt) is k1 · r(θ).
+    rho = 339.749 * theta - 31.988 * theta**2 + 48.275 * theta**3 - 7.201 * theta**4
+    lens_fv, focal = dj.ThetaPolynomial.from_woodscape(339.749, -31.988, 48.275, -7.201)
+    assert lens_fv == WOODSCAPE_FV and focal == 339.749
+    np.testing.assert_allclose(WOODSCAPE_FV.radius_np(theta, focal), rho, rtol=1e-13)
+    # Without the polynomial they are the unified lens and the equidistant lens.
+    for xi in (0.0, 0.6, 1.0, 2.5):
+        t = theta[np.cos(theta) + xi > 0.05]
+        np.testing.assert_allclose(dj.UnifiedPolynomial(xi).radius_np(t), dj.UnifiedLens(xi).radius_np(t), rtol=1e-15)
+        assert dj.UnifiedPolynomial(xi).max_angle() == pytest.approx(dj.UnifiedLens(xi).max_angle(), rel=1e-12)
+    np.testing.assert_array_equal(dj.ThetaPolynomial().radius_np(theta), theta)
+
+
+def _fold_by_sampling(curve, hi=math.pi - 1e-3):
+    """The first angle where r(θ) stops increasing, by dense float64 sampling (independent of max_angle)."""
+    theta = np.linspace(0.0, hi, 2_000_001)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = curve.radius_np(theta)
+    rising = np.diff(r) > 0
+    return theta[np.argmin(rising)] if not rising.all() else hi
+
+
+@pytest.mark.parametrize(
+    "curve, fold_deg",
+    [
+        (dj.UnifiedPolynomial(2.0), 120.0),  # m folds at cos θ = −1/ξ
+        (KITTI_02, math.degrees(math.acos(-1 / 2.2134047507854890))),  # k1, k2 > 0 keep m's fold
+        (dj.UnifiedPolynomial(0.5, 0.0, -0.02), None),  # dr/dm = 1 + 5 k2 m⁴ = 0 folds it first
+        (dj.UnifiedPolynomial(1.5, -0.3, 0.0), None),  # ... also before m's fold for ξ > 1
+        (dj.ThetaPolynomial(-0.3), math.degrees(1 / 0.6)),  # r' = 1 − 0.6 θ
+        (dj.ThetaPolynomial(0.05, -0.08, 0.005), None),
+    ],
+)
+def test_polynomial_folds_are_found(curve, fold_deg):
+    found = math.degrees(curve.max_angle())
+    assert found == pytest.approx(math.degrees(_fold_by_sampling(curve)), abs=1e-4)
+    if fold_deg is not None:
+        assert found == pytest.approx(fold_deg, abs=1e-9)
+    with pytest.raises(ValueError, match=rf"folds at theta = {found:.6g} deg"):
+        curve.check(2 * found + 0.01)
+    curve.check(2 * found * 0.99)
+    # Up to the fold the inverse is exact (float64) and the largest radius is the fold's.
+    theta = np.linspace(0.0, curve.max_angle() * 0.99, 400)
+    np.testing.assert_allclose(curve.angle_np(curve.radius_np(theta)), theta, atol=1e-9)
+    assert curve.max_radius() == pytest.approx(float(curve.radius_np(np.float64(curve.max_angle()))), rel=1e-12)
+    with pytest.raises(ValueError, match="beyond the largest radius"):
+        curve.angle(curve.max_radius() * 1.01)
+
+
+def test_unified_polynomial_below_xi_1_reaches_the_domain_end():
+    curve = dj.UnifiedPolynomial(0.6, 0.02, 0.001)
+    assert curve.max_angle() == pytest.approx(math.acos(-0.6), rel=1e-12)
+    assert curve.max_radius() == math.inf and curve.max_plane_radius() == math.inf
+    curve.check(250.0)  # 2 acos(−0.6) = 253.7°
+    with pytest.raises(ValueError, match="unified lens' valid domain|outside the unified lens' domain|folds at"):
+        curve.check(255.0)
+    with pytest.raises(ValueError, match="outside the unified lens' domain"):
+        curve.radius(2.3)  # cos(2.3) + 0.6 < 0
+
+
+@pytest.mark.parametrize("curve", POLY_LENSES, ids=["kitti02", "unified-fold", "woodscape", "theta-fold"])
+def test_polynomial_families_jit_vmap_grad(curve):
+    names = [f.name for f in dataclasses.fields(curve)]
+    # A batch of two lenses (the lens and a slightly different one) through jit and vmap equals one by one.
+    other = type(curve)(*(getattr(curve, n) * 1.01 for n in names))
+    batch = type(curve)(*(jnp.asarray([getattr(curve, n), getattr(other, n)], jnp.float32) for n in names))
+    radius = jnp.linspace(0.0, 0.9 * min(curve.max_radius(), other.max_radius(), 2.5), 11)
+    mapped = np.asarray(jax.jit(jax.vmap(lambda c: c.angle(radius)))(batch))
+    for row, one in zip(mapped, (curve, other), strict=True):
+        np.testing.assert_allclose(row, one.angle_np(np.asarray(radius, np.float64)), rtol=3e-6, atol=3e-7)
+    # dθ/dr and dθ/dp for every parameter p (one jitted gradient), against central differences of the float64 inverse.
+    r0 = 0.6 * float(radius[-1])
+    theta = float(curve.angle_np(np.float64(r0)))
+    grads = jax.jit(jax.grad(lambda r, *p: type(curve)(*p).angle(r), argnums=tuple(range(len(names) + 1))))(
+        jnp.float32(r0), *(jnp.float32(getattr(curve, n)) for n in names)
+    )
+    eps = 1e-6
+    numeric = (curve.angle_np(np.float64(r0 + eps)) - curve.angle_np(np.float64(r0 - eps))) / (2 * eps)
+    assert float(grads[0]) == pytest.approx(float(numeric), rel=1e-4)
+    for n, grad in zip(names, grads[1:], strict=True):
+        value = getattr(curve, n)
+        h = 1e-5 * max(1.0, abs(value))
+        hi = dataclasses.replace(curve, **{n: value + h}).angle_np(np.float64(r0))
+        lo = dataclasses.replace(curve, **{n: value - h}).angle_np(np.float64(r0))
+        assert float(grad) == pytest.approx(float((hi - lo) / (2 * h)), rel=2e-3, abs=1e-6), n
+    # The forward curve differentiates too (plain jnp).
+    slope = float(jax.grad(curve.radius)(jnp.float32(theta)))
+    assert slope == pytest.approx(float(_slope(curve, np.float64(theta))), rel=1e-4)
+    # Ring radii of the batch, jitted and mapped, as one lens at a time.
+    rings = np.asarray(jax.jit(jax.vmap(lambda c: dj.ring_radii(c, fov_deg=190.0)))(batch))
+    np.testing.assert_allclose(rings[0], dj.ring_radii(curve, fov_deg=190.0), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: dj.UnifiedPolynomial(-0.1).check(), "xi must be >= 0"),
+        (lambda: dj.UnifiedPolynomial(0.5, float("nan")).radius(0.3), "k1 must be finite"),
+        (lambda: dj.UnifiedPolynomial(0.5).radius(2.2), "outside the unified lens' domain"),
+        (lambda: dj.ThetaPolynomial(np.ones(2), 0.0, 0.0).check(), "share one shape"),
+        (lambda: dj.ThetaPolynomial.from_woodscape(0.0, 1.0, 0.0, 0.0), "k1 .* must be finite and > 0"),
+        (lambda: dj.knn_table(dj.ThetaPolynomial(-0.3), fov_deg=200.0), "folds at theta = 95.493 deg"),
+    ],
+)
+def test_bad_polynomial_lenses_raise(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()

@@ -36,6 +36,7 @@ def test_lens_family_from_spec():
         ("kb:0..0.1,0", "kb takes 4 comma-separated number(s), got 2"),
         ("kb:0..x,0,0,0", "parameters must be numbers"),
         ("unified:-0.1..0.5", "xi must be >= 0"),
+        ("unified-poly:-0.1..2.5,0,0", "xi must be >= 0"),
         ("fisheye", "unknown lens 'fisheye'"),
     ],
 )

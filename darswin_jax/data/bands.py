@@ -81,7 +81,7 @@ class LensFamily:
             if lo > hi:
                 raise ValueError(f"lens family {text!r}: a range LO..HI needs LO <= HI, got {part!r}")
             ranges.append((lo, hi))
-        if family == "unified" and ranges[0][0] < 0:
+        if family in lens_text.XI_FAMILIES and ranges[0][0] < 0:
             raise ValueError(f"lens family {text!r}: the unified model's xi must be >= 0")
         return cls(family, tuple(ranges))
 
