@@ -360,6 +360,11 @@ class UnifiedLens(RadialLens):
         # The domain ends where cos θ + ξ = 0 (ξ <= 1); beyond ξ = 1 the curve peaks at cos θ = −1/ξ.
         return math.acos(-xi) if xi <= 1 else math.acos(-1.0 / xi)
 
+    def max_radius(self) -> float:
+        xi = float(self.params()["xi"])
+        # The closed-form inverse holds for every radius up to ξ <= 1; beyond, m peaks at 1 / sqrt(ξ² − 1).
+        return math.inf if xi <= 1 else 1.0 / math.sqrt(xi * xi - 1.0)
+
     def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
         check_lens(self.xi, fov_deg)
 
@@ -732,13 +737,18 @@ class UnifiedPolynomial(RadialLens):
     def max_angle(self) -> float:
         return self._plane_limits()[0]
 
+    def _last_angle(self) -> float:
+        """The last angle the inverse reaches: the fold, or just inside the end of the domain (`_up_end`)."""
+        theta, _, domain_end = self._plane_limits()
+        return float(_up_end(np.float64(self.params()["xi"]), np)) if domain_end else theta
+
     def max_plane_radius(self) -> float:
-        """m at `max_angle()` (inf at the end of the domain): the largest plane radius with a unique ray."""
-        return self._plane_limits()[1]
+        """m at the last angle the inverse reaches (the fold, or just inside the end of the domain, where m is
+        ~1e5 and more): the largest plane radius with a unique ray."""
+        return float(self.plane_radius_np(np.float64(self._last_angle())))
 
     def max_radius(self) -> float:
-        theta, _, domain_end = self._plane_limits()
-        return math.inf if domain_end else float(self.radius_np(np.float64(theta)))
+        return float(self.radius_np(np.float64(self._last_angle())))
 
     def check(self, fov_deg=DEFAULT_FOV_DEG) -> None:
         super().check(fov_deg)

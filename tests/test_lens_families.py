@@ -435,7 +435,9 @@ def test_polynomial_folds_are_found(curve, fold_deg):
 def test_unified_polynomial_below_xi_1_reaches_the_domain_end():
     curve = dj.UnifiedPolynomial(0.6, 0.02, 0.001)
     assert curve.max_angle() == pytest.approx(math.acos(-0.6), rel=1e-12)
-    assert curve.max_radius() == math.inf and curve.max_plane_radius() == math.inf
+    # The inverse reaches just inside the end of the domain (cos θ + ξ = 1e-5), at radii far past any image.
+    assert curve.max_plane_radius() > 7e4 and curve.max_radius() > curve.max_plane_radius()
+    assert float(curve.angle_np(curve.max_radius())) == pytest.approx(math.acos(-0.6 + 1e-5), rel=1e-9)
     curve.check(250.0)  # 2 acos(−0.6) = 253.7°
     with pytest.raises(ValueError, match="unified lens' valid domain|outside the unified lens' domain|folds at"):
         curve.check(255.0)
