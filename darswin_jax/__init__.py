@@ -21,6 +21,7 @@ import warnings
 warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modules", category=RuntimeWarning)
 
 from darswin_jax.calibration import lens_from_opencv  # noqa: E402
+from darswin_jax.camera import Camera, read_calibration, remap_to_radial  # noqa: E402
 from darswin_jax.gather import bilinear  # noqa: E402
 from darswin_jax.knn import cell_table, knn_table, unproject  # noqa: E402
 from darswin_jax.lens import (  # noqa: E402
@@ -59,6 +60,7 @@ __version__ = "0.1.0"
 __all__ = [
     "G_PAPER",
     "G_PUBLISHED",
+    "Camera",
     "Equidistant",
     "Equisolid",
     "GParams",
@@ -78,7 +80,9 @@ __all__ = [
     "knn_table",
     "lens_from_opencv",
     "polar_grid",
+    "read_calibration",
     "register_lens",
+    "remap_to_radial",
     "ring_angles",
     "ring_radii",
     "sample_gaps",
