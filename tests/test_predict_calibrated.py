@@ -1,5 +1,6 @@
-"""predict.py with an OpenCV fisheye calibration: the photo is mapped to the model's view through its own lens, and
-the model samples it through that lens."""
+"""predict.py with a camera calibration (OpenCV fisheye, KITTI-360 MEI, ...): the photo is remapped to its radially
+symmetric camera where it has non-radial terms, mapped to the model's view through its own lens, and the model samples
+it through that lens."""
 
 import math
 
@@ -9,8 +10,10 @@ import pytest
 from flax import nnx
 
 from darswin_jax import calibration, models
+from darswin_jax.camera import Camera, read_calibration
+from darswin_jax.lens import UnifiedPolynomial
 from darswin_jax.train.cli import predict_main
-from darswin_jax.train.predict import prepare_calibrated_photo
+from darswin_jax.train.predict import calibrated_view, prepare_calibrated_photo
 
 K = np.array([[75.0, 0.0, 161.0], [0.0, 75.0, 118.5], [0.0, 0.0, 1.0]])  # a 180° circle in the short side
 D = np.array([0.02, -0.01, 0.003, -0.0004])
@@ -58,6 +61,71 @@ def test_bad_calibrated_photos():
         prepare_calibrated_photo(np.zeros((240, 320, 3), np.float32), folding)
 
 
+# KITTI-360's image_02 (calibration/image_02.yaml) resized to a tenth of its 1400 px, as camodocal writes the file.
+MEI_140 = """%YAML:1.0
+---
+model_type: MEI
+camera_name: image_02
+image_width: 140
+image_height: 140
+mirror_parameters:
+   xi: 2.2134047507854890e+00
+distortion_parameters:
+   k1: 1.6798235660113681e-02
+   k2: 1.6548773243373522e+00
+   p1: 4.2223943394772046e-04
+   p2: 4.2462134260997584e-04
+projection_parameters:
+   gamma1: 1.3363220825849971e+02
+   gamma2: 1.3357883350012958e+02
+   u0: 7.1194323510126321e+01
+   v0: 7.0076498308221585e+01
+"""
+
+
+def _mei_photo(camera):
+    """A photo whose red channel is (1 + cos θ) / 2 of each pixel's ray under the (non-radial) camera."""
+    w, h = camera.image_size
+    x, y = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    rays = camera.unproject(np.stack([x, y], -1))
+    red = np.where(np.isfinite(rays[..., 2]), (1 + rays[..., 2]) / 2, 0.0)
+    return np.stack([red, np.zeros_like(red), np.zeros_like(red)], -1).astype(np.float32)
+
+
+def test_calibrated_view_removes_the_non_radial_terms(tmp_path):
+    path = tmp_path / "image_02.yaml"
+    path.write_text(MEI_140)
+    cam = read_calibration(path)
+    assert not cam.is_radial
+    photo = _mei_photo(cam)
+    radial, radial_cam, valid = calibrated_view(photo, cam)
+    assert radial_cam.is_radial and radial_cam.lens == cam.lens and radial_cam.centre_xy == (69.5, 69.5)
+    with pytest.raises(ValueError, match="non-radial terms"):
+        prepare_calibrated_photo(photo, cam)
+    canvas, mask = prepare_calibrated_photo(radial, radial_cam, size=64, valid=valid)
+    t = np.linspace(-1.0, 1.0, 64)
+    r = np.hypot(t[None, :], t[:, None])
+    theta = cam.lens.angle_np(r * cam.lens.radius_np(np.float64(math.radians(87.5))))
+    inner = mask & (r < 0.95)
+    assert inner.sum() > 2000
+    assert np.abs(canvas[..., 0] - (1 + np.cos(theta)) / 2)[inner].max() < 3e-3
+    # A half-size photo is the calibrated image resized; a radial camera passes through as it is.
+    half = cv2.resize(photo, (70, 70), interpolation=cv2.INTER_AREA)
+    _, half_cam, _ = calibrated_view(half, cam)
+    assert half_cam.image_size == (70, 70) and half_cam.focal_px == pytest.approx(cam.focal_px / 2)
+    opencv = Camera(calibration.lens_from_opencv(K, D, SIZE).lens, 75.0, (161.0, 118.5), SIZE)
+    same, same_cam, none = calibrated_view(np.zeros((240, 320, 3), np.float32), opencv)
+    assert same_cam is opencv and none is None
+    with pytest.raises(ValueError, match="not the same aspect"):
+        calibrated_view(np.zeros((100, 140, 3), np.float32), cam)
+    # An OpenCV calibration without a size takes the photo's and says so.
+    said = []
+    bare = Camera(opencv.lens, 75.0, (161.0, 118.5))
+    _, sized, _ = calibrated_view(np.zeros((240, 320, 3)), bare, announce=said.append, where="calibration c.yaml")
+    assert sized.image_size == (320, 240)
+    assert said == ["calibration c.yaml gives no image size: taking the photo's own, 320x240 px"]
+
+
 def test_predict_cli_with_a_calibration_file(tmp_path, capsys):
     model = models.DarSwinUnet(
         models.get_config("tiny", depths=(2, 2), num_heads=(1, 1)), rngs=nnx.Rngs(params=0, dropout=1)
@@ -81,3 +149,23 @@ def test_predict_cli_with_a_calibration_file(tmp_path, capsys):
     with pytest.raises(SystemExit):
         predict_main([str(photo), "--calib", calib_path, "--xi", "0.5"])
     assert "not allowed with argument" in capsys.readouterr().err
+    # K and D only, as most cv2.fisheye.calibrate scripts save them: the photo's own size, said in one line.
+    bare_path = str(tmp_path / "bare.yaml")
+    fs = cv2.FileStorage(bare_path, cv2.FILE_STORAGE_WRITE)
+    fs.write("K", K)
+    fs.write("D", D.reshape(4, 1))
+    fs.release()
+    assert predict_main([str(photo), "--calib", bare_path, "--workdir", str(run), "--out", str(tmp_path / "b")]) == 0
+    said = capsys.readouterr().out.splitlines()
+    assert said[0] == f"calibration {bare_path} gives no image size: taking the photo's own, 320x240 px"
+    np.testing.assert_array_equal(np.load(tmp_path / "b.npy"), depth)
+    # KITTI-360's MEI camera (ξ = 2.2, γ1 ≠ γ2, p1 p2): remapped, then sampled through its unified polynomial.
+    mei_path = tmp_path / "image_02.yaml"
+    mei_path.write_text(MEI_140)
+    mei_photo = tmp_path / "mei.png"
+    cv2.imwrite(str(mei_photo), (_mei_photo(read_calibration(mei_path)) * 255).astype(np.uint8))
+    code = predict_main([str(mei_photo), "--calib", str(mei_path), "--workdir", str(run), "--out", str(tmp_path / "m")])
+    assert code == 0
+    depth = np.load(tmp_path / "m.npy")
+    assert depth.shape == (64, 64) and np.all(depth >= 0) and (depth > 0).sum() > 2000
+    assert isinstance(read_calibration(mei_path).lens, UnifiedPolynomial)

@@ -649,9 +649,10 @@ def predict_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="predict.py",
         description="Depth for your own fisheye photo. With --xi the FOV circle inscribed in the centred square is "
-        "fitted to the model's 175° view; with --calib the photo is centred on its principal point, its calibrated "
-        "lens' 175° circle fitted to the model's view, and the model samples it through that lens. Resized to 64 px; "
-        "writes <out>.png (colourised) and <out>.npy (metres).",
+        "fitted to the model's 175° view; with --calib the photo is remapped exactly to its radially symmetric camera "
+        "(non-radial terms removed), centred on its principal point, its calibrated lens' 175° circle fitted to the "
+        "model's view, and the model samples it through that lens. Resized to 64 px; writes <out>.png (colourised) "
+        "and <out>.npy (metres).",
     )
     p.add_argument("image", help="the fisheye photo (PNG, JPEG, ...)")
     which = p.add_mutually_exclusive_group()
@@ -660,14 +661,17 @@ def predict_parser() -> argparse.ArgumentParser:
         "--calib",
         default=None,
         metavar="FILE",
-        help="an OpenCV fisheye calibration (K, D and the image size, as cv2.FileStorage writes them in YAML, JSON "
-        "or XML): the photo's own centre, focal length and Kannala-Brandt lens, which the model samples through",
+        help="the photo's camera calibration: a KITTI-360 / camodocal MEI YAML, a WoodScape JSON, an OpenCV fisheye "
+        "calibration (K, D and the image size, as cv2.FileStorage writes them in YAML, JSON or XML; with K and D only "
+        "the photo's own size is taken) or a text file holding a lens spec (docs/lenses.md#real-cameras-kitti-360-"
+        "woodscape-opencv)",
     )
     p.add_argument(
         "--fov-deg",
         type=float,
         default=lens.DEFAULT_FOV_DEG,
-        help="the photo's field of view with --xi (default 175; --calib gives its own)",
+        help="the photo's field of view with --xi or a --calib lens spec (default 175; other --calib files give "
+        "their own)",
     )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
     p.add_argument("--out", default=None, help="output path prefix (default <image stem>_depth)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import pathlib
@@ -11,9 +12,17 @@ import cv2
 import numpy as np
 
 from darswin_jax import calibration, lens
+from darswin_jax.camera import Camera, lens_spec_text, read_calibration, remap_to_radial
 from darswin_jax.models.io import load_run, require_depth_run
 
-__all__ = ["predict_photo", "prepare_calibrated_photo", "prepare_photo", "read_photo", "save_depth"]
+__all__ = [
+    "calibrated_view",
+    "predict_photo",
+    "prepare_calibrated_photo",
+    "prepare_photo",
+    "read_photo",
+    "save_depth",
+]
 
 
 def read_photo(path: str | os.PathLike) -> np.ndarray:
@@ -82,22 +91,57 @@ def prepare_photo(
     return canvas, mask
 
 
-def prepare_calibrated_photo(
-    rgb: np.ndarray, calib: calibration.OpenCVCalibration, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64
-) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) RGB in [0, 1] of a photo with an OpenCV fisheye calibration → the model's (size, size, 3) RGB and
-    (size, size) bool mask, in the calibrated lens itself (no resampling to another lens).
-
-    The photo is centred on the principal point and scaled so that the model's `fov_deg` circle (θ = FOV/2 at
-    f · θ_d(θ) px) is inscribed in the output, as the training fisheyes are (corner pixel centres at ±1). A photo
-    of another size than the calibration's is taken as the calibrated image resized (its aspect must match).
-    Pixels outside the model's circle or the photo's image circle are black and masked.
-    """
-    h, w = rgb.shape[:2]
-    cal_w, cal_h = calib.image_size
+def _check_aspect(w: int, h: int, image_size: tuple[int, int]) -> None:
+    cal_w, cal_h = image_size
     sx, sy = w / cal_w, h / cal_h
     if abs(sx - sy) > 0.01 * max(sx, sy):
         raise ValueError(f"the photo is {w}x{h} px, the calibration is for {cal_w}x{cal_h}: not the same aspect")
+
+
+def calibrated_view(
+    rgb: np.ndarray, camera: Camera, *, announce=print, where: str = "the calibration"
+) -> tuple[np.ndarray, Camera, np.ndarray | None]:
+    """A photo taken by `camera` → (photo, radial camera, valid): the photo remapped exactly to the radially
+    symmetric camera of the same lens (`camera.remap_to_radial`) when the camera has non-radial terms, else as it is
+    (valid None). A camera without an image size (an OpenCV file holding K and D only) takes the photo's, said in one
+    line through `announce`; a photo of another size is taken as the calibrated image resized (same aspect)."""
+    h, w = rgb.shape[:2]
+    if camera.image_size is None:
+        announce(f"{where} gives no image size: taking the photo's own, {w}x{h} px")
+        camera = camera.with_image_size((w, h))
+    if camera.is_radial:
+        return rgb, camera, None
+    _check_aspect(w, h, camera.image_size)
+    if camera.image_size != (w, h):
+        camera = camera.resized((w, h))
+    radial, valid = remap_to_radial(rgb, camera)
+    return radial, camera.radial_camera(), valid
+
+
+def prepare_calibrated_photo(
+    rgb: np.ndarray,
+    calib: calibration.OpenCVCalibration | Camera,
+    *,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    size: int = 64,
+    valid: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) RGB in [0, 1] of a photo with a calibration of a radially symmetric camera (an OpenCV fisheye
+    calibration, or a radial `camera.Camera`: `calibrated_view` makes one of any camera) → the model's (size, size, 3)
+    RGB and (size, size) bool mask, in the calibrated lens itself (no resampling to another lens).
+
+    The photo is centred on the principal point and scaled so that the model's `fov_deg` circle (θ = FOV/2 at
+    f · r(θ) px) is inscribed in the output, as the training fisheyes are (corner pixel centres at ±1). A photo
+    of another size than the calibration's is taken as the calibrated image resized (its aspect must match).
+    Pixels outside the model's circle or the photo's image circle (or, with `valid` (H, W) bool, on invalid photo
+    pixels) are black and masked.
+    """
+    if isinstance(calib, Camera) and not calib.is_radial:
+        raise ValueError("the camera has non-radial terms: remap the photo first (calibrated_view)")
+    h, w = rgb.shape[:2]
+    _check_aspect(w, h, calib.image_size)
+    cal_w, cal_h = calib.image_size
+    sx, sy = w / cal_w, h / cal_h
     calib.lens.check(fov_deg)  # the model reads the photo out to θ = FOV/2: the curve must not fold before it
     scale = (sx + sy) / 2
     cx, cy = ((c + 0.5) * s - 0.5 for c, s in zip(calib.centre_xy, (sx, sy), strict=True))
@@ -113,6 +157,10 @@ def prepare_calibrated_photo(
     canvas = cv2.remap(small.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     r = np.hypot(u, v)
     mask = (r <= 1.0) & (r * rim <= calib.circle_px * scale)
+    if valid is not None:
+        rows = np.clip(np.floor(cy + 0.5 + rim * v), 0, h - 1).astype(int)
+        cols = np.clip(np.floor(cx + 0.5 + rim * u), 0, w - 1).astype(int)
+        mask &= np.asarray(valid, bool)[rows, cols]
     canvas[~mask] = 0.0
     return canvas, mask
 
@@ -121,7 +169,7 @@ def predict_photo(
     image_path: str | os.PathLike,
     xi: float | None = None,
     *,
-    calib: str | os.PathLike | calibration.OpenCVCalibration | None = None,
+    calib: str | os.PathLike | calibration.OpenCVCalibration | Camera | None = None,
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     workdir: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
@@ -129,22 +177,29 @@ def predict_photo(
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
     (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory.
 
-    The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: an OpenCV fisheye calibration
-    (`calibration.lens_from_opencv`, or the path of its cv2.FileStorage file), which gives the photo's own centre, focal
-    length and lens; the model then samples the photo through that Kannala-Brandt lens."""
+    The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: a camera calibration
+    (`camera.read_calibration`: a KITTI-360 / camodocal MEI YAML, a WoodScape JSON, an OpenCV fisheye file or a lens
+    spec file; or a `camera.Camera` or `calibration.OpenCVCalibration`), which gives the photo's own centre, focal
+    length and lens. Non-radial terms are removed by an exact remap to the radially symmetric camera
+    (`calibrated_view`); the model then samples the photo through the calibrated radial lens."""
     from darswin_jax import data
     from darswin_jax.train.inference import Predictor, data_mesh
 
     if (xi is None) == (calib is None):
-        raise ValueError("give the photo's lens: either --xi (unified model) or --calib (an OpenCV calibration)")
+        raise ValueError("give the photo's lens: either --xi (unified model) or --calib (a camera calibration)")
     if calib is None:
         xi = float(xi)
         if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
             raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
         lens.check_lens(xi, fov_deg)
-    elif not isinstance(calib, calibration.OpenCVCalibration):
-        calib = calibration.lens_from_opencv(calib)
     rgb = read_photo(image_path)
+    valid = None
+    if calib is not None:
+        where = f"calibration {os.fspath(calib)}" if isinstance(calib, (str, os.PathLike)) else "the calibration"
+        # A lens spec has no image size of its own: the photo's, its fov_deg circle inscribed.
+        spec_size = (rgb.shape[1], rgb.shape[0]) if lens_spec_text(calib) is not None else None
+        calib = read_calibration(calib, image_size=spec_size, fov_deg=fov_deg)
+        rgb, calib, valid = calibrated_view(rgb, calib, where=where)
     require_depth_run(workdir)
     model, config, run, step = load_run(workdir)
     import jax
@@ -153,9 +208,10 @@ def predict_photo(
         inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
         curve, title = np.array([xi], np.float32), f"ξ = {xi:g}, FOV {fov_deg:g}°"
     else:
-        inp, mask = prepare_calibrated_photo(rgb, calib, fov_deg=config.fov_deg, size=config.image_size)
+        inp, mask = prepare_calibrated_photo(rgb, calib, fov_deg=config.fov_deg, size=config.image_size, valid=valid)
         curve = jax.tree.map(lambda c: np.array([c], np.float32), calib.lens)  # a batch of one lens
-        title = "k = " + ", ".join(f"{c:.3g}" for c in calib.lens.coeffs()) + f", FOV {calib.fov_deg:.0f}°"
+        params = ", ".join(f"{getattr(calib.lens, f.name):.3g}" for f in dataclasses.fields(calib.lens))
+        title = f"{calib.source} {type(calib.lens).__name__}({params}), FOV {calib.fov_deg:.0f}°"
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     depth = predictor.predict(data.normalize_rgb(inp)[None], curve)[0]
     depth = np.where(mask, depth, 0.0).astype(np.float32)
