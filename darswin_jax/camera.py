@@ -42,8 +42,8 @@ from darswin_jax.lens import (
 
 __all__ = ["Camera", "lens_spec_text", "radial_map", "read_calibration", "remap_to_radial"]
 
-# The Newton steps that undo MEI's tangential terms on its normalised plane (quadratic convergence from the radial
-# solution: p1, p2 are ~1e-3, so 3 steps already reach float64 precision).
+# The Newton steps that undo MEI's tangential terms on its normalised plane, from the radial solution: on
+# KITTI-360's calibrations 2 already converge in float64; the rest is margin for stronger terms.
 _TANGENTIAL_STEPS = 8
 # A FOV that the lens would fold inside the image circle is cut this fraction below the fold (as calibration.py).
 _FOLD_MARGIN = 1e-2
@@ -181,7 +181,9 @@ class Camera:
         """The radially symmetric camera with this camera's lens and focal length, its principal point at the centre
         of an image of `size` (width, height; default this camera's), and no non-radial term: the camera DarSwin
         samples. `remap_to_radial` maps this camera's image to it."""
-        width, height = _size(size, "size") if size is not None else self._need_size("radial_camera")
+        width, height = (
+            _size(size, "the radial camera's size") if size is not None else self._need_size("radial_camera")
+        )
         return Camera(
             self.lens,
             self.focal_px,
@@ -216,13 +218,13 @@ class Camera:
         xx, yy, xy = x * x, y * y, x * y
         rho2 = xx + yy
         radial = 1 + rho2 * (k1 + k2 * rho2)
-        dx = x * radial + 2 * p1 * xy + p2 * (rho2 + 2 * xx)
-        dy = y * radial + p1 * (rho2 + 2 * yy) + 2 * p2 * xy
+        xd = x * radial + 2 * p1 * xy + p2 * (rho2 + 2 * xx)
+        yd = y * radial + p1 * (rho2 + 2 * yy) + 2 * p2 * xy
         d_radial = 2 * k1 + 4 * k2 * rho2  # ∂radial/∂x = x · d_radial
         j_xx = radial + xx * d_radial + 2 * p1 * y + 6 * p2 * x
         j_xy = xy * d_radial + 2 * p1 * x + 2 * p2 * y
         j_yy = radial + yy * d_radial + 6 * p1 * y + 2 * p2 * x
-        return dx, dy, j_xx, j_xy, j_yy  # the Jacobian is symmetric: ∂dy/∂x = ∂dx/∂y
+        return xd, yd, j_xx, j_xy, j_yy  # the Jacobian is symmetric: ∂yd/∂x = ∂xd/∂y
 
     def project(self, points):
         """(..., 3) camera-frame points (x right, y down, z forward) → (..., 2) pixels (u, v) of the original image.
@@ -307,15 +309,15 @@ class Camera:
         scale = xp.where(r > 0, m / xp.where(r > 0, r, 1.0), 1.0)
         x, y = a * scale, b * scale
         for _ in range(_TANGENTIAL_STEPS):
-            dx, dy, j_xx, j_xy, j_yy = self._distort(x, y)
-            fx, fy = dx - a, dy - b
+            xd, yd, j_xx, j_xy, j_yy = self._distort(x, y)
+            fx, fy = xd - a, yd - b
             det = j_xx * j_yy - j_xy * j_xy
             det = xp.where(det != 0, det, 1.0)
             x = x - (j_yy * fx - j_xy * fy) / det
             y = y - (j_xx * fy - j_xy * fx) / det
-        dx, dy, *_ = self._distort(x, y)
-        tol = 1e-9 if xp is np else 1e-4
-        converged = xp.hypot(dx - a, dy - b) <= tol * (1 + r)
+        xd, yd, *_ = self._distort(x, y)
+        tol = 1e-9 if xp is np else 1e-4  # relative residual on the plane: float64 / float32
+        converged = xp.hypot(xd - a, yd - b) <= tol * (1 + r)
         return x, y, converged
 
     def in_image(self, uv):
