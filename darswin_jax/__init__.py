@@ -1,8 +1,9 @@
 """darswin-jax: DarSwin-Unet (WACV 2025) in JAX / Flax NNX.
 
 The geometric core is importable on its own: lens curves (the unified model's ξ or any `RadialLens`: equidistant,
-equisolid, stereographic, OpenCV's Kannala-Brandt fisheye), g(θ) sample rings, the polar sample grid, the bilinear
-image gather and the exact k-NN unprojection tables. All are pure, jit-compiled and vmap over a batch of lenses.
+equisolid, stereographic, OpenCV's Kannala-Brandt fisheye, the radial parts of the MEI and WoodScape models), g(θ)
+sample rings, the polar sample grid, the bilinear image gather and the exact k-NN unprojection tables. All are pure,
+jit-compiled and vmap over a batch of lenses.
 
     >>> import jax, darswin_jax as dj
     >>> grid = dj.polar_grid(0.5)                       # (400, 256, 2) px offsets (row, col)
@@ -20,6 +21,7 @@ import warnings
 warnings.filterwarnings("ignore", message=r"'darswin_jax\..*' found in sys.modules", category=RuntimeWarning)
 
 from darswin_jax.calibration import lens_from_opencv  # noqa: E402
+from darswin_jax.camera import Camera, read_calibration, remap_to_radial  # noqa: E402
 from darswin_jax.gather import bilinear  # noqa: E402
 from darswin_jax.knn import cell_table, knn_table, unproject  # noqa: E402
 from darswin_jax.lens import (  # noqa: E402
@@ -28,7 +30,9 @@ from darswin_jax.lens import (  # noqa: E402
     KannalaBrandt,
     RadialLens,
     Stereographic,
+    ThetaPolynomial,
     UnifiedLens,
+    UnifiedPolynomial,
     as_lens,
     check_lens,
     focal_for_fov,
@@ -56,13 +60,16 @@ __version__ = "0.1.0"
 __all__ = [
     "G_PAPER",
     "G_PUBLISHED",
+    "Camera",
     "Equidistant",
     "Equisolid",
     "GParams",
     "KannalaBrandt",
     "RadialLens",
     "Stereographic",
+    "ThetaPolynomial",
     "UnifiedLens",
+    "UnifiedPolynomial",
     "as_lens",
     "bilinear",
     "cell_table",
@@ -73,7 +80,9 @@ __all__ = [
     "knn_table",
     "lens_from_opencv",
     "polar_grid",
+    "read_calibration",
     "register_lens",
+    "remap_to_radial",
     "ring_angles",
     "ring_radii",
     "sample_gaps",
