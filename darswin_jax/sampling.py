@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from darswin_jax import gather, lens, native
+from darswin_jax import backend, gather, lens, native
 
 SPACINGS = ("g", "theta", "tan")
 INVERSES = ("reference", "exact")
@@ -272,7 +272,8 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
     one loop); "native" the compiled CPU kernel of `darswin_jax.native` (1.5-2x faster on an AVX2 / AVX-512 CPU;
     built at its first use, raises if it is not available); "auto" (default) is the XLA gather, unless the
     environment variable DARSWIN_NATIVE=1 asks for the kernel: then it takes the kernel when the computation runs
-    on a CPU and the process has a single CPU device (raising if it cannot be built), else the XLA gather. The
+    on a CPU, the process has a single CPU device and `backend.DEFAULTS["cpu"]` allows it (raising if it cannot be
+    built), else the XLA gather. The
     variable is read when the call is traced. The two agree to the float rounding of the sample coordinates
     (~4e-6 px, so ~1e-5 on an image with values in [0, 1]) and have the same derivatives (the kernel's are the XLA
     gather's). The kernel is opaque to XLA: a sharded "native" gather is computed replicated, it does not fuse with
@@ -300,7 +301,7 @@ def sample_polar(image, xi, *, impl: str = "auto", **grid_options) -> jax.Array:
         return _gather_native(image, r, cos_sin.shape[0], size)
     # With several CPU devices the gather may be sharded, which the opaque kernel would undo (XLA replicates a
     # custom call's operands): the XLA gather partitions with its batch.
-    if not native.requested() or jax.device_count("cpu") > 1:
+    if not native.requested() or jax.device_count("cpu") > 1 or not backend.choice("native_polar_gather", "cpu"):
         return _gather_xla(image, r, cos_sin, size)
     status = native.status()
     if not status.ok:

@@ -42,6 +42,6 @@ class DarSwinClassifier(nnx.Module):
                 f"DarSwinClassifier: xi must have shape ({image.shape[0]},) (or be a lens batch of that shape), "
                 f"got {lens.lens_shape(xi)}"
             )
-        with autodiff.for_config(self.config.hand_vjp):
+        with autodiff.for_config(self.config.speed_option("hand_vjp")):
             x, _ = self.encoder(image, xi)
             return self.head(jnp.mean(self.norm(x), axis=1))

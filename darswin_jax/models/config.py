@@ -11,7 +11,7 @@ import dataclasses
 import math
 from typing import NamedTuple
 
-from darswin_jax import lens, sampling
+from darswin_jax import backend, lens, sampling
 
 __all__ = [
     "CONFIGS",
@@ -128,18 +128,20 @@ class ModelConfig:
     head_bn_eps: float = 1e-5
     head_bn_init_scale: float = 1.0
     head_bn_momentum: float = 0.1  # PyTorch convention: running = (1 - m)·running + m·batch
+    # The four speed fields below change no result. None (their default): the choice of the platform the model is
+    # traced for (`darswin_jax.backend.DEFAULTS`; on CPU True, 2048, (0,), True); `speed_option` reads them.
     # Compute the final expansion only at the samples the k-NN gathers (exactly equal to the full expansion).
-    fused_expansion: bool = True
-    # Rows per tile of the fused expansion's grouped matmul (a speed knob, no effect on the result).
-    fused_tile: int = 2048
+    fused_expansion: bool | None = None
+    # Rows per tile of the fused expansion's grouped matmul.
+    fused_tile: int | None = None
     # Swin stages whose block activations are recomputed in the backward pass instead of kept: True (all), False
-    # (none) or encoder stage indices (each with its mirrored decoder stage). The default recomputes stage 0 (and
-    # the last decoder stage), the widest token grid: for the paper model at batch 8, 120 MB less step memory at
-    # no measurable cost in step time. Recomputation changes no result.
-    remat: bool | tuple[int, ...] = (0,)
+    # (none) or encoder stage indices (each with its mirrored decoder stage). The CPU's choice, (0,), recomputes
+    # stage 0 (and the last decoder stage), the widest token grid: for the paper model at batch 8, 120 MB less
+    # step memory at no measurable cost in step time.
+    remat: bool | tuple[int, ...] | None = None
     # Differentiate with the hand-written backward rules (True) or with plain autodiff of the same forward (False,
     # `darswin_jax.autodiff`): the same gradients to float rounding, a check on the rules and a GPU fallback.
-    hand_vjp: bool = True
+    hand_vjp: bool | None = None
     # Classification variant only.
     num_classes: int = 200
 
@@ -169,9 +171,18 @@ class ModelConfig:
     def drop_path_rates(self) -> tuple[tuple[float, ...], ...]:
         return drop_path_schedule(self.drop_path_rate, self.depths)
 
+    def speed_option(self, name: str):
+        """Speed field `name` (`backend.MODEL_FIELDS`): the config's value, or where it is None the choice of the
+        platform traced for now (`darswin_jax.backend`)."""
+        if name not in backend.MODEL_FIELDS:
+            raise ValueError(f"{name!r} is not a speed field; they are {backend.MODEL_FIELDS}")
+        value = getattr(self, name)
+        return backend.choice(name) if value is None else value
+
     def remat_stage(self, stage: int) -> bool:
-        """Whether encoder stage `stage` (and the decoder stage of the same geometry) recomputes its activations."""
-        return self.remat if isinstance(self.remat, bool) else stage in self.remat
+        """Whether encoder stage `stage` (and the decoder stage of the same geometry) recomputes its activations
+        (with remat None: on the platform traced for now)."""
+        return backend.remat_stage(self.remat, stage)
 
     def grid_options(self) -> dict:
         """Keyword options of `darswin_jax.sampling.polar_grid` / `sample_polar` for this model."""
@@ -237,11 +248,14 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig: window {geo.window} does not tile the stage grid {geo.grid}")
         if not 0.0 <= self.drop_path_rate < 1.0:
             raise ValueError(f"ModelConfig.drop_path_rate must be in [0, 1), got {self.drop_path_rate}")
-        if not isinstance(self.remat, bool) and not (
-            isinstance(self.remat, tuple) and all(isinstance(i, int) and 0 <= i < n for i in self.remat)
+        if (
+            self.remat is not None
+            and not isinstance(self.remat, bool)
+            and not (isinstance(self.remat, tuple) and all(isinstance(i, int) and 0 <= i < n for i in self.remat))
         ):
             raise ValueError(
-                f"ModelConfig.remat must be True, False or a tuple of stage indices in [0, {n}), got {self.remat!r}"
+                f"ModelConfig.remat must be True, False, None or a tuple of stage indices in [0, {n}), "
+                f"got {self.remat!r}"
             )
         if self.patch_embed_act not in ("none", "gelu", "conv"):
             raise ValueError(
@@ -267,7 +281,7 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.conv_centre must be one of {CONV_CENTRES}, got {self.conv_centre!r}")
         if self.head_kernel not in (1, 3):
             raise ValueError(f"ModelConfig.head_kernel must be 1 or 3, got {self.head_kernel!r}")
-        if self.fused_tile < 1:
+        if self.fused_tile is not None and self.fused_tile < 1:
             raise ValueError(f"ModelConfig.fused_tile must be >= 1, got {self.fused_tile}")
         return self
 

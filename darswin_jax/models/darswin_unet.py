@@ -125,7 +125,9 @@ def _swin_stage(config: ModelConfig, stage: int, *, rngs: nnx.Rngs) -> SwinStage
         radius_cuts=config.radius_cuts,
         theta_max=config.theta_max,
         rngs=rngs,
-        remat=config.remat_stage(stage),
+        # None: the platform's choice, made when the stage is traced.
+        remat=None if config.remat is None else config.remat_stage(stage),
+        remat_index=stage,
         pos_conv=config.pos_conv,
         mlp_conv=config.mlp_conv,
         conv_centre=config.conv_centre,
@@ -269,7 +271,7 @@ class FinalExpansion(nnx.Module):
         first_outputs = kh2 * kw2  # of the first conv (n), per token
         count = b * pixels * k
         # Tiles of at most fused_tile rows, smaller for small batches so that padding stays a minor part.
-        tile = max(8, min(cfg.fused_tile, 1 << max(0, (count // (4 * groups)).bit_length() - 1)))
+        tile = max(8, min(cfg.speed_option("fused_tile"), 1 << max(0, (count // (4 * groups)).bit_length() - 1)))
         bound = -(-count // tile) + groups  # static bound on sum(ceil(size / tile))
         num_chunks = -(-bound // max(1, _CHUNK_ROWS // tile))
         per_chunk = -(-bound // num_chunks)
@@ -310,7 +312,7 @@ class FinalExpansion(nnx.Module):
         return out.reshape(b, pixels, c)
 
     def __call__(self, tokens: jax.Array, table: jax.Array) -> jax.Array:
-        return self.fused(tokens, table) if self.config.fused_expansion else self.full(tokens, table)
+        return self.fused(tokens, table) if self.config.speed_option("fused_expansion") else self.full(tokens, table)
 
 
 def _conv3x3(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
@@ -445,7 +447,7 @@ class DarSwinUnet(nnx.Module):
         image, knn_idx = jnp.asarray(image), jnp.asarray(knn_idx)
         xi = xi if isinstance(xi, lens.RadialLens) else jnp.asarray(xi)
         self._check_inputs(image, xi, knn_idx)
-        with autodiff.for_config(self.config.hand_vjp):
+        with autodiff.for_config(self.config.speed_option("hand_vjp")):
             return self._forward(image, xi, knn_idx, intermediates)
 
     def from_polar(self, polar: jax.Array, xi, knn_idx: jax.Array) -> jax.Array:
@@ -466,7 +468,7 @@ class DarSwinUnet(nnx.Module):
             raise ValueError(
                 f"DarSwinUnet.from_polar: polar must have shape (B, {rings}, {azimuths}, {cin}), got {polar.shape}"
             )
-        with autodiff.for_config(self.config.hand_vjp):
+        with autodiff.for_config(self.config.speed_option("hand_vjp")):
             return self._forward(placeholder, xi, knn_idx, None, polar=polar)
 
     def _forward(self, image, xi, knn_idx, intermediates, polar=None):

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from darswin_jax import backend
 from darswin_jax.models.config import StageGeometry
 from darswin_jax.models.layers import drop_path, trunc_normal
 from darswin_jax.models.ops import gelu, layer_norm, linear, ln_linear, ln_mlp, scan_blocks, softmax
@@ -186,7 +187,8 @@ class SwinStage(nnx.Module):
         radius_cuts: int,
         theta_max: float,
         rngs: nnx.Rngs,
-        remat: bool = False,
+        remat: bool | None = False,
+        remat_index: int = 0,
         pos_conv: bool = False,
         mlp_conv: bool = False,
         conv_centre: str = "zero",
@@ -199,7 +201,9 @@ class SwinStage(nnx.Module):
         self.radius_cuts = radius_cuts
         self.theta_max = theta_max
         self.drop_rates = tuple(float(r) for r in drop_rates)
+        # None: the platform's choice for encoder stage `remat_index`, read when traced (`darswin_jax.backend`).
         self.remat = remat
+        self.remat_index = remat_index
         self.across = conv_centre == "across"
         self.deterministic = False
         c, heads, hidden = geo.dim, geo.heads, int(geo.dim * mlp_ratio)
@@ -321,7 +325,8 @@ class SwinStage(nnx.Module):
             p, s, r, k = xs
             return self._block(x, p, odd=s, rate=r, key=k), None
 
-        if self.remat:
+        remat = backend.remat_stage(None, self.remat_index) if self.remat is None else self.remat
+        if remat:
             x, _ = jax.lax.scan(jax.checkpoint(body), x, (params, odd, rates, keys))
             return x
         return scan_blocks(lambda x, p, a: body(x, (p, *a))[0], x, params, (odd, rates, keys))

@@ -19,7 +19,7 @@ from flax import nnx
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from darswin_jax import lens
+from darswin_jax import backend, lens
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.metrics import depth_metrics, mean_metrics
@@ -62,7 +62,8 @@ def forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, ima
 
 @functools.partial(jax.jit, static_argnames="spec")
 def _predict(params: Any, rest: Any, image: jax.Array, xi: jax.Array, *, spec: ModelSpec) -> jax.Array:
-    pred = forward(spec, spec.eval_graphdef, params, rest, image, xi)[1]
+    with backend.use(backend.mesh_platform(spec.mesh)):  # the formulations of the platform it runs on
+        pred = forward(spec, spec.eval_graphdef, params, rest, image, xi)[1]
     return jax.lax.with_sharding_constraint(pred, NamedSharding(spec.mesh, P("data")))
 
 

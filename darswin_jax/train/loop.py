@@ -27,7 +27,7 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from darswin_jax import lens
+from darswin_jax import backend, lens
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
@@ -78,7 +78,8 @@ def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Arr
             return optax.softmax_cross_entropy_with_integer_labels(pred, batch["label"]).mean(), new_rest
         return silog_loss(pred, batch["depth"], batch["mask"], lam=spec.silog_lambda), new_rest
 
-    (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    with backend.use(backend.mesh_platform(spec.model.mesh)):  # the formulations of the platform it runs on
+        (loss, new_rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     updates, opt_state = spec.optimizer().update(grads, opt_state, params)
     out = (optax.apply_updates(params, updates), new_rest, opt_state, loss)
     return jax.lax.with_sharding_constraint(out, NamedSharding(spec.model.mesh, P()))
