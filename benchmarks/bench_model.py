@@ -2,6 +2,7 @@
 
     python benchmarks/bench_model.py                      # the paper config (84.4 M parameters)
     python benchmarks/bench_model.py --config small --repeats 3
+    python benchmarks/bench_model.py --reference ref.json  # + vs_reference: each key's ratio to ref.json's
 
 Keys: forward_b1_ms, forward_b8_ms (eval mode, jitted, k-NN tables given), train_step_b8_ms (forward + SILog loss +
 backward + SGD momentum/weight-decay update, train mode: drop path and BatchNorm batch statistics), peak_rss_mb
@@ -10,7 +11,9 @@ returned to the OS after initialisation and compilation, the optimiser state cre
 peak_rss_forward_mb / peak_rss_compile_mb: the peak so far after the forward timings / after compiling the
 train step; compile_s (train step), compile_forward_s (B=8 forward); *_cpu_ms: the process CPU time of the
 same calls (all threads), a figure less disturbed by other jobs on a shared machine.
-Reference: the published PyTorch code's figures on the same 2 cores are in docs/model.md ("Speed and memory").
+--reference FILE: a JSON object with any of these keys (another implementation's or another commit's figures,
+measured by the user, best on the same host just before or after): vs_reference holds this run's value over the
+file's for every numeric key both have. Without it no ratio is printed: figures of another day or machine mislead.
 """
 
 from __future__ import annotations
@@ -42,7 +45,19 @@ from darswin_jax._memory import release_unused_memory  # noqa: E402
 from darswin_jax.train.losses import silog_loss  # noqa: E402
 from darswin_jax.train.optim import make_optimizer  # noqa: E402
 
-PYTORCH = {"forward_b1_ms": 213.0, "forward_b8_ms": 930.0, "train_step_b8_ms": 3250.0, "peak_rss_mb": 4000.0}
+
+def _reference(path: str) -> dict[str, float]:
+    """The numeric entries of a reference JSON object (ValueError naming the file when it is not one)."""
+    try:
+        ref = json.loads(pathlib.Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"--reference {path}: not a readable JSON file ({err})") from None
+    if not isinstance(ref, dict):
+        raise ValueError(f"--reference {path}: expected a JSON object of figures, got {type(ref).__name__}")
+    out = {k: float(v) for k, v in ref.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    if not out:
+        raise ValueError(f"--reference {path}: no numeric figures in it")
+    return out
 
 
 def _inputs(batch: int, config, seed: int):
@@ -78,7 +93,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--override", action="append", default=[], help="FIELD=VALUE (JSON value), repeatable")
     parser.add_argument("--skip-train", action="store_true")
+    parser.add_argument("--reference", metavar="FILE", help="JSON of figures (this script's keys) to print ratios to")
     args = parser.parse_args(argv)
+    try:
+        reference = _reference(args.reference) if args.reference else None
+    except ValueError as err:
+        parser.error(str(err))
     overrides = {}
     for item in args.override:
         key, value = item.split("=", 1)
@@ -148,8 +168,13 @@ def main(argv=None) -> dict:
 
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
     out["peak_rss_mb"] = _peak_rss_mb()
-    if args.config == "paper" and not overrides:
-        out["vs_pytorch"] = {k: round(out[k] / v, 3) for k, v in PYTORCH.items() if k in out}
+    if reference is not None:
+        out["reference"] = args.reference
+        out["vs_reference"] = {
+            k: round(out[k] / v, 3)
+            for k, v in reference.items()
+            if isinstance(out.get(k), (int, float)) and not isinstance(out[k], bool) and v
+        }
     print(json.dumps(out))
     return out
 
