@@ -1,15 +1,16 @@
 """Data pipeline speed: prints one JSON object of medians.
 
 - loader: batches/s of training batches (batch 8, ξ drawn per sample, random yaw, augmentation, render 512 →
-  64) with
-  the prefetch thread, measured at the consumer; the bar is 10x the training step rate of the paper-size model
-  (its batch-8 step takes ~2-3 s on the 2-core CPU, so >= ~5 batches/s);
+  64) with the prefetch thread, measured at the consumer; with --paper-step-s (the paper-size model's batch-8
+  training step measured on this host, e.g. `benchmarks/bench_model.py`'s train_step_b8_ms / 1000) also the bar,
+  10x that step's rate, and whether the loader meets it (no bar without it: a step timed on another day or
+  machine would mislead);
 - fisheye: seconds per fisheye sample (512² render, one thread);
 - generation: seconds per 512 x 1024 procedural panorama (rendered afresh, not from the cache);
 - test sets: seconds to build the 21 fixed-ξ test sets of the default source (into a throw-away cache).
 The machine is shared and noisy: the figures are medians of repeated runs.
 
-Usage: python benchmarks/bench_data.py [--count 300] [--batches 40] [--paper-step-s 2.0]
+Usage: python benchmarks/bench_data.py [--count 300] [--batches 40] [--paper-step-s S]
 """
 
 from __future__ import annotations
@@ -30,22 +31,20 @@ from darswin_jax.data import Loader, open_source, render_panorama, render_sample
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--count", type=int, default=300, help="procedural panoramas of the source (default 300)"
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--count", type=int, default=300, help="procedural panoramas of the source (default 300)")
     parser.add_argument("--batches", type=int, default=40, help="loader batches timed per run")
     parser.add_argument("--runs", type=int, default=3, help="loader runs (the median is reported)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
         "--paper-step-s",
         type=float,
-        default=2.0,
-        help="the paper-size model's batch-8 train step on this machine (s), for the 10x bar",
+        default=None,
+        help="the paper-size model's batch-8 train step measured on this host (s): prints the 10x bar",
     )
     args = parser.parse_args()
+    if args.paper_step_s is not None and not args.paper_step_s > 0:
+        parser.error(f"--paper-step-s must be positive, got {args.paper_step_s}")
 
     source = open_source(None, count=args.count)
     # Loader throughput, measured where the trainer sees it (after the warm-up batch).
@@ -84,7 +83,14 @@ def main() -> None:
         sets = test_sets(source, cache=tmp, progress=False)
         testset_s = time.perf_counter() - t
     loader_rate = statistics.median(rates)
-    bar = 10.0 / args.paper_step_s
+    target = {}
+    if args.paper_step_s is not None:
+        bar = 10.0 / args.paper_step_s
+        target = {
+            "target_batches_per_s": round(bar, 2),
+            "target_basis": f"10x the paper-size model's batch-8 step of {args.paper_step_s} s (--paper-step-s)",
+            "meets_target": bool(loader_rate >= bar),
+        }
     print(
         json.dumps(
             {
@@ -92,9 +98,7 @@ def main() -> None:
                 "loader_batches_per_s_runs": [round(r, 2) for r in rates],
                 "loader_batch_size": 8,
                 "loader_workers": args.workers,
-                "target_batches_per_s": round(bar, 2),
-                "target_basis": f"10x the paper-size model's batch-8 step of {args.paper_step_s} s",
-                "meets_target": bool(loader_rate >= bar),
+                **target,
                 "fisheye_sample_s_median": round(statistics.median(sample_s), 4),
                 "panorama_512x1024_generation_s_median": round(statistics.median(gen_s), 3),
                 "testsets_21_build_s": round(testset_s, 2),
