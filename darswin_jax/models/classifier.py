@@ -43,6 +43,6 @@ class DarSwinClassifier(nnx.Module):
                 f"DarSwinClassifier: the lens must have shape ({image.shape[0]},) (or be a lens batch of that shape), "
                 f"got {lens_shape(lens)}"
             )
-        with autodiff.for_config(self.config.hand_vjp):
+        with autodiff.for_config(self.config.speed_option("hand_vjp")):
             x, _ = self.encoder(image, lens)
             return self.head(jnp.mean(self.norm(x), axis=1))

@@ -19,6 +19,7 @@ from flax import nnx
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from darswin_jax import backend
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.lens import RadialLens, stack_lenses
@@ -62,7 +63,8 @@ def forward(spec: ModelSpec, graphdef: nnx.GraphDef, params: Any, rest: Any, ima
 
 @functools.partial(jax.jit, static_argnames="spec")
 def _predict(params: Any, rest: Any, image: jax.Array, lens, *, spec: ModelSpec) -> jax.Array:
-    pred = forward(spec, spec.eval_graphdef, params, rest, image, lens)[1]
+    with backend.use(backend.mesh_platform(spec.mesh)):  # the formulations of the platform it runs on
+        pred = forward(spec, spec.eval_graphdef, params, rest, image, lens)[1]
     return jax.lax.with_sharding_constraint(pred, NamedSharding(spec.mesh, P("data")))
 
 
@@ -128,7 +130,9 @@ class Predictor:
         leaves, tree = jax.tree.flatten(lens if isinstance(lens, RadialLens) else np.asarray(lens, np.float32))
         leaves = [np.asarray(v, np.float32) for v in leaves]
         if any(v.shape != image.shape[:1] for v in leaves):
-            raise ValueError(f"predict: xi must have shape ({len(image)},) (or be a lens batch of that shape)")
+            raise ValueError(
+                f"predict: the lens must have shape ({len(image)},) (ξ values or a lens batch of that shape)"
+            )
         out = []
         for i in range(0, len(image), self.predict_batch):
             im, xs = image[i : i + self.predict_batch], [v[i : i + self.predict_batch] for v in leaves]
