@@ -33,6 +33,15 @@ def golden_dir() -> pathlib.Path:
 
 
 @pytest.fixture(scope="session")
+def golden(golden_dir):
+    """tests/golden/model_small.npz: the published model's small config, its weights, inputs and intermediates."""
+    import numpy as np
+
+    with np.load(golden_dir / "model_small.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="session")
 def lm(golden_dir):
     """tests/golden/loss_metrics.npz, its pred, target and mask as (B, H, W) arrays (stored NCHW with C = 1)."""
     import numpy as np

@@ -1,9 +1,21 @@
-"""ξ bands: the paper's ranges, custom ranges, the draws, and every bad input."""
+"""ξ bands and lens families: the paper's ranges, custom ranges, the draws, a family's parameter box and its fold
+check, and every bad input."""
+
+import re
 
 import numpy as np
 import pytest
 
-from darswin_jax.data import TEST_XIS, XI_BANDS, draw_xi, resolve_xi_range
+from darswin_jax import lens
+from darswin_jax.data import (
+    TEST_XIS,
+    XI_BANDS,
+    LensFamily,
+    draw_xi,
+    resolve_xi_range,
+)
+
+KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 
 
 def test_paper_bands():
@@ -56,3 +68,38 @@ def test_fixed_range_draws_the_value():
 def test_bad_ranges(band, xi_range, match):
     with pytest.raises(ValueError, match=match):
         resolve_xi_range(band, xi_range)
+
+
+def test_lens_family_from_spec():
+    fam = LensFamily.from_spec(" kb:-0.02..0.02, 0..0.005,0,0")
+    assert fam == LensFamily("kb", ((-0.02, 0.02), (0.0, 0.005), (0.0, 0.0), (0.0, 0.0)))
+    assert LensFamily.from_spec(fam.spec()) == fam and fam.spec() == KB
+    assert len(fam.corners()) == 4 and fam.centre() == lens.KannalaBrandt(0.0, float(np.float32(0.0025)), 0.0, 0.0)
+    assert LensFamily.from_spec("equisolid").draw(np.random.default_rng(0)) == lens.Equisolid()
+    draws = [fam.draw(np.random.default_rng(s)) for s in range(50)]
+    assert draws[3] == fam.draw(np.random.default_rng(3))  # a pure function of the generator
+    k1 = np.array([d.k1 for d in draws])
+    assert np.all((k1 >= -0.02) & (k1 <= 0.02)) and np.all(k1 == k1.astype(np.float32)) and k1.std() > 0.005
+    assert all(d.k3 == 0.0 and d.k4 == 0.0 for d in draws)
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("kb:0.1..0,0,0,0", "needs LO <= HI"),
+        ("kb:0..0.1,0", "kb takes 4 comma-separated number(s), got 2"),
+        ("kb:0..x,0,0,0", "parameters must be numbers"),
+        ("unified:-0.1..0.5", "xi must be >= 0"),
+        ("unified-poly:-0.1..2.5,0,0", "xi must be >= 0"),
+        ("fisheye", "unknown lens 'fisheye'"),
+    ],
+)
+def test_lens_family_errors(spec, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        LensFamily.from_spec(spec)
+
+
+def test_lens_family_check_names_the_fold_of_a_corner():
+    LensFamily.from_spec(KB).check(175.0)
+    with pytest.raises(ValueError, match=r"KannalaBrandt\(k1=-0.3.* folds at theta = 60.39"):
+        LensFamily.from_spec("kb:-0.3..0,0,0,0").check(175.0)

@@ -1,12 +1,22 @@
 """Loader: the batch contract, determinism for a seed, exact resume, ξ modes, finite epochs and error
-hand-over."""
+hand-over.
+"""
 
 import json
 
 import numpy as np
 import pytest
 
-from darswin_jax.data import RGB_MEAN, RGB_STD, XI_BANDS, Loader, ProceduralSource, fisheye_from_panorama
+from darswin_jax import lens
+from darswin_jax.data import (
+    RGB_MEAN,
+    RGB_STD,
+    XI_BANDS,
+    Loader,
+    ProceduralSource,
+    fisheye_from_panorama,
+    render_sample,
+)
 
 OPTS = dict(size=16, render_size=32)
 
@@ -22,6 +32,9 @@ def _take(loader, n):
 
 def _equal(a, b):
     return all(np.array_equal(x[k], y[k]) for x, y in zip(a, b, strict=True) for k in x)
+
+
+KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 
 
 def test_batch_contract(source):
@@ -167,8 +180,7 @@ def test_dropped_loader_stops_its_thread(source):
 def test_shards_partition_the_global_batch(source):
     whole = _take(Loader(source, batch_size=6, xi_range=(0.0, 1.0), seed=4, **OPTS), 3)
     parts = [
-        _take(Loader(source, batch_size=2, xi_range=(0.0, 1.0), seed=4, shard=(i, 3), **OPTS), 3)
-        for i in range(3)
+        _take(Loader(source, batch_size=2, xi_range=(0.0, 1.0), seed=4, shard=(i, 3), **OPTS), 3) for i in range(3)
     ]
     for b in range(3):
         for k in whole[b]:
@@ -194,3 +206,28 @@ def test_load_npy_from_many_threads_at_once(tmp_path):
     with concurrent.futures.ThreadPoolExecutor(8) as pool:
         got = list(pool.map(lambda k: load_npy(tmp_path / f"{k % 8}.npy", mmap_mode="r"), range(2000)))
     assert all(np.array_equal(g, arrays[k % 8]) for k, g in enumerate(got))
+
+
+def test_loader_draws_a_lens_per_sample(source):
+    opts = dict(size=16, render_size=32)
+    loader = Loader(source, split="test", batch_size=2, lens_family=KB, epochs=1, prefetch=1, **opts)
+    batch = loader.make_batch(0, 0)
+    curve = batch["xi"]
+    assert isinstance(curve, lens.KannalaBrandt) and lens.lens_shape(curve) == (2,)
+    assert curve.k1.dtype == np.float32 and np.all(curve.k3 == 0) and curve.k1[0] != curve.k1[1]
+    for j, i in enumerate(loader.epoch_order(0)[:2]):
+        one = lens.KannalaBrandt(*(float(getattr(curve, k)[j]) for k in ("k1", "k2", "k3", "k4")))
+        _, depth, mask = render_sample(source, int(i), one, **opts)
+        np.testing.assert_array_equal(batch["depth"][j], depth)  # the batch carries exactly the lens it rendered
+        np.testing.assert_array_equal(batch["mask"][j], mask)
+    state = loader.get_state()
+    assert state["lens_family"] == KB and state["xi_range"] is None
+    other = Loader(source, split="test", batch_size=2, lens_family="kb:-0.01..0.01,0,0,0", **opts)
+    with pytest.raises(ValueError, match="lens_family"):
+        other.set_state(state)
+    fixed = Loader(source, split="test", batch_size=2, lens_family="equisolid", **opts).make_batch(0, 0)
+    assert fixed["xi"] == lens.Equisolid()
+    with pytest.raises(ValueError, match="not both"):
+        Loader(source, split="test", batch_size=2, lens_family=KB, xi_range=(0.5, 0.7))
+    with pytest.raises(ValueError, match="folds at"):
+        Loader(source, split="test", batch_size=2, lens_family="kb:-0.3..0,0,0,0")

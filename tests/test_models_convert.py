@@ -14,12 +14,6 @@ TOL = 1e-4
 
 
 @pytest.fixture(scope="module")
-def golden(golden_dir):
-    with np.load(golden_dir / "model_small.npz") as z:
-        return {k: z[k] for k in z.files}
-
-
-@pytest.fixture(scope="module")
 def diffs(golden_dir):
     return convert.check_file(golden_dir / "model_small.npz", tol=TOL, verbose=False)
 

@@ -5,7 +5,27 @@ import json
 import pytest
 
 from darswin_jax.rundir import RunConfig
+from darswin_jax.train import loop
 from darswin_jax.train.cli import evaluate_main, parse_overrides, predict_main, train_main
+
+
+def _captured_run(argv, monkeypatch, tmp_path):
+    """The RunConfig train.py would train (the training itself replaced by a recorder)."""
+    from darswin_jax.train import loop
+
+    seen = {}
+
+    def record(run, workdir, **kw):
+        seen.update(run=run, workdir=workdir)
+        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
+
+    monkeypatch.setattr(loop, "train", record)
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))  # where --init-from auto would pre-train
+    assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
+    return seen["run"]
+
+
+KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 
 
 def test_parse_overrides():
@@ -90,22 +110,6 @@ def test_predict_bad_input(tmp_path, run_cli):
     assert code == 2 and "beyond the unified lens' valid domain" in err
     code, err = run_cli(predict_main, [str(text)])
     assert code == 2 and "--xi" in err
-
-
-def _captured_run(argv, monkeypatch, tmp_path):
-    """The RunConfig train.py would train (the training itself replaced by a recorder)."""
-    from darswin_jax.train import loop
-
-    seen = {}
-
-    def record(run, workdir, **kw):
-        seen.update(run=run, workdir=workdir)
-        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
-
-    monkeypatch.setattr(loop, "train", record)
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))  # where --init-from auto would pre-train
-    assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
-    return seen["run"]
 
 
 def test_the_named_recipes_reach_the_run_config(monkeypatch, tmp_path):
@@ -209,3 +213,19 @@ def test_train_spacing_sets_the_model_config_field(monkeypatch, tmp_path, run_cl
     assert code == 2 and "--spacing tan contradicts --set spacing=g" in err
     code, err = run_cli(train_main, ["--xi-band", "medium", "--set", "spacing=cubic"])
     assert code == 2 and "ModelConfig.spacing must be one of ('g', 'theta', 'tan'), got 'cubic'" in err
+
+
+def test_train_lens_family_bad_input(tmp_path, run_cli, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = run_cli(train_main, ["--lens-family", "kb:-0.3..0,0,0,0"])
+    assert code == 2 and "folds at theta" in err
+    code, err = run_cli(train_main, ["--lens-family", "fisheye"])
+    assert code == 2 and "unknown lens 'fisheye'" in err
+    code, err = run_cli(train_main, ["--lens-family", KB, "--xi-band", "medium"])
+    assert code == 2 and "not allowed with argument" in err
+    # A unified family is the ξ path itself: the run trains on that ξ range.
+    seen = []
+    done = {"step": 1, "steps": 1, "interrupted": False}
+    monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: seen.append(run) or done)
+    assert train_main(["--lens-family", "unified:0.5..0.7", "--workdir", str(tmp_path / "u")]) == 0
+    assert seen[0].xi_range == (0.5, 0.7) and seen[0].lens_family is None

@@ -21,6 +21,7 @@ from darswin_jax.train.loop import train
 from darswin_jax.train.recipes import DEFAULT
 
 STEPS = 8
+
 COMMON = [
     "--xi-band", "medium", "--steps", str(STEPS), "--batch-size", "4", "--panoramas", "12",
     "--render-size", "64", "--log-every", "1", "--checkpoint-every", "3", "--keep", "2",
@@ -52,6 +53,31 @@ def runs(tmp_path_factory):
         yield root
     finally:
         mp.undo()
+
+
+def _checkpoint_steps(workdir):
+    return sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+
+
+@pytest.fixture(scope="module")
+def resumed(runs):
+    """Run b: run a's configuration stopped by SIGTERM after step 5, then finished by train.py --resume."""
+    b = runs / "b"
+    run = load_run_config(runs / "a")
+
+    def sigterm_at_5(step, loss):
+        if step == 5:
+            os.kill(os.getpid(), signal.SIGTERM)  # the real handler: checkpoint, then a clean return
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        summary = train(run, b, on_step=sigterm_at_5, progress=False)
+    stopped = {"summary": summary, "stdout": out.getvalue(), "checkpoints": _checkpoint_steps(b)}
+    status = train_main(["--resume", "--workdir", str(b), "--no-progress"])
+    return {"workdir": b, "stopped": stopped, "resume_status": status}
+
+
+KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 
 
 def test_train_writes_logs_checkpoints_and_loss_falls(runs):
@@ -93,28 +119,6 @@ def test_training_reduces_the_loss_on_a_fixed_batch(runs):
     seq = [float(trainer.step(batch)) for _ in range(STEPS)]
     assert all(b < a for a, b in zip(seq, seq[1:], strict=False)), seq
     assert seq[-1] < 0.97 * seq[0], seq
-
-
-def _checkpoint_steps(workdir):
-    return sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
-
-
-@pytest.fixture(scope="module")
-def resumed(runs):
-    """Run b: run a's configuration stopped by SIGTERM after step 5, then finished by train.py --resume."""
-    b = runs / "b"
-    run = load_run_config(runs / "a")
-
-    def sigterm_at_5(step, loss):
-        if step == 5:
-            os.kill(os.getpid(), signal.SIGTERM)  # the real handler: checkpoint, then a clean return
-
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        summary = train(run, b, on_step=sigterm_at_5, progress=False)
-    stopped = {"summary": summary, "stdout": out.getvalue(), "checkpoints": _checkpoint_steps(b)}
-    status = train_main(["--resume", "--workdir", str(b), "--no-progress"])
-    return {"workdir": b, "stopped": stopped, "resume_status": status}
 
 
 def test_interrupted_and_resumed_run_equals_uninterrupted(runs, resumed):
@@ -195,3 +199,24 @@ def test_evaluate_several_runs_on_one_plot(runs, resumed):
     assert both[0]["rows"][0]["delta1"] == both[1]["rows"][0]["delta1"]
     assert (out / "delta1_vs_xi.png").is_file() and (out / "abs_rel_vs_xi.png").is_file()
     assert (runs / "b" / "eval" / "metrics.csv").is_file()
+
+
+def test_train_and_evaluate_on_a_kb_family(tmp_path, monkeypatch):
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    wd = tmp_path / "run"
+    argv = [
+        "--lens-family", KB, "--workdir", str(wd), "--steps", "2", "--batch-size", "4", "--panoramas", "12",
+        "--render-size", "64", "--log-every", "1", "--checkpoint-every", "2", "--val-every", "2",
+        "--val-images", "4", "--no-progress", "--set", "depths=2,2", "--set", "num_heads=1,1",
+    ]  # fmt: skip
+    assert train_main(argv) == 0
+    run = load_run_config(wd)
+    assert run.lens_family == KB and run.xi_range is None
+    rows = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert len([r for r in rows if "loss" in r]) == 2 and 0 <= rows[-1]["val_delta1"] <= 1
+    out = tmp_path / "plots"
+    args = ["--workdir", str(wd), "--xi", "0.6", "--lens", "kb:0.01,0,0,0", "--num-images", "2"]
+    assert evaluate_main([*args, "--render-size", "64", "--no-floor", "--no-progress", "--out", str(out)]) == 0
+    res = json.loads((wd / "eval" / "metrics.json").read_text())
+    assert res["lens_family"] == KB and KB in res["label"] and res["xi_range"] is None
+    assert (out / "lens_delta1.png").is_file() and (out / "delta1_vs_xi.png").is_file()

@@ -12,7 +12,14 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
+
+from darswin_jax import data
+from darswin_jax.models.io import build_model
+from darswin_jax.train import silog_loss
+from darswin_jax.train.loop import Trainer
+from darswin_jax.train.recipes import DEFAULT
 
 SCRIPT = textwrap.dedent(
     """
@@ -69,6 +76,47 @@ def result(tmp_path_factory):
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stderr[-3000:]
     return json.loads(lines[-1][len("RESULT ") :])
+
+
+IMAGES = 32
+
+BATCH = 8
+
+STEPS = 150
+
+
+@pytest.fixture(scope="module")
+def fisheyes(tmp_path_factory):
+    source = data.open_source(None, count=12, cache=tmp_path_factory.mktemp("cache"), progress=False)
+    rng = np.random.default_rng(0)
+    train = source.split_indices("train")
+    images, depths, masks, xis = [], [], [], []
+    for j in range(IMAGES):
+        xi = float(rng.uniform(0.5, 0.7))
+        rgb, depth, mask = data.render_sample(
+            source, int(train[j % len(train)]), xi, yaw_deg=float(rng.uniform(0, 360)), render_size=128
+        )
+        images.append(data.normalize_rgb(rgb))
+        depths.append(depth)
+        masks.append(mask)
+        xis.append(xi)
+    return {
+        "image": np.stack(images).astype(np.float32),
+        "depth": np.stack(depths).astype(np.float32),
+        "mask": np.stack(masks),
+        "xi": np.asarray(xis, np.float32),
+    }
+
+
+def _silog_per_batch(pred, batch):
+    return float(
+        np.mean(
+            [
+                silog_loss(pred[i : i + BATCH], batch["depth"][i : i + BATCH], batch["mask"][i : i + BATCH])
+                for i in range(0, IMAGES, BATCH)
+            ]
+        )
+    )
 
 
 def test_four_devices_give_the_same_losses_as_one(result):
@@ -147,3 +195,29 @@ def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
     assert line.startswith("train") and "110/400" in line and " < " in line and "step/s" in line
     for shown in ("loss=0.3104", "lr=9.80e-03", "img/s=41.4", "val_d1=0.445"):
         assert shown in line, line
+
+
+def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(fisheyes):
+    recipe = DEFAULT
+    model, config = build_model("darswin-unet", recipe.config, {}, seed=0)
+    trainer = Trainer(
+        model,
+        "darswin-unet",
+        config,
+        max_steps=STEPS,
+        base_lr=recipe.lr,
+        optimizer=recipe.optimizer,
+        warmup_steps=min(recipe.warmup_steps, STEPS // 10),
+    )
+    losses = []
+    for step in range(STEPS):
+        i = (step * BATCH) % IMAGES
+        losses.append(float(trainer.step({k: v[i : i + BATCH] for k, v in fisheyes.items()})))
+    assert np.all(np.isfinite(losses))
+
+    count = fisheyes["mask"].sum(0)
+    mean_map = np.where(count > 0, (fisheyes["depth"] * fisheyes["mask"]).sum(0) / np.maximum(count, 1), 1.0)
+    blind = _silog_per_batch(np.broadcast_to(mean_map, fisheyes["depth"].shape), fisheyes)
+    fitted = _silog_per_batch(trainer.predict(fisheyes["image"], fisheyes["xi"]), fisheyes)
+    assert blind > 0.15  # the scenes vary: a blind predictor cannot fit them
+    assert fitted < 0.5 * blind, (fitted, blind, losses[:5], losses[-5:])

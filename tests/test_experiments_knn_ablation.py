@@ -1,4 +1,5 @@
-"""The ablation commands of issue 15 on minimal settings: sampling figures, k-NN reconstruction."""
+"""experiments.knn_ablation: the k-NN reconstruction ablation on minimal settings.
+"""
 
 import csv
 
@@ -6,30 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from darswin_jax import knn, sampling
-from darswin_jax.experiments import knn_ablation, sampling_figures
-
-# ---------------------------------------------------------------------------------------------------------------
-# python -m darswin_jax.experiments.sampling_figures
-
-
-def test_sampling_figures_and_sparsity_csv(tmp_path, capsys):
-    assert sampling_figures.main(["--out", str(tmp_path)]) == 0
-    for name in ("samples.png", "curves.png", "sparsity.png"):
-        assert (tmp_path / name).stat().st_size > 10_000, name
-    rows = list(csv.DictReader((tmp_path / "sparsity.csv").open()))
-    assert len(rows) == 3 * 21 and {r["spacing"] for r in rows} == set(sampling.SPACINGS)
-    gap = {(r["spacing"], float(r["xi"])): float(r["max_radial_gap_px"]) for r in rows}
-    assert gap[("g", 0.0)] == pytest.approx(float(sampling.sparsity(0.0)), rel=1e-5)
-    # The paper's story (fig. 3): uniform θ leaves holes at ξ = 0, uniform tan θ at ξ = 1, g neither.
-    assert gap[("theta", 0.0)] > 3 * gap[("g", 0.0)] and gap[("tan", 1.0)] > 3 * gap[("g", 1.0)]
-    worst = {s: max(v for (sp, _), v in gap.items() if sp == s) for s in sampling.SPACINGS}
-    assert worst["g"] < min(worst["theta"], worst["tan"])
-    assert "largest ring gap" in capsys.readouterr().out
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# python -m darswin_jax.experiments.knn_ablation
+from darswin_jax import knn
+from darswin_jax.experiments import knn_ablation
 
 
 def _maps(n=2, size=64, seed=0):
@@ -42,7 +21,6 @@ def _maps(n=2, size=64, seed=0):
     return {"depth": depth * inside, "mask": np.broadcast_to(inside, depth.shape).copy(),
             "xi": np.full(n, 0.25, np.float32)}  # fmt: skip
 
-
 def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
     depth = jnp.full((64, 64), 2.5, jnp.float32)
     for name in ("4x4", "8x4"):  # (each setting compiles twice: a few seconds each)
@@ -52,7 +30,6 @@ def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
         np.testing.assert_allclose(rec, knn_ablation.reconstruct(depth, 0.25, table, samples_per_patch=spp))
         r = np.hypot(*np.meshgrid(np.arange(64) - 31.5, np.arange(64) - 31.5))
         np.testing.assert_allclose(rec[r < 28], 2.5, rtol=1e-6, err_msg=name)
-
 
 def test_knn_ablation_rows_errors_and_markdown():
     rows = knn_ablation.run_ablation(_maps(), settings=("4x4", "25x4"), repeats=1)
@@ -68,7 +45,6 @@ def test_knn_ablation_rows_errors_and_markdown():
     table = knn_ablation.markdown_table(rows, device="CPU")
     assert table.count("\n| 4x4 |") == 1 and "| 4.09 | 3.1 |" in table and "| 0.80 | 10.3 |" in table
 
-
 def test_knn_errors_normalisations():
     depth = np.full((1, 4, 4), 2.0, np.float32)
     mask = np.ones((1, 4, 4), bool)
@@ -78,7 +54,6 @@ def test_knn_errors_normalisations():
     err = knn_ablation.reconstruction_errors(rec, depth, mask)
     assert err["mae_m"] == pytest.approx(0.1) and err["mae_pct_of_mean"] == pytest.approx(5.0)
     assert err["rel_err_pct"] == pytest.approx(5.0) and err["mae_pct_of_max"] == pytest.approx(1.25)
-
 
 def test_knn_ablation_command(tmp_path, monkeypatch, capsys):
     import darswin_jax.data as data

@@ -1,4 +1,4 @@
-"""The baselines' encoder pre-training: their classifiers (shape, gradient, the undistorting one against the plain one
+"""models.io and the baselines' encoder pre-training: their classifiers (shape, gradient, the undistorting one against the plain one
 on the cubemap), loading a classifier's encoder into each depth baseline (what is copied, what is left, the
 errors), and the real pretrain.py → train.py --init-from chain for one baseline."""
 

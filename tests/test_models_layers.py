@@ -1,0 +1,51 @@
+"""models.layers and models.ops: the layers with a faster formulation against the plain one."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from darswin_jax import models
+from darswin_jax.models import darswin_unet as du
+from darswin_jax.models import ops
+from darswin_jax.models.layers import BatchNorm
+
+# ---------------------------------------------------------------------------------------------------------------
+# Layers with a faster formulation, against the plain one
+
+
+def test_patch_embed_composite_equals_two_convs():
+    cfg = models.get_config("small")
+    embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(3))
+    polar = jax.random.normal(jax.random.key(0), (2, 400, 256, 3))
+    x = du._strided_patch_conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...])
+    x = du._strided_patch_conv(x, embed.proj2_kernel[...], embed.proj2_bias[...])
+    # and the strided einsum against XLA's convolution
+    lax1 = jax.lax.conv_general_dilated(polar, embed.proj1_kernel[...], (5, 2), "VALID",
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC")) + embed.proj1_bias[...]  # fmt: skip
+    np.testing.assert_allclose(du._strided_patch_conv(polar, embed.proj1_kernel[...], embed.proj1_bias[...]), lax1,
+                               atol=1e-5)  # fmt: skip
+    expected = embed.norm(x.reshape(2, -1, cfg.embed_dim))
+    np.testing.assert_allclose(embed(polar), expected, atol=2e-5)
+
+
+def test_conv3x3_custom_gradient_equals_autodiff():
+    x = jax.random.normal(jax.random.key(0), (2, 16, 16, 8))
+    w = jax.random.normal(jax.random.key(1), (3, 3, 8, 8)) * 0.2
+    f = lambda conv: lambda x, w: jnp.sum(jnp.sin(conv(x, w)))  # noqa: E731
+    ours = jax.grad(f(ops.conv3x3_nobias), argnums=(0, 1))(x, w)
+    plain = jax.grad(f(ops._conv3x3_plain), argnums=(0, 1))(x, w)
+    for a, b in zip(ours, plain, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_batchnorm_follows_pytorch_semantics():
+    bn = BatchNorm(3, eps=0.5, momentum=0.1, init_scale=2.0)
+    x = np.random.default_rng(0).normal(2.0, 3.0, (4, 5, 5, 3)).astype(np.float32)
+    y = bn(jnp.asarray(x))
+    flat = x.reshape(-1, 3)
+    np.testing.assert_allclose(y, 2.0 * (x - flat.mean(0)) / np.sqrt(flat.var(0) + 0.5), atol=1e-5)
+    np.testing.assert_allclose(bn.mean[...], 0.1 * flat.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(bn.var[...], 0.9 + 0.1 * flat.var(0, ddof=1), rtol=1e-5)  # unbiased, as torch
+    bn.use_running_average = True
+    np.testing.assert_allclose(bn(jnp.asarray(x)), 2.0 * (x - bn.mean[...]) / np.sqrt(bn.var[...] + 0.5), atol=1e-5)
