@@ -34,6 +34,7 @@ FUNCTIONS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(FUNCTIONS))
 def test_plain_jit_vmap_agree(name):
     fn = FUNCTIONS[name]

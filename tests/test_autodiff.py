@@ -1,8 +1,10 @@
 """The plain-autodiff switch: every hand-written backward rule against JAX's autodiff of the same forward.
 
 The whole model's gradients in train mode (drop path on, BatchNorm on batch statistics) must agree under both,
-on the tiny and the small configs, so that a defect in any rule (layers, the stage scan, the fused final
-expansion, the head's convolution, the k-NN mean) shows up here.
+on the tiny config (four stages, the published 3x3 head over the k-NN mean) and a two-stage default config (the
+per-pixel head over the polar cells, the token-grid convolutions), so that a defect in any rule (layers, the stage
+scan, the fused final expansion, the head's convolution, the k-NN mean) shows up here. The small config runs the
+same rules at other widths.
 """
 
 import jax
@@ -41,11 +43,11 @@ def _train_mode_grads(config):
     return float(value), {jax.tree_util.keystr(p): np.asarray(g) for p, g in jax.tree_util.tree_leaves_with_path(grads)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name, options",
-    [("tiny", {}), ("small", {}),
-     ("tiny", {"pos_conv": True, **TWO_STAGES})],
-    ids=["tiny", "small", "two-stage-convs"],
+    [("tiny", {}), ("default", TWO_STAGES)],
+    ids=["tiny", "two-stage-default"],
 )
 def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2
@@ -93,6 +95,7 @@ def test_switch_selects_the_plain_forward_and_restores(monkeypatch):
         autodiff.use_plain_autodiff()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", ["DarSwinUnet", "DarSwinClassifier"])
 def test_models_honour_hand_vjp(cls, monkeypatch):
     """Every fused op asks `use_plain_autodiff` while it is traced: False under hand_vjp=True, True under False."""

@@ -51,6 +51,7 @@ def leaves_equal(a, b):
     return all(jax.tree.leaves(jax.tree.map(eq, a, b)))
 
 
+@pytest.mark.slow
 def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path):
     graphdef, tx, state = make_state(0)
     step = jax.jit(lambda s, x: train_step(graphdef, tx, s, x))

@@ -57,6 +57,7 @@ def _valid_pixels(seed: int, n: int = 500) -> tuple[np.ndarray, np.ndarray]:
     return rows[pick], cols[pick]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", LENSES)
 def test_a_fisheye_pixel_and_its_cubemap_point_see_the_same_ray(name):
     curve = LENSES[name]
@@ -104,6 +105,7 @@ def test_canvas_is_the_cross_of_five_faces_cropped_to_the_valid_area():
         cubemap.canvas_extent(190.0)
 
 
+@pytest.mark.slow
 def test_reprojection_reads_only_valid_canvas_pixels_with_weights_summing_to_one():
     mask = cubemap.canvas_mask(64, FOV)
     canvas = np.where(mask, 1.0, 1000.0).astype(np.float32)[..., None]  # invalid pixels: a value that would show
@@ -131,6 +133,7 @@ def test_undistort_and_reproject_a_smooth_image_round_trip():
         assert err.max() < 0.05 and err.mean() < 0.01
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_over_a_lens_batch_match_one_lens_at_a_time():
     image = jax.random.uniform(jax.random.key(0), (3, 64, 64, 2))
     xi = jnp.array([0.0, 0.45, 1.0])

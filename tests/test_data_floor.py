@@ -33,6 +33,7 @@ def test_floor_runs_and_constant_is_optimal_on_train(source, tmp_path):
     assert floor["test_images"] == len(source.split_indices("test"))
 
 
+@pytest.mark.slow
 def test_image_blind_floor_stays_low(tmp_path):
     """The scenes vary enough that no constant depth gets half of the pixels within 25 % (δ1 < 0.5), on a
     small sample of the default generator (60 panoramas, rendered at low resolution)."""

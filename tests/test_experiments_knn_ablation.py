@@ -21,6 +21,7 @@ def _maps(n=2, size=64, seed=0):
     return {"depth": depth * inside, "mask": np.broadcast_to(inside, depth.shape).copy(),
             "xi": np.full(n, 0.25, np.float32)}  # fmt: skip
 
+@pytest.mark.slow
 def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
     depth = jnp.full((64, 64), 2.5, jnp.float32)
     for name in ("4x4", "8x4"):  # (each setting compiles twice: a few seconds each)
@@ -31,6 +32,7 @@ def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
         r = np.hypot(*np.meshgrid(np.arange(64) - 31.5, np.arange(64) - 31.5))
         np.testing.assert_allclose(rec[r < 28], 2.5, rtol=1e-6, err_msg=name)
 
+@pytest.mark.slow
 def test_knn_ablation_rows_errors_and_markdown():
     rows = knn_ablation.run_ablation(_maps(), settings=("4x4", "25x4"), repeats=1)
     assert [r["samples_per_patch"] for r in rows] == ["4x4", "25x4"]
@@ -55,6 +57,7 @@ def test_knn_errors_normalisations():
     assert err["mae_m"] == pytest.approx(0.1) and err["mae_pct_of_mean"] == pytest.approx(5.0)
     assert err["rel_err_pct"] == pytest.approx(5.0) and err["mae_pct_of_max"] == pytest.approx(1.25)
 
+@pytest.mark.slow
 def test_knn_ablation_command(tmp_path, monkeypatch, capsys):
     import darswin_jax.data as data
 

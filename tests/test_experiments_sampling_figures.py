@@ -8,6 +8,7 @@ from darswin_jax import sampling
 from darswin_jax.experiments import sampling_figures
 
 
+@pytest.mark.slow
 def test_sampling_figures_and_sparsity_csv(tmp_path, capsys):
     assert sampling_figures.main(["--out", str(tmp_path)]) == 0
     for name in ("samples.png", "curves.png", "sparsity.png"):

@@ -119,6 +119,7 @@ def test_preset_cpu_is_the_default_recipe_for_every_model():
         zero_shot.preset_args("gpu")
 
 
+@pytest.mark.slow
 def test_driver_end_to_end_trains_reuses_resumes(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
     train = ("--steps 2 --warmup-steps 0 --batch-size 2 --panoramas 8 --render-size 64 --val-images 0 "

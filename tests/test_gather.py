@@ -65,6 +65,7 @@ def test_matches_scipy(shape, channels):
     np.testing.assert_allclose(np.asarray(out), _scipy_bilinear(image, coords), rtol=0, atol=2e-6)
 
 
+@pytest.mark.slow
 def test_conventions():
     image = np.arange(2 * 3 * 2, dtype=np.float32).reshape(2, 3, 2) + 1.0
     at = lambda *rc: np.asarray(gather.bilinear(image, jnp.asarray(rc, jnp.float32)))  # noqa: E731
@@ -79,6 +80,7 @@ def test_conventions():
     assert gather.bilinear(image, jnp.zeros(2)).shape == (2,)
 
 
+@pytest.mark.slow
 def test_jit_and_vmap():
     rng = np.random.default_rng(3)
     images = rng.uniform(size=(4, 16, 12, 3)).astype(np.float32)
@@ -104,6 +106,7 @@ def test_sample_polar_batched():
         np.testing.assert_allclose(np.asarray(polar[b]), ref, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_gradient_in_image():
     """Linear in the image: the VJP is the adjoint (dot-product test) and matches finite differences."""
     rng = np.random.default_rng(5)
@@ -123,6 +126,7 @@ def test_gradient_in_image():
         assert fd == pytest.approx(float(grad[r, c, ch]), rel=1e-3, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_gradient_in_coords():
     rng = np.random.default_rng(6)
     image = jnp.asarray(rng.uniform(size=(10, 10, 3)).astype(np.float32))

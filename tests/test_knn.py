@@ -95,6 +95,7 @@ def test_distances_are_normalised(golden_dir):
 # Exactness against brute force
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spacing", ["g", "theta", "tan"])
 def test_brute_force_random_xi(spacing):
     fn = _table_fn(spacing=spacing)
@@ -103,6 +104,7 @@ def test_brute_force_random_xi(spacing):
         _assert_exact(idx, sampling.polar_grid(jnp.float32(xi), spacing=spacing), 64, 4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "options",
     [
@@ -161,6 +163,7 @@ def test_samples_match_polar_grid():
 # jit, vmap, errors
 
 
+@pytest.mark.slow
 def test_plain_jit_vmap_agree():
     xis = (0.0, 0.37, 1.0)
     plain = np.stack([np.asarray(knn.knn_table(xi)) for xi in xis])  # eager (jitted inside per configuration)

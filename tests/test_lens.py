@@ -104,6 +104,7 @@ def test_focal_inscribes_fov_circle(xi):
     assert float(f) == pytest.approx(32 * (xi + math.cos(t)) / math.sin(t), rel=1e-5)  # float32
 
 
+@pytest.mark.slow
 def test_jit_and_vmap():
     xis = jnp.linspace(0.0, 1.0, 5)
     theta = jnp.linspace(0.0, 1.5, 7)
@@ -232,6 +233,7 @@ def test_lens_objects_are_pytrees():
     assert dj.as_lens(KB_LENSES[0]) is KB_LENSES[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("xi", [0.0, 0.37, 1.0, 1.7])
 def test_unified_lens_is_bit_identical_to_the_xi_path(xi):
     image = np.random.default_rng(0).uniform(size=(64, 64, 3)).astype(np.float32)
@@ -262,6 +264,7 @@ def test_unified_lens_is_bit_identical_to_the_xi_path(xi):
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_ring_radii_follow_any_lens():
     theta = lens.max_angle(200.0) * np.arange(400) / 399  # the "theta" spacing's rings, both ends included
     for curve, _ in LENSES[1:]:

@@ -79,6 +79,7 @@ def fitted(request, batch):
     return {"name": name, "pred": first[0], "grads": first[1], "losses": losses}
 
 
+@pytest.mark.slow
 def test_forward_shape_and_range(fitted):
     pred = fitted["pred"]
     assert pred.shape == (4, 64, 64) and pred.dtype == np.float32
@@ -101,6 +102,7 @@ def test_short_fit_lowers_the_loss(fitted):
     assert min(losses[-5:]) < 0.75 * losses[0], losses
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", BASELINES)
 def test_tiny_and_paper_configs_shapes_and_parameter_counts(name):
     image = jax.ShapeDtypeStruct((2, 64, 64, 3), jnp.float32)
@@ -115,6 +117,7 @@ def test_tiny_and_paper_configs_shapes_and_parameter_counts(name):
     assert not MODELS[name].needs_table
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plain, undis", [("swin-unet", "swin-undis-unet"), ("swin-upernet", "swin-undis-upernet")])
 def test_plain_swin_models_are_the_undistorting_ones_on_the_raw_image(plain, undis, batch):
     a, _ = build_model(plain, "tiny", SMALL[plain], seed=0)
@@ -139,6 +142,7 @@ def undis_predict():
     return jax.jit(lambda image, xi: nnx.merge(graphdef, state)(image, xi))
 
 
+@pytest.mark.slow
 def test_undistorting_models_read_the_lens_per_image(undis_predict, batch):
     image = jnp.asarray(batch["image"][:2])
     a = undis_predict(image, jnp.array([0.2, 0.2]))
@@ -178,6 +182,7 @@ def test_configs_and_inputs_fail_clearly():
         model(jnp.zeros((2, 64, 64, 3)), jnp.zeros(3))
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_a_baseline_from_the_command_line(tmp_path, monkeypatch, run_cli):
     import json
 

@@ -18,6 +18,7 @@ def diffs(golden_dir):
     return convert.check_file(golden_dir / "model_small.npz", tol=TOL, verbose=False)
 
 
+@pytest.mark.slow
 def test_golden_output_and_every_intermediate(diffs, golden):
     inputs = {"x", "dist", "cl", "cl_d2", "config", "final_expand_idx"}
     stored = {k for k in golden if not k.startswith("param/")} - inputs
@@ -94,6 +95,7 @@ def test_cli_check_passes_on_golden_and_fails_on_a_perturbed_weight(golden_dir, 
         convert.main(["--check", str(tmp_path / "missing.npz")])
 
 
+@pytest.mark.slow
 def test_convert_writes_a_loadable_workdir(golden_dir, tmp_path, golden, diffs):
     """npz in → orbax workdir out (the training-run layout) → the same model back, published BN eps included."""
     out = tmp_path / "published"

@@ -121,6 +121,7 @@ def test_fused_expansion_equals_full(expansion, golden):
         np.testing.assert_allclose(a, b, atol=1e-5, err_msg=name)
 
 
+@pytest.mark.slow
 def test_fused_expansion_gradients_equal_full(expansion, golden):
     tokens = jax.random.normal(jax.random.key(3), (2, 1024, 32))
     graphdef, state = nnx.split(expansion)
@@ -146,6 +147,7 @@ def tiny():
     return model
 
 
+@pytest.mark.slow
 def test_jit_vmap_and_no_retrace_across_xi(tiny):
     graphdef, params, rest = nnx.split(tiny, nnx.Param, ...)
     traces = []
@@ -166,6 +168,7 @@ def test_jit_vmap_and_no_retrace_across_xi(tiny):
     np.testing.assert_allclose(single(image, xi, table), outs[1], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_lens_batches_are_traced_inputs(tiny):
     image, xi, _ = _inputs(2, seed=4)
     # The unified lens as a lens object samples exactly what its ξ does.
@@ -197,6 +200,7 @@ def test_lens_batches_are_traced_inputs(tiny):
         tiny(image, lens.KannalaBrandt(jnp.asarray([-0.3, 0.0]), *(jnp.zeros(2),) * 3), _inputs(2)[2])
 
 
+@pytest.mark.slow
 def test_eval_is_deterministic(tiny):
     image, xi, table = _inputs(2, seed=2)
     graphdef, params, rest = nnx.split(tiny, nnx.Param, ...)
@@ -215,6 +219,7 @@ def test_eval_is_deterministic(tiny):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
     # drop path 0.1 (tiny's default): rare enough that no parameter loses every gradient path in this seeded draw
     model = models.DarSwinUnet(models.get_config("tiny"), rngs=nnx.Rngs(params=0, dropout=1))
@@ -269,6 +274,7 @@ def test_layer_norm_gradients_equal_autodiff():
         np.testing.assert_allclose(a, r, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
     """ops.scan_blocks (its own residual and gradient buffers) against autodiff of the same lax.scan: values and
     gradients of the input and every stacked parameter, with per-block keys, rates and parities as aux inputs and
@@ -313,6 +319,7 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
         lambda c, xs: (block(c, *xs), None), x, (params, aux))[0], rtol=1e-6, atol=1e-6)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_recomputed_stages_give_the_same_gradients():
     """Recomputing stages in the backward (the default recomputes stage 0 and its decoder mirror; True: every
     stage) changes no result: loss and every parameter gradient equal the keep-everything model's, drop path on.
@@ -346,6 +353,7 @@ def test_recomputed_stages_give_the_same_gradients():
 # The per-pixel head and decoding from given samples
 
 
+@pytest.mark.slow
 def test_pointwise_head_depends_only_on_each_pixels_knn_features():
     """head_kernel=1: permuting the pixels of the k-NN table permutes the depth map the same way (eval mode), so
     a pixel's depth is a function of its neighbours' features alone; the published 3x3 head mixes pixels."""
@@ -366,6 +374,7 @@ def test_pointwise_head_depends_only_on_each_pixels_knn_features():
         models.get_config("tiny", head_kernel=5)
 
 
+@pytest.mark.slow
 def test_from_polar_of_the_images_own_samples_is_the_forward():
     from darswin_jax import sampling
 
@@ -397,6 +406,7 @@ def test_samples_per_patch_is_the_product_of_the_two_kernels():
         models.get_config("tiny", patch_kernel=(4, 0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kernels", [((4, 2), (2, 2)), ((2, 1), (3, 4))])
 def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     k1, k2 = kernels

@@ -1,6 +1,6 @@
-"""models.io and the baselines' encoder pre-training: their classifiers (shape, gradient, the undistorting one against the plain one
-on the cubemap), loading a classifier's encoder into each depth baseline (what is copied, what is left, the
-errors), and the real pretrain.py → train.py --init-from chain for one baseline."""
+"""models.io and the baselines' encoder pre-training: their classifiers (shape, gradient, the undistorting one
+against the plain one on the cubemap), loading a classifier's encoder into each depth baseline (what is copied, what
+is left, the errors), and the real pretrain.py → train.py --init-from chain for one baseline."""
 
 import json
 
@@ -36,6 +36,7 @@ def test_every_depth_model_names_a_classifier_of_its_own_encoder_kind():
     assert MODELS["swin-undis-unet"].pretraining == "swin-undis-classifier"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SMALL))
 def test_classifier_logits_and_gradients(name, batch):
     image, xi, labels = batch
@@ -62,6 +63,7 @@ def test_classifier_logits_and_gradients(name, batch):
         model(image[:, :32], xi)
 
 
+@pytest.mark.slow
 def test_the_undistorting_classifier_is_the_plain_one_on_the_cubemap(batch):
     image, xi, _ = batch
     undis, config = build_model("swin-undis-classifier", "tiny", SWIN, seed=3)
@@ -94,6 +96,7 @@ def _same(a, b):
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "depth, classifier",
     [("swin-unet", "swin-classifier"), ("swin-undis-upernet", "swin-classifier"), ("dat-upernet", "dat-classifier"),
@@ -123,6 +126,7 @@ def test_init_from_copies_the_encoder_and_leaves_the_decoder(depth, classifier, 
     assert not any("head" in k for k in changed)
 
 
+@pytest.mark.slow
 def test_init_from_refuses_another_encoder_kind_or_config(tmp_path):
     swin, _ = _classifier_run(tmp_path, "swin-classifier", SWIN)
     cnn, _ = _classifier_run(tmp_path, "cnn-classifier", CNN)
@@ -142,6 +146,7 @@ def test_init_from_refuses_another_encoder_kind_or_config(tmp_path):
     load("swin-upernet", {**SWIN, "uper_channels": 8}, swin)
 
 
+@pytest.mark.slow
 def test_pretrain_a_baseline_then_train_it_from_its_encoder(tmp_path, monkeypatch, run_cli, capsys):
     """The real chain for cnn-unet: pretrain.py --model cnn-classifier, train.py --init-from RUN; and a classifier
     of another kind is refused before any training."""

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from darswin_jax import models
@@ -14,6 +15,7 @@ from darswin_jax.models.layers import BatchNorm
 # Layers with a faster formulation, against the plain one
 
 
+@pytest.mark.slow
 def test_patch_embed_composite_equals_two_convs():
     cfg = models.get_config("small")
     embed = du.PatchEmbed(cfg, rngs=nnx.Rngs(3))
@@ -29,6 +31,7 @@ def test_patch_embed_composite_equals_two_convs():
     np.testing.assert_allclose(embed(polar), expected, atol=2e-5)
 
 
+@pytest.mark.slow
 def test_conv3x3_custom_gradient_equals_autodiff():
     x = jax.random.normal(jax.random.key(0), (2, 16, 16, 8))
     w = jax.random.normal(jax.random.key(1), (3, 3, 8, 8)) * 0.2

@@ -16,6 +16,7 @@ from darswin_jax.models.config import stage_geometry
 # The work we skip is exactly the work that changes nothing
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage", [0, 1, 2, 3])
 def test_dropping_constant_bias_tables_is_exact(stage):
     geo = stage_geometry(models.get_config("paper"), stage)
@@ -66,6 +67,7 @@ def _reference_block(p, x, geo, theta_max, mask=None, dead=True):
     return x + mlp @ p["fc2_kernel"] + p["fc2_bias"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage", [0, 1, 2, 3])
 def test_shifted_block_matches_full_roll_reference(stage, golden):
     """Skipped no-op rolls, dropped dead tables and the re-framed masks against the published procedure, with
@@ -87,6 +89,7 @@ def test_shifted_block_matches_full_roll_reference(stage, golden):
     np.testing.assert_allclose(ours, ref, atol=2e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage", [0, 2, 3])
 def test_stage_scan_gradients_match_plain_autodiff(stage):
     """The scanned stage (parity-selected shift, fused LayerNorm/MLP VJPs, matmul parameter sums) against
@@ -128,6 +131,7 @@ def test_stage_scan_gradients_match_plain_autodiff(stage):
         np.testing.assert_allclose(flat1[key], ref, atol=2e-5 * scale, err_msg=jax.tree_util.keystr(key))
 
 
+@pytest.mark.slow
 def test_batchnorm_relu_softmax_vjps_equal_autodiff():
     from darswin_jax.models.ops import batch_norm_train, relu, softmax
 
@@ -163,6 +167,7 @@ def test_batchnorm_relu_softmax_vjps_equal_autodiff():
         )  # noqa: B023
 
 
+@pytest.mark.slow
 def test_fused_linear_layernorm_mlp_gradients_equal_autodiff():
     from darswin_jax.models.ops import linear, ln_linear, ln_mlp
 

@@ -68,6 +68,7 @@ def _scipy_polar(image, radii, cos, sin, centre, scale):
     return np.stack(out, -1).reshape(len(radii), len(cos), image.shape[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 @pytest.mark.parametrize("size, channels, num_az", [(64, 3, 256), (64, 1, 37), (9, 5, 21), (16, 4, 16)])
 def test_variant_matches_scipy(variant_targets, variant, size, channels, num_az):
@@ -113,6 +114,7 @@ def test_variant_batched(variant_targets, variant):
             np.testing.assert_array_equal(vmapped[i, j], one)
 
 
+@pytest.mark.slow
 def test_kernel_rejects_mismatched_batch():
     _require_kernel()
     with pytest.raises(ValueError, match="same batch dimensions"):
@@ -125,6 +127,7 @@ def _both(fn):
     return fn("xla"), fn("native")
 
 
+@pytest.mark.slow
 def test_sample_polar_native_matches_xla(monkeypatch):
     _require_kernel()
     rng = np.random.default_rng(0)
@@ -157,6 +160,7 @@ def test_sample_polar_native_matches_xla(monkeypatch):
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_sample_polar_native_derivatives(monkeypatch):
     """The kernel's derivatives are the XLA gather's: gradients in the image and in ξ, and forward mode."""
     _require_kernel()
@@ -234,6 +238,7 @@ def _broken_build(**_):
     raise RuntimeError("no C++ compiler found")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value", [None, "", "0", "off"])
 def test_default_never_builds_the_kernel(fresh_status, monkeypatch, value):
     """Without DARSWIN_NATIVE=1, "auto" is the XLA gather and an ordinary call compiles or loads nothing."""
@@ -314,6 +319,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow
 def test_auto_keeps_a_sharded_gather_sharded():
     """With several CPU devices "auto" is the XLA gather even with DARSWIN_NATIVE=1: it stays sharded (the kernel
     would be replicated)."""

@@ -80,6 +80,7 @@ def resumed(runs):
 KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 
 
+@pytest.mark.slow
 def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     a = runs / "a"
     seq, rows = losses(a)
@@ -121,6 +122,7 @@ def test_training_reduces_the_loss_on_a_fixed_batch(runs):
     assert seq[-1] < 0.97 * seq[0], seq
 
 
+@pytest.mark.slow
 def test_interrupted_and_resumed_run_equals_uninterrupted(runs, resumed):
     b, stopped = resumed["workdir"], resumed["stopped"]
     summary = stopped["summary"]
@@ -136,6 +138,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(runs, resumed):
     assert seq == uninterrupted  # bit for bit: parameters, momentum, BatchNorm, dropout RNG, data position
 
 
+@pytest.mark.slow
 def test_evaluate_two_xi_and_plots(runs):
     a = runs / "a"
     # No --workdir: evaluates runs/latest (the fixture's cwd is the test root).
@@ -201,6 +204,7 @@ def test_evaluate_several_runs_on_one_plot(runs, resumed):
     assert (runs / "b" / "eval" / "metrics.csv").is_file()
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_on_a_kb_family(tmp_path, monkeypatch):
     monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
     wd = tmp_path / "run"

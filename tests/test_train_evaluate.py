@@ -56,6 +56,7 @@ def test_named_lens():
     assert named_lens(f"TUM VI={TUM_VI}") == ("TUM VI", lens_text.lens_from_spec(TUM_VI))
 
 
+@pytest.mark.slow
 def test_evaluate_lenses_csv_plot_and_unified_equals_xi(workdir, tmp_path):
     argv = ["--workdir", str(workdir), "--xi", "0.6", "--num-images", "2", "--render-size", "64", "--no-progress"]
     argv += ["--lens", "unified:0.6", "--lens", "equidistant", "--lens", f"TUM VI={TUM_VI}", "--out", str(tmp_path)]
@@ -88,6 +89,7 @@ def test_evaluate_lenses_csv_plot_and_unified_equals_xi(workdir, tmp_path):
     assert img is not None and img.shape[0] > 100
 
 
+@pytest.mark.slow
 def test_stereographic_scores_as_unified_xi_1(workdir, tmp_path):
     # Up to scale, which the model never sees, the stereographic lens is the unified lens at ξ = 1: its test set,
     # sampled through its own curve, must score as the ξ = 1 set does (to the float rounding of the two curves),
@@ -115,6 +117,7 @@ def test_evaluate_lens_errors(workdir, run_cli):
     assert code == 2 and "is not monotone over a 175 deg field of view" in err and "folds at theta = 60.3951 deg" in err
 
 
+@pytest.mark.slow
 def test_evaluating_a_few_xi_keeps_the_others_scores(workdir, tmp_path):
     # A second evaluation of other ξ must not drop the first one's scores from the run's eval/ files, as long as
     # both scored the same checkpoint the same way; scored another way (here fewer images), the file is replaced.

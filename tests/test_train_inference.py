@@ -20,6 +20,7 @@ def test_release_memory_only_when_asked_or_large(monkeypatch, release_memory, ex
     assert calls == ([{"clear_jax_caches": True}] if expected else [])
 
 
+@pytest.mark.slow
 def test_trainer_passes_release_memory_to_its_compile_and_optimiser_state(monkeypatch):
     calls = []
     monkeypatch.setattr(inference, "release_unused_memory", lambda **kw: calls.append(("init", kw)))
@@ -42,6 +43,7 @@ def test_trainer_passes_release_memory_to_its_compile_and_optimiser_state(monkey
     assert [where for where, _ in calls] == ["init", "loop", "loop"]  # after init, after compiling, after the state
 
 
+@pytest.mark.slow
 def test_predict_takes_a_lens_batch():
     model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
     p = inference.Predictor(model, "darswin-unet", config, predict_batch=2)

@@ -119,6 +119,7 @@ def _silog_per_batch(pred, batch):
     )
 
 
+@pytest.mark.slow
 def test_four_devices_give_the_same_losses_as_one(result):
     assert len(result["loss1"]) == 3
     for a, b in zip(result["loss1"], result["loss4"], strict=True):
@@ -197,6 +198,7 @@ def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
         assert shown in line, line
 
 
+@pytest.mark.slow
 def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(fisheyes):
     recipe = DEFAULT
     model, config = build_model("darswin-unet", recipe.config, {}, seed=0)

@@ -43,6 +43,7 @@ def test_silog_loss_under_jit_and_its_gradient_is_finite(lm):
         np.testing.assert_allclose(grad[b, r, c], fd, rtol=1e-3, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_silog_loss_without_valid_pixels_is_zero_with_zero_gradient():
     pred = jnp.full((2, 8, 8), 3.0)
     for target, mask in [

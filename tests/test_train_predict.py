@@ -126,6 +126,7 @@ def test_calibrated_view_removes_the_non_radial_terms(tmp_path):
     assert said == ["calibration c.yaml gives no image size: taking the photo's own, 320x240 px"]
 
 
+@pytest.mark.slow
 def test_predict_cli_with_a_calibration_file(tmp_path, capsys):
     model = models.DarSwinUnet(
         models.get_config("tiny", depths=(2, 2), num_heads=(1, 1)), rngs=nnx.Rngs(params=0, dropout=1)

@@ -212,6 +212,7 @@ def test_builtin_pretraining_is_pretrain_py_with_its_defaults(recorder, tmp_path
                                 steps=PRETRAIN.steps, seed=0)  # fmt: skip
     assert built.to_json() == by_cli.to_json() and built.model == classifier
 
+@pytest.mark.slow
 def test_pretrain_writes_a_classifier_run_with_top1(pretrained):
     import json
 
@@ -247,6 +248,7 @@ def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_pa
     assert pretrain_main(advice.split()[2:] + ["--no-progress"]) == 0  # the advice, as given, finishes it
     assert load_run(workdir)[3] == 4
 
+@pytest.mark.slow
 def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(pretrained):
     _, run = pretrained
     classifier, config, _, _ = load_run(run)
@@ -274,6 +276,7 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
     with pytest.raises(ValueError, match="embed_dim: 16 there, 8 here"):
         init_from_pretrained(other, "darswin-unet", run)
 
+@pytest.mark.slow
 def test_train_init_from_cli(pretrained, run_cli, monkeypatch):
     root, run = pretrained
     monkeypatch.setenv("DARSWIN_CACHE", str(root / "cache"))
@@ -334,6 +337,7 @@ def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_
     code, err = run_cli(predict_main, [str(photo), "--xi", "0.6", "--workdir", str(run)])
     assert code == 2 and "pre-training (classification) run" in err
 
+@pytest.mark.slow
 def test_train_default_runs_the_cached_pre_training_first(tmp_path, monkeypatch, capsys):
     """The real chain: `train.py --xi-band medium` pre-trains (into the cache), then trains depth from it; a second
     run reuses the cached pre-training as it is."""
