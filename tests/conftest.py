@@ -59,6 +59,23 @@ def as_layout():
     return lambda x, layout: x if layout == "bhw" else x[..., None]
 
 
+@pytest.fixture(scope="session")
+def scene_cache(tmp_path_factory):
+    """link(cache) → cache: a fresh data cache whose built-in scenes (its procedural/ folder) are one folder for the
+    whole session, so each panorama is rendered once however many tests train on it. Everything else the tests
+    cache (test sets, floors, pre-trainings) stays in their own folder."""
+    shared = tmp_path_factory.mktemp("scenes")
+
+    def link(cache):
+        cache = pathlib.Path(cache)
+        cache.mkdir(parents=True, exist_ok=True)
+        if not (cache / "procedural").exists():
+            (cache / "procedural").symlink_to(shared, target_is_directory=True)
+        return cache
+
+    return link
+
+
 @pytest.fixture
 def run_cli(capsys):
     """run_cli(main, argv) → (exit code, stderr) of a command's main, argparse's own exits included."""

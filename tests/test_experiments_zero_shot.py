@@ -120,8 +120,8 @@ def test_preset_cpu_is_the_default_recipe_for_every_model():
 
 
 @pytest.mark.slow
-def test_driver_end_to_end_trains_reuses_resumes(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+def test_driver_end_to_end_trains_reuses_resumes(scene_cache, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     train = ("--steps 2 --warmup-steps 0 --batch-size 2 --panoramas 8 --render-size 64 --val-images 0 "
              "--checkpoint-every 1 --set depths=2,2 --set num_heads=1,1")  # fmt: skip
     argv = ["--models", "darswin-unet", "--bands", "medium", "--xi", "0.6", "1.0", "--root", str(tmp_path / "runs"),
@@ -147,7 +147,7 @@ def test_driver_end_to_end_trains_reuses_resumes(tmp_path, monkeypatch, capsys):
     assert zero_shot.main(argv) == 0
     assert "reused" in capsys.readouterr().out
     monkeypatch.undo()
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
 
     # An interrupted pair (checkpoints short of its steps) resumes with train.py --resume.
     cfg = json.loads((run / "run.json").read_text())

@@ -183,13 +183,13 @@ def test_configs_and_inputs_fail_clearly():
 
 
 @pytest.mark.slow
-def test_train_and_evaluate_a_baseline_from_the_command_line(tmp_path, monkeypatch, run_cli):
+def test_train_and_evaluate_a_baseline_from_the_command_line(scene_cache, tmp_path, monkeypatch, run_cli):
     import json
 
     from darswin_jax.models.io import load_run
     from darswin_jax.train.cli import evaluate_main, train_main
 
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     monkeypatch.chdir(tmp_path)
     argv = [
         "--model", "cnn-unet", "--xi-band", "medium", "--steps", "4", "--batch-size", "4", "--panoramas", "12",

@@ -147,13 +147,13 @@ def test_init_from_refuses_another_encoder_kind_or_config(tmp_path):
 
 
 @pytest.mark.slow
-def test_pretrain_a_baseline_then_train_it_from_its_encoder(tmp_path, monkeypatch, run_cli, capsys):
+def test_pretrain_a_baseline_then_train_it_from_its_encoder(scene_cache, tmp_path, monkeypatch, run_cli, capsys):
     """The real chain for cnn-unet: pretrain.py --model cnn-classifier, train.py --init-from RUN; and a classifier
     of another kind is refused before any training."""
     from darswin_jax.rundir import load_run_config
     from darswin_jax.train.cli import pretrain_main, train_main
 
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     sets = ["--set", "widths=8,16,32"]
     pre = tmp_path / "pre"
     argv = ["--model", "cnn-classifier", "--xi-band", "medium", "--panoramas", "12", "--steps", "2", "--batch-size",

@@ -37,10 +37,10 @@ def losses(workdir):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(scene_cache, tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
     mp = pytest.MonkeyPatch()
-    mp.setenv("DARSWIN_CACHE", str(root / "cache"))
+    mp.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
     mp.chdir(root)
     try:
         # No --workdir: the run goes to runs/<model>-<band>-<time>, and runs/latest points at it.
@@ -205,8 +205,8 @@ def test_evaluate_several_runs_on_one_plot(runs, resumed):
 
 
 @pytest.mark.slow
-def test_train_and_evaluate_on_a_kb_family(tmp_path, monkeypatch):
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+def test_train_and_evaluate_on_a_kb_family(scene_cache, tmp_path, monkeypatch):
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     wd = tmp_path / "run"
     argv = [
         "--lens-family", KB, "--workdir", str(wd), "--steps", "2", "--batch-size", "4", "--panoramas", "12",

@@ -19,10 +19,10 @@ TUM_VI = "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
+def workdir(scene_cache, tmp_path_factory):
     root = tmp_path_factory.mktemp("lens_eval")
     mp = pytest.MonkeyPatch()
-    mp.setenv("DARSWIN_CACHE", str(root / "cache"))
+    mp.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
     model, _ = build_model(
         "darswin-unet", "tiny", {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell", "head_kernel": 1}, seed=0
     )

@@ -64,11 +64,11 @@ SCRIPT = textwrap.dedent(
 
 
 @pytest.fixture(scope="module")
-def result(tmp_path_factory):
+def result(scene_cache, tmp_path_factory):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
-    env["DARSWIN_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    env["DARSWIN_CACHE"] = str(scene_cache(tmp_path_factory.mktemp("cache")))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     proc = subprocess.run(
         [sys.executable, "-c", SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=600
@@ -86,8 +86,8 @@ STEPS = 150
 
 
 @pytest.fixture(scope="module")
-def fisheyes(tmp_path_factory):
-    source = data.open_source(None, count=12, cache=tmp_path_factory.mktemp("cache"), progress=False)
+def fisheyes(scene_cache, tmp_path_factory):
+    source = data.open_source(None, count=12, cache=scene_cache(tmp_path_factory.mktemp("cache")), progress=False)
     rng = np.random.default_rng(0)
     train = source.split_indices("train")
     images, depths, masks, xis = [], [], [], []
@@ -135,7 +135,7 @@ def test_batch_is_sharded_state_replicated_gradients_all_reduced(result):
     assert result["all_reduce"]
 
 
-def test_processes_shards_together_are_the_single_process_batches(tmp_path, monkeypatch):
+def test_processes_shards_together_are_the_single_process_batches(scene_cache, tmp_path, monkeypatch):
     """Multi-host: the training loader of each of 2 simulated processes (jax.process_index / process_count as
     jax.distributed would report them) gives its half of every global batch, and the halves concatenated are the
     batches of the one-process run with the same seed."""
@@ -145,7 +145,7 @@ def test_processes_shards_together_are_the_single_process_batches(tmp_path, monk
     from darswin_jax.rundir import RunConfig
     from darswin_jax.train import loop
 
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     run = RunConfig(
         xi_range=(0.5, 0.7),
         batch_size=4,

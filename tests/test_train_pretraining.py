@@ -20,7 +20,7 @@ from darswin_jax.train.recipes import DEFAULT, PRETRAIN, QUICK
 
 
 @pytest.fixture
-def recorder(monkeypatch, tmp_path):
+def recorder(scene_cache, monkeypatch, tmp_path):
     """Replace the training loop: record (run, workdir, resume) of each call; a pre-training call leaves a finished
     run (run.json and its last checkpoint folder) as the real loop would, unless `interrupt` says otherwise."""
     calls = []
@@ -36,7 +36,7 @@ def recorder(monkeypatch, tmp_path):
         return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
 
     monkeypatch.setattr(loop, "train", train)
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     return calls, state
 
 def _train(tmp_path, name, *argv):
@@ -277,9 +277,9 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
         init_from_pretrained(other, "darswin-unet", run)
 
 @pytest.mark.slow
-def test_train_init_from_cli(pretrained, run_cli, monkeypatch):
+def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
     root, run = pretrained
-    monkeypatch.setenv("DARSWIN_CACHE", str(root / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
     # pos_conv off: the fixture's pre-training has none (with it on, the default, the encoders would not match)
     base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
             "--val-images", "0", "--no-progress", *SMALL, "--set", "pos_conv=false"]  # fmt: skip
@@ -338,7 +338,7 @@ def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_
     assert code == 2 and "pre-training (classification) run" in err
 
 @pytest.mark.slow
-def test_train_default_runs_the_cached_pre_training_first(tmp_path, monkeypatch, capsys):
+def test_train_default_runs_the_cached_pre_training_first(scene_cache, tmp_path, monkeypatch, capsys):
     """The real chain: `train.py --xi-band medium` pre-trains (into the cache), then trains depth from it; a second
     run reuses the cached pre-training as it is."""
     import dataclasses
@@ -346,7 +346,7 @@ def test_train_default_runs_the_cached_pre_training_first(tmp_path, monkeypatch,
     from darswin_jax.rundir import load_run_config
     from darswin_jax.train import pretraining
 
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     small = dataclasses.replace(pretraining.PRETRAIN, panoramas=8, val_images=2, batch_size=4)  # a minute's worth
     monkeypatch.setattr(pretraining, "PRETRAIN", small)
     base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
