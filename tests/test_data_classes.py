@@ -3,22 +3,11 @@ folders)."""
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 
 from darswin_jax import data
 from darswin_jax.data.classes import ImageFolderClasses, photo_panorama, room_size_class
-
-
-def _folder(root, classes=("cat", "dog"), per_class=6, size=(24, 32)):
-    rng = np.random.default_rng(0)
-    for c, name in enumerate(classes):
-        (root / name).mkdir(parents=True)
-        for i in range(per_class):
-            img = np.full((*size, 3), 40 + 150 * c, np.uint8) + rng.integers(0, 20, (*size, 3), dtype=np.uint8)
-            cv2.imwrite(str(root / name / f"{i:02d}.png"), img)
-    return root
 
 
 def test_photo_panorama_puts_the_photo_in_front_and_black_elsewhere():
@@ -53,8 +42,8 @@ def test_room_size_class_bins_log_area():
     assert room_size_class((0, 0, 0), (math.sqrt(mid) * 0.99, 3, math.sqrt(mid)), 8) == 3
 
 
-def test_image_folder_classes_labels_splits_and_errors(tmp_path):
-    src = ImageFolderClasses(_folder(tmp_path / "ds"))
+def test_image_folder_classes_labels_splits_and_errors(tmp_path, image_folder):
+    src = ImageFolderClasses(image_folder(tmp_path / "ds"))
     assert src.class_names == ["cat", "dog"] and src.num_classes == 2 and len(src) == 12
     assert list(src.labels) == [0] * 6 + [1] * 6
     assert all(n.startswith(("cat/", "dog/")) for n in src.names)
@@ -72,8 +61,8 @@ def test_image_folder_classes_labels_splits_and_errors(tmp_path):
         ImageFolderClasses(tmp_path / "one")
 
 
-def test_loader_batches_carry_the_labels_of_their_images(tmp_path):
-    src = ImageFolderClasses(_folder(tmp_path / "ds"))
+def test_loader_batches_carry_the_labels_of_their_images(tmp_path, image_folder):
+    src = ImageFolderClasses(image_folder(tmp_path / "ds"))
     loader = data.Loader(src, split="train", batch_size=5, xi_range=(0.5, 0.7), render_size=64, random_yaw=False)
     order = loader.epoch_order(0)
     batch = next(iter(loader))

@@ -1,5 +1,4 @@
-"""experiments.knn_ablation: the k-NN reconstruction ablation on minimal settings.
-"""
+"""experiments.knn_ablation: the k-NN reconstruction ablation on minimal settings."""
 
 import csv
 
@@ -21,6 +20,7 @@ def _maps(n=2, size=64, seed=0):
     return {"depth": depth * inside, "mask": np.broadcast_to(inside, depth.shape).copy(),
             "xi": np.full(n, 0.25, np.float32)}  # fmt: skip
 
+
 @pytest.mark.slow
 def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
     depth = jnp.full((64, 64), 2.5, jnp.float32)
@@ -31,6 +31,7 @@ def test_knn_reconstruction_of_a_constant_map_is_exact_away_from_the_rim():
         np.testing.assert_allclose(rec, knn_ablation.reconstruct(depth, 0.25, table, samples_per_patch=spp))
         r = np.hypot(*np.meshgrid(np.arange(64) - 31.5, np.arange(64) - 31.5))
         np.testing.assert_allclose(rec[r < 28], 2.5, rtol=1e-6, err_msg=name)
+
 
 @pytest.mark.slow
 def test_knn_ablation_rows_errors_and_markdown():
@@ -47,6 +48,7 @@ def test_knn_ablation_rows_errors_and_markdown():
     table = knn_ablation.markdown_table(rows, device="CPU")
     assert table.count("\n| 4x4 |") == 1 and "| 4.09 | 3.1 |" in table and "| 0.80 | 10.3 |" in table
 
+
 def test_knn_errors_normalisations():
     depth = np.full((1, 4, 4), 2.0, np.float32)
     mask = np.ones((1, 4, 4), bool)
@@ -56,6 +58,7 @@ def test_knn_errors_normalisations():
     err = knn_ablation.reconstruction_errors(rec, depth, mask)
     assert err["mae_m"] == pytest.approx(0.1) and err["mae_pct_of_mean"] == pytest.approx(5.0)
     assert err["rel_err_pct"] == pytest.approx(5.0) and err["mae_pct_of_max"] == pytest.approx(1.25)
+
 
 @pytest.mark.slow
 def test_knn_ablation_command(tmp_path, monkeypatch, capsys):

@@ -39,30 +39,25 @@ def recorder(scene_cache, monkeypatch, tmp_path):
     monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     return calls, state
 
+
 def _train(tmp_path, name, *argv):
     return train_main(["--xi-band", "medium", "--workdir", str(tmp_path / name), "--no-progress", *argv])
 
+
 SMALL = ["--set", "depths=2,2", "--set", "num_heads=1,1"]  # two stages: the same code paths, less compile time
 
-def _folder(root, classes=("cat", "dog"), per_class=6, size=(24, 32)):
-    rng = np.random.default_rng(0)
-    for c, name in enumerate(classes):
-        (root / name).mkdir(parents=True)
-        for i in range(per_class):
-            img = np.full((*size, 3), 40 + 150 * c, np.uint8) + rng.integers(0, 20, (*size, 3), dtype=np.uint8)
-            cv2.imwrite(str(root / name / f"{i:02d}.png"), img)
-    return root
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory):
+def pretrained(tmp_path_factory, image_folder):
     root = tmp_path_factory.mktemp("pretrain")
-    ds = _folder(root / "ds")
+    ds = image_folder(root / "ds")
     run = root / "pt"
     argv = ["--xi-band", "medium", "--data", str(ds), "--steps", "4", "--batch-size", "4", "--render-size", "64",
             "--val-every", "2", "--val-images", "2", "--log-every", "1", "--workdir", str(run), "--no-progress",
             *SMALL]  # fmt: skip
     assert pretrain_main(argv) == 0
     return root, run
+
 
 def test_the_default_pre_trains_the_encoder_first_and_starts_from_it(recorder, tmp_path, capsys):
     calls, _ = recorder
@@ -84,6 +79,7 @@ def test_the_default_pre_trains_the_encoder_first_and_starts_from_it(recorder, t
     assert _train(tmp_path, "b") == 0
     ((again, _, _),) = calls
     assert again.init_from == str(pre_dir) and "(cached)" in capsys.readouterr().out
+
 
 def test_the_cache_is_keyed_by_what_defines_the_pre_training(recorder, tmp_path):
     calls, _ = recorder
@@ -110,6 +106,7 @@ def test_the_cache_is_keyed_by_what_defines_the_pre_training(recorder, tmp_path)
                               "num_heads": (1, 2, 4, 8), "head_kernel": 1}, steps=800, seed=0)  # fmt: skip
     assert pre.overrides == {"embed_dim": 32, "num_heads": (1, 2, 4, 8), "num_classes": 8}
 
+
 def test_an_interrupted_pre_training_stops_the_run_and_resumes_next_time(recorder, tmp_path, capsys):
     calls, state = recorder
     state["interrupt"] = 2  # Ctrl-C during the pre-training: train.py exits 130 and trains no depth model
@@ -124,6 +121,7 @@ def test_an_interrupted_pre_training_stops_the_run_and_resumes_next_time(recorde
     assert _train(tmp_path, "a") == 0
     (pre, again, resumed), (depth, _, _) = calls
     assert again == pre_dir and resumed and depth.init_from == str(pre_dir)
+
 
 @pytest.mark.parametrize(
     "argv, reason",
@@ -149,10 +147,12 @@ def test_where_it_does_not_apply_the_run_starts_from_scratch(argv, reason, recor
     if "--quick" in argv:
         assert run.steps == QUICK.steps
 
+
 def test_a_lens_family_run_has_no_auto_pre_training(recorder, tmp_path, capsys):
     calls, _ = recorder
     assert train_main(["--lens-family", "kb:-0.02..0.02,0,0,0", "--workdir", str(tmp_path / "a"), "--no-progress"]) == 0
     assert len(calls) == 1 and calls[0][0].init_from is None and "a lens-family run" in capsys.readouterr().out
+
 
 def test_auto_pre_training_errors_come_before_any_work(recorder, tmp_path, run_cli):
     calls, _ = recorder
@@ -170,6 +170,7 @@ def test_auto_pre_training_errors_come_before_any_work(recorder, tmp_path, run_c
     code, err = run_cli(train_main, ["--xi-band", "medium", "--workdir", str(tmp_path / "old")])
     assert code == 2 and "already holds checkpoints: pass --resume" in err
     assert calls == []  # nothing trained, the pre-training included
+
 
 def test_a_baseline_pre_trains_its_own_encoder_when_asked(recorder, tmp_path):
     """--init-from auto for a baseline: its classifier with the same recipe, its encoder fields only, in a cache
@@ -196,6 +197,7 @@ def test_a_baseline_pre_trains_its_own_encoder_when_asked(recorder, tmp_path):
     assert models == {"cnn-unet": "cnn-classifier", "swin-unet": "swin-classifier",
                       "swin-undis-unet": "swin-undis-classifier", "dat-upernet": "dat-classifier"}  # fmt: skip
 
+
 @pytest.mark.parametrize("depth", ["darswin-unet", "swin-unet", "swin-undis-upernet", "dat-upernet", "cnn-unet"])
 def test_builtin_pretraining_is_pretrain_py_with_its_defaults(recorder, tmp_path, depth):
     """The cache's run is the one `pretrain.py --model CLASSIFIER --xi-band medium` trains: the two build their
@@ -212,6 +214,7 @@ def test_builtin_pretraining_is_pretrain_py_with_its_defaults(recorder, tmp_path
                                 steps=PRETRAIN.steps, seed=0)  # fmt: skip
     assert built.to_json() == by_cli.to_json() and built.model == classifier
 
+
 @pytest.mark.slow
 def test_pretrain_writes_a_classifier_run_with_top1(pretrained):
     import json
@@ -226,6 +229,7 @@ def test_pretrain_writes_a_classifier_run_with_top1(pretrained):
     with open(run / "metrics.csv") as f:
         table = list(csv.DictReader(f))
     assert [float(r["val_top1"]) for r in table if r["val_top1"]] == tops
+
 
 def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_path, capsys):
     import os
@@ -247,6 +251,7 @@ def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_pa
     assert advice in capsys.readouterr().out
     assert pretrain_main(advice.split()[2:] + ["--no-progress"]) == 0  # the advice, as given, finishes it
     assert load_run(workdir)[3] == 4
+
 
 @pytest.mark.slow
 def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(pretrained):
@@ -275,6 +280,7 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
     other = DarSwinUnet(get_config("tiny", depths=(2, 2), num_heads=(1, 1), embed_dim=8), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="embed_dim: 16 there, 8 here"):
         init_from_pretrained(other, "darswin-unet", run)
+
 
 @pytest.mark.slow
 def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
@@ -306,6 +312,7 @@ def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
                                      "--scene-seed", "1"])  # fmt: skip
     assert code == 2 and "do not apply with --data" in err
 
+
 def test_init_from_a_depth_run_loads_every_weight(tmp_path):
     from darswin_jax.models.io import build_model
 
@@ -326,6 +333,7 @@ def test_init_from_a_depth_run_loads_every_weight(tmp_path):
     assert want.keys() == got.keys() and all(np.array_equal(want[k], got[k]) for k in want)
     assert any(not np.array_equal(before[k], got[k]) for k in got)  # it did change the fresh model
 
+
 def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_path):
     from darswin_jax.train.cli import evaluate_main, predict_main
 
@@ -336,6 +344,7 @@ def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_
     cv2.imwrite(str(photo), np.zeros((32, 32, 3), np.uint8))
     code, err = run_cli(predict_main, [str(photo), "--xi", "0.6", "--workdir", str(run)])
     assert code == 2 and "pre-training (classification) run" in err
+
 
 @pytest.mark.slow
 def test_train_default_runs_the_cached_pre_training_first(scene_cache, tmp_path, monkeypatch, capsys):
