@@ -13,7 +13,7 @@ def rows(path):
 
 
 pairs = {
-    "pre-training log": (glob.glob(f"{AB}/base/cache/pretrain/*/metrics.csv"), glob.glob(f"{AB}/main/cache/pretrain/*/metrics.csv")),
+    "pre-training log": tuple(glob.glob(f"{AB}/{t}/cache/pretrain/*/metrics.csv") for t in ("base", "main")),
     "depth training log": ([f"{AB}/base/run/metrics.csv"], [f"{AB}/main/run/metrics.csv"]),
     "evaluation": ([f"{AB}/base/run/eval/metrics.csv"], [f"{AB}/main/run/eval/metrics.csv"]),
 }  # fmt: skip
