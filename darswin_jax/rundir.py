@@ -6,34 +6,43 @@ Layout (written by `darswin_jax.train.loop.train`, or by `models.save_model` for
     <workdir>/checkpoints/<step>/   orbax checkpoints (items "model", "opt"; JSON "meta")
     <workdir>/metrics.jsonl, metrics.csv   the training log (one row per logged step, validation δ1)
     <workdir>/eval/             evaluate.py's metrics.csv, metrics.json and plots
+    <workdir>/.train.lock       locked by the one process training the run (`run_lock`)
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import pathlib
 import time
+from collections.abc import Iterator
 from typing import Any
 
 from darswin_jax._atomic import atomic_path
+from darswin_jax._lock import file_lock, lock_holder
+from darswin_jax._writable import check_writable
 from darswin_jax.metrics import SILOG_LAMBDA
 
 __all__ = [
     "LATEST",
+    "LOCK_FILE",
     "RUNS_DIR",
     "RunConfig",
+    "RunFolderBusy",
     "checkpoint_dir",
     "default_workdir",
     "load_run_config",
     "point_latest",
     "resolve_workdir",
+    "run_lock",
     "train_state",
 ]
 
 RUNS_DIR = pathlib.Path("runs")
 LATEST = "latest"
+LOCK_FILE = ".train.lock"
 
 
 @dataclasses.dataclass
@@ -103,6 +112,49 @@ def resolve_workdir(workdir: str | os.PathLike | None) -> pathlib.Path:
 def load_run_config(workdir: pathlib.Path) -> RunConfig:
     with open(workdir / "run.json") as f:
         return RunConfig.from_json(json.load(f))
+
+
+class RunFolderBusy(RuntimeError):
+    """Another process is training into the run folder (it holds its `run_lock`)."""
+
+
+# The run folders this process holds locked, with their nesting depth: train.py locks its run before the pre-training
+# and `train` locks it again, which must not wait for itself.
+_HELD: dict[pathlib.Path, int] = {}
+
+
+@contextlib.contextmanager
+def run_lock(workdir: str | os.PathLike, *, enabled: bool = True) -> Iterator[None]:
+    """Hold the run folder `workdir` (made if needed) as its one training process for the block: the lock file
+    <workdir>/.train.lock, held with `flock`, dies with the process (no stale lock after a kill). RunFolderBusy,
+    naming the folder and the holder's PID, when another process holds it; re-entrant within one process.
+    enabled=False (the other processes of a multi-host run, which train into process 0's folder): no lock."""
+    path = pathlib.Path(os.path.abspath(workdir))
+    if not enabled:
+        yield
+        return
+    if path in _HELD:
+        _HELD[path] += 1
+        try:
+            yield
+        finally:
+            _HELD[path] -= 1
+        return
+    check_writable(path, "--workdir")
+    with file_lock(path / LOCK_FILE, blocking=False, record_pid=True) as held:
+        if not held:
+            pid = lock_holder(path / LOCK_FILE)
+            who = f"process {pid}" if pid is not None else "another process"
+            raise RunFolderBusy(
+                f"{path} is being trained by {who} (it holds {LOCK_FILE}): wait for it to finish or stop it"
+                + (f" (kill {pid})" if pid is not None else "")
+                + ", or train into another --workdir"
+            )
+        _HELD[path] = 1
+        try:
+            yield
+        finally:
+            del _HELD[path]
 
 
 def train_state(workdir: pathlib.Path) -> str:
