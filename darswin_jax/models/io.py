@@ -15,6 +15,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import sys
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -24,7 +25,7 @@ import numpy as np
 from flax import nnx
 
 from darswin_jax import knn
-from darswin_jax.checkpoint import Checkpointer
+from darswin_jax.checkpoint import CheckpointDamaged, Checkpointer
 from darswin_jax.models.baseline_config import baseline_config
 from darswin_jax.models.baselines import CnnClassifier, CnnUnet, SwinClassifier, SwinUnet, UperNet
 from darswin_jax.models.classifier import DarSwinClassifier
@@ -186,20 +187,36 @@ def require_depth_run(workdir: str | os.PathLike | None) -> None:
         )
 
 
-def load_run(workdir: str | os.PathLike | None, *, step: int | None = None) -> tuple[nnx.Module, Any, RunConfig, int]:
+def load_run(
+    workdir: str | os.PathLike | None, *, step: int | None = None, fallback: bool = False
+) -> tuple[nnx.Module, Any, RunConfig, int]:
     """Rebuild the model of a run from its checkpoint (the latest, or `step`), in eval mode.
 
-    → (model, model_config, run_config, step). FileNotFoundError for a missing workdir or checkpoint.
+    → (model, model_config, run_config, step). FileNotFoundError for a missing workdir or checkpoint;
+    `checkpoint.CheckpointDamaged` for a damaged step, unless `fallback` (and no `step`): then the newest intact
+    step, with a one-line warning on stderr naming the damaged ones.
     """
     path = resolve_workdir(workdir)
     run = load_run_config(path)
     ckdir = checkpoint_dir(path)
     if not ckdir.is_dir():
         raise FileNotFoundError(f"{path} has no checkpoints/ folder (was training stopped before its first save?)")
-    model, config = build_model(run.model, run.config, run.overrides, seed=run.seed)
-    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    with Checkpointer(ckdir) as ck:
-        restored, meta = ck.restore({"model": {"params": params, "rest": rest}}, step=step)
+    with Checkpointer(ckdir, read_only=True) as ck:
+        if step is not None:  # a damaged step fails before the model is built
+            try:
+                ck.verify(ck.resolve(step), ["model", "meta"])
+            except CheckpointDamaged as err:
+                others = ", ".join(str(s) for s in ck.all_steps() if s != step) or "none"
+                raise CheckpointDamaged(
+                    err.directory, step, f"{err.reason}; choose another step (the run has {others})"
+                ) from None
+        model, config = build_model(run.model, run.config, run.overrides, seed=run.seed)
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        templates = {"model": {"params": params, "rest": rest}}
+        if fallback and step is None:
+            restored, meta = ck.restore_newest_intact(templates, announce=lambda line: print(line, file=sys.stderr))
+        else:
+            restored, meta = ck.restore(templates, step=step)
     model = nnx.merge(graphdef, restored["model"]["params"], restored["model"]["rest"])
     model.eval()
     return model, config, run, int(meta["step"])
