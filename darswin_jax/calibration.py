@@ -10,7 +10,7 @@ import numpy as np
 
 from darswin_jax.lens import KannalaBrandt, host_lens, lens_shape
 
-__all__ = ["OpenCVCalibration", "lens_from_opencv", "read_opencv_calibration"]
+__all__ = ["OpenCVCalibration", "lens_from_opencv", "open_filestorage", "read_opencv_calibration"]
 
 
 # The names cv2.fisheye samples, calibration tools and ROS camera_info files store K, D and the image size under.
@@ -48,17 +48,38 @@ def _read_node(node) -> np.ndarray | None:
     return np.asarray(node.real(), np.float64)
 
 
+def open_filestorage(path: str):
+    """`cv2.FileStorage(path)` for reading; a file its parser rejects is a ValueError naming the file and the line
+    where the parser says (cv2 raises a bare SystemError whose context holds its cv2.error)."""
+    import re
+
+    import cv2
+
+    try:
+        return cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
+    except Exception as err:
+        cause = err.__cause__ or err.__context__ or err
+        text = str(cause)
+        kind = re.search(r"persistence_(\w+)\.cpp", text)
+        parser = {"yml": "YAML", "xml": "XML", "json": "JSON"}.get(kind.group(1), "") if kind else ""
+        where = re.search(r"\((\d+)\): ([^'\n]+)", text)
+        if where:
+            raise ValueError(
+                f"{path}: corrupt or unknown calibration file: line {where.group(1)}: {where.group(2).strip()} "
+                f"(OpenCV's {parser or 'file'} parser; expected OpenCV YAML, JSON or XML, or a lens spec)"
+            ) from None
+        raise ValueError(f"{path}: corrupt or unknown calibration file (OpenCV's parser: {text.strip()})") from None
+
+
 def read_opencv_calibration(path) -> dict[str, np.ndarray | tuple[int, int] | None]:
     """K (3, 3), D and the image size (width, height) or None from a YAML / JSON / XML file as `cv2.FileStorage`
     writes it (keys K / camera_matrix, D / distortion_coefficients, image_size or image_width + image_height)."""
     import os
 
-    import cv2
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"calibration file {path} does not exist")
-    fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
+    fs = open_filestorage(path)
     try:
         if not fs.isOpened():
             raise ValueError(f"{path}: cv2.FileStorage cannot read it (expected OpenCV YAML, JSON or XML)")
@@ -111,7 +132,10 @@ def lens_from_opencv(K, D=None, image_size=None, *, max_asymmetry: float = 0.02)
     if D is None:
         raise ValueError("lens_from_opencv needs the distortion coefficients D (k1..k4)")
     if image_size is None:
-        raise ValueError("lens_from_opencv needs the image size (width, height) px")
+        raise ValueError(
+            "the calibration gives no image size: it needs image_size: [width, height] (or image_width and "
+            "image_height) in px, or pass image_size=(width, height)"
+        )
     k_mat = np.asarray(K, np.float64)
     if k_mat.shape != (3, 3) or not np.all(np.isfinite(k_mat)):
         raise ValueError(f"the camera matrix K must be a finite 3 x 3 matrix, got shape {k_mat.shape}")
@@ -141,9 +165,11 @@ def lens_from_opencv(K, D=None, image_size=None, *, max_asymmetry: float = 0.02)
         theta = float(curve.angle_np(np.float64(circle / focal)))
     else:
         theta = limit
+        fold_fov = 2 * math.degrees(curve.max_angle())  # the number lens.check's error names
         warnings.warn(
-            f"the calibrated curve {curve!r} folds (or reaches 180 deg) inside the image circle ({circle:g} px): "
-            f"the FOV is cut at {2 * math.degrees(theta):.4g} deg",
+            f"the calibrated curve {curve!r} folds (or reaches 180 deg) at a {fold_fov:.4g} deg field of view, inside "
+            f"the image circle ({circle:g} px): the FOV is cut to {2 * math.degrees(theta):.4g} deg, "
+            f"{_FOLD_MARGIN:.0%} below it",
             stacklevel=2,
         )
     fov = 2 * math.degrees(theta)

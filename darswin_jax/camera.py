@@ -463,12 +463,8 @@ def _agree(path: str, stored: tuple[int, int], image_size) -> tuple[int, int]:
 
 
 def _filestorage_camera(path: str, image_size) -> Camera:
-    import cv2
 
-    try:
-        fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
-    except Exception as err:  # cv2 raises cv2.error or SystemError on a file it cannot parse
-        raise ValueError(f"{path}: corrupt or unknown calibration file (cv2.FileStorage: {err})") from None
+    fs = calibration.open_filestorage(path)  # a parse error names the file and the line
     try:
         if not fs.isOpened():
             raise ValueError(f"{path}: corrupt or unknown calibration file (cv2.FileStorage cannot open it)")

@@ -58,7 +58,7 @@ def check_lens(xi, fov_deg=DEFAULT_FOV_DEG) -> None:
     fov_v = _concrete(fov_deg)
     if fov_v is not None:
         if not np.all(np.isfinite(fov_v)) or np.any(fov_v <= 0) or np.any(fov_v >= 360):
-            raise ValueError(f"field of view must lie in (0, 360) degrees, got {fov_v!r}")
+            raise ValueError(f"field of view must lie in (0, 360) degrees, got {_numbers(fov_v)}")
     if xi_v is not None and fov_v is not None:
         margin = np.cos(np.deg2rad(fov_v) / 2) + xi_v
         if np.any(margin <= 1e-12):  # cos(90°) is 6e-17 in floating point: 180° at ξ = 0 is invalid
@@ -268,10 +268,16 @@ def _lens_params(lens: RadialLens) -> dict[str, np.ndarray] | None:
     return values
 
 
+def _numbers(values: np.ndarray) -> str:
+    """400 or [170, 400] for a message, not array(400.)."""
+    flat = [f"{float(v):g}" for v in np.ravel(values)]
+    return flat[0] if np.ndim(values) == 0 else f"[{', '.join(flat)}]"
+
+
 def _check_fov(fov_deg) -> np.ndarray | None:
     fov = _concrete(fov_deg)
     if fov is not None and (not np.all(np.isfinite(fov)) or np.any(fov <= 0) or np.any(fov >= 360)):
-        raise ValueError(f"field of view must lie in (0, 360) degrees, got {fov!r}")
+        raise ValueError(f"field of view must lie in (0, 360) degrees, got {_numbers(fov)}")
     return fov
 
 
