@@ -9,6 +9,8 @@ import ast
 import math
 import pathlib
 import sys
+import types
+import typing
 from collections.abc import Sequence
 from typing import Any
 
@@ -21,6 +23,7 @@ from darswin_jax.train.recipes import PAPER, PRETRAIN, QUICK, Recipe, recipe_for
 __all__ = [
     "evaluate_main",
     "fail",
+    "model_overrides",
     "non_negative_arg",
     "parse_overrides",
     "positive_arg",
@@ -58,6 +61,76 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
         if not sep or not key.strip() or not value.strip():
             raise ValueError(f"--set expects FIELD=VALUE (e.g. embed_dim=16 or depths=2,2,2,2), got {item!r}")
         out[key.strip()] = _value(value.strip())
+    return out
+
+
+def _fits(value: Any, hint: Any) -> tuple[bool, Any]:
+    """(whether `value`, as --set parsed it, is of the config field type `hint`, the value to use: a lone number
+    for a tuple of numbers is a 1-tuple). Types this check does not know pass, for the config to validate."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        for h in args:
+            ok, v = _fits(value, h)
+            if ok:
+                return ok, v
+        return False, value
+    if hint is type(None):
+        return value is None, value
+    if hint is bool:
+        return isinstance(value, bool), value
+    if hint in (int, float):
+        ok = isinstance(value, int if hint is int else (int, float)) and not isinstance(value, bool)
+        return ok, value
+    if hint is str:
+        return isinstance(value, str), value
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = value if isinstance(value, tuple) else (value,)
+            return all(_fits(v, args[0])[0] for v in items), items
+        ok = isinstance(value, tuple) and len(value) == len(args)
+        return ok and all(_fits(v, a)[0] for v, a in zip(value, args, strict=True)), value
+    return True, value
+
+
+def _describe(hint: Any) -> str:
+    """A config field type in words: "integers", "2 integers", "a number", "true or false", ..."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(h) for h in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return {int: "integers", float: "numbers"}.get(args[0], "values")
+        return f"{len(args)} " + {int: "integers", float: "numbers"}.get(args[0], "values")
+    names = {type(None): "none", bool: "true or false", int: "an integer", float: "a number", str: "a word"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _shown(value: Any) -> str:
+    """A config value as --set writes it."""
+    if isinstance(value, tuple):
+        return ",".join(_shown(v) for v in value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def model_overrides(items: Sequence[str], model: str, config_name: str) -> dict[str, Any]:
+    """`parse_overrides` of --set items, each checked against the type of its field in the model's config: a
+    ValueError names the item, the type and an example (the config's own value), e.g. "--set depths=abc: depths
+    takes integers, e.g. depths=2,2,2,2". Unknown fields and values out of range are left to the config."""
+    from darswin_jax.models.io import model_config
+
+    out = parse_overrides(items)
+    base = model_config(model, config_name, {})
+    hints = typing.get_type_hints(type(base))
+    for item in items:
+        key, _, raw = (part.strip() for part in item.partition("="))
+        if key not in hints:
+            continue
+        ok, value = _fits(_value(raw), hints[key])  # each item on its own: a later one may set the field again
+        out[key] = value if ok else out[key]
+        if not ok:
+            default = getattr(base, key)
+            example = "" if default is None else f", e.g. {key}={_shown(default)}"
+            raise ValueError(f"--set {key}={raw}: {key} takes {_describe(hints[key])}{example}")
     return out
 
 
@@ -354,7 +427,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
         raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
     recipe = recipe_for(args.model, args.config, quick=args.quick)
-    overrides = parse_overrides(args.overrides)
+    overrides = model_overrides(args.overrides, args.model, recipe.config)
     if args.spacing is not None:
         if overrides.get("spacing", args.spacing) != args.spacing:
             raise ValueError(f"--spacing {args.spacing} contradicts --set spacing={overrides['spacing']}")
@@ -518,7 +591,7 @@ def _pretrain(args: argparse.Namespace) -> int:
         data_options = {"count": args.panoramas, "num_classes": args.classes}
         loader_options = {"augment": _augment(args, recipe)}
     loader_options["render_size"] = args.render_size
-    overrides = {**parse_overrides(args.overrides), "num_classes": int(num_classes)}
+    overrides = {**model_overrides(args.overrides, args.model, config), "num_classes": int(num_classes)}
     model_config(args.model, config, overrides)  # validates before any work
     run = RunConfig(
         xi_range=xi_range,
