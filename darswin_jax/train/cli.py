@@ -653,7 +653,12 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
     p.add_argument("--num-images", type=positive_arg(), default=None, help="only the first N test images")
     p.add_argument("--batch-size", type=positive_arg(), default=8)
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        help="checkpoint step (default: the latest; a damaged latest one falls back to the newest intact one)",
+    )
     p.add_argument(
         "--out", default=None, help="folder of the plots (default: the run's eval/; runs/compare for several runs)"
     )
@@ -741,14 +746,30 @@ def predict_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--fov-deg",
-        type=float,
+        type=_fov_arg,
         default=lens.DEFAULT_FOV_DEG,
         help="the photo's field of view with --xi or a --calib lens spec (default 175; other --calib files give "
         "their own)",
     )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
+    p.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        help="checkpoint step (default: the latest; a damaged latest one falls back to the newest intact one)",
+    )
     p.add_argument("--out", default=None, help="output path prefix (default <image stem>_depth)")
     return p
+
+
+def _fov_arg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a field of view in degrees, got {text!r}") from None
+    if not (0.0 < v < 360.0):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"a field of view lies between 0 and 360 degrees, got {text}")
+    return v
 
 
 def predict_main(argv: Sequence[str] | None = None) -> int:
@@ -757,7 +778,13 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
         from darswin_jax.train.predict import predict_photo
 
         out = predict_photo(
-            args.image, args.xi, calib=args.calib, fov_deg=args.fov_deg, workdir=args.workdir, out=args.out
+            args.image,
+            args.xi,
+            calib=args.calib,
+            fov_deg=args.fov_deg,
+            workdir=args.workdir,
+            out=args.out,
+            step=args.step,
         )
     except (ValueError, FileNotFoundError) as err:
         return fail("predict.py", err)

@@ -124,7 +124,7 @@ def evaluate_run(
     fov = benchmark_render_options(load_run_config(path)).get("fov_deg", lens.DEFAULT_FOV_DEG)
     for _, curve in named:
         curve.check(fov)
-    model, config, run, ck_step = load_run(path, step=step)
+    model, config, run, ck_step = load_run(path, step=step, fallback=step is None)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
     render = benchmark_render_options(run, render_size)
@@ -415,9 +415,20 @@ def evaluate_runs(
 
     A run's eval/ files keep the scores of the ξ values and lenses not evaluated this time when they were made from
     the same checkpoint step with the same options (`_keep_previous`); the results and plots are this evaluation's."""
+    from darswin_jax._writable import check_writable
+    from darswin_jax.data.common import cache_dir
+
     workdirs = list(workdirs) or [None]
     if labels is not None and len(labels) != len(workdirs):
         raise ValueError(f"{len(labels)} labels for {len(workdirs)} workdirs")
+    # Every folder this writes, before any run is evaluated: the test sets' cache, each run's eval/, the plots'.
+    check_writable(cache_dir(), "DARSWIN_CACHE")
+    for wd in workdirs:
+        check_writable(resolve_workdir(wd) / "eval", "the run's eval folder")
+    if out_dir is not None:
+        check_writable(out_dir, "--out")
+    elif len(workdirs) > 1:
+        check_writable("runs/compare", "the plots' folder (--out)")
     results, written, curves = [], [], []
     for i, wd in enumerate(workdirs):
         res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)

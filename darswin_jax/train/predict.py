@@ -12,8 +12,10 @@ import cv2
 import numpy as np
 
 from darswin_jax import calibration, lens
+from darswin_jax._writable import check_writable
 from darswin_jax.camera import Camera, lens_spec_text, read_calibration, remap_to_radial
-from darswin_jax.models.io import load_run, require_depth_run
+from darswin_jax.models.io import load_run, model_config, require_depth_run
+from darswin_jax.rundir import load_run_config, resolve_workdir
 
 __all__ = [
     "calibrated_view",
@@ -173,9 +175,11 @@ def predict_photo(
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     workdir: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
+    step: int | None = None,
 ) -> dict[str, Any]:
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
-    (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory.
+    (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory. `step`: the
+    checkpoint (default: the latest; when it is damaged, the newest intact one, with a warning).
 
     The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: a camera calibration
     (`camera.read_calibration`: a KITTI-360 / camodocal MEI YAML, a WoodScape JSON, an OpenCV fisheye file or a lens
@@ -192,6 +196,8 @@ def predict_photo(
         if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
             raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
         lens.check_lens(xi, fov_deg)
+    prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
+    check_writable(prefix.parent, "--out" if out is not None else "the current folder")  # before any work
     rgb = read_photo(image_path)
     valid = None
     if calib is not None:
@@ -201,7 +207,9 @@ def predict_photo(
         calib = read_calibration(calib, image_size=spec_size, fov_deg=fov_deg)
         rgb, calib, valid = calibrated_view(rgb, calib, where=where)
     require_depth_run(workdir)
-    model, config, run, step = load_run(workdir)
+    if calib is not None:  # before the model loads
+        _check_calibrated_lens(calib, _model_fov(workdir), where)
+    model, config, run, step = load_run(workdir, step=step, fallback=step is None)
     import jax
 
     if calib is None:
@@ -215,9 +223,28 @@ def predict_photo(
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     depth = predictor.predict(data.normalize_rgb(inp)[None], curve)[0]
     depth = np.where(mask, depth, 0.0).astype(np.float32)
-    prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
     png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, {title}")
     return {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
+
+
+def _model_fov(workdir: str | os.PathLike | None) -> float:
+    """The field of view (degrees) the run's model reads its input over, from its run.json (no model is built)."""
+    run = load_run_config(resolve_workdir(workdir))
+    return float(getattr(model_config(run.model, run.config, run.overrides), "fov_deg", lens.DEFAULT_FOV_DEG))
+
+
+def _check_calibrated_lens(camera: Camera, fov_deg: float, where: str) -> None:
+    """ValueError, in one line naming the fold, unless the calibrated lens is monotone over the model's `fov_deg`:
+    the model samples the photo through it out to FOV/2, wherever the photo's own image circle ends."""
+    try:
+        camera.lens.check(fov_deg)
+    except ValueError:
+        fold = 2 * math.degrees(camera.lens.max_angle())
+        raise ValueError(
+            f"{where}: its lens {camera.lens!r} folds at a {fold:.4g}° field of view (r(θ) stops growing at θ = "
+            f"{fold / 2:.4g}°), inside the {fov_deg:g}° the model reads: it was fitted over too narrow a field of "
+            "view for this model; calibrate the camera with the pattern out to the rim of its image"
+        ) from None
 
 
 def save_depth(
