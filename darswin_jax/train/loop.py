@@ -270,6 +270,13 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
 
     classify = model_task(run.model) == "classify"
     source = (data.open_class_source if classify else data.open_source)(run.data, **run.data_options)
+    n_train, batch = len(source.split_indices("train")), batch_size * jax.process_count()
+    if n_train < batch:
+        where = "--panoramas" if run.data is None else "a --data folder with more panoramas"
+        raise ValueError(
+            f"the training split has {n_train} panoramas, fewer than one batch of {batch}: pass --batch-size "
+            f"{n_train} or less, or more panoramas ({where})"
+        )
     loader = data.Loader(
         source,
         split="train",
