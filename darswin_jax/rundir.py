@@ -73,10 +73,14 @@ class RunConfig:
     lens_family: str | None = None  # a `data.LensFamily` text in place of the ξ range (docs/lenses.md#training)
     loader_options: dict[str, Any] = dataclasses.field(default_factory=dict)  # Loader / test_set render options
     init_from: str | None = None  # a pre-training run (pretrain.py) whose encoder initialises this model
+    # Each `train.py --resume --extend-to N`: {"at_step": S, "steps": N}, the schedule refitted to N from step S.
+    schedule_changes: list[dict[str, int]] = dataclasses.field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["xi_range"] = None if self.xi_range is None else list(self.xi_range)
+        if not self.schedule_changes:  # a plain run's run.json (and cached pre-training name) as before
+            del d["schedule_changes"]
         return d
 
     @classmethod

@@ -218,8 +218,16 @@ def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, prog
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue the run in --workdir (default runs/latest) from its latest checkpoint, with its saved "
-        "configuration (--steps extends it)",
+        help="continue the run in --workdir (default runs/latest) from its latest checkpoint to its own last step, "
+        "with its saved configuration and learning-rate schedule (a resumed run equals an uninterrupted one)",
+    )
+    p.add_argument(
+        "--extend-to",
+        type=positive_arg(),
+        default=None,
+        metavar="N",
+        help="with --resume: lengthen the run to N steps; its learning-rate decay is refitted to N from the "
+        "checkpoint's step on (said in the log and recorded in run.json's schedule_changes)",
     )
     p.add_argument("--checkpoint-every", type=positive_arg(), default=100, help="steps between checkpoints (100)")
     p.add_argument("--keep", type=positive_arg(), default=3, help="checkpoints kept (default 3)")
@@ -266,17 +274,76 @@ def _augment(args: argparse.Namespace, recipe: Recipe | Any) -> str:
     return args.augment if args.augment is not None else recipe.augment
 
 
-def _resume(args: argparse.Namespace) -> int:
-    """--resume: the run in --workdir (default runs/latest) continued with its run.json (--steps extends it)."""
-    from darswin_jax.rundir import load_run_config, resolve_workdir
+def _resume(args: argparse.Namespace, prog: str) -> int:
+    """--resume: the run in --workdir (default runs/latest) continued with its run.json to its own last step, or
+    lengthened with --extend-to; its folder locked first, its latest checkpoint's checksums checked before any
+    work."""
+    import jax
+
+    from darswin_jax.checkpoint import CheckpointDamaged, latest_checkpoint_step
+    from darswin_jax.rundir import checkpoint_dir, load_run_config, resolve_workdir, run_lock
     from darswin_jax.train.loop import train
 
     workdir = resolve_workdir(args.workdir)
-    run = load_run_config(workdir)
-    if args.steps is not None:
-        run.steps = args.steps
-    print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
-    return train_exit_status(train(run, workdir, resume=True, progress=not args.no_progress))
+    with run_lock(workdir, enabled=jax.process_index() == 0):
+        run = load_run_config(workdir)
+        length = "--steps" if args.steps is not None else "--epochs" if getattr(args, "epochs", None) else None
+        if length is not None and (length == "--epochs" or args.steps != run.steps):
+            value = args.steps if length == "--steps" else args.epochs
+            raise ValueError(
+                f"--resume continues {workdir} to its own {run.steps} steps (run.json); {length} {value} would change "
+                "its length and learning-rate schedule: leave it out, or lengthen the run with --extend-to N"
+            )
+        have = latest_checkpoint_step(checkpoint_dir(workdir))
+        if args.extend_to is None and have is not None and have >= run.steps:
+            print(f"{workdir} is complete (step {have} of {run.steps}): nothing to resume; --extend-to N lengthens it")
+            return 0
+        _check_resumable(workdir, prog)
+        print(f"resuming {workdir} with its saved configuration (run.json)", flush=True)
+        try:
+            summary = train(run, workdir, resume=True, extend_to=args.extend_to, progress=not args.no_progress)
+        except CheckpointDamaged as err:  # a step saved without checksums, whose damage orbax found
+            raise _resume_advice(workdir, prog, [err]) from None
+        return train_exit_status(summary)
+
+
+def _check_resumable(workdir: pathlib.Path, prog: str) -> None:
+    """Before any work: CheckpointDamaged, saying how to go on, when the latest checkpoint's files differ from their
+    checksums."""
+    from darswin_jax.checkpoint import CheckpointDamaged, Checkpointer
+    from darswin_jax.rundir import checkpoint_dir
+
+    if not checkpoint_dir(workdir).is_dir():
+        return  # train() says there is nothing to resume
+    damaged = []
+    with Checkpointer(checkpoint_dir(workdir), read_only=True) as ck:
+        for step in reversed(ck.all_steps()):
+            try:
+                ck.verify(step)
+            except CheckpointDamaged as err:
+                damaged.append(err)
+                continue
+            break
+    if damaged:
+        raise _resume_advice(workdir, prog, damaged)
+
+
+def _resume_advice(workdir: pathlib.Path, prog: str, damaged: list) -> Exception:
+    """The newest damaged step's CheckpointDamaged, saying how to continue from the newest step older than all of
+    `damaged`: move them out of checkpoints/ (kept for a look, not deleted), then resume as usual."""
+    from darswin_jax.checkpoint import CheckpointDamaged
+    from darswin_jax.rundir import checkpoint_dir
+
+    ckdir = checkpoint_dir(workdir)
+    oldest = min(d.step for d in damaged)
+    steps = sorted(int(p.name) for p in ckdir.iterdir() if p.is_dir() and p.name.isdigit())
+    moves = " && ".join(f"mv {ckdir / str(s)} {workdir / f'damaged-step-{s}'}" for s in steps if s >= oldest)
+    older = [s for s in steps if s < oldest]
+    if older:
+        advice = f"to continue from step {older[-1]}: {moves} && python {prog} --resume --workdir {workdir}"
+    else:
+        advice = "no older checkpoint is left: train the run again into a new --workdir"
+    return CheckpointDamaged(damaged[0].directory, damaged[0].step, f"{damaged[0].reason}; {advice}")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -389,25 +456,33 @@ def train_parser() -> argparse.ArgumentParser:
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
+    from darswin_jax.rundir import RunFolderBusy
+
     args = train_parser().parse_args(argv)
     try:
         return _train(args)
-    except (ValueError, FileNotFoundError, FloatingPointError) as err:
+    except (ValueError, FileNotFoundError, FloatingPointError, RunFolderBusy) as err:
         return fail("train.py", err)
 
 
 def _train(args: argparse.Namespace) -> int:
     import jax
 
+    from darswin_jax._writable import check_writable
+    from darswin_jax.data.common import cache_dir
     from darswin_jax.models.io import MODELS
-    from darswin_jax.rundir import RunConfig, default_workdir, point_latest, resolve_workdir
+    from darswin_jax.rundir import RunConfig, default_workdir, point_latest, resolve_workdir, run_lock
     from darswin_jax.train.loop import check_workdir, train
     from darswin_jax.train.pretraining import cached_pretraining
 
     if args.distributed:
         jax.distributed.initialize()
     if args.resume:
-        return _resume(args)
+        return _resume(args, "train.py")
+    if args.extend_to is not None:
+        raise ValueError(
+            "--extend-to lengthens a run being resumed: use it with --resume (or set --steps of a new run)"
+        )
 
     from darswin_jax.data import LensFamily, resolve_xi_range
     from darswin_jax.models.io import model_config
@@ -466,16 +541,20 @@ def _train(args: argparse.Namespace) -> int:
         workdir = default_workdir(args.model, args.xi_band, xi_range, run.lens_family)
     else:
         workdir = pathlib.Path(args.workdir)
-    if init_arg == "auto":
-        check_workdir(workdir, resume=False)  # as train() will, but before the pre-training
-        pre = _auto_pretraining(run, args)
-        if pre is not None:
-            pre_dir, pre_summary = cached_pretraining(pre, progress=not args.no_progress)
-            if pre_summary is not None and train_exit_status(pre_summary):  # stopped by a signal: so is this run
-                print(f"train.py: the pre-training stopped; run the same command again to resume it ({pre_dir})")
-                return train_exit_status(pre_summary)
-            run.init_from = str(pre_dir)
-    summary = train(run, workdir, progress=not args.no_progress)
+    check_writable(cache_dir(), "DARSWIN_CACHE")  # before the pre-training, which caches there
+    # Locked from here (train() takes the same lock again): a second train.py into the folder fails now, not after a
+    # pre-training.
+    with run_lock(workdir, enabled=jax.process_index() == 0):
+        if init_arg == "auto":
+            check_workdir(workdir, resume=False)  # as train() will, but before the pre-training
+            pre = _auto_pretraining(run, args)
+            if pre is not None:
+                pre_dir, pre_summary = cached_pretraining(pre, progress=not args.no_progress)
+                if pre_summary is not None and train_exit_status(pre_summary):  # stopped by a signal: so is this run
+                    print(f"train.py: the pre-training stopped; run the same command again to resume it ({pre_dir})")
+                    return train_exit_status(pre_summary)
+                run.init_from = str(pre_dir)
+        summary = train(run, workdir, progress=not args.no_progress)
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
     return train_exit_status(summary)
@@ -560,10 +639,12 @@ def pretrain_parser() -> argparse.ArgumentParser:
 
 
 def pretrain_main(argv: Sequence[str] | None = None) -> int:
+    from darswin_jax.rundir import RunFolderBusy
+
     args = pretrain_parser().parse_args(argv)
     try:
         return _pretrain(args)
-    except (ValueError, FileNotFoundError, FloatingPointError) as err:
+    except (ValueError, FileNotFoundError, FloatingPointError, RunFolderBusy) as err:
         return fail("pretrain.py", err)
 
 
@@ -576,7 +657,11 @@ def _pretrain(args: argparse.Namespace) -> int:
     from darswin_jax.train.loop import train
 
     if args.resume:
-        return _resume(args)
+        return _resume(args, "pretrain.py")
+    if args.extend_to is not None:
+        raise ValueError(
+            "--extend-to lengthens a run being resumed: use it with --resume (or set --steps of a new run)"
+        )
     if args.xi_band is None and args.xi_range is None:
         raise ValueError("choose the ξ of the distorted images with --xi-band or --xi-range LO HI")
     xi_range = resolve_xi_range(args.xi_band, args.xi_range)

@@ -32,7 +32,7 @@ from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.models.io import build_model, init_from_pretrained, model_task
-from darswin_jax.rundir import RunConfig, checkpoint_dir
+from darswin_jax.rundir import RunConfig, checkpoint_dir, run_lock
 from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_mesh, evaluate_batches, forward
 from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
@@ -203,12 +203,14 @@ class RunLog:
         self.jsonl = workdir / "metrics.jsonl"
         self.csv = workdir / "metrics.csv"
         self.enabled = enabled  # only process 0 of a multi-host run writes
+        self.last_elapsed_s = 0.0  # elapsed_s of the last row kept (a resumed run's time so far)
         if not enabled:
             return
         rows = []
         if start_step > 0 and self.jsonl.exists():
             rows = [json.loads(line) for line in self.jsonl.read_text().splitlines() if line.strip()]
             rows = [r for r in rows if r.get("step", 0) <= start_step]
+        self.last_elapsed_s = next((float(r["elapsed_s"]) for r in reversed(rows) if "elapsed_s" in r), 0.0)
         with open(self.jsonl, "w") as f:
             f.writelines(json.dumps(r) + "\n" for r in rows)
         with open(self.csv, "w", newline="") as f:
@@ -336,18 +338,36 @@ def train(
     workdir: str | pathlib.Path,
     *,
     resume: bool = False,
+    extend_to: int | None = None,
     devices: list[jax.Device] | None = None,
     on_step: Callable[[int, float | None], None] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Train `run` in `workdir` (created if needed); with `resume`, continue from its latest checkpoint exactly.
+    """Train `run` in `workdir` (created if needed); with `resume`, continue from its latest checkpoint exactly, to
+    the run's own last step (or, with `extend_to` N > run.steps, to N: the learning-rate schedule is refitted to N
+    from the checkpoint's step on, recorded in run.json's schedule_changes).
 
-    Saves a checkpoint every run.checkpoint_every steps, at the end, and on SIGINT/SIGTERM (then returns with
-    interrupted=True). `on_step(step, loss_or_None)` is called after every step (for tests and tools).
+    The process holds the folder's `rundir.run_lock` throughout: another process training into it is refused
+    (RunFolderBusy). Saves a checkpoint every run.checkpoint_every steps, at the end, and on SIGINT/SIGTERM (then
+    returns with interrupted=True). `on_step(step, loss_or_None)` is called after every step (for tests and tools).
     Returns a summary dict: workdir, step, steps, interrupted, signal (the number of the signal that stopped it, or
     None), last_loss, val (the last validation metrics).
     """
+    from darswin_jax._writable import check_writable
+    from darswin_jax.data.common import cache_dir
+
     workdir = pathlib.Path(workdir)
+    if extend_to is not None and not resume:
+        raise ValueError("--extend-to lengthens a run being resumed: use it with --resume")
+    if extend_to is not None and extend_to <= run.steps:
+        raise ValueError(f"--extend-to {extend_to}: the run has {run.steps} steps already; --extend-to lengthens it")
+    check_writable(cache_dir(), "DARSWIN_CACHE")  # before any work: the data renders and caches go there
+    with run_lock(workdir, enabled=jax.process_index() == 0):
+        return _train_locked(run, workdir, resume, extend_to, devices, on_step, progress)
+
+
+def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -> dict[str, Any]:
+    """`train`'s work, in the locked run folder."""
     check_workdir(workdir, resume=resume)
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = data_mesh(devices)
@@ -360,6 +380,19 @@ def train(
         run = dataclasses.replace(run, steps=run.epochs * len(loader))
     if run.steps < 1:
         raise ValueError(f"steps must be >= 1, got {run.steps}")
+    ckpt = Checkpointer(checkpoint_dir(workdir), max_to_keep=run.keep, save_every=run.checkpoint_every)
+    resumed_meta: dict[str, Any] = ckpt.restore_meta() if resume else {}
+    if extend_to is not None:  # the optimiser is built for the new length; the restored state continues in it
+        at, old_steps = int(resumed_meta["step"]), run.steps
+        old_lr = float(make_schedule(old_steps, base_lr=run.base_lr, warmup_steps=run.warmup_steps)(at))
+        changes = [*run.schedule_changes, {"at_step": at, "steps": int(extend_to)}]
+        run = dataclasses.replace(run, steps=int(extend_to), schedule_changes=changes)
+        new_lr = float(make_schedule(run.steps, base_lr=run.base_lr, warmup_steps=run.warmup_steps)(at))
+        extension = (
+            f"extending the run from {old_steps} to {run.steps} steps: the learning-rate schedule changes at step {at} "
+            f"(poly decay refitted to {run.steps} steps, lr {old_lr:.3g} → {new_lr:.3g}; run.json's schedule_changes "
+            "records it)"
+        )
 
     model, model_config = build_model(run.model, run.config, run.overrides, seed=run.seed)
     if run.init_from is not None and not resume:  # a resumed run's checkpoint holds the weights already
@@ -379,21 +412,26 @@ def train(
     )
     del model
 
-    ckpt = Checkpointer(checkpoint_dir(workdir), max_to_keep=run.keep, save_every=run.checkpoint_every)
     start = 0
     if resume:
-        items, meta = ckpt.restore(trainer.templates())
+        items, meta = ckpt.restore(trainer.templates(), step=int(resumed_meta["step"]))
         trainer.load_items(items)
         loader.set_state(meta["loader"])
         start = int(meta["step"])
+    if extend_to is not None:
+        _info(extension)
     if jax.process_index() == 0:
         (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
     classify = trainer.spec.task == "classify"  # a pre-training run (pretrain.py)
     columns = RunLog.CLASS_COLUMNS if classify else RunLog.COLUMNS
     log = RunLog(workdir, start_step=start, enabled=jax.process_index() == 0, columns=columns)
 
+    # The run's training time so far: the checkpoint's, else (saved before it held one) its last log row's.
+    elapsed_before = float(resumed_meta.get("elapsed_s", log.last_elapsed_s))
+
     def meta() -> dict[str, Any]:
-        return {"step": step, "loader": loader.get_state(), "run": run.to_json()}
+        elapsed = round(elapsed_before + time.perf_counter() - t0, 2)
+        return {"step": step, "loader": loader.get_state(), "run": run.to_json(), "elapsed_s": elapsed}
 
     band = f"band {run.band} " if run.band else ""
     lenses = (
@@ -442,7 +480,7 @@ def train(
                         "loss": last_loss,
                         "lr": lr,
                         "images_per_s": round(ips, 2),
-                        "elapsed_s": round(now - t0, 2),
+                        "elapsed_s": round(elapsed_before + now - t0, 2),
                     }
                 if val_batches and (step % run.val_every == 0 or step == run.steps):
                     if classify:
