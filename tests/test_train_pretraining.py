@@ -16,7 +16,7 @@ from darswin_jax.rundir import load_run_config
 from darswin_jax.train import loop
 from darswin_jax.train.cli import pretrain_main, train_main
 from darswin_jax.train.pretraining import builtin_pretraining, cache_path
-from darswin_jax.train.recipes import DEFAULT, PRETRAIN, QUICK
+from darswin_jax.train.recipes import DEFAULT, PRETRAIN, QUICK, recipe_for
 
 
 @pytest.fixture
@@ -210,7 +210,8 @@ def test_builtin_pretraining_is_pretrain_py_with_its_defaults(recorder, tmp_path
     assert pretrain_main(["--model", classifier, "--xi-band", "medium", "--workdir", str(tmp_path / "p"),
                           "--no-progress"]) == 0  # fmt: skip
     ((by_cli, _, _),) = calls
-    built = builtin_pretraining(model=depth, xi_range=(0.5, 0.7), band="medium", config="tiny", overrides={},
+    config = recipe_for(depth).config  # train.py's: DarSwin-Unet's default, a baseline's tiny
+    built = builtin_pretraining(model=depth, xi_range=(0.5, 0.7), band="medium", config=config, overrides={},
                                 steps=PRETRAIN.steps, seed=0)  # fmt: skip
     assert built.to_json() == by_cli.to_json() and built.model == classifier
 
@@ -257,7 +258,7 @@ def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_pa
 def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(pretrained):
     _, run = pretrained
     classifier, config, _, _ = load_run(run)
-    unet_config = get_config("tiny", depths=(2, 2), num_heads=(1, 1), head_kernel=1, unproject="cell")
+    unet_config = get_config("default", depths=(2, 2), num_heads=(1, 1))  # pretrain.py's default model
     unet = DarSwinUnet(unet_config, rngs=nnx.Rngs(5))
     fresh_head = nnx.state(unet.head, nnx.Param)
     fresh_head = {str(k): np.asarray(v) for k, v in nnx.to_flat_state(fresh_head)}
@@ -277,7 +278,7 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
     head = flat(unet.head)
     assert all(np.array_equal(head[k], fresh_head[k]) for k in head)  # the head keeps its own initialisation
 
-    other = DarSwinUnet(get_config("tiny", depths=(2, 2), num_heads=(1, 1), embed_dim=8), rngs=nnx.Rngs(0))
+    other = DarSwinUnet(get_config("default", depths=(2, 2), num_heads=(1, 1), embed_dim=8), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="embed_dim: 16 there, 8 here"):
         init_from_pretrained(other, "darswin-unet", run)
 
@@ -286,9 +287,9 @@ def test_init_from_loads_the_pretrained_encoder_and_mirrors_it_into_the_decoder(
 def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
     root, run = pretrained
     monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
-    # pos_conv off: the fixture's pre-training has none (with it on, the default, the encoders would not match)
+    # pretrain.py and train.py default to the same model, so its encoder loads as it is
     base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
-            "--val-images", "0", "--no-progress", *SMALL, "--set", "pos_conv=false"]  # fmt: skip
+            "--val-images", "0", "--no-progress", *SMALL]  # fmt: skip
     code, err = run_cli(train_main, [*base, "--workdir", str(root / "d1"), "--init-from", str(root / "nowhere")])
     assert code == 2 and "does not exist" in err
     code, err = run_cli(
@@ -320,7 +321,8 @@ def test_init_from_a_depth_run_loads_every_weight(tmp_path):
             "--val-images", "0", "--no-progress", "--init-from", "none", *SMALL]  # fmt: skip
     assert train_main([*argv, "--workdir", str(tmp_path / "a")]) == 0
     trained = load_run(tmp_path / "a")[0]
-    fresh, _ = build_model("darswin-unet", "tiny", load_run_config(tmp_path / "a").overrides, seed=7)
+    run = load_run_config(tmp_path / "a")
+    fresh, _ = build_model("darswin-unet", run.config, run.overrides, seed=7)
     weights = nnx.Any(nnx.Param, nnx.BatchStat)
 
     def flat(module):
