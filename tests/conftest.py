@@ -76,6 +76,26 @@ def scene_cache(tmp_path_factory):
     return link
 
 
+@pytest.fixture(scope="session")
+def image_folder():
+    """make(root, classes, per_class, size) → root: an image-folder classification set (root/<class>/NN.png), each
+    class a flat grey of its own with noise."""
+
+    def make(root, classes=("cat", "dog"), per_class=6, size=(24, 32)):
+        import cv2
+        import numpy as np
+
+        rng = np.random.default_rng(0)
+        for c, name in enumerate(classes):
+            (root / name).mkdir(parents=True)
+            for i in range(per_class):
+                img = np.full((*size, 3), 40 + 150 * c, np.uint8) + rng.integers(0, 20, (*size, 3), dtype=np.uint8)
+                cv2.imwrite(str(root / name / f"{i:02d}.png"), img)
+        return root
+
+    return make
+
+
 @pytest.fixture
 def run_cli(capsys):
     """run_cli(main, argv) → (exit code, stderr) of a command's main, argparse's own exits included."""
