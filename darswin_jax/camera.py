@@ -53,6 +53,16 @@ _WOODSCAPE_ORDER = 4
 _OPENCV_K_KEYS = ("K", "camera_matrix", "cameraMatrix", "intrinsics")
 
 
+def _float_rows(xp, values, width: int, what: str):
+    """`values` as a float array of shape (..., width) (float64 in numpy); ValueError naming `what` otherwise."""
+    out = xp.asarray(values, dtype=np.float64 if xp is np else None)
+    if out.ndim < 1 or out.shape[-1] != width:
+        raise ValueError(f"{what} of shape (..., {width}), got {tuple(out.shape)}")
+    if not xp.issubdtype(out.dtype, xp.floating):
+        out = out.astype(xp.float32 if xp is jnp else np.float64)
+    return out
+
+
 def _xp(x):
     return jnp if isinstance(x, jax.Array) else np
 
@@ -237,11 +247,7 @@ class Camera:
 
     def _project(self, points):
         xp = _xp(points)
-        p = xp.asarray(points, dtype=np.float64 if xp is np else None)
-        if p.ndim < 1 or p.shape[-1] != 3:
-            raise ValueError(f"project takes points of shape (..., 3), got {tuple(p.shape)}")
-        if not xp.issubdtype(p.dtype, xp.floating):
-            p = p.astype(xp.float32 if xp is jnp else np.float64)
+        p = _float_rows(xp, points, 3, "project takes points")
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
         chi = xp.hypot(x, y)
         theta = xp.arctan2(chi, z)
@@ -271,11 +277,7 @@ class Camera:
 
     def _unproject(self, uv):
         xp = _xp(uv)
-        q = xp.asarray(uv, dtype=np.float64 if xp is np else None)
-        if q.ndim < 1 or q.shape[-1] != 2:
-            raise ValueError(f"unproject takes pixels of shape (..., 2), got {tuple(q.shape)}")
-        if not xp.issubdtype(q.dtype, xp.floating):
-            q = q.astype(xp.float32 if xp is jnp else np.float64)
+        q = _float_rows(xp, uv, 2, "unproject takes pixels")
         a, b = self._image_to_plane(q[..., 0], q[..., 1])
         finite = xp.isfinite(a) & xp.isfinite(b)
         a, b = xp.where(finite, a, 0.0), xp.where(finite, b, 0.0)
