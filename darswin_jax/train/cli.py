@@ -175,7 +175,7 @@ def train_exit_status(summary: dict[str, Any]) -> int:
 # The flags train.py and pretrain.py share, and their one assembly into RunConfig fields.
 
 
-def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, prog_model: str, val_images: int) -> None:
+def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, val_images: int) -> None:
     """The model, optimisation, run-folder and logging flags of a training CLI (defaults None: the recipe's)."""
     p.add_argument(
         "--set",
@@ -214,7 +214,7 @@ def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, prog
         "--augment", choices=AUGMENTS, default=None, help=f"training augmentation (default {recipe.augment})"
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workdir", default=None, help=f"run folder (default runs/{prog_model}-<band>-<UTC time>)")
+    p.add_argument("--workdir", default=None, help="run folder (default runs/<model>-<band>-<UTC time>)")
     p.add_argument(
         "--resume",
         action="store_true",
@@ -414,7 +414,7 @@ def train_parser() -> argparse.ArgumentParser:
         help=f"training steps (default {DEFAULT.steps}; {PAPER.steps} for --config paper)",
     )
     length.add_argument("--epochs", type=positive_arg(), help="training epochs over the training split")
-    _add_run_arguments(p, recipe=DEFAULT, prog_model="<model>", val_images=16)
+    _add_run_arguments(p, recipe=DEFAULT, val_images=16)
     p.add_argument(
         "--silog-lambda",
         type=float,
@@ -634,7 +634,7 @@ def pretrain_parser() -> argparse.ArgumentParser:
         "--classes", type=positive_arg(), default=d.classes, help=f"built-in: room-size classes ({d.classes})"
     )
     p.add_argument("--steps", type=positive_arg(), default=None, help=f"steps (default {d.steps})")
-    _add_run_arguments(p, recipe=d, prog_model="<model>", val_images=d.val_images)
+    _add_run_arguments(p, recipe=d, val_images=d.val_images)
     return p
 
 
