@@ -100,6 +100,7 @@ class ImageFolderClasses(_Labelled):
         height: int = 256,
         split_seed: int = 0,
         test_fraction: float = 0.15,
+        progress: bool = True,  # as every source takes it; listing a folder needs no bar
     ):
         self.root = Path(root)
         if not self.root.is_dir():

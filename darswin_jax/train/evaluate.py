@@ -126,7 +126,7 @@ def evaluate_run(
         curve.check(fov)
     model, config, run, ck_step = load_run(path, step=step, fallback=step is None)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    source = data_mod.open_source(data if data is not None else run.data, **run.data_options)
+    source = data_mod.open_source(data if data is not None else run.data, **{"progress": progress, **run.data_options})
     render = benchmark_render_options(run, render_size)
     rows = []
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)

@@ -262,7 +262,9 @@ def _info(msg: str) -> None:
         print(msg, flush=True)
 
 
-def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[str, np.ndarray]]]:
+def _open_data(
+    run: RunConfig, *, batch_size: int, progress: bool = True
+) -> tuple[Any, Any, list[dict[str, np.ndarray]]]:
     """The training loader (this process's share of each batch) and a small fixed validation set: the first
     run.val_images fisheyes of the held-out (test) split, ξ drawn in the training band, yaw 0, no augmentation.
 
@@ -271,7 +273,8 @@ def _open_data(run: RunConfig, *, batch_size: int) -> tuple[Any, Any, list[dict[
     from darswin_jax import data
 
     classify = model_task(run.model) == "classify"
-    source = (data.open_class_source if classify else data.open_source)(run.data, **run.data_options)
+    opener = data.open_class_source if classify else data.open_source
+    source = opener(run.data, **{"progress": progress, **run.data_options})
     n_train, batch = len(source.split_indices("train")), batch_size * jax.process_count()
     if n_train < batch:
         where = "--panoramas" if run.data is None else "a --data folder with more panoramas"
@@ -375,7 +378,7 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
     if run.batch_size % n_dev:
         raise ValueError(f"--batch-size {run.batch_size} must be a multiple of the device count {n_dev}")
     local_batch = run.batch_size // jax.process_count()
-    source, loader, val_batches = _open_data(run, batch_size=local_batch)
+    source, loader, val_batches = _open_data(run, batch_size=local_batch, progress=progress)
     if run.epochs is not None and not resume:
         run = dataclasses.replace(run, steps=run.epochs * len(loader))
     if run.steps < 1:
