@@ -76,6 +76,12 @@ class RunConfig:
     # Each `train.py --resume --extend-to N`: {"at_step": S, "steps": N}, the schedule refitted to N from step S.
     schedule_changes: list[dict[str, int]] = dataclasses.field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        if self.data is None and "style" not in self.data_options:  # run.json names the built-in scenes' style
+            from darswin_jax.data.procedural import DEFAULT_STYLE
+
+            self.data_options = {**self.data_options, "style": DEFAULT_STYLE}
+
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["xi_range"] = None if self.xi_range is None else list(self.xi_range)
@@ -94,6 +100,9 @@ class RunConfig:
             )
         known = {f.name for f in dataclasses.fields(cls)}
         d = {k: v for k, v in d.items() if k in known}
+        if d.get("data") is None and "style" not in d.get("data_options", {}):
+            # A run on built-in scenes from before their styles was trained on the classic generator.
+            d["data_options"] = {**d.get("data_options", {}), "style": "classic"}
         d["xi_range"] = None if d.get("xi_range") is None else tuple(float(v) for v in d["xi_range"])
         return cls(**d)
 

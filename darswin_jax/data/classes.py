@@ -29,7 +29,7 @@ from darswin_jax.data.split import indices_of_split, split_names
 __all__ = ["ImageFolderClasses", "ProceduralClasses", "open_class_source", "photo_panorama", "room_size_class"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
-# Room floor areas of the procedural generator: each side uniform in [2.5, 12] m.
+# Room floor areas of the classic generator: each side uniform in [2.5, 12] m.
 _AREA_RANGE = (2.5 * 2.5, 12.0 * 12.0)
 
 
@@ -58,11 +58,11 @@ def photo_panorama(photo: np.ndarray, *, fov_deg: float, height: int = 256) -> n
     return cv2.remap(photo, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def room_size_class(lo, hi, num_classes: int) -> int:
+def room_size_class(lo, hi, num_classes: int, *, area: float | None = None, area_range=_AREA_RANGE) -> int:
     """The room-size class of a procedural scene: its floor area's bin among `num_classes` equal bins of log area
-    over the generator's range."""
-    area = (hi[0] - lo[0]) * (hi[2] - lo[2])
-    a0, a1 = (math.log(v) for v in _AREA_RANGE)
+    over the generator's range (area: the floor area when the room is not the box [lo, hi])."""
+    area = (hi[0] - lo[0]) * (hi[2] - lo[2]) if area is None else area
+    a0, a1 = (math.log(v) for v in area_range)
     t = (math.log(area) - a0) / (a1 - a0)
     return int(min(max(math.floor(t * num_classes), 0), num_classes - 1))
 
@@ -135,8 +135,8 @@ class ImageFolderClasses(_Labelled):
 
 
 class ProceduralClasses(_Labelled):
-    """`count` procedural scenes of seed 1 (not the depth data's seed 0), panoramas height x 2·height, labelled by
-    room size (`room_size_class`)."""
+    """`count` procedural scenes of seed 1 (not the depth data's seed 0) of one `style`, panoramas height x
+    2·height, labelled by room size (`room_size_class`: floor area bins over the style's range)."""
 
     def __init__(
         self,
@@ -145,23 +145,27 @@ class ProceduralClasses(_Labelled):
         num_classes: int = 8,
         height: int = 256,
         seed: int = 1,
+        style: str = "random",
         cache: str | os.PathLike | None = None,
         split_seed: int = 0,
         test_fraction: float = 0.15,
         progress: bool = True,
     ):
         from darswin_jax.data.procedural import ProceduralSource
+        from darswin_jax.data.scenes import AREA_RANGE
 
         if not isinstance(num_classes, (int, np.integer)) or num_classes < 2:
             raise ValueError(f"num_classes must be an integer >= 2, got {num_classes!r}")
-        self.scenes = ProceduralSource(count, height=height, seed=seed, cache=cache, progress=progress)
+        self.scenes = ProceduralSource(count, height=height, seed=seed, style=style, cache=cache, progress=progress)
         self.names = self.scenes.names
+        area_range = _AREA_RANGE if style == "classic" else AREA_RANGE
         labels = []
         for i in range(count):
             scene = self.scenes.scene(i)
-            labels.append(room_size_class(scene.lo, scene.hi, int(num_classes)))
+            area = scene.floor_area() if style != "classic" else None
+            labels.append(room_size_class(scene.lo, scene.hi, int(num_classes), area=area, area_range=area_range))
         self.labels = np.asarray(labels, dtype=np.int32)
-        edges = np.exp(np.linspace(*(math.log(v) for v in _AREA_RANGE), int(num_classes) + 1))
+        edges = np.exp(np.linspace(*(math.log(v) for v in area_range), int(num_classes) + 1))
         self.class_names = [f"floor {a:.0f}-{b:.0f} m2" for a, b in zip(edges[:-1], edges[1:], strict=True)]
         self.key = f"{self.scenes.key}-rooms{num_classes}"
         self._split(split_seed, test_fraction)

@@ -1,6 +1,9 @@
-"""Procedural indoor scenes, the built-in default data: seed → equirectangular RGB + exact metric depth.
+"""Procedural indoor scenes, the built-in data: seed → equirectangular RGB + exact metric depth.
 
-A scene is a box room around the camera (floor, ceiling, four walls) with furniture-like boxes (some rotated
+`ProceduralSource(style=...)` caches the panoramas of one scene style: "random" (the default: the randomised rooms
+of `scenes.py`, the training style), "heldout" (a style training never uses) or "classic", the generator below.
+
+A classic scene is a box room around the camera (floor, ceiling, four walls) with furniture-like boxes (some rotated
 about the vertical), tables (a top on four legs), pillars (vertical cylinders) and spheres, each with a
 procedural solid texture of known metric scale (checkers, planks, stripes, smooth noise) and Lambertian
 shading from a point light. Rays are cast from the camera at the origin, vectorised over all pixels (one numpy
@@ -13,6 +16,7 @@ Geometry uses the panorama convention of `fisheye.py`: y up, −z forward, x rig
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from pathlib import Path
@@ -29,6 +33,9 @@ from darswin_jax.data.split import indices_of_split, split_names
 __all__ = [
     "GENERATOR_VERSION",
     "PANORAMAS",
+    "SCENE_STYLES",
+    "TRAIN_STYLES",
+    "DEFAULT_STYLE",
     "Box",
     "Material",
     "Pillar",
@@ -41,8 +48,12 @@ __all__ = [
     "ProceduralSource",
 ]
 
-# Bump when the generator's output changes, so that old caches are not reused.
-GENERATOR_VERSION = 1
+# Bump when a generator's output changes, so that old caches are not reused.
+GENERATOR_VERSION = 1  # the classic scenes
+RANDOM_VERSION = 1  # the randomised styles (scenes.py)
+SCENE_STYLES = ("random", "heldout", "classic")
+TRAIN_STYLES = ("random", "classic")  # the held-out style is for evaluation only
+DEFAULT_STYLE = "random"
 # The built-in scene set's size: 255 training and 45 test panoramas after the 85/15 split.
 PANORAMAS = 300
 
@@ -252,8 +263,14 @@ def _shade_texture(material: Material, p: np.ndarray) -> np.ndarray:
     return c1 * (1 - t) + c2 * t
 
 
-def render_rays(scene: Scene, rays: np.ndarray, *, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
-    """Ray-cast unit rays (..., 3) from the origin: RGB (..., 3) float32 in [0, 1], depth (...) float32 m."""
+def render_rays(scene, rays: np.ndarray, *, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-cast unit rays (..., 3) from the origin: RGB (..., 3) float32 in [0, 1], depth (...) float32 m.
+
+    `scene` is a classic `Scene` or a randomised `scenes.RandomScene` (rays in its camera's frame)."""
+    from darswin_jax.data.scenes import RandomScene, render_random_rays
+
+    if isinstance(scene, RandomScene):
+        return render_random_rays(scene, rays, chunk=chunk)
     rays = np.asarray(rays, dtype=np.float64)
     shape = rays.shape[:-1]
     flat = rays.reshape(-1, 3)
@@ -403,11 +420,35 @@ def render_fisheye(
     return rgb, depth, inside
 
 
-class ProceduralSource:
-    """`count` procedural panoramas (height x 2·height), generated once and cached on disk as .npy files.
+def scene_of(style: str, seed: int | tuple[int, ...]):
+    """The scene of `style` ("random", "heldout" or "classic") for `seed`."""
+    if style == "classic":
+        return scene_from_seed(seed)
+    from darswin_jax.data.scenes import random_scene
 
-    Panorama i depends only on (seed, i, height), so a larger count reuses a smaller one's cache. The
-    train/test split is the seeded 85/15 split of `split_names`.
+    return random_scene(seed, style)
+
+
+def _render_to(style: str, seed: tuple[int, int], height: int, paths: tuple[Path, Path, Path | None]) -> None:
+    """Render one panorama and write its files atomically (concurrent generators never see half-written ones)."""
+    scene = scene_of(style, seed)
+    rgb, depth = render_panorama(scene, height, 2 * height)
+    rgb_path, depth_path, meta_path = paths
+    if meta_path is not None:
+        with atomic_path(meta_path) as tmp:
+            Path(tmp).write_text(json.dumps(scene.factors, indent=1, sort_keys=True))
+    for path, array in ((depth_path, depth), (rgb_path, rgb)):
+        with atomic_path(path) as tmp:
+            np.save(tmp, array)
+
+
+class ProceduralSource:
+    """`count` procedural panoramas (height x 2·height) of one scene `style`, generated once and cached on disk.
+
+    style: "random" (the default, the training style), "heldout" (never trained on) or "classic". Panorama i depends
+    only on (style, seed, i, height), so a larger count reuses a smaller one's cache; `factors(i)` is what the scene
+    drew (room, lighting, textures, camera: the randomised styles). The train/test split is the seeded 85/15 split of
+    `split_names`. Generation uses up to `workers` processes (default: one per CPU core, at most 8).
     """
 
     def __init__(
@@ -416,59 +457,84 @@ class ProceduralSource:
         *,
         height: int = 512,
         seed: int = 0,
+        style: str = DEFAULT_STYLE,
         cache: str | os.PathLike | None = None,
         split_seed: int = 0,
         test_fraction: float = 0.15,
         progress: bool = True,
+        workers: int | None = None,
     ):
         if not isinstance(count, (int, np.integer)) or count < 2:
             raise ValueError(f"count must be an integer >= 2 (a train and a test panorama), got {count!r}")
         if not isinstance(height, (int, np.integer)) or height < 4:
             raise ValueError(f"height must be an integer >= 4, got {height!r}")
+        if style not in SCENE_STYLES:
+            raise ValueError(f"unknown scene style {style!r}: choose one of {', '.join(SCENE_STYLES)}")
         self.count, self.height, self.width, self.seed = int(count), int(height), 2 * int(height), int(seed)
-        self.directory = (
-            _cache_dir(cache) / "procedural" / f"v{GENERATOR_VERSION}_{self.height}x{self.width}_seed{seed}"
-        )
-        self.names = [f"scene_{i:05d}" for i in range(self.count)]
+        self.style = style
         size = f"{self.height}x{self.width}"
-        self.key = f"procedural-v{GENERATOR_VERSION}-{size}-seed{seed}-n{count}-split{split_seed}"
+        if style == "classic":
+            folder, self.key = f"v{GENERATOR_VERSION}_{size}_seed{seed}", f"procedural-v{GENERATOR_VERSION}-{size}"
+        else:
+            folder = f"{style}-v{RANDOM_VERSION}_{size}_seed{seed}"
+            self.key = f"procedural-{style}-v{RANDOM_VERSION}-{size}"
+        self.key += f"-seed{seed}-n{count}-split{split_seed}"
+        self.directory = _cache_dir(cache) / "procedural" / folder
+        self.names = [f"scene_{i:05d}" for i in range(self.count)]
         self.splits = split_names(self.names, seed=split_seed, test_fraction=test_fraction)
         self.generation_seconds: float | None = None
+        self.workers = workers
         self.generate(progress=progress)
 
     def __len__(self) -> int:
         return self.count
 
-    def _paths(self, index: int) -> tuple[Path, Path]:
-        return self.directory / f"{index:05d}_rgb.npy", self.directory / f"{index:05d}_depth.npy"
+    def _paths(self, index: int) -> tuple[Path, Path, Path | None]:
+        meta = None if self.style == "classic" else self.directory / f"{index:05d}_scene.json"
+        return self.directory / f"{index:05d}_rgb.npy", self.directory / f"{index:05d}_depth.npy", meta
 
-    def scene(self, index: int) -> Scene:
-        """The scene of panorama `index`."""
-        return scene_from_seed((self.seed, int(index)))
+    def scene(self, index: int):
+        """The scene of panorama `index` (a `Scene`, or a `scenes.RandomScene` for the randomised styles)."""
+        return scene_of(self.style, (self.seed, int(index)))
+
+    def factors(self, index: int) -> dict:
+        """What the scene of panorama `index` drew: room type and size, camera, lighting, textures, objects."""
+        return dict(self.scene(index).factors) if self.style != "classic" else {"style": "classic"}
 
     def generate(self, *, progress: bool = True) -> float:
         """Render and cache every missing panorama; returns the seconds spent (0 when all were cached)."""
         from darswin_jax._progress import Progress
 
-        missing = [i for i in range(self.count) if not all(p.exists() for p in self._paths(i))]
+        missing = [i for i in range(self.count) if not all(p.exists() for p in self._paths(i) if p is not None)]
         if not missing:
             self.generation_seconds = 0.0
             return 0.0
         self.directory.mkdir(parents=True, exist_ok=True)
         bar = Progress(
             len(missing),
-            desc=f"generating panoramas {self.height}x{self.width}",
+            desc=f"generating {self.style} panoramas {self.height}x{self.width}",
             unit="pano",
             disable=not progress,
         )
         start = time.perf_counter()
-        for i in missing:
-            rgb, depth = render_panorama(self.scene(i), self.height, self.width)
-            rgb_path, depth_path = self._paths(i)
-            for path, array in ((depth_path, depth), (rgb_path, rgb)):
-                with atomic_path(path) as tmp:  # concurrent generators never see half-written files
-                    np.save(tmp, array)
-            bar.update(1)
+        workers = self.workers if self.workers is not None else min(os.cpu_count() or 1, 8)
+        # Worker processes pay an interpreter start each: only for sets large enough to gain from them.
+        if workers > 1 and len(missing) >= 4 * workers and self.height >= 128:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            # spawn, not fork: the parent may hold JAX's threads, which a fork would copy mid-state.
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                jobs = [
+                    pool.submit(_render_to, self.style, (self.seed, i), self.height, self._paths(i)) for i in missing
+                ]
+                for job in as_completed(jobs):
+                    job.result()
+                    bar.update(1)
+        else:
+            for i in missing:
+                _render_to(self.style, (self.seed, i), self.height, self._paths(i))
+                bar.update(1)
         bar.close()
         self.generation_seconds = time.perf_counter() - start
         return self.generation_seconds
@@ -481,5 +547,5 @@ class ProceduralSource:
         """Panorama `index`: RGB (H, W, 3) uint8 and depth (H, W) float32 m (read-only memory maps)."""
         if not 0 <= index < self.count:
             raise IndexError(f"panorama index {index} out of range [0, {self.count})")
-        rgb_path, depth_path = self._paths(index)
+        rgb_path, depth_path, _ = self._paths(index)
         return load_npy(rgb_path, mmap_mode="r"), load_npy(depth_path, mmap_mode="r")

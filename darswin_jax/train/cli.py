@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from darswin_jax import lens, lens_text
-from darswin_jax.data.procedural import PANORAMAS
+from darswin_jax.data.procedural import DEFAULT_STYLE, PANORAMAS, SCENE_STYLES, TRAIN_STYLES
 from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
 from darswin_jax.train.recipes import PAPER, PRETRAIN, QUICK, Recipe, recipe_for
@@ -400,6 +400,13 @@ def train_parser() -> argparse.ArgumentParser:
         "--panoramas", type=positive_arg(), default=None, help=f"procedural scenes to generate (default {PANORAMAS})"
     )
     p.add_argument(
+        "--scenes",
+        choices=TRAIN_STYLES,
+        default=None,
+        help=f"style of the built-in scenes (default {DEFAULT_STYLE}: randomised rooms, textures, lighting and camera "
+        "pose; classic: the box rooms of earlier results; docs/data.md#built-in-scenes)",
+    )
+    p.add_argument(
         "--scene-seed",
         type=int,
         default=None,
@@ -564,11 +571,14 @@ def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
     """The data options of the built-in scenes ({} for --data); the seed only when not 0, so that a seed-0 run's
     run.json and its cached pre-training keep one name."""
     if args.data is not None:
-        if args.scene_seed is not None or args.panoramas is not None:
-            raise ValueError("--scene-seed and --panoramas choose the built-in scenes; they do not apply with --data")
+        if args.scene_seed is not None or args.panoramas is not None or args.scenes is not None:
+            raise ValueError(
+                "--scene-seed, --panoramas and --scenes choose the built-in scenes; they do not apply with --data"
+            )
         return {}
     count = PANORAMAS if args.panoramas is None else args.panoramas
-    return {"count": count, **({"seed": args.scene_seed} if args.scene_seed else {})}
+    style = DEFAULT_STYLE if args.scenes is None else args.scenes
+    return {"count": count, "style": style, **({"seed": args.scene_seed} if args.scene_seed else {})}
 
 
 def _auto_pretraining(run, args: argparse.Namespace):
@@ -592,6 +602,7 @@ def _auto_pretraining(run, args: argparse.Namespace):
         steps=args.pretrain_steps if args.pretrain_steps is not None else PRETRAIN.steps,
         seed=run.seed,
         render_size=run.loader_options["render_size"],
+        style=run.data_options.get("style", DEFAULT_STYLE),
     )
 
 
@@ -630,6 +641,12 @@ def pretrain_parser() -> argparse.ArgumentParser:
         help="--data: horizontal field of view of the photos, degrees (default 90)",
     )  # fmt: skip
     p.add_argument("--panoramas", type=positive_arg(), default=d.panoramas, help="built-in: scenes to generate")
+    p.add_argument(
+        "--scenes",
+        choices=TRAIN_STYLES,
+        default=DEFAULT_STYLE,
+        help=f"built-in: style of the scenes (default {DEFAULT_STYLE}; docs/data.md#built-in-scenes)",
+    )
     p.add_argument(
         "--classes", type=positive_arg(), default=d.classes, help=f"built-in: room-size classes ({d.classes})"
     )
@@ -673,7 +690,7 @@ def _pretrain(args: argparse.Namespace) -> int:
         loader_options = {"augment": _augment(args, recipe), "random_yaw": False}  # the photo is in front
     else:
         num_classes = args.classes
-        data_options = {"count": args.panoramas, "num_classes": args.classes}
+        data_options = {"count": args.panoramas, "num_classes": args.classes, "style": args.scenes}
         loader_options = {"augment": _augment(args, recipe)}
     loader_options["render_size"] = args.render_size
     overrides = {**model_overrides(args.overrides, args.model, config), "num_classes": int(num_classes)}
@@ -736,6 +753,13 @@ def evaluate_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
     p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
+    p.add_argument(
+        "--scenes",
+        choices=SCENE_STYLES,
+        default=None,
+        help="score a run trained on built-in scenes on the test split of this scene style instead of its own "
+        "(heldout: the style no training uses, docs/data.md#built-in-scenes), into <workdir>/eval-<style>/",
+    )
     p.add_argument("--num-images", type=positive_arg(), default=None, help="only the first N test images")
     p.add_argument("--batch-size", type=positive_arg(), default=8)
     p.add_argument(
@@ -772,6 +796,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             out_dir=args.out,
             labels=args.label,
             data=args.data,
+            scenes=args.scenes,
             num_images=args.num_images,
             batch_size=args.batch_size,
             step=args.step,

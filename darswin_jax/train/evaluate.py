@@ -88,6 +88,7 @@ def evaluate_run(
     xis: Sequence[float] = TEST_XIS,
     *,
     data: str | None = None,
+    scenes: str | None = None,
     num_images: int | None = None,
     batch_size: int = 8,
     step: int | None = None,
@@ -99,7 +100,8 @@ def evaluate_run(
 ) -> EvalResult:
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
-    data: the panorama source (default: the run's own); num_images: use only the first N test images; floor: also
+    data: the panorama source (default: the run's own); scenes: the built-in scenes' style to test a run trained on
+    built-in scenes on ("random", "heldout", "classic"; default its own); num_images: use only the first N test images; floor: also
     score the image-blind floor at each ξ (`data.image_blind_floor`: the best constant and the per-pixel mean map
     of the training split, cached after the first time), into the result's "floor" rows; render_size: the test
     fisheyes' render size before the resize (default TEST_RENDER_SIZE, the published 512, for every run);
@@ -126,7 +128,9 @@ def evaluate_run(
         curve.check(fov)
     model, config, run, ck_step = load_run(path, step=step, fallback=step is None)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    source = data_mod.open_source(data if data is not None else run.data, **{"progress": progress, **run.data_options})
+    source = data_mod.open_source(
+        data if data is not None else run.data, **{"progress": progress, **scene_options(run, data, scenes)}
+    )
     render = benchmark_render_options(run, render_size)
     rows = []
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
@@ -176,7 +180,8 @@ def evaluate_run(
         band=run.band,
         rows=rows,
         floor=floors,
-        options={"data": data, "num_images": num_images, "render_size": render["render_size"]},
+        options={"data": data, "num_images": num_images, "render_size": render["render_size"],
+                 **({} if scenes is None else {"scenes": scenes})},
     )
     # Only when used, so that a ξ-only evaluation writes the metrics.json it always has.
     if run.lens_family is not None:
@@ -402,6 +407,25 @@ def plot_lens_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike)
     return path
 
 
+def scene_options(run, data: str | None, scenes: str | None) -> dict[str, Any]:
+    """The run's data options, with the built-in scenes' style replaced by `scenes` (ValueError where that does not
+    apply: a run trained on a folder, or --data given)."""
+    if scenes is None:
+        return dict(run.data_options)
+    from darswin_jax.data.procedural import SCENE_STYLES
+
+    if scenes not in SCENE_STYLES:
+        raise ValueError(f"unknown scene style {scenes!r}: choose one of {', '.join(SCENE_STYLES)}")
+    if data is not None or run.data is not None:
+        raise ValueError("--scenes picks a style of the built-in scenes; it does not apply with a panorama folder")
+    return {**run.data_options, "style": scenes}
+
+
+def eval_folder(workdir: str | os.PathLike, scenes: str | None = None) -> pathlib.Path:
+    """<workdir>/eval, or <workdir>/eval-<style> for the scores on another style of built-in scenes."""
+    return pathlib.Path(workdir) / ("eval" if scenes is None else f"eval-{scenes}")
+
+
 def evaluate_runs(
     workdirs: Sequence[str | os.PathLike | None],
     xis: Sequence[float] = TEST_XIS,
@@ -423,8 +447,9 @@ def evaluate_runs(
         raise ValueError(f"{len(labels)} labels for {len(workdirs)} workdirs")
     # Every folder this writes, before any run is evaluated: the test sets' cache, each run's eval/, the plots'.
     check_writable(cache_dir(), "DARSWIN_CACHE")
+    scenes = options.get("scenes")
     for wd in workdirs:
-        check_writable(resolve_workdir(wd) / "eval", "the run's eval folder")
+        check_writable(eval_folder(resolve_workdir(wd), scenes), "the run's eval folder")
     if out_dir is not None:
         check_writable(out_dir, "--out")
     elif len(workdirs) > 1:
@@ -432,7 +457,7 @@ def evaluate_runs(
     results, written, curves = [], [], []
     for i, wd in enumerate(workdirs):
         res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)
-        own = pathlib.Path(res["workdir"]) / "eval"
+        own = eval_folder(res["workdir"], scenes)
         kept = _keep_previous(res, own)
         written.extend(write_metrics(kept, own))
         if kept.get("lenses"):
@@ -441,7 +466,7 @@ def evaluate_runs(
         curves += [] if curve is None else [curve]
         results.append(res)
     if out_dir is None:
-        out_dir = pathlib.Path(results[0]["workdir"]) / "eval" if len(results) == 1 else pathlib.Path("runs/compare")
+        out_dir = eval_folder(results[0]["workdir"], scenes) if len(results) == 1 else pathlib.Path("runs/compare")
     if len(results) > 1:
         combined = pathlib.Path(out_dir)
         combined.mkdir(parents=True, exist_ok=True)

@@ -271,9 +271,15 @@ def _open_data(
     Every process uses the same seed and takes its shard of each global batch (`batch_size` = the per-process
     share), so the processes' shards together are the single-process run's batches."""
     from darswin_jax import data
+    from darswin_jax.data.procedural import TRAIN_STYLES
 
     classify = model_task(run.model) == "classify"
     opener = data.open_class_source if classify else data.open_source
+    if run.data is None and run.data_options.get("style") not in TRAIN_STYLES:
+        raise ValueError(
+            f"built-in scene style {run.data_options.get('style')!r} is not a training style (choose one of "
+            f"{', '.join(TRAIN_STYLES)}): the held-out style is for evaluation only (evaluate.py --scenes heldout)"
+        )
     source = opener(run.data, **{"progress": progress, **run.data_options})
     n_train, batch = len(source.split_indices("train")), batch_size * jax.process_count()
     if n_train < batch:

@@ -37,10 +37,11 @@ def builtin_pretraining(
     steps: int,
     seed: int,
     render_size: int = 512,
+    style: str = "random",
 ) -> RunConfig:
     """The RunConfig of `pretrain.py --model CLASSIFIER --xi-band/--xi-range ... --steps STEPS --seed SEED` on the
     built-in scenes with its other defaults, for a depth run's `model` (CLASSIFIER: the one that pre-trains its
-    encoder), `config` and `overrides` (their encoder fields)."""
+    encoder), `config` and `overrides` (their encoder fields), on built-in scenes of `style`."""
     from darswin_jax.models.io import MODELS
 
     d = PRETRAIN
@@ -57,7 +58,7 @@ def builtin_pretraining(
         optimizer=d.optimizer,
         warmup_steps=min(d.warmup_steps, steps // 10),
         val_images=d.val_images,
-        data_options={"count": d.panoramas, "num_classes": d.classes},
+        data_options={"count": d.panoramas, "num_classes": d.classes, "style": style},
         loader_options={"augment": d.augment, "render_size": render_size},
     )
 
