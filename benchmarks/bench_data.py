@@ -6,7 +6,8 @@
   10x that step's rate, and whether the loader meets it (no bar without it: a step timed on another day or
   machine would mislead);
 - fisheye: seconds per fisheye sample (512² render, one thread);
-- generation: seconds per 512 x 1024 procedural panorama (rendered afresh, not from the cache);
+- generation: seconds per 512 x 1024 panorama of the default scene style (rendered afresh; per style and with
+  the worker processes: bench_scenes.py);
 - test sets: seconds to build the 21 fixed-ξ test sets of the default source (into a throw-away cache).
 The machine is shared and noisy: the figures are medians of repeated runs.
 
@@ -27,7 +28,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from darswin_jax.data import Loader, open_source, render_panorama, render_sample, scene_from_seed, test_sets  # noqa: E402
+from darswin_jax.data import Loader, open_source, render_panorama, render_sample, test_sets  # noqa: E402
+from darswin_jax.data.procedural import DEFAULT_STYLE, scene_of  # noqa: E402
 
 
 def main() -> None:
@@ -75,7 +77,7 @@ def main() -> None:
     gen_s = []
     for i in range(5):
         t = time.perf_counter()
-        render_panorama(scene_from_seed((12345, i)), 512)
+        render_panorama(scene_of(DEFAULT_STYLE, (12345, i)), 512)
         gen_s.append(time.perf_counter() - t)
     # The 21 test sets, from scratch.
     with tempfile.TemporaryDirectory() as tmp:

@@ -92,16 +92,18 @@ def test_generator_range_and_variety():
     assert max(medians) / min(medians) > 1.5  # rooms of varied size
 
 
-def test_cache_written_once_and_reused(tmp_path):
-    src = ProceduralSource(6, height=16, cache=tmp_path, progress=False)
+@pytest.mark.parametrize("style,per_scene", [("classic", 2), ("random", 3)])  # random: a factors JSON too
+def test_cache_written_once_and_reused(tmp_path, style, per_scene):
+    src = ProceduralSource(6, height=16, style=style, cache=tmp_path, progress=False)
     assert src.generation_seconds > 0
     files = sorted(p.name for p in src.directory.iterdir())
-    assert len(files) == 12
-    again = ProceduralSource(8, height=16, cache=tmp_path, progress=False)
+    assert len(files) == 6 * per_scene
+    again = ProceduralSource(8, height=16, style=style, cache=tmp_path, progress=False)
     rgb, depth = again.load(3)
     np.testing.assert_array_equal(np.asarray(depth), render_panorama(again.scene(3), 16)[1])
     assert rgb.dtype == np.uint8 and rgb.shape == (16, 32, 3)
-    assert len(list(again.directory.iterdir())) == 16
+    assert len(list(again.directory.iterdir())) == 8 * per_scene
+    assert again.generate() == 0.0
     assert len(again.split_indices("test")) == 1 and len(again.split_indices("train")) == 7
 
 

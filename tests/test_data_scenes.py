@@ -46,12 +46,20 @@ def _free(scene, p):
     return inside
 
 
-def _marched_depth(scene, world_ray, step=2e-3, t_max=40.0):
+def _marched_depths(scene, world_rays, step=1e-2, t_max=40.0):
+    """March all rays in steps finer than the thinnest solid (3 cm), then bisect the first step that leaves free
+    space."""
     t = np.arange(step, t_max, step)
-    free = _free(scene, t[:, None] * world_ray[None])
-    first = np.argmin(free)  # the first sample outside the free space
-    assert not free[first], "the march left no free space"
-    return t[first] - step / 2  # the surface lies within half a step of the midpoint
+    n = len(world_rays)
+    free = _free(scene, (t[None, :, None] * world_rays[:, None, :]).reshape(-1, 3)).reshape(n, len(t))
+    first = np.argmin(free, axis=1)
+    assert not free[np.arange(n), first].any(), "a march left no free space"
+    lo, hi = t[first] - step, t[first]
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        ok = _free(scene, mid[:, None] * world_rays)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return 0.5 * (lo + hi)
 
 
 @pytest.mark.parametrize("style", ["random", "heldout"])
@@ -63,9 +71,8 @@ def test_depth_is_the_ray_distance_to_the_first_surface(style):
         rooms.add(scene.factors["room"])
         rays = panorama_rays(24, 48).reshape(-1, 3)[rng.choice(24 * 48, 40, replace=False)]
         _, depth = procedural.render_rays(scene, rays)
-        world = rays @ np.asarray(scene.rotation).T
-        for ray, d in zip(world, depth, strict=True):
-            assert abs(_marched_depth(scene, ray) - d) <= 1.5e-3 + 1e-5 * d
+        marched = _marched_depths(scene, rays @ np.asarray(scene.rotation).T)
+        np.testing.assert_allclose(depth, marched, rtol=1e-6, atol=1e-5)  # float32 depth
     assert len(rooms) >= (1 if style == "heldout" else 3)
 
 

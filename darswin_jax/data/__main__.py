@@ -14,7 +14,7 @@ import json
 import sys
 import time
 
-from darswin_jax.data.procedural import PANORAMAS
+from darswin_jax.data.procedural import DEFAULT_STYLE, PANORAMAS, SCENE_STYLES
 
 
 def _source(args, *, progress: bool = True):
@@ -27,6 +27,7 @@ def _source(args, *, progress: bool = True):
         count=args.count,
         height=args.height,
         seed=args.seed,
+        style=args.style,
         split_seed=args.split_seed,
         cache=args.cache,
         progress=progress,
@@ -48,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
         "--height", type=int, default=512, help="procedural panorama height; width = 2 x height"
     )
     parser.add_argument("--seed", type=int, default=0, help="procedural scene seed")
+    parser.add_argument(
+        "--style", choices=SCENE_STYLES, default=DEFAULT_STYLE, help=f"built-in scene style (default {DEFAULT_STYLE})"
+    )
     parser.add_argument("--split-seed", type=int, default=0, help="seed of the 85/15 train/test split")
     parser.add_argument(
         "--cache", default=None, help="cache dir (default $DARSWIN_CACHE or ~/.cache/darswin_jax)"

@@ -718,19 +718,22 @@ def _unoccluded(scene: RandomScene, o: np.ndarray, d: np.ndarray, dist: np.ndarr
 def _photo(name: str) -> np.ndarray:
     """A scikit-image sample photograph as float32 RGB (h, w, 3) in [0, 1], at most 256 pixels a side."""
     import cv2
+    from PIL import Image  # a dependency of scikit-image; cv2's libpng warns about these files' colour profiles
 
     spec = importlib.util.find_spec("skimage")
     if spec is None or spec.origin is None:
         raise ModuleNotFoundError("the randomised scenes texture surfaces with scikit-image's sample photographs: "
                                   "pip install scikit-image")
     path = Path(spec.origin).parent / "data" / f"{name}{_PHOTO_SUFFIX.get(name, '.png')}"
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"scikit-image's sample photograph {path} is missing or unreadable")
+    try:
+        with Image.open(path) as im:
+            image = np.asarray(im.convert("RGB"))
+    except OSError as err:
+        raise FileNotFoundError(f"scikit-image's sample photograph {path} is missing or unreadable: {err}") from None
     scale = 256 / max(image.shape[:2])
     if scale < 1:
         image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    rgb = image[..., ::-1].astype(np.float32) / 255.0
+    rgb = image.astype(np.float32) / 255.0
     rgb.setflags(write=False)
     return rgb
 
