@@ -4,8 +4,14 @@ The predictors are fitted on the training panoramas rendered at the test ξ (sev
 best constant depth (the constant that maximises δ1 on the training renders, on a log grid; also the one that
 minimises AbsRel), the per-pixel mean depth over the valid training pixels, and the per-pixel median (a
 stronger blind baseline). All are scored on the test set with the package's metrics (`darswin_jax.metrics`:
-per image over the valid pixels, averaged over images). A trained network must clear these figures to show
-that it reads the image.
+per image over the valid pixels, averaged over images), as measured and median-scaled. A trained network must
+clear these figures to show that it reads the image.
+
+The scale-aware floor: the per-image median constant predicts, for each test image, the median of its own valid
+target depth everywhere. It knows each image's scale and nothing else, so it is the best a scale-only predictor
+can do and the floor for median-scaled scores (it is what any constant becomes after median scaling, and median
+scaling leaves it as it is). The median-scaled per-pixel mean map is the other one: the training scenes' average
+layout at each image's own scale.
 """
 
 from __future__ import annotations
@@ -24,22 +30,35 @@ from darswin_jax._atomic import atomic_path
 from darswin_jax.data.common import cache_dir
 from darswin_jax.data.loader import render_sample
 from darswin_jax.data.testsets import lens_key, test_set
-from darswin_jax.metrics import depth_metrics, mean_metrics
+from darswin_jax.metrics import depth_metrics, evaluation_metrics, masked_median, mean_metrics, valid_pixels
 
-__all__ = ["FLOOR_PREDICTORS", "image_blind_floor", "score"]
+__all__ = ["FLOOR_PREDICTORS", "MEDIAN_FLOOR_PREDICTORS", "image_blind_floor", "per_image_median", "score"]
 
-# The blind predictors `image_blind_floor` scores, in the order evaluate.py draws them.
+# The blind predictors `image_blind_floor` scores, in the order evaluate.py draws them: beside the metric scores
+# (FLOOR_PREDICTORS, their as-measured metrics) and beside the median-scaled ones (MEDIAN_FLOOR_PREDICTORS, their
+# median-scaled metrics: the per-image median constant, which median scaling leaves unchanged, and the mean map).
 FLOOR_PREDICTORS = ("constant", "per_pixel_mean")
-_FLOOR_VERSION = 1
+MEDIAN_FLOOR_PREDICTORS = ("per_image_median", "per_pixel_mean")
+_FLOOR_VERSION = 2  # 2: median-scaled scores and the per-image median constant
 
 
 def score(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict[str, float]:
-    """Mean per-image δ1 and AbsRel (and the other metrics) of `pred` (broadcast to target's (N, H, W))."""
+    """Mean per-image δ1 and AbsRel (and the other metrics) of `pred` (broadcast to target's (N, H, W)), as measured
+    (abs_rel, ..., silog) and median-scaled (abs_rel_med, ..., silog_med; `metrics.evaluation_metrics`)."""
     pred = np.broadcast_to(np.asarray(pred, np.float32), target.shape)
-    m = mean_metrics(depth_metrics(pred, target, mask))
+    m = mean_metrics(evaluation_metrics(pred, target, mask))
     if m["n_images"] == 0:
         raise ValueError("no image has a valid pixel")
     return m
+
+
+def per_image_median(target: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The per-image median constant (module doc): each image (N, H, W) filled with the median of its valid target
+    depth (`metrics.masked_median`, as `np.median`); an image without valid pixels with 1 (it is not scored)."""
+    target = np.asarray(target, np.float32)
+    med = np.asarray(masked_median(jnp.asarray(target), valid_pixels(jnp.asarray(target), jnp.asarray(mask))))
+    med = np.where(np.isfinite(med), med, 1.0).astype(np.float32)
+    return np.broadcast_to(med[:, None, None], target.shape)
 
 
 @jax.jit
@@ -90,8 +109,9 @@ def image_blind_floor(
     xi may be any one `lens.RadialLens` (a `UnifiedLens` is its ξ), rendered and keyed like its test set.
 
     → {"xi", "train_renders", "test_images", "constant_m", "constant": metrics, "constant_absrel_m",
-    "constant_absrel", "per_pixel_mean", "per_pixel_median", ...}, each metrics entry a dict with delta1,
-    abs_rel, ... Cached as JSON beside the test sets (by source key, ξ and settings).
+    "constant_absrel", "per_pixel_mean", "per_pixel_median", "per_image_median", ...}, each metrics entry a dict
+    with delta1, abs_rel, ... and their median-scaled delta1_med, abs_rel_med, ... Cached as JSON beside the test
+    sets (by source key, ξ and settings).
     """
     if yaws_per_panorama < 1:
         raise ValueError(f"yaws_per_panorama must be >= 1, got {yaws_per_panorama}")
@@ -137,6 +157,7 @@ def image_blind_floor(
         "constant_absrel": score(np.float32(constant_absrel), t_depth, t_mask),
         "per_pixel_mean": score(per_pixel, t_depth, t_mask),
         "per_pixel_median": score(per_pixel_median, t_depth, t_mask),
+        "per_image_median": score(per_image_median(t_depth, t_mask), t_depth, t_mask),
         "valid_fraction_test": float(t_mask.mean()),
         "test_depth_median_m": float(np.median(t_depth[t_mask])),
     }
