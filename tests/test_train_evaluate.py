@@ -1,5 +1,6 @@
 """darswin_jax.train.evaluate: test sets through other lens families (scored, floored, plotted, kept across
-evaluations), named lenses, and the learning-curve figure that evaluate.py writes beside the metrics."""
+evaluations), named lenses, the median-scaled scores and floors in the CSV files and plots, and the learning-curve
+figure that evaluate.py writes beside the metrics."""
 
 import csv
 import json
@@ -10,9 +11,10 @@ import numpy as np
 import pytest
 
 from darswin_jax import lens, lens_text
+from darswin_jax.metrics import MEDIAN_METRIC_NAMES, METRIC_NAMES
 from darswin_jax.models.io import build_model, save_model
 from darswin_jax.train.cli import evaluate_main
-from darswin_jax.train.evaluate import named_lens, plot_training_curve
+from darswin_jax.train.evaluate import EvalResult, named_lens, plot_metrics, plot_training_curve, write_metrics
 
 # TUM VI cam0 (docs/results/lens_zero_shot): a real calibration, monotone far past 175°.
 TUM_VI = "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,0.00020293673591811182"
@@ -144,3 +146,97 @@ def test_evaluating_a_few_xi_keeps_the_others_scores(workdir, tmp_path):
     assert evaluate_main([*base[:2], "--num-images", "1", *base[4:], "--xi", "0.9", "--no-floor"]) == 0
     only = scored()
     assert list(only) == [0.9] and only[0.9]["n_images"] == 1
+
+
+OLD_COLUMNS = ["xi", "abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "log10", "silog",
+               "n_images"]  # fmt: skip
+OLD_FLOOR = ["xi", "constant_delta1", "constant_abs_rel", "per_pixel_mean_delta1", "per_pixel_mean_abs_rel"]
+NEW_FLOOR = ["per_image_median_delta1", "per_image_median_abs_rel", "per_pixel_mean_delta1_med",
+             "per_pixel_mean_abs_rel_med"]  # fmt: skip
+
+
+def _synthetic_result(workdir) -> EvalResult:
+    rows, floor = [], []
+    for j, xi in enumerate((0.0, 0.5, 1.0)):
+        rows.append({"xi": xi, **{n: 0.1 + 0.01 * k + j / 100 for k, n in enumerate(METRIC_NAMES)}, "n_images": 3,
+                     **{n: 0.2 + 0.01 * k + j / 100 for k, n in enumerate(MEDIAN_METRIC_NAMES)}})  # fmt: skip
+        floor.append({"xi": xi, **{c: 0.3 + 0.01 * k for k, c in enumerate(OLD_FLOOR[1:] + NEW_FLOOR)}})
+    # a row kept from an evaluation before the median-scaled scores: no *_med keys
+    rows[2] = {k: v for k, v in rows[2].items() if not k.endswith("_med")}
+    floor[2] = {k: floor[2][k] for k in OLD_FLOOR}
+    return EvalResult(workdir=str(workdir), label="toy", step=7, xi_range=[0.4, 0.6], band="medium", rows=rows,
+                      floor=floor, options={})  # fmt: skip
+
+
+def test_csv_columns_old_then_median_scaled_and_plots(tmp_path):
+    res = _synthetic_result(tmp_path)
+    csv_path, json_path = write_metrics(res, tmp_path)
+    with open(csv_path) as f:
+        header = next(csv.reader(f))
+    assert header == OLD_COLUMNS + [n + "_med" for n in METRIC_NAMES]  # old readers see the columns they knew
+    with open(csv_path) as f:
+        table = list(csv.DictReader(f))
+    rows = json.loads(json_path.read_text())["rows"]
+    for line, row in zip(table[:2], rows[:2], strict=True):
+        for name in (*METRIC_NAMES, *MEDIAN_METRIC_NAMES):
+            assert float(line[name]) == row[name], name
+    assert table[2]["delta1_med"] == "" and float(table[2]["delta1"]) == rows[2]["delta1"]
+    with open(tmp_path / "floor.csv") as f:
+        floor = list(csv.DictReader(f))
+    assert list(floor[0]) == OLD_FLOOR + NEW_FLOOR
+    assert float(floor[0]["per_image_median_delta1"]) == res["floor"][0]["per_image_median_delta1"]
+    assert floor[2]["per_pixel_mean_delta1_med"] == ""
+    paths = plot_metrics([res, res], tmp_path / "plots")
+    names = ["delta1_vs_xi.png", "abs_rel_vs_xi.png", "delta1_med_vs_xi.png", "abs_rel_med_vs_xi.png"]
+    assert [p.name for p in paths] == names
+    for p in paths:
+        img = cv2.imread(str(p))
+        assert img is not None and img.shape[:2] == (480, 768)  # 6.4 x 4 in at 120 dpi
+
+
+@pytest.mark.slow
+def test_evaluate_reports_median_scaled_scores_and_floors(workdir, tmp_path, capsys):
+    # evaluate.py end to end: metrics.csv's median-scaled columns are metrics.json's and match the checkpoint's own
+    # predictions scored by hand (np.median per image); floor.csv has the scale-aware floors; the console shows them.
+    wd = tmp_path / "run"
+    shutil.copytree(workdir, wd, ignore=shutil.ignore_patterns("eval"))
+    argv = ["--workdir", str(wd), "--xi", "0.6", "--num-images", "3", "--render-size", "64", "--no-progress"]
+    assert evaluate_main([*argv, "--lens", "equisolid", "--out", str(tmp_path / "plots")]) == 0
+    out = capsys.readouterr().out
+    assert "delta1_med" in out and "image median" in out
+    res = json.loads((wd / "eval" / "metrics.json").read_text())
+    (row,) = res["rows"]
+    with open(wd / "eval" / "metrics.csv") as f:
+        (line,) = list(csv.DictReader(f))
+    for name in MEDIAN_METRIC_NAMES:
+        assert float(line[name]) == pytest.approx(row[name], rel=1e-12), name
+    (floor,) = res["floor"]
+    with open(wd / "eval" / "floor.csv") as f:
+        (fline,) = list(csv.DictReader(f))
+    for c in NEW_FLOOR:
+        assert 0 < float(fline[c]) == pytest.approx(floor[c], rel=1e-12), c
+    with open(wd / "eval" / "lens_metrics.csv") as f:
+        (lline,) = list(csv.DictReader(f))
+    assert 0 <= float(lline["delta1_med"]) <= 1 and float(lline["per_image_median_delta1"]) > 0
+    for name in ("delta1_med_vs_xi.png", "abs_rel_med_vs_xi.png"):
+        assert cv2.imread(str(tmp_path / "plots" / name)) is not None
+    # by hand: the model's predictions on the same 3 test images, median-scaled with numpy
+    from darswin_jax import data as data_mod
+    from darswin_jax.models.io import load_run
+    from darswin_jax.train.evaluate import benchmark_render_options
+    from darswin_jax.train.inference import Predictor
+
+    model, config, run, _ = load_run(wd)
+    source = data_mod.open_source(run.data, progress=False, **run.data_options)
+    test = data_mod.test_set(source, 0.6, **benchmark_render_options(run, 64))
+    pred = np.asarray(Predictor(model, run.model, config).predict(test["image"][:3], test["xi"][:3]))
+    pred = pred.reshape(test["depth"][:3].shape)  # (B, H, W) or (B, H, W, 1)
+    d1, ar = [], []
+    for p, t, m in zip(pred, test["depth"][:3], test["mask"][:3], strict=True):
+        v = m & (t > 0)
+        p, t = np.maximum(p[v].astype(np.float64), 1e-24), t[v].astype(np.float64)
+        p = p * np.median(t) / np.median(p)
+        d1.append(np.mean(np.maximum(p / t, t / p) < 1.25))
+        ar.append(np.mean(np.abs(p - t) / t))
+    assert row["delta1_med"] == pytest.approx(np.mean(d1), abs=1e-6)
+    assert row["abs_rel_med"] == pytest.approx(np.mean(ar), rel=1e-4)

@@ -711,7 +711,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
         description="Evaluate trained runs on the fixed-ξ test sets (ξ = 0, 0.05, ..., 1): writes "
-        "<workdir>/eval/metrics.csv, metrics.json, delta1_vs_xi.png and abs_rel_vs_xi.png (training band shaded). "
+        "<workdir>/eval/metrics.csv, metrics.json, delta1_vs_xi.png and abs_rel_vs_xi.png (training band shaded), "
+        "and the median-scaled scores (columns *_med) in delta1_med_vs_xi.png and abs_rel_med_vs_xi.png. "
         "The metrics files keep the scores of ξ not evaluated this time if they came from the same checkpoint and "
         "options.",
     )
@@ -754,10 +755,35 @@ def evaluate_parser() -> argparse.ArgumentParser:
         help="test fisheyes' render size before the resize to 64 px (default 512, as published, for every run)",
     )
     p.add_argument(
-        "--no-floor", action="store_true", help="skip the image-blind floor (best constant, per-pixel mean map)"
+        "--no-floor",
+        action="store_true",
+        help="skip the image-blind floors (best constant, per-pixel mean map, per-image median constant)",
     )
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+# evaluate.py's console table: the metric scores, the median-scaled ones (delta1_med, abs_rel_med), and the floors'
+# δ1: the best constant and the mean map, then the scale-aware per-image median constant and median-scaled mean map.
+_SCORES_HEAD = f"{'delta1':>9}{'abs_rel':>9}{'rmse':>9}{'delta1_med':>12}{'abs_rel_med':>12}"
+_FLOORS_LEAD = "  | floor delta1:"
+_FLOORS_HEAD = _FLOORS_LEAD + f"{'constant':>10}{'mean map':>10}{'image median':>14}{'mean map med':>14}"
+
+
+def _scores(r: dict) -> str:
+    nan = float("nan")  # a row kept from an evaluation before the median-scaled scores lacks them
+    return (
+        f"{r['delta1']:>9.4f}{r['abs_rel']:>9.4f}{r['rmse']:>9.4f}"
+        f"{r.get('delta1_med', nan):>12.4f}{r.get('abs_rel_med', nan):>12.4f}"
+    )
+
+
+def _floors(f: dict) -> str:
+    nan = float("nan")
+    return (
+        "  |" + " " * (len(_FLOORS_LEAD) - 3) + f"{f['constant_delta1']:>10.4f}{f['per_pixel_mean_delta1']:>10.4f}"
+        f"{f.get('per_image_median_delta1', nan):>14.4f}{f.get('per_pixel_mean_delta1_med', nan):>14.4f}"
+    )
 
 
 def evaluate_main(argv: Sequence[str] | None = None) -> int:
@@ -785,23 +811,13 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
     for res in out["results"]:
         print(f"{res['label']} (step {res['step']}):")
         floor = {f["xi"]: f for f in res.get("floor", [])}
-        print("   xi   delta1  abs_rel   rmse" + ("   | floor delta1: constant  mean map" if floor else ""))
+        print("   xi" + _SCORES_HEAD + (_FLOORS_HEAD if floor else ""))
         for r in res["rows"]:
-            line = f"  {r['xi']:.2f}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}"
-            if r["xi"] in floor:
-                f = floor[r["xi"]]
-                line += f"   |               {f['constant_delta1']:.4f}    {f['per_pixel_mean_delta1']:.4f}"
-            print(line)
+            print(f"  {r['xi']:.2f}" + _scores(r) + (_floors(floor[r["xi"]]) if r["xi"] in floor else ""))
         if res.get("lenses"):
-            print(
-                "  lens                      delta1  abs_rel   rmse"
-                + ("   | floor delta1: constant  mean map" if "constant_delta1" in res["lenses"][0] else "")
-            )
+            print(f"  {'lens':<24}" + _SCORES_HEAD + (_FLOORS_HEAD if "constant_delta1" in res["lenses"][0] else ""))
             for r in res["lenses"]:
-                line = f"  {r['label'][:24]:<24}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}"
-                if "constant_delta1" in r:
-                    line += f"   |               {r['constant_delta1']:.4f}    {r['per_pixel_mean_delta1']:.4f}"
-                print(line)
+                print(f"  {r['label'][:24]:<24}" + _scores(r) + (_floors(r) if "constant_delta1" in r else ""))
     for path in out["metrics_files"] + out["plots"]:
         print(f"wrote {path}")
     return 0

@@ -4,6 +4,9 @@ plots; and over fixed-lens test sets of other lens families (docs/lenses.md#eval
 For each run: rebuild the model from its checkpoint, predict every image of the test set at each ξ (yaw 0), average
 the per-image metrics over images with valid pixels, write <workdir>/eval/metrics.csv and metrics.json (one row per
 ξ) and plot δ1 and AbsRel against ξ with the training band shaded, and the run's learning curve (eval/curve.png).
+Every metric is also reported median-scaled (columns abs_rel_med, ..., silog_med; `metrics.evaluation_metrics`),
+with the scale-aware floors beside it, and plotted in delta1_med_vs_xi.png and abs_rel_med_vs_xi.png: the gap
+between a run's metric and median-scaled curves is what it gets wrong of the scenes' absolute scale.
 Several runs go on one plot to compare them.
 With `lenses`, each lens gets its test set too (rendered like the ξ sets), scored and floored alike, written to
 <workdir>/eval/lens_metrics.csv (and metrics.json's "lenses") and drawn in lens_delta1.png.
@@ -24,8 +27,8 @@ import numpy as np
 from darswin_jax import lens, lens_text
 from darswin_jax._progress import Progress
 from darswin_jax.data.bands import TEST_XIS
-from darswin_jax.data.floor import FLOOR_PREDICTORS
-from darswin_jax.metrics import METRIC_NAMES
+from darswin_jax.data.floor import FLOOR_PREDICTORS, MEDIAN_FLOOR_PREDICTORS
+from darswin_jax.metrics import MEDIAN_METRIC_NAMES, MEDIAN_SUFFIX, METRIC_NAMES
 from darswin_jax.models.io import load_run, require_depth_run
 from darswin_jax.rundir import RunConfig, load_run_config, resolve_workdir
 from darswin_jax.train.inference import Predictor, data_mesh, evaluate_test_set
@@ -42,17 +45,27 @@ __all__ = [
     "write_metrics",
 ]
 
-COLUMNS = ("xi", *METRIC_NAMES, "n_images")
+# metrics.csv: the columns it always had, then the median-scaled metrics (abs_rel_med, ..., silog_med).
+COLUMNS = ("xi", *METRIC_NAMES, "n_images", *MEDIAN_METRIC_NAMES)
 
 
-# The image-blind floor drawn beside each run (its predictors: data.floor.FLOOR_PREDICTORS): metrics and yaws per
-# training panorama.
+# The image-blind floor drawn beside each run (its predictors: data.floor.FLOOR_PREDICTORS, and beside the
+# median-scaled scores MEDIAN_FLOOR_PREDICTORS): metrics and yaws per training panorama.
 FLOOR_METRICS = ("delta1", "abs_rel")
 FLOOR_YAWS = 2
 TEST_RENDER_SIZE = 512
-FLOOR_COLUMNS = ("xi", *(f"{p}_{m}" for p in FLOOR_PREDICTORS for m in FLOOR_METRICS))
-# lens_metrics.csv: one row per lens, its metrics and (when scored) its floors.
-LENS_COLUMNS = ("label", "lens", *METRIC_NAMES, "n_images", *FLOOR_COLUMNS[1:])
+# floor.csv: the metric floors as they always were, then the scale-aware ones: the per-image median constant
+# (per_image_median_delta1, per_image_median_abs_rel: it is its own median-scaled score) and the median-scaled
+# mean map (per_pixel_mean_delta1_med, per_pixel_mean_abs_rel_med).
+# Each column is (predictor, the key of its score in the predictor's `image_blind_floor` entry).
+_METRIC_FLOORS = tuple((p, m) for p in FLOOR_PREDICTORS for m in FLOOR_METRICS)
+_MEDIAN_FLOORS = tuple(
+    (p, m if p == "per_image_median" else m + MEDIAN_SUFFIX) for p in MEDIAN_FLOOR_PREDICTORS for m in FLOOR_METRICS
+)
+FLOOR_COLUMNS = ("xi", *(f"{p}_{k}" for p, k in _METRIC_FLOORS + _MEDIAN_FLOORS))
+# lens_metrics.csv: one row per lens, its metrics and (when scored) its floors; the median-scaled columns last.
+LENS_COLUMNS = ("label", "lens", *METRIC_NAMES, "n_images", *(f"{p}_{k}" for p, k in _METRIC_FLOORS),
+                *MEDIAN_METRIC_NAMES, *(f"{p}_{k}" for p, k in _MEDIAN_FLOORS))  # fmt: skip
 
 
 def named_lens(text: str) -> tuple[str, lens.RadialLens]:
@@ -65,8 +78,9 @@ def named_lens(text: str) -> tuple[str, lens.RadialLens]:
 
 
 class EvalResult(dict):
-    """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images}, ...],
-    "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel}, ...],
+    """{"workdir", "label", "step", "xi_range", "rows": [{xi, abs_rel, ..., n_images, abs_rel_med, ...}, ...],
+    "floor": [{xi, constant_delta1, constant_abs_rel, per_pixel_mean_delta1, per_pixel_mean_abs_rel,
+    per_image_median_delta1, per_image_median_abs_rel, per_pixel_mean_delta1_med, per_pixel_mean_abs_rel_med}, ...],
     "lenses": [{label, lens, abs_rel, ..., n_images, constant_delta1, ...}, ...] (with lenses only),
     "lens_family" (for a run trained on one), "options": {"data", "num_images", "render_size"} (what was scored)}."""
 
@@ -101,7 +115,8 @@ def evaluate_run(
 
     data: the panorama source (default: the run's own); num_images: use only the first N test images; floor: also
     score the image-blind floor at each ξ (`data.image_blind_floor`: the best constant and the per-pixel mean map
-    of the training split, cached after the first time), into the result's "floor" rows; render_size: the test
+    of the training split, and the scale-aware per-image median constant and median-scaled mean map, cached after
+    the first time), into the result's "floor" rows; render_size: the test
     fisheyes' render size before the resize (default TEST_RENDER_SIZE, the published 512, for every run);
     lenses: more test sets, one per lens (a `lens.RadialLens`, a `[LABEL=]SPEC` text or a (label, lens) pair),
     rendered, scored and floored like the ξ sets into the result's "lenses" rows. Every lens is checked against the
@@ -134,7 +149,8 @@ def evaluate_run(
         test = data_mod.test_set(source, xi, **render)
         m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images)
         rows.append({"xi": xi, **m})
-        bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3))
+        bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3),
+                   delta1_med=round(m["delta1_med"], 3))  # fmt: skip
     bar.close()
 
     def floor_row(curve) -> dict[str, float]:
@@ -146,7 +162,7 @@ def evaluate_run(
             size=render.get("size", 64),
             render_size=render["render_size"],
         )
-        return {f"{p}_{m}": f[p][m] for p in FLOOR_PREDICTORS for m in FLOOR_METRICS}
+        return {f"{p}_{k}": f[p][k] for p, k in _METRIC_FLOORS + _MEDIAN_FLOORS}
 
     floors = []
     if floor:
@@ -212,9 +228,11 @@ def _default_label(run: RunConfig, path: pathlib.Path) -> str:
 
 
 def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathlib.Path, pathlib.Path]:
-    """metrics.csv (one row per ξ: xi, abs_rel, sq_rel, rmse, rmse_log, delta1..3, log10, silog, n_images) and
-    metrics.json (the same rows plus the run's label, step and training ξ range) in `out_dir`; floor.csv with the
-    floors, and lens_metrics.csv (one row per lens: label, lens spec, the metrics, its floors) when there are any."""
+    """metrics.csv (one row per ξ: xi, abs_rel, sq_rel, rmse, rmse_log, delta1..3, log10, silog, n_images, then the
+    median-scaled abs_rel_med, ..., silog_med) and metrics.json (the same rows plus the run's label, step and
+    training ξ range) in `out_dir`; floor.csv with the floors (FLOOR_COLUMNS), and lens_metrics.csv (one row per
+    lens: label, lens spec, the metrics, its floors, then the median-scaled ones) when there are any. A column a row
+    lacks (a row kept from an evaluation before the median-scaled scores) is left empty."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = out / "metrics.csv", out / "metrics.json"
@@ -308,8 +326,27 @@ def plot_training_curve(
     return out
 
 
+# The plots of plot_metrics: (key, y label, file, the floors drawn dashed as (floor column, style, legend text), the
+# key of the faint companion curve drawn per run or None).
+_NAN = float("nan")
+_PLOTS = (
+    ("delta1", "δ1 (higher is better)", "delta1_vs_xi.png",
+     (("constant_delta1", ":", "best constant"), ("per_pixel_mean_delta1", "--", "mean map")), None),
+    ("abs_rel", "AbsRel (lower is better)", "abs_rel_vs_xi.png",
+     (("constant_abs_rel", ":", "best constant"), ("per_pixel_mean_abs_rel", "--", "mean map")), None),
+    ("delta1_med", "median-scaled δ1 (higher is better)", "delta1_med_vs_xi.png",
+     (("per_image_median_delta1", ":", "per-image median constant"),
+      ("per_pixel_mean_delta1_med", "--", "mean map, median-scaled")), "delta1"),
+    ("abs_rel_med", "median-scaled AbsRel (lower is better)", "abs_rel_med_vs_xi.png",
+     (("per_image_median_abs_rel", ":", "per-image median constant"),
+      ("per_pixel_mean_abs_rel_med", "--", "mean map, median-scaled")), "abs_rel"),
+)  # fmt: skip
+
+
 def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> list[pathlib.Path]:
-    """delta1_vs_xi.png and abs_rel_vs_xi.png: one line per run, its training ξ band shaded in its colour."""
+    """delta1_vs_xi.png and abs_rel_vs_xi.png: one line per run, its training ξ band shaded in its colour, the
+    image-blind floors dashed; delta1_med_vs_xi.png and abs_rel_med_vs_xi.png: the same median-scaled, beside the
+    scale-aware floors, each run's metric curve faint in its colour (the gap is its error of absolute scale)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -318,10 +355,7 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for key, ylabel, fname in (
-        ("delta1", "δ1 (higher is better)", "delta1_vs_xi.png"),
-        ("abs_rel", "AbsRel (lower is better)", "abs_rel_vs_xi.png"),
-    ):
+    for key, ylabel, fname, floor_lines, faint in _PLOTS:
         fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
         for i, res in enumerate(results):
             color = f"C{i}"
@@ -329,13 +363,18 @@ def plot_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> l
                 lo, hi = res["xi_range"]
                 ax.axvspan(lo, hi if hi > lo else lo + 0.005, color=color, alpha=0.15, lw=0)
             xs = [r["xi"] for r in res["rows"]]
-            ys = [r[key] for r in res["rows"]]
+            # .get: rows kept from an evaluation before the median-scaled scores lack them (a gap in the line)
+            ys = [r.get(key, _NAN) for r in res["rows"]]
             ax.plot(xs, ys, "o-", color=color, ms=3.5, label=f"{res['label']} (step {res['step']})")
+            if faint is not None:
+                ys = [r.get(faint, _NAN) for r in res["rows"]]
+                text = "faint: the same without scaling" if i == 0 else None  # one legend entry for all runs
+                ax.plot(xs, ys, "-", color=color, lw=1.0, alpha=0.4, label=text)
         floor = next((r["floor"] for r in results if r.get("floor")), None)
         if floor:  # the runs share the data, so one floor: dashed reference lines
             xs = [r["xi"] for r in floor]
-            for name, style, text in (("constant", ":", "best constant"), ("per_pixel_mean", "--", "mean map")):
-                ys = [r[f"{name}_{key}"] for r in floor]
+            for column, style, text in floor_lines:
+                ys = [r.get(column, _NAN) for r in floor]
                 ax.plot(xs, ys, style, color="0.35", lw=1.2, label=f"image-blind floor: {text}")
         ax.set_xlabel("test ξ (unified camera model)")
         ax.set_ylabel(ylabel)
@@ -361,8 +400,9 @@ def _in_band_reference(result: EvalResult) -> dict | None:
 
 
 def plot_lens_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> pathlib.Path:
-    """lens_delta1.png: δ1 per lens (one point per run and lens), each run's in-band ξ result as a dashed line in
-    its colour, the image-blind floors as grey markers."""
+    """lens_delta1.png: δ1 per lens (one point per run and lens; an open one: median-scaled), each run's in-band ξ
+    result as a dashed line in its colour, the image-blind floors (and the scale-aware per-image median constant) as
+    grey markers."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -379,14 +419,21 @@ def plot_lens_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike)
         xs = [j + (i - (len(results) - 1) / 2) * width for j, name in enumerate(labels) if name in by_label]
         ys = [by_label[name]["delta1"] for name in labels if name in by_label]
         ax.plot(xs, ys, "o", color=color, ms=6, label=f"{res['label']} (step {res['step']})")
+        ys = [by_label[name].get("delta1_med", _NAN) for name in labels if name in by_label]
+        text = "open: the same median-scaled" if i == 0 else None  # one legend entry for all runs
+        ax.plot(xs, ys, "o", color=color, mfc="none", ms=6, label=text)
         ref = _in_band_reference(res)
         if ref is not None:
             ax.axhline(
                 ref["delta1"], color=color, ls="--", lw=1.2, label=f"ξ = {ref['xi']:g} (in band): {ref['delta1']:.3f}"
             )
     floors = {r["label"]: r for res in results for r in res.get("lenses", []) if "constant_delta1" in r}
-    for name, marker, text in (("constant", "v", "best constant"), ("per_pixel_mean", "x", "mean map")):
-        pts = [(j, floors[n][f"{name}_delta1"]) for j, n in enumerate(labels) if n in floors]
+    for name, marker, text in (
+        ("constant_delta1", "v", "best constant"),
+        ("per_pixel_mean_delta1", "x", "mean map"),
+        ("per_image_median_delta1", "+", "per-image median constant (scale-aware)"),
+    ):
+        pts = [(j, floors[n][name]) for j, n in enumerate(labels) if name in floors.get(n, {})]
         if pts:
             ax.plot(*zip(*pts, strict=True), marker, color="0.35", ms=6, ls="none", label=f"image-blind floor: {text}")
     ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)

@@ -23,7 +23,7 @@ from darswin_jax import backend
 from darswin_jax._memory import release_unused_memory
 from darswin_jax._progress import Progress
 from darswin_jax.lens import RadialLens, stack_lenses
-from darswin_jax.metrics import depth_metrics, mean_metrics
+from darswin_jax.metrics import depth_metrics, evaluation_metrics, mean_metrics
 from darswin_jax.models.io import knn_tables
 
 __all__ = ["BATCH_KEYS", "ModelSpec", "Predictor", "data_mesh", "evaluate_batches", "evaluate_test_set", "forward"]
@@ -151,15 +151,22 @@ class Predictor:
 
 
 def evaluate_batches(
-    predictor: Predictor, batches: list[dict[str, np.ndarray]], *, progress: Progress | None = None
+    predictor: Predictor,
+    batches: list[dict[str, np.ndarray]],
+    *,
+    progress: Progress | None = None,
+    median: bool = True,
 ) -> dict[str, float]:
-    """Mean depth metrics of the predictor's model (eval mode) over `batches` (docs/reference.md#evaluation)."""
+    """Mean depth metrics of the predictor's model (eval mode) over `batches` (docs/reference.md#evaluation): as
+    measured (METRIC_NAMES) and, with `median` (default), median-scaled per image too (MEDIAN_METRIC_NAMES,
+    `metrics.evaluation_metrics`); the training loop's validation, which logs δ1 and AbsRel only, skips those."""
     per_image: dict[str, list[np.ndarray]] = {}
     for batch in batches:
         curve = batch["xi"]  # ξ (B,), or a lens batch / one lens without parameters (Predictor.predict)
         curve = curve if isinstance(curve, RadialLens) else np.asarray(curve, np.float32)
         pred = predictor.predict(np.asarray(batch["image"]), curve)
-        m = depth_metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
+        metrics = evaluation_metrics if median else depth_metrics
+        m = metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
         for k, v in m.items():
             per_image.setdefault(k, []).append(np.asarray(v))
         if progress is not None:

@@ -490,7 +490,7 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
                         val = classify_batches(trainer, val_batches)
                         record = dict(record or {"step": step}, val_top1=val["top1"], val_loss=val["loss"])
                     else:
-                        val = evaluate_batches(trainer, val_batches)
+                        val = evaluate_batches(trainer, val_batches, median=False)  # logs δ1, AbsRel
                         record = dict(record or {"step": step}, val_delta1=val["delta1"], val_abs_rel=val["abs_rel"])
                 if record is not None:
                     log.write(record)
