@@ -4,6 +4,7 @@ that trains, reuses, resumes and refuses mixed settings."""
 import contextlib
 import csv
 import json
+import math
 
 import pytest
 
@@ -319,3 +320,14 @@ def test_seed_labels_name_each_model_once_with_its_seed_counts_over_all_bands():
     rows = [{"model": "darswin-unet", "band": b, "seeds": n} for b, n in (("low", 3), ("medium", 2), ("high", 3))]
     rows += [{"model": "cnn-unet", "band": b, "seeds": 1} for b in ("low", "medium")]
     assert zero_shot._seed_labels(rows) == {"darswin-unet": "darswin-unet (2-3 seeds)", "cnn-unet": "cnn-unet (1 seed)"}
+
+
+def test_collect_reads_empty_floor_cells_as_nan(tmp_path):
+    # floor.csv rows kept from an evaluation before the scale-aware floors have those cells empty
+    ev = tmp_path / "darswin-unet-medium" / "eval"
+    ev.mkdir(parents=True)
+    write_csv(ev / "metrics.csv", [{"xi": 0.6, "delta1": 0.7, "abs_rel": 0.2}])
+    (ev / "floor.csv").write_text("xi,per_pixel_mean_delta1,per_image_median_delta1\n0.5,0.44,\n0.6,0.43,0.45\n")
+    rows, floor = zero_shot.collect(tmp_path, ["darswin-unet"], ["medium"], [0.6])
+    assert len(rows) == 1 and floor[1] == {"xi": 0.6, "per_pixel_mean_delta1": 0.43, "per_image_median_delta1": 0.45}
+    assert floor[0]["per_pixel_mean_delta1"] == 0.44 and math.isnan(floor[0]["per_image_median_delta1"])

@@ -262,7 +262,7 @@ def collect(root: pathlib.Path, models: Sequence[str], bands: Sequence[str], xis
                     rows.append({"model": model, "band": band, "xi": xi, "delta1": float(r["delta1"]),
                                  "abs_rel": float(r["abs_rel"])})  # fmt: skip
             if not floor and (ev / "floor.csv").is_file():
-                floor = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((ev / "floor.csv").open())]
+                floor = [{k: _number(v) for k, v in r.items()} for r in csv.DictReader((ev / "floor.csv").open())]
     return rows, floor
 
 
@@ -291,7 +291,13 @@ def pairs_from(
         curves = [_curve_row(r["model"], r["band"], r) for r in csv.DictReader((folder / "training.csv").open())
                   if wanted(r)]  # fmt: skip
     floor = _read(folder / "floor.csv", ()) if (folder / "floor.csv").is_file() else []
-    return rows, curves, [{k: float(v) for k, v in r.items()} for r in floor]
+    return rows, curves, [{k: _number(v) for k, v in r.items()} for r in floor]
+
+
+def _number(text: str) -> float:
+    """A floor.csv cell as a float: an empty one (a column its row predates, e.g. the median-scaled floors of a ξ
+    kept from an earlier evaluation) is NaN."""
+    return float(text) if text != "" else float("nan")
 
 
 def _in_order(rows: list[dict], models: Sequence[str], bands: Sequence[str]) -> list[dict]:
