@@ -7,6 +7,7 @@ evaluation share one definition.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 
 import jax
@@ -141,13 +142,17 @@ def depth_metrics(pred: jax.Array, target: jax.Array, mask: jax.Array, *, scale:
     return out
 
 
-@jax.jit
+_median_scaled_metrics = jax.jit(functools.partial(depth_metrics, scale="median"))
+
+
 def evaluation_metrics(pred: jax.Array, target: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:
-    """What the evaluation reports per image (compiled): `depth_metrics` as measured (keys METRIC_NAMES), the same
-    after median scaling (keys MEDIAN_METRIC_NAMES: abs_rel_med, ..., silog_med), ``median_scale`` and
-    ``n_valid``. Average with `mean_metrics`."""
+    """What the evaluation reports per image: `depth_metrics` as measured (keys METRIC_NAMES), the same after median
+    scaling (keys MEDIAN_METRIC_NAMES: abs_rel_med, ..., silog_med), ``median_scale`` and ``n_valid``. Average with
+    `mean_metrics`. The metric scores are computed op by op as they always were (compiled, XLA would round log10
+    and SILog differently in the last float32 bit, changing the published CSVs' digits), the median-scaled ones
+    compiled (the per-image sorts)."""
     out = depth_metrics(pred, target, mask)
-    scaled = depth_metrics(pred, target, mask, scale="median")
+    scaled = _median_scaled_metrics(pred, target, mask)
     out.update({name + MEDIAN_SUFFIX: scaled[name] for name in METRIC_NAMES})
     out["median_scale"] = scaled["median_scale"]
     return out

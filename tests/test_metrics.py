@@ -111,7 +111,7 @@ def test_masked_median_is_numpys_median_for_odd_and_even_counts():
 
 def test_median_scaled_metrics_match_numpy_brute_force():
     pred, target, mask = _random_set()
-    m = jax.jit(evaluation_metrics)(pred, target, mask)
+    m = evaluation_metrics(pred, target, mask)
     scaled = depth_metrics(pred, target, mask, scale="median")
     plain = depth_metrics(pred, target, mask)
     for i in range(len(pred)):
@@ -128,10 +128,10 @@ def test_median_scaled_metrics_match_numpy_brute_force():
         want, want_plain = _brute_force_metrics(p * s, t), _brute_force_metrics(p, t)
         for name in METRIC_NAMES:
             assert float(m[name + "_med"][i]) == pytest.approx(want[name], rel=2e-5, abs=1e-6), (i, name)
-            # compiled (evaluation_metrics) and eager (depth_metrics) agree to float32 rounding
+            # compiled (the scaled scores of evaluation_metrics) and eager (depth_metrics) agree to float32 rounding
             assert float(scaled[name][i]) == pytest.approx(float(m[name + "_med"][i]), rel=1e-6, abs=1e-6), (i, name)
-            # the metric keys of evaluation_metrics are depth_metrics' own, untouched
-            assert float(m[name][i]) == pytest.approx(float(plain[name][i]), rel=1e-6, abs=1e-6), (i, name)
+            # the metric keys of evaluation_metrics are depth_metrics' own, to the bit (the published CSVs' digits)
+            assert float(m[name][i]) == float(plain[name][i]), (i, name)
             assert float(m[name][i]) == pytest.approx(want_plain[name], rel=2e-5, abs=1e-6), (i, name)
     # the single-pixel image is exact after scaling
     assert float(m["abs_rel_med"][2]) == pytest.approx(0.0, abs=1e-7) and float(m["delta1_med"][2]) == 1.0
