@@ -222,8 +222,8 @@ def load_run(
     return model, config, run, int(meta["step"])
 
 
-def _overrides(config: ModelConfig, base: str) -> dict:
-    base_cfg = get_config(base)
+def _overrides(config: Any, base: str, model_name: str = "darswin-unet") -> dict:
+    base_cfg = _entry(model_name).config(base)
     out = {}
     for field in config.__dataclass_fields__:
         value = getattr(config, field)
@@ -239,12 +239,15 @@ def save_model(
     base: str = "paper",
     step: int = 0,
     meta: dict | None = None,
+    model_name: str = "darswin-unet",
 ) -> pathlib.Path:
-    """Write `model` as a training-run workdir: <workdir>/run.json and <workdir>/checkpoints/<step> (orbax item
-    "model" = {"params": nnx.Param state, "rest": everything else}), the layout `load_run` restores."""
+    """Write `model` (a `model_name` of MODELS, with config `base` plus overrides) as a training-run workdir:
+    <workdir>/run.json and <workdir>/checkpoints/<step> (orbax item "model" = {"params": nnx.Param state, "rest":
+    everything else}), the layout `load_run` restores."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    run = RunConfig(xi_range=(0.0, 1.0), model="darswin-unet", config=base, overrides=_overrides(model.config, base))
+    overrides = _overrides(model.config, base, model_name)
+    run = RunConfig(xi_range=(0.0, 1.0), model=model_name, config=base, overrides=overrides)
     (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
     _, params, rest = nnx.split(model, nnx.Param, ...)
     with Checkpointer(checkpoint_dir(workdir)) as ck:
