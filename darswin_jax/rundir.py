@@ -54,7 +54,7 @@ class RunConfig:
     model: str = "darswin-unet"
     config: str = "tiny"
     overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
-    data: str | None = None  # None: the built-in procedural scenes
+    data: str | list[str] | None = None  # None: the built-in procedural scenes; a list: several fisheye folders
     steps: int = 300
     epochs: int | None = None  # when set, steps = epochs × batches per epoch (resolved when training starts)
     batch_size: int = 8
@@ -180,6 +180,8 @@ def default_workdir(
     runs/darswin-unet-kb-..., for a lens-family run)."""
     if lens_family is not None:
         tag = lens_family.partition(":")[0]
+    elif xi_range is None:  # a fisheye folder: each image's own camera
+        tag = "cameras"
     else:
         tag = band if band else f"xi{xi_range[0]:g}-{xi_range[1]:g}"
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())

@@ -17,6 +17,7 @@ from darswin_jax.data.common import (
     valid_depth,
 )
 from darswin_jax.data.fisheye import fisheye_from_panorama, fisheye_rays, panorama_rays
+from darswin_jax.data.fisheye_folders import FisheyeFolderSource, is_fisheye_folder, native_batches, render_view
 from darswin_jax.data.floor import image_blind_floor
 from darswin_jax.data.loader import Loader, render_sample
 from darswin_jax.data.procedural import ProceduralSource, render_fisheye, render_panorama, scene_from_seed
@@ -25,6 +26,7 @@ from darswin_jax.data.split import split_names
 from darswin_jax.data.testsets import test_set, test_sets
 
 __all__ = [
+    "FisheyeFolderSource",
     "ImageFolderClasses",
     "ProceduralClasses",
     "open_class_source",
@@ -43,12 +45,15 @@ __all__ = [
     "fisheye_from_panorama",
     "fisheye_rays",
     "image_blind_floor",
+    "is_fisheye_folder",
+    "native_batches",
     "normalize_rgb",
     "open_source",
     "panorama_rays",
     "render_fisheye",
     "render_panorama",
     "render_sample",
+    "render_view",
     "resolve_xi_range",
     "roll_polar",
     "rotate_sample",

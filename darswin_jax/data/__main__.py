@@ -4,6 +4,8 @@ generate   render and cache the built-in procedural panoramas (shows progress an
 testsets   build and cache the 21 fixed-ξ test sets of a source
 floor      the image-blind floor (best constant, per-pixel mean) on a fixed-ξ test set, as JSON
 info       a source's size, split and cache location
+fisheye-folder   render built-in scenes through a published camera calibration into a native fisheye folder:
+           --camera kitti360-02|kitti360-03|woodscape-fv|opencv:FILE|kb:K1,K2,K3,K4 --out DIR [--sparse FRACTION]
 Use --data PATH for a real panorama folder instead of the procedural scenes.
 """
 
@@ -15,6 +17,8 @@ import sys
 import time
 
 from darswin_jax.data.procedural import PANORAMAS
+
+FISHEYE_IMAGES = 20  # fisheye-folder's default image count
 
 
 def _source(args, *, progress: bool = True):
@@ -39,11 +43,16 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("command", choices=["generate", "testsets", "floor", "info"])
+    parser.add_argument("command", choices=["generate", "testsets", "floor", "info", "fisheye-folder"])
     parser.add_argument(
         "--data", default=None, help="a real panorama folder (default: built-in procedural scenes)"
     )
-    parser.add_argument("--count", type=int, default=PANORAMAS, help=f"procedural panoramas (default {PANORAMAS})")
+    parser.add_argument(
+        "--count",
+        type=int,
+        default=None,
+        help=f"procedural panoramas (default {PANORAMAS}); fisheye-folder: images (default {FISHEYE_IMAGES})",
+    )
     parser.add_argument(
         "--height", type=int, default=512, help="procedural panorama height; width = 2 x height"
     )
@@ -57,9 +66,50 @@ def main(argv: list[str] | None = None) -> int:
         "--render-size", type=int, default=512, help="fisheye render resolution before the resize"
     )
     parser.add_argument("--size", type=int, default=64, help="fisheye output size")
+    fish = parser.add_argument_group("fisheye-folder")
+    fish.add_argument(
+        "--camera",
+        default=None,
+        help="kitti360-02, kitti360-03 (KITTI-360's MEI calibrations), woodscape-fv (WoodScape's front camera), "
+        "opencv:FILE (an OpenCV fisheye calibration) or a lens spec such as kb:K1,K2,K3,K4 (175° inscribed)",
+    )
+    fish.add_argument("--out", default=None, help="the folder to write")
+    fish.add_argument("--sparse", type=float, default=None, help="keep this fraction of the depth pixels (LiDAR-like)")
+    fish.add_argument(
+        "--sparse-pattern", choices=["random", "lines"], default="random",
+        help="random pixels, or lines of constant elevation as a spinning LiDAR's beams",
+    )  # fmt: skip
+    fish.add_argument("--scale", type=float, default=1.0, help="resize the camera (and its calibration) by this")
+    fish.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                      help="image size for a lens spec (default 640 x 640) or an OpenCV file without one")  # fmt: skip
+    fish.add_argument("--panorama-height", type=int, default=512, help="height of the scenes' panoramas")
+    fish.add_argument("--calib-per-image", action="store_true", help="one calibration per image (calib/NAME.*)")
+    fish.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
+    if args.command != "fisheye-folder" and args.count is None:
+        args.count = PANORAMAS
+    if args.command == "fisheye-folder":
+        from darswin_jax.data.fisheye_synth import write_fisheye_folder
+
+        if args.camera is None or args.out is None:
+            print("python -m darswin_jax.data fisheye-folder: error: needs --camera and --out", file=sys.stderr)
+            return 2
+        count = FISHEYE_IMAGES if args.count is None else args.count
+        try:
+            summary = write_fisheye_folder(
+                args.camera, args.out, count=count, seed=args.seed, sparse=args.sparse,
+                sparse_pattern=args.sparse_pattern, scale=args.scale, image_size=args.image_size,
+                panorama_height=args.panorama_height, calib_per_image=True if args.calib_per_image else None,
+                progress=not args.no_progress,
+            )  # fmt: skip
+        except (ValueError, FileNotFoundError) as err:
+            print(f"python -m darswin_jax.data fisheye-folder: error: {err}", file=sys.stderr)
+            return 2
+        summary["seconds"] = round(time.perf_counter() - start, 2)
+        print(json.dumps(summary))
+        return 0
     if args.command == "generate":
         src = _source(args)
         seconds = src.generation_seconds if hasattr(src, "generation_seconds") else 0.0

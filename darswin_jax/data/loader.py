@@ -114,7 +114,14 @@ class Loader:
     ):
         if isinstance(xi_range, str):
             band, xi_range = xi_range, None
-        if lens_family is not None:
+        self.native = bool(getattr(source, "native", False))
+        if self.native:  # a fisheye folder: each image comes through its own camera, with its own lens
+            if band is not None or xi_range is not None or lens_family is not None:
+                raise ValueError(
+                    "a fisheye folder's images come through their own cameras: give no ξ band, range or lens family"
+                )
+            self.lens_family, self.xi_range = None, None
+        elif lens_family is not None:
             if band is not None or xi_range is not None:
                 raise ValueError("give either a lens_family or a ξ band / xi_range, not both")
             family = lens_family if isinstance(lens_family, LensFamily) else LensFamily.from_spec(lens_family)
@@ -157,7 +164,17 @@ class Loader:
         )
         n = len(self.indices)
         global_batch = self.batch_size * shard_count
-        self.steps_per_epoch = n // global_batch if self.drop_last else math.ceil(n / global_batch)
+        self._groups = self._lens_groups() if self.native else None
+        if self._groups is not None and len(self._groups) > 1:
+            # A batch holds one lens family (its lenses stack into one batch): whole batches of each family.
+            if not self.drop_last:
+                raise ValueError(
+                    f"split {split!r} mixes lens families ({', '.join(self._groups)}): batches of one family need "
+                    "drop_last=True (evaluation groups the images by camera itself: data.native_batches)"
+                )
+            self.steps_per_epoch = sum(len(g) // global_batch for g in self._groups.values())
+        else:
+            self.steps_per_epoch = n // global_batch if self.drop_last else math.ceil(n / global_batch)
         if self.steps_per_epoch == 0:
             raise ValueError(
                 f"split {split!r} has {n} panoramas, fewer than one batch of {global_batch} (drop_last=True)"
@@ -175,11 +192,29 @@ class Loader:
         """Batches per epoch."""
         return self.steps_per_epoch
 
+    def _lens_groups(self) -> dict[str, np.ndarray]:
+        """A native source's split indices by lens family."""
+        groups: dict[str, list[int]] = {}
+        for i in self.indices:
+            groups.setdefault(self.source.lens_group(int(i)), []).append(int(i))
+        return {k: np.asarray(v) for k, v in sorted(groups.items())}
+
     def epoch_order(self, epoch: int) -> np.ndarray:
-        """Panorama indices of `epoch` in visiting order."""
+        """Panorama indices of `epoch` in visiting order (for a native source of several lens families: whole
+        global batches of one family each, the families' batches interleaved in a seeded order)."""
+        rng = np.random.default_rng([self.seed, _SALT_ORDER, epoch])
+        if self._groups is not None and len(self._groups) > 1:
+            global_batch = self.batch_size * self.shard[1]
+            blocks = []
+            for members in self._groups.values():
+                members = rng.permutation(members) if self.shuffle else members
+                whole = len(members) // global_batch * global_batch
+                blocks += list(members[:whole].reshape(-1, global_batch))
+            order = rng.permutation(len(blocks)) if self.shuffle else np.arange(len(blocks))
+            return np.concatenate([blocks[b] for b in order]) if blocks else np.zeros(0, np.int64)
         if not self.shuffle:
             return self.indices
-        return np.random.default_rng([self.seed, _SALT_ORDER, epoch]).permutation(self.indices)
+        return rng.permutation(self.indices)
 
     def _draw(self, rng: np.random.Generator):
         """One sample's lens: ξ (float32-exact) from the band, or a lens of the family."""
@@ -213,12 +248,36 @@ class Loader:
         return out
 
     def _stack_lenses(self, lenses: list):
+        if self.native:
+            return lens.stack_lenses(lenses)
         if self.lens_family is None:
             return np.array(lenses, dtype=np.float32)
         return lens.stack_lenses(lenses)
 
+    def _native_job(self, rng: np.random.Generator, index: int):
+        """A fisheye-folder sample: its camera's view, augmented by turning it about the optical axis and mirroring
+        it in the render itself (exact: the lens is radially symmetric), as the published scheme does on pixels."""
+        roll, flip = 0.0, False
+        if self.augment == "flip":
+            flip = bool(rng.random() < 0.5)
+        elif self.augment == "published":
+            p = rng.random()
+            if p < 0.5:  # rot90 by k, then a flip along a random axis (along rows: a mirror turned by 180°)
+                k, axis = int(rng.integers(0, 4)), int(rng.integers(0, 2))
+                roll, flip = 90.0 * k + (180.0 if axis == 0 else 0.0), True
+            elif p < 0.75:
+                roll = float(rng.integers(-20, 20))
+        options = {k: v for k, v in self.render.items() if k != "render_size"}
+
+        def job():
+            return self.source.sample(index, roll_deg=roll, flip=flip, **options)
+
+        return job
+
     def _sample_job(self, epoch: int, position: int, index: int):
         rng = np.random.default_rng([self.seed, _SALT_SAMPLE, epoch, position])
+        if self.native:
+            return self._native_job(rng, index)
         xi = self._draw(rng) if self.xi_mode == "sample" else self._panorama_xi(index)
         yaw = float(rng.uniform(0.0, 360.0)) if self.random_yaw else 0.0
 

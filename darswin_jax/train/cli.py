@@ -395,7 +395,15 @@ def train_parser() -> argparse.ArgumentParser:
         help="where the sample rings sit (the model config's spacing, recorded in run.json): g (the published "
         "g(θ), the default), theta (uniform in θ) or tan (uniform in tan θ)",
     )
-    p.add_argument("--data", default=None, help="panorama folder (default: built-in procedural scenes; docs/data.md)")
+    p.add_argument(
+        "--data",
+        action="append",
+        default=None,
+        metavar="FOLDER",
+        help="panorama folder, or a native fisheye folder (images/, depth/, calib.* or calib/: each image through its "
+        "own camera and lens, no --xi-band), repeatable for several fisheye folders (several cameras) trained together "
+        "(default: built-in procedural scenes; docs/data.md)",
+    )
     p.add_argument(
         "--panoramas", type=positive_arg(), default=None, help=f"procedural scenes to generate (default {PANORAMAS})"
     )
@@ -487,7 +495,16 @@ def _train(args: argparse.Namespace) -> int:
     from darswin_jax.data import LensFamily, resolve_xi_range
     from darswin_jax.models.io import model_config
 
-    if args.xi_band is None and args.xi_range is None and args.lens_family is None:
+    native = _native_data(args.data)
+    if native:
+        given = next((f for f, v in (("--xi-band", args.xi_band), ("--xi-range", args.xi_range),
+                                     ("--lens-family", args.lens_family)) if v is not None), None)  # fmt: skip
+        if given is not None:
+            raise ValueError(
+                f"{given}: the --data fisheye folder's images come through their own cameras, each with its own lens; "
+                "leave it out"
+            )
+    elif args.xi_band is None and args.xi_range is None and args.lens_family is None:
         raise ValueError(
             "choose the training ξ with --xi-band {very-low,low,medium,high} or --xi-range LO HI "
             "(or a lens family with --lens-family)"
@@ -498,7 +515,7 @@ def _train(args: argparse.Namespace) -> int:
         family.check()  # the fold of any lens of the box, before any work
         if family.family == "unified":  # the ξ path itself: the same run, loader and files as --xi-range
             args.xi_range, family = family.ranges[0], None
-    xi_range = None if family is not None else resolve_xi_range(args.xi_band, args.xi_range)
+    xi_range = None if family is not None or native else resolve_xi_range(args.xi_band, args.xi_range)
     if args.model not in MODELS:  # before the data is opened (which may render the built-in scenes)
         raise ValueError(f"unknown model {args.model!r}; choose one of {sorted(MODELS)}")
     recipe = recipe_for(args.model, args.config, quick=args.quick)
@@ -527,7 +544,7 @@ def _train(args: argparse.Namespace) -> int:
         model=args.model,
         config=recipe.config,
         overrides=overrides,
-        data=str(pathlib.Path(args.data).resolve()) if args.data else None,
+        data=_data_field(args.data),
         epochs=args.epochs,
         **_run_fields(args, recipe, epochs=args.epochs),
         **({} if args.silog_lambda is None else {"silog_lambda": args.silog_lambda}),
@@ -535,8 +552,7 @@ def _train(args: argparse.Namespace) -> int:
         init_from=init_from,
         loader_options={"render_size": args.render_size, "augment": _augment(args, recipe)},
     )
-    if args.data is not None and not pathlib.Path(args.data).is_dir():
-        raise FileNotFoundError(f"--data {args.data} is not a folder")
+
     if args.workdir is None:
         workdir = default_workdir(args.model, args.xi_band, xi_range, run.lens_family)
     else:
@@ -558,6 +574,34 @@ def _train(args: argparse.Namespace) -> int:
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
     return train_exit_status(summary)
+
+
+def _native_data(folders: list[str] | None) -> bool:
+    """Whether the --data folders are native fisheye folders (FileNotFoundError for a missing one; ValueError for
+    several panorama folders or a mix)."""
+    from darswin_jax.data.fisheye_folders import is_fisheye_folder
+
+    if not folders:
+        return False
+    for folder in folders:
+        if not pathlib.Path(folder).is_dir():
+            raise FileNotFoundError(f"--data {folder} is not a folder")
+    fisheye = [is_fisheye_folder(f) for f in folders]
+    if len(folders) > 1 and not all(fisheye):
+        other = next(f for f, ok in zip(folders, fisheye, strict=True) if not ok)
+        raise ValueError(
+            f"--data {other}: several --data folders train together only as native fisheye folders (images/, "
+            "depth/, calib.* or calib/)"
+        )
+    return all(fisheye)
+
+
+def _data_field(folders: list[str] | None):
+    """RunConfig.data: None, one resolved folder, or the list of several."""
+    if not folders:
+        return None
+    paths = [str(pathlib.Path(f).resolve()) for f in folders]
+    return paths[0] if len(paths) == 1 else paths
 
 
 def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -735,7 +779,14 @@ def evaluate_parser() -> argparse.ArgumentParser:
         f"eval/lens_metrics.csv and lens_delta1.png: {lens_text.LENS_SPEC_HELP}",
     )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
-    p.add_argument("--data", default=None, help="panorama folder (default: the run's own data)")
+    p.add_argument(
+        "--data",
+        action="append",
+        default=None,
+        metavar="FOLDER",
+        help="panorama folder (default: the run's own data), or native fisheye folders (repeatable): their test split "
+        "scored through each image's own camera, one row per camera, into eval/metrics.csv and camera_metrics.png",
+    )
     p.add_argument("--num-images", type=positive_arg(), default=None, help="only the first N test images")
     p.add_argument("--batch-size", type=positive_arg(), default=8)
     p.add_argument(
@@ -766,12 +817,19 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         from darswin_jax.data.bands import TEST_XIS
         from darswin_jax.train.evaluate import evaluate_runs
 
+        native = _native_data(args.data)
+        if native and (args.xi or args.all_xi or args.lens):
+            raise ValueError(
+                "--data: a fisheye folder is scored through each image's own camera: leave out --xi, --all-xi, --lens"
+            )
+        if args.data and not native and len(args.data) > 1:
+            raise ValueError("--data: several folders are scored together only as native fisheye folders")
         out = evaluate_runs(
             args.workdir or [None],
             args.xi if args.xi else TEST_XIS,
             out_dir=args.out,
             labels=args.label,
-            data=args.data,
+            data=_data_field(args.data),
             num_images=args.num_images,
             batch_size=args.batch_size,
             step=args.step,
@@ -784,6 +842,13 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         return fail("evaluate.py", err)
     for res in out["results"]:
         print(f"{res['label']} (step {res['step']}):")
+        if "cameras" in res:
+            print("  camera                    delta1  abs_rel   rmse  images")
+            for r in res["cameras"]:
+                print(
+                    f"  {r['camera'][:24]:<24}  {r['delta1']:.4f}  {r['abs_rel']:.4f}  {r['rmse']:.4f}  {r['n_images']}"
+                )
+            continue
         floor = {f["xi"]: f for f in res.get("floor", [])}
         print("   xi   delta1  abs_rel   rmse" + ("   | floor delta1: constant  mean map" if floor else ""))
         for r in res["rows"]:

@@ -28,7 +28,7 @@ from darswin_jax.data.floor import FLOOR_PREDICTORS
 from darswin_jax.metrics import METRIC_NAMES
 from darswin_jax.models.io import load_run, require_depth_run
 from darswin_jax.rundir import RunConfig, load_run_config, resolve_workdir
-from darswin_jax.train.inference import Predictor, data_mesh, evaluate_test_set
+from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches, evaluate_test_set
 
 __all__ = [
     "EvalResult",
@@ -36,6 +36,8 @@ __all__ = [
     "evaluate_run",
     "evaluate_runs",
     "named_lens",
+    "evaluate_cameras",
+    "plot_camera_metrics",
     "plot_lens_metrics",
     "plot_metrics",
     "plot_training_curve",
@@ -53,6 +55,8 @@ TEST_RENDER_SIZE = 512
 FLOOR_COLUMNS = ("xi", *(f"{p}_{m}" for p in FLOOR_PREDICTORS for m in FLOOR_METRICS))
 # lens_metrics.csv: one row per lens, its metrics and (when scored) its floors.
 LENS_COLUMNS = ("label", "lens", *METRIC_NAMES, "n_images", *FLOOR_COLUMNS[1:])
+# metrics.csv of a fisheye folder's evaluation: one row per camera (and "all").
+CAMERA_COLUMNS = ("camera", "lens", *METRIC_NAMES, "n_images")
 
 
 def named_lens(text: str) -> tuple[str, lens.RadialLens]:
@@ -126,8 +130,20 @@ def evaluate_run(
         curve.check(fov)
     model, config, run, ck_step = load_run(path, step=step, fallback=step is None)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    source = data_mod.open_source(data if data is not None else run.data, **{"progress": progress, **run.data_options})
+    own = data is None or data == run.data
+    options = {"progress": progress, **(run.data_options if own else {})}
+    source = data_mod.open_source(data if data is not None else run.data, **options)
     render = benchmark_render_options(run, render_size)
+    if getattr(source, "native", False):  # a fisheye folder: scored through each image's own camera
+        if named:
+            raise ValueError("a fisheye folder is scored through its own cameras: --lens does not apply")
+        cameras = evaluate_cameras(predictor, source, render, batch_size=batch_size, num_images=num_images,
+                                   progress=progress, label=label or run.model)  # fmt: skip
+        return EvalResult(
+            workdir=str(path), label=label or _default_label(run, path), step=ck_step,
+            xi_range=None if run.xi_range is None else list(run.xi_range), band=run.band, rows=[], floor=[],
+            cameras=cameras, options={"data": data, "num_images": num_images, "cameras": True},
+        )  # fmt: skip
     rows = []
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
     for xi in xis:
@@ -186,6 +202,73 @@ def evaluate_run(
     return result
 
 
+def evaluate_cameras(
+    predictor: Predictor,
+    source,
+    render: dict[str, Any],
+    *,
+    batch_size: int = 8,
+    num_images: int | None = None,
+    progress: bool = True,
+    label: str = "",
+) -> list[dict[str, Any]]:
+    """The metrics of a fisheye folder's test split (`data.native_batches`: each image through its own camera and
+    lens), one row per camera, {camera, lens, metrics..., n_images}, then an "all" row over every image when there
+    are several cameras."""
+    from darswin_jax.data.fisheye_folders import native_batches
+
+    n = len(source.split_indices("test")) if num_images is None else min(num_images, len(source.split_indices("test")))
+    bar = Progress(n, desc=f"evaluate {label} on {source.key}", unit="image", disable=not progress)
+    groups = native_batches(
+        source, "test", batch_size=batch_size, limit=num_images, size=render.get("size", 64),
+        fov_deg=render.get("fov_deg", lens.DEFAULT_FOV_DEG), **({"max_depth": render["max_depth"]}
+                                                                 if "max_depth" in render else {}), progress=bar,
+    )  # fmt: skip
+    bar.close()
+    rows = []
+    for name, batches in groups.items():
+        first = source.camera(int(batches[0]["index"][0])).lens  # float64, not the batch's float32
+        try:
+            spec = lens_text.lens_spec(first)
+        except (ValueError, TypeError, KeyError):
+            spec = repr(first)
+        rows.append({"camera": name, "lens": spec, **evaluate_batches(predictor, batches)})
+    if len(rows) > 1:
+        every = [b for batches in groups.values() for b in batches]
+        rows.append({"camera": "all", "lens": "", **evaluate_batches(predictor, every)})
+    return rows
+
+
+def plot_camera_metrics(results: Sequence[EvalResult], out_dir: str | os.PathLike) -> pathlib.Path:
+    """camera_metrics.png: δ1 and AbsRel per camera, one bar per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(dict.fromkeys(r["camera"] for res in results for r in res.get("cameras", [])))
+    fig, axes = plt.subplots(1, 2, figsize=(max(6.4, 1.4 * len(names) + 4), 4.0), dpi=120)
+    width = 0.8 / max(len(results), 1)
+    for ax, key, title in zip(axes, ("delta1", "abs_rel"), ("δ1 (higher is better)", "AbsRel (lower is better)"),
+                              strict=True):  # fmt: skip
+        for i, res in enumerate(results):
+            by = {r["camera"]: r for r in res.get("cameras", [])}
+            xs = [j + (i - (len(results) - 1) / 2) * width for j, n in enumerate(names) if n in by]
+            ax.bar(xs, [by[n][key] for n in names if n in by], width, color=f"C{i}",
+                   label=f"{res['label']} (step {res['step']})")  # fmt: skip
+        ax.set_xticks(range(len(names)), names, rotation=20, ha="right", fontsize=8)
+        ax.set_title(title)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "camera_metrics.png"
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def _named(item) -> tuple[str, lens.RadialLens]:
     if isinstance(item, str):
         return named_lens(item)
@@ -207,6 +290,9 @@ def benchmark_render_options(run: RunConfig, render_size: int | None = None) -> 
 def _default_label(run: RunConfig, path: pathlib.Path) -> str:
     if run.lens_family is not None:
         return f"{run.model} ({run.config}, {run.lens_family})"
+    if run.xi_range is None:  # trained on fisheye folders, each image through its own camera
+        folders = [run.data] if isinstance(run.data, str) else list(run.data or [])
+        return f"{run.model} ({run.config}, {' + '.join(pathlib.Path(f).name for f in folders)})"
     band = run.band if run.band else f"ξ∈[{run.xi_range[0]:g}, {run.xi_range[1]:g}]"
     return f"{run.model} ({run.config}, {band})"
 
@@ -218,10 +304,11 @@ def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathl
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = out / "metrics.csv", out / "metrics.json"
+    cameras = "cameras" in result  # a fisheye folder: one row per camera
     with open(csv_path, "w", newline="") as f:
-        writer = csv.DictWriter(f, COLUMNS, extrasaction="ignore")
+        writer = csv.DictWriter(f, CAMERA_COLUMNS if cameras else COLUMNS, extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(result["rows"])
+        writer.writerows(result["cameras"] if cameras else result["rows"])
     json_path.write_text(json.dumps(dict(result), indent=2) + "\n")
     if result.get("floor"):
         with open(out / "floor.csv", "w", newline="") as f:
@@ -241,6 +328,8 @@ def _keep_previous(result: EvalResult, out_dir: pathlib.Path) -> EvalResult:
     lenses), when that file scored the same checkpoint step with the same options: evaluating a few ξ then leaves the
     others' scores in place. Otherwise (another step, data, image count or render size; or no file) `result`."""
     path = out_dir / "metrics.json"
+    if "cameras" in result:  # a fisheye folder's scores are one set: nothing to keep
+        return result
     try:
         previous = json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
@@ -446,7 +535,10 @@ def evaluate_runs(
         combined = pathlib.Path(out_dir)
         combined.mkdir(parents=True, exist_ok=True)
         (combined / "metrics.json").write_text(json.dumps([dict(r) for r in results], indent=2) + "\n")
-    plots = curves + plot_metrics(results, out_dir)
+    if any("cameras" in r for r in results):
+        plots = curves + [plot_camera_metrics(results, out_dir)]
+    else:
+        plots = curves + plot_metrics(results, out_dir)
     if any(r.get("lenses") for r in results):
         plots.append(plot_lens_metrics(results, out_dir))
     return {"results": results, "metrics_files": written, "plots": plots}

@@ -293,6 +293,12 @@ def _open_data(
         **run.loader_options,
     )
     val_batches: list[dict[str, np.ndarray]] = []
+    if getattr(source, "native", False):  # a fisheye folder: the first test images of each camera, one lens family each
+        if run.val_images > 0 and jax.process_count() == 1:
+            render = {k: v for k, v in run.loader_options.items() if k in ("size", "fov_deg", "max_depth")}
+            groups = data.native_batches(source, "test", batch_size=batch_size, limit=run.val_images, **render)
+            val_batches = [{k: b[k] for k in BATCH_KEYS} for batches in groups.values() for b in batches]
+        return source, loader, val_batches
     # Validation gathers predictions to the host, which a multi-host array does not allow: single process only.
     if run.val_images > 0 and jax.process_count() == 1:
         n_test = len(source.split_indices("test"))
@@ -437,11 +443,12 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
         return {"step": step, "loader": loader.get_state(), "run": run.to_json(), "elapsed_s": elapsed}
 
     band = f"band {run.band} " if run.band else ""
-    lenses = (
-        f"lens family {run.lens_family}"
-        if run.lens_family is not None
-        else f"ξ {band}[{run.xi_range[0]:g}, {run.xi_range[1]:g}]"
-    )
+    if run.lens_family is not None:
+        lenses = f"lens family {run.lens_family}"
+    elif run.xi_range is None:  # a fisheye folder
+        lenses = "each image's own camera"
+    else:
+        lenses = f"ξ {band}[{run.xi_range[0]:g}, {run.xi_range[1]:g}]"
     _info(
         f"training {run.model} (config {run.config}{', ' + str(run.overrides) if run.overrides else ''}; "
         f"{trainer.num_params():,} parameters) on {lenses}, "
