@@ -4,6 +4,7 @@ Everything runs in this process so that the train and predict steps compile once
 """
 
 import contextlib
+import csv
 import io
 import json
 import os
@@ -224,3 +225,35 @@ def test_train_and_evaluate_on_a_kb_family(scene_cache, tmp_path, monkeypatch):
     res = json.loads((wd / "eval" / "metrics.json").read_text())
     assert res["lens_family"] == KB and KB in res["label"] and res["xi_range"] is None
     assert (out / "lens_delta1.png").is_file() and (out / "delta1_vs_xi.png").is_file()
+
+
+@pytest.mark.slow
+def test_train_and_evaluate_on_a_fisheye_folder(tmp_path, monkeypatch, run_cli):
+    """A native fisheye folder (KITTI-360 image_02, sparse 16-bit depth) trains a few steps end to end, each image
+    through its own camera, and evaluate.py --data scores its test split per camera into metrics.csv."""
+    from darswin_jax.data.fisheye_synth import write_fisheye_folder
+
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    folder = tmp_path / "kitti"
+    write_fisheye_folder("kitti360-02", folder, count=10, scale=0.1, panorama_height=64, sparse=0.3, progress=False)
+    wd = tmp_path / "run"
+    code, err = run_cli(train_main, ["--data", str(folder), "--xi-band", "medium", "--workdir", str(wd)])
+    assert code == 2 and "--xi-band" in err and "own cameras" in err
+    argv = [
+        "--data", str(folder), "--workdir", str(wd), "--steps", "2", "--batch-size", "2", "--log-every", "1",
+        "--checkpoint-every", "2", "--val-every", "2", "--val-images", "2", "--no-progress", "--init-from", "none",
+        "--set", "depths=2,2", "--set", "num_heads=1,1",
+    ]  # fmt: skip
+    assert train_main(argv) == 0
+    run = load_run_config(wd)
+    assert run.xi_range is None and run.lens_family is None and run.data == str(folder.resolve())
+    rows = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert len([r for r in rows if "loss" in r]) == 2 and 0 <= rows[-1]["val_delta1"] <= 1
+    code, err = run_cli(evaluate_main, ["--workdir", str(wd), "--data", str(folder), "--xi", "0.6"])
+    assert code == 2 and "--xi" in err
+    assert evaluate_main(["--workdir", str(wd), "--data", str(folder), "--no-progress"]) == 0
+    with open(wd / "eval" / "metrics.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [r["camera"] for r in table] == ["image_02"] and table[0]["lens"].startswith("unified-poly:2.2134")
+    assert int(table[0]["n_images"]) == 2 and 0 <= float(table[0]["delta1"]) <= 1
+    assert (wd / "eval" / "camera_metrics.png").is_file()
