@@ -341,6 +341,9 @@ def test_loader_batches_hold_one_lens_family_each(tmp_path):
                         calib=(".json", json.dumps({"intrinsic": WOODSCAPE, "name": "FV"})))  # fmt: skip
     src = data.open_source([mei, wood], cache=tmp_path / "cache", progress=False)
     assert isinstance(src, FisheyeFolderSource) and len(src) == 12 and src.names[0] == "mei/m0"
+    # Each folder keeps its own split beside others: scoring one folder of a joint run uses no training image.
+    alone = data.open_source(mei, cache=tmp_path / "cache", progress=False)
+    assert ["mei/" + n for n in alone.splits["test"]] == [n for n in src.splits["test"] if n.startswith("mei/")]
     with pytest.raises(ValueError, match="own cameras"):
         data.Loader(src, batch_size=2, xi_range="medium")
     loader = data.Loader(src, batch_size=2, size=16, workers=1, augment="published")

@@ -29,6 +29,7 @@ import hashlib
 import json
 import math
 import os
+import types
 import warnings
 from pathlib import Path
 
@@ -317,12 +318,29 @@ class FisheyeFolderSource:
         entries.sort(key=lambda e: e.name)
         self._entries_list = entries
         self.names = [e.name for e in entries]
-        digest = hashlib.sha1("\n".join(map(str, self.roots)).encode()).hexdigest()[:16]
-        if manifest is None:
-            manifest = cache_dir(cache) / "folders" / f"fisheye-{'+'.join(tags)}-{digest}-seed{split_seed}.json"
+        if manifest is not None and len(self.roots) > 1:
+            raise ValueError("a manifest= file holds one folder's split: give none for several folders")
+        # Each folder is split on its own (and keeps its own manifest), so that it has the same test images opened
+        # alone or beside others: a model trained on several folders is scored on one without leakage.
+        self.splits = {"train": [], "test": []}
+        self.manifests = []
+        for i, root in enumerate(self.roots):
+            prefix = tags[i] + "/" if len(self.roots) > 1 else ""
+            own = [e.name[len(prefix) :] for e in entries if e.root == i]
+            if not own:
+                continue
+            skipped = {k[len(prefix) :]: v for k, v in self.skipped.items() if k.startswith(prefix)}
+            shim = types.SimpleNamespace(names=own, skipped=skipped, root=root, layout="fisheye")
+            path = manifest
+            if path is None:
+                digest = hashlib.sha1(str(root).encode()).hexdigest()[:16]
+                path = cache_dir(cache) / "folders" / f"fisheye-{root.name}-{digest}-seed{split_seed}.json"
+            # The panorama folders' manifest logic (kept fixed when files are added).
+            split = FolderSource._load_or_write_manifest(shim, path, cache, split_seed, test_fraction)
+            self.manifests.append(shim.manifest)
+            for key in ("train", "test"):
+                self.splits[key] += [prefix + n for n in split[key]]
         self.root = self.roots[0]
-        # The panorama folders' manifest logic, on this source's names (kept fixed when files are added).
-        self.splits = FolderSource._load_or_write_manifest(self, manifest, cache, split_seed, test_fraction)
         stamps = [[f.stat().st_size, f.stat().st_mtime_ns] for e in entries for f in (e.image, e.depth, e.calib)]
         blob = json.dumps(
             {"roots": list(map(str, self.roots)), "names": self.names, "splits": self.splits, "files": stamps,
