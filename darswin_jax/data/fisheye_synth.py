@@ -14,12 +14,13 @@ The calibrations (values copied digit for digit):
   dataset states a field of view of about 185°.
 - woodscape-fv: WoodScape's front camera, `scripts/calibration/front.json` of github.com/valeoai/WoodScape
   (radial_poly, 1280 x 966; 190° horizontal field of view per the WoodScape paper).
-- opencv:FILE: that OpenCV fisheye file; kb:K1,K2,K3,K4 (or any lens spec): that lens, centred, its 175° circle
-  inscribed in --image-size.
+- opencv:FILE: that OpenCV fisheye file; kb:K1,K2,K3,K4: that lens, centred, its 175° circle inscribed in
+  --image-size, written as an OpenCV file; unified:XI likewise, written as MEI (ξ, no polynomial).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -31,7 +32,7 @@ import numpy as np
 from darswin_jax import lens as lens_mod
 from darswin_jax._atomic import atomic_path
 from darswin_jax.camera import Camera, read_calibration
-from darswin_jax.lens import KannalaBrandt, ThetaPolynomial, UnifiedPolynomial
+from darswin_jax.lens import KannalaBrandt, ThetaPolynomial, UnifiedLens, UnifiedPolynomial
 
 __all__ = ["BUILTIN_CAMERAS", "builtin_camera", "write_calibration", "write_fisheye_folder"]
 
@@ -102,12 +103,17 @@ def builtin_camera(spec: str, *, image_size=None) -> tuple[Camera, tuple]:
         return camera, _OTHER
     size = image_size if image_size is not None else (640, 640)
     try:
-        return read_calibration(spec, image_size=size), _OTHER
+        camera = read_calibration(spec, image_size=size)
     except FileNotFoundError:
         raise ValueError(
             f"unknown --camera {spec!r}: kitti360-02, kitti360-03, woodscape-fv, opencv:FILE or a lens spec "
             f"({lens_mod.DEFAULT_FOV_DEG:g}° inscribed), e.g. kb:0.0035,0.0007,-0.002,0.0002"
         ) from None
+    if isinstance(camera.lens, UnifiedLens):  # the unified lens is MEI without its polynomial: written as MEI
+        curve = UnifiedPolynomial(camera.lens.xi, 0.0, 0.0)
+        camera = dataclasses.replace(camera, lens=curve, source="MEI", name=f"unified-{camera.lens.xi:g}")
+        return camera, ("mei", None, ".png", None)
+    return camera, _OTHER
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -171,8 +177,8 @@ def _as_opencv_camera(camera: Camera) -> Camera:
     """A lens spec's camera (KannalaBrandt) as an OpenCV file writes it; other lens families have no such file."""
     if not isinstance(camera.lens, KannalaBrandt):
         raise ValueError(
-            f"a --camera lens spec must be a Kannala-Brandt lens (kb:K1,K2,K3,K4) to be written as an OpenCV "
-            f"calibration, got {camera.lens!r}"
+            f"a --camera lens spec must be a Kannala-Brandt lens (kb:K1,K2,K3,K4, written as an OpenCV calibration) "
+            f"or unified:XI (written as MEI), got {camera.lens!r}"
         )
     return camera
 
