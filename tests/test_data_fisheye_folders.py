@@ -370,3 +370,21 @@ def test_several_panorama_folders_or_a_mix_are_refused(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert not is_fisheye_folder(tmp_path / "p")
+
+
+def test_images_checked_before_are_not_decoded_again(tmp_path, monkeypatch):
+    from darswin_jax.data import fisheye_folders
+
+    images = {n: (*gradient_pair(140, 140, i), ".npy") for i, n in enumerate("abc")}
+    root = write_folder(tmp_path / "f", images, calib=(".yaml", mei_yaml(MEI)))
+    open_folder(root, tmp_path)
+
+    def no_decoding(path):
+        raise AssertionError(f"decoded {path}")
+
+    monkeypatch.setattr(fisheye_folders, "read_rgb", no_decoding)
+    assert open_folder(root, tmp_path).names == ["a", "b", "c"]
+    monkeypatch.undo()
+    np.save(root / "depth" / "b.npy", np.ones((70, 70), np.float32))  # a changed file is checked again
+    with pytest.raises(ValueError, match=f"size mismatch: {root / 'depth' / 'b.npy'}"):
+        open_folder(root, tmp_path)

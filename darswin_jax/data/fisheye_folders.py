@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from darswin_jax import lens
+from darswin_jax._atomic import atomic_path
 from darswin_jax.camera import Camera, read_calibration
 from darswin_jax.data.common import MAX_DEPTH, cache_dir
 from darswin_jax.data.folders import FolderSource, read_depth, read_rgb
@@ -293,19 +294,7 @@ class FisheyeFolderSource:
         self._cameras: dict[Path, Camera | Exception] = {}
         self._sized: dict[tuple[Path, tuple[int, int]], Camera] = {}
         if validate:
-            from darswin_jax._progress import Progress
-
-            bar = Progress(len(entries), desc=f"checking {', '.join(tags)}", unit="image", disable=not progress)
-            kept = []
-            for e in entries:
-                try:
-                    self._check(e)
-                    kept.append(e)
-                except (ValueError, FileNotFoundError) as err:
-                    self._problem(e.name, str(err), type(err))
-                bar.update(1)
-            bar.close()
-            entries = kept
+            entries = self._validate(entries, cache, progress)
         if self.skipped:
             warnings.warn(
                 f"skipped {len(self.skipped)} images of {', '.join(map(str, self.roots))}: "
@@ -387,6 +376,41 @@ class FisheyeFolderSource:
                 continue
             out.append(_Entry(name, image, depths[0], calib, index))
         return out
+
+    def _validate(self, entries: list[_Entry], cache, progress: bool) -> list[_Entry]:
+        """Decode every image and depth map once and check them against their calibrations (the bad ones raised or
+        skipped); images that passed before with the same files (sizes, modification times) and settings are
+        remembered in the cache and not decoded again (their calibrations are still read and checked)."""
+        from darswin_jax._progress import Progress
+
+        digest = hashlib.sha1("\n".join(map(str, self.roots)).encode()).hexdigest()[:16]
+        record = cache_dir(cache) / "folders" / f"fisheye-{'+'.join(self._tags)}-{digest}-checked.json"
+        try:
+            passed = json.loads(record.read_text()) if record.exists() else {}
+        except ValueError:
+            passed = {}  # an unreadable record only costs a re-check
+        checked: dict[str, list] = {}
+        bar = Progress(len(entries), desc=f"checking {', '.join(self._tags)}", unit="image", disable=not progress)
+        kept = []
+        for e in entries:
+            stamp = [v for f in (e.image, e.depth, e.calib) for v in (f.stat().st_size, f.stat().st_mtime_ns)]
+            stamp.append(self.settings[e.root]["depth_scale"])
+            try:
+                if passed.get(str(e.image)) == stamp:
+                    self._read_camera(e.calib)
+                else:
+                    self._check(e)
+                checked[str(e.image)] = stamp
+                kept.append(e)
+            except (ValueError, FileNotFoundError) as err:
+                self._problem(e.name, str(err), type(err))
+            bar.update(1)
+        bar.close()
+        if checked != passed:
+            record.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(record) as tmp:
+                tmp.write_text(json.dumps(checked))
+        return kept
 
     def _problem(self, name: str, message: str, kind: type[Exception]) -> None:
         if self.on_error == "raise":
