@@ -175,6 +175,12 @@ class Loader:
             self.steps_per_epoch = sum(len(g) // global_batch for g in self._groups.values())
         else:
             self.steps_per_epoch = n // global_batch if self.drop_last else math.ceil(n / global_batch)
+        if self.steps_per_epoch == 0 and self._groups is not None and len(self._groups) > 1:
+            sizes = ", ".join(f"{k}: {len(v)}" for k, v in self._groups.items())
+            raise ValueError(
+                f"split {split!r} has no lens family with a whole batch of {global_batch} images ({sizes}): a batch "
+                "holds one family; use a smaller batch size"
+            )
         if self.steps_per_epoch == 0:
             raise ValueError(
                 f"split {split!r} has {n} panoramas, fewer than one batch of {global_batch} (drop_last=True)"
