@@ -4,7 +4,7 @@
 Layout of a folder:
 
     images/NAME.png|.jpg|.jpeg     the camera's images, as it took them
-    depth/NAME.exr|.npy            metres along the ray (0, inf or NaN-free non-positive: no measurement)
+    depth/NAME.exr|.npy            metres along the ray (0 or inf: no measurement; NaN or < 0: an error)
     depth/NAME.png                 16-bit, `depth_scale` units per metre (folder.json; default 1000: millimetres;
                                    256 for KITTI-style maps), 0 = no measurement (sparse LiDAR works)
     calib.yaml|.yml|.json|.xml     one calibration for the whole folder, or
@@ -49,8 +49,10 @@ __all__ = [
     "SETTINGS_FILE",
     "is_fisheye_folder",
     "native_batches",
+    "nearest_measurement",
     "read_folder_depth",
     "render_view",
+    "view_rays",
 ]
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
