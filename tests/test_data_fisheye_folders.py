@@ -355,7 +355,14 @@ def test_loader_batches_hold_one_lens_family_each(tmp_path):
         assert batch["image"].shape == (2, 16, 16, 3) and batch["mask"].any()
         assert type(batch["xi"]).__name__ in ("UnifiedPolynomial", "ThetaPolynomial")
         assert all(np.shape(getattr(batch["xi"], f)) == (2,) for f in batch["xi"].__dataclass_fields__)
+    # Deterministic: a fresh loader with the same seed makes the same batches (resume replays them).
+    again = data.Loader(src, batch_size=2, size=16, workers=1, augment="published")
+    again.set_state(loader.get_state())
+    assert all(np.array_equal(loader.make_batch(1, b)["depth"], again.make_batch(1, b)["depth"]) for b in range(2))
+    first = next(iter(loader))
+    assert np.array_equal(first["image"], loader.make_batch(0, 0)["image"])
     loader.close()
+    again.close()
     groups = native_batches(src, "test", batch_size=4, size=16)
     assert set(groups) <= {"mei/cam", "wood/FV"} and all(len(b["index"]) <= 4 for v in groups.values() for b in v)
 

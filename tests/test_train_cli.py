@@ -229,3 +229,30 @@ def test_train_lens_family_bad_input(tmp_path, run_cli, monkeypatch):
     monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: seen.append(run) or done)
     assert train_main(["--lens-family", "unified:0.5..0.7", "--workdir", str(tmp_path / "u")]) == 0
     assert seen[0].xi_range == (0.5, 0.7) and seen[0].lens_family is None
+
+
+def test_train_on_fisheye_folders_takes_no_xi_and_several_folders(monkeypatch, tmp_path, run_cli):
+    """--data with native fisheye folders (repeatable): no ξ flag, data recorded as the folder or the list, no
+    pre-training; a panorama folder beside them, or a ξ flag, is a one-line error."""
+
+    def fisheye(name):
+        root = tmp_path / name
+        for sub in ("images", "depth", "calib"):
+            (root / sub).mkdir(parents=True)
+        return root
+
+    a, b = fisheye("a"), fisheye("b")
+    one = _captured_run(["--data", str(a)], monkeypatch, tmp_path)
+    assert one.data == str(a.resolve()) and one.xi_range is None and one.lens_family is None and one.init_from is None
+    two = _captured_run(["--data", str(a), "--data", str(b)], monkeypatch, tmp_path)
+    assert two.data == [str(a.resolve()), str(b.resolve())]
+    (tmp_path / "pano" / "rgb").mkdir(parents=True)
+    (tmp_path / "pano" / "depth").mkdir()
+    for argv, words in (
+        (["--data", str(a), "--xi-band", "medium"], "--xi-band: the --data fisheye folder's images come through"),
+        (["--data", str(a), "--lens-family", "equisolid"], "--lens-family: the --data fisheye folder"),
+        (["--data", str(a), "--data", str(tmp_path / "pano")], "train together only as native fisheye folders"),
+        (["--data", str(tmp_path / "nope")], "is not a folder"),
+    ):
+        code, err = run_cli(train_main, [*argv, "--workdir", str(tmp_path / "x")])
+        assert code == 2 and words in err and err.count("\n") == 1, err
