@@ -10,10 +10,10 @@ per image and depth in metres (.npy), OpenCV's YAML (K, D, image size) and 16-bi
 
 The calibrations (values copied digit for digit):
 - kitti360-02 / kitti360-03: KITTI-360's `calibration/image_02.yaml` and `image_03.yaml` (camodocal MEI,
-  1400 x 1400), as public KITTI-360 loaders reproduce them (the same values as tests/test_camera.py); the
-  dataset states a field of view of about 185°.
-- woodscape-fv: WoodScape's front camera, `scripts/calibration/front.json` of github.com/valeoai/WoodScape
-  (radial_poly, 1280 x 966; 190° horizontal field of view per the WoodScape paper).
+  1400 x 1400), as public KITTI-360 loaders reproduce them identically (e.g. Depth Any Camera's; the archive is
+  not in a public repository; the same values as tests/test_camera.py); the dataset states about 185°.
+- woodscape-fv: WoodScape's front camera, `scripts/calibration/front.json` of github.com/valeoai/WoodScape (commit
+  2bf2161; radial_poly, 1280 x 966; 190° horizontal field of view per the WoodScape paper).
 - opencv:FILE: that OpenCV fisheye file; kb:K1,K2,K3,K4: that lens, centred, its 175° circle inscribed in
   --image-size, written as an OpenCV file; unified:XI likewise, written as MEI (ξ, no polynomial).
 """
