@@ -257,6 +257,8 @@ def test_train_and_evaluate_on_a_fisheye_folder(tmp_path, monkeypatch, run_cli):
     assert [r["camera"] for r in table] == ["image_02"] and table[0]["lens"].startswith("unified-poly:2.2134")
     assert int(table[0]["n_images"]) == 2 and 0 <= float(table[0]["delta1"]) <= 1
     assert (wd / "eval" / "camera_metrics.png").is_file()
+    code, err = run_cli(evaluate_main, ["--workdir", str(wd), "--xi", "0.6"])  # its own folder: no ξ either
+    assert code == 2 and "--xi" in err
     # Without --data: the run's own folder, scored the same way.
     assert evaluate_main(["--workdir", str(wd), "--no-progress"]) == 0
     with open(wd / "eval" / "metrics.csv") as f:

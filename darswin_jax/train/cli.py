@@ -818,6 +818,11 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         from darswin_jax.train.evaluate import evaluate_runs
 
         native = _native_data(args.data)
+        if args.data is None and (args.xi or args.all_xi or args.lens):  # a run trained on fisheye folders?
+            from darswin_jax.rundir import load_run_config, resolve_workdir
+
+            runs = [load_run_config(resolve_workdir(w)) for w in args.workdir or [None]]
+            native = any(r.xi_range is None and r.lens_family is None and r.data for r in runs)
         if native and (args.xi or args.all_xi or args.lens):
             raise ValueError(
                 "--data: a fisheye folder is scored through each image's own camera: leave out --xi, --all-xi, --lens"
