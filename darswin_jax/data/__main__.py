@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.camera, args.out, count=count, seed=args.seed, sparse=args.sparse,
                 sparse_pattern=args.sparse_pattern, scale=args.scale, image_size=args.image_size,
                 panorama_height=args.panorama_height, calib_per_image=True if args.calib_per_image else None,
-                progress=not args.no_progress,
+                style=args.style, progress=not args.no_progress,
             )  # fmt: skip
         except (ValueError, FileNotFoundError) as err:
             print(f"python -m darswin_jax.data fisheye-folder: error: {err}", file=sys.stderr)

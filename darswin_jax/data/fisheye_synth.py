@@ -1,8 +1,8 @@
 """Native fisheye folders rendered from the built-in scenes through a published calibration
 (`python -m darswin_jax.data fisheye-folder`, docs/data.md#fisheye-folders-from-the-built-in-scenes).
 
-Each image is a built-in scene's equirectangular panorama (the procedural generator's public `scene_from_seed` and
-`render_panorama`: RGB and the exact ray distance) seen through the camera: every pixel's ray (`Camera.unproject`,
+Each image is a built-in scene's equirectangular panorama (the procedural generator's public `scene_of` and
+`render_panorama`, the default scene style unless told: RGB and the exact ray distance) seen through the camera: every pixel's ray (`Camera.unproject`,
 non-radial terms included) is looked up in the panorama, RGB bilinear and depth nearest (never blended). Pixels
 without a ray or past the camera's own field of view are black with no depth. The folder is written in the
 camera's own formats: KITTI-360's MEI YAML (`%YAML:1.0`) and 16-bit depth PNGs at 256 per metre, WoodScape's JSON
@@ -232,16 +232,19 @@ def write_fisheye_folder(
     image_size=None,
     panorama_height: int = 512,
     calib_per_image: bool | None = None,
+    style: str = "random",
     progress: bool = True,
 ) -> dict:
-    """Render `count` built-in scenes (scene seed `seed`) through `camera_spec` (`builtin_camera`) into a native
+    """Render `count` built-in scenes of `style` (scene seed `seed`) through `camera_spec` (`builtin_camera`) into a native
     fisheye folder at `out` (module docstring): images/, depth/, the calibration (one per image for WoodScape, as it
     ships; `calib_per_image` forces either), folder.json. `scale` resizes the camera (its calibration is written for
     the resized image); `sparse` keeps that fraction of the depth pixels (`sparsify`). Each image looks at the
     horizon at a yaw drawn from (seed, image). → a summary dict."""
     from darswin_jax._progress import Progress
-    from darswin_jax.data.procedural import render_panorama, scene_from_seed
+    from darswin_jax.data.procedural import SCENE_STYLES, render_panorama, scene_of
 
+    if style not in SCENE_STYLES:
+        raise ValueError(f"unknown scene style {style!r}: choose one of {', '.join(SCENE_STYLES)}")
     if not isinstance(count, int) or count < 1:
         raise ValueError(f"--count must be a positive integer, got {count!r}")
     if sparse is not None and not 0 < sparse <= 1:
@@ -276,7 +279,7 @@ def write_fisheye_folder(
     for i in range(count):
         name = f"{i:06d}"
         rng = np.random.default_rng([seed, i, 7])
-        pano_rgb, pano_depth = render_panorama(scene_from_seed((seed, i)), panorama_height)
+        pano_rgb, pano_depth = render_panorama(scene_of(style, (seed, i)), panorama_height)
         rgb, depth, rays = camera_image(camera, pano_rgb, pano_depth, yaw_deg=float(rng.uniform(0, 360)),
                                         fov_deg=cam_fov)  # fmt: skip
         measured += int((depth > 0).sum())
