@@ -240,3 +240,30 @@ def test_evaluate_reports_median_scaled_scores_and_floors(workdir, tmp_path, cap
         ar.append(np.mean(np.abs(p - t) / t))
     assert row["delta1_med"] == pytest.approx(np.mean(d1), abs=1e-6)
     assert row["abs_rel_med"] == pytest.approx(np.mean(ar), rel=1e-4)
+
+
+def test_scene_options_switch_the_style_of_built_in_runs_only(tmp_path):
+    from darswin_jax.rundir import RunConfig
+    from darswin_jax.train.evaluate import eval_folder, scene_options
+
+    built_in = RunConfig(xi_range=(0.5, 0.7), data_options={"count": 300, "style": "random"})
+    assert scene_options(built_in, None, None) == {"count": 300, "style": "random"}
+    assert scene_options(built_in, None, "heldout") == {"count": 300, "style": "heldout"}
+    with pytest.raises(ValueError, match="unknown scene style"):
+        scene_options(built_in, None, "cartoon")
+    with pytest.raises(ValueError, match="panorama folder"):
+        scene_options(built_in, "/some/folder", "heldout")
+    with pytest.raises(ValueError, match="panorama folder"):
+        scene_options(RunConfig(xi_range=(0.5, 0.7), data="/some/folder"), None, "heldout")
+    assert eval_folder(tmp_path) == tmp_path / "eval" and eval_folder(tmp_path, "heldout") == tmp_path / "eval-heldout"
+
+
+@pytest.mark.slow
+def test_evaluate_on_the_held_out_style_writes_its_own_folder(workdir):
+    from darswin_jax.train.evaluate import evaluate_runs
+
+    own = evaluate_runs([workdir], [0.6], floor=False, progress=False)["results"][0]
+    held = evaluate_runs([workdir], [0.6], floor=False, progress=False, scenes="heldout")["results"][0]
+    assert (workdir / "eval-heldout" / "metrics.csv").is_file()
+    assert held["options"]["scenes"] == "heldout" and "scenes" not in own["options"]
+    assert held["rows"][0]["delta1"] != own["rows"][0]["delta1"]  # other scenes, another score

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The scenes experiment (docs/data.md#built-in-scenes): the default model and the CNN U-Net, each trained on the
+# classic scenes and on the randomised ones, each scored on the test split of every style: classic, random (the
+# randomised training style) and heldout (never trained on). RUNS=folder of the runs (default runs/scenes).
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+R=${RUNS:-runs/scenes}
+python train.py --xi-band medium --scenes classic --workdir "$R/default-classic" --no-progress
+python train.py --xi-band medium --workdir "$R/default-random" --no-progress
+python train.py --model cnn-unet --xi-band medium --scenes classic --steps 800 --workdir "$R/cnn-classic" --no-progress
+python train.py --model cnn-unet --xi-band medium --steps 800 --workdir "$R/cnn-random" --no-progress
+for run in default-random default-classic cnn-random cnn-classic; do
+  for style in random heldout classic; do
+    python evaluate.py --workdir "$R/$run" --scenes "$style" --xi 0 0.3 0.6 0.9 1.0 --no-progress
+  done
+done
+python docs/results/scenes/table.py "$R" --out docs/results/scenes

@@ -1,0 +1,77 @@
+"""The scenes experiment's table: each run × test style at the in-band ξ = 0.6 and over the five test ξ.
+
+    python docs/results/scenes/table.py RUNS --out docs/results/scenes
+
+Reads RUNS/<run>/eval-<style>/metrics.csv and floor.csv (evaluate.py --scenes STYLE) and writes table.csv and
+table.md: metric δ1 and AbsRel, median-scaled δ1 (delta1_med), and the per-image median constant's δ1 (the
+scale-aware floor) beside them; and copies each run's scores into <out>/<run>/.
+"""
+
+import argparse
+import csv
+import pathlib
+import shutil
+
+RUNS = {  # folder → (model, trained on)
+    "default-random": ("default (DarSwin-Unet)", "random"),
+    "default-classic": ("default (DarSwin-Unet)", "classic"),
+    "cnn-random": ("CNN U-Net", "random"),
+    "cnn-classic": ("CNN U-Net", "classic"),
+}
+STYLES = ("random", "heldout", "classic")
+IN_BAND = 0.6
+
+
+def _rows(path: pathlib.Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("runs")
+    p.add_argument("--out", required=True)
+    args = p.parse_args()
+    root, out = pathlib.Path(args.runs), pathlib.Path(args.out)
+    table = []
+    for run, (model, trained) in RUNS.items():
+        for style in STYLES:
+            folder = root / run / f"eval-{style}"
+            if not (folder / "metrics.csv").exists():
+                continue
+            dest = out / run / f"eval-{style}"
+            dest.mkdir(parents=True, exist_ok=True)
+            for name in ("metrics.csv", "floor.csv"):
+                if (folder / name).exists():
+                    shutil.copy(folder / name, dest / name)
+            rows = _rows(folder / "metrics.csv")
+            floor = {float(r["xi"]): r for r in _rows(folder / "floor.csv")} if (folder / "floor.csv").exists() else {}
+            band = next(r for r in rows if abs(float(r["xi"]) - IN_BAND) < 1e-9)
+
+            def mean(key, rows=rows):
+                return sum(float(r[key]) for r in rows) / len(rows)
+
+            table.append({
+                "model": model, "trained_on": trained, "tested_on": style,
+                "delta1_0.6": round(float(band["delta1"]), 3), "abs_rel_0.6": round(float(band["abs_rel"]), 3),
+                "delta1_med_0.6": round(float(band["delta1_med"]), 3),
+                "floor_constant_delta1_0.6": round(float(floor[IN_BAND]["constant_delta1"]), 3) if floor else "",
+                "floor_image_median_delta1_0.6": (
+                    round(float(floor[IN_BAND]["per_image_median_delta1"]), 3) if floor else ""),
+                "delta1_mean_5xi": round(mean("delta1"), 3), "delta1_med_mean_5xi": round(mean("delta1_med"), 3),
+            })
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+    head = ("model", "trained on", "tested on", "δ1 (ξ 0.6)", "AbsRel", "δ1 median-scaled", "floor: constant",
+            "floor: image median", "δ1 mean of 5 ξ", "δ1 med. mean of 5 ξ")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(str(v) for v in row.values()) + " |" for row in table]
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
