@@ -40,7 +40,7 @@ from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.camera import Camera, read_calibration
 from darswin_jax.data.common import MAX_DEPTH, cache_dir
-from darswin_jax.data.folders import FolderSource, read_depth, read_rgb
+from darswin_jax.data.folders import FolderSource, read_depth, read_depth_png, read_rgb
 from darswin_jax.data.split import indices_of_split
 
 __all__ = [
@@ -107,15 +107,7 @@ def read_folder_depth(path: str | os.PathLike, depth_scale: float = DEFAULT_DEPT
         return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
     if not path.is_file():
         raise FileNotFoundError(f"depth file not found: {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise FisheyeFileError(f"cannot decode depth PNG {path} (unreadable or corrupt)")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise FisheyeFileError(
-            f"depth PNG {path} must be single-channel 16-bit ({depth_scale:g} per metre), got {raw.dtype} with "
-            f"shape {raw.shape}"
-        )
-    return (raw.astype(np.float64) / depth_scale).astype(np.float32)
+    return read_depth_png(path, depth_scale, error=FisheyeFileError)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

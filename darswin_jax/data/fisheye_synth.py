@@ -2,7 +2,8 @@
 (`python -m darswin_jax.data fisheye-folder`, docs/data.md#fisheye-folders-from-the-built-in-scenes).
 
 Each image is a built-in scene's equirectangular panorama (the procedural generator's public `scene_of` and
-`render_panorama`, the default scene style unless told: RGB and the exact ray distance) seen through the camera: every pixel's ray (`Camera.unproject`,
+`render_panorama`, the default scene style unless told: RGB and the exact ray distance) seen through the camera:
+every pixel's ray (`Camera.unproject`,
 non-radial terms included) is looked up in the panorama, RGB bilinear and depth nearest (never blended). Pixels
 without a ray or past the camera's own field of view are black with no depth. The folder is written in the
 camera's own formats: KITTI-360's MEI YAML (`%YAML:1.0`) and 16-bit depth PNGs at 256 per metre, WoodScape's JSON
@@ -235,9 +236,9 @@ def write_fisheye_folder(
     style: str = "random",
     progress: bool = True,
 ) -> dict:
-    """Render `count` built-in scenes of `style` (scene seed `seed`) through `camera_spec` (`builtin_camera`) into a native
-    fisheye folder at `out` (module docstring): images/, depth/, the calibration (one per image for WoodScape, as it
-    ships; `calib_per_image` forces either), folder.json. `scale` resizes the camera (its calibration is written for
+    """Render `count` built-in scenes of `style` (scene seed `seed`) through `camera_spec` (`builtin_camera`) into a
+    native fisheye folder at `out` (module docstring): images/, depth/, the calibration (one per image for WoodScape,
+    as it ships; `calib_per_image` forces either), folder.json. `scale` resizes the camera (its calibration is written for
     the resized image); `sparse` keeps that fraction of the depth pixels (`sparsify`). Each image looks at the
     horizon at a yaw drawn from (seed, image). → a summary dict."""
     from darswin_jax._progress import Progress

@@ -79,6 +79,19 @@ def _read_exr(path: Path) -> np.ndarray:
     return data.astype(np.float32)
 
 
+def read_depth_png(path: Path, per_metre: float = 1000.0, *, error=None) -> np.ndarray:
+    """A single-channel 16-bit depth PNG → (H, W) float32 m at `per_metre` units per metre (0 stays 0: missing);
+    `error` (default PanoramaFileError) is raised, naming the file, for an undecodable or wrong-typed one."""
+    error = PanoramaFileError if error is None else error
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise error(f"cannot decode depth PNG {path} (unreadable or corrupt)")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        units = "millimetres" if per_metre == 1000.0 else f"{per_metre:g} per metre"
+        raise error(f"depth PNG {path} must be single-channel 16-bit {units}, got {raw.dtype} with shape {raw.shape}")
+    return (raw.astype(np.float64) / per_metre).astype(np.float32)
+
+
 def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarray:
     """A depth file → (H, W) float32 m: EXR (m), 16-bit PNG (millimetres, 0 = missing) or .npy (m).
 
@@ -92,15 +105,7 @@ def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarra
     if ext == ".exr":
         depth = _read_exr(path)
     elif ext == ".png":
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise PanoramaFileError(f"cannot decode depth PNG {path} (unreadable or corrupt)")
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise PanoramaFileError(
-                f"depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} with shape "
-                f"{raw.shape}"
-            )
-        depth = raw.astype(np.float32) / 1000.0
+        depth = read_depth_png(path)
     elif ext == ".npy":
         try:
             depth = load_npy(path)

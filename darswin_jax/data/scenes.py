@@ -257,7 +257,8 @@ def random_scene(seed: int | tuple[int, ...], style: str = "random") -> RandomSc
     cells, slope = _room_cells(rng, room)
     first_lo, first_hi = cells[0]
     # The camera: anywhere in the first cell, 0.4 m from its walls, 0.3-2.5 m high and 0.3 m under the ceiling.
-    cam = np.array([rng.uniform(first_lo[0] + 0.4, first_hi[0] - 0.4), 0.0, rng.uniform(first_lo[2] + 0.4, first_hi[2] - 0.4)])
+    cam_x = rng.uniform(first_lo[0] + 0.4, first_hi[0] - 0.4)
+    cam = np.array([cam_x, 0.0, rng.uniform(first_lo[2] + 0.4, first_hi[2] - 0.4)])
     ceiling_plane = None
     if slope is not None:
         # Ceiling y = h + s·(cos φ·x + sin φ·z) over the footprint, at least 2.0 m above the floor everywhere.
@@ -442,7 +443,8 @@ def _lights(rng: np.random.Generator, lighting: str, cells, st: Style, plane) ->
         lo, hi = cells[0] if k == 0 else roomy[int(rng.integers(0, len(roomy)))]
         x, z = rng.uniform(lo[0] + 0.2, hi[0] - 0.2), rng.uniform(lo[2] + 0.2, hi[2] - 0.2)
         top = hi[1] if plane is None else plane[3] + plane[0] * x + plane[2] * z
-        y = top - rng.uniform(0.1, 0.6) if lighting == "area" or rng.random() < 0.7 else rng.uniform(lo[1] + 0.5, top - 0.1)
+        under_ceiling = lighting == "area" or rng.random() < 0.7
+        y = top - rng.uniform(0.1, 0.6) if under_ceiling else rng.uniform(lo[1] + 0.5, top - 0.1)
         color = tuple(float(v) for v in np.clip(1.0 + rng.uniform(-0.35, 0.35, size=3), 0.4, 1.4))
         power = _log_uniform(rng, 0.6, 3.0) * (1.0 + 0.1 * (hi[0] - lo[0]))
         if lighting == "area":  # a panel of 2 x 2 samples, 0.3-1.2 m wide, soft (no shadows)
@@ -714,7 +716,7 @@ def _unoccluded(scene: RandomScene, o: np.ndarray, d: np.ndarray, dist: np.ndarr
 
 # --------------------------------------------------------------------------------------------------------------------
 # Textures
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _photo(name: str) -> np.ndarray:
     """A scikit-image sample photograph as float32 RGB (h, w, 3) in [0, 1], at most 256 pixels a side."""
     import cv2

@@ -95,27 +95,13 @@ def run_model(model: str, train_camera: str, folders: dict[str, pathlib.Path], r
               args: list[str], *, progress: bool = True) -> list[dict]:  # fmt: skip
     """Train (or resume, or reuse) `model` through the train camera's folder, then score it through every folder;
     → one row per test camera."""
-    from darswin_jax.rundir import train_state
-    from darswin_jax.train.cli import train_main
+    from darswin_jax.experiments import train_once
     from darswin_jax.train.evaluate import evaluate_run
 
     workdir = root / f"{model}-{train_camera}"
     argv = ["--model", model, "--data", str(folders[train_camera]), *args]
-    record = workdir / "cross_camera.json"
-    if record.is_file() and json.loads(record.read_text())["train_argv"] != argv:
-        raise ValueError(f"{workdir} was trained with other arguments; use another --root for this setting")
-    bar = [] if progress else ["--no-progress"]
-    state = train_state(workdir)
-    if state != "done":
-        print(f"[cross_camera] {model} through {train_camera}: {state} → {workdir}", flush=True)
-        if state == "new":
-            workdir.mkdir(parents=True, exist_ok=True)
-            record.write_text(json.dumps({"train_argv": argv}, indent=2) + "\n")
-            code = train_main([*argv, "--workdir", str(workdir), *bar])
-        else:
-            code = train_main(["--resume", "--workdir", str(workdir), *bar])
-        if code:
-            raise SystemExit(f"[cross_camera] {model} through {train_camera}: train.py exited with status {code}")
+    train_once(workdir, argv, workdir / "cross_camera.json", "cross_camera", f"{model} through {train_camera}",
+               progress=progress)
     rows = []
     for label, folder in folders.items():
         saved = workdir / "cross_camera" / f"{label}.json"

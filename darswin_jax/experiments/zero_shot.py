@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
-import json
 import pathlib
 import shlex
 import sys
@@ -90,30 +89,13 @@ def run_pair(
     progress: bool = True,
 ) -> pathlib.Path:
     """Train (or resume, or reuse) and evaluate one (model, band) pair; → its run folder."""
-    from darswin_jax.rundir import train_state
-    from darswin_jax.train.cli import evaluate_main, train_main
+    from darswin_jax.experiments import train_once
+    from darswin_jax.train.cli import evaluate_main
 
     workdir = root / f"{model}-{band}"
     argv = ["--model", model, "--xi-band", band, *train_args]
-    record = workdir / "zero_shot.json"
-    if record.is_file() and json.loads(record.read_text())["train_argv"] != argv:
-        raise ValueError(
-            f"{workdir} was trained with other arguments ({json.loads(record.read_text())['train_argv']}); "
-            "use another --root for this setting"
-        )
+    train_once(workdir, argv, workdir / "zero_shot.json", "zero_shot", f"{model} / {band}", progress=progress)
     bar = [] if progress else ["--no-progress"]
-    state = train_state(workdir)
-    if state != "done":
-        print(f"[zero_shot] {model} / {band}: {'resuming' if state == 'partial' else 'training'} in {workdir}",
-              flush=True)  # fmt: skip
-        if state == "new":
-            workdir.mkdir(parents=True, exist_ok=True)
-            record.write_text(json.dumps({"train_argv": argv}, indent=2) + "\n")
-            code = train_main([*argv, "--workdir", str(workdir), *bar])
-        else:
-            code = train_main(["--resume", "--workdir", str(workdir), *bar])
-        if code:
-            raise SystemExit(f"[zero_shot] {model} / {band}: train.py exited with status {code}")
     if not _evaluated(workdir / "eval" / "metrics.csv", xis):
         print(f"[zero_shot] {model} / {band}: evaluating on {len(xis)} test ξ", flush=True)
         code = evaluate_main(["--workdir", str(workdir), "--xi", *(f"{x:g}" for x in xis), *eval_args, *bar])

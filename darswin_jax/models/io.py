@@ -29,7 +29,7 @@ from darswin_jax.checkpoint import CheckpointDamaged, Checkpointer
 from darswin_jax.models.baseline_config import baseline_config
 from darswin_jax.models.baselines import CnnClassifier, CnnUnet, SwinClassifier, SwinUnet, UperNet
 from darswin_jax.models.classifier import DarSwinClassifier
-from darswin_jax.models.config import REMOVED_AT, REMOVED_FIELDS, ModelConfig, get_config
+from darswin_jax.models.config import REMOVED_AT, REMOVED_FIELDS, get_config
 from darswin_jax.models.darswin_unet import DarSwinUnet
 from darswin_jax.rundir import RunConfig, checkpoint_dir, load_run_config, resolve_workdir
 

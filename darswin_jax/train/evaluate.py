@@ -119,7 +119,8 @@ def evaluate_run(
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
     data: the panorama source (default: the run's own); scenes: the built-in scenes' style to test a run trained on
-    built-in scenes on ("random", "heldout", "classic"; default its own); num_images: use only the first N test images; floor: also
+    built-in scenes on ("random", "heldout", "classic"; default its own); num_images: use only the first N test
+    images; floor: also
     score the image-blind floor at each ξ (`data.image_blind_floor`: the best constant and the per-pixel mean map
     of the training split, and the scale-aware per-image median constant and median-scaled mean map, cached after
     the first time), into the result's "floor" rows; render_size: the test
