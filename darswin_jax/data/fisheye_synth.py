@@ -239,8 +239,8 @@ def write_fisheye_folder(
     """Render `count` built-in scenes of `style` (scene seed `seed`) through `camera_spec` (`builtin_camera`) into a
     native fisheye folder at `out` (module docstring): images/, depth/, the calibration (one per image for WoodScape,
     as it ships; `calib_per_image` forces either), folder.json. `scale` resizes the camera (its calibration is
-    written for the resized image); `sparse` keeps that fraction of the depth pixels (`sparsify`). Each image looks at the
-    horizon at a yaw drawn from (seed, image). → a summary dict."""
+    written for the resized image); `sparse` keeps that fraction of the depth pixels (`sparsify`). Each image looks
+    at the horizon at a yaw drawn from (seed, image). → a summary dict."""
     from darswin_jax._progress import Progress
     from darswin_jax.data.procedural import SCENE_STYLES, render_panorama, scene_of
 
