@@ -442,13 +442,74 @@ def _render_to(style: str, seed: tuple[int, int], height: int, paths: tuple[Path
             np.save(tmp, array)
 
 
+def _worker_main() -> None:
+    """A generation worker (`_render_in_workers`): render the panoramas named by the JSON job on stdin, printing each
+    index when its files are written; exit when the parent process is gone, so no worker outlives it."""
+    import sys
+    import threading
+
+    job = json.loads(sys.stdin.readline())
+    parent = job["parent"]
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+    for i, paths in job["items"]:
+        _render_to(job["style"], (job["seed"], i), job["height"], tuple(None if p is None else Path(p) for p in paths))
+        print(i, flush=True)
+
+
+def _render_in_workers(source: ProceduralSource, missing: list[int], workers: int, bar) -> None:
+    """Render `missing` in `workers` fresh interpreters (subprocesses, not multiprocessing: a spawned child would
+    re-run the caller's unguarded script, and a fork would copy JAX's threads mid-state)."""
+    import subprocess
+    import sys
+    import threading
+
+    procs = []
+    for k in range(workers):
+        items = [(i, [None if p is None else str(p) for p in source._paths(i)]) for i in missing[k::workers]]
+        job = {"parent": os.getpid(), "style": source.style, "seed": source.seed, "height": source.height,
+               "items": items}
+        proc = subprocess.Popen(
+            [sys.executable, "-c", "from darswin_jax.data.procedural import _worker_main; _worker_main()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        proc.stdin.write(json.dumps(job) + "\n")
+        proc.stdin.close()
+        procs.append(proc)
+    lock = threading.Lock()
+
+    def follow(proc) -> None:
+        for _ in proc.stdout:
+            with lock:
+                bar.update(1)
+
+    threads = [threading.Thread(target=follow, args=(p,), daemon=True) for p in procs]
+    for t in threads:
+        t.start()
+    try:
+        for t in threads:
+            t.join()
+        failed = [p for p in procs if p.wait() != 0]
+    finally:
+        for p in procs:  # an interrupt of the parent stops every worker too
+            if p.poll() is None:
+                p.kill()
+    if failed:
+        raise RuntimeError(f"a panorama generation worker failed:\n{failed[0].stderr.read().strip()}")
+
+
 class ProceduralSource:
     """`count` procedural panoramas (height x 2·height) of one scene `style`, generated once and cached on disk.
 
     style: "random" (the default, the training style), "heldout" (never trained on) or "classic". Panorama i depends
     only on (style, seed, i, height), so a larger count reuses a smaller one's cache; `factors(i)` is what the scene
     drew (room, lighting, textures, camera: the randomised styles). The train/test split is the seeded 85/15 split of
-    `split_names`. Generation uses up to `workers` processes (default: one per CPU core, at most 8).
+    `split_names`. Generation uses up to `workers` worker processes (default: one per CPU core, at most 8).
     """
 
     def __init__(
@@ -520,17 +581,7 @@ class ProceduralSource:
         workers = self.workers if self.workers is not None else min(os.cpu_count() or 1, 8)
         # Worker processes pay an interpreter start each: only for sets large enough to gain from them.
         if workers > 1 and len(missing) >= 4 * workers and self.height >= 128:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            # spawn, not fork: the parent may hold JAX's threads, which a fork would copy mid-state.
-            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                jobs = [
-                    pool.submit(_render_to, self.style, (self.seed, i), self.height, self._paths(i)) for i in missing
-                ]
-                for job in as_completed(jobs):
-                    job.result()
-                    bar.update(1)
+            _render_in_workers(self, missing, workers, bar)
         else:
             for i in missing:
                 _render_to(self.style, (self.seed, i), self.height, self._paths(i))
