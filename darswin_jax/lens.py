@@ -862,7 +862,7 @@ def as_lens(lens) -> RadialLens:
 def lens_shape(lens) -> tuple[int, ...]:
     """The batch shape of a lens (() for one lens); ξ for a number or array."""
     lens = as_lens(lens)
-    shapes = {jnp.shape(getattr(lens, f.name)) for f in dataclasses.fields(lens)}
+    shapes = {np.shape(getattr(lens, f.name)) for f in dataclasses.fields(lens)}
     if len(shapes) > 1:
         lens.params()  # the clear error when concrete
         raise ValueError(f"{type(lens).__name__} parameters must share one shape, got {sorted(shapes)}")

@@ -844,6 +844,13 @@ def predict_parser() -> argparse.ArgumentParser:
         help="checkpoint step (default: the latest; a damaged latest one falls back to the newest intact one)",
     )
     p.add_argument("--out", default=None, help="output path prefix (default <image stem>_depth)")
+    p.add_argument(
+        "--onnx",
+        default=None,
+        metavar="FILE",
+        help="run this exported ONNX model (python -m darswin_jax.export) with onnxruntime instead of a run folder; "
+        "its lens, size and normalisation come from FILE.json (a baked-lens model needs no --xi)",
+    )
     return p
 
 
@@ -859,19 +866,17 @@ def _fov_arg(text: str) -> float:
 
 def predict_main(argv: Sequence[str] | None = None) -> int:
     args = predict_parser().parse_args(argv)
+    if args.onnx is not None and (args.calib is not None or args.workdir is not None or args.step is not None):
+        err = ValueError("--onnx runs an exported model: --calib, --workdir and --step do not apply")
+        return fail("predict.py", err)
     try:
-        from darswin_jax.train.predict import predict_photo
+        if args.onnx is not None:
+            from darswin_jax.train.predict import predict_onnx
 
-        out = predict_photo(
-            args.image,
-            args.xi,
-            calib=args.calib,
-            fov_deg=args.fov_deg,
-            workdir=args.workdir,
-            out=args.out,
-            step=args.step,
-        )
-    except (ValueError, FileNotFoundError) as err:
+            out = predict_onnx(args.image, args.onnx, args.xi, fov_deg=args.fov_deg, out=args.out)
+        else:
+            out = _predict(args)
+    except (ValueError, FileNotFoundError, ImportError) as err:
         return fail("predict.py", err)
     d = out["depth"][out["mask"]]
     print(
@@ -879,3 +884,17 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
         f"{out['mask'].sum()} pixels; wrote {out['png']} and {out['npy']}"
     )
     return 0
+
+
+def _predict(args: argparse.Namespace) -> dict[str, Any]:
+    from darswin_jax.train.predict import predict_photo
+
+    return predict_photo(
+        args.image,
+        args.xi,
+        calib=args.calib,
+        fov_deg=args.fov_deg,
+        workdir=args.workdir,
+        out=args.out,
+        step=args.step,
+    )

@@ -21,6 +21,7 @@ __all__ = [
     "calibrated_view",
     "predict_photo",
     "prepare_calibrated_photo",
+    "predict_onnx",
     "prepare_photo",
     "read_photo",
     "save_depth",
@@ -225,6 +226,85 @@ def predict_photo(
     depth = np.where(mask, depth, 0.0).astype(np.float32)
     png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, {title}")
     return {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
+
+
+def read_export_metadata(artefact: str | os.PathLike) -> dict[str, Any]:
+    """The JSON that `python -m darswin_jax.export` writes beside an artefact (<artefact>.json)."""
+    import json
+
+    meta = pathlib.Path(os.fspath(artefact) + ".json")
+    if not pathlib.Path(artefact).is_file():
+        raise FileNotFoundError(f"exported model {artefact} does not exist")
+    if not meta.is_file():
+        raise FileNotFoundError(f"{meta} does not exist: it is written by python -m darswin_jax.export with the model")
+    return json.loads(meta.read_text())
+
+
+def predict_onnx(
+    image_path: str | os.PathLike,
+    onnx_path: str | os.PathLike,
+    xi: float | None = None,
+    *,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    out: str | os.PathLike | None = None,
+) -> dict[str, Any]:
+    """`predict_photo` through an exported ONNX model run by onnxruntime: the same preprocessing (size, FOV and
+    normalisation from its JSON), the same outputs. A baked-lens model takes the photo to be of its lens (`xi`, if
+    given, must be that lens' ξ); a lens-input model of the unified family takes `xi`. The network runs in
+    onnxruntime; JAX computes only a lens-input model's unprojection table (once per photo)."""
+    meta = read_export_metadata(onnx_path)
+    if meta.get("format") != "onnx":
+        raise ValueError(f"{onnx_path} is a {meta.get('format')} export; --onnx runs an ONNX one")
+    info, size = meta["lens"], int(meta["image"]["size"])
+    if info["mode"] == "baked":
+        family, _, params = info["spec"].partition(":")
+        if family != "unified":
+            raise ValueError(f"{onnx_path} bakes in the lens {info['spec']}; --onnx prepares photos of unified-model "
+                             "lenses only (bake one in with --lens unified:XI)")  # fmt: skip
+        baked = float(params)
+        if xi is not None and not math.isclose(float(xi), baked, abs_tol=1e-6):
+            raise ValueError(f"--xi {xi:g}: {onnx_path} is exported for the lens ξ = {baked:g} only")
+        xi = baked
+    elif info["family"] != "unified":
+        raise ValueError(f"{onnx_path} takes a {info['family']} lens; --onnx runs unified-family lens inputs only")
+    elif xi is None:
+        raise ValueError(f"{onnx_path} takes the lens as an input: give the photo's --xi")
+    xi = float(xi)
+    if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
+        raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
+    lens.check_lens(xi, fov_deg)
+    try:
+        import onnxruntime
+    except ImportError:
+        raise ImportError("--onnx needs onnxruntime: python -m pip install -e \".[export]\"") from None
+    prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
+    check_writable(prefix.parent, "--out" if out is not None else "the current folder")
+    rgb = read_photo(image_path)
+    inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=size)
+    norm = meta["image"]["normalisation"]
+    image = ((inp - np.asarray(norm["mean"], np.float32)) / np.asarray(norm["std"], np.float32))[None]
+    feeds = {"image": image.astype(np.float32)}
+    if info["mode"] == "input":
+        feeds["xi"] = np.array([xi], np.float32)
+        if info.get("table"):
+            feeds["table"] = lens_table(meta, lens.UnifiedLens(np.array([xi], np.float32)))
+    session = onnxruntime.InferenceSession(os.fspath(onnx_path), providers=["CPUExecutionProvider"])
+    depth = session.run(["depth"], feeds)[0][0]
+    depth = np.where(mask, depth, 0.0).astype(np.float32)
+    title = f"{meta['model']} step {meta['step']} (ONNX), ξ = {xi:g}, FOV {fov_deg:g}°"
+    png, npy = save_depth(depth, inp, mask, prefix, title=title)
+    return {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": meta["step"]}
+
+
+def lens_table(meta: dict[str, Any], curve) -> np.ndarray:
+    """The unprojection table input of a lens-input export (its metadata `meta`) for a lens batch `curve` (fields
+    of shape (B,)): (B, S², k) int32, as the JAX model computes it."""
+    import jax
+
+    from darswin_jax.models.io import knn_tables
+
+    config = model_config(meta["model"], meta["config"], meta.get("overrides", {}))
+    return np.asarray(jax.jit(lambda c: knn_tables(meta["model"], config, c))(curve), np.int32)
 
 
 def _model_fov(workdir: str | os.PathLike | None) -> float:
