@@ -88,7 +88,7 @@ def _exportable(model: nnx.Module, config: Any) -> Any:
     if getattr(config, "fused_expansion", False) is False:
         return config
     new = dataclasses.replace(config, fused_expansion=False)
-    for _, module in model.iter_modules():
+    for _, module in nnx.iter_modules(model):
         if getattr(module, "config", None) is config:
             module.config = new
     return new
@@ -194,7 +194,8 @@ def graph_function(model: nnx.Module, model_name: str, config: Any, *, lens: str
             "prediction: set them to 0 as predict.py does",
         },
     }
-    return ExportedGraph(fn, names, shapes, dtypes, metadata)
+    # Through JSON: the metadata as `describe` reads it back (tuples as lists).
+    return ExportedGraph(fn, names, shapes, dtypes, json.loads(json.dumps(metadata)))
 
 
 def _specs(graph: ExportedGraph) -> list[jax.ShapeDtypeStruct]:
@@ -237,6 +238,10 @@ def _eval_flat(jaxpr, consts, *args):
         elif name == "stack":  # JAX's own stack primitive (jax2onnx 0.13 knows only its own)
             axis = int(eqn.params["axis"])
             outs = [lax.concatenate([lax.expand_dims(x, (axis,)) for x in ins], axis)]
+        elif name == "conv_general_dilated" and any(d != 1 for d in eqn.params["lhs_dilation"]):
+            outs = [_undilated_conv(*ins, **eqn.params)]
+        elif name == "reduce_window_max" and _tiles(ins[0].shape, eqn.params):
+            outs = [_tile_max(ins[0], eqn.params["window_dimensions"])]
         elif name == "gather" and eqn.params["dimension_numbers"].operand_batching_dims:
             outs = [_unbatched_gather(*ins, **eqn.params)]
         else:
@@ -266,6 +271,49 @@ def _unbatched_gather(operand, indices, *, dimension_numbers, **params):
     )
     return lax.gather_p.bind(operand, lax.concatenate([indices, *columns], indices.ndim - 1), dimension_numbers=flat,
                              **params)  # fmt: skip
+
+
+def _undilated_conv(lhs, rhs, *, lhs_dilation, dimension_numbers, **params):
+    """A convolution with input dilation (a transposed convolution) as one without, on the input dilated
+    explicitly (zeros interleaved by reshapes): jax2onnx 0.13 gets the output size of input-dilated convolutions
+    wrong (onnxruntime refuses the graph)."""
+    spatial = dimension_numbers.lhs_spec[2:]
+    for dim, d in zip(spatial, lhs_dilation, strict=True):
+        if d == 1:
+            continue
+        n = lhs.shape[dim]
+        x = lax.expand_dims(lhs, (dim + 1,))
+        zeros = lax.full_like(x, 0)
+        x = lax.concatenate([x] + [zeros] * (d - 1), dim + 1)  # (..., n, d, ...)
+        x = lax.reshape(x, (*lhs.shape[:dim], n * d, *lhs.shape[dim + 1 :]))
+        lhs = lax.slice_in_dim(x, 0, (n - 1) * d + 1, axis=dim)
+    ones = (1,) * len(spatial)
+    return lax.conv_general_dilated_p.bind(lhs, rhs, lhs_dilation=ones, dimension_numbers=dimension_numbers,
+                                           **params)  # fmt: skip
+
+
+def _tiles(shape, params) -> bool:
+    """Whether a reduce_window is over disjoint tiles (window = stride, no padding or dilation, sizes divisible)."""
+    win, strides = params["window_dimensions"], params["window_strides"]
+    return (
+        tuple(win) == tuple(strides)
+        and all(p == (0, 0) for p in map(tuple, params["padding"]))
+        and all(d == 1 for d in (*params["base_dilation"], *params["window_dilation"]))
+        and all(isinstance(n, int) and n % w == 0 for n, w in zip(shape, win, strict=True) if w != 1)
+    )
+
+
+def _tile_max(x, window):
+    """Max pooling over disjoint tiles as a reshape and a max: jax2onnx 0.13 exports an NHWC max pool as an ONNX
+    MaxPool over the wrong axes (onnxruntime: "Unsupported pooling size")."""
+    split, axes = [], []
+    for n, w in zip(x.shape, window, strict=True):
+        if w == 1:
+            split.append(n)
+        else:
+            split += [n // w, w]
+            axes.append(len(split) - 1)
+    return lax.reduce_max(lax.reshape(x, tuple(split)), tuple(axes))
 
 
 def _eval_closed(sub, ins):
@@ -313,19 +361,23 @@ def to_onnx(graph: ExportedGraph, out: pathlib.Path) -> None:
 
 
 class _quiet_plugin_imports:
-    """jax2onnx prints a traceback for each of its plugins that fails to import on this JAX (dm_pix ones, unused
-    here): silence stderr while it loads them."""
+    """jax2onnx logs a traceback for each of its plugins that fails to import on this JAX (dm_pix ones, unused here)
+    and onnx_ir a warning per untyped shape constant: harmless, so silenced while converting."""
+
+    _LOGGERS = ("jax2onnx", "onnx_ir")
 
     def __enter__(self):
         import logging
 
-        self._level = logging.getLogger("jax2onnx").level
-        logging.getLogger("jax2onnx").setLevel(logging.CRITICAL)
+        self._levels = [logging.getLogger(n).level for n in self._LOGGERS]
+        for n in self._LOGGERS:
+            logging.getLogger(n).setLevel(logging.CRITICAL)
 
     def __exit__(self, *exc):
         import logging
 
-        logging.getLogger("jax2onnx").setLevel(self._level)
+        for n, level in zip(self._LOGGERS, self._levels, strict=True):
+            logging.getLogger(n).setLevel(level)
 
 
 def to_stablehlo(graph: ExportedGraph, out: pathlib.Path) -> None:
