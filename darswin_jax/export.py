@@ -44,6 +44,8 @@ FORMATS = ("onnx", "stablehlo")
 # The ONNX opset of the exported graphs: onnxruntime 1.2x runs it, and jax2onnx 0.13 emits it.
 ONNX_OPSET = 21
 METADATA_VERSION = 1
+# The lens families with parameters (`lens_text`), each of which --lens-input takes.
+LENS_INPUT_FAMILIES = ("unified", "kb", "unified-poly", "theta-poly")
 
 
 @dataclasses.dataclass
@@ -98,11 +100,11 @@ def _lens_family(name: str) -> type[lens_mod.RadialLens]:
     try:
         cls = lens_text.lens_class(name)
     except KeyError:
-        families = ", ".join(sorted(lens_text._PARAM_FAMILIES))
+        families = ", ".join(LENS_INPUT_FAMILIES)
         raise ValueError(
             f"--lens-input {name!r}: not a lens family with parameters; choose one of {families}"
         ) from None
-    if not dataclasses.fields(cls):
+    if name not in LENS_INPUT_FAMILIES:
         raise ValueError(f"--lens-input {name!r}: that lens has no parameters; bake it in with --lens {name}")
     return cls
 
