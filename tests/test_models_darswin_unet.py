@@ -323,8 +323,15 @@ def test_scan_blocks_equals_scan_autodiff_with_stochastic_depth():
 def test_recomputed_stages_give_the_same_gradients():
     """Recomputing stages in the backward (the default recomputes stage 0 and its decoder mirror; True: every
     stage) changes no result: loss and every parameter gradient equal the keep-everything model's, drop path on.
-    Two stages: recomputation is per stage, and these hold a recomputed and a kept one of each side."""
+    Two stages: recomputation is per stage, and the default holds a recomputed and a kept one of each side, so its
+    gradients against the keep-everything model's check the recomputed stage's rule; True sets that same per-stage
+    switch on every stage (checked on the built model, not compiled a third time)."""
     from darswin_jax.train.losses import silog_loss
+
+    every = models.get_config("tiny", remat=True, **TWO_STAGES)
+    every_model = models.DarSwinUnet(every, rngs=nnx.Rngs(params=0, dropout=1))
+    stages = [*every_model.encoder.stages, *every_model.decoder_stages]
+    assert len(stages) == 3 and all(s.remat is True for s in stages)
 
     rng = np.random.default_rng(0)
     image = jnp.asarray(rng.normal(size=(2, 64, 64, 3)).astype(np.float32))
@@ -332,7 +339,7 @@ def test_recomputed_stages_give_the_same_gradients():
     table = jnp.asarray(rng.integers(0, 102400, (2, 4096, 4)).astype(np.int32))
     depth = jnp.asarray(rng.uniform(0.5, 8, (2, 64, 64)).astype(np.float32))
     grads = []
-    for r in (False, (0,), True):
+    for r in (False, (0,)):
         config = models.get_config("tiny", remat=r, **TWO_STAGES)
         model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
         assert [s.remat for s in model.encoder.stages] == [config.remat_stage(i) for i in range(2)]
