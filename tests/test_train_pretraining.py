@@ -45,6 +45,10 @@ def _train(tmp_path, name, *argv):
 
 
 SMALL = ["--set", "depths=2,2", "--set", "num_heads=1,1"]  # two stages: the same code paths, less compile time
+# Every real depth training here: one step of batch 2 (the step's length and batch are compiled in, so one shape is
+# one compiled program for the module).
+DEPTH_RUN = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
+             "--val-images", "0", "--no-progress", *SMALL]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -288,8 +292,7 @@ def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
     root, run = pretrained
     monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
     # pretrain.py and train.py default to the same model, so its encoder loads as it is
-    base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
-            "--val-images", "0", "--no-progress", *SMALL]  # fmt: skip
+    base = DEPTH_RUN
     code, err = run_cli(train_main, [*base, "--workdir", str(root / "d1"), "--init-from", str(root / "nowhere")])
     assert code == 2 and "does not exist" in err
     code, err = run_cli(
@@ -317,9 +320,7 @@ def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
 def test_init_from_a_depth_run_loads_every_weight(tmp_path):
     from darswin_jax.models.io import build_model
 
-    argv = ["--xi-band", "medium", "--steps", "2", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
-            "--val-images", "0", "--no-progress", "--init-from", "none", *SMALL]  # fmt: skip
-    assert train_main([*argv, "--workdir", str(tmp_path / "a")]) == 0
+    assert train_main([*DEPTH_RUN, "--init-from", "none", "--workdir", str(tmp_path / "a")]) == 0
     trained = load_run(tmp_path / "a")[0]
     run = load_run_config(tmp_path / "a")
     fresh, _ = build_model("darswin-unet", run.config, run.overrides, seed=7)
@@ -358,22 +359,24 @@ def test_train_default_runs_the_cached_pre_training_first(scene_cache, tmp_path,
     from darswin_jax.train import pretraining
 
     monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
-    small = dataclasses.replace(pretraining.PRETRAIN, panoramas=8, val_images=2, batch_size=4)  # a minute's worth
+    # The `pretrained` fixture's sizes (2 classes, batch 4, 2 held-out images, 4 steps) and the depth runs' of the
+    # other tests here: the same compiled programs, so the chain costs little compilation of its own.
+    small = dataclasses.replace(pretraining.PRETRAIN, panoramas=8, val_images=2, batch_size=4, classes=2)
     monkeypatch.setattr(pretraining, "PRETRAIN", small)
-    base = ["--xi-band", "medium", "--steps", "1", "--batch-size", "2", "--panoramas", "6", "--render-size", "64",
-            "--val-images", "0", "--no-progress", "--pretrain-steps", "2", *SMALL]  # fmt: skip
+    base = [*DEPTH_RUN, "--pretrain-steps", "4"]
     assert train_main([*base, "--workdir", str(tmp_path / "a")]) == 0
     out = capsys.readouterr().out
     (pre_dir,) = [p for p in (tmp_path / "cache" / "pretrain").iterdir() if p.is_dir()]
     classifier_run = load_run_config(pre_dir)
-    assert classifier_run.model == "darswin-classifier" and classifier_run.steps == 2
+    assert classifier_run.model == "darswin-classifier" and classifier_run.steps == 4
     assert classifier_run.loader_options["render_size"] == 64 and classifier_run.overrides["depths"] == [2, 2]
-    assert sorted(p.name for p in (pre_dir / "checkpoints").iterdir()) == ["2"]
+    assert classifier_run.overrides["num_classes"] == 2 and classifier_run.data_options["num_classes"] == 2
+    assert sorted(p.name for p in (pre_dir / "checkpoints").iterdir()) == ["4"]
     assert load_run_config(tmp_path / "a").init_from == str(pre_dir)
-    assert f"initialised from pre-training run {pre_dir} (step 2)" in out
-    stamp = (pre_dir / "checkpoints" / "2").stat().st_mtime_ns
+    assert f"initialised from pre-training run {pre_dir} (step 4)" in out
+    stamp = (pre_dir / "checkpoints" / "4").stat().st_mtime_ns
     assert train_main([*base, "--workdir", str(tmp_path / "b")]) == 0
     out = capsys.readouterr().out
     assert "(cached)" in out and "pre-training the encoder first" not in out
-    assert (pre_dir / "checkpoints" / "2").stat().st_mtime_ns == stamp
+    assert (pre_dir / "checkpoints" / "4").stat().st_mtime_ns == stamp
     assert load_run_config(tmp_path / "b").init_from == str(pre_dir)
