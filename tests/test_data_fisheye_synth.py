@@ -16,7 +16,7 @@ from darswin_jax.data.__main__ import main as data_main
 from darswin_jax.data.fisheye import panorama_lookup, panorama_rays
 from darswin_jax.data.fisheye_folders import FisheyeFolderSource, read_folder_depth, view_rays
 from darswin_jax.data.fisheye_synth import builtin_camera, camera_image, write_calibration, write_fisheye_folder
-from darswin_jax.data.procedural import render_panorama, scene_of
+from darswin_jax.data.procedural import DEFAULT_STYLE, render_panorama, scene_of
 
 
 @pytest.mark.parametrize("name", ["kitti360-02", "kitti360-03"])
@@ -97,7 +97,7 @@ def test_fisheye_folder_command_writes_the_kitti_layout(tmp_path):
     assert raw.dtype == np.uint16 and raw.shape == (140, 140)
     assert cv2.imread(str(out / "images" / "000000.png")).shape == (140, 140, 3)
     measured = read_folder_depth(out / "depth" / "000000.png", 256.0)
-    seen = camera_image(read_calibration(out / "calib.yaml"), *render_panorama(scene_of("random", (0, 0)), 64),
+    seen = camera_image(read_calibration(out / "calib.yaml"), *render_panorama(scene_of(DEFAULT_STYLE, (0, 0)), 64),
                         fov_deg=185.0)[1] > 0  # fmt: skip
     assert 0.2 < (measured > 0).sum() / seen.sum() < 0.3
     src = FisheyeFolderSource(out, cache=tmp_path / "cache", progress=False)
@@ -122,7 +122,7 @@ def test_rendered_folder_read_back_sees_the_scene_along_each_model_ray(tmp_path)
     x, y, z = rays[..., 0], -rays[..., 1], -rays[..., 2]
     pu = 0.5 * (1 + np.arctan2(x, -z) / np.pi) + yaw / 360
     pv = np.arccos(np.clip(y, -1, 1)) / np.pi
-    _, pano_depth = render_panorama(scene_of("random", (0, 0)), 256)
+    _, pano_depth = render_panorama(scene_of(DEFAULT_STYLE, (0, 0)), 256)
     truth = panorama_lookup(pano_depth, pu, pv, order=0)
     rel = np.abs(depth[mask] - truth[mask]) / truth[mask]
     assert mask.mean() > 0.3 and np.median(rel) < 0.02 and np.mean(rel < 0.1) > 0.9

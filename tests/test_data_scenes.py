@@ -183,8 +183,10 @@ def test_run_json_names_the_style_and_old_runs_were_classic():
     from darswin_jax.rundir import RunConfig
 
     new = RunConfig(xi_range=(0.5, 0.7))
-    assert new.data_options["style"] == procedural.DEFAULT_STYLE == "random"
-    assert RunConfig.from_json(new.to_json()).data_options["style"] == "random"
+    assert new.data_options["style"] == procedural.DEFAULT_STYLE == "classic"
+    assert RunConfig.from_json(new.to_json()).data_options["style"] == "classic"
+    randomised = RunConfig(xi_range=(0.5, 0.7), data_options={"count": 300, "style": "random"})
+    assert RunConfig.from_json(randomised.to_json()).data_options["style"] == "random"
     old = {k: v for k, v in new.to_json().items() if k != "data_options"}
     assert RunConfig.from_json({**old, "data_options": {"count": 300}}).data_options == {"count": 300,
                                                                                           "style": "classic"}
@@ -196,14 +198,17 @@ def test_source_writes_each_scene_factors_and_workers_give_the_same_files(tmp_pa
     import subprocess
     import sys
 
-    serial = procedural.ProceduralSource(8, height=128, cache=tmp_path / "a", workers=1, progress=False)
+    serial = procedural.ProceduralSource(8, height=128, style="random", cache=tmp_path / "a", workers=1,
+                                         progress=False)
     # The workers from a plain script without a __main__ guard, as a user writes one: it must neither recurse nor hang.
     script = tmp_path / "make.py"
     script.write_text("from darswin_jax.data.procedural import ProceduralSource\n"
-                      f"ProceduralSource(8, height=128, cache={str(tmp_path / 'b')!r}, workers=2, progress=False)\n")
+                      f"ProceduralSource(8, height=128, style='random', cache={str(tmp_path / 'b')!r}, workers=2, "
+                      "progress=False)\n")
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    parallel = procedural.ProceduralSource(8, height=128, cache=tmp_path / "b", workers=2, progress=False)
+    parallel = procedural.ProceduralSource(8, height=128, style="random", cache=tmp_path / "b", workers=2,
+                                           progress=False)
     assert parallel.generation_seconds == 0.0  # every file came from the script's workers
     assert serial.key == parallel.key and "random" in serial.key
     for i in range(8):

@@ -145,7 +145,7 @@ class ProceduralClasses(_Labelled):
         num_classes: int = 8,
         height: int = 256,
         seed: int = 1,
-        style: str = "random",
+        style: str = "classic",
         cache: str | os.PathLike | None = None,
         split_seed: int = 0,
         test_fraction: float = 0.15,

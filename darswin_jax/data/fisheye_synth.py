@@ -2,7 +2,7 @@
 (`python -m darswin_jax.data fisheye-folder`, docs/data.md#fisheye-folders-from-the-built-in-scenes).
 
 Each image is a built-in scene's equirectangular panorama (the procedural generator's public `scene_of` and
-`render_panorama`, the default scene style unless told: RGB and the exact ray distance) seen through the camera:
+`render_panorama`, the classic scene style unless told: RGB and the exact ray distance) seen through the camera:
 every pixel's ray (`Camera.unproject`,
 non-radial terms included) is looked up in the panorama, RGB bilinear and depth nearest (never blended). Pixels
 without a ray or past the camera's own field of view are black with no depth. The folder is written in the
@@ -233,7 +233,7 @@ def write_fisheye_folder(
     image_size=None,
     panorama_height: int = 512,
     calib_per_image: bool | None = None,
-    style: str = "random",
+    style: str = "classic",
     progress: bool = True,
 ) -> dict:
     """Render `count` built-in scenes of `style` (scene seed `seed`) through `camera_spec` (`builtin_camera`) into a

@@ -1,7 +1,7 @@
 """Procedural indoor scenes, the built-in data: seed → equirectangular RGB + exact metric depth.
 
-`ProceduralSource(style=...)` caches the panoramas of one scene style: "random" (the default: the randomised rooms
-of `scenes.py`, the training style), "heldout" (a style training never uses) or "classic", the generator below.
+`ProceduralSource(style=...)` caches the panoramas of one scene style: "classic" (the default: the generator below),
+"random" (the randomised rooms of `scenes.py`) or "heldout" (a randomised style that training never uses).
 
 A classic scene is a box room around the camera (floor, ceiling, four walls) with furniture-like boxes (some rotated
 about the vertical), tables (a top on four legs), pillars (vertical cylinders) and spheres, each with a
@@ -53,7 +53,8 @@ GENERATOR_VERSION = 1  # the classic scenes
 RANDOM_VERSION = 1  # the randomised styles (scenes.py)
 SCENE_STYLES = ("random", "heldout", "classic")
 TRAIN_STYLES = ("random", "classic")  # the held-out style is for evaluation only
-DEFAULT_STYLE = "random"
+# The default stays classic: the default model trained on "random" scored lower on every style (docs/results/scenes).
+DEFAULT_STYLE = "classic"
 # The built-in scene set's size: 255 training and 45 test panoramas after the 85/15 split.
 PANORAMAS = 300
 
@@ -506,7 +507,7 @@ def _render_in_workers(source: ProceduralSource, missing: list[int], workers: in
 class ProceduralSource:
     """`count` procedural panoramas (height x 2·height) of one scene `style`, generated once and cached on disk.
 
-    style: "random" (the default, the training style), "heldout" (never trained on) or "classic". Panorama i depends
+    style: "classic" (the default), "random" (randomised) or "heldout" (never trained on). Panorama i depends
     only on (style, seed, i, height), so a larger count reuses a smaller one's cache; `factors(i)` is what the scene
     drew (room, lighting, textures, camera: the randomised styles). The train/test split is the seeded 85/15 split of
     `split_names`. Generation uses up to `workers` worker processes (default: one per CPU core, at most 8).

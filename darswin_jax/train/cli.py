@@ -411,8 +411,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--scenes",
         choices=TRAIN_STYLES,
         default=None,
-        help=f"style of the built-in scenes (default {DEFAULT_STYLE}: randomised rooms, textures, lighting and camera "
-        "pose; classic: the box rooms of earlier results; docs/data.md#built-in-scenes)",
+        help=f"style of the built-in scenes (default {DEFAULT_STYLE}: one-box rooms; random: randomised rooms, "
+        "textures, lighting and camera pose; docs/data.md#built-in-scenes)",
     )
     p.add_argument(
         "--scene-seed",

@@ -37,7 +37,7 @@ def builtin_pretraining(
     steps: int,
     seed: int,
     render_size: int = 512,
-    style: str = "random",
+    style: str = "classic",
 ) -> RunConfig:
     """The RunConfig of `pretrain.py --model CLASSIFIER --xi-band/--xi-range ... --steps STEPS --seed SEED` on the
     built-in scenes with its other defaults, for a depth run's `model` (CLASSIFIER: the one that pre-trains its
