@@ -6,9 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/../../.."
 R=${RUNS:-runs/scenes}
 python train.py --xi-band medium --scenes classic --workdir "$R/default-classic" --no-progress
-python train.py --xi-band medium --workdir "$R/default-random" --no-progress
-python train.py --model cnn-unet --xi-band medium --scenes classic --steps 800 --workdir "$R/cnn-classic" --no-progress
-python train.py --model cnn-unet --xi-band medium --steps 800 --workdir "$R/cnn-random" --no-progress
+python train.py --xi-band medium --scenes random --workdir "$R/default-random" --no-progress
+python train.py --model cnn-unet --xi-band medium --scenes classic --steps 800 --workdir "$R/cnn-classic" --no-progress  # not run yet
+python train.py --model cnn-unet --xi-band medium --scenes random --steps 800 --workdir "$R/cnn-random" --no-progress  # not run yet
 for run in default-random default-classic cnn-random cnn-classic; do
   for style in random heldout classic; do
     python evaluate.py --workdir "$R/$run" --scenes "$style" --xi 0 0.3 0.6 0.9 1.0 --no-progress

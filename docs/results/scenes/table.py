@@ -2,7 +2,8 @@
 
     python docs/results/scenes/table.py RUNS --out docs/results/scenes
 
-Reads RUNS/<run>/eval-<style>/metrics.csv and floor.csv (evaluate.py --scenes STYLE) and writes table.csv and
+Reads RUNS/<run>/eval-<style>/metrics.csv and floor.csv (evaluate.py --scenes STYLE; a run's own style may be in its
+eval/) and writes table.csv and
 table.md: metric δ1 and AbsRel, median-scaled δ1 (delta1_med), and the per-image median constant's δ1 (the
 scale-aware floor) beside them; and copies each run's scores into <out>/<run>/.
 """
@@ -20,6 +21,7 @@ RUNS = {  # folder → (model, trained on)
 }
 STYLES = ("random", "heldout", "classic")
 IN_BAND = 0.6
+XIS = (0.0, 0.3, 0.6, 0.9, 1.0)  # the five test ξ every run is scored at
 
 
 def _rows(path: pathlib.Path) -> list[dict]:
@@ -37,6 +39,8 @@ def main() -> None:
     for run, (model, trained) in RUNS.items():
         for style in STYLES:
             folder = root / run / f"eval-{style}"
+            if not (folder / "metrics.csv").exists() and style == trained:  # its own style: plain evaluate.py
+                folder = root / run / "eval"
             if not (folder / "metrics.csv").exists():
                 continue
             dest = out / run / f"eval-{style}"
@@ -44,7 +48,7 @@ def main() -> None:
             for name in ("metrics.csv", "floor.csv"):
                 if (folder / name).exists():
                     shutil.copy(folder / name, dest / name)
-            rows = _rows(folder / "metrics.csv")
+            rows = [r for r in _rows(folder / "metrics.csv") if any(abs(float(r["xi"]) - x) < 1e-9 for x in XIS)]
             floor = {float(r["xi"]): r for r in _rows(folder / "floor.csv")} if (folder / "floor.csv").exists() else {}
             band = next(r for r in rows if abs(float(r["xi"]) - IN_BAND) < 1e-9)
 
