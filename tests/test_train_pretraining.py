@@ -305,8 +305,9 @@ def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
     code, _ = run_cli(train_main, [*base, "--workdir", str(root / "d4"), "--init-from", str(root / "d3"),
                                    "--scene-seed", "1"])  # fmt: skip
     assert code == 0
-    assert load_run_config(root / "d4").data_options == {"count": 6, "seed": 1}
-    assert load_run_config(root / "d3").data_options == {"count": 6}  # seed 0 is written as before the option
+    assert load_run_config(root / "d4").data_options == {"count": 6, "seed": 1, "style": "classic"}
+    # seed 0 is written as before the option; the style always (a run.json without one is classic)
+    assert load_run_config(root / "d3").data_options == {"count": 6, "style": "classic"}
     with pytest.raises(ValueError, match="that depth run trained 'darswin-unet'"):
         check_init_run("cnn-unet", root / "d3")
     code, err = run_cli(train_main, [*base, "--workdir", str(root / "d6"), "--init-from", str(root / "d3"),
