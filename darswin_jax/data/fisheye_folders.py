@@ -30,7 +30,6 @@ import json
 import math
 import os
 import types
-import warnings
 from pathlib import Path
 
 import cv2
@@ -40,7 +39,7 @@ from darswin_jax import lens
 from darswin_jax._atomic import atomic_path
 from darswin_jax.camera import Camera, read_calibration
 from darswin_jax.data.common import MAX_DEPTH, cache_dir
-from darswin_jax.data.folders import FolderSource, read_depth, read_depth_png, read_rgb
+from darswin_jax.data.folders import FolderSource, read_depth, read_depth_png, read_rgb, warn_skipped
 from darswin_jax.data.split import indices_of_split
 
 __all__ = [
@@ -290,12 +289,7 @@ class FisheyeFolderSource:
         if validate:
             entries = self._validate(entries, cache, progress)
         if self.skipped:
-            warnings.warn(
-                f"skipped {len(self.skipped)} images of {', '.join(map(str, self.roots))}: "
-                + "; ".join(f"{k}: {v}" for k, v in list(self.skipped.items())[:5])
-                + (" ..." if len(self.skipped) > 5 else ""),
-                stacklevel=2,
-            )
+            warn_skipped(self.skipped, f"images of {', '.join(map(str, self.roots))}")
         if not entries:
             raise FileNotFoundError(f"no usable images in {', '.join(map(str, self.roots))}")
         entries.sort(key=lambda e: e.name)

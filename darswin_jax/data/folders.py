@@ -79,6 +79,17 @@ def _read_exr(path: Path) -> np.ndarray:
     return data.astype(np.float32)
 
 
+def warn_skipped(skipped: dict, what: str) -> None:
+    """One warning for the files `on_error="skip"` left out of a source (the first five named), at its caller's
+    caller (the code that opened the source)."""
+    warnings.warn(
+        f"skipped {len(skipped)} {what}: "
+        + "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:5])
+        + (" ..." if len(skipped) > 5 else ""),
+        stacklevel=3,
+    )
+
+
 def read_depth_png(path: Path, per_metre: float = 1000.0, *, error=None) -> np.ndarray:
     """A single-channel 16-bit depth PNG → (H, W) float32 m at `per_metre` units per metre (0 stays 0: missing);
     `error` (default PanoramaFileError) is raised, naming the file, for an undecodable or wrong-typed one."""
@@ -220,12 +231,7 @@ class FolderSource:
         if validate:
             self._validate(good, cache, progress)
         if self.skipped:
-            warnings.warn(
-                f"skipped {len(self.skipped)} of {len(pairs)} panoramas in {self.root}: "
-                + "; ".join(f"{k}: {v}" for k, v in list(self.skipped.items())[:5])
-                + (" ..." if len(self.skipped) > 5 else ""),
-                stacklevel=2,
-            )
+            warn_skipped(self.skipped, f"of {len(pairs)} panoramas in {self.root}")
         self.names = sorted(good)
         self._files = [good[n] for n in self.names]
         self.splits = self._load_or_write_manifest(manifest, cache, split_seed, test_fraction)
