@@ -36,10 +36,17 @@ import cv2
 import numpy as np
 
 from darswin_jax import lens
-from darswin_jax._atomic import atomic_path
 from darswin_jax.camera import Camera, read_calibration
 from darswin_jax.data.common import MAX_DEPTH, cache_dir
-from darswin_jax.data.folders import FolderSource, read_depth, read_depth_png, read_rgb, warn_skipped
+from darswin_jax.data.folders import (
+    FolderSource,
+    SkipOrRaise,
+    read_depth,
+    read_depth_png,
+    read_rgb,
+    save_checks,
+    warn_skipped,
+)
 from darswin_jax.data.split import indices_of_split
 
 __all__ = [
@@ -237,7 +244,7 @@ class _Entry:
     root: int  # index of its folder
 
 
-class FisheyeFolderSource:
+class FisheyeFolderSource(SkipOrRaise):
     """Images of one or several native fisheye folders (module docstring), each with its camera.
 
     `names`, `key`, `split_indices(split)`, `load(i)` → (RGB (H, W, 3) uint8, depth (H, W) float32 m, 0 = none) as
@@ -394,16 +401,8 @@ class FisheyeFolderSource:
                 self._problem(e.name, str(err), type(err))
             bar.update(1)
         bar.close()
-        if checked != passed:
-            record.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(record) as tmp:
-                tmp.write_text(json.dumps(checked))
+        save_checks(record, checked, passed)
         return kept
-
-    def _problem(self, name: str, message: str, kind: type[Exception]) -> None:
-        if self.on_error == "raise":
-            raise kind(message)
-        self.skipped[name] = message
 
     def _read_camera(self, path: Path) -> Camera:
         if path not in self._cameras:

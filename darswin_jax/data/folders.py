@@ -189,7 +189,27 @@ def _find_pairs(root: Path, layout: str) -> tuple[str, dict[str, tuple[Path, Pat
     return layout, pairs
 
 
-class FolderSource:
+class SkipOrRaise:
+    """A source's handling of a bad file: raise it (on_error "raise") or record it in `skipped` ("skip")."""
+
+    on_error: str
+    skipped: dict[str, str]
+
+    def _problem(self, name: str, message: str, kind: type[Exception]) -> None:
+        if self.on_error == "raise":
+            raise kind(message)
+        self.skipped[name] = message
+
+
+def save_checks(record: Path, checked: dict, passed: dict) -> None:
+    """Write the record of the files that passed their checks (atomically), when it changed."""
+    if checked != passed:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(record) as tmp:
+            tmp.write_text(json.dumps(checked))
+
+
+class FolderSource(SkipOrRaise):
     """Panoramas from a folder (see the module doc for layouts, checks and the manifest).
 
     on_error "raise" (default) or "skip"; validate decodes every pair once when opening (sizes, NaN/inf), so
@@ -271,15 +291,7 @@ class FolderSource:
                     del good[name]
             bar.update(1)
         bar.close()
-        if checked != passed:
-            record.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(record) as tmp:
-                tmp.write_text(json.dumps(checked))
-
-    def _problem(self, name: str, message: str, kind: type[Exception]) -> None:
-        if self.on_error == "raise":
-            raise kind(message)
-        self.skipped[name] = message
+        save_checks(record, checked, passed)
 
     def _read(self, rgb_path: Path, depth_path: Path) -> tuple[np.ndarray, np.ndarray]:
         rgb = read_rgb(rgb_path)
