@@ -33,19 +33,6 @@ COLUMNS = ("label", "model", "xi_true", "xi_given", "error", "delta1", "abs_rel"
 GRID = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0)
 
 
-def _median_scaled_delta1(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Per image δ1 after multiplying the prediction by median(target) / median(prediction) over valid pixels."""
-    out = []
-    for p, t, m in zip(pred, depth, mask, strict=True):
-        v = m & (t > 0)
-        if not v.any():
-            out.append(np.nan)
-            continue
-        ps, ts = p[v] * (np.median(t[v]) / max(np.median(p[v]), 1e-12)), t[v]
-        out.append(float(np.mean(np.maximum(ps / ts, ts / ps) < 1.25)))
-    return np.asarray(out)
-
-
 def run_wrong_lens(
     workdirs: Sequence[str],
     *,
@@ -92,13 +79,13 @@ def run_wrong_lens(
             image, depth, mask = (np.asarray(test[key][:n]) for key in ("image", "depth", "mask"))
             for xg in given:
                 pred = predictor.predict(image, np.full(n, xg, np.float32))
-                per = {k2: np.asarray(v) for k2, v in depth_metrics(pred, depth, mask).items()}
-                m = mean_metrics(per)
-                med = _median_scaled_delta1(pred, depth, mask)
+                m = mean_metrics({k2: np.asarray(v) for k2, v in depth_metrics(pred, depth, mask).items()})
+                med = mean_metrics({k2: np.asarray(v) for k2, v in
+                                    depth_metrics(pred, depth, mask, scale="median").items()})  # fmt: skip
                 rows.append({
                     "label": label, "model": run.model, "xi_true": float(xt), "xi_given": float(xg),
                     "error": round(float(xg) - float(xt), 6), "delta1": m["delta1"], "abs_rel": m["abs_rel"],
-                    "delta1_med": float(np.nanmean(med)), "n_images": m["n_images"],
+                    "delta1_med": med["delta1"], "n_images": m["n_images"],
                 })
                 bar.update(1, xi=xt, given=xg, delta1=round(m["delta1"], 3))
         bar.close()
