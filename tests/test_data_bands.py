@@ -103,3 +103,44 @@ def test_lens_family_check_names_the_fold_of_a_corner():
     LensFamily.from_spec(KB).check(175.0)
     with pytest.raises(ValueError, match=r"KannalaBrandt\(k1=-0.3.* folds at theta = 60.39"):
         LensFamily.from_spec("kb:-0.3..0,0,0,0").check(175.0)
+
+
+def test_lens_mixture_text_round_trip_and_draws():
+    from darswin_jax.data import LensMixture, lens_distribution
+
+    spec = "mix:0.75*unified:0.0..3.0|0.25*equisolid"
+    mix = LensMixture.from_spec(spec)
+    assert mix.spec() == spec and LensMixture.from_spec(mix.spec()) == mix
+    assert lens_distribution(spec) == mix and lens_distribution("equisolid") == LensFamily.from_spec("equisolid")
+    rng = np.random.default_rng(0)
+    draws = [mix.draw(rng) for _ in range(4000)]
+    share = np.mean([isinstance(d, lens.Equisolid) for d in draws])
+    assert abs(share - 0.25) < 0.03  # 4000 draws: the binomial sd is 0.007
+    xis = np.array([d.xi for d in draws if isinstance(d, lens.UnifiedLens)])
+    assert xis.min() >= 0 and xis.max() <= 3 and abs(xis.mean() - 1.5) < 0.06
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("unified:0..3|equisolid", "must start with 'mix:'"),
+        ("mix:", "no empty part"),
+        ("mix:0.5*equisolid|", "no empty part"),
+        ("mix:equisolid", "needs a weight"),
+        ("mix:0*equisolid", "weights must be > 0"),
+        ("mix:x*equisolid", "parameters must be numbers"),
+        ("mix:1*fisheye", "unknown lens"),
+    ],
+)
+def test_lens_mixture_bad_text(spec, match):
+    from darswin_jax.data import LensMixture
+
+    with pytest.raises(ValueError, match=match):
+        LensMixture.from_spec(spec)
+
+
+def test_lens_mixture_check_names_a_folding_component():
+    from darswin_jax.data import LensMixture
+
+    with pytest.raises(ValueError, match="folds at"):
+        LensMixture.from_spec("mix:1*equisolid|1*kb:-0.3..0,0,0,0").check()

@@ -231,3 +231,20 @@ def test_loader_draws_a_lens_per_sample(source):
         Loader(source, split="test", batch_size=2, lens_family=KB, xi_range=(0.5, 0.7))
     with pytest.raises(ValueError, match="folds at"):
         Loader(source, split="test", batch_size=2, lens_family="kb:-0.3..0,0,0,0")
+
+
+def test_a_lens_mixture_batch_carries_each_lens_as_its_equivalent_xi(source):
+    from darswin_jax.lens_fit import equivalent_xi
+
+    opts = dict(size=16, render_size=32, random_yaw=False, augment="none", epochs=1, prefetch=1)
+    mixed = Loader(source, split="test", batch_size=2, lens_family="mix:1*equidistant", **opts).make_batch(0, 0)
+    plain = Loader(source, split="test", batch_size=2, lens_family="equidistant", **opts).make_batch(0, 0)
+    np.testing.assert_array_equal(mixed["image"], plain["image"])  # rendered through the drawn lens itself
+    np.testing.assert_array_equal(mixed["depth"], plain["depth"])
+    assert mixed["xi"].dtype == np.float32 and mixed["xi"].shape == (2,)
+    np.testing.assert_allclose(mixed["xi"], float(equivalent_xi(lens.Equidistant())), rtol=1e-6)
+    two = Loader(source, split="all", batch_size=14, lens_family="mix:1*equidistant|1*unified:0.0..0.5", **opts)
+    xi = two.make_batch(0, 0)["xi"]
+    eq = np.isclose(xi, float(equivalent_xi(lens.Equidistant())), rtol=1e-6)
+    assert eq.any() and (~eq).any() and np.all(xi[~eq] <= 0.5)
+    assert two.get_state()["lens_family"] == "mix:1.0*equidistant|1.0*unified:0.0..0.5"

@@ -5,7 +5,15 @@ depth (B, 64, 64) float32 metres (0 where invalid), mask (B, 64, 64) bool, xi (B
 """
 
 from darswin_jax.data.augment import augment_sample, roll_polar, rotate_sample
-from darswin_jax.data.bands import TEST_XIS, XI_BANDS, LensFamily, draw_xi, resolve_xi_range
+from darswin_jax.data.bands import (
+    TEST_XIS,
+    XI_BANDS,
+    LensFamily,
+    LensMixture,
+    draw_xi,
+    lens_distribution,
+    resolve_xi_range,
+)
 from darswin_jax.data.classes import ImageFolderClasses, ProceduralClasses, open_class_source
 from darswin_jax.data.common import (
     MAX_DEPTH,
@@ -36,6 +44,7 @@ __all__ = [
     "TEST_XIS",
     "XI_BANDS",
     "LensFamily",
+    "LensMixture",
     "Loader",
     "ProceduralSource",
     "augment_sample",
@@ -54,6 +63,7 @@ __all__ = [
     "render_panorama",
     "render_sample",
     "render_view",
+    "lens_distribution",
     "resolve_xi_range",
     "roll_polar",
     "rotate_sample",

@@ -11,7 +11,7 @@ import numpy as np
 
 from darswin_jax import lens, lens_text
 
-__all__ = ["XI_BANDS", "TEST_XIS", "LensFamily", "resolve_xi_range", "draw_xi"]
+__all__ = ["XI_BANDS", "TEST_XIS", "LensFamily", "LensMixture", "draw_xi", "lens_distribution", "resolve_xi_range"]
 
 # The paper's four training bands (inclusive ranges of the unified-lens ξ).
 XI_BANDS: dict[str, tuple[float, float]] = {
@@ -111,3 +111,54 @@ class LensFamily:
     def draw(self, rng: np.random.Generator) -> lens.RadialLens:
         """One lens: each ranged parameter uniform in its range (in order; a fixed one draws nothing)."""
         return self._lens([rng.uniform(lo, hi) if hi > lo else lo for lo, hi in self.ranges])
+
+
+@dataclasses.dataclass(frozen=True)
+class LensMixture:
+    """Several lens families, each drawn with its weight: the lens estimator's training lenses. Text (`from_spec`):
+    `mix:W*FAMILY|W*FAMILY|...`, each FAMILY a `LensFamily` text, e.g. `mix:0.6*unified:0..3|0.2*equidistant|0.2*kb:
+    -0.05..0.05,-0.01..0.01,-0.002..0.002,0`. A batch of mixed families does not stack into one lens batch, so the
+    loader reports each sample's lens as its equivalent unified ξ (`lens_fit.equivalent_xi`), the estimator's
+    target."""
+
+    components: tuple[tuple[float, LensFamily], ...]
+
+    PREFIX = "mix:"
+
+    @classmethod
+    def from_spec(cls, spec: str) -> LensMixture:
+        text = str(spec).strip()
+        if not text.startswith(cls.PREFIX):
+            raise ValueError(f"lens mixture {text!r} must start with {cls.PREFIX!r}")
+        parts = [p.strip() for p in text[len(cls.PREFIX) :].split("|")]
+        if not parts or not all(parts):
+            raise ValueError(f"lens mixture {text!r}: expected W*FAMILY|W*FAMILY|... with no empty part")
+        components = []
+        for part in parts:
+            weight, sep, family = part.partition("*")
+            if not sep:
+                raise ValueError(f"lens mixture {text!r}: part {part!r} needs a weight, W*FAMILY")
+            w = lens_text.spec_number(weight, text)
+            if w <= 0:
+                raise ValueError(f"lens mixture {text!r}: weights must be > 0, got {weight.strip()}")
+            components.append((w, LensFamily.from_spec(family)))
+        return cls(tuple(components))
+
+    def spec(self) -> str:
+        return self.PREFIX + "|".join(f"{w!r}*{f.spec()}" for w, f in self.components)
+
+    def check(self, fov_deg: float = lens.DEFAULT_FOV_DEG) -> None:
+        for _, family in self.components:
+            family.check(fov_deg)
+
+    def draw(self, rng: np.random.Generator) -> lens.RadialLens:
+        """One lens: a component chosen by weight, then its lens (`LensFamily.draw`)."""
+        w = np.array([c[0] for c in self.components], np.float64)
+        i = int(rng.choice(len(w), p=w / w.sum()))
+        return self.components[i][1].draw(rng)
+
+
+def lens_distribution(spec: str) -> LensFamily | LensMixture:
+    """A run's `lens_family` text → its `LensFamily`, or a `LensMixture` for a `mix:` text."""
+    text = str(spec).strip()
+    return LensMixture.from_spec(text) if text.startswith(LensMixture.PREFIX) else LensFamily.from_spec(text)

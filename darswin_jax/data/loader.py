@@ -19,7 +19,7 @@ import numpy as np
 
 from darswin_jax import lens
 from darswin_jax.data.augment import AUGMENTATIONS, augment_sample
-from darswin_jax.data.bands import LensFamily, draw_xi, resolve_xi_range
+from darswin_jax.data.bands import LensFamily, LensMixture, draw_xi, lens_distribution, resolve_xi_range
 from darswin_jax.data.common import MAX_DEPTH, normalize_rgb
 from darswin_jax.data.fisheye import fisheye_from_panorama, fov_mask
 
@@ -79,7 +79,8 @@ class Loader:
     Options: split "train" | "test" | "all"; xi_range (lo, hi) or a band name (or band=); xi_mode "sample" (ξ
     drawn for every sample, the paper) or "panorama" (once per panorama, the published code); lens_family (a
     `bands.LensFamily` or its text, such as "kb:-0.02..0.02,0,0,0", in place of a ξ range: each sample's lens is
-    drawn from it as ξ would be); random_yaw
+    drawn from it as ξ would be; a `bands.LensMixture` or its `mix:` text draws from several families, and xi is then
+    each sample's equivalent unified ξ (B,) float32, `lens_fit.equivalent_xi`); random_yaw
     (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" (default "published"
     for train); shuffle (default on for train); drop_last (default True); epochs (None = endless); size /
     render_size / fov_deg of the fisheye; prefetch (batches queued ahead), workers (threads rendering
@@ -110,7 +111,7 @@ class Loader:
         prefetch: int = 4,
         workers: int = 2,
         shard: tuple[int, int] = (0, 1),
-        lens_family: LensFamily | str | None = None,
+        lens_family: LensFamily | LensMixture | str | None = None,
     ):
         if isinstance(xi_range, str):
             band, xi_range = xi_range, None
@@ -124,7 +125,9 @@ class Loader:
         elif lens_family is not None:
             if band is not None or xi_range is not None:
                 raise ValueError("give either a lens_family or a ξ band / xi_range, not both")
-            family = lens_family if isinstance(lens_family, LensFamily) else LensFamily.from_spec(lens_family)
+            family = lens_family
+            if not isinstance(family, (LensFamily, LensMixture)):
+                family = lens_distribution(family)
             family.check(fov_deg)
             self.lens_family, self.xi_range = family, None
         else:
@@ -258,6 +261,10 @@ class Loader:
             return lens.stack_lenses(lenses)
         if self.lens_family is None:
             return np.array(lenses, dtype=np.float32)
+        if isinstance(self.lens_family, LensMixture):  # families that do not stack: their equivalent unified ξ
+            from darswin_jax.lens_fit import equivalent_xi
+
+            return equivalent_xi(lenses, self.render["fov_deg"]).astype(np.float32)
         return lens.stack_lenses(lenses)
 
     def _native_job(self, rng: np.random.Generator, index: int):
