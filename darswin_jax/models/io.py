@@ -31,6 +31,7 @@ from darswin_jax.models.baselines import CnnClassifier, CnnUnet, SwinClassifier,
 from darswin_jax.models.classifier import DarSwinClassifier
 from darswin_jax.models.config import REMOVED_AT, REMOVED_FIELDS, get_config
 from darswin_jax.models.darswin_unet import DarSwinUnet
+from darswin_jax.models.lens_estimator import LensEstimator, estimator_config
 from darswin_jax.rundir import RunConfig, checkpoint_dir, load_run_config, resolve_workdir
 
 __all__ = [
@@ -61,7 +62,7 @@ class ModelEntry(NamedTuple):
     needs_table: bool  # called as model(image, lens, table) (True) or model(image, lens)
     config: Callable[..., Any]  # (config name, **overrides) → the validated config
     encoder: str  # the encoder's kind: a pre-trained encoder loads into a model whose encoder is of its kind
-    task: str = "depth"  # "depth", or "classify" (a classifier: pretrain.py)
+    task: str = "depth"  # "depth", "classify" (a classifier: pretrain.py) or "lens" (train.py --task lens)
     pretraining: str | None = None  # the classifier that `train.py --init-from auto` pre-trains (depth models)
 
 
@@ -73,6 +74,11 @@ def _darswin_unet(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -
 def _darswin_classifier(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
     config = get_config(config_name, **overrides)
     return DarSwinClassifier(config, rngs=rngs), config
+
+
+def _lens_estimator(config_name: str, overrides: dict[str, Any], rngs: nnx.Rngs) -> tuple[nnx.Module, Any]:
+    config = estimator_config(config_name, **overrides)
+    return LensEstimator(config, rngs=rngs), config
 
 
 def _baseline(family: str, cls: type[nnx.Module], encoder: str, pretraining: str | None = None, **options: bool
@@ -107,6 +113,8 @@ MODELS: dict[str, ModelEntry] = {
     "swin-undis-classifier": _baseline("swin", SwinClassifier, "swin", undistort=True),
     "dat-classifier": _baseline("swin", SwinClassifier, "dat", deformable=True),
     "cnn-classifier": _baseline("cnn", CnnClassifier, "cnn"),
+    # The lens estimator (train.py --task lens): the equivalent unified ξ from the image.
+    "lens-estimator": ModelEntry(_lens_estimator, False, estimator_config, "lens-cnn", "lens"),
 }
 # Models trained on class labels (pretrain.py) rather than depth maps.
 CLASSIFIERS = tuple(name for name, entry in MODELS.items() if entry.task == "classify")
@@ -118,7 +126,8 @@ def encoder_field(name: str) -> str:
 
 
 def model_task(name: str) -> str:
-    """The task of a named model: "classify" for a classifier (pre-training), else "depth"."""
+    """The task of a named model: "classify" for a classifier (pre-training), "lens" for the lens estimator, else
+    "depth"."""
     return MODELS[name].task if name in MODELS else "depth"
 
 
