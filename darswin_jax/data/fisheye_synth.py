@@ -35,7 +35,7 @@ from darswin_jax._atomic import atomic_path
 from darswin_jax.camera import Camera, read_calibration
 from darswin_jax.lens import KannalaBrandt, ThetaPolynomial, UnifiedLens, UnifiedPolynomial
 
-__all__ = ["BUILTIN_CAMERAS", "builtin_camera", "write_calibration", "write_fisheye_folder"]
+__all__ = ["BUILTIN_CAMERAS", "KB_CALIBRATIONS", "builtin_camera", "write_calibration", "write_fisheye_folder"]
 
 # KITTI-360 calibration/image_02.yaml and image_03.yaml (camodocal MEI), 1400 x 1400.
 _KITTI360 = {
@@ -69,6 +69,12 @@ BUILTIN_CAMERAS = {
     "kitti360-02": ("mei", 185.0, ".png", 256.0),
     "kitti360-03": ("mei", 185.0, ".png", 256.0),
     "woodscape-fv": ("woodscape", 190.0, ".npy", None),
+}
+# Published Kannala-Brandt calibrations (OpenCV fisheye D), as docs/results/lens_zero_shot/README.md sources them.
+KB_CALIBRATIONS = {
+    "tum-vi-cam0": "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,0.00020293673591811182",
+    "t265-cam0": "kb:-0.003269003229949738,0.05405258144204682,-0.05159409563898941,0.010749180190267004",
+    "uzh-fpv-cam0": "kb:-0.013721808247486035,0.020727425669427896,-0.012786476702685545,0.0025242267320687625",
 }
 # Other cameras (opencv:FILE, a lens spec) write OpenCV YAML and 16-bit millimetre PNGs (the folder default).
 _OTHER = ("opencv", None, ".png", None)

@@ -29,6 +29,7 @@ import pathlib
 import sys
 from collections.abc import Sequence
 
+from darswin_jax.data.fisheye_synth import KB_CALIBRATIONS
 from darswin_jax.experiments import write_csv
 
 __all__ = ["CAMERAS", "DEFAULT_MODELS", "main", "plan", "plot", "run_model", "table_markdown"]
@@ -38,9 +39,7 @@ CAMERAS = {
     "kitti360-02": "kitti360-02",
     "kitti360-03": "kitti360-03",
     "woodscape-fv": "woodscape-fv",
-    "tum-vi-cam0": "kb:0.0034823894022493434,0.0007150348452162257,-0.0020532361418706202,0.00020293673591811182",
-    "t265-cam0": "kb:-0.003269003229949738,0.05405258144204682,-0.05159409563898941,0.010749180190267004",
-    "uzh-fpv-cam0": "kb:-0.013721808247486035,0.020727425669427896,-0.012786476702685545,0.0025242267320687625",
+    **KB_CALIBRATIONS,
     "unified-0.6": "unified:0.6",
 }
 DEFAULT_MODELS = ("darswin-unet", "swin-unet", "cnn-unet")
