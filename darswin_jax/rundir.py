@@ -202,7 +202,8 @@ def default_workdir(
     return path
 
 
-def point_latest(workdir: pathlib.Path) -> None:
-    """Make <parent>/latest a relative symlink to `workdir` (atomically: a temporary link renamed over it)."""
-    with atomic_path(workdir.parent / LATEST) as tmp:
+def point_latest(workdir: pathlib.Path, *, name: str = LATEST) -> None:
+    """Make <parent>/<name> (default latest) a relative symlink to `workdir` (atomically: a temporary link renamed
+    over it)."""
+    with atomic_path(workdir.parent / name) as tmp:
         tmp.symlink_to(workdir.name)

@@ -104,8 +104,10 @@ def test_predict_bad_input(tmp_path, run_cli):
     text.write_text("not an image")
     code, err = run_cli(predict_main, [str(text), "--xi", "0.5"])
     assert code == 2 and "could not read" in err and "as an image" in err
-    code, err = run_cli(predict_main, [str(text), "--xi", "1.5"])
-    assert code == 2 and "--xi must be in [0, 1]" in err
+    code, err = run_cli(predict_main, [str(text), "--xi", "-0.5"])
+    assert code == 2 and "--xi must be a finite unified-model ξ >= 0" in err
+    code, err = run_cli(predict_main, [str(text), "--xi", "1.5"])  # a real fisheye's ξ is taken: the file is read
+    assert code == 2 and "could not read" in err
     code, err = run_cli(predict_main, [str(text), "--xi", "0", "--fov-deg", "200"])
     assert code == 2 and "beyond the unified lens' valid domain" in err
     code, err = run_cli(predict_main, [str(text)])

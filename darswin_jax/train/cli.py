@@ -18,7 +18,7 @@ from darswin_jax import lens, lens_text
 from darswin_jax.data.procedural import DEFAULT_STYLE, PANORAMAS, SCENE_STYLES, TRAIN_STYLES
 from darswin_jax.sampling import SPACINGS
 from darswin_jax.train.optim import OPTIMIZERS
-from darswin_jax.train.recipes import PAPER, PRETRAIN, QUICK, Recipe, recipe_for
+from darswin_jax.train.recipes import LENS, LENS_QUICK, PAPER, PRETRAIN, QUICK, Recipe, recipe_for
 
 __all__ = [
     "evaluate_main",
@@ -189,8 +189,9 @@ def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, val_
     p.add_argument(
         "--render-size",
         type=positive_arg(),
-        default=512,
-        help="fisheye render size before the resize to 64 px (default 512, as published)",
+        default=None,
+        help="fisheye render size before the resize to the model's input (default 512, as published; 256 for "
+        "--task lens)",
     )
     p.add_argument(
         "--batch-size", type=positive_arg(), default=None, help=f"global batch size (default {recipe.batch_size})"
@@ -236,7 +237,7 @@ def _add_run_arguments(p: argparse.ArgumentParser, *, recipe: Recipe | Any, val_
     p.add_argument(
         "--val-images",
         type=int,
-        default=val_images,
+        default=None,
         help=f"held-out validation images (default {val_images}; 0: none)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -263,7 +264,7 @@ def _run_fields(args: argparse.Namespace, recipe: Recipe | Any, *, epochs: int |
         keep=args.keep,
         log_every=args.log_every,
         val_every=args.val_every,
-        val_images=args.val_images,
+        val_images=args.val_images if args.val_images is not None else getattr(recipe, "val_images", 16),
     )
     if args.weight_decay is not None:
         fields["weight_decay"] = args.weight_decay
@@ -375,8 +376,18 @@ def train_parser() -> argparse.ArgumentParser:
         "unified:LO..HI is --xi-range LO HI",
     )
     p.add_argument(
+        "--task",
+        choices=("depth", "lens"),
+        default="depth",
+        help="depth (default): a depth model; lens: the lens estimator that reads the lens off the image (a CNN, "
+        f"the recipe darswin_jax.train.recipes.LENS: {LENS.steps} steps (--quick: {LENS_QUICK.steps}) on built-in "
+        "scenes through unified lenses ξ 0-3, equidistant, equisolid and Kannala-Brandt ones; about 15 min on a "
+        "2-core CPU; runs/latest-lens points at it; predict.py --lens auto uses it; "
+        "docs/lenses.md#without-a-calibration-the-lens-estimator)",
+    )
+    p.add_argument(
         "--model",
-        default="darswin-unet",
+        default=None,
         help="model name: darswin-unet (default) or a baseline of docs/model.md#baselines: cnn-unet, swin-unet, "
         "swin-undis-unet, swin-upernet, swin-undis-upernet, dat-upernet (each with a tiny and a paper config)",
     )
@@ -498,6 +509,9 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(
             "--extend-to lengthens a run being resumed: use it with --resume (or set --steps of a new run)"
         )
+    if args.task == "lens":
+        return _train_lens(args)
+    args.model = args.model or "darswin-unet"
 
     from darswin_jax.data import LensFamily, resolve_xi_range
     from darswin_jax.models.io import model_config
@@ -557,7 +571,7 @@ def _train(args: argparse.Namespace) -> int:
         **({} if args.silog_lambda is None else {"silog_lambda": args.silog_lambda}),
         data_options=_scene_options(args),
         init_from=init_from,
-        loader_options={"render_size": args.render_size, "augment": _augment(args, recipe)},
+        loader_options={"render_size": args.render_size or 512, "augment": _augment(args, recipe)},
     )
 
     if args.workdir is None:
@@ -580,6 +594,65 @@ def _train(args: argparse.Namespace) -> int:
         summary = train(run, workdir, progress=not args.no_progress)
     if args.workdir is None and jax.process_index() == 0:
         point_latest(workdir.resolve())
+    return train_exit_status(summary)
+
+
+# Flags of a depth run that a lens-estimator run does not take (what each would mean there is undefined).
+_DEPTH_ONLY = (("xi_band", "--xi-band"), ("xi_range", "--xi-range"), ("spacing", "--spacing"),
+               ("init_from", "--init-from"), ("pretrain_steps", "--pretrain-steps"), ("silog_lambda", "--silog-lambda"),
+               ("distributed", "--distributed"))  # fmt: skip
+
+
+def _train_lens(args: argparse.Namespace) -> int:
+    """train.py --task lens: the lens estimator on built-in scenes (or a panorama folder) through the recipe's
+    lenses (or --lens-family's); runs/latest-lens points at the finished run."""
+    import jax
+
+    from darswin_jax.data import lens_distribution
+    from darswin_jax.models.io import model_config
+    from darswin_jax.rundir import RUNS_DIR, RunConfig, default_workdir, point_latest
+    from darswin_jax.train.lens_estimation import LATEST_LENS
+    from darswin_jax.train.loop import train
+
+    for attr, flag in _DEPTH_ONLY:
+        if getattr(args, attr) not in (None, False):
+            raise ValueError(f"{flag} is a depth-training flag; --task lens does not take it")
+    if args.model not in (None, "lens-estimator"):
+        raise ValueError(f"--task lens trains the lens estimator; --model {args.model} is a depth model")
+    if _native_data(args.data):
+        raise ValueError(
+            "--task lens: a fisheye folder's images have their cameras' fixed lenses; train the estimator on built-in "
+            "scenes or a panorama folder (--data PANORAMAS), which it sees through many lenses"
+        )
+    recipe = LENS_QUICK if args.quick else LENS
+    config_name = args.config or recipe.config
+    overrides = model_overrides(args.overrides, "lens-estimator", config_name)
+    config = model_config("lens-estimator", config_name, overrides)
+    lenses = lens_distribution(args.lens_family or recipe.lenses)
+    lenses.check(config.fov_deg)  # the fold of any lens, before any work
+    run = RunConfig(
+        xi_range=None,
+        lens_family=lenses.spec(),
+        model="lens-estimator",
+        config=config_name,
+        overrides=overrides,
+        data=_data_field(args.data),
+        epochs=args.epochs,
+        **_run_fields(args, recipe, epochs=args.epochs),
+        data_options=_scene_options(args),
+        loader_options={"render_size": args.render_size or recipe.render_size, "augment": _augment(args, recipe),
+                        "size": config.image_size, "fov_deg": config.fov_deg},  # fmt: skip
+    )
+    workdir = pathlib.Path(args.workdir) if args.workdir else default_workdir("lens-estimator", None, None, "mix")
+    summary = train(run, workdir, progress=not args.no_progress)
+    done = summary["step"] >= summary["steps"] and not summary["interrupted"]
+    if done and jax.process_index() == 0:
+        if workdir.resolve().parent == RUNS_DIR.resolve():  # what predict.py / evaluate.py --lens auto take
+            point_latest(workdir.resolve(), name=LATEST_LENS)
+            use = "--lens auto"
+        else:
+            use = f"--lens auto --lens-model {workdir}"
+        print(f"estimate a photo's lens: python predict.py PHOTO {use}", flush=True)
     return train_exit_status(summary)
 
 
@@ -736,7 +809,7 @@ def _pretrain(args: argparse.Namespace) -> int:
         num_classes = args.classes
         data_options = {"count": args.panoramas, "num_classes": args.classes, "style": args.scenes}
         loader_options = {"augment": _augment(args, recipe)}
-    loader_options["render_size"] = args.render_size
+    loader_options["render_size"] = args.render_size or 512
     overrides = {**model_overrides(args.overrides, args.model, config), "num_classes": int(num_classes)}
     model_config(args.model, config, overrides)  # validates before any work
     run = RunConfig(
@@ -759,9 +832,11 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------------------------------
 def _lens_spec(text: str):
-    """--lens [LABEL=]SPEC → (label, lens); a bad spec is an argparse error naming the problem."""
+    """--lens [LABEL=]SPEC → (label, lens), or "auto"; a bad spec is an argparse error naming the problem."""
     from darswin_jax.train.evaluate import named_lens
 
+    if text.strip().lower() == "auto":
+        return "auto"
     try:
         return named_lens(text)
     except ValueError as err:
@@ -794,7 +869,17 @@ def evaluate_parser() -> argparse.ArgumentParser:
         type=_lens_spec,
         metavar="[LABEL=]SPEC",
         help="also a test set through this lens (repeatable), scored and floored like the ξ sets, into "
-        f"eval/lens_metrics.csv and lens_delta1.png: {lens_text.LENS_SPEC_HELP}",
+        f"eval/lens_metrics.csv and lens_delta1.png: {lens_text.LENS_SPEC_HELP}; or auto: also score every set with "
+        "each image's lens estimated by the lens estimator of --lens-model, beside the calibrated scores, into "
+        "eval/lens_auto.csv and lens_auto.png (without another --lens: the ξ sets and the lenses of "
+        "darswin_jax.train.lens_estimation.auto_test_lenses: unified ξ 1.5-3, equidistant, equisolid, three "
+        "Kannala-Brandt calibrations, KITTI-360 and WoodScape)",
+    )
+    p.add_argument(
+        "--lens-model",
+        default=None,
+        metavar="RUN",
+        help="--lens auto: the lens-estimator run (default runs/latest-lens, the last train.py --task lens)",
     )
     p.add_argument("--label", action="append", default=None, help="legend label per --workdir")
     p.add_argument(
@@ -867,13 +952,17 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         from darswin_jax.data.bands import TEST_XIS
         from darswin_jax.train.evaluate import evaluate_runs
 
+        auto = "auto" in args.lens
+        args.lens = [x for x in args.lens if x != "auto"]
+        if args.lens_model is not None and not auto:
+            raise ValueError("--lens-model is the lens estimator of --lens auto; add --lens auto")
         native = _native_data(args.data)
-        if args.data is None and (args.xi or args.all_xi or args.lens):  # a run trained on fisheye folders?
+        if args.data is None and (args.xi or args.all_xi or args.lens or auto):  # a run trained on fisheye folders?
             from darswin_jax.rundir import load_run_config, resolve_workdir
 
             runs = [load_run_config(resolve_workdir(w)) for w in args.workdir or [None]]
             native = any(r.xi_range is None and r.lens_family is None and r.data for r in runs)
-        if native and (args.xi or args.all_xi or args.lens):
+        if native and (args.xi or args.all_xi or args.lens or auto):
             raise ValueError(
                 "--data: a fisheye folder is scored through each image's own camera: leave out --xi, --all-xi, --lens"
             )
@@ -893,6 +982,8 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             floor=not args.no_floor,
             render_size=args.render_size,
             lenses=args.lens,
+            auto_lens=auto,
+            lens_model=args.lens_model,
         )
     except (ValueError, FileNotFoundError) as err:
         return fail("evaluate.py", err)
@@ -913,6 +1004,13 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             print(f"  {'lens':<24}" + _SCORES_HEAD + (_FLOORS_HEAD if "constant_delta1" in res["lenses"][0] else ""))
             for r in res["lenses"]:
                 print(f"  {r['label'][:24]:<24}" + _scores(r) + (_floors(r) if "constant_delta1" in r else ""))
+        if res.get("lens_auto"):
+            est = res["lens_estimator"]
+            print(f"  with the estimated lens ({est['workdir']}, step {est['step']}):")
+            print(f"  {'set':<16}{'xi true':>8}{'xi est':>8}{'xi err':>8}{'px err':>8}{'delta1':>9}{'d1 auto':>9}")
+            for r in res["lens_auto"]:
+                print(f"  {r['set'][:16]:<16}{r['xi_true']:>8.3f}{r['xi_est_mean']:>8.3f}{r['xi_mae']:>8.3f}"
+                      f"{r['radius_px']:>8.2f}{r['delta1']:>9.4f}{r['delta1_auto']:>9.4f}")  # fmt: skip
     for path in out["metrics_files"] + out["plots"]:
         print(f"wrote {path}")
     return 0
@@ -926,11 +1024,25 @@ def predict_parser() -> argparse.ArgumentParser:
         "fitted to the model's 175° view; with --calib the photo is remapped exactly to its radially symmetric camera "
         "(non-radial terms removed), centred on its principal point, its calibrated lens' 175° circle fitted to the "
         "model's view, and the model samples it through that lens. Resized to 64 px; writes <out>.png (colourised) "
-        "and <out>.npy (metres).",
+        "and <out>.npy (metres). With neither (--lens auto) the lens is estimated from the photo by the lens "
+        "estimator (train.py --task lens) and written to <out>_lens.json.",
     )
     p.add_argument("image", help="the fisheye photo (PNG, JPEG, ...)")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--xi", type=float, default=None, help="the lens' unified-model ξ in [0, 1]")
+    which.add_argument(
+        "--xi",
+        type=float,
+        default=None,
+        help="the lens' unified-model ξ >= 0 (the built-in data: 0-1; real fisheyes are often 1.5-2.5)",
+    )
+    which.add_argument(
+        "--lens",
+        choices=("auto",),
+        default=None,
+        help="auto (also what happens without --xi and --calib): estimate the lens from the photo with the lens "
+        "estimator of --lens-model (train.py --task lens), print it, write it to <out>_lens.json and use it; the "
+        "photo's 175° circle is taken as inscribed in its centred square",
+    )
     which.add_argument(
         "--calib",
         default=None,
@@ -948,6 +1060,12 @@ def predict_parser() -> argparse.ArgumentParser:
         "their own)",
     )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
+    p.add_argument(
+        "--lens-model",
+        default=None,
+        metavar="RUN",
+        help="--lens auto: the lens-estimator run (default runs/latest-lens, the last train.py --task lens)",
+    )
     p.add_argument(
         "--step",
         type=int,
@@ -977,8 +1095,11 @@ def _fov_arg(text: str) -> float:
 
 def predict_main(argv: Sequence[str] | None = None) -> int:
     args = predict_parser().parse_args(argv)
-    if args.onnx is not None and (args.calib is not None or args.workdir is not None or args.step is not None):
-        err = ValueError("--onnx runs an exported model: --calib, --workdir and --step do not apply")
+    if args.onnx is not None and any(v is not None for v in (args.calib, args.workdir, args.step, args.lens,
+                                                              args.lens_model)):  # fmt: skip
+        err = ValueError(
+            "--onnx runs an exported model: --calib, --lens, --lens-model, --workdir and --step do not apply"
+        )
         return fail("predict.py", err)
     try:
         if args.onnx is not None:
@@ -1008,4 +1129,5 @@ def _predict(args: argparse.Namespace) -> dict[str, Any]:
         workdir=args.workdir,
         out=args.out,
         step=args.step,
+        lens_model=args.lens_model,
     )

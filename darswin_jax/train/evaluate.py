@@ -115,6 +115,8 @@ def evaluate_run(
     floor: bool = True,
     render_size: int | None = None,
     lenses: Sequence[str | lens.RadialLens | tuple[str, lens.RadialLens]] = (),
+    auto_lens: bool = False,
+    lens_model: str | os.PathLike | None = None,
 ) -> EvalResult:
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
@@ -128,6 +130,10 @@ def evaluate_run(
     lenses: more test sets, one per lens (a `lens.RadialLens`, a `[LABEL=]SPEC` text or a (label, lens) pair),
     rendered, scored and floored like the ξ sets into the result's "lenses" rows. Every lens is checked against the
     run's FOV before anything is evaluated (ValueError naming the fold angle).
+    auto_lens: also score every set with each image's lens estimated by the lens estimator `lens_model` (default
+    runs/latest-lens), beside its calibrated score, into the result's "lens_auto" rows
+    (`lens_estimation.score_estimated_lens`); without `lenses`, the sets of `lens_estimation.auto_test_lenses` are
+    added.
     """
     from darswin_jax import data as data_mod
 
@@ -137,6 +143,15 @@ def evaluate_run(
     if num_images is not None and num_images < 1:
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
+    estimator = None
+    if auto_lens:
+        from darswin_jax.train import lens_estimation
+
+        require_depth_run(path)
+        estimator = lens_estimation.load_estimator(lens_model)
+        lenses = list(lenses) or lens_estimation.auto_test_lenses()
+    elif lens_model is not None:
+        raise ValueError("lens_model is the estimator of --lens auto: pass auto_lens=True (evaluate.py --lens auto)")
     named = [_named(x) for x in lenses]
     labels_seen = [name for name, _ in named]
     if len(set(labels_seen)) != len(labels_seen):  # rows and plot points are keyed by label
@@ -206,6 +221,14 @@ def evaluate_run(
             lens_rows.append(row)
             bar.update(1, lens=name, delta1=round(m["delta1"], 3))
         bar.close()
+    auto_rows = []
+    if estimator is not None:
+        sets = [(f"xi={x:g}", x) for x in xis] + named
+        calibrated = {f"xi={r['xi']:g}": r for r in rows} | {r["label"]: r for r in lens_rows}
+        auto_rows = lens_estimation.score_estimated_lens(
+            predictor, estimator, source, render, sets, calibrated=calibrated, batch_size=batch_size,
+            num_images=num_images, progress=progress,
+        )  # fmt: skip
     result = EvalResult(
         workdir=str(path),
         label=label or _default_label(run, path),
@@ -217,6 +240,9 @@ def evaluate_run(
         options={"data": data, "num_images": num_images, "render_size": render["render_size"],
                  **({} if scenes is None else {"scenes": scenes})},
     )
+    if auto_rows:
+        result["lens_auto"] = auto_rows
+        result["lens_estimator"] = {"workdir": str(estimator[2]), "step": int(estimator[3])}
     # Only when used, so that a ξ-only evaluation writes the metrics.json it always has.
     if run.lens_family is not None:
         result["lens_family"] = run.lens_family
@@ -345,6 +371,13 @@ def write_metrics(result: EvalResult, out_dir: str | os.PathLike) -> tuple[pathl
             writer = csv.DictWriter(f, LENS_COLUMNS, extrasaction="ignore", restval="")
             writer.writeheader()
             writer.writerows(result["lenses"])
+    if result.get("lens_auto"):
+        from darswin_jax.train.lens_estimation import AUTO_COLUMNS
+
+        with open(out / "lens_auto.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, AUTO_COLUMNS, extrasaction="ignore", restval="")
+            writer.writeheader()
+            writer.writerows(result["lens_auto"])
     return csv_path, json_path
 
 
@@ -600,6 +633,8 @@ def evaluate_runs(
         written.extend(write_metrics(kept, own))
         if kept.get("lenses"):
             written.append(own / "lens_metrics.csv")
+        if res.get("lens_auto"):
+            written.append(own / "lens_auto.csv")
         curve = plot_training_curve(res["workdir"], own / "curve.png", floor_delta1=_in_band_floor(res))
         curves += [] if curve is None else [curve]
         results.append(res)
@@ -615,4 +650,8 @@ def evaluate_runs(
         plots = curves + plot_metrics(results, out_dir)
     if any(r.get("lenses") for r in results):
         plots.append(plot_lens_metrics(results, out_dir))
+    if any(r.get("lens_auto") for r in results):
+        from darswin_jax.train.lens_estimation import plot_estimated_lens
+
+        plots.append(plot_estimated_lens(results, out_dir))
     return {"results": results, "metrics_files": written, "plots": plots}

@@ -34,12 +34,14 @@ from darswin_jax.checkpoint import Checkpointer, latest_checkpoint_step
 from darswin_jax.models.io import build_model, init_from_pretrained, model_task
 from darswin_jax.rundir import RunConfig, checkpoint_dir, run_lock
 from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_mesh, evaluate_batches, forward
+from darswin_jax.train.lens_estimation import estimate_batches
 from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
 
 __all__ = ["Trainer", "check_workdir", "train"]
 
 CLASS_BATCH_KEYS = ("image", "xi", "label")
+LENS_BATCH_KEYS = ("image", "xi")  # the lens estimator's: xi is its target, the equivalent unified ξ
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +55,9 @@ class StepSpec:
     warmup_steps: int = 0
     weight_decay: float = 1e-4
     silog_lambda: float = SILOG_LAMBDA
-    task: str = "depth"  # "depth" (SILog on depth maps) or "classify" (cross-entropy on labels: pre-training)
+    # "depth" (SILog on depth maps), "classify" (cross-entropy on labels: pre-training) or "lens" (L1 on the
+    # equivalent unified ξ: the lens estimator)
+    task: str = "depth"
 
     def optimizer(self) -> optax.GradientTransformation:
         return make_optimizer(
@@ -70,8 +74,12 @@ def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Arr
     """One optimiser step: (params, rest, opt_state, batch) → (params, rest, opt_state, loss); state replicated."""
 
     def loss_fn(p):
-        model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], batch["xi"])
+        # The lens estimator is given no lens: its target must not reach it as an input.
+        given = jax.numpy.zeros_like(batch["xi"]) if spec.task == "lens" else batch["xi"]
+        model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], given)
         new_rest = nnx.split(model, nnx.Param, ...)[2]
+        if spec.task == "lens":
+            return jax.numpy.mean(jax.numpy.abs(pred - batch["xi"])), new_rest
         if spec.task == "classify":
             return optax.softmax_cross_entropy_with_integer_labels(pred, batch["label"]).mean(), new_rest
         return silog_loss(pred, batch["depth"], batch["mask"], lam=spec.silog_lambda), new_rest
@@ -117,7 +125,7 @@ class Trainer(Predictor):
             self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay),
             float(silog_lambda), model_task(model_name),
         )  # fmt: skip
-        self.batch_keys = CLASS_BATCH_KEYS if self.spec.task == "classify" else BATCH_KEYS
+        self.batch_keys = {"classify": CLASS_BATCH_KEYS, "lens": LENS_BATCH_KEYS}.get(self.spec.task, BATCH_KEYS)
         self.with_optimizer = with_optimizer
         # The optimiser state is created on first use (`opt_state`), after the training step is compiled: the
         # compiler's working memory and the state (340 MB of momentum for the paper model) are then never held at
@@ -195,6 +203,7 @@ class RunLog:
 
     COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_delta1", "val_abs_rel")
     CLASS_COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_top1", "val_loss")  # pre-training
+    LENS_COLUMNS = ("step", "loss", "lr", "images_per_s", "elapsed_s", "val_xi_mae", "val_radius_px")  # estimator
 
     def __init__(
         self, workdir: pathlib.Path, *, start_step: int, enabled: bool = True, columns: tuple[str, ...] = COLUMNS
@@ -273,7 +282,8 @@ def _open_data(
     from darswin_jax import data
     from darswin_jax.data.procedural import TRAIN_STYLES
 
-    classify = model_task(run.model) == "classify"
+    task = model_task(run.model)
+    classify = task == "classify"
     opener = data.open_class_source if classify else data.open_source
     if run.data is None and run.data_options.get("style") not in TRAIN_STYLES:
         raise ValueError(
@@ -323,7 +333,7 @@ def _open_data(
         batch = next(iter(val_loader))
         _close(val_loader)
         step = min(batch_size, n_val)
-        keys = CLASS_BATCH_KEYS if classify else BATCH_KEYS
+        keys = {"classify": CLASS_BATCH_KEYS, "lens": LENS_BATCH_KEYS}.get(task, BATCH_KEYS)
         val_batches = [{k: _rows(batch[k], i, i + step) for k in keys} for i in range(0, n_val, step)]
     return source, loader, val_batches
 
@@ -438,7 +448,8 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
     if jax.process_index() == 0:
         (workdir / "run.json").write_text(json.dumps(run.to_json(), indent=2) + "\n")
     classify = trainer.spec.task == "classify"  # a pre-training run (pretrain.py)
-    columns = RunLog.CLASS_COLUMNS if classify else RunLog.COLUMNS
+    estimator = trainer.spec.task == "lens"  # a lens-estimator run (train.py --task lens)
+    columns = RunLog.CLASS_COLUMNS if classify else RunLog.LENS_COLUMNS if estimator else RunLog.COLUMNS
     log = RunLog(workdir, start_step=start, enabled=jax.process_index() == 0, columns=columns)
 
     # The run's training time so far: the checkpoint's, else (saved before it held one) its last log row's.
@@ -471,7 +482,7 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
     last_loss: float | None = None
     val: dict[str, float] = {}
     interrupted = False
-    desc = "pretrain" if classify else "train"
+    desc = "pretrain" if classify else "train lens" if estimator else "train"
     bar = Progress(run.steps, desc=desc, unit="step", initial=start, disable=not progress)
     t_log, n_log, t0 = time.perf_counter(), 0, time.perf_counter()
     lr = float(schedule(start))
@@ -502,6 +513,10 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
                     if classify:
                         val = classify_batches(trainer, val_batches)
                         record = dict(record or {"step": step}, val_top1=val["top1"], val_loss=val["loss"])
+                    elif estimator:
+                        val = estimate_batches(trainer, val_batches, fov_deg=trainer.model_spec.model_config.fov_deg)
+                        record = dict(record or {"step": step}, val_xi_mae=val["xi_mae"],
+                                      val_radius_px=val["radius_px"])  # fmt: skip
                     else:
                         val = evaluate_batches(trainer, val_batches, median=False)  # logs δ1, AbsRel
                         record = dict(record or {"step": step}, val_delta1=val["delta1"], val_abs_rel=val["abs_rel"])
@@ -531,6 +546,7 @@ def _train_locked(run, workdir, resume, extend_to, devices, on_step, progress) -
             + (f", last loss {last_loss:.4f}" if last_loss is not None else "")
             + (f", validation δ1 {val['delta1']:.3f}" if "delta1" in val else "")
             + (f", validation top-1 {val['top1']:.3f}" if "top1" in val else "")
+            + (f", validation ξ error {val['xi_mae']:.3f} ({val['radius_px']:.2f} px)" if "xi_mae" in val else "")
             + f"; checkpoint in {checkpoint_dir(workdir)}"
         )
     return {
@@ -568,6 +584,8 @@ def _postfix(record: dict[str, Any], loss: float | None, lr: float) -> dict[str,
         out["img/s"] = round(record["images_per_s"], 1)
     if "val_delta1" in record:
         out["val_d1"] = round(record["val_delta1"], 3)
+    if "val_xi_mae" in record:
+        out["val_xi"] = round(record["val_xi_mae"], 3)
     if "val_top1" in record:
         out["val_top1"] = round(record["val_top1"], 3)
     return out

@@ -177,10 +177,16 @@ def predict_photo(
     workdir: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
     step: int | None = None,
+    lens_model: str | os.PathLike | None = None,
+    announce=print,
 ) -> dict[str, Any]:
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
     (64, 64) float32, 0 outside the FOV). `out` defaults to <image stem>_depth in the current directory. `step`: the
     checkpoint (default: the latest; when it is damaged, the newest intact one, with a warning).
+
+    With neither `xi` nor `calib` the lens is estimated from the photo by the lens estimator of the run `lens_model`
+    (default runs/latest-lens; `train.py --task lens`), said through `announce`, written to <out>_lens.json and
+    used as the unified lens of that ξ; the photo's 175° circle is taken as inscribed (`fov_deg` must be 175).
 
     The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: a camera calibration
     (`camera.read_calibration`: a KITTI-360 / camodocal MEI YAML, a WoodScape JSON, an OpenCV fisheye file or a lens
@@ -190,16 +196,40 @@ def predict_photo(
     from darswin_jax import data
     from darswin_jax.train.inference import Predictor, data_mesh
 
-    if (xi is None) == (calib is None):
-        raise ValueError("give the photo's lens: either --xi (unified model) or --calib (a camera calibration)")
-    if calib is None:
-        xi = float(xi)
-        if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
-            raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
-        lens.check_lens(xi, fov_deg)
+    if xi is not None and calib is not None:
+        raise ValueError("give the photo's lens once: either --xi (unified model) or --calib (a camera calibration)")
+    auto = xi is None and calib is None
+    if auto:
+        if not math.isclose(fov_deg, lens.DEFAULT_FOV_DEG):
+            raise ValueError(
+                f"--lens auto: the lens estimator reads photos whose {lens.DEFAULT_FOV_DEG:g}° circle is inscribed; "
+                f"--fov-deg {fov_deg:g} does not apply (give the lens with --xi and --fov-deg, or --calib)"
+            )
+    elif lens_model is not None:
+        raise ValueError("--lens-model is the lens estimator of --lens auto; the photo's lens is given here already")
+    elif calib is None:
+        xi = _check_xi_arg(xi, fov_deg)
     prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
     check_writable(prefix.parent, "--out" if out is not None else "the current folder")  # before any work
+    estimator = None
+    if auto:
+        from darswin_jax.train.lens_estimation import load_estimator, resolve_lens_run
+
+        resolve_lens_run(lens_model)  # both runs are found before either model loads
+        require_depth_run(workdir)
+        estimator = load_estimator(lens_model)
     rgb = read_photo(image_path)
+    estimate = lens_json = None
+    if auto:
+        from darswin_jax.train.lens_estimation import estimate_lens, write_lens_json
+
+        size, est_fov = estimator[1].image_size, estimator[1].fov_deg
+        view = prepare_photo(rgb, 0.0, fov_deg=est_fov, size=size)[0]  # at the estimator's 175° any ξ fills it
+        estimate = estimate_lens(view, estimator)
+        xi = float(estimate["xi"])
+        lens_json = write_lens_json(estimate, prefix.with_name(prefix.name + "_lens.json"))
+        announce(f"estimated lens: unified ξ = {xi:.3f} (lens estimator {estimate['estimator']}, step "
+                 f"{estimate['step']}); wrote {lens_json}")  # fmt: skip
     valid = None
     if calib is not None:
         where = f"calibration {os.fspath(calib)}" if isinstance(calib, (str, os.PathLike)) else "the calibration"
@@ -224,8 +254,24 @@ def predict_photo(
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     depth = predictor.predict(data.normalize_rgb(inp)[None], curve)[0]
     depth = np.where(mask, depth, 0.0).astype(np.float32)
+    if auto:
+        title = f"estimated {title}"
     png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, {title}")
-    return {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
+    out = {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
+    if auto:
+        out.update(lens=estimate, lens_json=lens_json)
+    return out
+
+
+def _check_xi_arg(xi: float, fov_deg: float) -> float:
+    """--xi as a float: a unified lens ξ >= 0 valid over the photo's FOV and the model's 175° (real fisheyes are often
+    ξ 1.5-2.5: any ξ is taken; the models here are trained on ξ in [0, 1] and zero-shot beyond)."""
+    xi = float(xi)
+    if not math.isfinite(xi) or xi < 0.0:
+        raise ValueError(f"--xi must be a finite unified-model ξ >= 0, got {xi}")
+    lens.check_lens(xi, fov_deg)
+    lens.check_lens(xi, lens.DEFAULT_FOV_DEG)
+    return xi
 
 
 def read_export_metadata(artefact: str | os.PathLike) -> dict[str, Any]:
@@ -269,10 +315,7 @@ def predict_onnx(
         raise ValueError(f"{onnx_path} takes a {info['family']} lens; --onnx runs unified-family lens inputs only")
     elif xi is None:
         raise ValueError(f"{onnx_path} takes the lens as an input: give the photo's --xi")
-    xi = float(xi)
-    if not math.isfinite(xi) or not 0.0 <= xi <= 1.0:
-        raise ValueError(f"--xi must be in [0, 1] (unified camera model), got {xi}")
-    lens.check_lens(xi, fov_deg)
+    xi = _check_xi_arg(xi, fov_deg)
     try:
         import onnxruntime
     except ImportError:

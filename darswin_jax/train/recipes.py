@@ -8,7 +8,20 @@ from __future__ import annotations
 
 import dataclasses
 
-__all__ = ["DEFAULT", "PAPER", "PRETRAIN", "QUICK", "RECIPES", "PretrainRecipe", "Recipe", "recipe_for"]
+__all__ = [
+    "DEFAULT",
+    "ESTIMATOR_LENSES",
+    "LENS",
+    "LENS_QUICK",
+    "LensRecipe",
+    "PAPER",
+    "PRETRAIN",
+    "QUICK",
+    "RECIPES",
+    "PretrainRecipe",
+    "Recipe",
+    "recipe_for",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +74,36 @@ PRETRAIN = PretrainRecipe(
     config="default", optimizer="adamw", lr=1e-3, warmup_steps=50, steps=800, batch_size=32, augment="flip",
     classes=8, panoramas=600, val_images=64,
 )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class LensRecipe:
+    """The lens-estimator recipe (`train.py --task lens`): the estimator's config, the lenses it is shown, its
+    optimisation and its data."""
+
+    config: str  # a name of models.lens_estimator.ESTIMATOR_CONFIGS
+    lenses: str  # a data.LensMixture text: each training image's lens is drawn from it
+    optimizer: str
+    lr: float
+    warmup_steps: int
+    steps: int
+    batch_size: int
+    augment: str
+    render_size: int  # the fisheye render before the resize to the estimator's input
+    val_images: int
+
+
+# The lenses the estimator learns from: the unified lens over ξ ∈ [0, 3] (perspective-like through to beyond the
+# real fisheyes' 1.7-2.3), equidistant and equisolid lenses, and a box of Kannala-Brandt lenses (equivalent ξ
+# 1.1-3.4) that is monotone over the 175° FOV at every corner. Stereographic is unified ξ = 1 exactly.
+ESTIMATOR_LENSES = (
+    "mix:0.6*unified:0.0..3.0|0.1*equidistant|0.1*equisolid|0.2*kb:-0.05..0.05,-0.01..0.01,-0.002..0.002,0.0"
+)
+LENS = LensRecipe(
+    config="default", lenses=ESTIMATOR_LENSES, optimizer="adamw", lr=2e-3, warmup_steps=50, steps=1200,
+    batch_size=32, augment="flip", render_size=256, val_images=64,
+)  # fmt: skip
+LENS_QUICK = dataclasses.replace(LENS, steps=200)  # train.py --task lens --quick: a pipeline check
 
 
 def recipe_for(model: str = "darswin-unet", config: str | None = None, *, quick: bool = False) -> Recipe:
