@@ -101,6 +101,7 @@ def test_choice_errors_and_the_fallback_entry(monkeypatch):
         backend.choice("native_polar_gather", "gpu")
 
 
+@pytest.mark.slow
 def test_a_model_is_traced_with_the_choices_of_its_platform(monkeypatch):
     monkeypatch.setitem(backend.DEFAULTS, "gpu", dict(PLAIN))
     model, _ = _abstract()
@@ -115,6 +116,7 @@ def test_a_model_is_traced_with_the_choices_of_its_platform(monkeypatch):
         assert {"custom_vjp_call", "remat2"} <= _grad_primitives(explicit)
 
 
+@pytest.mark.slow
 def test_the_step_and_the_prediction_trace_for_their_mesh(monkeypatch):
     """Traced under another platform's context, the Trainer's step and the Predictor's forward still take the
     choices of the platform of their mesh (here the CPU's)."""

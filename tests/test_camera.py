@@ -251,6 +251,7 @@ def test_lens_specs(tmp_path):
     assert read_calibration("theta-poly:0,0,0", image_size=(64, 64)).lens == dj.ThetaPolynomial()
 
 
+@pytest.mark.slow
 def test_jax_project_unproject():
     c = KITTI360["image_02"]
     focal = (c["gamma1"] + c["gamma2"]) / 2

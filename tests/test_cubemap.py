@@ -114,6 +114,7 @@ def test_reprojection_reads_only_valid_canvas_pixels_with_weights_summing_to_one
         np.testing.assert_allclose(out, 1.0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_undistort_and_reproject_a_smooth_image_round_trip():
     # An image that is a smooth function of the ray: to the cubemap and back it stays the same inside the FOV.
     w = np.array([0.3, -0.5, 0.8])

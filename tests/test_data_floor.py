@@ -64,6 +64,7 @@ def test_per_image_median_floor_against_brute_force():
     assert shape["delta1"] == 0.0 and shape["delta1_med"] == 1.0 and shape["abs_rel_med"] < 1e-6
 
 
+@pytest.mark.slow
 def test_floor_runs_and_constant_is_optimal_on_train(source, tmp_path):
     floor = image_blind_floor(source, xi=0.6, yaws_per_panorama=1, cache=tmp_path, **OPTS)
     assert 0 < floor["constant"]["delta1"] < 1 and floor["constant_m"] > 0

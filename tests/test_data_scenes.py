@@ -194,6 +194,7 @@ def test_run_json_names_the_style_and_old_runs_were_classic():
 
 
 # --- the cached source ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_source_writes_each_scene_factors_and_workers_give_the_same_files(tmp_path):
     import subprocess
     import sys

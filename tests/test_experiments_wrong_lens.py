@@ -74,10 +74,14 @@ def test_tolerances_from_rows():
     assert tol == [{"label": "m", "max_error_loss_0.01": expect[0.01], "max_error_loss_0.05": expect[0.05]}]
 
 
-def test_bad_lens_and_missing_run(tmp_path, runs):
+@pytest.mark.slow
+def test_a_bad_lens_is_refused(runs):
     darswin, _ = runs
     with pytest.raises(ValueError, match="finite number"):
         wrong_lens.run_wrong_lens([str(darswin)], xis=(0.6,), given=(-0.1,), progress=False)
+
+
+def test_a_missing_run_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError):
         wrong_lens.run_wrong_lens([str(tmp_path / "nothing")], xis=(0.6,), progress=False)
     assert wrong_lens.main(["--workdir", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2

@@ -148,6 +148,7 @@ def test_predict_onnx_writes_what_predict_writes(runs, tmp_path, capsys):
     )
 
 
+@pytest.mark.slow
 def test_an_unfinished_run_or_a_bad_request_is_a_one_line_error(tmp_path, capsys):
     run = _make_run(tmp_path / "run", "darswin-unet", "default", dict(SMALL), steps=300, saved=100)
     out = str(tmp_path / "m.onnx")

@@ -73,6 +73,7 @@ def test_golden_tables(golden_dir, tag):
             assert abs(d2[p, list(idx[p]).index(j)] - g_d2[p, -1]) <= 1e-6, (p, j)
 
 
+@pytest.mark.slow
 def test_golden_model_tables(golden_dir):
     """The tables the golden model ran with (ξ = 0.3, 0.8)."""
     golden = np.load(golden_dir / "model_small.npz")
@@ -128,6 +129,7 @@ def test_brute_force_other_grids(options):
 
 
 @pytest.mark.parametrize("spacing, xi", [("g", 0.9), ("tan", 0.6)])
+@pytest.mark.slow
 def test_fallback_is_exact(spacing, xi):
     """With no inner rings in the first pass the certificate fails for many pixels; the all-ring fallback
     must still return the exact neighbours."""
@@ -246,6 +248,7 @@ def test_unproject_gradient():
         assert abs(fd - float(grad[n, c])) < 1e-3
 
 
+@pytest.mark.slow
 def test_unproject_of_knn_table():
     """End to end: unprojecting the sample coordinates gives each pixel the mean of its neighbours' positions,
     within a pixel of the pixel itself inside the fisheye circle."""

@@ -195,6 +195,7 @@ def test_family_closed_forms():
     np.testing.assert_allclose(np.asarray(dj.KannalaBrandt().angle(theta)), theta, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_kannala_brandt_jit_vmap_grad():
     batch = dj.KannalaBrandt(*(jnp.asarray(c, jnp.float32) for c in np.array([kb.coeffs() for kb in KB_LENSES]).T))
     radius = jnp.linspace(0.0, 2.0, 11)
@@ -351,6 +352,7 @@ def test_as_lens_refuses_non_lenses():
         jax.jit(lambda k: lens.host_lens(dj.KannalaBrandt(k)))(0.1)
 
 
+@pytest.mark.slow
 def test_a_new_family_plugs_in_with_three_methods():
     ortho = _Orthographic()
     with pytest.raises(ValueError, match="folds at theta = 90 deg"):
@@ -451,6 +453,7 @@ def test_unified_polynomial_below_xi_1_reaches_the_domain_end():
 
 
 @pytest.mark.parametrize("curve", POLY_LENSES, ids=["kitti02", "unified-fold", "woodscape", "theta-fold"])
+@pytest.mark.slow
 def test_polynomial_families_jit_vmap_grad(curve):
     names = [f.name for f in dataclasses.fields(curve)]
     # A batch of two lenses (the lens and a slightly different one) through jit and vmap equals one by one.

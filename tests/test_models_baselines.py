@@ -86,6 +86,7 @@ def test_forward_shape_and_range(fitted):
     assert np.all(np.isfinite(pred)) and pred.min() > 0 and pred.max() < 8.0
 
 
+@pytest.mark.slow
 def test_gradient_finite_and_nonzero_on_every_parameter(fitted):
     leaves = jax.tree_util.tree_leaves_with_path(fitted["grads"])
     assert leaves
@@ -96,6 +97,7 @@ def test_gradient_finite_and_nonzero_on_every_parameter(fitted):
         assert np.abs(g).max() > 0, f"{fitted['name']}: zero gradient for {name}"
 
 
+@pytest.mark.slow
 def test_short_fit_lowers_the_loss(fitted):
     losses = fitted["losses"]
     assert all(np.isfinite(losses))
@@ -157,7 +159,7 @@ def test_undistorting_models_read_the_lens_per_image(undis_predict, batch):
     assert c.shape == d.shape == (2, 64, 64) and np.all(np.isfinite(c))
 
 
-def test_configs_and_inputs_fail_clearly():
+def test_configs_fail_clearly():
     assert baseline_config("swin", "tiny", depths=[2, 2], num_heads=[1, 2]).depths == (2, 2)  # JSON lists
     with pytest.raises(ValueError, match=r"unknown config 'small' for a swin baseline"):
         model_config("swin-unet", "small", {})
@@ -175,6 +177,10 @@ def test_configs_and_inputs_fail_clearly():
         model_config("cnn-unet", "tiny", {"widths": (8,) * 8})
     with pytest.raises(ValueError, match="unknown model 'resnet'"):
         build_model("resnet", "tiny", {}, seed=0)
+
+
+@pytest.mark.slow
+def test_a_baseline_refuses_inputs_of_the_wrong_shape():
     model, _ = build_model("cnn-unet", "tiny", SMALL["cnn-unet"], seed=0)
     with pytest.raises(ValueError, match=r"image must have shape \(B, 64, 64, 3\)"):
         model(jnp.zeros((1, 32, 32, 3)), jnp.zeros(1))

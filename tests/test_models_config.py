@@ -60,6 +60,7 @@ def test_removed_fields_load_from_old_runs_at_their_old_default_only(field):
         model_config("darswin-unet", "tiny", {field: 7})  # any other value
 
 
+@pytest.mark.slow
 def test_an_old_run_with_a_removed_field_at_its_default_loads(tmp_path):
     from darswin_jax.models.io import load_run, save_model
 

@@ -82,6 +82,7 @@ def test_layouts_are_transposed_not_copied(golden):
     np.testing.assert_array_equal(ours["head"]["bn1"]["var"], sd["output.bn.1.running_var"])
 
 
+@pytest.mark.slow
 def test_cli_check_passes_on_golden_and_fails_on_a_perturbed_weight(golden_dir, golden, tmp_path, capsys, diffs):
     assert convert.main(["--check", str(golden_dir / "model_small.npz")]) == 0
     assert "OK" in capsys.readouterr().out
@@ -126,6 +127,7 @@ def test_unknown_file_types_are_refused(tmp_path):
         convert.load_state_dict(tmp_path / "nope.npz")
 
 
+@pytest.mark.slow
 def test_converted_params_count(golden):
     model = convert.load_published(_golden_sd(golden))
     n = sum(v.size for k, v in golden.items() if k.startswith("param/") and "attn_mask" not in k

@@ -255,6 +255,7 @@ def test_train_mode_gradients_finite_dead_tables_zero_stochastic_depth():
     assert [k for k in live if not np.any(flat[k] != 0)] == []
 
 
+@pytest.mark.slow
 def test_layer_norm_gradients_equal_autodiff():
     from darswin_jax.models.ops import layer_norm
 

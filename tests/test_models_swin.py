@@ -255,6 +255,7 @@ def _small_stage(geo, seed, **options):
     return module, keys
 
 
+@pytest.mark.slow
 def test_shifted_attention_against_brute_force():
     geo = swin.StageGeometry(grid=(4, 12), dim=8, heads=2, window=(2, 4), shift=(1, 2), rows_azimuth=7,
                              rows_radial=3)  # fmt: skip
@@ -270,6 +271,7 @@ def test_shifted_attention_against_brute_force():
 # Position convolution (pos_conv): a depthwise 3x3 token-grid conv at the start of every stage
 
 
+@pytest.mark.slow
 def test_position_conv_against_brute_force():
     geo = swin.StageGeometry(grid=(3, 8), dim=4, heads=1, window=(1, 4), shift=(1, 1), rows_azimuth=7,
                              rows_radial=1)  # fmt: skip

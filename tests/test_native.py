@@ -94,6 +94,7 @@ def test_variant_matches_scipy(variant_targets, variant, size, channels, num_az)
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.slow
 def test_variant_batched(variant_targets, variant):
     """Leading batch dimensions (vmap's, nested) index image and radii together."""
     if variant not in variant_targets:
@@ -203,6 +204,7 @@ def test_input_validation():
             sampling.sample_polar(np.zeros((64, 64, 3), np.int32), 0.5, impl=impl)
 
 
+@pytest.mark.slow
 def test_build_cache_reuses_library(tmp_path, capsys):
     if native._compiler() is None:
         pytest.skip("no C++ compiler")

@@ -120,6 +120,7 @@ def test_jit_vmap_and_no_retrace():
     assert len(traces) == 1
 
 
+@pytest.mark.slow
 def test_sample_polar_matches_golden(golden_dir):
     gd = np.load(golden_dir / "gather.npz")
     fn = jax.jit(dj.sample_polar)

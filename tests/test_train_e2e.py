@@ -104,6 +104,7 @@ def test_train_writes_logs_checkpoints_and_loss_falls(runs):
     np.testing.assert_allclose(lr[:3], [base, base, base * (1 - 1 / STEPS) ** 0.9], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_training_reduces_the_loss_on_a_fixed_batch(runs):
     # Loss falls: the same train step, repeated on one batch, fits it step after step.
     from darswin_jax.models.io import build_model
@@ -168,6 +169,7 @@ def test_evaluate_two_xi_and_plots(runs):
     assert rows[1]["delta1"] == pytest.approx(d1, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_predict_on_a_photo(runs, tmp_path):
     test = data.test_set(data.open_source(None, count=12), 0.6, render_size=64)
     rgb = np.clip(data.denormalize_rgb(test["image"][0]), 0, 1)
@@ -193,6 +195,7 @@ def test_predict_on_a_photo(runs, tmp_path):
     assert np.median(np.abs(direct[inside] - depth[inside])) < 0.15 * np.median(direct[inside])
 
 
+@pytest.mark.slow
 def test_evaluate_several_runs_on_one_plot(runs, resumed):
     out = runs / "compare"
     argv = ["--workdir", str(runs / "a"), "--workdir", str(resumed["workdir"]), "--label", "A", "--label", "B"]

@@ -107,6 +107,7 @@ def test_stereographic_scores_as_unified_xi_1(workdir, tmp_path):
     assert rows["equidistant"]["abs_rel"] != pytest.approx(xi_row["abs_rel"], rel=1e-3)
 
 
+@pytest.mark.slow
 def test_evaluate_lens_errors(workdir, run_cli):
     code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--lens", "kb:0.1,0.2"])
     assert code == 2 and "argument --lens" in err and "kb takes 4 comma-separated number(s), got 2" in err

@@ -61,6 +61,7 @@ def test_predict_takes_a_lens_batch():
     )
 
 
+@pytest.mark.slow
 def test_evaluate_test_set_scores_exactly_the_first_n_images():
     model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
     p = inference.Predictor(model, "darswin-unet", config, predict_batch=2)

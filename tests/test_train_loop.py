@@ -129,6 +129,7 @@ def test_four_devices_give_the_same_losses_as_one(result):
     assert result["param_diff"] <= 5e-6
 
 
+@pytest.mark.slow
 def test_batch_is_sharded_state_replicated_gradients_all_reduced(result):
     assert result["batch_devices"] == 4
     assert result["param_replicated"]

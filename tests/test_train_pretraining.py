@@ -236,6 +236,7 @@ def test_pretrain_writes_a_classifier_run_with_top1(pretrained):
     assert [float(r["val_top1"]) for r in table if r["val_top1"]] == tops
 
 
+@pytest.mark.slow
 def test_a_stopped_pretraining_names_pretrain_py_to_resume_it(pretrained, tmp_path, capsys):
     import os
     import signal
@@ -318,6 +319,7 @@ def test_train_init_from_cli(scene_cache, pretrained, run_cli, monkeypatch):
     assert code == 2 and "do not apply with --data" in err
 
 
+@pytest.mark.slow
 def test_init_from_a_depth_run_loads_every_weight(tmp_path):
     from darswin_jax.models.io import build_model
 
@@ -338,6 +340,7 @@ def test_init_from_a_depth_run_loads_every_weight(tmp_path):
     assert any(not np.array_equal(before[k], got[k]) for k in got)  # it did change the fresh model
 
 
+@pytest.mark.slow
 def test_evaluate_and_predict_refuse_a_pretraining_run(pretrained, run_cli, tmp_path):
     from darswin_jax.train.cli import evaluate_main, predict_main
 
