@@ -14,7 +14,7 @@ from typing import Any
 from darswin_jax import lens
 from darswin_jax.models.config import drop_path_schedule
 
-__all__ = ["BASELINE_CONFIGS", "CnnUnetConfig", "SwinBaselineConfig", "baseline_config"]
+__all__ = ["BASELINE_CONFIGS", "CnnUnetConfig", "SwinBaselineConfig", "baseline_config", "named_config"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,14 +164,20 @@ BASELINE_CONFIGS: dict[str, dict[str, Any]] = {
 def baseline_config(family: str, name: str = "tiny", **overrides) -> Any:
     """The named configuration ("tiny", "paper") of a baseline family ("swin", "cnn") with fields overridden;
     validated. JSON lists (from run.json or --set) become tuples."""
-    configs = BASELINE_CONFIGS[family]
+    return named_config(BASELINE_CONFIGS[family], name, overrides, f"a {family} baseline")
+
+
+def named_config(configs: dict[str, Any], name: str, overrides: dict[str, Any], what: str) -> Any:
+    """configs[name] with fields overridden, validated (its `validate()`); a ValueError names an unknown config or
+    field. JSON lists (from run.json or --set) become tuples where the field is a tuple."""
     if name not in configs:
-        raise ValueError(f"unknown config {name!r} for a {family} baseline; choose one of {sorted(configs)}")
+        raise ValueError(f"unknown config {name!r} for {what}; choose one of {sorted(configs)}")
     base = configs[name]
     fields = {f.name for f in dataclasses.fields(base)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown {type(base).__name__} field(s) {unknown}; known fields: {sorted(fields)}")
+    overrides = dict(overrides)
     for key, value in overrides.items():
         if isinstance(getattr(base, key), tuple):
             value = value if isinstance(value, (list, tuple)) else (value,)

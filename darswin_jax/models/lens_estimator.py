@@ -57,16 +57,9 @@ ESTIMATOR_CONFIGS: dict[str, LensEstimatorConfig] = {
 
 def estimator_config(name: str = "default", **overrides: Any) -> LensEstimatorConfig:
     """The named estimator configuration with fields overridden; validated."""
-    if name not in ESTIMATOR_CONFIGS:
-        raise ValueError(f"unknown config {name!r} for the lens estimator; choose one of {sorted(ESTIMATOR_CONFIGS)}")
-    base = ESTIMATOR_CONFIGS[name]
-    fields = {f.name for f in dataclasses.fields(base)}
-    unknown = sorted(set(overrides) - fields)
-    if unknown:
-        raise ValueError(f"unknown LensEstimatorConfig field(s) {unknown}; known fields: {sorted(fields)}")
-    if overrides.get("widths") is not None:
-        overrides = {**overrides, "widths": tuple(int(v) for v in overrides["widths"])}
-    return dataclasses.replace(base, **overrides).validate()
+    from darswin_jax.models.baseline_config import named_config
+
+    return named_config(ESTIMATOR_CONFIGS, name, overrides, "the lens estimator")
 
 
 class _Conv(nnx.Module):
