@@ -143,12 +143,9 @@ def evaluate_run(
     if num_images is not None and num_images < 1:
         raise ValueError(f"num_images must be >= 1, got {num_images}")
     path = resolve_workdir(workdir)
-    estimator = None
     if auto_lens:
         from darswin_jax.train import lens_estimation
 
-        require_depth_run(path)
-        estimator = lens_estimation.load_estimator(lens_model)
         lenses = list(lenses) or lens_estimation.auto_test_lenses()
     elif lens_model is not None:
         raise ValueError("lens_model is the estimator of --lens auto: pass auto_lens=True (evaluate.py --lens auto)")
@@ -161,6 +158,7 @@ def evaluate_run(
     fov = benchmark_render_options(load_run_config(path)).get("fov_deg", lens.DEFAULT_FOV_DEG)
     for _, curve in named:
         curve.check(fov)
+    estimator = lens_estimation.load_estimator(lens_model) if auto_lens else None
     model, config, run, ck_step = load_run(path, step=step, fallback=step is None)
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
     own = data is None or data == run.data

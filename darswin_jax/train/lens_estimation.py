@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from darswin_jax import lens
+from darswin_jax import lens, lens_text
 from darswin_jax.rundir import RUNS_DIR, load_run_config
 
 __all__ = [
@@ -80,10 +80,6 @@ def resolve_lens_run(workdir: str | os.PathLike | None) -> pathlib.Path:
 class LensEstimate(dict):
     """{"family": "unified", "xi", "fov_deg", "estimator": run folder, "step"}: one image's estimated lens."""
 
-    @property
-    def lens(self) -> lens.UnifiedLens:
-        return lens.UnifiedLens(float(self["xi"]))
-
 
 def load_estimator(workdir: str | os.PathLike | None = None, *, step: int | None = None):
     """(predictor, config, run folder, step) of a lens-estimator run (default runs/latest-lens)."""
@@ -129,7 +125,6 @@ def auto_test_lenses() -> list[tuple[str, lens.RadialLens]]:
     """The lens sets `evaluate.py --lens auto` scores beside the ξ sets (when no --lens is given): the unified lens
     beyond ξ = 1 (1.5, 2, 2.5, 3), the equidistant and equisolid lenses, the published Kannala-Brandt calibrations
     (`fisheye_synth.KB_CALIBRATIONS`) and the radial lenses of KITTI-360 image_02 (MEI) and WoodScape FV."""
-    from darswin_jax import lens_text
     from darswin_jax.data.fisheye_synth import KB_CALIBRATIONS, builtin_camera
 
     out = [(f"unified:{x:g}", lens.UnifiedLens(x)) for x in (1.5, 2.0, 2.5, 3.0)]
@@ -160,7 +155,7 @@ def score_estimated_lens(
     from darswin_jax.train.inference import evaluate_test_set
 
     est_predictor, config, _, _ = estimator
-    size = render.get("size", 64)
+    size, fov = render.get("size", 64), render.get("fov_deg", lens.DEFAULT_FOV_DEG)
     rows = []
     bar = Progress(len(sets), desc="evaluate with the estimated lens", unit="set", disable=not progress)
     for label, curve in sets:
@@ -170,14 +165,13 @@ def score_estimated_lens(
         seen = test if est_render == render else data.test_set(source, curve, **est_render)
         xi_hat = predict_lens(est_predictor, seen["image"][:n])
         true_lens = lens.UnifiedLens(float(curve)) if not isinstance(curve, lens.RadialLens) else curve
-        fov = render.get("fov_deg", lens.DEFAULT_FOV_DEG)
         xi_true = float(equivalent_xi(true_lens, fov))
         px = np.abs(unified_normalised(xi_hat, fov) - normalised_radius(true_lens, fov)).mean(axis=-1) * size / 2
         sliced = {k: np.asarray(test[k][:n]) for k in ("image", "depth", "mask")}
         auto = evaluate_test_set(predictor, {**sliced, "xi": xi_hat.astype(np.float32)}, batch_size=batch_size)
         cal = calibrated[label]
         rows.append({
-            "set": label, "lens": _spec(true_lens),
+            "set": label, "lens": lens_text.lens_spec(true_lens),
             "xi_true": xi_true, "xi_est_mean": float(xi_hat.mean()), "xi_est_std": float(xi_hat.std()),
             "xi_mae": float(np.abs(xi_hat - xi_true).mean()), "radius_px": float(px.mean()),
             "delta1": cal["delta1"], "delta1_auto": auto["delta1"], "abs_rel": cal["abs_rel"],
@@ -188,11 +182,6 @@ def score_estimated_lens(
     bar.close()
     return rows
 
-
-def _spec(curve: lens.RadialLens) -> str:
-    from darswin_jax import lens_text
-
-    return lens_text.lens_spec(curve)
 
 
 def plot_estimated_lens(results, out_dir) -> pathlib.Path:

@@ -42,6 +42,8 @@ __all__ = ["Trainer", "check_workdir", "train"]
 
 CLASS_BATCH_KEYS = ("image", "xi", "label")
 LENS_BATCH_KEYS = ("image", "xi")  # the lens estimator's: xi is its target, the equivalent unified ξ
+# The batch entries each task trains and validates on (models.io.model_task).
+TASK_BATCH_KEYS = {"depth": BATCH_KEYS, "classify": CLASS_BATCH_KEYS, "lens": LENS_BATCH_KEYS}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +127,7 @@ class Trainer(Predictor):
             self.model_spec, int(max_steps), float(base_lr), optimizer, int(warmup_steps), float(weight_decay),
             float(silog_lambda), model_task(model_name),
         )  # fmt: skip
-        self.batch_keys = {"classify": CLASS_BATCH_KEYS, "lens": LENS_BATCH_KEYS}.get(self.spec.task, BATCH_KEYS)
+        self.batch_keys = TASK_BATCH_KEYS[self.spec.task]
         self.with_optimizer = with_optimizer
         # The optimiser state is created on first use (`opt_state`), after the training step is compiled: the
         # compiler's working memory and the state (340 MB of momentum for the paper model) are then never held at
@@ -333,7 +335,7 @@ def _open_data(
         batch = next(iter(val_loader))
         _close(val_loader)
         step = min(batch_size, n_val)
-        keys = {"classify": CLASS_BATCH_KEYS, "lens": LENS_BATCH_KEYS}.get(task, BATCH_KEYS)
+        keys = TASK_BATCH_KEYS[task]
         val_batches = [{k: _rows(batch[k], i, i + step) for k in keys} for i in range(0, n_val, step)]
     return source, loader, val_batches
 
