@@ -241,7 +241,10 @@ class FinalExpansion(nnx.Module):
         # Group the pairs by the second conv's position, in pair order within a group (a running count per group,
         # cheaper than a sort of the 10-valued ids: docs/performance.md#final-expansion); each group is padded to
         # whole tiles.
-        counts = jnp.cumsum((group[:, None] == jnp.arange(groups, dtype=group.dtype)).astype(jnp.int32), axis=0)
+        # An associative scan, not jnp.cumsum, whose reduce-window the SPMD partitioner runs as an O(n²) sum on a
+        # sharded batch (docs/performance.md#data-parallel-step).
+        onehot = (group[:, None] == jnp.arange(groups, dtype=group.dtype)).astype(jnp.int32)
+        counts = jax.lax.associative_scan(jnp.add, onehot, axis=0)
         rank = jnp.take_along_axis(counts, group[:, None], axis=1)[:, 0] - 1  # the pair's place in its group
         group_tiles = (counts[-1] + tile - 1) // tile
         tile_end = jnp.cumsum(group_tiles)
