@@ -50,9 +50,7 @@ def test_circle_maps_onto_itself():
     for seed in range(30):
         _, a_depth, _ = augment_sample(np.random.default_rng(seed), rgb, depth, mode="published")
         moved += np.any(a_depth[~inside] > 0)
-        a_rgb, a_depth, _ = augment_sample(
-            np.random.default_rng(seed), rgb, depth, mode="published", inside=inside
-        )
+        a_rgb, a_depth, _ = augment_sample(np.random.default_rng(seed), rgb, depth, mode="published", inside=inside)
         assert np.all(a_depth[~inside] == 0) and np.all(a_rgb[~inside] == 0)
     assert 0 < moved < 15
 
@@ -80,6 +78,4 @@ def test_optical_axis_rotation_is_a_polar_roll():
     polar = np.asarray(sample_polar(rgb, 0.5))
     for k in (1, 2, 3):
         turned = np.ascontiguousarray(np.rot90(rgb, k, axes=(0, 1)))
-        np.testing.assert_allclose(
-            np.asarray(sample_polar(turned, 0.5)), roll_polar(polar, 64 * k), atol=1e-5
-        )
+        np.testing.assert_allclose(np.asarray(sample_polar(turned, 0.5)), roll_polar(polar, 64 * k), atol=1e-5)

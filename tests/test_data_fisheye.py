@@ -81,9 +81,7 @@ def test_closed_form_inverse_matches_lens_module():
     r = np.linspace(0, 3.0, 301)
     for xi in (0.0, 0.3, 0.6, 1.0):
         f = float(lens.focal_for_fov(xi, 175.0, 2.0))
-        np.testing.assert_allclose(
-            lens.unified_angle_np(r, xi, f), np.asarray(lens.unified_angle(r, xi, f)), atol=1e-6
-        )
+        np.testing.assert_allclose(lens.unified_angle_np(r, xi, f), np.asarray(lens.unified_angle(r, xi, f)), atol=1e-6)
 
 
 def test_rays_follow_the_lens():
@@ -125,9 +123,7 @@ def test_mask_rules():
     _, d3, m3 = fisheye_from_panorama(rgb, np.full((h, 2 * h), 8.0, np.float32), 0.5, size=16, render_size=16)
     _, inside16 = fisheye_rays(0.5, size=16)
     assert m3.sum() == inside16.sum()  # exactly 8 m is valid
-    assert np.all(out_rgb <= 0.5 + 1e-6) and np.all(
-        out_rgb[~inside] < 0.5
-    )  # black outside, blended at the rim
+    assert np.all(out_rgb <= 0.5 + 1e-6) and np.all(out_rgb[~inside] < 0.5)  # black outside, blended at the rim
 
 
 def test_nearest_pick_is_cv2_nearest_exact():
@@ -171,9 +167,7 @@ def test_warp_matches_direct_ray_casting(xi, yaw):
     scene = scene_from_seed((7, 3))
     pano_rgb, pano_depth = render_panorama(scene, 256)
     d_rgb, d_depth, inside = render_fisheye(scene, xi, size=64, yaw_deg=yaw)
-    w_rgb, w_depth, w_mask = fisheye_from_panorama(
-        pano_rgb, pano_depth, xi, yaw_deg=yaw, size=64, render_size=64
-    )
+    w_rgb, w_depth, w_mask = fisheye_from_panorama(pano_rgb, pano_depth, xi, yaw_deg=yaw, size=64, render_size=64)
     both = w_mask & inside & (d_depth > 0) & (d_depth <= 8)
     assert both.sum() > 0.6 * inside.sum()
     rel = np.abs(w_depth[both] - d_depth[both]) / d_depth[both]
@@ -221,9 +215,7 @@ def test_pitch_and_roll():
     ],
 )
 def test_bad_input(kwargs, match):
-    args = dict(
-        rgb=np.zeros((4, 8, 3), np.float32), depth=np.ones((4, 8), np.float32), xi=0.5, size=4, render_size=8
-    )
+    args = dict(rgb=np.zeros((4, 8, 3), np.float32), depth=np.ones((4, 8), np.float32), xi=0.5, size=4, render_size=8)
     args.update(kwargs)
     rgb, depth, xi = args.pop("rgb"), args.pop("depth"), args.pop("xi")
     with pytest.raises(ValueError, match=match):
@@ -270,9 +262,7 @@ def _direction_field(d):
     return rgb.astype(np.float32), depth.astype(np.float32)
 
 
-@pytest.mark.parametrize(
-    "xi,yaw,pitch,roll", [(0.0, 0.0, 0.0, 0.0), (0.6, 123.0, 0.0, 0.0), (1.0, 300.0, 15.0, -30.0)]
-)
+@pytest.mark.parametrize("xi,yaw,pitch,roll", [(0.0, 0.0, 0.0, 0.0), (0.6, 123.0, 0.0, 0.0), (1.0, 300.0, 15.0, -30.0)])
 def test_warp_of_an_analytic_panorama(xi, yaw, pitch, roll):
     """Panorama pixels hold a smooth function of their direction; the fisheye must hold the same function of
     each pixel's lens ray (closed form, fisheye_rays). Bilinear RGB is then accurate to the panorama's

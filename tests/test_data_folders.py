@@ -187,8 +187,6 @@ def test_bad_file_found_at_load_time_is_named(tmp_path):
         src.load(src.names.index("pano03"))
 
 
-
-
 def test_key_changes_when_a_file_changes(tmp_path):
     import os
 

@@ -1,8 +1,6 @@
 """`python -m darswin_jax.data` (data/__main__.py): generate and info."""
 
 
-
-
 def test_cli_generate_and_info(tmp_path, capsys):
     import json
 

@@ -113,5 +113,3 @@ def test_bad_arguments(tmp_path, kwargs, match):
         ProceduralSource(cache=tmp_path, progress=False, **kwargs)
     with pytest.raises(ValueError, match="H x 2H"):
         render_panorama(scene_from_seed(0), 16, 20)
-
-

@@ -102,21 +102,26 @@ def test_every_factor_varies_and_the_metadata_tells_what_was_drawn():
         rgb, depth = procedural.render_panorama(scene, 64)
         height, tilt = _floor_fit(depth, rays)
         f = scene.factors
-        rows.append({
-            **f,
-            "measured_height": height,
-            "measured_tilt": tilt,
-            "depth_p95": float(np.quantile(depth, 0.95)),
-            "brightness": float(rgb.mean()),
-            "chroma": float(np.abs(rgb.astype(float).mean(axis=(0, 1)) - rgb.mean()).max()),
-            "detail": float(np.abs(np.diff(rgb.astype(float), axis=1)).mean()),
-        })
+        rows.append(
+            {
+                **f,
+                "measured_height": height,
+                "measured_tilt": tilt,
+                "depth_p95": float(np.quantile(depth, 0.95)),
+                "brightness": float(rgb.mean()),
+                "chroma": float(np.abs(rgb.astype(float).mean(axis=(0, 1)) - rgb.mean()).max()),
+                "detail": float(np.abs(np.diff(rgb.astype(float), axis=1)).mean()),
+            }
+        )
     heights = np.array([r["camera_height_m"] for r in rows])
     measured = np.array([r["measured_height"] for r in rows])
     # The camera height and tilt seen in the panoramas are the drawn ones (most scenes; furniture may hide a floor).
     assert np.median(np.abs(measured - heights)) < 0.01
-    tilt = np.degrees(np.arccos(np.cos(np.radians([r["pitch_deg"] for r in rows]))
-                                * np.cos(np.radians([r["roll_deg"] for r in rows]))))
+    tilt = np.degrees(
+        np.arccos(
+            np.cos(np.radians([r["pitch_deg"] for r in rows])) * np.cos(np.radians([r["roll_deg"] for r in rows]))
+        )
+    )
     assert np.median(np.abs(np.array([r["measured_tilt"] for r in rows]) - tilt)) < 0.5
     # Spreads measured on the images: camera height, tilt, room size, brightness, colour cast, texture detail.
     assert measured.max() - measured.min() > 1.2
@@ -188,8 +193,10 @@ def test_run_json_names_the_style_and_old_runs_were_classic():
     randomised = RunConfig(xi_range=(0.5, 0.7), data_options={"count": 300, "style": "random"})
     assert RunConfig.from_json(randomised.to_json()).data_options["style"] == "random"
     old = {k: v for k, v in new.to_json().items() if k != "data_options"}
-    assert RunConfig.from_json({**old, "data_options": {"count": 300}}).data_options == {"count": 300,
-                                                                                          "style": "classic"}
+    assert RunConfig.from_json({**old, "data_options": {"count": 300}}).data_options == {
+        "count": 300,
+        "style": "classic",
+    }
     assert "style" not in RunConfig(xi_range=(0.5, 0.7), data="/some/folder").data_options
 
 
@@ -199,17 +206,19 @@ def test_source_writes_each_scene_factors_and_workers_give_the_same_files(tmp_pa
     import subprocess
     import sys
 
-    serial = procedural.ProceduralSource(8, height=128, style="random", cache=tmp_path / "a", workers=1,
-                                         progress=False)
+    serial = procedural.ProceduralSource(8, height=128, style="random", cache=tmp_path / "a", workers=1, progress=False)
     # The workers from a plain script without a __main__ guard, as a user writes one: it must neither recurse nor hang.
     script = tmp_path / "make.py"
-    script.write_text("from darswin_jax.data.procedural import ProceduralSource\n"
-                      f"ProceduralSource(8, height=128, style='random', cache={str(tmp_path / 'b')!r}, workers=2, "
-                      "progress=False)\n")
+    script.write_text(
+        "from darswin_jax.data.procedural import ProceduralSource\n"
+        f"ProceduralSource(8, height=128, style='random', cache={str(tmp_path / 'b')!r}, workers=2, "
+        "progress=False)\n"
+    )
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    parallel = procedural.ProceduralSource(8, height=128, style="random", cache=tmp_path / "b", workers=2,
-                                           progress=False)
+    parallel = procedural.ProceduralSource(
+        8, height=128, style="random", cache=tmp_path / "b", workers=2, progress=False
+    )
     assert parallel.generation_seconds == 0.0  # every file came from the script's workers
     assert serial.key == parallel.key and "random" in serial.key
     for i in range(8):

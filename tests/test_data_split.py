@@ -1,6 +1,5 @@
 """The seeded train/test split (darswin_jax.data.split)."""
 
-
 import pytest
 
 from darswin_jax.data.split import split_names

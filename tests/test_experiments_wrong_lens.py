@@ -23,8 +23,13 @@ def runs(scene_cache, tmp_path_factory):
     root = tmp_path_factory.mktemp("wrong_lens")
     mp = pytest.MonkeyPatch()
     mp.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
-    darswin = _run(root, "darswin", "darswin-unet", {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell",
-                                                     "head_kernel": 1}, "tiny")
+    darswin = _run(
+        root,
+        "darswin",
+        "darswin-unet",
+        {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell", "head_kernel": 1},
+        "tiny",
+    )
     cnn = _run(root, "cnn", "cnn-unet", {}, "tiny")
     yield darswin, cnn
     mp.undo()
@@ -35,8 +40,9 @@ def test_calibrated_row_is_the_evaluation_and_the_cnn_ignores_the_lens(runs):
     from darswin_jax.train.evaluate import evaluate_run
 
     darswin, cnn = runs
-    rows = wrong_lens.run_wrong_lens([str(darswin), str(cnn)], xis=(0.2, 0.6), given=(0.2, 0.6, 1.5),
-                                     labels=["darswin", "cnn"], progress=False)
+    rows = wrong_lens.run_wrong_lens(
+        [str(darswin), str(cnn)], xis=(0.2, 0.6), given=(0.2, 0.6, 1.5), labels=["darswin", "cnn"], progress=False
+    )
     assert len(rows) == 2 * 2 * 3
     ref = evaluate_run(str(darswin), [0.2, 0.6], floor=False, progress=False)
     for r in ref["rows"]:  # ξ' = ξ is exactly evaluate.py's score (a second implementation of the same loop)
@@ -55,8 +61,15 @@ def test_tolerances_from_rows():
     for xt in (0.2, 0.6):
         for xg, loss in ((0.2, 0.0), (0.4, 0.004), (0.6, 0.0), (0.8, 0.03), (1.0, 0.2)):
             err = round(xg - xt, 6)
-            rows.append({"label": "m", "xi_true": xt, "xi_given": xg, "error": err,
-                         "delta1": 0.7 - (0.0 if err == 0 else loss if xt == 0.6 else 0.004 * abs(err) / 0.2)})
+            rows.append(
+                {
+                    "label": "m",
+                    "xi_true": xt,
+                    "xi_given": xg,
+                    "error": err,
+                    "delta1": 0.7 - (0.0 if err == 0 else loss if xt == 0.6 else 0.004 * abs(err) / 0.2),
+                }
+            )
     tol = wrong_lens.tolerances(rows)
     # |error| 0.2: losses 0.004 (ξ 0.2 → 0.4 and 0.6 → 0.4, 0.8) mean within 0.01 ... computed by hand below
     by_err = {}

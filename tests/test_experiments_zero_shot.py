@@ -34,8 +34,10 @@ def test_readable_table_orders_by_band_and_bolds_the_best_of_each_band():
     high = [{**r, "band": "high"} for r in _rows()]  # alone in its band: nothing to beat
     rows = high + _rows() + other
     lines = zero_shot.readable_table(rows, zero_shot.summarize(rows)).splitlines()
-    assert lines[0] == ("| model | band | in-band δ1 | AbsRel | δ1 at ξ = 0 | δ1 at ξ = 0.3 | δ1 at ξ = 0.6 | "
-                        "δ1 at ξ = 1 | worst δ1 over [0, 1] | worst − in band |").replace(" δ1 at ξ = 0.3 |", "")
+    assert lines[0] == (
+        "| model | band | in-band δ1 | AbsRel | δ1 at ξ = 0 | δ1 at ξ = 0.3 | δ1 at ξ = 0.6 | "
+        "δ1 at ξ = 1 | worst δ1 over [0, 1] | worst − in band |"
+    ).replace(" δ1 at ξ = 0.3 |", "")
     # ξ = 0.3 was not evaluated: no column. Medium first (bands in XI_BANDS order), models in their order.
     assert lines[2] == "| m | medium | **0.680** | **0.320** | 0.400 | **0.660** | **0.500** | 0.400 | −0.280 |"
     assert lines[3] == "| n | medium | 0.580 | 0.420 | **0.500** | 0.560 | 0.450 | **0.450** | **−0.130** |"
@@ -84,8 +86,11 @@ def test_collect_only_tabulates_the_evaluated_pairs_and_trains_nothing(tmp_path,
 
 def test_training_curves_of_the_evaluated_pairs_only(tmp_path):
     root = tmp_path / "runs"
-    log = [{"step": 10, "loss": 0.5, "val_delta1": ""}, {"step": 20, "loss": 0.4, "val_delta1": 0.55},
-           {"step": 20, "loss": 0.38, "val_delta1": 0.57}]  # step 20 logged again after a resume: the last counts
+    log = [
+        {"step": 10, "loss": 0.5, "val_delta1": ""},
+        {"step": 20, "loss": 0.4, "val_delta1": 0.55},
+        {"step": 20, "loss": 0.38, "val_delta1": 0.57},
+    ]  # step 20 logged again after a resume: the last counts
     for pair, evaluated in (("darswin-unet-medium", True), ("cnn-unet-medium", False)):
         write_csv(root / pair / "metrics.csv", log)
         if evaluated:
@@ -209,14 +214,24 @@ def test_the_readable_table_rounds_once():
 
 def test_pairs_from_an_earlier_output_folder_fill_in_what_root_lacks(tmp_path, capsys):
     earlier, root, out = tmp_path / "earlier", tmp_path / "runs", tmp_path / "out"
-    old = [{"model": m, "band": "medium", "xi": x, "delta1": d, "abs_rel": 1 - d}
-           for m, d in (("darswin-unet", 0.6), ("cnn-unet", 0.75), ("swin-unet", 0.5)) for x in (0.5, 0.6, 0.9)]
+    old = [
+        {"model": m, "band": "medium", "xi": x, "delta1": d, "abs_rel": 1 - d}
+        for m, d in (("darswin-unet", 0.6), ("cnn-unet", 0.75), ("swin-unet", 0.5))
+        for x in (0.5, 0.6, 0.9)
+    ]
     write_csv(earlier / "zero_shot.csv", old)
-    write_csv(earlier / "training.csv", [{"model": m, "band": "medium", "step": 10, "loss": 0.3, "val_delta1": ""}
-                                         for m in ("darswin-unet", "cnn-unet")])
+    write_csv(
+        earlier / "training.csv",
+        [
+            {"model": m, "band": "medium", "step": 10, "loss": 0.3, "val_delta1": ""}
+            for m in ("darswin-unet", "cnn-unet")
+        ],
+    )
     write_csv(earlier / "floor.csv", [{"xi": 0.6, "per_pixel_mean_delta1": 0.44, "per_pixel_mean_abs_rel": 0.45}])
-    write_csv(root / "darswin-unet-medium" / "eval" / "metrics.csv",
-              [{"xi": x, "delta1": 0.7, "abs_rel": 0.2} for x in (0.5, 0.6, 0.9)])
+    write_csv(
+        root / "darswin-unet-medium" / "eval" / "metrics.csv",
+        [{"xi": x, "delta1": 0.7, "abs_rel": 0.2} for x in (0.5, 0.6, 0.9)],
+    )
     write_csv(root / "darswin-unet-medium" / "metrics.csv", [{"step": 10, "loss": 0.2, "val_delta1": 0.7}])
     argv = ["--collect-only", "--models", "cnn-unet", "darswin-unet", "--bands", "medium", "--xi", "0.5", "0.6",
             "--root", str(root), "--out", str(out), "--pairs-from", str(earlier)]  # fmt: skip
@@ -286,8 +301,10 @@ def test_over_seeds_averages_each_seeds_statistics_and_judges_the_goal_on_the_me
 
 def test_over_seeds_command_writes_its_tables_and_figure_and_refuses_bad_folders(tmp_path, capsys):
     for i, (a, b) in enumerate(((0.73, 0.76), (0.69, 0.74))):
-        write_csv(tmp_path / f"s{i}" / "zero_shot.csv",
-                  _seed_rows("darswin-unet", "medium", a, 0.65) + _seed_rows("cnn-unet", "medium", b, 0.6))
+        write_csv(
+            tmp_path / f"s{i}" / "zero_shot.csv",
+            _seed_rows("darswin-unet", "medium", a, 0.65) + _seed_rows("cnn-unet", "medium", b, 0.6),
+        )
     write_csv(tmp_path / "s0" / "floor.csv", [{"xi": x, "per_pixel_mean_delta1": 0.44, "per_pixel_mean_abs_rel": 0.45}
                                               for x in (0.0, 0.5, 1.0)])  # fmt: skip
     out = tmp_path / "out"

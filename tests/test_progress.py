@@ -66,5 +66,3 @@ def test_unknown_total():
     bar.update(3)
     bar.close()
     assert buf.getvalue().splitlines()[-1].startswith("checking") and "3/?" in buf.getvalue()
-
-

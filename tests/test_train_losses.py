@@ -65,17 +65,3 @@ def test_silog_loss_rejects_mismatched_shapes():
         silog_loss(jnp.ones((2, 8, 8)), jnp.ones((2, 8, 7)), jnp.ones((2, 8, 8), bool))
     with pytest.raises(ValueError, match=r"\(B, H, W\)"):
         silog_loss(jnp.ones((2, 8, 8, 3)), jnp.ones((2, 8, 8, 3)), jnp.ones((2, 8, 8, 3), bool))
-
-
-
-
-
-
-
-
-
-
-
-
-
-

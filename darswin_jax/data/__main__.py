@@ -45,30 +45,22 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", choices=["generate", "testsets", "floor", "info", "fisheye-folder"])
-    parser.add_argument(
-        "--data", default=None, help="a real panorama folder (default: built-in procedural scenes)"
-    )
+    parser.add_argument("--data", default=None, help="a real panorama folder (default: built-in procedural scenes)")
     parser.add_argument(
         "--count",
         type=int,
         default=None,
         help=f"procedural panoramas (default {PANORAMAS}); fisheye-folder: images (default {FISHEYE_IMAGES})",
     )
-    parser.add_argument(
-        "--height", type=int, default=512, help="procedural panorama height; width = 2 x height"
-    )
+    parser.add_argument("--height", type=int, default=512, help="procedural panorama height; width = 2 x height")
     parser.add_argument("--seed", type=int, default=0, help="procedural scene seed")
     parser.add_argument(
         "--style", choices=SCENE_STYLES, default=DEFAULT_STYLE, help=f"built-in scene style (default {DEFAULT_STYLE})"
     )
     parser.add_argument("--split-seed", type=int, default=0, help="seed of the 85/15 train/test split")
-    parser.add_argument(
-        "--cache", default=None, help="cache dir (default $DARSWIN_CACHE or ~/.cache/darswin_jax)"
-    )
+    parser.add_argument("--cache", default=None, help="cache dir (default $DARSWIN_CACHE or ~/.cache/darswin_jax)")
     parser.add_argument("--xi", type=float, default=0.6, help="test ξ of the floor (default 0.6)")
-    parser.add_argument(
-        "--render-size", type=int, default=512, help="fisheye render resolution before the resize"
-    )
+    parser.add_argument("--render-size", type=int, default=512, help="fisheye render resolution before the resize")
     parser.add_argument("--size", type=int, default=64, help="fisheye output size")
     fish = parser.add_argument_group("fisheye-folder")
     fish.add_argument(
@@ -146,9 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         from darswin_jax.data.floor import image_blind_floor
 
         src = _source(args)
-        out = image_blind_floor(
-            src, xi=args.xi, size=args.size, render_size=args.render_size, cache=args.cache
-        )
+        out = image_blind_floor(src, xi=args.xi, size=args.size, render_size=args.render_size, cache=args.cache)
         out["source"] = src.key
         print(json.dumps(out, indent=1))
     else:

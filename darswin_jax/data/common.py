@@ -58,4 +58,3 @@ def load_npy(path: str | os.PathLike, *, mmap_mode: str | None = None) -> np.nda
     """`np.load` of one .npy file, safe to call from several loader threads at once."""
     with _NPY_LOCK:
         return np.load(path, mmap_mode=mmap_mode, allow_pickle=False)
-

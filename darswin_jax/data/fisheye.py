@@ -139,9 +139,7 @@ def _directions_to_uv(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
-def panorama_lookup(
-    pano: np.ndarray, u: np.ndarray, v: np.ndarray, *, order: int, wrap: bool = True
-) -> np.ndarray:
+def panorama_lookup(pano: np.ndarray, u: np.ndarray, v: np.ndarray, *, order: int, wrap: bool = True) -> np.ndarray:
     """Sample a panorama (H, W) or (H, W, C) at (u, v) in [0, 1]: order 1 bilinear or 0 nearest.
 
     Longitude wraps around the seam (wrap=True), or u is wrapped into [0, 1) and the column then clamped at
@@ -188,9 +186,7 @@ def _check_panorama(rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"panorama rgb must have shape (H, W, 3), got {rgb.shape}")
     if depth.shape != rgb.shape[:2]:
-        raise ValueError(
-            f"panorama depth must have shape {rgb.shape[:2]} (the rgb's H, W), got {depth.shape}"
-        )
+        raise ValueError(f"panorama depth must have shape {rgb.shape[:2]} (the rgb's H, W), got {depth.shape}")
     h, w = depth.shape
     if h < 2 or w != 2 * h:
         raise ValueError(f"an equirectangular panorama is 2:1 (W = 2H, H >= 2), got {h}x{w}")
@@ -249,9 +245,7 @@ def fisheye_from_panorama(
         raise ValueError(f"max_depth must be > 0, got {max_depth}")
     if reference:
         if pitch_deg or roll_deg:
-            raise ValueError(
-                "reference=True supports a yaw only (the published generator's pitch and roll are 0)"
-            )
+            raise ValueError("reference=True supports a yaw only (the published generator's pitch and roll are 0)")
         fish_rgb, fish_depth = _render_reference(rgb, depth, curve, yaw_deg, fov_deg, render_size)
         if render_size != size:
             fish_rgb = cv2.resize(fish_rgb, (size, size), interpolation=cv2.INTER_LINEAR)
@@ -280,9 +274,7 @@ def fisheye_from_panorama(
             fish_rgb = cv2.resize(fish_rgb, (size, size), interpolation=cv2.INTER_AREA)
             # cv2 INTER_NEAREST_EXACT's choice: source pixel floor((j + 0.5) · render_size / size), the one
             # under the output pixel's centre; only those rays are looked up.
-            idx = np.minimum(
-                np.floor((np.arange(size) + 0.5) * render_size / size).astype(np.int64), render_size - 1
-            )
+            idx = np.minimum(np.floor((np.arange(size) + 0.5) * render_size / size).astype(np.int64), render_size - 1)
             sel = np.ix_(idx, idx)
             u, v, inside = u[sel], v[sel], inside[sel]
         fish_rgb *= scale

@@ -133,8 +133,7 @@ def read_depth(path: str | os.PathLike, *, allow_inf: bool = False) -> np.ndarra
         raise PanoramaFileError(f"depth {path} contains {int(np.isnan(depth).sum())} NaN values")
     if not allow_inf and np.isinf(depth).any():
         raise PanoramaFileError(
-            f"depth {path} contains {int(np.isinf(depth).sum())} inf values (allow_inf=True treats them as "
-            "far)"
+            f"depth {path} contains {int(np.isinf(depth).sum())} inf values (allow_inf=True treats them as far)"
         )
     if (depth < 0).any():
         raise PanoramaFileError(f"depth {path} has negative values (min {float(depth.min()):.4g})")
@@ -306,9 +305,7 @@ class FolderSource(SkipOrRaise):
             raise PanoramaFileError(f"{rgb_path} is {w}x{h}, not an equirectangular 2:1 panorama")
         return rgb, depth
 
-    def _load_or_write_manifest(
-        self, manifest, cache, seed: int, test_fraction: float
-    ) -> dict[str, list[str]]:
+    def _load_or_write_manifest(self, manifest, cache, seed: int, test_fraction: float) -> dict[str, list[str]]:
         if manifest is None:
             digest = hashlib.sha1(str(self.root).encode()).hexdigest()[:16]
             manifest = cache_dir(cache) / "folders" / f"{self.root.name}-{digest}-seed{seed}.json"

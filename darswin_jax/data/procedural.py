@@ -200,9 +200,7 @@ def scene_from_seed(seed: int | tuple[int, ...]) -> Scene:
                 lx, lz = sx * (hx - 0.06), sz * (hz - 0.06)
                 # local (lx, lz) rotated by the table's yaw (same convention as Box.yaw below)
                 wx, wz = x + c * lx + s * lz, z - s * lx + c * lz
-                boxes.append(
-                    Box((wx, floor_y + (height - 0.05) / 2, wz), (leg, (height - 0.05) / 2, leg), yaw, mat)
-                )
+                boxes.append(Box((wx, floor_y + (height - 0.05) / 2, wz), (leg, (height - 0.05) / 2, leg), yaw, mat))
     spheres: list[Sphere] = []
     for _ in range(int(rng.integers(0, 4))):
         rad = rng.uniform(0.15, 0.6)
@@ -347,9 +345,7 @@ def _render_chunk(scene: Scene, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # Cull with the bounding sphere first: most objects cover a small part of the panorama.
             center = np.asarray(prim.center)
             radius = float(np.linalg.norm(prim.half)) if kind == "box" else prim.radius
-            idx = np.nonzero(
-                np.isfinite(_sphere_hit(center, radius, d)) | (center @ center <= radius * radius)
-            )[0]
+            idx = np.nonzero(np.isfinite(_sphere_hit(center, radius, d)) | (center @ center <= radius * radius))[0]
             if kind == "box":
                 t, ax = _box_hit(prim, d[idx])
                 box_axis[k] = (idx, ax)
@@ -396,9 +392,7 @@ def _render_chunk(scene: Scene, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rgb.astype(np.float32), t_best.astype(np.float32)
 
 
-def render_panorama(
-    scene: Scene, height: int = 512, width: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+def render_panorama(scene: Scene, height: int = 512, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The scene's equirectangular panorama (W = 2H): RGB (H, W, 3) uint8 and depth (H, W) float32 m."""
     width = 2 * height if width is None else width
     if height < 2 or width != 2 * height:
@@ -473,11 +467,19 @@ def _render_in_workers(source: ProceduralSource, missing: list[int], workers: in
     procs = []
     for k in range(workers):
         items = [(i, [None if p is None else str(p) for p in source._paths(i)]) for i in missing[k::workers]]
-        job = {"parent": os.getpid(), "style": source.style, "seed": source.seed, "height": source.height,
-               "items": items}
+        job = {
+            "parent": os.getpid(),
+            "style": source.style,
+            "seed": source.seed,
+            "height": source.height,
+            "items": items,
+        }
         proc = subprocess.Popen(
             [sys.executable, "-c", "from darswin_jax.data.procedural import _worker_main; _worker_main()"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         proc.stdin.write(json.dumps(job) + "\n")
         proc.stdin.close()

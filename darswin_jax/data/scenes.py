@@ -61,8 +61,20 @@ class Style:
 
 # Photographs that scikit-image ships inside its wheel (skimage/data), read with OpenCV.
 PHOTOS = {
-    "train": ("astronaut", "brick", "camera", "chelsea", "coffee", "coins", "moon", "motorcycle_left", "page",
-              "rocket", "text", "color"),
+    "train": (
+        "astronaut",
+        "brick",
+        "camera",
+        "chelsea",
+        "coffee",
+        "coins",
+        "moon",
+        "motorcycle_left",
+        "page",
+        "rocket",
+        "text",
+        "color",
+    ),
     "heldout": ("grass", "gravel", "ihc", "retina", "hubble_deep_field"),
 }
 _PHOTO_SUFFIX = {"retina": ".jpg", "rocket": ".jpg", "hubble_deep_field": ".jpg"}
@@ -189,14 +201,24 @@ def _surface(rng: np.random.Generator, style: Style, *, kinds: tuple[str, ...] |
         photo = str(rng.choice(style.photos))
         tint = tuple(float(v) for v in np.clip(rng.uniform(0.6, 1.25, size=3), 0.0, 1.3))
         return Surface(
-            kind="photo", color=tint, color2=c2, scale=float(math.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
-            photo=photo, angle=float(rng.uniform(0, 2 * np.pi)), warp=float(rng.uniform(0.0, 0.08)),
-            phase=tuple(float(p) for p in rng.uniform(0, 2 * np.pi, size=3)), axis=int(rng.integers(0, 2)),
+            kind="photo",
+            color=tint,
+            color2=c2,
+            scale=float(math.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
+            photo=photo,
+            angle=float(rng.uniform(0, 2 * np.pi)),
+            warp=float(rng.uniform(0.0, 0.08)),
+            phase=tuple(float(p) for p in rng.uniform(0, 2 * np.pi, size=3)),
+            axis=int(rng.integers(0, 2)),
         )
     kind = str(rng.choice(kinds if kinds is not None else style.textures))
     return Surface(
-        kind=kind, color=c1, color2=c2, scale=float(math.exp(rng.uniform(math.log(0.05), math.log(2.0)))),
-        axis=int(rng.integers(0, 3)), phase=tuple(float(p) for p in rng.uniform(0, 2 * np.pi, size=3)),
+        kind=kind,
+        color=c1,
+        color2=c2,
+        scale=float(math.exp(rng.uniform(math.log(0.05), math.log(2.0)))),
+        axis=int(rng.integers(0, 3)),
+        phase=tuple(float(p) for p in rng.uniform(0, 2 * np.pi, size=3)),
         angle=float(rng.uniform(0, 2 * np.pi)),
     )
 
@@ -292,8 +314,12 @@ def random_scene(seed: int | tuple[int, ...], style: str = "random") -> RandomSc
     lights = _lights(rng, lighting, shifted, st, ceiling_plane)
     pitch, roll = rng.uniform(-20.0, 20.0), rng.uniform(-12.0, 12.0)
     rot = _pitch_roll(pitch, roll)
-    ambient = {"flat": 1.0, "ambient": rng.uniform(0.55, 1.0), "point": rng.uniform(0.04, 0.4),
-               "area": rng.uniform(0.05, 0.35)}[lighting]
+    ambient = {
+        "flat": 1.0,
+        "ambient": rng.uniform(0.55, 1.0),
+        "point": rng.uniform(0.04, 0.4),
+        "area": rng.uniform(0.05, 0.35),
+    }[lighting]
     ambient_color = tuple(float(v) for v in np.clip(1.0 + rng.uniform(-0.15, 0.15, size=3), 0.7, 1.2))
     exposure = float(rng.uniform(0.7, 1.5)) if lighting != "flat" else 1.0
     gamma = float(rng.uniform(1.0, 2.2))
@@ -317,9 +343,17 @@ def random_scene(seed: int | tuple[int, ...], style: str = "random") -> RandomSc
         "gamma": gamma,
     }
     scene = RandomScene(
-        cells=tuple(cell_objs), solids=tuple(solids), lights=tuple(lights), lighting=lighting,
-        ambient=float(ambient), ambient_color=ambient_color, exposure=exposure, gamma=gamma,
-        rotation=tuple(tuple(float(v) for v in row) for row in rot), ceiling_plane=ceiling_plane, factors=factors,
+        cells=tuple(cell_objs),
+        solids=tuple(solids),
+        lights=tuple(lights),
+        lighting=lighting,
+        ambient=float(ambient),
+        ambient_color=ambient_color,
+        exposure=exposure,
+        gamma=gamma,
+        rotation=tuple(tuple(float(v) for v in row) for row in rot),
+        ceiling_plane=ceiling_plane,
+        factors=factors,
     )
     factors["floor_area_m2"] = scene.floor_area()
     return scene
@@ -336,10 +370,18 @@ def _furnish(rng: np.random.Generator, st: Style, cells) -> list[Solid]:
     """Furniture, tables, spheres, pillars and clutter inside the cells, none within 0.35 m of the camera."""
     solids: list[Solid] = []
     amount = rng.choice(["empty", "sparse", "furnished", "cluttered"], p=[0.1, 0.3, 0.4, 0.2])
-    n_big = {"empty": 0, "sparse": int(rng.integers(1, 4)), "furnished": int(rng.integers(3, 9)),
-             "cluttered": int(rng.integers(6, 13))}[amount]
-    n_small = {"empty": 0, "sparse": int(rng.integers(0, 3)), "furnished": int(rng.integers(0, 6)),
-               "cluttered": int(rng.integers(6, 13))}[amount]
+    n_big = {
+        "empty": 0,
+        "sparse": int(rng.integers(1, 4)),
+        "furnished": int(rng.integers(3, 9)),
+        "cluttered": int(rng.integers(6, 13)),
+    }[amount]
+    n_small = {
+        "empty": 0,
+        "sparse": int(rng.integers(0, 3)),
+        "furnished": int(rng.integers(0, 6)),
+        "cluttered": int(rng.integers(6, 13)),
+    }[amount]
 
     def spot(cell, r: float, margin: float = 0.35):
         lo, hi = cell
@@ -394,8 +436,11 @@ def _furnish(rng: np.random.Generator, st: Style, cells) -> list[Solid]:
                 for sz in (-1, 1):
                     lx, lz = sx * (hx - 0.06), sz * (hz - 0.06)
                     wx, wz = x + c * lx + s * lz, z - s * lx + c * lz
-                    solids.append(Solid("box", (wx, floor_y + (height - 0.05) / 2, wz),
-                                        (0.03, (height - 0.05) / 2, 0.03), yaw, surf))
+                    solids.append(
+                        Solid(
+                            "box", (wx, floor_y + (height - 0.05) / 2, wz), (0.03, (height - 0.05) / 2, 0.03), yaw, surf
+                        )
+                    )
             tops.append((x, z, floor_y + height, min(hx, hz)))
         elif kind == "sphere":
             rad = rng.uniform(0.12, 0.7)
@@ -724,8 +769,9 @@ def _photo(name: str) -> np.ndarray:
 
     spec = importlib.util.find_spec("skimage")
     if spec is None or spec.origin is None:
-        raise ModuleNotFoundError("the randomised scenes texture surfaces with scikit-image's sample photographs: "
-                                  "pip install scikit-image")
+        raise ModuleNotFoundError(
+            "the randomised scenes texture surfaces with scikit-image's sample photographs: pip install scikit-image"
+        )
     path = Path(spec.origin).parent / "data" / f"{name}{_PHOTO_SUFFIX.get(name, '.png')}"
     try:
         with Image.open(path) as im:
@@ -767,8 +813,10 @@ def _texture(surf: Surface, p: np.ndarray, normal: np.ndarray) -> np.ndarray:
         u, v = _plane_uv(surf, p, normal)
         u, v = u / s, v / s * (w / h)
         if surf.warp:
-            u, v = (u + surf.warp * np.sin(2 * np.pi * v + surf.phase[0]),
-                    v + surf.warp * np.sin(2 * np.pi * u + surf.phase[1]))
+            u, v = (
+                u + surf.warp * np.sin(2 * np.pi * v + surf.phase[0]),
+                v + surf.warp * np.sin(2 * np.pi * u + surf.phase[1]),
+            )
         x = _mirror(u) * (w - 1)
         y = _mirror(v) * (h - 1)
         x0, y0 = np.minimum(x.astype(np.int64), w - 2), np.minimum(y.astype(np.int64), h - 2)

@@ -99,8 +99,14 @@ def run_model(model: str, train_camera: str, folders: dict[str, pathlib.Path], r
 
     workdir = root / f"{model}-{train_camera}"
     argv = ["--model", model, "--data", str(folders[train_camera]), *args]
-    train_once(workdir, argv, workdir / "cross_camera.json", "cross_camera", f"{model} through {train_camera}",
-               progress=progress)
+    train_once(
+        workdir,
+        argv,
+        workdir / "cross_camera.json",
+        "cross_camera",
+        f"{model} through {train_camera}",
+        progress=progress,
+    )
     rows = []
     for label, folder in folders.items():
         saved = workdir / "cross_camera" / f"{label}.json"

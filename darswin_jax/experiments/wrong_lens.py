@@ -82,11 +82,19 @@ def run_wrong_lens(
                 m = mean_metrics({k2: np.asarray(v) for k2, v in depth_metrics(pred, depth, mask).items()})
                 med = mean_metrics({k2: np.asarray(v) for k2, v in
                                     depth_metrics(pred, depth, mask, scale="median").items()})  # fmt: skip
-                rows.append({
-                    "label": label, "model": run.model, "xi_true": float(xt), "xi_given": float(xg),
-                    "error": round(float(xg) - float(xt), 6), "delta1": m["delta1"], "abs_rel": m["abs_rel"],
-                    "delta1_med": med["delta1"], "n_images": m["n_images"],
-                })
+                rows.append(
+                    {
+                        "label": label,
+                        "model": run.model,
+                        "xi_true": float(xt),
+                        "xi_given": float(xg),
+                        "error": round(float(xg) - float(xt), 6),
+                        "delta1": m["delta1"],
+                        "abs_rel": m["abs_rel"],
+                        "delta1_med": med["delta1"],
+                        "n_images": m["n_images"],
+                    }
+                )
                 bar.update(1, xi=xt, given=xg, delta1=round(m["delta1"], 3))
         bar.close()
     return rows
@@ -170,8 +178,11 @@ def plot(rows: list[dict], out: pathlib.Path) -> list[pathlib.Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m darswin_jax.experiments.wrong_lens", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m darswin_jax.experiments.wrong_lens",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--workdir", action="append", required=True, metavar="RUN", help="a trained depth run (repeat)")
     p.add_argument("--label", action="append", default=None, help="one per --workdir (default: the folder names)")
     p.add_argument("--xi", nargs="+", type=float, default=list(GRID), help="true ξ of the test sets (and ξ')")
@@ -184,8 +195,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         given = [*args.xi, *args.beyond]
         xis = [*args.xi, *(args.beyond if args.true_beyond else [])]
-        rows = run_wrong_lens(args.workdir, xis=xis, given=given, labels=args.label, num_images=args.num_images,
-                              progress=not args.no_progress)
+        rows = run_wrong_lens(
+            args.workdir,
+            xis=xis,
+            given=given,
+            labels=args.label,
+            num_images=args.num_images,
+            progress=not args.no_progress,
+        )
     except (ValueError, FileNotFoundError) as err:
         print(f"wrong_lens: {err}", file=sys.stderr)
         return 2

@@ -640,8 +640,12 @@ def _train_lens(args: argparse.Namespace) -> int:
         epochs=args.epochs,
         **_run_fields(args, recipe, epochs=args.epochs),
         data_options=_scene_options(args),
-        loader_options={"render_size": args.render_size or recipe.render_size, "augment": _augment(args, recipe),
-                        "size": config.image_size, "fov_deg": config.fov_deg},  # fmt: skip
+        loader_options={
+            "render_size": args.render_size or recipe.render_size,
+            "augment": _augment(args, recipe),
+            "size": config.image_size,
+            "fov_deg": config.fov_deg,
+        },  # fmt: skip
     )
     workdir = pathlib.Path(args.workdir) if args.workdir else default_workdir("lens-estimator", None, None, "mix")
     summary = train(run, workdir, progress=not args.no_progress)

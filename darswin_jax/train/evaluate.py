@@ -235,8 +235,12 @@ def evaluate_run(
         band=run.band,
         rows=rows,
         floor=floors,
-        options={"data": data, "num_images": num_images, "render_size": render["render_size"],
-                 **({} if scenes is None else {"scenes": scenes})},
+        options={
+            "data": data,
+            "num_images": num_images,
+            "render_size": render["render_size"],
+            **({} if scenes is None else {"scenes": scenes}),
+        },
     )
     if auto_rows:
         result["lens_auto"] = auto_rows

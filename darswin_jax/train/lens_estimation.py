@@ -183,7 +183,6 @@ def score_estimated_lens(
     return rows
 
 
-
 def plot_estimated_lens(results, out_dir) -> pathlib.Path:
     """lens_auto.png: per test set, δ1 with the true lens (filled) and with the estimated one (open), and the
     estimated ξ against the true equivalent ξ (the diagonal: a perfect estimator), for every run scored."""

@@ -319,7 +319,7 @@ def predict_onnx(
     try:
         import onnxruntime
     except ImportError:
-        raise ImportError("--onnx needs onnxruntime: python -m pip install -e \".[export]\"") from None
+        raise ImportError('--onnx needs onnxruntime: python -m pip install -e ".[export]"') from None
     prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
     check_writable(prefix.parent, "--out" if out is not None else "the current folder")
     rgb = read_photo(image_path)

@@ -20,6 +20,7 @@ from darswin_jax.train.recipes import PRETRAIN
 
 __all__ = ["auto_pretraining_applies", "builtin_pretraining", "cached_pretraining", "encoder_overrides"]
 
+
 def encoder_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
     """The model-config fields of a depth run that its encoder depends on (a pre-training must share them)."""
     from darswin_jax.models.io import ENCODER_IRRELEVANT

@@ -55,22 +55,39 @@ def main() -> None:
             def mean(key, rows=rows):
                 return sum(float(r[key]) for r in rows) / len(rows)
 
-            table.append({
-                "model": model, "trained_on": trained, "tested_on": style,
-                "delta1_0.6": round(float(band["delta1"]), 3), "abs_rel_0.6": round(float(band["abs_rel"]), 3),
-                "delta1_med_0.6": round(float(band["delta1_med"]), 3),
-                "floor_constant_delta1_0.6": round(float(floor[IN_BAND]["constant_delta1"]), 3) if floor else "",
-                "floor_image_median_delta1_0.6": (
-                    round(float(floor[IN_BAND]["per_image_median_delta1"]), 3) if floor else ""),
-                "delta1_mean_5xi": round(mean("delta1"), 3), "delta1_med_mean_5xi": round(mean("delta1_med"), 3),
-            })
+            table.append(
+                {
+                    "model": model,
+                    "trained_on": trained,
+                    "tested_on": style,
+                    "delta1_0.6": round(float(band["delta1"]), 3),
+                    "abs_rel_0.6": round(float(band["abs_rel"]), 3),
+                    "delta1_med_0.6": round(float(band["delta1_med"]), 3),
+                    "floor_constant_delta1_0.6": round(float(floor[IN_BAND]["constant_delta1"]), 3) if floor else "",
+                    "floor_image_median_delta1_0.6": (
+                        round(float(floor[IN_BAND]["per_image_median_delta1"]), 3) if floor else ""
+                    ),
+                    "delta1_mean_5xi": round(mean("delta1"), 3),
+                    "delta1_med_mean_5xi": round(mean("delta1_med"), 3),
+                }
+            )
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "table.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, list(table[0]))
         writer.writeheader()
         writer.writerows(table)
-    head = ("model", "trained on", "tested on", "δ1 (ξ 0.6)", "AbsRel", "δ1 median-scaled", "floor: constant",
-            "floor: image median", "δ1 mean of 5 ξ", "δ1 med. mean of 5 ξ")
+    head = (
+        "model",
+        "trained on",
+        "tested on",
+        "δ1 (ξ 0.6)",
+        "AbsRel",
+        "δ1 median-scaled",
+        "floor: constant",
+        "floor: image median",
+        "δ1 mean of 5 ξ",
+        "δ1 med. mean of 5 ξ",
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(str(v) for v in row.values()) + " |" for row in table]
     (out / "table.md").write_text("\n".join(lines) + "\n")
