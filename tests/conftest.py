@@ -1,4 +1,5 @@
-"""Test set-up shared by all modules: the package on the path, golden data location, one compilation cache."""
+"""Test set-up shared by all modules: the package on the path, golden data location, one compilation cache and one
+data cache per session."""
 
 import atexit
 import os
@@ -19,6 +20,12 @@ if str(ROOT) not in sys.path:
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="darswin-test-xla-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+# The package's data cache (scenes, test sets, floors, pre-trainings): a fresh one per session, never the user's
+# ~/.cache/darswin_jax or $DARSWIN_CACHE, so that no test reads what an earlier run left there or writes into it.
+if not os.environ.get("DARSWIN_TEST_CACHE_SET"):
+    os.environ["DARSWIN_TEST_CACHE_SET"] = "1"
+    os.environ["DARSWIN_CACHE"] = tempfile.mkdtemp(prefix="darswin-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["DARSWIN_CACHE"], ignore_errors=True)
 # Every program, however quick to compile: a model's eager initialisation compiles one small program per parameter
 # shape, which the other worker and the subprocesses then read back instead of compiling.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
