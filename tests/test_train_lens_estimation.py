@@ -155,7 +155,8 @@ def test_evaluate_lens_auto_scores_each_image_with_its_estimate(runs, tmp_path, 
 @pytest.mark.slow
 def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
-    wd = tmp_path / "lens"
+    monkeypatch.chdir(tmp_path)
+    wd = tmp_path / "runs" / "lens"
     args = ["--task", "lens", "--config", "tiny", "--steps", "3", "--batch-size", "4", "--panoramas", "12",
             "--workdir", str(wd), "--no-progress", "--val-images", "4", "--checkpoint-every", "2"]  # fmt: skip
     assert train_main(args) == 0
@@ -164,8 +165,12 @@ def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     assert run["loader_options"]["size"] == 32 and run["loader_options"]["render_size"] == 256
     assert (wd / "metrics.csv").read_text().splitlines()[0].endswith("val_xi_mae,val_radius_px")
     assert resolve_lens_run(wd) == wd
+    latest = tmp_path / "runs" / "latest-lens"  # a finished run under runs/ is the default estimator
+    assert latest.resolve() == wd.resolve() and not (tmp_path / "runs" / "latest").exists()
+    latest.unlink()
     assert train_main(["--resume", "--workdir", str(wd), "--extend-to", "4", "--no-progress"]) == 0
     assert json.loads((wd / "run.json").read_text())["steps"] == 4
+    assert latest.resolve() == wd.resolve()  # so is a resumed one
 
 
 def test_bad_input(tmp_path, run_cli, monkeypatch):

@@ -305,7 +305,9 @@ def _resume(args: argparse.Namespace, prog: str) -> int:
             summary = train(run, workdir, resume=True, extend_to=args.extend_to, progress=not args.no_progress)
         except CheckpointDamaged as err:  # a step saved without checksums, whose damage orbax found
             raise _resume_advice(workdir, prog, [err]) from None
-        return train_exit_status(summary)
+    if run.model == "lens-estimator":
+        _finish_lens_run(workdir, summary)
+    return train_exit_status(summary)
 
 
 def _check_resumable(workdir: pathlib.Path, prog: str) -> None:
@@ -606,12 +608,10 @@ _DEPTH_ONLY = (("xi_band", "--xi-band"), ("xi_range", "--xi-range"), ("spacing",
 def _train_lens(args: argparse.Namespace) -> int:
     """train.py --task lens: the lens estimator on built-in scenes (or a panorama folder) through the recipe's
     lenses (or --lens-family's); runs/latest-lens points at the finished run."""
-    import jax
 
     from darswin_jax.data import lens_distribution
     from darswin_jax.models.io import model_config
-    from darswin_jax.rundir import RUNS_DIR, RunConfig, default_workdir, point_latest
-    from darswin_jax.train.lens_estimation import LATEST_LENS
+    from darswin_jax.rundir import RunConfig, default_workdir
     from darswin_jax.train.loop import train
 
     for attr, flag in _DEPTH_ONLY:
@@ -649,15 +649,26 @@ def _train_lens(args: argparse.Namespace) -> int:
     )
     workdir = pathlib.Path(args.workdir) if args.workdir else default_workdir("lens-estimator", None, None, "mix")
     summary = train(run, workdir, progress=not args.no_progress)
-    done = summary["step"] >= summary["steps"] and not summary["interrupted"]
-    if done and jax.process_index() == 0:
-        if workdir.resolve().parent == RUNS_DIR.resolve():  # what predict.py / evaluate.py --lens auto take
-            point_latest(workdir.resolve(), name=LATEST_LENS)
-            use = "--lens auto"
-        else:
-            use = f"--lens auto --lens-model {workdir}"
-        print(f"estimate a photo's lens: python predict.py PHOTO {use}", flush=True)
+    _finish_lens_run(workdir, summary)
     return train_exit_status(summary)
+
+
+def _finish_lens_run(workdir: pathlib.Path, summary: dict) -> None:
+    """A finished lens-estimator run (fresh or resumed) under runs/ becomes runs/latest-lens, the estimator that
+    predict.py / evaluate.py --lens auto take; prints how to use it."""
+    import jax
+
+    from darswin_jax.rundir import RUNS_DIR, point_latest
+    from darswin_jax.train.lens_estimation import LATEST_LENS
+
+    if summary["step"] < summary["steps"] or summary["interrupted"] or jax.process_index() != 0:
+        return
+    if workdir.resolve().parent == RUNS_DIR.resolve():
+        point_latest(workdir.resolve(), name=LATEST_LENS)
+        use = "--lens auto"
+    else:
+        use = f"--lens auto --lens-model {workdir}"
+    print(f"estimate a photo's lens: python predict.py PHOTO {use}", flush=True)
 
 
 def _native_data(folders: list[str] | None) -> bool:
