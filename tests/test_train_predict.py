@@ -3,6 +3,7 @@ symmetric camera where it has non-radial terms, mapped to the model's view throu
 it through that lens."""
 
 import math
+import re
 
 import cv2
 import numpy as np
@@ -170,3 +171,75 @@ def test_predict_cli_with_a_calibration_file(tmp_path, capsys):
     depth = np.load(tmp_path / "m.npy")
     assert depth.shape == (64, 64) and np.all(depth >= 0) and (depth > 0).sum() > 2000
     assert isinstance(read_calibration(mei_path).lens, UnifiedPolynomial)
+    # --circle auto: the photo's own circle, said in one line; refused with a calibration, which places the photo.
+    disc = tmp_path / "disc.png"
+    cv2.imwrite(str(disc), (_disc_photo(330, 260, 190.5, 136.5, 100.0) * 255).astype(np.uint8))
+    args = [str(disc), "--xi", "0.6", "--circle", "auto", "--workdir", str(run), "--out", str(tmp_path / "d")]
+    capsys.readouterr()
+    assert predict_main(args) == 0
+    said = capsys.readouterr().out.splitlines()
+    m = re.match(r"image circle: centre \(([\d.]+), ([\d.]+)\) px, radius ([\d.]+) px", said[0])
+    assert m and np.allclose([float(v) for v in m.groups()], [190.5, 136.5, 100.0], atol=0.5), said
+    code = predict_main([str(photo), "--calib", calib_path, "--circle", "auto", "--workdir", str(run)])
+    assert code == 2 and "--circle does not apply with --calib" in capsys.readouterr().err
+
+
+def _disc_photo(width, height, cx, cy, radius, seed=0, supersample=4):
+    """A photo of a textured disc (brightness 0.25-1, with dark blobs that touch its rim) on black, drawn at
+    `supersample` x and area-averaged, so that its rim is antialiased as a lens' image circle is."""
+    rng = np.random.default_rng(seed)
+    s = supersample
+    y, x = np.mgrid[: height * s, : width * s]
+    # Pixel (i, j) of the photo covers [j - 0.5, j + 0.5]: its sub-pixel centres.
+    px, py = (x + 0.5) / s - 0.5, (y + 0.5) / s - 0.5
+    inside = np.hypot(px - cx, py - cy) <= radius
+    tex = cv2.resize(rng.uniform(0.25, 1.0, (12, 12)).astype(np.float32), (width * s, height * s))
+    for angle in rng.uniform(0, 2 * np.pi, 3):  # dark content at the rim: not part of the circle's edge
+        bx, by = cx + radius * np.cos(angle), cy + radius * np.sin(angle)
+        tex[np.hypot(px - bx, py - by) < 0.15 * radius] = 0.0
+    img = np.where(inside, tex, 0.0).astype(np.float32)
+    img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return np.repeat(img[..., None], 3, axis=-1)
+
+
+@pytest.mark.parametrize(
+    "size, circle",
+    [((400, 300), (180.3, 140.7, 100.0)), ((400, 300), (200.5, 149.5, 170.0)), ((256, 256), (127.5, 127.5, 128.0))],
+    ids=["off-centre", "cut-above-and-below", "inscribed"],
+)
+def test_find_image_circle_against_a_drawn_circle(size, circle):
+    from darswin_jax.train.predict import find_image_circle
+
+    found = find_image_circle(_disc_photo(*size, *circle))
+    assert found is not None
+    cx, cy, r = circle
+    assert abs(found.cx - cx) < 0.3 and abs(found.cy - cy) < 0.3, found
+    assert abs(found.radius - r) < 0.5, found
+    assert 0.3 <= found.seen <= 1.0
+
+
+def test_no_image_circle_in_a_full_frame_or_black_photo():
+    from darswin_jax.train.predict import find_image_circle
+
+    assert find_image_circle(_disc_photo(300, 200, 150.0, 100.0, 400.0)) is None  # the circle beyond every side
+    assert find_image_circle(np.zeros((100, 120, 3), np.float32)) is None
+    # A bright square on black has an edge, but not a circle's.
+    square = np.zeros((200, 200, 3), np.float32)
+    square[40:160, 40:160] = 0.8
+    assert find_image_circle(square) is None
+
+
+def test_a_found_circle_reads_the_photo_as_its_inscribed_square():
+    from darswin_jax.train.predict import find_image_circle, prepare_photo
+
+    inscribed = _disc_photo(200, 200, 99.5, 99.5, 100.0, seed=3)
+    frame = np.zeros((260, 330, 3), np.float32)
+    frame[37:237, 91:291] = inscribed  # the same circle, off-centre in a larger frame
+    found = find_image_circle(frame)
+    a, mask_a = prepare_photo(inscribed, 0.6, size=64)
+    b, mask_b = prepare_photo(frame, 0.6, size=64, circle=found)
+    np.testing.assert_array_equal(mask_a, mask_b)
+    assert np.abs(a - b).mean() < 0.01, np.abs(a - b).mean()
+    # Without it the frame's centred square holds another circle.
+    c, _ = prepare_photo(frame, 0.6, size=64)
+    assert np.abs(a - c).mean() > 0.05

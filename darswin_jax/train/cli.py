@@ -1074,6 +1074,14 @@ def predict_parser() -> argparse.ArgumentParser:
         help="the photo's field of view with --xi or a --calib lens spec (default 175; other --calib files give "
         "their own)",
     )
+    p.add_argument(
+        "--circle",
+        choices=("inscribed", "auto"),
+        default="inscribed",
+        help="without --calib, where the photo's FOV circle is: inscribed in the centred square of the shorter side "
+        "(default), or auto: found in the photo against its dark surround (an off-centre or smaller circle; the "
+        "inscribed one where none is seen, e.g. a full-frame fisheye)",
+    )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
     p.add_argument(
         "--lens-model",
@@ -1120,7 +1128,7 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
         if args.onnx is not None:
             from darswin_jax.train.predict import predict_onnx
 
-            out = predict_onnx(args.image, args.onnx, args.xi, fov_deg=args.fov_deg, out=args.out)
+            out = predict_onnx(args.image, args.onnx, args.xi, fov_deg=args.fov_deg, out=args.out, circle=args.circle)
         else:
             out = _predict(args)
     except (ValueError, FileNotFoundError, ImportError) as err:
@@ -1145,4 +1153,5 @@ def _predict(args: argparse.Namespace) -> dict[str, Any]:
         out=args.out,
         step=args.step,
         lens_model=args.lens_model,
+        circle=args.circle,
     )

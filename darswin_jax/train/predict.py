@@ -18,11 +18,14 @@ from darswin_jax.models.io import load_run, model_config, require_depth_run
 from darswin_jax.rundir import load_run_config, resolve_workdir
 
 __all__ = [
+    "ImageCircle",
     "calibrated_view",
+    "find_image_circle",
     "predict_photo",
     "prepare_calibrated_photo",
     "predict_onnx",
     "prepare_photo",
+    "photo_square",
     "read_photo",
     "save_depth",
 ]
@@ -56,11 +59,91 @@ def read_photo(path: str | os.PathLike) -> np.ndarray:
     return img
 
 
+@dataclasses.dataclass(frozen=True)
+class ImageCircle:
+    """A photo's image circle: centre (cx, cy) and radius in pixels (x right, y down, pixel centres at integers),
+    and the share of its circumference seen as an edge against the dark surround."""
+
+    cx: float
+    cy: float
+    radius: float
+    seen: float
+
+    def as_list(self) -> list[float]:
+        return [round(self.cx, 2), round(self.cy, 2), round(self.radius, 2)]
+
+
+# The image circle: the photo's surround is darker than DARK (of the photo's brightest 1 %), and at least MIN_SEEN of
+# the circle's rim is seen inside the frame (a full-frame fisheye, its circle cut on every side, has none).
+DARK, MIN_SEEN, _FIT_ROUNDS = 0.08, 0.3, 3
+
+
+def find_image_circle(rgb: np.ndarray) -> ImageCircle | None:
+    """The image circle of a fisheye photo (H, W, 3) in [0, 1] whose surround is dark: a least-squares circle through
+    the edge of its bright region where that edge lies inside the frame (points off the circle, such as dark
+    content touching the rim, are dropped over a few refits); None when no such edge is seen (a full-frame photo,
+    its circle cut by the sensor on every side) or it is not a circle."""
+    h, w = rgb.shape[:2]
+    grey = np.asarray(rgb, np.float32).mean(axis=-1)
+    top = float(np.quantile(grey, 0.99))
+    if top <= 0:
+        return None
+    bright = (cv2.medianBlur(grey, 3) > DARK * top).astype(np.uint8)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(bright, connectivity=8)
+    if count < 2:
+        return None
+    region = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    pts = max(contours, key=len)[:, 0, :].astype(np.float64)
+    inside = (pts[:, 0] > 1) & (pts[:, 0] < w - 2) & (pts[:, 1] > 1) & (pts[:, 1] < h - 2)
+    pts = pts[inside]
+    if len(pts) < 16:
+        return None
+    keep = np.ones(len(pts), bool)
+    for i in range(2 * _FIT_ROUNDS):
+        x, y = pts[keep, 0], pts[keep, 1]
+        # x² + y² = 2 a x + 2 b y + c: linear in (a, b, c); r² = c + a² + b².
+        sol, *_ = np.linalg.lstsq(np.stack([2 * x, 2 * y, np.ones_like(x)], 1), x * x + y * y, rcond=None)
+        cx, cy = sol[0], sol[1]
+        radius = math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
+        res = np.abs(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - radius)
+        # First the worst 30 % dropped (dents where dark content meets the rim), then all but the points on the rim.
+        keep = res <= np.quantile(res, 0.7) if i < _FIT_ROUNDS else res < max(1.5, 0.01 * radius)
+        if keep.sum() < 16:
+            return None
+    seen = float(keep.sum()) / (2 * math.pi * radius)
+    if seen < MIN_SEEN or radius < 8:
+        return None
+    return ImageCircle(float(cx), float(cy), float(radius), min(seen, 1.0))
+
+
+def photo_square(rgb: np.ndarray, circle: ImageCircle | None = None) -> np.ndarray:
+    """The square of the photo that the FOV circle is inscribed in: the centred square of the shorter side, or the
+    square round `circle` (black where it reaches past the frame)."""
+    h, w = rgb.shape[:2]
+    if circle is None:
+        side = min(h, w)
+        top, left = (h - side) // 2, (w - side) // 2
+        return rgb[top : top + side, left : left + side]
+    # A square of 2·radius px centred on the circle: an affine shift with zero fill (sub-pixel centre kept).
+    side = max(2, int(round(2 * circle.radius)))
+    c = (side - 1) / 2
+    shift = np.array([[1.0, 0.0, circle.cx - c], [0.0, 1.0, circle.cy - c]])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP  # `shift` maps the square's pixels to the photo's
+    return cv2.warpAffine(np.asarray(rgb, np.float32), shift, (side, side), flags=flags,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+
+
 def prepare_photo(
-    rgb: np.ndarray, xi: float, *, fov_deg: float = lens.DEFAULT_FOV_DEG, size: int = 64
+    rgb: np.ndarray,
+    xi: float,
+    *,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    size: int = 64,
+    circle: ImageCircle | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 3) RGB in [0, 1] of a fisheye whose `fov_deg` circle is inscribed in the centred square of the shorter
-    side → the model's (size, size, 3) RGB and (size, size) bool mask.
+    side (or is `circle`, `find_image_circle`'s) → the model's (size, size, 3) RGB and (size, size) bool mask.
 
     The photo is scaled so that its lens curve matches the model's image: the model's circle (radius size/2) is the
     175° FOV, so a photo circle of FOV F lands at radius size/2 · ρ(F/2) / ρ(87.5°), ρ(θ) = sin θ / (cos θ + ξ):
@@ -69,10 +152,8 @@ def prepare_photo(
     """
     lens.check_lens(xi, fov_deg)
     lens.check_lens(xi, lens.DEFAULT_FOV_DEG)
-    h, w = rgb.shape[:2]
-    side = min(h, w)
-    top, left = (h - side) // 2, (w - side) // 2
-    square = rgb[top : top + side, left : left + side]
+    square = photo_square(rgb, circle)
+    side = square.shape[0]
     theta_photo = math.radians(fov_deg) / 2
     theta_model = math.radians(lens.DEFAULT_FOV_DEG) / 2
     # The photo's circle, in model pixels.
@@ -178,6 +259,7 @@ def predict_photo(
     out: str | os.PathLike | None = None,
     step: int | None = None,
     lens_model: str | os.PathLike | None = None,
+    circle: str | ImageCircle | None = None,
     announce=print,
 ) -> dict[str, Any]:
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
@@ -187,6 +269,10 @@ def predict_photo(
     With neither `xi` nor `calib` the lens is estimated from the photo by the lens estimator of the run `lens_model`
     (default runs/latest-lens; `train.py --task lens`), said through `announce`, written to <out>_lens.json and
     used as the unified lens of that ξ; the photo's 175° circle is taken as inscribed (`fov_deg` must be 175).
+
+    Without `calib`, the photo's FOV circle is the one inscribed in its centred square (`circle` None or
+    "inscribed"), the circle found in the photo (`circle="auto"`: `find_image_circle`, said through `announce`; the
+    inscribed one where none is seen) or a given `ImageCircle`.
 
     The lens is the unified model's `xi` (with the photo's `fov_deg`), or `calib`: a camera calibration
     (`camera.read_calibration`: a KITTI-360 / camodocal MEI YAML, a WoodScape JSON, an OpenCV fisheye file or a lens
@@ -198,6 +284,10 @@ def predict_photo(
 
     if xi is not None and calib is not None:
         raise ValueError("give the photo's lens once: either --xi (unified model) or --calib (a camera calibration)")
+    if circle not in (None, "inscribed", "auto") and not isinstance(circle, ImageCircle):
+        raise ValueError(f"--circle must be inscribed or auto, got {circle!r}")
+    if calib is not None and circle not in (None, "inscribed"):
+        raise ValueError("--circle does not apply with --calib: the calibration gives the photo's centre and scale")
     auto = xi is None and calib is None
     if auto:
         if not math.isclose(fov_deg, lens.DEFAULT_FOV_DEG):
@@ -219,13 +309,16 @@ def predict_photo(
         require_depth_run(workdir)
         estimator = load_estimator(lens_model)
     rgb = read_photo(image_path)
+    circle = _photo_circle(rgb, circle, announce) if calib is None else None
     estimate = lens_json = None
     if auto:
         from darswin_jax.train.lens_estimation import estimate_lens, write_lens_json
 
         size, est_fov = estimator[1].image_size, estimator[1].fov_deg
-        view = prepare_photo(rgb, 0.0, fov_deg=est_fov, size=size)[0]  # at the estimator's 175° any ξ fills it
+        view = prepare_photo(rgb, 0.0, fov_deg=est_fov, size=size, circle=circle)[0]  # at 175° any ξ fills it
         estimate = estimate_lens(view, estimator)
+        if circle is not None:
+            estimate["circle"] = circle.as_list()
         xi = float(estimate["xi"])
         lens_json = write_lens_json(estimate, prefix.with_name(prefix.name + "_lens.json"))
         announce(f"estimated lens: unified ξ = {xi:.3f} (lens estimator {estimate['estimator']}, step "
@@ -244,7 +337,7 @@ def predict_photo(
     import jax
 
     if calib is None:
-        inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size)
+        inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=config.image_size, circle=circle)
         curve, title = np.array([xi], np.float32), f"ξ = {xi:g}, FOV {fov_deg:g}°"
     else:
         inp, mask = prepare_calibrated_photo(rgb, calib, fov_deg=config.fov_deg, size=config.image_size, valid=valid)
@@ -257,10 +350,23 @@ def predict_photo(
     if auto:
         title = f"estimated {title}"
     png, npy = save_depth(depth, inp, mask, prefix, title=f"{run.model} step {step}, {title}")
-    out = {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step}
+    out = {"depth": depth, "mask": mask, "png": png, "npy": npy, "step": step, "circle": circle}
     if auto:
         out.update(lens=estimate, lens_json=lens_json)
     return out
+
+
+def _photo_circle(rgb: np.ndarray, circle: str | ImageCircle | None, announce) -> ImageCircle | None:
+    """The ImageCircle a photo is read through (None: the one inscribed in its centred square)."""
+    if circle != "auto":
+        return circle if isinstance(circle, ImageCircle) else None
+    found = find_image_circle(rgb)
+    if found is None:
+        announce("image circle: none seen against a dark surround; the circle inscribed in the centred square is used")
+    else:
+        announce(f"image circle: centre ({found.cx:.1f}, {found.cy:.1f}) px, radius {found.radius:.1f} px "
+                 f"({found.seen:.0%} of its rim seen)")  # fmt: skip
+    return found
 
 
 def _check_xi_arg(xi: float, fov_deg: float) -> float:
@@ -293,6 +399,8 @@ def predict_onnx(
     *,
     fov_deg: float = lens.DEFAULT_FOV_DEG,
     out: str | os.PathLike | None = None,
+    circle: str | ImageCircle | None = None,
+    announce=print,
 ) -> dict[str, Any]:
     """`predict_photo` through an exported ONNX model run by onnxruntime: the same preprocessing (size, FOV and
     normalisation from its JSON), the same outputs. A baked-lens model takes the photo to be of its lens (`xi`, if
@@ -323,7 +431,8 @@ def predict_onnx(
     prefix = pathlib.Path(out) if out is not None else pathlib.Path(pathlib.Path(image_path).stem + "_depth")
     check_writable(prefix.parent, "--out" if out is not None else "the current folder")
     rgb = read_photo(image_path)
-    inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=size)
+    circle = _photo_circle(rgb, circle, announce)
+    inp, mask = prepare_photo(rgb, xi, fov_deg=fov_deg, size=size, circle=circle)
     norm = meta["image"]["normalisation"]
     image = ((inp - np.asarray(norm["mean"], np.float32)) / np.asarray(norm["std"], np.float32))[None]
     feeds = {"image": image.astype(np.float32)}
