@@ -3,8 +3,10 @@ one-step smoke run through two cameras (the full experiment is not run here)."""
 
 import csv
 
+import numpy as np
 import pytest
 
+from darswin_jax import data
 from darswin_jax.experiments import cross_camera
 
 ROWS = [
@@ -50,9 +52,31 @@ def test_smoke_run_trains_once_and_scores_every_camera(tmp_path, monkeypatch):
     with open(tmp_path / "out" / "cross_camera.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["model"], r["train_camera"], r["test_camera"]) for r in rows] == [
-        ("cnn-unet", "kitti360-02", "kitti360-02"), ("cnn-unet", "kitti360-02", "unified-0.6")
+        ("cnn-unet", "kitti360-02", "kitti360-02"), ("cnn-unet", "kitti360-02", "unified-0.6"),
+        ("floor: constant", "kitti360-02", "kitti360-02"), ("floor: image median", "kitti360-02", "kitti360-02"),
+        ("floor: constant", "kitti360-02", "unified-0.6"), ("floor: image median", "kitti360-02", "unified-0.6"),
     ]  # fmt: skip
     assert all(0 <= float(r["delta1"]) <= 1 and int(r["n_images"]) >= 1 for r in rows)
+    # The floors by brute force: the constant best for δ1 on the training camera's training split (searched on a
+    # fine grid here), and each image's own median, scored per image over its valid pixels.
+    folders = {c: tmp_path / "root" / "data" / c for c in ("kitti360-02", "unified-0.6")}
+    train_depth, train_mask = cross_camera._stacked(data.open_source(str(folders["kitti360-02"])), "train", 64, 175.0)
+
+    def delta1(pred, depth, mask):
+        per = []
+        for p, d, m in zip(pred, depth, mask & (depth > 0), strict=True):
+            if m.any():
+                per.append(np.mean(np.maximum(p[m] / d[m], d[m] / p[m]) < 1.25))
+        return float(np.mean(per))
+
+    grid = np.exp(np.linspace(np.log(0.3), np.log(8.0), 400))
+    best = max(grid, key=lambda c: delta1(np.full(train_depth.shape, c), train_depth, train_mask))
+    by = {(r["model"], r["test_camera"]): float(r["delta1"]) for r in rows}
+    for camera, folder in folders.items():
+        depth, mask = cross_camera._stacked(data.open_source(str(folder)), "test", 64, 175.0)
+        assert by["floor: constant", camera] == pytest.approx(delta1(np.full(depth.shape, best), depth, mask), abs=0.02)
+        medians = np.stack([np.full(d.shape, np.median(d[m & (d > 0)])) for d, m in zip(depth, mask, strict=True)])
+        assert by["floor: image median", camera] == pytest.approx(delta1(medians, depth, mask), abs=1e-5)
     # A second call reuses the folders, the run and its scores.
     stamp = (tmp_path / "root" / "cnn-unet-kitti360-02" / "cross_camera" / "unified-0.6.json").stat().st_mtime_ns
     assert cross_camera.main(argv) == 0

@@ -32,7 +32,14 @@ from darswin_jax.data.loader import render_sample
 from darswin_jax.data.testsets import lens_key, test_set
 from darswin_jax.metrics import depth_metrics, evaluation_metrics, masked_median, mean_metrics, valid_pixels
 
-__all__ = ["FLOOR_PREDICTORS", "MEDIAN_FLOOR_PREDICTORS", "image_blind_floor", "per_image_median", "score"]
+__all__ = [
+    "FLOOR_PREDICTORS",
+    "MEDIAN_FLOOR_PREDICTORS",
+    "best_constant",
+    "image_blind_floor",
+    "per_image_median",
+    "score",
+]
 
 # The blind predictors `image_blind_floor` scores, in the order evaluate.py draws them: beside the metric scores
 # (FLOOR_PREDICTORS, their as-measured metrics) and beside the median-scaled ones (MEDIAN_FLOOR_PREDICTORS, their
@@ -73,7 +80,7 @@ def _constant_scores(constants: jax.Array, depth: jax.Array, mask: jax.Array) ->
     return jax.lax.map(one, constants)
 
 
-def _best_constant(depth: np.ndarray, mask: np.ndarray, metric: str) -> float:
+def best_constant(depth: np.ndarray, mask: np.ndarray, metric: str) -> float:
     """The constant depth that is best for `metric` ("delta1": highest, "abs_rel": lowest) on (depth, mask): a
     log grid over [0.3, 8] m, then a finer one around the winner."""
     sign = -1.0 if metric == "delta1" else 1.0
@@ -137,8 +144,8 @@ def image_blind_floor(
             masks.append(m)
     depth = np.stack(depths)
     mask = np.stack(masks)
-    constant = _best_constant(depth, mask, "delta1")
-    constant_absrel = _best_constant(depth, mask, "abs_rel")
+    constant = best_constant(depth, mask, "delta1")
+    constant_absrel = best_constant(depth, mask, "abs_rel")
     count = mask.sum(axis=0)
     per_pixel = np.where(count > 0, (depth * mask).sum(axis=0) / np.maximum(count, 1), constant).astype(np.float32)
     with warnings.catch_warnings():

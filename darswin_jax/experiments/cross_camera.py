@@ -14,8 +14,13 @@ test scenes. The models (`DEFAULT_MODELS`): DarSwin-Unet, the Cartesian Swin-Une
 with train.py's default recipe (`train.recipes.DEFAULT`, each model's CPU config) from scratch (`--init-from none`:
 the built-in pre-training applies to the built-in scenes, not to --data), through the `--train-camera` folder.
 
+Beside the models, the image-blind floors through every camera (`FLOORS`: the constant depth best for δ1 on the
+training camera's training split, and each test image's own median depth), so that a camera whose pixels are harder
+(WoodScape's circle cut above and below) shows as such.
+
 Everything lands in --root (default runs/cross_camera): data/<camera>/ (the folders), <model>-<train camera>/ (the
-runs; a finished run is reused, an interrupted one resumed) and its cross_camera/<camera>.json (each score, reused).
+runs; a finished run is reused, an interrupted one resumed), its cross_camera/<camera>.json (each score, reused) and
+floor/<camera>.json (the floors, reused).
 Outputs in --out: cross_camera.csv (model, train camera, test camera, the metrics), table.md (δ1 and AbsRel per test
 camera, the training camera marked) and delta1.png (δ1 per test camera, one bar per model).
 """
@@ -29,10 +34,12 @@ import pathlib
 import sys
 from collections.abc import Sequence
 
+import numpy as np
+
 from darswin_jax.data.fisheye_synth import KB_CALIBRATIONS
 from darswin_jax.experiments import write_csv
 
-__all__ = ["CAMERAS", "DEFAULT_MODELS", "main", "plan", "plot", "run_model", "table_markdown"]
+__all__ = ["CAMERAS", "DEFAULT_MODELS", "FLOORS", "floor_rows", "main", "plan", "plot", "run_model", "table_markdown"]
 
 # label: `fisheye-folder --camera` value (the KB values as docs/results/lens_zero_shot scores them).
 CAMERAS = {
@@ -123,6 +130,49 @@ def run_model(model: str, train_camera: str, folders: dict[str, pathlib.Path], r
     return rows
 
 
+# The image-blind floors scored beside the models, as rows of their own (docs/data.md#the-image-blind-floor): the
+# constant depth best for δ1 on the training camera's training split, and each test image's own median depth (the
+# best a predictor that knows only each image's scale does).
+FLOORS = ("floor: constant", "floor: image median")
+
+
+def _stacked(source, split: str, size: int, fov_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, mask) of every image of a fisheye folder's split in the model's view, stacked."""
+    from darswin_jax.data.fisheye_folders import native_batches
+
+    batches = [b for group in native_batches(source, split, size=size, fov_deg=fov_deg).values() for b in group]
+    return np.concatenate([b["depth"] for b in batches]), np.concatenate([b["mask"] for b in batches])
+
+
+def floor_rows(train_camera: str, folders: dict[str, pathlib.Path], root: pathlib.Path, *, size: int = 64,
+               fov_deg: float = 175.0) -> list[dict]:  # fmt: skip
+    """The FLOORS through every camera's test split, two rows per camera (reused from root/floor/<camera>.json)."""
+    from darswin_jax import data
+    from darswin_jax.data.floor import best_constant, per_image_median, score
+
+    constant = None
+    rows = []
+    for label, folder in folders.items():
+        saved = root / "floor" / f"{label}.json"
+        if saved.is_file():
+            rows += json.loads(saved.read_text())
+            continue
+        if constant is None:
+            constant = best_constant(*_stacked(data.open_source(str(folders[train_camera])), "train", size, fov_deg),
+                                     "delta1")  # fmt: skip
+        depth, mask = _stacked(data.open_source(str(folder)), "test", size, fov_deg)
+        preds = {FLOORS[0]: np.full(depth.shape, constant, np.float32), FLOORS[1]: per_image_median(depth, mask)}
+        scored = []
+        for name, pred in preds.items():
+            m = score(pred, depth, mask)
+            scored.append({"model": name, "train_camera": train_camera, "test_camera": label, "step": 0,
+                           **{k: m[k] for k in METRICS}})  # fmt: skip
+        saved.parent.mkdir(parents=True, exist_ok=True)
+        saved.write_text(json.dumps(scored, indent=1) + "\n")
+        rows += scored
+    return rows
+
+
 def table_markdown(rows: list[dict]) -> str:
     """δ1 / AbsRel per model (rows) and test camera (columns), the training camera's column marked with *."""
     cameras = list(dict.fromkeys(r["test_camera"] for r in rows))
@@ -135,7 +185,11 @@ def table_markdown(rows: list[dict]) -> str:
         cells = [f"{float(by[m, c]['delta1']):.3f} / {float(by[m, c]['abs_rel']):.3f}" if (m, c) in by else ""
                  for c in cameras]  # fmt: skip
         out.append("| " + " | ".join([m, *cells]) + " |")
-    return "\n".join(out) + "\n\nδ1 / AbsRel; * the training camera.\n"
+    note = "δ1 / AbsRel; * the training camera."
+    if any(m in FLOORS for m in models):
+        note += " Floors: image-blind predictors (the best constant depth of the training camera's training split; "
+        note += "each test image's own median depth)."
+    return "\n".join(out) + f"\n\n{note}\n"
 
 
 def plot(rows: list[dict], out: pathlib.Path) -> pathlib.Path:
@@ -145,13 +199,18 @@ def plot(rows: list[dict], out: pathlib.Path) -> pathlib.Path:
     import matplotlib.pyplot as plt
 
     cameras = list(dict.fromkeys(r["test_camera"] for r in rows))
-    models = list(dict.fromkeys(r["model"] for r in rows))
+    models = [m for m in dict.fromkeys(r["model"] for r in rows) if m not in FLOORS]
+    floors = [m for m in FLOORS if any(r["model"] == m for r in rows)]
     by = {(r["model"], r["test_camera"]): float(r["delta1"]) for r in rows}
     fig, ax = plt.subplots(figsize=(max(6.4, 1.2 * len(cameras) + 2), 4.0), dpi=120)
     width = 0.8 / max(len(models), 1)
     for i, m in enumerate(models):
         xs = [j + (i - (len(models) - 1) / 2) * width for j, c in enumerate(cameras) if (m, c) in by]
         ax.bar(xs, [by[m, c] for c in cameras if (m, c) in by], width, label=m, color=f"C{i}")
+    for m, style in zip(floors, ("-", ":"), strict=False):  # a line across each camera's bars
+        for j, c in enumerate(cameras):
+            if (m, c) in by:
+                ax.hlines(by[m, c], j - 0.42, j + 0.42, colors="k", linestyles=style, label=m if j == 0 else None)
     trained = {r["train_camera"] for r in rows}
     ax.set_xticks(range(len(cameras)), [c + (" (train)" if c in trained else "") for c in cameras], rotation=20,
                   ha="right", fontsize=8)  # fmt: skip
@@ -214,6 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     for model in args.models:
         rows += run_model(model, args.train_camera, folders, root, extra, progress=progress)
+    rows += floor_rows(args.train_camera, folders, root)
     for path in write_outputs(rows, out):
         print(f"wrote {path}")
     print(table_markdown(rows))
