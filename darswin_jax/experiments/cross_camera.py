@@ -217,7 +217,7 @@ def plot(rows: list[dict], out: pathlib.Path) -> pathlib.Path:
     ax.set_ylabel("δ1 (higher is better)")
     ax.set_title("trained through one camera, scored through each")
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # beside the axes, off the bars
     fig.tight_layout()
     path = out / "delta1.png"
     out.mkdir(parents=True, exist_ok=True)
