@@ -7,8 +7,8 @@ cd "$(dirname "$0")/../../.."
 R=${RUNS:-runs/scenes}
 python train.py --xi-band medium --scenes classic --workdir "$R/default-classic" --no-progress
 python train.py --xi-band medium --scenes random --workdir "$R/default-random" --no-progress
-python train.py --model cnn-unet --xi-band medium --scenes classic --steps 800 --workdir "$R/cnn-classic" --no-progress  # not run yet
-python train.py --model cnn-unet --xi-band medium --scenes random --steps 800 --workdir "$R/cnn-random" --no-progress  # not run yet
+python train.py --model cnn-unet --xi-band medium --scenes classic --init-from none --workdir "$R/cnn-classic" --no-progress
+python train.py --model cnn-unet --xi-band medium --scenes random --init-from none --workdir "$R/cnn-random" --no-progress
 for run in default-random default-classic cnn-random cnn-classic; do
   for style in random heldout classic; do
     python evaluate.py --workdir "$R/$run" --scenes "$style" --xi 0 0.3 0.6 0.9 1.0 --no-progress
