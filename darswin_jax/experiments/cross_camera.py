@@ -38,6 +38,7 @@ import numpy as np
 
 from darswin_jax.data.fisheye_synth import KB_CALIBRATIONS
 from darswin_jax.experiments import write_csv
+from darswin_jax.lens import DEFAULT_FOV_DEG
 
 __all__ = ["CAMERAS", "DEFAULT_MODELS", "FLOORS", "floor_rows", "main", "plan", "plot", "run_model", "table_markdown"]
 
@@ -145,7 +146,7 @@ def _stacked(source, split: str, size: int, fov_deg: float) -> tuple[np.ndarray,
 
 
 def floor_rows(train_camera: str, folders: dict[str, pathlib.Path], root: pathlib.Path, *, size: int = 64,
-               fov_deg: float = 175.0) -> list[dict]:  # fmt: skip
+               fov_deg: float = DEFAULT_FOV_DEG) -> list[dict]:  # fmt: skip
     """The FLOORS through every camera's test split, two rows per camera (reused from root/floor/<camera>.json)."""
     from darswin_jax import data
     from darswin_jax.data.floor import best_constant, per_image_median, score

@@ -282,6 +282,7 @@ def _resume(args: argparse.Namespace, prog: str) -> int:
     import jax
 
     from darswin_jax.checkpoint import CheckpointDamaged, latest_checkpoint_step
+    from darswin_jax.models.io import model_task
     from darswin_jax.rundir import checkpoint_dir, load_run_config, resolve_workdir, run_lock
     from darswin_jax.train.loop import train
 
@@ -305,7 +306,7 @@ def _resume(args: argparse.Namespace, prog: str) -> int:
             summary = train(run, workdir, resume=True, extend_to=args.extend_to, progress=not args.no_progress)
         except CheckpointDamaged as err:  # a step saved without checksums, whose damage orbax found
             raise _resume_advice(workdir, prog, [err]) from None
-    if run.model == "lens-estimator":
+    if model_task(run.model) == "lens":
         _finish_lens_run(workdir, summary)
     return train_exit_status(summary)
 

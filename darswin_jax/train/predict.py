@@ -284,8 +284,7 @@ def predict_photo(
 
     if xi is not None and calib is not None:
         raise ValueError("give the photo's lens once: either --xi (unified model) or --calib (a camera calibration)")
-    if circle not in (None, "inscribed", "auto") and not isinstance(circle, ImageCircle):
-        raise ValueError(f"--circle must be inscribed or auto, got {circle!r}")
+    _check_circle(circle)
     if calib is not None and circle not in (None, "inscribed"):
         raise ValueError("--circle does not apply with --calib: the calibration gives the photo's centre and scale")
     auto = xi is None and calib is None
@@ -356,6 +355,12 @@ def predict_photo(
     return out
 
 
+def _check_circle(circle: str | ImageCircle | None) -> None:
+    """ValueError unless `circle` is None, "inscribed", "auto" or an ImageCircle (before any work is done)."""
+    if circle not in (None, "inscribed", "auto") and not isinstance(circle, ImageCircle):
+        raise ValueError(f"--circle must be inscribed or auto, got {circle!r}")
+
+
 def _photo_circle(rgb: np.ndarray, circle: str | ImageCircle | None, announce) -> ImageCircle | None:
     """The ImageCircle a photo is read through (None: the one inscribed in its centred square)."""
     if circle != "auto":
@@ -406,6 +411,7 @@ def predict_onnx(
     normalisation from its JSON), the same outputs. A baked-lens model takes the photo to be of its lens (`xi`, if
     given, must be that lens' ξ); a lens-input model of the unified family takes `xi`. The network runs in
     onnxruntime; JAX computes only a lens-input model's unprojection table (once per photo)."""
+    _check_circle(circle)
     meta = read_export_metadata(onnx_path)
     if meta.get("format") != "onnx":
         raise ValueError(f"{onnx_path} is a {meta.get('format')} export; --onnx runs an ONNX one")
