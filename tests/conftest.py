@@ -8,8 +8,6 @@ import shutil
 import sys
 import tempfile
 
-# No XLA flags: the tests run as a user's process does (docs/performance.md#slow-reduce-fusion: the YNN reduce-fusion
-# flag makes no measured difference to the package).
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -26,6 +24,19 @@ if not os.environ.get("DARSWIN_TEST_CACHE_SET"):
     os.environ["DARSWIN_TEST_CACHE_SET"] = "1"
     os.environ["DARSWIN_CACHE"] = tempfile.mkdtemp(prefix="darswin-test-cache-")
     atexit.register(shutil.rmtree, os.environ["DARSWIN_CACHE"], ignore_errors=True)
+# Cheap compiles (XLA_FLAGS, which subprocesses and xdist workers inherit): the suite compiles a few hundred small
+# programs and runs each a few steps, so XLA:CPU's LLVM optimisation is most of its time
+# (docs/performance.md#test-suite). Lowering LLVM's effort keeps XLA's code generator; the bit-exact tests (native
+# kernel against XLA, resumes) pass under it. The tests that run long trainings opt back in (the
+# `full_optimisation_env` fixture); DARSWIN_TEST_FAST_COMPILE=0, or a --xla_backend_optimization_level of one's own,
+# runs the suite with XLA's defaults.
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+if os.environ.get("DARSWIN_TEST_FAST_COMPILE", "1") != "0" and "xla_backend_optimization_level" not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = " ".join([*os.environ.get("XLA_FLAGS", "").split(), *FAST_COMPILE_FLAGS])
+
+
 # Every program, however quick to compile: a model's eager initialisation compiles one small program per parameter
 # shape, which the other worker and the subprocesses then read back instead of compiling.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
@@ -34,6 +45,15 @@ import pytest  # noqa: E402
 
 # The authors' reference values, part of the repository (tests/golden/README.md says how each was made).
 GOLDEN = pathlib.Path(__file__).resolve().parent / "golden"
+
+
+# Modules holding the suite's longest tests (a subprocess training, the GPU check's CPU run): scheduled first, so that
+# no worker starts one of them while the other has nothing left to do.
+LONG_FIRST = ("test_train_loop.py", "test_benchmarks_gpu_check.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in LONG_FIRST)  # stable: the rest keep their order
 
 
 @pytest.fixture(scope="session")
@@ -66,6 +86,14 @@ def lm(golden_dir):
 def as_layout():
     """(B, H, W) → itself ("bhw") or (B, H, W, 1) ("bhw1"): the two input layouts the loss and metrics accept."""
     return lambda x, layout: x if layout == "bhw" else x[..., None]
+
+
+@pytest.fixture(scope="session")
+def full_optimisation_env():
+    """A copy of os.environ for a subprocess that compiles as a user's process does: FAST_COMPILE_FLAGS removed."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f not in FAST_COMPILE_FLAGS)
+    return env
 
 
 @pytest.fixture(scope="session")

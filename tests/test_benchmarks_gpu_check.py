@@ -24,10 +24,7 @@ def gpu_check():
 
 @pytest.mark.slow
 def test_smallest_run_on_the_cpu_fills_every_section(tmp_path, gpu_check):
-    env = dict(os.environ)
-    # Cheap compiles (about half the run): the check's structure is tested here, not the CPU's speed.
-    flags = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flags}".strip()
+    env = dict(os.environ)  # with the suite's cheap compiles (tests/conftest.py): the check's structure is tested here
     out = tmp_path / "out"
     proc = subprocess.run(
         [sys.executable, str(SCRIPT), "--out", str(out), "--small", "--budget-s", "900"],

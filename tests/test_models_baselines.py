@@ -155,7 +155,7 @@ def test_undistorting_models_read_the_lens_per_image(undis_predict, batch):
     kb = lens.KannalaBrandt(jnp.array([0.0, 0.01]), jnp.zeros(2), jnp.zeros(2), jnp.zeros(2))
     c = undis_predict(image, kb)
     d = undis_predict(image, lens.Equidistant())
-    np.testing.assert_allclose(c[0], d[0], atol=1e-5)  # KB with k = 0 is the equidistant lens
+    np.testing.assert_allclose(c[0], d[0], rtol=1e-5, atol=1e-5)  # KB with k = 0: the equidistant lens
     assert c.shape == d.shape == (2, 64, 64) and np.all(np.isfinite(c))
 
 

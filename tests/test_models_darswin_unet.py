@@ -191,9 +191,8 @@ def test_lens_batches_are_traced_inputs(tiny):
     assert all(np.all((o > 0) & (o < 8)) for o in outs)
     # A lens without parameters is every image's lens: equidistant is Kannala-Brandt with zero coefficients.
     table = jnp.broadcast_to(knn.knn_table(lens.Equidistant()), (2, *knn.knn_table(0.5).shape))
-    np.testing.assert_allclose(
-        tiny(image, lens.Equidistant(), table), forward(params, rest, image, kb(0.0), table), rtol=1e-5, atol=1e-5
-    )
+    equidistant = nnx.jit(lambda m, x, t: m(x, lens.Equidistant(), t))(tiny, image, table)
+    np.testing.assert_allclose(equidistant, forward(params, rest, image, kb(0.0), table), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match=r"the lens must have shape \(2,\)"):
         tiny(image, lens.KannalaBrandt(*(jnp.zeros(3),) * 4), _inputs(2)[2])
     with pytest.raises(ValueError, match="folds at theta"):
@@ -458,10 +457,11 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
     model.eval()
     image, _, _ = _inputs(2, seed=2)
-    depth = model(image, xi, table)
+    depth = nnx.jit(lambda m, x, lens_xi, t: m(x, lens_xi, t))(model, image, xi, table)
     assert depth.shape == (2, 64, 64) and bool(jnp.all(jnp.isfinite(depth)))
     from darswin_jax import sampling
 
     polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
     assert polar.shape == (2, rings, azimuths, 3)
-    np.testing.assert_array_equal(model.from_polar(polar, xi, table), depth)
+    from_polar = nnx.jit(lambda m, p, lens_xi, t: m.from_polar(p, lens_xi, t))(model, polar, xi, table)
+    np.testing.assert_array_equal(from_polar, depth)

@@ -70,14 +70,16 @@ def test_the_undistorting_classifier_is_the_plain_one_on_the_cubemap(batch):
     plain, _ = build_model("swin-classifier", "tiny", SWIN, seed=3)  # the same weights: the same construction
     canvas = jnp.stack([cubemap.to_cubemap(im, lens.UnifiedLens(x), size=64, fov_deg=config.fov_deg)
                         for im, x in zip(image, xi, strict=True)])  # fmt: skip
-    np.testing.assert_allclose(undis(image, xi), plain(canvas, xi), rtol=1e-5, atol=1e-5)
+    forward = nnx.jit(lambda m, x, lens_xi: m(x, lens_xi))  # one program each, not op-by-op dispatch
+    np.testing.assert_allclose(forward(undis, image, xi), forward(plain, canvas, xi), rtol=1e-5, atol=1e-5)
 
 
 def _classifier_run(tmp_path, name, overrides, *, seed=7):
     """A pre-training run folder holding `name`'s classifier, its batch statistics moved off their initial values."""
     model, _ = build_model(name, "tiny", overrides, seed=seed)
     model.train()
-    model(jax.random.normal(jax.random.key(seed), (4, 64, 64, 3)), jnp.full((4,), 0.6))  # updates BatchNorm stats
+    # updates BatchNorm's statistics (compiled: op-by-op dispatch of a whole model is slower than its compilation)
+    nnx.jit(lambda m, x: m(x, jnp.full((4,), 0.6)))(model, jax.random.normal(jax.random.key(seed), (4, 64, 64, 3)))
     workdir = tmp_path / name
     workdir.mkdir()
     run = RunConfig(xi_range=(0.5, 0.7), band="medium", model=name, config="tiny", overrides=overrides, steps=5)

@@ -72,5 +72,5 @@ def test_registry_and_configs():
 def test_gradients_are_finite():
     model = _model()
     image = jnp.asarray(np.random.default_rng(3).normal(size=(2, 16, 16, 3)), jnp.float32)
-    grads = nnx.grad(lambda m: jnp.sum(m(image)))(model)
+    grads = nnx.jit(nnx.grad(lambda m: jnp.sum(m(image))))(model)  # compiled: eager autodiff dispatches op by op
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))

@@ -3,7 +3,8 @@ parameters as 1 device; several processes together train on the single-process r
 postfix.
 
 The device test runs in a subprocess: the device count must be fixed before JAX starts, and must not change the
-other tests'.
+other tests'. So does the learning test (the default recipe fits fixed fisheyes), which compiles as a user's process
+does: it runs 150 steps, where the rest of the suite compiles cheaply (tests/conftest.py).
 """
 
 import json
@@ -15,12 +16,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from darswin_jax import data
-from darswin_jax.models.io import build_model
-from darswin_jax.train import silog_loss
-from darswin_jax.train.loop import Trainer
-from darswin_jax.train.recipes import DEFAULT
-
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = textwrap.dedent(
     """
     import json, sys
@@ -65,7 +61,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def result(scene_cache, tmp_path_factory):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = ROOT
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
     env["DARSWIN_CACHE"] = str(scene_cache(tmp_path_factory.mktemp("cache")))
@@ -76,47 +72,6 @@ def result(scene_cache, tmp_path_factory):
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stderr[-3000:]
     return json.loads(lines[-1][len("RESULT ") :])
-
-
-IMAGES = 32
-
-BATCH = 8
-
-STEPS = 150
-
-
-@pytest.fixture(scope="module")
-def fisheyes(scene_cache, tmp_path_factory):
-    source = data.open_source(None, count=12, cache=scene_cache(tmp_path_factory.mktemp("cache")), progress=False)
-    rng = np.random.default_rng(0)
-    train = source.split_indices("train")
-    images, depths, masks, xis = [], [], [], []
-    for j in range(IMAGES):
-        xi = float(rng.uniform(0.5, 0.7))
-        rgb, depth, mask = data.render_sample(
-            source, int(train[j % len(train)]), xi, yaw_deg=float(rng.uniform(0, 360)), render_size=128
-        )
-        images.append(data.normalize_rgb(rgb))
-        depths.append(depth)
-        masks.append(mask)
-        xis.append(xi)
-    return {
-        "image": np.stack(images).astype(np.float32),
-        "depth": np.stack(depths).astype(np.float32),
-        "mask": np.stack(masks),
-        "xi": np.asarray(xis, np.float32),
-    }
-
-
-def _silog_per_batch(pred, batch):
-    return float(
-        np.mean(
-            [
-                silog_loss(pred[i : i + BATCH], batch["depth"][i : i + BATCH], batch["mask"][i : i + BATCH])
-                for i in range(0, IMAGES, BATCH)
-            ]
-        )
-    )
 
 
 @pytest.mark.slow
@@ -199,28 +154,65 @@ def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
         assert shown in line, line
 
 
-@pytest.mark.slow
-def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(fisheyes):
-    recipe = DEFAULT
-    model, config = build_model("darswin-unet", recipe.config, {}, seed=0)
-    trainer = Trainer(
-        model,
-        "darswin-unet",
-        config,
-        max_steps=STEPS,
-        base_lr=recipe.lr,
-        optimizer=recipe.optimizer,
-        warmup_steps=min(recipe.warmup_steps, STEPS // 10),
-    )
+# The learning test: the shipped default recipe's model and optimiser on 32 fixed fisheyes, 150 steps of batch 8, in a
+# subprocess that compiles with XLA's full optimisation (it runs 150 steps; the rest of the suite compiles cheaply).
+LEARNING = textwrap.dedent(
+    """
+    import json
+    import numpy as np
+    from darswin_jax import data
+    from darswin_jax.models.io import build_model
+    from darswin_jax.train import silog_loss
+    from darswin_jax.train.loop import Trainer
+    from darswin_jax.train.recipes import DEFAULT
+
+    IMAGES, BATCH, STEPS = 32, 8, 150
+    source = data.open_source(None, count=12, progress=False)
+    rng = np.random.default_rng(0)
+    train = source.split_indices("train")
+    fish = {"image": [], "depth": [], "mask": [], "xi": []}
+    for j in range(IMAGES):
+        xi = float(rng.uniform(0.5, 0.7))
+        rgb, depth, mask = data.render_sample(
+            source, int(train[j % len(train)]), xi, yaw_deg=float(rng.uniform(0, 360)), render_size=128
+        )
+        for key, value in zip(fish, (data.normalize_rgb(rgb), depth, mask, xi)):
+            fish[key].append(value)
+    fish = {k: np.stack(v) if k == "mask" else np.asarray(v, np.float32) for k, v in fish.items()}
+
+    def silog_per_batch(pred):
+        return float(np.mean([silog_loss(pred[i : i + BATCH], fish["depth"][i : i + BATCH], fish["mask"][i : i + BATCH])
+                              for i in range(0, IMAGES, BATCH)]))
+
+    model, config = build_model("darswin-unet", DEFAULT.config, {}, seed=0)
+    trainer = Trainer(model, "darswin-unet", config, max_steps=STEPS, base_lr=DEFAULT.lr, optimizer=DEFAULT.optimizer,
+                      warmup_steps=min(DEFAULT.warmup_steps, STEPS // 10))
     losses = []
     for step in range(STEPS):
         i = (step * BATCH) % IMAGES
-        losses.append(float(trainer.step({k: v[i : i + BATCH] for k, v in fisheyes.items()})))
-    assert np.all(np.isfinite(losses))
+        losses.append(float(trainer.step({k: v[i : i + BATCH] for k, v in fish.items()})))
+    count = fish["mask"].sum(0)
+    mean_map = np.where(count > 0, (fish["depth"] * fish["mask"]).sum(0) / np.maximum(count, 1), 1.0)
+    blind = silog_per_batch(np.broadcast_to(mean_map, fish["depth"].shape))
+    fitted = silog_per_batch(np.asarray(trainer.predict(fish["image"], fish["xi"])))
+    print("RESULT " + json.dumps({"losses": losses, "blind": blind, "fitted": fitted}))
+    """
+)
 
-    count = fisheyes["mask"].sum(0)
-    mean_map = np.where(count > 0, (fisheyes["depth"] * fisheyes["mask"]).sum(0) / np.maximum(count, 1), 1.0)
-    blind = _silog_per_batch(np.broadcast_to(mean_map, fisheyes["depth"].shape), fisheyes)
-    fitted = _silog_per_batch(trainer.predict(fisheyes["image"], fisheyes["xi"]), fisheyes)
+
+@pytest.mark.slow
+def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(
+    scene_cache, tmp_path, full_optimisation_env
+):
+    env = dict(full_optimisation_env, DARSWIN_CACHE=str(scene_cache(tmp_path / "cache")))
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [ROOT, env.get("PYTHONPATH")]))
+    proc = subprocess.run(
+        [sys.executable, "-c", LEARNING], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
+    )
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stderr[-3000:]
+    result = json.loads(lines[-1][len("RESULT ") :])
+    losses, blind, fitted = result["losses"], result["blind"], result["fitted"]
+    assert len(losses) == 150 and np.all(np.isfinite(losses))
     assert blind > 0.15  # the scenes vary: a blind predictor cannot fit them
     assert fitted < 0.5 * blind, (fitted, blind, losses[:5], losses[-5:])
