@@ -8,10 +8,8 @@ import optax
 import pytest
 from flax import nnx
 
-from darswin_jax import lens
 from darswin_jax.models.io import MODELS, build_model, model_task
-from darswin_jax.models.lens_estimator import LensEstimator, estimator_config, mid_radius, xi_from_mid_radius
-from darswin_jax.train.losses import lens_loss
+from darswin_jax.models.lens_estimator import LensEstimator, estimator_config
 
 SMALL = {"widths": (8, 16), "hidden": 8, "image_size": 16}
 
@@ -76,32 +74,3 @@ def test_gradients_are_finite():
     image = jnp.asarray(np.random.default_rng(3).normal(size=(2, 16, 16, 3)), jnp.float32)
     grads = nnx.jit(nnx.grad(lambda m: jnp.sum(m(image))))(model)  # compiled: eager autodiff dispatches op by op
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
-
-
-@pytest.mark.parametrize("fov_deg", [175.0, 120.0, 200.0])
-def test_mid_radius_is_the_unified_curve_at_half_the_half_fov_and_inverts(fov_deg):
-    xi = np.array([0.0, 0.05, 0.5, 1.0, 1.74, 3.0, 20.0])
-    xi = xi[xi > -np.cos(np.deg2rad(fov_deg) / 2)]  # lenses valid at this FOV
-    theta_max = np.deg2rad(fov_deg) / 2
-    brute = lens.unified_radius_np(theta_max / 2, xi) / lens.unified_radius_np(theta_max, xi)
-    np.testing.assert_allclose(mid_radius(xi, fov_deg), brute, rtol=2e-6)
-    assert np.all(np.diff(brute) > 0)  # increasing in ξ: one ξ per radius
-    np.testing.assert_allclose(xi_from_mid_radius(brute, fov_deg), xi, rtol=1e-4, atol=1e-5)
-    assert float(xi_from_mid_radius(1.0, fov_deg)) == pytest.approx(50.0, rel=1e-5)  # beyond every lens: the largest
-
-
-def test_the_radius_head_gives_xi_in_range_and_its_loss_is_the_radius_error():
-    model = _model(head="radius")
-    model.eval()
-    image = np.random.default_rng(4).normal(size=(4, 16, 16, 3)).astype(np.float32)
-    out = np.asarray(nnx.jit(lambda m, x: m(x))(model, image))
-    assert out.shape == (4,) and np.all((out >= 0) & (out <= 50))
-    true = jnp.asarray([0.0, 0.5, 1.0, 2.0])
-    config = estimator_config("default", head="radius")
-    expected = np.mean(np.abs(np.asarray(mid_radius(out)) - np.asarray(mid_radius(true))))
-    assert float(lens_loss(jnp.asarray(out), true, config)) == pytest.approx(expected, rel=1e-5)
-    assert float(lens_loss(jnp.asarray(out), true, estimator_config("default"))) == pytest.approx(
-        np.mean(np.abs(out - np.asarray(true))), rel=1e-6
-    )
-    with pytest.raises(ValueError, match="head must be one of xi, radius"):
-        estimator_config("default", head="angle")

@@ -4,8 +4,7 @@
 The image is the fisheye as every model here reads it: the `fov_deg` circle inscribed in the square input, black and
 masked outside. Each level is two 3x3 conv + BatchNorm + ReLU blocks and 2x2 max pooling; the input carries its
 pixel radius as a fourth channel, and the last map is flattened rather than pooled, because where in the image a
-line bends is what tells one lens from another. A dense layer and a softplus give ξ >= 0 (or, head "radius", a
-sigmoid gives the image radius at half the half-FOV, whose closed-form inverse is ξ). Docs:
+line bends is what tells one lens from another. A dense layer and a softplus give ξ >= 0. Docs:
 docs/lenses.md#without-a-calibration-the-lens-estimator.
 """
 
@@ -21,44 +20,7 @@ from flax import nnx
 
 from darswin_jax import lens
 
-__all__ = [
-    "ESTIMATOR_CONFIGS",
-    "HEADS",
-    "LensEstimator",
-    "LensEstimatorConfig",
-    "estimator_config",
-    "mid_radius",
-    "xi_from_mid_radius",
-]
-
-# How the last layer gives ξ: "xi", a softplus (ξ >= 0, the loss its L1 error); "radius", a sigmoid onto the
-# normalised image radius at half the FOV's half-angle, u = ρ(θ_max / 2) (ξ its closed-form inverse, the loss the L1
-# error of u), which weighs an error by what it moves in the image.
-HEADS = ("xi", "radius")
-XI_MAX = 50.0  # lens_fit.XI_FIT_MAX: the largest equivalent ξ
-
-
-def _half_angles(fov_deg: float) -> tuple[float, float]:
-    theta_max = np.deg2rad(fov_deg) / 2
-    return theta_max / 2, theta_max
-
-
-def _mid(xi, fov_deg: float):
-    theta, theta_max = _half_angles(fov_deg)
-    return (np.sin(theta) / (xi + np.cos(theta))) * ((xi + np.cos(theta_max)) / np.sin(theta_max))
-
-
-def mid_radius(xi, fov_deg: float = lens.DEFAULT_FOV_DEG) -> jax.Array:
-    """u = ρ(θ_max / 2; ξ): the unified lens' image radius at half the half-FOV over its rim radius, increasing in ξ."""
-    return _mid(jnp.asarray(xi, jnp.float32), fov_deg)
-
-
-def xi_from_mid_radius(u, fov_deg: float = lens.DEFAULT_FOV_DEG) -> jax.Array:
-    """The ξ whose `mid_radius` is u (the closed-form inverse), clipped to [0, XI_MAX]."""
-    theta, theta_max = _half_angles(fov_deg)
-    st, ct, sm, cm = np.sin(theta), np.cos(theta), np.sin(theta_max), np.cos(theta_max)
-    u = jnp.minimum(jnp.asarray(u, jnp.float32), float(_mid(XI_MAX, fov_deg)))
-    return jnp.clip((st * cm - u * sm * ct) / (u * sm - st), 0.0, XI_MAX)
+__all__ = ["ESTIMATOR_CONFIGS", "LensEstimator", "LensEstimatorConfig", "estimator_config"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +32,6 @@ class LensEstimatorConfig:
     image_size: int = 64
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
-    head: str = "xi"  # one of HEADS
     bn_momentum: float = 0.9
     bn_eps: float = 1e-5
 
@@ -85,8 +46,6 @@ class LensEstimatorConfig:
                 f"{2 ** (len(self.widths) - 1)}"
             )
         lens.check_lens(0.0, self.fov_deg)
-        if self.head not in HEADS:
-            raise ValueError(f"LensEstimatorConfig: head must be one of {', '.join(HEADS)}, got {self.head!r}")
         return self
 
 
@@ -144,8 +103,5 @@ class LensEstimator(nnx.Module):
             if i:
                 x = nnx.max_pool(x, (2, 2), strides=(2, 2))
             x = second(first(x))
-        z = self.out(jax.nn.relu(self.hidden(x.reshape(x.shape[0], -1))))[:, 0]
-        if self.config.head == "xi":
-            return jax.nn.softplus(z)
-        lo, hi = float(_mid(0.0, self.config.fov_deg)), float(_mid(XI_MAX, self.config.fov_deg))
-        return xi_from_mid_radius(lo + (hi - lo) * jax.nn.sigmoid(z), self.config.fov_deg)
+        x = jax.nn.relu(self.hidden(x.reshape(x.shape[0], -1)))
+        return jax.nn.softplus(self.out(x)[:, 0])

@@ -35,7 +35,7 @@ from darswin_jax.models.io import build_model, init_from_pretrained, model_task
 from darswin_jax.rundir import RunConfig, checkpoint_dir, run_lock
 from darswin_jax.train.inference import BATCH_KEYS, ModelSpec, Predictor, data_mesh, evaluate_batches, forward
 from darswin_jax.train.lens_estimation import estimate_batches
-from darswin_jax.train.losses import SILOG_LAMBDA, lens_loss, silog_loss
+from darswin_jax.train.losses import SILOG_LAMBDA, silog_loss
 from darswin_jax.train.optim import make_optimizer, make_schedule
 
 __all__ = ["Trainer", "check_workdir", "train"]
@@ -81,7 +81,7 @@ def _train_step(params: Any, rest: Any, opt_state: Any, batch: dict[str, jax.Arr
         model, pred = forward(spec.model, spec.model.graphdef, p, rest, batch["image"], given)
         new_rest = nnx.split(model, nnx.Param, ...)[2]
         if spec.task == "lens":
-            return lens_loss(pred, batch["xi"], spec.model.model_config), new_rest
+            return jax.numpy.mean(jax.numpy.abs(pred - batch["xi"])), new_rest
         if spec.task == "classify":
             return optax.softmax_cross_entropy_with_integer_labels(pred, batch["label"]).mean(), new_rest
         return silog_loss(pred, batch["depth"], batch["mask"], lam=spec.silog_lambda), new_rest

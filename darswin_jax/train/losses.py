@@ -1,4 +1,4 @@
-"""The training losses: DarSwin-Unet's scale-invariant log loss (docs/reference.md#training), the lens estimator's."""
+"""The training loss of DarSwin-Unet: the scale-invariant log loss (docs/reference.md#training)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 from darswin_jax.metrics import SILOG_LAMBDA, check_depth_shapes, valid_pixels
 
-__all__ = ["SILOG_LAMBDA", "lens_loss", "silog_loss"]
+__all__ = ["SILOG_LAMBDA", "silog_loss"]
 
 # The published loss replaces a zero prediction by this before the log, so ln(0) never appears.
 _MIN_PRED = 1e-24
@@ -39,13 +39,3 @@ def silog_loss(pred: jax.Array, target: jax.Array, mask: jax.Array, *, lam: floa
     mean_d = jnp.sum(d) / denom
     mean_d2 = jnp.sum(d * d) / denom
     return _safe_sqrt(mean_d2 - lam * mean_d * mean_d).astype(jnp.float32)
-
-
-def lens_loss(pred_xi: jax.Array, true_xi: jax.Array, config) -> jax.Array:
-    """The lens estimator's loss: the mean L1 error in the space its head predicts (`LensEstimatorConfig.head`): ξ
-    itself, or the image radius at half the half-FOV (`models.lens_estimator.mid_radius`)."""
-    from darswin_jax.models.lens_estimator import mid_radius
-
-    if getattr(config, "head", "xi") == "radius":
-        return jnp.mean(jnp.abs(mid_radius(pred_xi, config.fov_deg) - mid_radius(true_xi, config.fov_deg)))
-    return jnp.mean(jnp.abs(pred_xi - true_xi))
