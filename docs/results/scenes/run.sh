@@ -7,9 +7,10 @@ cd "$(dirname "$0")/../../.."
 R=${RUNS:-runs/scenes}
 python train.py --xi-band medium --scenes classic --workdir "$R/default-classic" --no-progress
 python train.py --xi-band medium --scenes random --workdir "$R/default-random" --no-progress
+python train.py --xi-band medium --scenes random --seed 1 --workdir "$R/default-random-seed1" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes classic --init-from none --workdir "$R/cnn-classic" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes random --init-from none --workdir "$R/cnn-random" --no-progress
-for run in default-random default-classic cnn-random cnn-classic; do
+for run in default-random default-random-seed1 default-classic cnn-random cnn-classic; do
   for style in random heldout classic; do
     python evaluate.py --workdir "$R/$run" --scenes "$style" --xi 0 0.3 0.6 0.9 1.0 --no-progress
   done

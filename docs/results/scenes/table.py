@@ -15,6 +15,7 @@ import shutil
 
 RUNS = {  # folder → (model, trained on)
     "default-random": ("default (DarSwin-Unet)", "random"),
+    "default-random-seed1": ("default (DarSwin-Unet), seed 1", "random"),
     "default-classic": ("default (DarSwin-Unet)", "classic"),
     "cnn-random": ("CNN U-Net", "random"),
     "cnn-classic": ("CNN U-Net", "classic"),
