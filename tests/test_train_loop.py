@@ -59,19 +59,24 @@ SCRIPT = textwrap.dedent(
 )
 
 
-@pytest.fixture(scope="module")
-def result(scene_cache, tmp_path_factory):
-    root = ROOT
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
-    env["DARSWIN_CACHE"] = str(scene_cache(tmp_path_factory.mktemp("cache")))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+def _run_script(script: str, env: dict[str, str], cache, timeout: int) -> dict:
+    """Runs `script` in a fresh Python with this checkout on its path and `cache` as its data cache → the JSON
+    object of its last "RESULT " line."""
+    env = dict(env, DARSWIN_CACHE=str(cache))
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [ROOT, env.get("PYTHONPATH")]))
     proc = subprocess.run(
-        [sys.executable, "-c", SCRIPT], cwd=root, env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
     )
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stderr[-3000:]
     return json.loads(lines[-1][len("RESULT ") :])
+
+
+@pytest.fixture(scope="module")
+def result(scene_cache, tmp_path_factory):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    return _run_script(SCRIPT, env, scene_cache(tmp_path_factory.mktemp("cache")), timeout=600)
 
 
 @pytest.mark.slow
@@ -204,14 +209,7 @@ LEARNING = textwrap.dedent(
 def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(
     scene_cache, tmp_path, full_optimisation_env
 ):
-    env = dict(full_optimisation_env, DARSWIN_CACHE=str(scene_cache(tmp_path / "cache")))
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [ROOT, env.get("PYTHONPATH")]))
-    proc = subprocess.run(
-        [sys.executable, "-c", LEARNING], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
-    )
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, proc.stderr[-3000:]
-    result = json.loads(lines[-1][len("RESULT ") :])
+    result = _run_script(LEARNING, full_optimisation_env, scene_cache(tmp_path / "cache"), timeout=900)
     losses, blind, fitted = result["losses"], result["blind"], result["fitted"]
     assert len(losses) == 150 and np.all(np.isfinite(losses))
     assert blind > 0.15  # the scenes vary: a blind predictor cannot fit them

@@ -28,6 +28,7 @@ __all__ = [
     "plot_estimated_lens",
     "predict_lens",
     "resolve_lens_run",
+    "ring_error_px",
     "score_estimated_lens",
     "write_lens_json",
 ]
@@ -53,6 +54,14 @@ def estimate_batches(predictor, batches: list[dict[str, np.ndarray]], *, fov_deg
     pred = np.concatenate([predict_lens(predictor, b["image"]) for b in batches])
     px = np.abs(unified_normalised(pred, fov_deg) - unified_normalised(true, fov_deg)).mean(axis=-1) * size / 2
     return {"xi_mae": float(np.mean(np.abs(pred - true))), "radius_px": float(px.mean())}
+
+
+def ring_error_px(xi_hat: np.ndarray, true_lens: lens.RadialLens, *, fov_deg: float, size: int = 64) -> np.ndarray:
+    """Per estimate: the mean |ρ(θ; ξ̂) − ρ_true(θ)| over the comparison angles, in pixels of a `size`-px input."""
+    from darswin_jax.lens_fit import normalised_radius, unified_normalised
+
+    rho = unified_normalised(np.asarray(xi_hat, np.float64), fov_deg)
+    return np.abs(rho - normalised_radius(true_lens, fov_deg)).mean(axis=-1) * size / 2
 
 
 def resolve_lens_run(workdir: str | os.PathLike | None) -> pathlib.Path:
@@ -151,7 +160,7 @@ def score_estimated_lens(
     set's metrics with its true lens (evaluate.py's rows); `estimator`: `load_estimator`'s result."""
     from darswin_jax import data
     from darswin_jax._progress import Progress
-    from darswin_jax.lens_fit import equivalent_xi, normalised_radius, unified_normalised
+    from darswin_jax.lens_fit import equivalent_xi
     from darswin_jax.train.inference import evaluate_test_set
 
     est_predictor, config, _, _ = estimator
@@ -164,9 +173,9 @@ def score_estimated_lens(
         est_render = {**render, "size": config.image_size, "fov_deg": config.fov_deg}
         seen = test if est_render == render else data.test_set(source, curve, **est_render)
         xi_hat = predict_lens(est_predictor, seen["image"][:n])
-        true_lens = lens.UnifiedLens(float(curve)) if not isinstance(curve, lens.RadialLens) else curve
+        true_lens = lens.as_lens(curve)
         xi_true = float(equivalent_xi(true_lens, fov))
-        px = np.abs(unified_normalised(xi_hat, fov) - normalised_radius(true_lens, fov)).mean(axis=-1) * size / 2
+        px = ring_error_px(xi_hat, true_lens, fov_deg=fov, size=size)
         sliced = {k: np.asarray(test[k][:n]) for k in ("image", "depth", "mask")}
         auto = evaluate_test_set(predictor, {**sliced, "xi": xi_hat.astype(np.float32)}, batch_size=batch_size)
         cal = calibrated[label]

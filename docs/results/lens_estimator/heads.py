@@ -9,7 +9,7 @@ import sys
 import numpy as np
 
 from darswin_jax import data, lens
-from darswin_jax.lens_fit import equivalent_xi, normalised_radius, unified_normalised
+from darswin_jax.lens_fit import equivalent_xi
 from darswin_jax.models.io import load_run
 from darswin_jax.train import lens_estimation
 from darswin_jax.train.evaluate import benchmark_render_options
@@ -26,10 +26,10 @@ def main(depth_run: str, *lens_runs: str) -> None:
     for path in lens_runs:
         predictor = lens_estimation.load_estimator(path)[0]
         for label, curve, images in tests:
-            true = lens.UnifiedLens(curve) if not isinstance(curve, lens.RadialLens) else curve
+            true = lens.as_lens(curve)
             xi_true = float(equivalent_xi(true, fov))
             xi_hat = lens_estimation.predict_lens(predictor, images)
-            px = np.abs(unified_normalised(xi_hat, fov) - normalised_radius(true, fov)).mean(axis=-1) * size / 2
+            px = lens_estimation.ring_error_px(xi_hat, true, fov_deg=fov, size=size)
             print(path, label, f"{xi_true:.3f}", f"{xi_hat.mean():.3f}", f"{np.abs(xi_hat - xi_true).mean():.3f}",
                   f"{px.mean():.3f}", sep=",")  # fmt: skip
         sys.stdout.flush()
