@@ -15,6 +15,7 @@ import numpy as np
 
 from darswin_jax import data
 from darswin_jax.data.fisheye_folders import native_batches
+from darswin_jax.lens import DEFAULT_FOV_DEG
 from darswin_jax.lens_fit import equivalent_xi
 from darswin_jax.models.io import load_run
 from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches
@@ -22,7 +23,7 @@ from darswin_jax.train.inference import Predictor, data_mesh, evaluate_batches
 
 def batches(folder: pathlib.Path) -> tuple[object, list[dict]]:
     source = data.open_source(str(folder), progress=False)
-    return source, [b for g in native_batches(source, "test", size=64, fov_deg=175.0).values() for b in g]
+    return source, [b for g in native_batches(source, "test", size=64, fov_deg=DEFAULT_FOV_DEG).values() for b in g]
 
 
 def main() -> None:
@@ -33,7 +34,7 @@ def main() -> None:
     root = pathlib.Path(args.root)
     ws_source, ws = batches(root / "data" / "woodscape-fv")
     _, kitti = batches(root / "data" / "kitti360-02")
-    xi = float(equivalent_xi(ws_source.camera(int(ws[0]["index"][0])).lens, 175.0))
+    xi = float(equivalent_xi(ws_source.camera(int(ws[0]["index"][0])).lens, DEFAULT_FOV_DEG))
     t = np.linspace(-1.0, 1.0, 64)
     inside = np.hypot(t[:, None], t[None, :]) <= 1.0
     cut = inside & ~np.any(np.concatenate([b["mask"] for b in ws]), axis=0)  # never valid in WoodScape's view
