@@ -98,3 +98,16 @@ def test_pytest_lines_are_parsed_with_spaces_in_ids(gpu_check):
     assert gpu_check._RESULT.match("tests/test_gather.py::test_errors[a-b] FAILED").group(2) == "FAILED"
     m = gpu_check._SUMMARY_LINE.match("FAILED tests/test_gather.py::test_errors[a b] - AssertionError: x - y")
     assert m.group(2) == "tests/test_gather.py::test_errors[a b]" and m.group(3) == "AssertionError: x - y"
+
+
+def test_the_checked_tests_exist_and_each_module_contributes(gpu_check):
+    """The full check's tests section names modules that exist, and its -k keeps tests from every one of them (the
+    small check's selection runs in test_smallest_run_on_the_cpu_fills_every_section)."""
+    spec = gpu_check.TESTS
+    for name in spec["files"]:
+        assert (ROOT / name).is_file(), name
+    command = [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", *spec["files"]]
+    proc = subprocess.run([*command, "-k", spec["k"]], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    selected = {line.split("::")[0] for line in proc.stdout.splitlines() if "::" in line}
+    assert selected == set(spec["files"]), set(spec["files"]) - selected

@@ -370,8 +370,9 @@ def test_pointwise_head_depends_only_on_each_pixels_knn_features():
         config = models.get_config("tiny", head_kernel=kernel, **TWO_STAGES)  # the head is all that matters here
         model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
         model.eval()
-        out = np.asarray(model(image, xi, table)).reshape(2, -1)
-        shuffled = np.asarray(model(image, xi, table[:, perm])).reshape(2, -1)
+        forward = nnx.jit(lambda m, t: m(image, xi, t))  # one compile per head: the permuted table has its shape
+        out = np.asarray(forward(model, table)).reshape(2, -1)
+        shuffled = np.asarray(forward(model, table[:, perm])).reshape(2, -1)
         if pointwise:
             np.testing.assert_allclose(shuffled, out[:, perm], rtol=1e-5, atol=1e-6)
         else:
@@ -390,7 +391,9 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     model.eval()
     image, xi, table = _inputs(2, seed=4)
     polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
-    np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
+    np.testing.assert_array_equal(
+        nnx.jit(lambda m: m.from_polar(polar, xi, table))(model), nnx.jit(lambda m: m(image, xi, table))(model)
+    )
     with pytest.raises(ValueError, match="polar must have shape"):
         model.from_polar(polar[:, :-1], xi, table)
 

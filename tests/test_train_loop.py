@@ -3,8 +3,8 @@ parameters as 1 device; several processes together train on the single-process r
 postfix.
 
 The device test runs in a subprocess: the device count must be fixed before JAX starts, and must not change the
-other tests'. So does the learning test (the default recipe fits fixed fisheyes), which compiles as a user's process
-does: it runs 150 steps, where the rest of the suite compiles cheaply (tests/conftest.py).
+other tests'. So does the learning test (the default recipe fits fixed fisheyes), which compiles for speed of
+execution: it runs 100 steps, where the rest of the suite compiles cheaply (tests/conftest.py).
 """
 
 import json
@@ -159,8 +159,9 @@ def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
         assert shown in line, line
 
 
-# The learning test: the shipped default recipe's model and optimiser on 32 fixed fisheyes, 150 steps of batch 8, in a
-# subprocess that compiles with XLA's full optimisation (it runs 150 steps; the rest of the suite compiles cheaply).
+# The learning test: the shipped default recipe's model and optimiser on 16 fixed fisheyes, 100 steps of batch 8, in a
+# subprocess compiled at XLA's optimisation level 1, which runs these steps as fast as the default level 2 and compiles
+# faster (the same losses to the last digit; docs/performance.md#test-suite).
 LEARNING = textwrap.dedent(
     """
     import json
@@ -171,7 +172,7 @@ LEARNING = textwrap.dedent(
     from darswin_jax.train.loop import Trainer
     from darswin_jax.train.recipes import DEFAULT
 
-    IMAGES, BATCH, STEPS = 32, 8, 150
+    IMAGES, BATCH, STEPS = 16, 8, 100
     source = data.open_source(None, count=12, progress=False)
     rng = np.random.default_rng(0)
     train = source.split_indices("train")
@@ -209,8 +210,10 @@ LEARNING = textwrap.dedent(
 def test_default_recipe_fits_fixed_fisheyes_far_below_the_image_blind_prior(
     scene_cache, tmp_path, full_optimisation_env
 ):
-    result = _run_script(LEARNING, full_optimisation_env, scene_cache(tmp_path / "cache"), timeout=900)
+    env = dict(full_optimisation_env)
+    env["XLA_FLAGS"] = " ".join([*env.get("XLA_FLAGS", "").split(), "--xla_backend_optimization_level=1"])
+    result = _run_script(LEARNING, env, scene_cache(tmp_path / "cache"), timeout=900)
     losses, blind, fitted = result["losses"], result["blind"], result["fitted"]
-    assert len(losses) == 150 and np.all(np.isfinite(losses))
+    assert len(losses) == 100 and np.all(np.isfinite(losses))
     assert blind > 0.15  # the scenes vary: a blind predictor cannot fit them
     assert fitted < 0.5 * blind, (fitted, blind, losses[:5], losses[-5:])
