@@ -57,6 +57,8 @@ class Style:
     lighting: tuple[str, ...]  # flat, ambient, point, area
     photo_fraction: float = 0.35  # share of surfaces textured with a photograph
     shadow_fraction: float = 0.5  # share of point-lit scenes whose first light casts shadows
+    pitch_deg: float = 20.0  # camera pitch uniform in ±pitch_deg
+    roll_deg: float = 12.0  # camera roll uniform in ±roll_deg
 
 
 # Photographs that scikit-image ships inside its wheel (skimage/data), read with OpenCV.
@@ -98,6 +100,10 @@ STYLES: dict[str, Style] = {
         photo_fraction=0.5,
     ),
 }
+# One-factor variants of the training style, for measuring what each factor costs (docs/results/scenes): every
+# scene lit by point lights (no flat or ambient-only scenes), or no photographs among the textures.
+STYLES["random-point"] = dataclasses.replace(STYLES["random"], name="random-point", lighting=("point",))
+STYLES["random-nophoto"] = dataclasses.replace(STYLES["random"], name="random-nophoto", photo_fraction=0.0)
 
 
 def check_style(style: str) -> Style:
@@ -312,7 +318,7 @@ def random_scene(seed: int | tuple[int, ...], style: str = "random") -> RandomSc
     solids = _furnish(rng, st, shifted)
     lighting = str(rng.choice(st.lighting))
     lights = _lights(rng, lighting, shifted, st, ceiling_plane)
-    pitch, roll = rng.uniform(-20.0, 20.0), rng.uniform(-12.0, 12.0)
+    pitch, roll = rng.uniform(-st.pitch_deg, st.pitch_deg), rng.uniform(-st.roll_deg, st.roll_deg)
     rot = _pitch_roll(pitch, roll)
     ambient = {
         "flat": 1.0,
