@@ -158,18 +158,38 @@ def test_sloped_ceilings_of_the_held_out_style_are_seen_in_the_panorama():
 
 
 # --- the held-out style never appears in training ---------------------------------------------------------------
-def test_held_out_factors_are_disjoint_from_the_training_style():
-    train, held = scenes.STYLES["random"], scenes.STYLES["heldout"]
+@pytest.mark.parametrize("style", ["random", "random-point", "random-nophoto"])
+def test_held_out_factors_are_disjoint_from_the_training_style(style):
+    train, held = scenes.STYLES[style], scenes.STYLES["heldout"]
     assert not set(train.rooms) & set(held.rooms)
     assert not set(train.textures) & set(held.textures)
     assert not set(train.photos) & set(held.photos)
     assert not set(train.lighting) & set(held.lighting)
     withheld = set(held.rooms) | set(held.textures) | set(held.photos) | set(held.lighting)
     for seed in range(60):
-        f = scenes.random_scene((0, seed), "random").factors
+        f = scenes.random_scene((0, seed), style).factors
         drawn = {f["room"], f["lighting"], *f["textures"]}
         assert not drawn & withheld, (seed, drawn & withheld)
         assert not f["sloped_ceiling"]
+
+
+def test_one_factor_variants_change_only_their_factor():
+    """random-point: every scene lit by point lights; random-nophoto: no photograph. Both train (TRAIN_STYLES), and
+    their other factors are drawn as random's: the same rooms for the same seeds (the room is the first draw)."""
+    assert {"random-point", "random-nophoto"} <= set(procedural.TRAIN_STYLES)
+    rooms = {name: [] for name in ("random", "random-point", "random-nophoto")}
+    for seed in range(40):
+        base = scenes.random_scene((0, seed), "random").factors
+        point = scenes.random_scene((0, seed), "random-point").factors
+        plain = scenes.random_scene((0, seed), "random-nophoto").factors
+        assert point["lighting"] == "point" and point["lights"] >= 1
+        assert not set(plain["textures"]) & set(scenes.PHOTOS["train"]), plain["textures"]
+        for name, f in (("random", base), ("random-point", point), ("random-nophoto", plain)):
+            rooms[name].append(f["room"])
+    assert rooms["random"] == rooms["random-point"] == rooms["random-nophoto"]
+    drawn = [scenes.random_scene((0, seed), "random").factors for seed in range(40)]
+    assert {f["lighting"] for f in drawn} >= {"flat", "ambient", "point"}  # what random-point removes
+    assert sum(bool(set(f["textures"]) & set(scenes.PHOTOS["train"])) for f in drawn) > 10  # and random-nophoto
 
 
 def test_training_refuses_the_held_out_style(tmp_path):
