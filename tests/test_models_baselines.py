@@ -32,7 +32,7 @@ PARAMS = {
     "swin-undis-upernet": (742_752, 59_302_986),
     "dat-upernet": (745_792, 59_336_202),
 }
-STEPS = 30
+STEPS = 15  # by then the four are at 0.30-0.54 of their first loss (test_short_fit_lowers_the_loss asks < 0.75)
 
 
 @pytest.fixture(scope="module")

@@ -90,6 +90,11 @@ def test_bad_inputs_raise_clear_errors():
         model(image, xi, table.at[0, 0, 0].set(102400))
     with pytest.raises(ValueError):
         model(image, xi.at[0].set(-0.5), table)
+    # One stage has no decoder to expand its bottleneck into (the classifier, encoder only, takes it).
+    one = models.get_config("tiny", depths=(2,), num_heads=(1,))
+    with pytest.raises(ValueError, match="the encoder-decoder needs at least 2"):
+        nnx.eval_shape(lambda: models.DarSwinUnet(one, rngs=nnx.Rngs(0)))
+    assert nnx.eval_shape(lambda: models.DarSwinClassifier(one, rngs=nnx.Rngs(0))).config.num_stages == 1
 
 
 # ---------------------------------------------------------------------------------------------------------------

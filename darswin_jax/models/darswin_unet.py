@@ -317,6 +317,11 @@ class DarSwinUnet(nnx.Module):
 
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         config.validate()
+        if config.num_stages < 2:  # the decoder's first layer expands the bottleneck to the stage above it
+            raise ValueError(
+                f"DarSwinUnet: depths {config.depths} has {config.num_stages} stage; the encoder-decoder needs at "
+                "least 2 (the classifier takes one)"
+            )
         self.config = config
         self.encoder = DarSwinEncoder(config, rngs=rngs)
         n = config.num_stages
