@@ -27,9 +27,9 @@ if not os.environ.get("DARSWIN_TEST_CACHE_SET"):
 # Cheap compiles (XLA_FLAGS, which subprocesses and xdist workers inherit): the suite compiles a few hundred small
 # programs and runs each a few steps, so XLA:CPU's LLVM optimisation is most of its time
 # (docs/performance.md#test-suite). Lowering LLVM's effort keeps XLA's code generator; the bit-exact tests (native
-# kernel against XLA, resumes) pass under it. The tests that run long trainings opt back in (the
-# `full_optimisation_env` fixture); DARSWIN_TEST_FAST_COMPILE=0, or a --xla_backend_optimization_level of one's own,
-# runs the suite with XLA's defaults.
+# kernel against XLA, resumes) pass under it. The learning test, which runs 100 steps, opts out (the
+# `full_optimisation_env` fixture, then level 1); DARSWIN_TEST_FAST_COMPILE=0, or a --xla_backend_optimization_level
+# of one's own, runs the suite with XLA's defaults.
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
 if os.environ.get("DARSWIN_TEST_FAST_COMPILE", "1") != "0" and "xla_backend_optimization_level" not in os.environ.get(
     "XLA_FLAGS", ""

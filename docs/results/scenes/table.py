@@ -19,6 +19,9 @@ RUNS = {  # folder → (model, trained on)
     "default-classic": ("default (DarSwin-Unet)", "classic"),
     "cnn-random": ("CNN U-Net", "random"),
     "cnn-classic": ("CNN U-Net", "classic"),
+    # One-factor variants of the random style (docs/data.md#built-in-scenes), scored on random's split too.
+    "default-random-point": ("default (DarSwin-Unet)", "random-point"),
+    "default-random-nophoto": ("default (DarSwin-Unet)", "random-nophoto"),
 }
 STYLES = ("random", "heldout", "classic")
 IN_BAND = 0.6
@@ -38,7 +41,7 @@ def main() -> None:
     root, out = pathlib.Path(args.runs), pathlib.Path(args.out)
     table = []
     for run, (model, trained) in RUNS.items():
-        for style in STYLES:
+        for style in dict.fromkeys((trained, *STYLES) if trained not in STYLES else STYLES):
             folder = root / run / f"eval-{style}"
             if not (folder / "metrics.csv").exists() and style == trained:  # its own style: plain evaluate.py
                 folder = root / run / "eval"
