@@ -158,7 +158,7 @@ def test_sloped_ceilings_of_the_held_out_style_are_seen_in_the_panorama():
 
 
 # --- the held-out style never appears in training ---------------------------------------------------------------
-@pytest.mark.parametrize("style", ["random", "random-point", "random-nophoto"])
+@pytest.mark.parametrize("style", ["random", "random-point", "random-level"])
 def test_held_out_factors_are_disjoint_from_the_training_style(style):
     train, held = scenes.STYLES[style], scenes.STYLES["heldout"]
     assert not set(train.rooms) & set(held.rooms)
@@ -174,22 +174,28 @@ def test_held_out_factors_are_disjoint_from_the_training_style(style):
 
 
 def test_one_factor_variants_change_only_their_factor():
-    """random-point: every scene lit by point lights; random-nophoto: no photograph. Both train (TRAIN_STYLES), and
-    their other factors are drawn as random's: the same rooms for the same seeds (the room is the first draw)."""
-    assert {"random-point", "random-nophoto"} <= set(procedural.TRAIN_STYLES)
-    rooms = {name: [] for name in ("random", "random-point", "random-nophoto")}
+    """random-point: every scene lit by point lights; random-level: a level camera, measured on the rendered
+    panoramas (the floor's tilt). Both train (TRAIN_STYLES), and their other factors are drawn as random's: the
+    same rooms for the same seeds (the room is the first draw)."""
+    assert {"random-point", "random-level"} <= set(procedural.TRAIN_STYLES)
+    rooms = {name: [] for name in ("random", "random-point", "random-level")}
     for seed in range(40):
-        base = scenes.random_scene((0, seed), "random").factors
-        point = scenes.random_scene((0, seed), "random-point").factors
-        plain = scenes.random_scene((0, seed), "random-nophoto").factors
-        assert point["lighting"] == "point" and point["lights"] >= 1
-        assert not set(plain["textures"]) & set(scenes.PHOTOS["train"]), plain["textures"]
-        for name, f in (("random", base), ("random-point", point), ("random-nophoto", plain)):
+        for name in rooms:
+            f = scenes.random_scene((0, seed), name).factors
             rooms[name].append(f["room"])
-    assert rooms["random"] == rooms["random-point"] == rooms["random-nophoto"]
+            if name == "random-point":
+                assert f["lighting"] == "point" and f["lights"] >= 1
+            if name == "random-level":
+                assert f["pitch_deg"] == f["roll_deg"] == 0.0
+    assert rooms["random"] == rooms["random-point"] == rooms["random-level"]
     drawn = [scenes.random_scene((0, seed), "random").factors for seed in range(40)]
     assert {f["lighting"] for f in drawn} >= {"flat", "ambient", "point"}  # what random-point removes
-    assert sum(bool(set(f["textures"]) & set(scenes.PHOTOS["train"])) for f in drawn) > 10  # and random-nophoto
+    rays = panorama_rays(64, 128)
+    level = [_floor_fit(procedural.render_panorama(scenes.random_scene((0, s), "random-level"), 64)[1], rays)[1]
+             for s in range(8)]  # fmt: skip
+    tilted = [_floor_fit(procedural.render_panorama(scenes.random_scene((0, s), "random"), 64)[1], rays)[1]
+              for s in range(8)]  # fmt: skip
+    assert np.median(level) < 0.5 and np.median(tilted) > 5, (level, tilted)
 
 
 def test_training_refuses_the_held_out_style(tmp_path):

@@ -51,9 +51,9 @@ __all__ = [
 # Bump when a generator's output changes, so that old caches are not reused.
 GENERATOR_VERSION = 1  # the classic scenes
 RANDOM_VERSION = 1  # the randomised styles (scenes.py)
-SCENE_STYLES = ("random", "heldout", "classic", "random-point", "random-nophoto")
-# The held-out style is for evaluation only; random-point and random-nophoto are one-factor variants of random.
-TRAIN_STYLES = ("random", "classic", "random-point", "random-nophoto")
+SCENE_STYLES = ("random", "heldout", "classic", "random-point", "random-level")
+# The held-out style is for evaluation only; random-point and random-level are one-factor variants of random.
+TRAIN_STYLES = ("random", "classic", "random-point", "random-level")
 # The default stays classic: the default model trained on "random" scored lower on every style (docs/results/scenes).
 DEFAULT_STYLE = "classic"
 # The built-in scene set's size: 255 training and 45 test panoramas after the 85/15 split.

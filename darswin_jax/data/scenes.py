@@ -101,9 +101,9 @@ STYLES: dict[str, Style] = {
     ),
 }
 # One-factor variants of the training style, for measuring what each factor costs (docs/results/scenes): every
-# scene lit by point lights (no flat or ambient-only scenes), or no photographs among the textures.
+# scene lit by point lights (no flat or ambient-only scenes), or a level camera (no pitch or roll).
 STYLES["random-point"] = dataclasses.replace(STYLES["random"], name="random-point", lighting=("point",))
-STYLES["random-nophoto"] = dataclasses.replace(STYLES["random"], name="random-nophoto", photo_fraction=0.0)
+STYLES["random-level"] = dataclasses.replace(STYLES["random"], name="random-level", pitch_deg=0.0, roll_deg=0.0)
 
 
 def check_style(style: str) -> Style:

@@ -426,7 +426,7 @@ def train_parser() -> argparse.ArgumentParser:
         choices=TRAIN_STYLES,
         default=None,
         help=f"style of the built-in scenes (default {DEFAULT_STYLE}: one-box rooms; random: randomised rooms, "
-        "textures, lighting and camera pose; random-point, random-nophoto: random with one factor changed; "
+        "textures, lighting and camera pose; random-point, random-level: random with one factor changed; "
         "docs/data.md#built-in-scenes)",
     )
     p.add_argument(

@@ -2,7 +2,7 @@
 # The scenes experiment (docs/data.md#built-in-scenes): the default model and the CNN U-Net, each trained on the
 # classic scenes and on the randomised ones, each scored on the test split of every style: classic, random (the
 # randomised training style) and heldout (never trained on); and the default on two one-factor variants of random
-# (random-point: point lights only; random-nophoto: no photographs). RUNS=folder of the runs (default runs/scenes).
+# (random-point: point lights only; random-level: a level camera). RUNS=folder of the runs (default runs/scenes).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 R=${RUNS:-runs/scenes}
@@ -10,7 +10,7 @@ python train.py --xi-band medium --scenes classic --workdir "$R/default-classic"
 python train.py --xi-band medium --scenes random --workdir "$R/default-random" --no-progress
 python train.py --xi-band medium --scenes random --seed 1 --workdir "$R/default-random-seed1" --no-progress
 python train.py --xi-band medium --scenes random-point --workdir "$R/default-random-point" --no-progress
-python train.py --xi-band medium --scenes random-nophoto --workdir "$R/default-random-nophoto" --no-progress
+python train.py --xi-band medium --scenes random-level --workdir "$R/default-random-level" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes classic --init-from none --workdir "$R/cnn-classic" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes random --init-from none --workdir "$R/cnn-random" --no-progress
 for run in default-random default-random-seed1 default-classic cnn-random cnn-classic; do
@@ -18,7 +18,7 @@ for run in default-random default-random-seed1 default-classic cnn-random cnn-cl
     python evaluate.py --workdir "$R/$run" --scenes "$style" --xi 0 0.3 0.6 0.9 1.0 --no-progress
   done
 done
-for style in random-point random-nophoto; do  # the one-factor variants: their own split and the three above
+for style in random-point random-level; do  # the one-factor variants: their own split and the three above
   for test in "$style" random heldout classic; do
     python evaluate.py --workdir "$R/default-$style" --scenes "$test" --xi 0 0.3 0.6 0.9 1.0 --no-progress
   done

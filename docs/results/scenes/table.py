@@ -21,7 +21,7 @@ RUNS = {  # folder → (model, trained on)
     "cnn-classic": ("CNN U-Net", "classic"),
     # One-factor variants of the random style (docs/data.md#built-in-scenes), scored on random's split too.
     "default-random-point": ("default (DarSwin-Unet)", "random-point"),
-    "default-random-nophoto": ("default (DarSwin-Unet)", "random-nophoto"),
+    "default-random-level": ("default (DarSwin-Unet)", "random-level"),
 }
 STYLES = ("random", "heldout", "classic")
 IN_BAND = 0.6
