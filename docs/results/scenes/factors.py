@@ -11,12 +11,10 @@ the floor's δ1 (each image's depth predicted as its own median depth: what a mo
 after median scaling).
 """
 
-import argparse
 import collections
-import csv
-import pathlib
 
 import numpy as np
+from table import runs_and_out, write_table  # this folder's table.py (a script's own folder is on its path)
 
 from darswin_jax import data, metrics
 from darswin_jax.data import scenes
@@ -46,11 +44,7 @@ def _factor_values(f: dict) -> dict[str, str]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("runs")
-    p.add_argument("--out", required=True)
-    args = p.parse_args()
-    root, out = pathlib.Path(args.runs), pathlib.Path(args.out)
+    root, out = runs_and_out()
     table = []
     for name in RUNS:
         if not (root / name / "run.json").exists():
@@ -86,16 +80,8 @@ def main() -> None:
                 }
             )
         print(name, "done", flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "factors.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, list(table[0]))
-        writer.writeheader()
-        writer.writerows(table)
     head = ("run", "factor", "value", "test images", "δ1", "δ1 median-scaled", "floor: image median")
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(str(v) for v in row.values()) + " |" for row in table]
-    (out / "factors.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table(out, "factors", table, head)
 
 
 if __name__ == "__main__":

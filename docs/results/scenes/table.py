@@ -33,12 +33,17 @@ def _rows(path: pathlib.Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def main() -> None:
+def runs_and_out() -> tuple[pathlib.Path, pathlib.Path]:
+    """The command line of this folder's scripts: RUNS --out OUT."""
     p = argparse.ArgumentParser()
     p.add_argument("runs")
     p.add_argument("--out", required=True)
     args = p.parse_args()
-    root, out = pathlib.Path(args.runs), pathlib.Path(args.out)
+    return pathlib.Path(args.runs), pathlib.Path(args.out)
+
+
+def main() -> None:
+    root, out = runs_and_out()
     table = []
     for run, (model, trained) in RUNS.items():
         for style in dict.fromkeys((trained, *STYLES) if trained not in STYLES else STYLES):
@@ -75,11 +80,6 @@ def main() -> None:
                     "delta1_med_mean_5xi": round(mean("delta1_med"), 3),
                 }
             )
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "table.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, list(table[0]))
-        writer.writeheader()
-        writer.writerows(table)
     head = (
         "model",
         "trained on",
@@ -92,9 +92,19 @@ def main() -> None:
         "δ1 mean of 5 ξ",
         "δ1 med. mean of 5 ξ",
     )
+    write_table(out, "table", table, head)
+
+
+def write_table(out: pathlib.Path, stem: str, table: list[dict], head: tuple[str, ...]) -> None:
+    """<out>/<stem>.csv (the rows' keys as its header) and <stem>.md (a Markdown table under `head`); printed."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"{stem}.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(str(v) for v in row.values()) + " |" for row in table]
-    (out / "table.md").write_text("\n".join(lines) + "\n")
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
