@@ -2,6 +2,7 @@
 data cache per session."""
 
 import atexit
+import collections
 import os
 import pathlib
 import shutil
@@ -48,12 +49,21 @@ GOLDEN = pathlib.Path(__file__).resolve().parent / "golden"
 
 
 # Modules holding the suite's longest tests (a subprocess training, the GPU check's CPU run): scheduled first, so that
-# no worker starts one of them while the other has nothing left to do.
+# no worker starts one of them while the other has nothing left to do; then the modules with the most tests, as
+# pytest-xdist's --dist loadscope orders them by itself. Its own reordering would undo this (it sent these two
+# modules, which have few tests, last), so it is turned off.
 LONG_FIRST = ("test_train_loop.py", "test_benchmarks_gpu_check.py")
 
 
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist >= 3.6
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config, items):
-    items.sort(key=lambda item: item.path.name not in LONG_FIRST)  # stable: the rest keep their order
+    count = collections.Counter(item.path for item in items)
+    # Stable, and each module's tests are contiguous: modules move as wholes.
+    items.sort(key=lambda item: (item.path.name not in LONG_FIRST, -count[item.path]))
 
 
 @pytest.fixture(scope="session")

@@ -396,9 +396,7 @@ def test_from_polar_of_the_images_own_samples_is_the_forward():
     model.eval()
     image, xi, table = _inputs(2, seed=4)
     polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
-    np.testing.assert_array_equal(
-        nnx.jit(lambda m: m.from_polar(polar, xi, table))(model), nnx.jit(lambda m: m(image, xi, table))(model)
-    )
+    np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
     with pytest.raises(ValueError, match="polar must have shape"):
         model.from_polar(polar[:, :-1], xi, table)
 
