@@ -178,18 +178,13 @@ def test_one_factor_variants_change_only_their_factor():
     panoramas (the floor's tilt). Both train (TRAIN_STYLES), and their other factors are drawn as random's: the
     same rooms for the same seeds (the room is the first draw)."""
     assert {"random-point", "random-level"} <= set(procedural.TRAIN_STYLES)
-    rooms = {name: [] for name in ("random", "random-point", "random-level")}
-    for seed in range(40):
-        for name in rooms:
-            f = scenes.random_scene((0, seed), name).factors
-            rooms[name].append(f["room"])
-            if name == "random-point":
-                assert f["lighting"] == "point" and f["lights"] >= 1
-            if name == "random-level":
-                assert f["pitch_deg"] == f["roll_deg"] == 0.0
+    drawn = {name: [scenes.random_scene((0, seed), name).factors for seed in range(40)]
+             for name in ("random", "random-point", "random-level")}  # fmt: skip
+    assert all(f["lighting"] == "point" and f["lights"] >= 1 for f in drawn["random-point"])
+    assert all(f["pitch_deg"] == f["roll_deg"] == 0.0 for f in drawn["random-level"])
+    rooms = {name: [f["room"] for f in factors] for name, factors in drawn.items()}
     assert rooms["random"] == rooms["random-point"] == rooms["random-level"]
-    drawn = [scenes.random_scene((0, seed), "random").factors for seed in range(40)]
-    assert {f["lighting"] for f in drawn} >= {"flat", "ambient", "point"}  # what random-point removes
+    assert {f["lighting"] for f in drawn["random"]} >= {"flat", "ambient", "point"}  # what random-point removes
     rays = panorama_rays(64, 128)
     level = [_floor_fit(procedural.render_panorama(scenes.random_scene((0, s), "random-level"), 64)[1], rays)[1]
              for s in range(8)]  # fmt: skip

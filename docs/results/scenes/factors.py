@@ -1,7 +1,6 @@
 """The scenes experiment per scene factor: each run's per-image δ1 on the random style's test split at ξ = 0.6,
 grouped by what each test scene drew (its room type, its lighting, whether a photograph textures it, the camera's
-tilt and height), beside the
-image-blind per-image median constant on the same images.
+tilt and height), beside the image-blind per-image median constant on the same images.
 
     python docs/results/scenes/factors.py RUNS --out docs/results/scenes
 
@@ -18,6 +17,7 @@ from table import runs_and_out, write_table  # this folder's table.py (a script'
 
 from darswin_jax import data, metrics
 from darswin_jax.data import scenes
+from darswin_jax.data.floor import per_image_median
 from darswin_jax.models.io import load_run
 from darswin_jax.train.evaluate import benchmark_render_options, scene_options
 from darswin_jax.train.inference import Predictor, data_mesh
@@ -56,12 +56,8 @@ def main() -> None:
         pred = predictor.predict(test["image"], test["xi"])
         per = metrics.depth_metrics(pred, test["depth"], test["mask"])
         med = metrics.depth_metrics(pred, test["depth"], test["mask"], scale="median")
-        # The floor: each image's own median depth everywhere (a constant prediction, then median-scaled: itself).
-        valid = test["mask"] & (test["depth"] > 0)
-        medians = np.array([np.median(d[v]) for d, v in zip(test["depth"], valid, strict=True)], np.float32)
-        floor = metrics.depth_metrics(
-            np.broadcast_to(medians[:, None, None], test["depth"].shape), test["depth"], test["mask"]
-        )
+        # The floor: each image's own median depth everywhere (median scaling leaves it as it is).
+        floor = metrics.depth_metrics(per_image_median(test["depth"], test["mask"]), test["depth"], test["mask"])
         groups = collections.defaultdict(list)
         for k, index in enumerate(test["index"]):
             for factor, value in _factor_values(source.factors(int(index))).items():

@@ -46,7 +46,7 @@ def main() -> None:
     root, out = runs_and_out()
     table = []
     for run, (model, trained) in RUNS.items():
-        for style in dict.fromkeys((trained, *STYLES) if trained not in STYLES else STYLES):
+        for style in STYLES if trained in STYLES else (trained, *STYLES):
             folder = root / run / f"eval-{style}"
             if not (folder / "metrics.csv").exists() and style == trained:  # its own style: plain evaluate.py
                 folder = root / run / "eval"
