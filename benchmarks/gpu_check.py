@@ -77,7 +77,7 @@ TESTS = {
         "tests/test_models_layers.py", "tests/test_autodiff.py", "tests/test_backend.py",
     ],
     # The models' modules only for their exactness checks (golden values, fused and hand-written gradients).
-    "k": "not native and not search and not sparsity and not scipy and not two-stage and not ray and not pth "
+    "k": "not native and not search and not sparsity and not scipy and not ray and not pth "
          "and not cli and not unknown and not loadable and (not (test_models_darswin_unet.py or test_models_swin.py "
          "or test_models_layers.py) or golden or fused_expansion or shifted_block or stage_scan or vjps or "
          "equal_autodiff or conv3x3 or batchnorm_follows or recomputed)",

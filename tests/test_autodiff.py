@@ -1,10 +1,11 @@
 """The plain-autodiff switch: every hand-written backward rule against JAX's autodiff of the same forward.
 
 The whole model's gradients in train mode (drop path on, BatchNorm on batch statistics) must agree under both,
-on the tiny config (four stages, the published 3x3 head over the k-NN mean) and a two-stage default config (the
+on two-stage versions of the tiny config (the published 3x3 head over the k-NN mean) and of the default config (the
 per-pixel head over the polar cells, the token-grid convolutions), so that a defect in any rule (layers, the stage
-scan, the fused final expansion, the head's convolution, the k-NN mean) shows up here. The small config runs the
-same rules at other widths.
+scan, the fused final expansion, the head's convolution, the k-NN mean) shows up here. The deeper stages' geometries
+(windows as large as their grid, the shift a no-op) are checked stage by stage in test_models_swin.py. The small
+config runs the same rules at other widths.
 """
 
 import jax
@@ -46,8 +47,8 @@ def _train_mode_grads(config):
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "name, options",
-    [("tiny", {}), ("default", TWO_STAGES)],
-    ids=["tiny", "two-stage-default"],
+    [("tiny", TWO_STAGES), ("default", TWO_STAGES)],
+    ids=["tiny", "default"],
 )
 def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2

@@ -40,7 +40,7 @@ def runs(scene_cache, tmp_path_factory):
     root = tmp_path_factory.mktemp("lens_estimation")
     mp = pytest.MonkeyPatch()
     mp.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
-    summary = _estimator_run(root / "lens", 300)
+    summary = _estimator_run(root / "lens", 150)  # at 0.28 of the mean-ξ error by then (the test asks < 0.5)
     model, _ = build_model(
         "darswin-unet", "tiny", {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell", "head_kernel": 1}, seed=0
     )
@@ -140,7 +140,14 @@ def test_evaluate_lens_auto_scores_each_image_with_its_estimate(runs, tmp_path, 
                                                 "mask": test["mask"][:4], "xi": xi_hat.astype(np.float32)})  # fmt: skip
         assert rows[label]["delta1_auto"] == by_hand["delta1"] and rows[label]["abs_rel_auto"] == by_hand["abs_rel"]
         assert rows[label]["xi_est_mean"] == pytest.approx(xi_hat.mean())
-    # The command line: lens_auto.csv beside the usual files, the auto sets printed.
+    # The command line: lens_auto.csv beside the usual files. Without another --lens the sets are the ξ sets and
+    # auto_test_lenses' (here cut to two of them, each lens family being a compile of its own).
+    from darswin_jax.train import lens_estimation
+
+    names = [name for name, _ in lens_estimation.auto_test_lenses()]
+    assert {"unified:3", "equidistant", "equisolid", "kitti360-02", "woodscape-fv"} <= set(names)
+    shortlist = [x for x in lens_estimation.auto_test_lenses() if x[0] in ("equidistant", "kitti360-02")]
+    monkeypatch.setattr(lens_estimation, "auto_test_lenses", lambda: shortlist)
     monkeypatch.chdir(tmp_path)
     argv = ["--workdir", str(depth_run), "--xi", "0.2", "--lens", "auto", "--lens-model", str(lens_run),
             "--num-images", "4", "--no-floor", "--no-progress", "--out", str(tmp_path / "plots")]  # fmt: skip
@@ -149,7 +156,7 @@ def test_evaluate_lens_auto_scores_each_image_with_its_estimate(runs, tmp_path, 
     assert (depth_run / "eval" / "lens_auto.csv").is_file() and (tmp_path / "plots" / "lens_auto.png").is_file()
     with open(depth_run / "eval" / "lens_auto.csv") as f:
         sets = [line.split(",")[0] for line in f.read().splitlines()[1:]]
-    assert sets[0] == "xi=0.2" and "kitti360-02" in sets and "equidistant" in sets  # the default lens sets
+    assert sets == ["xi=0.2", "equidistant", "kitti360-02"]
 
 
 @pytest.mark.slow
