@@ -193,13 +193,27 @@ def test_one_factor_variants_change_only_their_factor():
     assert np.median(level) < 0.5 and np.median(tilted) > 5, (level, tilted)
 
 
+def test_heldout_level_is_the_held_out_scenes_through_a_level_camera():
+    assert "heldout-level" in procedural.SCENE_STYLES and "heldout-level" not in procedural.TRAIN_STYLES
+    for seed in range(20):
+        held, level = (scenes.random_scene((0, seed), name).factors for name in ("heldout", "heldout-level"))
+        assert level["pitch_deg"] == level["roll_deg"] == 0.0
+        camera = ("style", "pitch_deg", "roll_deg")
+        assert {k: v for k, v in level.items() if k not in camera} == {k: v for k, v in held.items() if k not in camera}
+    rays = panorama_rays(64, 128)
+    tilts = [_floor_fit(procedural.render_panorama(scenes.random_scene((0, s), "heldout-level"), 64)[1], rays)[1]
+             for s in range(4)]  # fmt: skip
+    assert max(tilts) < 0.5, tilts
+
+
 def test_training_refuses_the_held_out_style(tmp_path):
     from darswin_jax.rundir import RunConfig
     from darswin_jax.train.cli import train_parser
     from darswin_jax.train.loop import train
 
-    with pytest.raises(SystemExit):
-        train_parser().parse_args(["--xi-band", "medium", "--scenes", "heldout"])
+    for style in ("heldout", "heldout-level"):
+        with pytest.raises(SystemExit):
+            train_parser().parse_args(["--xi-band", "medium", "--scenes", style])
     run = RunConfig(xi_range=(0.5, 0.7), steps=1, batch_size=2, data_options={"count": 4, "style": "heldout"})
     with pytest.raises(ValueError, match="evaluation only"):
         train(run, tmp_path / "run", progress=False)

@@ -51,8 +51,9 @@ __all__ = [
 # Bump when a generator's output changes, so that old caches are not reused.
 GENERATOR_VERSION = 1  # the classic scenes
 RANDOM_VERSION = 1  # the randomised styles (scenes.py)
-SCENE_STYLES = ("random", "heldout", "classic", "random-point", "random-level")
-# The held-out style is for evaluation only; random-point and random-level are one-factor variants of random.
+SCENE_STYLES = ("random", "heldout", "classic", "random-point", "random-level", "heldout-level")
+# The held-out styles are for evaluation only; random-point and random-level are one-factor variants of random,
+# heldout-level the held-out scenes through a level camera.
 TRAIN_STYLES = ("random", "classic", "random-point", "random-level")
 # The default stays classic: the default model trained on "random" scored lower on every style (docs/results/scenes).
 DEFAULT_STYLE = "classic"
@@ -417,7 +418,7 @@ def render_fisheye(
 
 
 def scene_of(style: str, seed: int | tuple[int, ...]):
-    """The scene of `style` ("random", "heldout" or "classic") for `seed`."""
+    """The scene of `style` (one of SCENE_STYLES) for `seed`."""
     if style == "classic":
         return scene_from_seed(seed)
     from darswin_jax.data.scenes import random_scene

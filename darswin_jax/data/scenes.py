@@ -104,6 +104,8 @@ STYLES: dict[str, Style] = {
 # scene lit by point lights (no flat or ambient-only scenes), or a level camera (no pitch or roll).
 STYLES["random-point"] = dataclasses.replace(STYLES["random"], name="random-point", lighting=("point",))
 STYLES["random-level"] = dataclasses.replace(STYLES["random"], name="random-level", pitch_deg=0.0, roll_deg=0.0)
+# The held-out scenes through a level camera (evaluation only): the held-out style's gap without the camera's tilt.
+STYLES["heldout-level"] = dataclasses.replace(STYLES["heldout"], name="heldout-level", pitch_deg=0.0, roll_deg=0.0)
 
 
 def check_style(style: str) -> Style:
@@ -278,7 +280,8 @@ def _room_cells(rng: np.random.Generator, room: str) -> tuple[list[tuple[np.ndar
 
 
 def random_scene(seed: int | tuple[int, ...], style: str = "random") -> RandomScene:
-    """A randomised indoor scene of `style` ("random": the training style, "heldout"), deterministic for `seed`."""
+    """A randomised indoor scene of `style` (a name of STYLES: "random", the training style; "heldout"; their variants),
+    deterministic for `seed`."""
     st = check_style(style)
     rng = np.random.default_rng(seed)
     room = str(rng.choice(st.rooms))

@@ -912,7 +912,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
         choices=SCENE_STYLES,
         default=None,
         help="score a run trained on built-in scenes on the test split of this scene style instead of its own "
-        "(heldout: the style no training uses, docs/data.md#built-in-scenes), into <workdir>/eval-<style>/",
+        "(heldout: the style no training uses, heldout-level: its scenes through a level camera; "
+        "docs/data.md#built-in-scenes), into <workdir>/eval-<style>/",
     )
     p.add_argument("--num-images", type=positive_arg(), default=None, help="only the first N test images")
     p.add_argument("--batch-size", type=positive_arg(), default=8)
