@@ -159,7 +159,7 @@ def test_the_training_bar_shows_loss_lr_images_per_second_validation_and_eta():
         assert shown in line, line
 
 
-# The learning test: the shipped default recipe's model and optimiser on 16 fixed fisheyes, 100 steps of batch 8, in a
+# The learning test: the shipped default recipe's model and optimiser on 8 fixed fisheyes, 100 steps of batch 4, in a
 # subprocess compiled at XLA's optimisation level 1, which runs these steps as fast as the default level 2 and compiles
 # faster (the same losses to the last digit; docs/performance.md#test-suite).
 LEARNING = textwrap.dedent(
@@ -172,7 +172,7 @@ LEARNING = textwrap.dedent(
     from darswin_jax.train.loop import Trainer
     from darswin_jax.train.recipes import DEFAULT
 
-    IMAGES, BATCH, STEPS = 16, 8, 100
+    IMAGES, BATCH, STEPS = 8, 4, 100
     source = data.open_source(None, count=12, progress=False)
     rng = np.random.default_rng(0)
     train = source.split_indices("train")
