@@ -196,6 +196,34 @@ def test_predict_on_a_photo(runs, tmp_path):
 
 
 @pytest.mark.slow
+def test_predict_with_the_cameras_tilt_levels_the_view(runs, tmp_path, run_cli):
+    from darswin_jax import level
+    from darswin_jax.models.io import load_run
+    from darswin_jax.train.inference import Predictor
+    from darswin_jax.train.predict import predict_photo, prepare_photo, read_photo
+
+    rgb = np.random.default_rng(5).uniform(size=(120, 160, 3)).astype(np.float32)
+    path = tmp_path / "photo.png"
+    cv2.imwrite(str(path), cv2.cvtColor((rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+    kw = {"workdir": runs / "a", "announce": lambda _: None}
+    plain = predict_photo(path, 0.6, out=tmp_path / "plain", **kw)
+    flat = predict_photo(path, 0.6, out=tmp_path / "flat", tilt=(0.0, 0.0), **kw)
+    np.testing.assert_array_equal(flat["depth"], plain["depth"])  # no tilt: no levelling
+    tilted = predict_photo(path, 0.6, out=tmp_path / "tilted", tilt=(14.0, -6.0), **kw)
+    # By hand: the model's view levelled, predicted level, its depth mapped back.
+    model, config, run, _ = load_run(runs / "a")
+    inp, mask = prepare_photo(read_photo(path), 0.6, size=config.image_size)
+    view = level.level_image(inp, 0.6, 14.0, -6.0)[0]
+    pred = Predictor(model, run.model, config).predict(data.normalize_rgb(view)[None], np.array([0.6], np.float32))
+    back, covered = level.level_depth_back(pred[0], 0.6, 14.0, -6.0)
+    np.testing.assert_allclose(tilted["depth"], np.where(mask & covered, back, 0.0), rtol=1e-6, atol=1e-6)
+    assert 0.7 < tilted["mask"].sum() / mask.sum() < 0.99 and not np.any(tilted["depth"][~tilted["mask"]])
+    for bad in ("100,0", "5", "a,b"):
+        code, err = run_cli(predict_main, [str(path), "--xi", "0.6", "--tilt", bad, "--workdir", str(runs / "a")])
+        assert code == 2 and "PITCH,ROLL in degrees within ±90" in err, err
+
+
+@pytest.mark.slow
 def test_evaluate_several_runs_on_one_plot(runs, resumed):
     out = runs / "compare"
     argv = ["--workdir", str(runs / "a"), "--workdir", str(resumed["workdir"]), "--label", "A", "--label", "B"]

@@ -268,3 +268,44 @@ def test_evaluate_on_the_held_out_style_writes_its_own_folder(workdir):
     assert (workdir / "eval-heldout" / "metrics.csv").is_file()
     assert held["options"]["scenes"] == "heldout" and "scenes" not in own["options"]
     assert held["rows"][0]["delta1"] != own["rows"][0]["delta1"]  # other scenes, another score
+
+
+@pytest.mark.slow
+def test_evaluate_level_levels_each_image_by_its_scenes_tilt(workdir, run_cli, capsys):
+    from darswin_jax import data, level
+    from darswin_jax.metrics import evaluation_metrics, mean_metrics
+    from darswin_jax.models.io import load_run
+    from darswin_jax.train.cli import evaluate_main
+    from darswin_jax.train.evaluate import benchmark_render_options, evaluate_run
+    from darswin_jax.train.inference import Predictor, evaluate_test_set
+
+    res = evaluate_run(workdir, [0.6], scenes="heldout", level=True, floor=False, progress=False)
+    row = res["rows"][0]
+    assert res["options"]["level"] is True and 0.7 < row["level_coverage"] < 1.0
+    # By hand: each image levelled by its scene's recorded pitch and roll, predicted, mapped back, scored where covered.
+    model, config, run, _ = load_run(workdir)
+    predictor = Predictor(model, run.model, config)
+    source = data.open_source(None, progress=False, **{**run.data_options, "style": "heldout"})
+    test = data.test_set(source, 0.6, **benchmark_render_options(run))
+    n = len(test["image"])
+    tilts = np.array([[source.factors(int(i))[k] for k in ("pitch_deg", "roll_deg")] for i in test["index"]])
+    views = np.stack([level.level_image(im, 0.6, *t)[0] for im, t in zip(test["image"], tilts, strict=True)])
+    pred = predictor.predict(views, np.full(n, 0.6, np.float32))
+    back = [level.level_depth_back(p, 0.6, *t) for p, t in zip(pred, tilts, strict=True)]
+    mask = test["mask"] & np.stack([b[1] for b in back])
+    preds = {"image": views, "depth": test["depth"], "mask": mask, "xi": test["xi"]}
+    want = mean_metrics(evaluation_metrics(np.stack([b[0] for b in back]), preds["depth"], preds["mask"]))
+    assert row["delta1"] == pytest.approx(want["delta1"], abs=1e-6) and row["abs_rel"] == pytest.approx(want["abs_rel"])
+    # No tilt is no levelling: the same scores to the last bit.
+    plain = evaluate_test_set(predictor, test)
+    zero = evaluate_test_set(predictor, test, tilts=np.zeros((n, 2)))
+    assert zero.pop("level_coverage") == 1.0 and zero == plain
+    # The command line: its own folder; refused where no tilt is recorded, and with the lens estimator.
+    assert evaluate_main(["--workdir", str(workdir), "--scenes", "heldout", "--level", "--xi", "0.6", "--num-images",
+                          "2", "--no-floor", "--no-progress"]) == 0  # fmt: skip
+    assert "levelled by each scene's camera tilt" in capsys.readouterr().out
+    assert (workdir / "eval-heldout-levelled" / "metrics.csv").is_file()
+    code, err = run_cli(evaluate_main, ["--workdir", str(workdir), "--level", "--xi", "0.6", "--no-progress"])
+    assert code == 2 and "only the built-in randomised scenes record one" in err
+    with pytest.raises(ValueError, match="leave out --lens auto"):
+        evaluate_run(workdir, [0.6], scenes="heldout", level=True, auto_lens=True, progress=False)

@@ -915,6 +915,13 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "(heldout: the style no training uses, heldout-level: its scenes through a level camera; "
         "docs/data.md#built-in-scenes), into <workdir>/eval-<style>/",
     )
+    p.add_argument(
+        "--level",
+        action="store_true",
+        help="level each test image by its scene's recorded camera pitch and roll before predicting (the camera's "
+        "gravity, as an IMU gives it), scoring the pixels whose ray stays in the level view; built-in randomised "
+        "scenes only; into <workdir>/eval[-<style>]-levelled/",
+    )
     p.add_argument("--num-images", type=positive_arg(), default=None, help="only the first N test images")
     p.add_argument("--batch-size", type=positive_arg(), default=8)
     p.add_argument(
@@ -1002,6 +1009,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             lenses=args.lens,
             auto_lens=auto,
             lens_model=args.lens_model,
+            level=args.level,
         )
     except (ValueError, FileNotFoundError) as err:
         return fail("evaluate.py", err)
@@ -1018,6 +1026,10 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         print("   xi" + _SCORES_HEAD + (_FLOORS_HEAD if floor else ""))
         for r in res["rows"]:
             print(f"  {r['xi']:.2f}" + _scores(r) + (_floors(floor[r["xi"]]) if r["xi"] in floor else ""))
+        if res["options"].get("level"):
+            kept = [r["level_coverage"] for r in res["rows"] if "level_coverage" in r]
+            print(f"  levelled by each scene's camera tilt: {100 * min(kept):.1f}-{100 * max(kept):.1f} % of the "
+                  "valid pixels in the level view, scored")  # fmt: skip
         if res.get("lenses"):
             print(f"  {'lens':<24}" + _SCORES_HEAD + (_FLOORS_HEAD if "constant_delta1" in res["lenses"][0] else ""))
             for r in res["lenses"]:
@@ -1085,6 +1097,15 @@ def predict_parser() -> argparse.ArgumentParser:
         "(default), or auto: found in the photo against its dark surround (an off-centre or smaller circle; the "
         "inscribed one where none is seen, e.g. a full-frame fisheye)",
     )
+    p.add_argument(
+        "--tilt",
+        type=_tilt_arg,
+        default=None,
+        metavar="PITCH,ROLL",
+        help="the camera's pitch and roll in degrees (from its IMU or mount): pitch > 0 looks up, roll > 0 turns the "
+        "camera anticlockwise about its optical axis as seen from behind it; the view is levelled before the model "
+        "reads it and the depth mapped back (pixels that leave the level view get none)",
+    )
     p.add_argument("--workdir", default=None, help="run folder (default runs/latest)")
     p.add_argument(
         "--lens-model",
@@ -1122,9 +1143,9 @@ def _fov_arg(text: str) -> float:
 def predict_main(argv: Sequence[str] | None = None) -> int:
     args = predict_parser().parse_args(argv)
     if args.onnx is not None and any(v is not None for v in (args.calib, args.workdir, args.step, args.lens,
-                                                              args.lens_model)):  # fmt: skip
+                                                              args.lens_model, args.tilt)):  # fmt: skip
         err = ValueError(
-            "--onnx runs an exported model: --calib, --lens, --lens-model, --workdir and --step do not apply"
+            "--onnx runs an exported model: --calib, --lens, --lens-model, --tilt, --workdir and --step do not apply"
         )
         return fail("predict.py", err)
     try:
@@ -1144,6 +1165,17 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _tilt_arg(text: str) -> tuple[float, float]:
+    """--tilt PITCH,ROLL → (pitch, roll) degrees; an argparse error naming the problem otherwise."""
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 2 or not all(math.isfinite(v) and abs(v) <= 90 for v in values):
+        raise argparse.ArgumentTypeError(f"expected PITCH,ROLL in degrees within ±90 (e.g. 10,-3), got {text!r}")
+    return values
+
+
 def _predict(args: argparse.Namespace) -> dict[str, Any]:
     from darswin_jax.train.predict import predict_photo
 
@@ -1157,4 +1189,5 @@ def _predict(args: argparse.Namespace) -> dict[str, Any]:
         step=args.step,
         lens_model=args.lens_model,
         circle=args.circle,
+        tilt=args.tilt,
     )

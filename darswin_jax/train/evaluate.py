@@ -117,6 +117,7 @@ def evaluate_run(
     lenses: Sequence[str | lens.RadialLens | tuple[str, lens.RadialLens]] = (),
     auto_lens: bool = False,
     lens_model: str | os.PathLike | None = None,
+    level: bool = False,
 ) -> EvalResult:
     """Metrics of one run's checkpoint on the test sets at `xis`.
 
@@ -134,6 +135,9 @@ def evaluate_run(
     runs/latest-lens), beside its calibrated score, into the result's "lens_auto" rows
     (`lens_estimation.score_estimated_lens`); without `lenses`, the sets of `lens_estimation.auto_test_lenses` are
     added.
+    level: level each test image with its scene's recorded camera pitch and roll before predicting (the camera's
+    gravity, as an IMU gives it; `darswin_jax.level`), scoring the pixels whose ray stays in the level view (their
+    fraction is each row's "level_coverage"); built-in randomised scenes only, and not with auto_lens.
     """
     from darswin_jax import data as data_mod
 
@@ -153,6 +157,8 @@ def evaluate_run(
     labels_seen = [name for name, _ in named]
     if len(set(labels_seen)) != len(labels_seen):  # rows and plot points are keyed by label
         raise ValueError(f"two test lenses share a label: {labels_seen}; name them with LABEL=SPEC")
+    if level and auto_lens:
+        raise ValueError("level: the lens estimator reads the tilted image; leave out --lens auto")
     require_depth_run(path)
     # Every lens against the run's FOV before the model is even loaded: a bad lens fails at once.
     fov = benchmark_render_options(load_run_config(path)).get("fov_deg", lens.DEFAULT_FOV_DEG)
@@ -168,6 +174,7 @@ def evaluate_run(
         options = run.data_options if own else {}
     source = data_mod.open_source(data if data is not None else run.data, **{"progress": progress, **options})
     render = benchmark_render_options(run, render_size)
+    tilt_of = _scene_tilts(source) if level else None
     if getattr(source, "native", False):  # a fisheye folder: scored through each image's own camera
         if named:
             raise ValueError("a fisheye folder is scored through its own cameras: --lens does not apply")
@@ -182,7 +189,8 @@ def evaluate_run(
     bar = Progress(len(xis), desc=f"evaluate {label or run.model}", unit="ξ", disable=not progress)
     for xi in xis:
         test = data_mod.test_set(source, xi, **render)
-        m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images)
+        tilts = None if tilt_of is None else tilt_of(test["index"])
+        m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images, tilts=tilts)
         rows.append({"xi": xi, **m})
         bar.update(1, xi=xi, delta1=round(m["delta1"], 3), abs_rel=round(m["abs_rel"], 3),
                    delta1_med=round(m["delta1_med"], 3))  # fmt: skip
@@ -212,7 +220,10 @@ def evaluate_run(
         for name, curve in named:
             # A unified lens gives back its ξ set, scored exactly as the ξ rows are.
             test = data_mod.test_set(source, curve, **render)
-            m = evaluate_test_set(predictor, test, batch_size=batch_size, num_images=num_images, curve=curve)
+            tilts = None if tilt_of is None else tilt_of(test["index"])
+            m = evaluate_test_set(
+                predictor, test, batch_size=batch_size, num_images=num_images, curve=curve, tilts=tilts
+            )
             row = {"label": name, "lens": lens_text.lens_spec(curve), **m}
             if floor:
                 row.update(floor_row(curve))
@@ -240,6 +251,7 @@ def evaluate_run(
             "num_images": num_images,
             "render_size": render["render_size"],
             **({} if scenes is None else {"scenes": scenes}),
+            **({"level": True} if level else {}),
         },
     )
     if auto_rows:
@@ -594,9 +606,28 @@ def scene_options(run, data: str | None, scenes: str | None) -> dict[str, Any]:
     return {**run.data_options, "style": scenes}
 
 
-def eval_folder(workdir: str | os.PathLike, scenes: str | None = None) -> pathlib.Path:
-    """<workdir>/eval, or <workdir>/eval-<style> for the scores on another style of built-in scenes."""
-    return pathlib.Path(workdir) / ("eval" if scenes is None else f"eval-{scenes}")
+def eval_folder(workdir: str | os.PathLike, scenes: str | None = None, level: bool = False) -> pathlib.Path:
+    """<workdir>/eval, or <workdir>/eval-<style> for the scores on another style of built-in scenes; with `level`
+    (the images levelled by their camera's tilt) -levelled appended."""
+    name = "eval" if scenes is None else f"eval-{scenes}"
+    return pathlib.Path(workdir) / (f"{name}-levelled" if level else name)
+
+
+def _scene_tilts(source):
+    """indices (N,) → (N, 2) the recorded camera pitch and roll of those built-in scenes (ValueError where the
+    source records none: a panorama folder or the classic scenes)."""
+    factors = getattr(source, "factors", None)
+    if factors is None or getattr(source, "style", "classic") == "classic":
+        raise ValueError(
+            "--level levels each test image by its scene's recorded camera tilt: only the built-in randomised scenes "
+            "record one (--scenes random, heldout, ...)"
+        )
+
+    def tilts(indices) -> np.ndarray:
+        rows = [factors(int(i)) for i in indices]
+        return np.array([[f["pitch_deg"], f["roll_deg"]] for f in rows], np.float64)
+
+    return tilts
 
 
 def evaluate_runs(
@@ -620,9 +651,9 @@ def evaluate_runs(
         raise ValueError(f"{len(labels)} labels for {len(workdirs)} workdirs")
     # Every folder this writes, before any run is evaluated: the test sets' cache, each run's eval/, the plots'.
     check_writable(cache_dir(), "DARSWIN_CACHE")
-    scenes = options.get("scenes")
+    scenes, level = options.get("scenes"), bool(options.get("level"))
     for wd in workdirs:
-        check_writable(eval_folder(resolve_workdir(wd), scenes), "the run's eval folder")
+        check_writable(eval_folder(resolve_workdir(wd), scenes, level), "the run's eval folder")
     if out_dir is not None:
         check_writable(out_dir, "--out")
     elif len(workdirs) > 1:
@@ -630,7 +661,7 @@ def evaluate_runs(
     results, written, curves = [], [], []
     for i, wd in enumerate(workdirs):
         res = evaluate_run(wd, xis, label=labels[i] if labels else None, **options)
-        own = eval_folder(res["workdir"], scenes)
+        own = eval_folder(res["workdir"], scenes, level)
         kept = _keep_previous(res, own)
         written.extend(write_metrics(kept, own))
         if kept.get("lenses"):
@@ -641,7 +672,9 @@ def evaluate_runs(
         curves += [] if curve is None else [curve]
         results.append(res)
     if out_dir is None:
-        out_dir = eval_folder(results[0]["workdir"], scenes) if len(results) == 1 else pathlib.Path("runs/compare")
+        out_dir = (
+            eval_folder(results[0]["workdir"], scenes, level) if len(results) == 1 else pathlib.Path("runs/compare")
+        )
     if len(results) > 1:
         combined = pathlib.Path(out_dir)
         combined.mkdir(parents=True, exist_ok=True)

@@ -159,19 +159,59 @@ def evaluate_batches(
 ) -> dict[str, float]:
     """Mean depth metrics of the predictor's model (eval mode) over `batches` (docs/reference.md#evaluation): as
     measured (METRIC_NAMES) and, with `median` (default), median-scaled per image too (MEDIAN_METRIC_NAMES,
-    `metrics.evaluation_metrics`); the training loop's validation, which logs δ1 and AbsRel only, skips those."""
+    `metrics.evaluation_metrics`); the training loop's validation, which logs δ1 and AbsRel only, skips those.
+
+    A batch with a "tilt" (B, 2) of camera pitch and roll (degrees; `darswin_jax.level`) is levelled first: each
+    image is resampled to the level view, predicted there, and its depth mapped back; pixels whose ray leaves the
+    level view are left out of the scores, and the result's "level_coverage" is the fraction of valid pixels kept.
+    """
     per_image: dict[str, list[np.ndarray]] = {}
+    kept, valid = 0, 0
     for batch in batches:
         curve = batch["xi"]  # ξ (B,), or a lens batch / one lens without parameters (Predictor.predict)
         curve = curve if isinstance(curve, RadialLens) else np.asarray(curve, np.float32)
-        pred = predictor.predict(np.asarray(batch["image"]), curve)
+        image, mask = np.asarray(batch["image"]), np.asarray(batch["mask"])
+        if "tilt" in batch:
+            image, back = _levelled(image, curve, np.asarray(batch["tilt"], np.float64))
+            pred, covered = back(predictor.predict(image, curve))
+            kept, valid = kept + int((mask & covered).sum()), valid + int(mask.sum())
+            mask = mask & covered
+        else:
+            pred = predictor.predict(image, curve)
         metrics = evaluation_metrics if median else depth_metrics
-        m = metrics(pred, np.asarray(batch["depth"]), np.asarray(batch["mask"]))
+        m = metrics(pred, np.asarray(batch["depth"]), mask)
         for k, v in m.items():
             per_image.setdefault(k, []).append(np.asarray(v))
         if progress is not None:
             progress.update(len(batch["image"]))
-    return mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
+    out = mean_metrics({k: np.concatenate(v) for k, v in per_image.items()})
+    if valid:
+        out["level_coverage"] = kept / valid
+    return out
+
+
+def _levelled(images: np.ndarray, curve, tilts: np.ndarray):
+    """(the level views of `images` through their lenses, back: level-view depth (B, S, S) → (the images' own
+    depth, covered))."""
+    from darswin_jax import lens as lens_mod
+    from darswin_jax import level
+
+    if tilts.shape != (len(images), 2):
+        raise ValueError(f"tilt must be (B, 2) pitch and roll per image, got shape {tilts.shape}")
+    if isinstance(curve, RadialLens) and lens_mod.lens_shape(curve):
+        fields = [f.name for f in dataclasses.fields(curve)]
+        lenses = [type(curve)(**{f: np.asarray(getattr(curve, f))[i] for f in fields}) for i in range(len(images))]
+    elif isinstance(curve, RadialLens):
+        lenses = [curve] * len(images)
+    else:
+        lenses = [float(x) for x in curve]
+    views = np.stack([level.level_image(im, c, *t)[0] for im, c, t in zip(images, lenses, tilts, strict=True)])
+
+    def back(depth) -> tuple[np.ndarray, np.ndarray]:
+        pairs = [level.level_depth_back(d, c, *t) for d, c, t in zip(np.asarray(depth), lenses, tilts, strict=True)]
+        return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+    return views, back
 
 
 def evaluate_test_set(
@@ -181,9 +221,11 @@ def evaluate_test_set(
     batch_size: int = 8,
     num_images: int | None = None,
     curve: RadialLens | None = None,
+    tilts: np.ndarray | None = None,
 ) -> dict[str, float]:
     """`evaluate_batches` over the first `num_images` (default all) of a fixed-lens test set (`data.test_set`): a
-    ξ set carries its "xi"; the set of another lens family does not, and `curve` is then every image's lens."""
+    ξ set carries its "xi"; the set of another lens family does not, and `curve` is then every image's lens.
+    tilts: (N, 2) each image's camera pitch and roll, to level the images by (`evaluate_batches`)."""
     n = len(test["image"]) if num_images is None else min(num_images, len(test["image"]))
     if "xi" not in test and curve is None:
         raise ValueError("evaluate_test_set: a test set without 'xi' needs its lens (curve=...)")
@@ -192,5 +234,7 @@ def evaluate_test_set(
         end = min(i + batch_size, n)  # the first n images, not n rounded up to a batch
         batch = {k: np.asarray(test[k][i:end]) for k in ("image", "depth", "mask")}
         batch["xi"] = np.asarray(test["xi"][i:end]) if "xi" in test else stack_lenses([curve] * (end - i))
+        if tilts is not None:
+            batch["tilt"] = np.asarray(tilts)[i:end]
         batches.append(batch)
     return evaluate_batches(predictor, batches)

@@ -260,6 +260,7 @@ def predict_photo(
     step: int | None = None,
     lens_model: str | os.PathLike | None = None,
     circle: str | ImageCircle | None = None,
+    tilt: tuple[float, float] | None = None,
     announce=print,
 ) -> dict[str, Any]:
     """Predict depth for a fisheye photo with the run's model; write <out>.png (colourised) and <out>.npy (metres,
@@ -278,13 +279,24 @@ def predict_photo(
     (`camera.read_calibration`: a KITTI-360 / camodocal MEI YAML, a WoodScape JSON, an OpenCV fisheye file or a lens
     spec file; or a `camera.Camera` or `calibration.OpenCVCalibration`), which gives the photo's own centre, focal
     length and lens. Non-radial terms are removed by an exact remap to the radially symmetric camera
-    (`calibrated_view`); the model then samples the photo through the calibrated radial lens."""
+    (`calibrated_view`); the model then samples the photo through the calibrated radial lens.
+
+    tilt: the camera's (pitch, roll) in degrees (its gravity, from an IMU or the mount; `darswin_jax.level`): the
+    model's view is levelled first, predicted level, and the depth mapped back; pixels whose ray leaves the level
+    view get none (0, out of the mask)."""
     from darswin_jax import data
     from darswin_jax.train.inference import Predictor, data_mesh
 
     if xi is not None and calib is not None:
         raise ValueError("give the photo's lens once: either --xi (unified model) or --calib (a camera calibration)")
     _check_circle(circle)
+    if tilt is not None:
+        from darswin_jax.level import tilt_rotation
+
+        tilt = tuple(float(x) for x in tilt)
+        if len(tilt) != 2:
+            raise ValueError(f"--tilt is the camera's pitch and roll in degrees (PITCH,ROLL), got {tilt}")
+        tilt_rotation(*tilt)  # a bad angle fails before any work
     if calib is not None and circle not in (None, "inscribed"):
         raise ValueError("--circle does not apply with --calib: the calibration gives the photo's centre and scale")
     auto = xi is None and calib is None
@@ -344,7 +356,18 @@ def predict_photo(
         params = ", ".join(f"{getattr(calib.lens, f.name):.3g}" for f in dataclasses.fields(calib.lens))
         title = f"{calib.source} {type(calib.lens).__name__}({params}), FOV {calib.fov_deg:.0f}°"
     predictor = Predictor(model, run.model, config, mesh=data_mesh(jax.local_devices()))
-    depth = predictor.predict(data.normalize_rgb(inp)[None], curve)[0]
+    if tilt is None:
+        depth = predictor.predict(data.normalize_rgb(inp)[None], curve)[0]
+    else:
+        from darswin_jax import level
+
+        one = xi if calib is None else calib.lens
+        view = level.level_image(inp, one, *tilt, fov_deg=config.fov_deg)[0]
+        depth, covered = level.level_depth_back(
+            predictor.predict(data.normalize_rgb(view)[None], curve)[0], one, *tilt, fov_deg=config.fov_deg
+        )
+        mask = mask & covered
+        title += f", levelled by pitch {tilt[0]:g}°, roll {tilt[1]:g}°"
     depth = np.where(mask, depth, 0.0).astype(np.float32)
     if auto:
         title = f"estimated {title}"
