@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The scenes experiment (docs/data.md#built-in-scenes): the default model and the CNN U-Net, each trained on the
 # classic scenes and on the randomised ones, each scored on the test split of every style: classic, random (the
-# randomised training style) and heldout (never trained on); and the default on two one-factor variants of random
-# (random-point: point lights only; random-level: a level camera). RUNS=folder of the runs (default runs/scenes).
+# randomised training style) and heldout (never trained on), heldout-level (its scenes through a level camera) and
+# heldout / random levelled by each scene's recorded tilt (--level); and the default on two one-factor variants of
+# random (random-point: point lights only; random-level: a level camera, two seeds). RUNS=folder of the runs (default
+# runs/scenes).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 R=${RUNS:-runs/scenes}
@@ -11,16 +13,26 @@ python train.py --xi-band medium --scenes random --workdir "$R/default-random" -
 python train.py --xi-band medium --scenes random --seed 1 --workdir "$R/default-random-seed1" --no-progress
 python train.py --xi-band medium --scenes random-point --workdir "$R/default-random-point" --no-progress
 python train.py --xi-band medium --scenes random-level --workdir "$R/default-random-level" --no-progress
+python train.py --xi-band medium --scenes random-level --seed 1 --workdir "$R/default-random-level-seed1" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes classic --init-from none --workdir "$R/cnn-classic" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes random --init-from none --workdir "$R/cnn-random" --no-progress
+X="--xi 0 0.3 0.6 0.9 1.0 --no-progress"
 for run in default-random default-random-seed1 default-classic cnn-random cnn-classic; do
-  for style in random heldout classic; do
-    python evaluate.py --workdir "$R/$run" --scenes "$style" --xi 0 0.3 0.6 0.9 1.0 --no-progress
+  for style in random heldout heldout-level classic; do
+    python evaluate.py --workdir "$R/$run" --scenes "$style" $X
   done
 done
-for style in random-point random-level; do  # the one-factor variants: their own split and the three above
-  for test in "$style" random heldout classic; do
-    python evaluate.py --workdir "$R/default-$style" --scenes "$test" --xi 0 0.3 0.6 0.9 1.0 --no-progress
+for run in default-random-point default-random-level default-random-level-seed1; do  # the one-factor variants
+  style=${run#default-}; style=${style%-seed1}
+  for test in "$style" random heldout heldout-level classic; do
+    python evaluate.py --workdir "$R/$run" --scenes "$test" $X
   done
+done
+# Levelled by each scene's recorded camera tilt (evaluate.py --level): into eval-<style>-levelled/
+for run in default-classic default-random-level default-random-level-seed1 cnn-classic default-random cnn-random; do
+  python evaluate.py --workdir "$R/$run" --scenes heldout --level $X
+done
+for run in default-classic default-random-level; do
+  python evaluate.py --workdir "$R/$run" --scenes random --level $X
 done
 python docs/results/scenes/table.py "$R" --out docs/results/scenes

@@ -3,7 +3,7 @@
     python docs/results/scenes/table.py RUNS --out docs/results/scenes
 
 Reads RUNS/<run>/eval-<style>/metrics.csv and floor.csv (evaluate.py --scenes STYLE; a run's own style may be in its
-eval/) and writes table.csv and
+eval/; eval-<style>-levelled/ from evaluate.py --scenes STYLE --level) and writes table.csv and
 table.md: metric δ1 and AbsRel, median-scaled δ1 (delta1_med), and the per-image median constant's δ1 (the
 scale-aware floor) beside them; and copies each run's scores into <out>/<run>/.
 """
@@ -22,8 +22,11 @@ RUNS = {  # folder → (model, trained on)
     # One-factor variants of the random style (docs/data.md#built-in-scenes), scored on random's split too.
     "default-random-point": ("default (DarSwin-Unet)", "random-point"),
     "default-random-level": ("default (DarSwin-Unet)", "random-level"),
+    "default-random-level-seed1": ("default (DarSwin-Unet), seed 1", "random-level"),
 }
-STYLES = ("random", "heldout", "classic")
+# heldout-level: the held-out scenes through a level camera (the held-out gap without the camera's tilt);
+# <style>-levelled: that style's tilted images levelled by each scene's recorded tilt (evaluate.py --level).
+STYLES = ("random", "random-levelled", "heldout", "heldout-levelled", "heldout-level", "classic")
 IN_BAND = 0.6
 XIS = (0.0, 0.3, 0.6, 0.9, 1.0)  # the five test ξ every run is scored at
 
