@@ -57,7 +57,8 @@ def main() -> None:
                 continue
             dest = out / run / f"eval-{style}"
             dest.mkdir(parents=True, exist_ok=True)
-            for name in ("metrics.csv", "floor.csv"):
+            # the levelled scores' metrics.json holds each ξ's level_coverage (the fraction of valid pixels kept)
+            for name in ("metrics.csv", "floor.csv", *(("metrics.json",) if style.endswith("-levelled") else ())):
                 if (folder / name).exists():
                     shutil.copy(folder / name, dest / name)
             rows = [r for r in _rows(folder / "metrics.csv") if any(abs(float(r["xi"]) - x) < 1e-9 for x in XIS)]
