@@ -105,18 +105,25 @@ def level_maps(
 
 
 def level_image(
-    image: np.ndarray, curve, pitch_deg: float, roll_deg: float, *, fov_deg: float = lens.DEFAULT_FOV_DEG
+    image: np.ndarray,
+    curve,
+    pitch_deg: float,
+    roll_deg: float,
+    *,
+    fov_deg: float = lens.DEFAULT_FOV_DEG,
+    fill: float | np.ndarray = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A tilted square fisheye (S, S) or (S, S, C) → (its level view, float32, bilinear; valid (S, S) bool): what a
-    level camera at the same place sees through the same lens, 0 inside the FOV circle where the tilted image has no
-    source (the corners beyond the circle are resampled as they fall)."""
+    level camera at the same place sees through the same lens, `fill` (a value or one per channel; black for an RGB
+    image in [0, 1]) inside the FOV circle where the tilted image has no source (the corners beyond the circle are
+    resampled as they fall)."""
     image = np.asarray(image)
     if image.ndim not in (2, 3) or image.shape[0] != image.shape[1]:
         raise ValueError(f"level_image: a square (S, S) or (S, S, C) image, got shape {image.shape}")
     rows, cols, valid = level_maps(curve, pitch_deg, roll_deg, size=image.shape[0], fov_deg=fov_deg)
     out = cv2.remap(image.astype(np.float32), cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     t = _grid(image.shape[0])
-    out[~valid & (np.hypot(t[:, None], t[None, :]) <= 1.0 + 1.0 / image.shape[0])] = 0.0  # corners: as resampled
+    out[~valid & (np.hypot(t[:, None], t[None, :]) <= 1.0 + 1.0 / image.shape[0])] = fill  # corners: as resampled
     return out, valid
 
 

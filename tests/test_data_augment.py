@@ -79,3 +79,32 @@ def test_optical_axis_rotation_is_a_polar_roll():
     for k in (1, 2, 3):
         turned = np.ascontiguousarray(np.rot90(rgb, k, axes=(0, 1)))
         np.testing.assert_allclose(np.asarray(sample_polar(turned, 0.5)), roll_polar(polar, 64 * k), atol=1e-5)
+
+
+def test_flip_crescent_blacks_out_what_a_tilted_camera_does_not_see():
+    """flip-crescent: the flip, then for about half the samples the crescent of a random tilt's level view, black
+    and out of the mask; the draws before it are flip's, so a flip run's samples are unchanged."""
+    from darswin_jax import level
+    from darswin_jax.data.augment import crescent_mask
+
+    rgb, depth, inside = _sample(size=64)
+    t = (2 * np.arange(64) + 1) / 64 - 1
+    circle = np.hypot(t[:, None], t[None, :]) <= 1
+    # the mask is level_maps' invalid pixels within the circle; a roll alone leaves none, a pitch a crescent
+    assert not crescent_mask(0.5, 0.0, 10.0).any()
+    cut = crescent_mask(0.5, 15.0, 0.0)
+    np.testing.assert_array_equal(cut, ~level.level_maps(0.5, 15.0, 0.0, size=64)[2] & circle)
+    # looking up, the tilted camera misses the bottom of the level view (image rows grow downwards)
+    assert 0.05 < cut[circle].mean() < 0.3 and cut[32:].sum() > 10 * cut[:32].sum()
+    cut_any = 0
+    for seed in range(20):
+        flip = augment_sample(np.random.default_rng(seed), rgb, depth, mode="flip")
+        got = augment_sample(np.random.default_rng(seed), rgb, depth, mode="flip-crescent", curve=0.5)
+        seen = got[2] | ~flip[2]  # where the flip's sample is valid and the crescent's is not: the crescent
+        hole = flip[2] & ~got[2]
+        np.testing.assert_array_equal(got[0][~hole], flip[0][~hole])
+        assert np.all(got[0][hole] == 0) and np.all(got[1][hole] == 0) and seen.any()
+        cut_any += bool(hole.any())
+    assert 5 <= cut_any <= 15  # about half the samples
+    with pytest.raises(ValueError, match="needs the image's lens"):
+        augment_sample(np.random.default_rng(0), rgb, depth, mode="flip-crescent")

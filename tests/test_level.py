@@ -61,6 +61,11 @@ def test_zero_tilt_levelling_changes_nothing_and_a_round_trip_keeps_smooth_depth
     image = rng.uniform(size=(64, 64, 3)).astype(np.float32)
     out, valid = level.level_image(image, 0.3, 0.0, 0.0)
     np.testing.assert_array_equal(out[valid], image[valid])
+    fill = np.array([-1.0, -2.0, -3.0], np.float32)  # the crescent without a source takes the fill (per channel)
+    out, valid = level.level_image(image, 0.3, 15.0, 0.0, fill=fill)
+    t = (2 * np.arange(64) + 1) / 64 - 1
+    crescent = ~valid & (np.hypot(t[:, None], t[None, :]) <= 1)
+    assert crescent.sum() > 50 and np.all(out[crescent] == fill) and np.all(out[valid] >= 0)
     t = (2 * np.arange(64) + 1) / 64 - 1
     u, v = np.meshgrid(t, t)
     depth = (2.0 + u + 0.5 * v**2).astype(np.float32)

@@ -289,7 +289,10 @@ def test_evaluate_level_levels_each_image_by_its_scenes_tilt(workdir, run_cli, c
     test = data.test_set(source, 0.6, **benchmark_render_options(run))
     n = len(test["image"])
     tilts = np.array([[source.factors(int(i))[k] for k in ("pitch_deg", "roll_deg")] for i in test["index"]])
-    views = np.stack([level.level_image(im, 0.6, *t)[0] for im, t in zip(test["image"], tilts, strict=True)])
+    black = data.normalize_rgb(np.zeros(3))  # the crescent without a source: black, as outside the FOV
+    views = np.stack(
+        [level.level_image(im, 0.6, *t, fill=black)[0] for im, t in zip(test["image"], tilts, strict=True)]
+    )
     pred = predictor.predict(views, np.full(n, 0.6, np.float32))
     back = [level.level_depth_back(p, 0.6, *t) for p, t in zip(pred, tilts, strict=True)]
     mask = test["mask"] & np.stack([b[1] for b in back])

@@ -7,6 +7,11 @@ maps the FOV circle onto itself and keeps ξ (and the polar grid, hence the k-NN
 the optical axis is an exact cyclic shift of the azimuth: on the polar grid, a counter-clockwise turn by
 360°·s/256 is `np.roll(polar, s, axis=1)` (`roll_polar`); on the pixel grid only multiples of 90° are exact,
 other angles resample.
+
+"flip-crescent" is "flip" and then, for half the samples, what levelling a tilted camera's image leaves out
+(`darswin_jax.level`): the crescent of the level view that a camera tilted by a random pitch (±20°) and roll (±12°)
+does not see, black in the image and out of the depth mask, so that a model reads levelled views
+(`predict.py --tilt`, `evaluate.py --level`) as it was trained.
 """
 
 from __future__ import annotations
@@ -16,9 +21,11 @@ import numpy as np
 
 from darswin_jax.data.common import valid_depth
 
-__all__ = ["AUGMENTATIONS", "augment_sample", "rotate_sample", "roll_polar"]
+__all__ = ["AUGMENTATIONS", "augment_sample", "crescent_mask", "rotate_sample", "roll_polar"]
 
-AUGMENTATIONS = ("none", "flip", "published")
+AUGMENTATIONS = ("none", "flip", "published", "flip-crescent")
+# flip-crescent's tilts: uniform in ±CRESCENT_PITCH_DEG, ±CRESCENT_ROLL_DEG (the randomised scenes' camera poses)
+CRESCENT_PITCH_DEG, CRESCENT_ROLL_DEG = 20.0, 12.0
 
 
 def rotate_sample(rgb: np.ndarray, depth: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -38,19 +45,30 @@ def augment_sample(
     *,
     mode: str = "published",
     inside: np.ndarray | None = None,
+    curve=None,
+    fov_deg: float = 175.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Randomly augment one fisheye: rgb (S, S, 3), depth (S, S) (0 where invalid) → (rgb, depth, mask).
 
-    mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring).
+    mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring) |
+    "flip-crescent" (needs the image's lens `curve` and `fov_deg`; the module docstring).
     The mask is recomputed from the augmented depth, like the published loader. `inside` (S, S) bool, the FOV
     circle (see `fisheye.fov_mask`), zeroes what a small rotation resamples into the pixels outside it (a rim
     of about one pixel).
     """
     if mode not in AUGMENTATIONS:
         raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {mode!r}")
-    if mode == "flip":
+    if mode in ("flip", "flip-crescent"):
         if rng.random() < 0.5:
             rgb, depth = rgb[:, ::-1], depth[:, ::-1]
+        if mode == "flip-crescent":
+            if curve is None:
+                raise ValueError("flip-crescent augmentation needs the image's lens (curve=...)")
+            if rng.random() < 0.5:
+                pitch = rng.uniform(-CRESCENT_PITCH_DEG, CRESCENT_PITCH_DEG)
+                roll = rng.uniform(-CRESCENT_ROLL_DEG, CRESCENT_ROLL_DEG)
+                seen = ~crescent_mask(curve, pitch, roll, size=rgb.shape[0], fov_deg=fov_deg)
+                rgb, depth = rgb * seen[..., None], depth * seen
     elif mode == "published":
         p = rng.random()
         if p < 0.5:
@@ -69,6 +87,16 @@ def augment_sample(
         depth = np.where(inside, depth, 0).astype(depth.dtype)
     mask = valid_depth(depth)
     return rgb, np.where(mask, depth, 0.0).astype(np.float32), mask
+
+
+def crescent_mask(curve, pitch_deg: float, roll_deg: float, *, size: int = 64, fov_deg: float = 175.0) -> np.ndarray:
+    """(size, size) bool: the pixels inside the FOV circle of a level view that a camera tilted by (pitch, roll) does
+    not see (`darswin_jax.level.level_maps`' invalid ones, within the circle)."""
+    from darswin_jax import level
+
+    valid = level.level_maps(curve, pitch_deg, roll_deg, size=size, fov_deg=fov_deg)[2]
+    t = (2.0 * np.arange(size) + 1.0) / size - 1.0
+    return ~valid & (np.hypot(t[:, None], t[None, :]) <= 1.0)
 
 
 def roll_polar(polar: np.ndarray, shift: int) -> np.ndarray:

@@ -195,6 +195,7 @@ def _levelled(images: np.ndarray, curve, tilts: np.ndarray):
     depth, covered))."""
     from darswin_jax import lens as lens_mod
     from darswin_jax import level
+    from darswin_jax.data.common import normalize_rgb
 
     if tilts.shape != (len(images), 2):
         raise ValueError(f"tilt must be (B, 2) pitch and roll per image, got shape {tilts.shape}")
@@ -205,7 +206,10 @@ def _levelled(images: np.ndarray, curve, tilts: np.ndarray):
         lenses = [curve] * len(images)
     else:
         lenses = [float(x) for x in curve]
-    views = np.stack([level.level_image(im, c, *t)[0] for im, c, t in zip(images, lenses, tilts, strict=True)])
+    black = normalize_rgb(np.zeros(3))  # the images are normalised: the crescent without a source is black
+    views = np.stack(
+        [level.level_image(im, c, *t, fill=black)[0] for im, c, t in zip(images, lenses, tilts, strict=True)]
+    )
 
     def back(depth) -> tuple[np.ndarray, np.ndarray]:
         pairs = [level.level_depth_back(d, c, *t) for d, c, t in zip(np.asarray(depth), lenses, tilts, strict=True)]
