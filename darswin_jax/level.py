@@ -6,7 +6,7 @@ scenes' convention, `data.fisheye.fisheye_rays`): pitch > 0 looks up, roll turns
 Camera frame: x right, y up, optical axis −z. Images are square S² fisheyes whose FOV circle is inscribed: pixel j's
 centre lies at (2j + 1) / S − 1 of the unit radius, as in the test sets and the model's input (an S² image
 area-averaged from a larger render). A level pixel whose ray falls outside the tilted camera's FOV has no source: it
-is black and marked invalid, and tilted pixels whose level ray leaves the level FOV get no depth back (half a pixel
+takes a fill value (black) and is marked invalid, and tilted pixels whose level ray leaves the level FOV get no depth back (half a pixel
 of slack at the rim). Depth is the distance along each ray, the same in both views. Pure numpy on the host (cv2
 remaps).
 """
