@@ -10,8 +10,8 @@ jit-compiled and vmap over a batch of lenses.
     >>> polar = jax.vmap(dj.sample_polar)(images, xis)  # (B, 400, 256, 3)
     >>> tables = jax.vmap(dj.knn_table)(xis)            # (B, 4096, 4) int32
 
-The network lives in `darswin_jax.models`, the data pipeline in `darswin_jax.data`, training and evaluation in
-`darswin_jax.train`.
+`darswin_jax.level` levels a tilted fisheye by its camera's pitch and roll (its gravity). The network lives in
+`darswin_jax.models`, the data pipeline in `darswin_jax.data`, training and evaluation in `darswin_jax.train`.
 """
 
 import warnings
