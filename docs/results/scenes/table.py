@@ -23,6 +23,8 @@ RUNS = {  # folder → (model, trained on)
     "default-random-point": ("default (DarSwin-Unet)", "random-point"),
     "default-random-level": ("default (DarSwin-Unet)", "random-level"),
     "default-random-level-seed1": ("default (DarSwin-Unet), seed 1", "random-level"),
+    # Trained with the levelled views' missing crescent (--augment flip-crescent), from the shipped pre-training.
+    "default-classic-crescent": ("default (DarSwin-Unet), flip-crescent", "classic"),
 }
 # heldout-level: the held-out scenes through a level camera (the held-out gap without the camera's tilt);
 # <style>-levelled: that style's tilted images levelled by each scene's recorded tilt (evaluate.py --level).
