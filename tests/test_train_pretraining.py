@@ -384,3 +384,21 @@ def test_train_default_runs_the_cached_pre_training_first(scene_cache, tmp_path,
     assert "(cached)" in out and "pre-training the encoder first" not in out
     assert (pre_dir / "checkpoints" / "4").stat().st_mtime_ns == stamp
     assert load_run_config(tmp_path / "b").init_from == str(pre_dir)
+
+
+def test_a_classic_pre_training_cached_before_the_scene_styles_is_reused(recorder, tmp_path, capsys):
+    calls, _ = recorder
+    pre = builtin_pretraining(xi_range=(0.5, 0.7), band="medium", config="default", overrides={}, steps=800, seed=0)
+    legacy = cache_path(pre, legacy=True)
+    assert legacy != cache_path(pre) and pre.data_options["style"] == "classic"
+    old = pre.to_json()
+    old["data_options"] = {k: v for k, v in old["data_options"].items() if k != "style"}  # as it was written then
+    (legacy / "checkpoints" / "800").mkdir(parents=True)
+    (legacy / "run.json").write_text(json.dumps(old))
+    assert _train(tmp_path, "a") == 0
+    ((depth, _, _),) = calls  # no pre-training: the old folder is the encoder
+    assert depth.init_from == str(legacy) and "(cached)" in capsys.readouterr().out
+    calls.clear()
+    assert _train(tmp_path, "b", "--scenes", "random") == 0  # another style has no such folder: it pre-trains
+    assert [c[0].model for c in calls] == ["darswin-classifier", "darswin-unet"]
+    assert calls[0][1] != legacy

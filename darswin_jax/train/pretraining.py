@@ -88,10 +88,14 @@ def _cache_root() -> pathlib.Path:
     return cache_dir() / "pretrain"
 
 
-def cache_path(pre: RunConfig) -> pathlib.Path:
+def cache_path(pre: RunConfig, *, legacy: bool = False) -> pathlib.Path:
     """$DARSWIN_CACHE/pretrain/[<classifier>-]<config>-<band>-<steps>steps-seed<seed>-<hash of the whole RunConfig>
-    (no classifier name for DarSwin's, whose folders were named before the baselines had one)."""
-    text = json.dumps(pre.to_json(), sort_keys=True)
+    (no classifier name for DarSwin's, whose folders were named before the baselines had one). legacy: the folder
+    of a classic-scenes pre-training cached before the scene styles existed (its hash without the style)."""
+    config = pre.to_json()
+    if legacy:
+        config["data_options"] = {k: v for k, v in config["data_options"].items() if k != "style"}
+    text = json.dumps(config, sort_keys=True)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     tag = pre.band or f"xi{pre.xi_range[0]:g}-{pre.xi_range[1]:g}"
     prefix = "" if pre.model == "darswin-classifier" else f"{pre.model}-"
@@ -106,6 +110,11 @@ def cached_pretraining(pre: RunConfig, *, progress: bool = True) -> tuple[pathli
     from darswin_jax.train.loop import train
 
     workdir = cache_path(pre)
+    if pre.data_options.get("style", "classic") == "classic" and train_state(workdir) != "done":
+        legacy = cache_path(pre, legacy=True)  # the same pre-training, cached before the styles: kept, not redone
+        if train_state(legacy) == "done":
+            print(f"pre-trained encoder: {legacy} (cached)", flush=True)
+            return legacy, None
     lock = workdir.with_name(workdir.name + ".lock")  # two depth runs started at once pre-train only once
     with file_lock(lock, waiting=f"waiting for another process's pre-training ({workdir})"):
         state = train_state(workdir)  # the folder's name hashes the whole config, its steps included
