@@ -279,9 +279,11 @@ def test_evaluate_level_levels_each_image_by_its_scenes_tilt(workdir, run_cli, c
     from darswin_jax.train.evaluate import benchmark_render_options, evaluate_run
     from darswin_jax.train.inference import Predictor, evaluate_test_set
 
-    res = evaluate_run(workdir, [0.6], scenes="heldout", level=True, floor=False, progress=False)
+    res = evaluate_run(workdir, [0.6], scenes="heldout", level=True, lenses=["kb:0.01,0,0,0"], floor=False,
+                       progress=False)  # fmt: skip
     row = res["rows"][0]
     assert res["options"]["level"] is True and 0.7 < row["level_coverage"] < 1.0
+    assert 0.7 < res["lenses"][0]["level_coverage"] < 1.0  # another lens family, levelled through its own curve
     # By hand: each image levelled by its scene's recorded pitch and roll, predicted, mapped back, scored where covered.
     model, config, run, _ = load_run(workdir)
     predictor = Predictor(model, run.model, config)
