@@ -879,6 +879,12 @@ def host_lens(lens) -> RadialLens:
     return next(_unbatched(lens))
 
 
+def unstack_lenses(lens) -> list[RadialLens]:
+    """A concrete lens batch (fields of shape (n,)) → its n single lenses with Python-float fields (`stack_lenses`
+    undone); a lens without parameters → [that lens]."""
+    return list(_unbatched(as_lens(lens)))
+
+
 def stack_lenses(lenses) -> RadialLens:
     """Lenses of one family (a sequence) → one batch with float32 fields of shape (n,); a family without
     parameters (`Equidistant()`, ...) stays its one lens, which serves every image."""

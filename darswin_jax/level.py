@@ -6,9 +6,9 @@ scenes' convention, `data.fisheye.fisheye_rays`): pitch > 0 looks up, roll turns
 Camera frame: x right, y up, optical axis −z. Images are square S² fisheyes whose FOV circle is inscribed: pixel j's
 centre lies at (2j + 1) / S − 1 of the unit radius, as in the test sets and the model's input (an S² image
 area-averaged from a larger render). A level pixel whose ray falls outside the tilted camera's FOV has no source: it
-takes a fill value (black) and is marked invalid, and tilted pixels whose level ray leaves the level FOV get no depth back (half a pixel
-of slack at the rim). Depth is the distance along each ray, the same in both views. Pure numpy on the host (cv2
-remaps).
+takes a fill value (black) and is marked invalid, and tilted pixels whose level ray leaves the level FOV get no depth
+back (half a pixel of slack at the rim). Depth is the distance along each ray, the same in both views. Pure numpy on
+the host (cv2 remaps).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 
 from darswin_jax import lens
 
-__all__ = ["level_depth_back", "level_image", "level_maps", "tilt_rotation"]
+__all__ = ["crescent_mask", "level_depth_back", "level_image", "level_maps", "tilt_rotation"]
 
 
 def tilt_rotation(pitch_deg: float, roll_deg: float) -> np.ndarray:
@@ -38,6 +38,12 @@ def tilt_rotation(pitch_deg: float, roll_deg: float) -> np.ndarray:
 def _grid(size: int) -> np.ndarray:
     """Pixel centres (size,) in units of the FOV circle's radius."""
     return (2.0 * np.arange(size) + 1.0) / size - 1.0
+
+
+def _circle(size: int, slack: float = 0.0) -> np.ndarray:
+    """(size, size) bool: the pixel centres within the FOV circle, widened by `slack` (in units of its radius)."""
+    t = _grid(size)
+    return np.hypot(t[:, None], t[None, :]) <= 1.0 + slack
 
 
 def _rim_slope(curve: lens.RadialLens, fov_deg: float, focal: float) -> float:
@@ -96,8 +102,7 @@ def level_maps(
     curve = _check(curve, fov_deg, size)
     rot = tilt_rotation(pitch_deg, roll_deg)
     rays = _rays(curve, float(fov_deg), int(size))
-    t = _grid(size)
-    own_circle = np.hypot(t[:, None], t[None, :]) <= 1.0 + 1.0 / size
+    own_circle = _circle(size, 1.0 / size)
     # level → tilted: camera = Rᵀ · world (rows of rays @ R); tilted → level: world = R · camera (rays @ Rᵀ)
     moved = rays @ rot.T if back else rays @ rot
     rows, cols, inside = _project(curve, moved, float(fov_deg), int(size))
@@ -122,8 +127,7 @@ def level_image(
         raise ValueError(f"level_image: a square (S, S) or (S, S, C) image, got shape {image.shape}")
     rows, cols, valid = level_maps(curve, pitch_deg, roll_deg, size=image.shape[0], fov_deg=fov_deg)
     out = cv2.remap(image.astype(np.float32), cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    t = _grid(image.shape[0])
-    out[~valid & (np.hypot(t[:, None], t[None, :]) <= 1.0 + 1.0 / image.shape[0])] = fill  # corners: as resampled
+    out[~valid & _circle(image.shape[0], 1.0 / image.shape[0])] = fill  # corners: as resampled
     return out, valid
 
 
@@ -140,3 +144,11 @@ def level_depth_back(
     out = cv2.remap(depth, cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     out[~covered] = 0.0
     return out, covered
+
+
+def crescent_mask(
+    curve, pitch_deg: float, roll_deg: float, *, size: int = 64, fov_deg: float = lens.DEFAULT_FOV_DEG
+) -> np.ndarray:
+    """(size, size) bool: the pixels inside the FOV circle of a level view that a camera tilted by (pitch, roll) does
+    not see (`level_maps`' invalid ones, within the circle)."""
+    return ~level_maps(curve, pitch_deg, roll_deg, size=size, fov_deg=fov_deg)[2] & _circle(size)

@@ -85,7 +85,7 @@ def test_flip_crescent_blacks_out_what_a_tilted_camera_does_not_see():
     """flip-crescent: the flip, then for about half the samples the crescent of a random tilt's level view, black
     and out of the mask; the draws before it are flip's, so a flip run's samples are unchanged."""
     from darswin_jax import level
-    from darswin_jax.data.augment import crescent_mask
+    from darswin_jax.level import crescent_mask
 
     rgb, depth, inside = _sample(size=64)
     t = (2 * np.arange(64) + 1) / 64 - 1

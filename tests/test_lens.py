@@ -500,3 +500,12 @@ def test_polynomial_families_jit_vmap_grad(curve):
 def test_bad_polynomial_lenses_raise(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_unstack_lenses_undoes_stack_lenses():
+    singles = [lens.KannalaBrandt(0.01 * i, -0.002, 0.0, 0.001 * i) for i in range(3)]
+    back = lens.unstack_lenses(lens.stack_lenses(singles))
+    assert [type(x) for x in back] == [lens.KannalaBrandt] * 3
+    for got, want in zip(back, singles, strict=True):
+        np.testing.assert_allclose([got.k1, got.k2, got.k3, got.k4], [want.k1, want.k2, want.k3, want.k4], rtol=1e-6)
+    assert lens.unstack_lenses(lens.Equidistant()) == [lens.Equidistant()]

@@ -21,7 +21,7 @@ import numpy as np
 
 from darswin_jax.data.common import valid_depth
 
-__all__ = ["AUGMENTATIONS", "augment_sample", "crescent_mask", "rotate_sample", "roll_polar"]
+__all__ = ["AUGMENTATIONS", "augment_sample", "rotate_sample", "roll_polar"]
 
 AUGMENTATIONS = ("none", "flip", "published", "flip-crescent")
 # flip-crescent's tilts: uniform in ±CRESCENT_PITCH_DEG, ±CRESCENT_ROLL_DEG (the randomised scenes' camera poses)
@@ -67,6 +67,8 @@ def augment_sample(
             if rng.random() < 0.5:
                 pitch = rng.uniform(-CRESCENT_PITCH_DEG, CRESCENT_PITCH_DEG)
                 roll = rng.uniform(-CRESCENT_ROLL_DEG, CRESCENT_ROLL_DEG)
+                from darswin_jax.level import crescent_mask
+
                 seen = ~crescent_mask(curve, pitch, roll, size=rgb.shape[0], fov_deg=fov_deg)
                 rgb, depth = rgb * seen[..., None], depth * seen
     elif mode == "published":
@@ -87,16 +89,6 @@ def augment_sample(
         depth = np.where(inside, depth, 0).astype(depth.dtype)
     mask = valid_depth(depth)
     return rgb, np.where(mask, depth, 0.0).astype(np.float32), mask
-
-
-def crescent_mask(curve, pitch_deg: float, roll_deg: float, *, size: int = 64, fov_deg: float = 175.0) -> np.ndarray:
-    """(size, size) bool: the pixels inside the FOV circle of a level view that a camera tilted by (pitch, roll) does
-    not see (`darswin_jax.level.level_maps`' invalid ones, within the circle)."""
-    from darswin_jax import level
-
-    valid = level.level_maps(curve, pitch_deg, roll_deg, size=size, fov_deg=fov_deg)[2]
-    t = (2.0 * np.arange(size) + 1.0) / size - 1.0
-    return ~valid & (np.hypot(t[:, None], t[None, :]) <= 1.0)
 
 
 def roll_polar(polar: np.ndarray, shift: int) -> np.ndarray:

@@ -1167,13 +1167,16 @@ def predict_main(argv: Sequence[str] | None = None) -> int:
 
 def _tilt_arg(text: str) -> tuple[float, float]:
     """--tilt PITCH,ROLL → (pitch, roll) degrees; an argparse error naming the problem otherwise."""
+    from darswin_jax.level import tilt_rotation
+
     try:
-        values = tuple(float(x) for x in text.split(","))
+        pitch, roll = (float(x) for x in text.split(","))
+        tilt_rotation(pitch, roll)  # the angles' bounds
     except ValueError:
-        values = ()
-    if len(values) != 2 or not all(math.isfinite(v) and abs(v) <= 90 for v in values):
-        raise argparse.ArgumentTypeError(f"expected PITCH,ROLL in degrees within ±90 (e.g. 10,-3), got {text!r}")
-    return values
+        raise argparse.ArgumentTypeError(
+            f"expected PITCH,ROLL in degrees within ±90 (e.g. 10,-3), got {text!r}"
+        ) from None
+    return pitch, roll
 
 
 def _predict(args: argparse.Namespace) -> dict[str, Any]:

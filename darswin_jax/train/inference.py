@@ -193,19 +193,15 @@ def evaluate_batches(
 def _levelled(images: np.ndarray, curve, tilts: np.ndarray):
     """(the level views of `images` through their lenses, back: level-view depth (B, S, S) → (the images' own
     depth, covered))."""
-    from darswin_jax import lens as lens_mod
     from darswin_jax import level
     from darswin_jax.data.common import normalize_rgb
+    from darswin_jax.lens import unstack_lenses
 
     if tilts.shape != (len(images), 2):
         raise ValueError(f"tilt must be (B, 2) pitch and roll per image, got shape {tilts.shape}")
-    if isinstance(curve, RadialLens) and lens_mod.lens_shape(curve):
-        fields = [f.name for f in dataclasses.fields(curve)]
-        lenses = [type(curve)(**{f: np.asarray(getattr(curve, f))[i] for f in fields}) for i in range(len(images))]
-    elif isinstance(curve, RadialLens):
-        lenses = [curve] * len(images)
-    else:
-        lenses = [float(x) for x in curve]
+    lenses = unstack_lenses(curve) if isinstance(curve, RadialLens) else [float(x) for x in curve]
+    if len(lenses) == 1:  # a lens without parameters serves every image
+        lenses *= len(images)
     black = normalize_rgb(np.zeros(3))  # the images are normalised: the crescent without a source is black
     views = np.stack(
         [level.level_image(im, c, *t, fill=black)[0] for im, c, t in zip(images, lenses, tilts, strict=True)]
