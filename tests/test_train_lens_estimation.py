@@ -28,8 +28,8 @@ SCENES = {"count": 30, "height": 32}  # 6 test panoramas
 def _estimator_run(workdir, steps, lenses=TWO_CLUSTERS):
     run = RunConfig(
         xi_range=None, lens_family=lenses, model="lens-estimator", config="tiny", steps=steps, batch_size=16,
-        base_lr=1e-3, optimizer="adamw", warmup_steps=5, checkpoint_every=steps, val_every=steps, val_images=8,
-        data_options=SCENES, loader_options={"size": 32, "render_size": 64, "fov_deg": 175.0, "augment": "flip"},
+        base_lr=1e-2, optimizer="adamw", warmup_steps=5, checkpoint_every=steps, val_every=steps, val_images=8,
+        data_options=SCENES, loader_options={"size": 48, "render_size": 96, "fov_deg": 175.0, "augment": "flip"},
     )  # fmt: skip
     return train(run, workdir, progress=False)
 
@@ -40,7 +40,7 @@ def runs(scene_cache, tmp_path_factory):
     root = tmp_path_factory.mktemp("lens_estimation")
     mp = pytest.MonkeyPatch()
     mp.setenv("DARSWIN_CACHE", str(scene_cache(root / "cache")))
-    summary = _estimator_run(root / "lens", 150)  # at 0.28 of the mean-ξ error by then (the test asks < 0.5)
+    summary = _estimator_run(root / "lens", 80)  # at 0.23 of the mean-ξ error by then (the test asks < 0.5)
     model, _ = build_model(
         "darswin-unet", "tiny", {"depths": (2, 2), "num_heads": (1, 1), "unproject": "cell", "head_kernel": 1}, seed=0
     )
@@ -61,7 +61,7 @@ def test_the_estimator_learns(runs):
     source = data.open_source(None, progress=False, **SCENES)
     n = len(source.split_indices("test"))
     loader = data.Loader(source, split="test", batch_size=n, lens_family=TWO_CLUSTERS, seed=7, epochs=8, prefetch=1,
-                         size=32, render_size=64, augment="none")  # fmt: skip
+                         size=48, render_size=96, augment="none")  # fmt: skip
     batches = list(loader)
     truth = np.concatenate([b["xi"] for b in batches]).astype(np.float64)
     guess = np.concatenate([predict_lens(load_estimator(lens_run)[0], b["image"]) for b in batches])
@@ -98,7 +98,7 @@ def test_predict_lens_auto_is_the_estimated_lens_given_by_hand(runs, tmp_path, c
     # The estimate is the estimator's on the prepared photo.
     from darswin_jax.train.predict import prepare_photo, read_photo
 
-    view = prepare_photo(read_photo(photo), 0.0, size=32)[0]
+    view = prepare_photo(read_photo(photo), 0.0, size=48)[0]
     assert saved["xi"] == pytest.approx(estimate_lens(view, load_estimator(lens_run))["xi"], abs=1e-6)
     # Without --xi or --calib the lens is estimated too; then the same ξ given by hand gives the same depth.
     assert predict_main([str(photo), "--lens-model", str(lens_run), "--workdir", str(depth_run), "--out",
@@ -134,7 +134,7 @@ def test_evaluate_lens_auto_scores_each_image_with_its_estimate(runs, tmp_path, 
     render = benchmark_render_options(run)
     for label, curve in (("xi=0.2", 0.2), ("equisolid", lens.Equisolid())):
         test = data.test_set(source, curve, **render)
-        seen = data.test_set(source, curve, **{**render, "size": 32})
+        seen = data.test_set(source, curve, **{**render, "size": 48})
         xi_hat = predict_lens(estimator[0], seen["image"][:4])
         by_hand = evaluate_test_set(predictor, {"image": test["image"][:4], "depth": test["depth"][:4],
                                                 "mask": test["mask"][:4], "xi": xi_hat.astype(np.float32)})  # fmt: skip
@@ -169,7 +169,7 @@ def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     assert train_main(args) == 0
     run = json.loads((wd / "run.json").read_text())
     assert run["model"] == "lens-estimator" and run["lens_family"] == ESTIMATOR_LENSES and run["xi_range"] is None
-    assert run["loader_options"]["size"] == 32 and run["loader_options"]["render_size"] == 256
+    assert run["loader_options"]["size"] == 48 and run["loader_options"]["render_size"] == 512
     assert (wd / "metrics.csv").read_text().splitlines()[0].endswith("val_xi_mae,val_radius_px")
     assert resolve_lens_run(wd) == wd
     latest = tmp_path / "runs" / "latest-lens"  # a finished run under runs/ is the default estimator
@@ -207,5 +207,5 @@ def test_bad_input(tmp_path, run_cli, monkeypatch):
     assert code == 2 and "--model cnn-unet is a depth model" in err
     code, err = run_cli(train_main, ["--task", "lens", "--lens-family", "mix:1*kb:-0.3..0,0,0,0"])
     assert code == 2 and "folds at" in err
-    code, err = run_cli(train_main, ["--task", "lens", "--set", "widths=0"])
+    code, err = run_cli(train_main, ["--task", "lens", "--set", "hidden=0"])
     assert code == 2 and "positive" in err

@@ -1,11 +1,13 @@
-"""The lens estimator: a small CNN that reads a fisheye image and predicts its lens as the equivalent unified ξ
-(`lens_fit.equivalent_xi`: the unified lens whose curve, normalised at the FOV rim, is closest to the camera's).
+"""The lens estimator: plumb-line evidence and ring statistics read off a fisheye, and a small MLP that turns them
+into the lens as the equivalent unified ξ (`lens_fit.equivalent_xi`: the unified lens whose curve, normalised at the
+FOV rim, is closest to the camera's).
 
-The image is the fisheye as every model here reads it: the `fov_deg` circle inscribed in the square input, black and
-masked outside. Each level is two 3x3 conv + BatchNorm + ReLU blocks and 2x2 max pooling; the input carries its
-pixel radius as a fourth channel, and the last map is flattened rather than pooled, because where in the image a
-line bends is what tells one lens from another. A dense layer and a softplus give ξ >= 0. Docs:
-docs/lenses.md#without-a-calibration-the-lens-estimator.
+The image is the fisheye as every model here reads it: the `fov_deg` circle inscribed in the square input, black
+outside. From its grey image (the channels' mean) come two fixed, parameter-free feature sets (`darswin_jax.plumb`):
+the plumb-line cost of each candidate ξ (how well the strongest edges fit straight lines of the world through that
+lens; rescaled to [0, 1] over the candidates) and, per ring of the image at a few blurs, how radial the edge
+orientations are and how strong. BatchNorm, two GELU layers and a softplus read ξ >= 0 from them; gradients stop at
+the features. Docs: docs/lenses.md#without-a-calibration-the-lens-estimator.
 """
 
 from __future__ import annotations
@@ -15,43 +17,76 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
-from darswin_jax import lens
+from darswin_jax import lens, plumb
 
-__all__ = ["ESTIMATOR_CONFIGS", "LensEstimator", "LensEstimatorConfig", "estimator_config"]
+__all__ = [
+    "CANDIDATES",
+    "ESTIMATOR_CONFIGS",
+    "LensEstimator",
+    "LensEstimatorConfig",
+    "estimator_config",
+    "lens_features",
+]
+
+# The candidate lenses of the plumb-line cost: steps of 0.05 over [0, 1], where the curves differ most, coarser to 3.
+CANDIDATES = tuple(round(0.05 * i, 2) for i in range(21)) + (1.2, 1.4, 1.7, 2.0, 2.5, 3.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class LensEstimatorConfig:
-    """The estimator's sizes: conv widths per level (2x2 pooling between levels), the input size, the dense layer."""
+    """The estimator's input size and features (blurs in pixels of that input) and its MLP's width."""
 
-    widths: tuple[int, ...] = (16, 32, 64, 128)
-    hidden: int = 64
-    image_size: int = 64
+    image_size: int = 256
     in_chans: int = 3
     fov_deg: float = lens.DEFAULT_FOV_DEG
+    candidates: tuple[float, ...] = CANDIDATES
+    edges: int = 8192  # the strongest edge pixels the plumb-line cost reads
+    edge_sigma: float = 2.0
+    tau: float = 0.006  # px⁻¹: a curvature residual above it counts as an edge that is no straight line
+    ring_sigmas: tuple[float, ...] = (1.0, 2.0, 4.0)
+    rings: int = 16
+    hidden: int = 64
     bn_momentum: float = 0.9
     bn_eps: float = 1e-5
 
     def validate(self) -> LensEstimatorConfig:
-        if not self.widths or any(w < 1 for w in self.widths) or self.hidden < 1:
-            raise ValueError(
-                f"LensEstimatorConfig: widths and hidden must be positive, got {self.widths}, {self.hidden}"
-            )
-        if self.image_size % 2 ** (len(self.widths) - 1):
-            raise ValueError(
-                f"LensEstimatorConfig: image_size {self.image_size} must be divisible by 2**(levels-1) = "
-                f"{2 ** (len(self.widths) - 1)}"
-            )
+        name = "LensEstimatorConfig"
+        if self.hidden < 1 or self.rings < 1 or self.edges < 1 or self.in_chans < 1:
+            raise ValueError(f"{name}: hidden, rings, edges and in_chans must be positive, got {self.hidden}, "
+                             f"{self.rings}, {self.edges}, {self.in_chans}")  # fmt: skip
+        if (
+            not self.candidates
+            or any(c < 0 for c in self.candidates)
+            or list(self.candidates) != sorted(set(self.candidates))
+        ):
+            raise ValueError(f"{name}: candidates must be increasing ξ >= 0, got {self.candidates}")
+        sigmas = (self.edge_sigma, *self.ring_sigmas)
+        if not self.ring_sigmas or min(sigmas) <= 0 or self.tau <= 0:
+            raise ValueError(f"{name}: the blurs (edge_sigma, ring_sigmas) and tau must be positive")
+        if self.edges > self.image_size**2:
+            raise ValueError(f"{name}: edges {self.edges} exceeds the {self.image_size}² pixels of the input")
+        widest = 3.0 * max(sigmas) + 4.0
+        if self.image_size < 4 * widest:
+            raise ValueError(f"{name}: image_size {self.image_size} is too small for a blur of {max(sigmas)} px "
+                             f"(at least {int(4 * widest + 1)} px)")  # fmt: skip
         lens.check_lens(0.0, self.fov_deg)
         return self
 
 
 ESTIMATOR_CONFIGS: dict[str, LensEstimatorConfig] = {
     "default": LensEstimatorConfig(),
-    "tiny": LensEstimatorConfig(widths=(8, 16, 16), hidden=16, image_size=32),  # tests: a model in seconds
+    # tests: a model in seconds
+    "tiny": LensEstimatorConfig(
+        image_size=48,
+        edges=256,
+        edge_sigma=1.0,
+        ring_sigmas=(1.0,),
+        rings=4,
+        hidden=16,
+        candidates=(0.0, 0.25, 0.5, 0.75, 1.0, 2.0, 3.0),
+    ),  # fmt: skip
 }
 
 
@@ -62,13 +97,14 @@ def estimator_config(name: str = "default", **overrides: Any) -> LensEstimatorCo
     return named_config(ESTIMATOR_CONFIGS, name, overrides, "the lens estimator")
 
 
-class _Conv(nnx.Module):
-    def __init__(self, cin: int, cout: int, config: LensEstimatorConfig, *, rngs: nnx.Rngs):
-        self.conv = nnx.Conv(cin, cout, (3, 3), padding="SAME", use_bias=False, rngs=rngs)
-        self.bn = nnx.BatchNorm(cout, momentum=config.bn_momentum, epsilon=config.bn_eps, rngs=rngs)
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        return jax.nn.relu(self.bn(self.conv(x)))
+def lens_features(gray: jax.Array, config: LensEstimatorConfig) -> jax.Array:
+    """The estimator's fixed features of one (S, S) grey fisheye: the plumb-line cost of each candidate, rescaled
+    to [0, 1], then the ring statistics at each blur → (len(candidates) + 3 · rings · len(ring_sigmas),)."""
+    edges = plumb.edge_elements(gray, sigma=config.edge_sigma, count=config.edges)
+    cost = plumb.edge_curvature_cost(edges, config.candidates, fov_deg=config.fov_deg, tau=config.tau)
+    cost = (cost - cost.min()) / (cost.max() - cost.min() + 1e-6)
+    rings = [plumb.ring_orientation(gray, sigma=s, rings=config.rings) for s in config.ring_sigmas]
+    return jnp.concatenate([cost, *rings])
 
 
 class LensEstimator(nnx.Module):
@@ -78,16 +114,10 @@ class LensEstimator(nnx.Module):
     def __init__(self, config: LensEstimatorConfig, *, rngs: nnx.Rngs):
         config.validate()
         self.config = config
-        w = config.widths
-        cins = [config.in_chans + 1, *w[:-1]]
-        self.levels = nnx.List(
-            [
-                nnx.List([_Conv(c, o, config, rngs=rngs), _Conv(o, o, config, rngs=rngs)])
-                for c, o in zip(cins, w, strict=True)
-            ]
-        )
-        side = config.image_size // 2 ** (len(w) - 1)
-        self.hidden = nnx.Linear(side * side * w[-1], config.hidden, rngs=rngs)
+        width = len(config.candidates) + 3 * config.rings * len(config.ring_sigmas)
+        self.norm = nnx.BatchNorm(width, momentum=config.bn_momentum, epsilon=config.bn_eps, rngs=rngs)
+        self.fc1 = nnx.Linear(width, config.hidden, rngs=rngs)
+        self.fc2 = nnx.Linear(config.hidden, config.hidden, rngs=rngs)
         self.out = nnx.Linear(config.hidden, 1, rngs=rngs)
 
     def __call__(self, image: jax.Array, lens_: Any = None) -> jax.Array:
@@ -95,13 +125,8 @@ class LensEstimator(nnx.Module):
         s, cin = self.config.image_size, self.config.in_chans
         if image.ndim != 4 or image.shape[1:] != (s, s, cin):
             raise ValueError(f"LensEstimator: image must be (B, {s}, {s}, {cin}), got {tuple(image.shape)}")
-        t = np.linspace(-1.0, 1.0, s, dtype=np.float32)  # the fisheye convention: corner pixel centres at ±1
-        radius = np.hypot(t[:, None], t[None, :])[None, :, :, None]
-        radius = jnp.broadcast_to(jnp.asarray(radius, image.dtype), (*image.shape[:3], 1))
-        x = jnp.concatenate([image, radius], axis=-1)
-        for i, (first, second) in enumerate(self.levels):
-            if i:
-                x = nnx.max_pool(x, (2, 2), strides=(2, 2))
-            x = second(first(x))
-        x = jax.nn.relu(self.hidden(x.reshape(x.shape[0], -1)))
+        gray = jnp.mean(image.astype(jnp.float32), axis=-1)
+        feats = jax.lax.stop_gradient(jax.vmap(lambda g: lens_features(g, self.config))(gray))
+        x = jax.nn.gelu(self.fc1(self.norm(feats)))
+        x = jax.nn.gelu(self.fc2(x))
         return jax.nn.softplus(self.out(x)[:, 0])

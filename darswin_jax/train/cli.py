@@ -382,7 +382,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--task",
         choices=("depth", "lens"),
         default="depth",
-        help="depth (default): a depth model; lens: the lens estimator that reads the lens off the image (a CNN, "
+        help="depth (default): a depth model; lens: the lens estimator that reads the lens off the image (plumb-line "
+        "and ring features of a 256-px fisheye and an MLP, "
         f"the recipe darswin_jax.train.recipes.LENS: {LENS.steps} steps (--quick: {LENS_QUICK.steps}) on built-in "
         "scenes through unified lenses ξ 0-3, equidistant, equisolid and Kannala-Brandt ones; about 15 min on a "
         "2-core CPU; runs/latest-lens points at it; predict.py --lens auto uses it; "
