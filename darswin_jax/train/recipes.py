@@ -95,15 +95,18 @@ class LensRecipe:
 
 # The lenses the estimator learns from: the unified lens over ξ ∈ [0, 3] (perspective-like through to beyond the
 # real fisheyes' 1.7-2.3), equidistant and equisolid lenses, and a box of Kannala-Brandt lenses (equivalent ξ
-# 1.1-3.4) that is monotone over the 175° FOV at every corner. Stereographic is unified ξ = 1 exactly.
+# 1.1-3.4) that is monotone over the 175° FOV at every corner. Stereographic is unified ξ = 1 exactly. Where the
+# image says little the estimate leans to this prior: 40 % on ξ ∈ [0, 1] halved the δ1 lost there against ξ uniform
+# on [0, 3] and cost the real fisheyes' lenses 0.004 (docs/results/lens_estimator).
 ESTIMATOR_LENSES = (
-    "mix:0.6*unified:0.0..3.0|0.1*equidistant|0.1*equisolid|0.2*kb:-0.05..0.05,-0.01..0.01,-0.002..0.002,0.0"
+    "mix:0.4*unified:0.0..1.0|0.2*unified:1.0..3.0|0.1*equidistant|0.1*equisolid"
+    "|0.2*kb:-0.05..0.05,-0.01..0.01,-0.002..0.002,0.0"
 )
 LENS = LensRecipe(
-    config="default", lenses=ESTIMATOR_LENSES, optimizer="adamw", lr=2e-3, warmup_steps=50, steps=1200,
-    batch_size=32, augment="flip", render_size=256, val_images=64,
+    config="default", lenses=ESTIMATOR_LENSES, optimizer="adamw", lr=2e-3, warmup_steps=50, steps=400,
+    batch_size=32, augment="flip", render_size=512, val_images=64,
 )  # fmt: skip
-LENS_QUICK = dataclasses.replace(LENS, steps=200)  # train.py --task lens --quick: a pipeline check
+LENS_QUICK = dataclasses.replace(LENS, steps=50)  # train.py --task lens --quick: a pipeline check
 
 
 def recipe_for(model: str = "darswin-unet", config: str | None = None, *, quick: bool = False) -> Recipe:
