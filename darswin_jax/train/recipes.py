@@ -97,7 +97,7 @@ class LensRecipe:
 # real fisheyes' 1.7-2.3), equidistant and equisolid lenses, and a box of Kannala-Brandt lenses (equivalent ξ
 # 1.1-3.4) that is monotone over the 175° FOV at every corner. Stereographic is unified ξ = 1 exactly. Where the
 # image says little the estimate leans to this prior: 40 % on ξ ∈ [0, 1] halved the δ1 lost there against ξ uniform
-# on [0, 3] and cost the real fisheyes' lenses 0.004 (docs/results/lens_estimator).
+# on [0, 3] (docs/results/lens_estimator).
 ESTIMATOR_LENSES = (
     "mix:0.4*unified:0.0..1.0|0.2*unified:1.0..3.0|0.1*equidistant|0.1*equisolid"
     "|0.2*kb:-0.05..0.05,-0.01..0.01,-0.002..0.002,0.0"
