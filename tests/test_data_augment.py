@@ -108,3 +108,29 @@ def test_flip_crescent_blacks_out_what_a_tilted_camera_does_not_see():
     assert 5 <= cut_any <= 15  # about half the samples
     with pytest.raises(ValueError, match="needs the image's lens"):
         augment_sample(np.random.default_rng(0), rgb, depth, mode="flip-crescent")
+
+
+def test_flip_noise_adds_gaussian_noise_inside_the_circle_only():
+    """flip-noise: the flip's sample (same draws first), plus N(0, σ²) per pixel and channel inside the circle,
+    σ uniform in [0, NOISE_MAX], clipped to [0, 1]; depth and mask untouched."""
+    from darswin_jax.data.augment import NOISE_MAX
+
+    size = 128
+    _, inside = fisheye_rays(0.5, size=size)
+    rgb = np.full((size, size, 3), 0.5, np.float32) * inside[..., None]  # mid-grey: no clipping
+    depth = (np.full((size, size), 3.0) * inside).astype(np.float32)
+    sigmas = []
+    for seed in range(12):
+        flip = augment_sample(np.random.default_rng(seed), rgb, depth, mode="flip", inside=inside)
+        got = augment_sample(np.random.default_rng(seed), rgb, depth, mode="flip-noise", inside=inside)
+        np.testing.assert_array_equal(got[1], flip[1])
+        np.testing.assert_array_equal(got[2], flip[2])
+        noise = got[0] - flip[0]
+        assert np.all(noise[~inside] == 0) and got[0].min() >= 0 and got[0].max() <= 1
+        rng_sigma = np.random.default_rng(seed)
+        rng_sigma.random()  # the flip's draw
+        sigma = rng_sigma.uniform(0.0, NOISE_MAX)
+        np.testing.assert_allclose(noise[inside].std(), sigma, rtol=0.03, atol=2e-4)
+        assert abs(noise[inside].mean()) < 3 * sigma / np.sqrt(noise[inside].size) + 1e-6
+        sigmas.append(noise[inside].std())
+    assert min(sigmas) < 0.3 * NOISE_MAX and max(sigmas) > 0.7 * NOISE_MAX

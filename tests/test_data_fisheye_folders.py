@@ -346,6 +346,9 @@ def test_loader_batches_hold_one_lens_family_each(tmp_path):
     assert ["mei/" + n for n in alone.splits["test"]] == [n for n in src.splits["test"] if n.startswith("mei/")]
     with pytest.raises(ValueError, match="own cameras"):
         data.Loader(src, batch_size=2, xi_range="medium")
+    for rendered_only in ("flip-crescent", "flip-noise"):
+        with pytest.raises(ValueError, match=f"augment {rendered_only}: a fisheye folder's"):
+            data.Loader(src, batch_size=2, size=16, augment=rendered_only)
     loader = data.Loader(src, batch_size=2, size=16, workers=1, augment="published")
     families = [lens for lens in (src.lens_group(int(i)) for i in src.split_indices("train"))]
     expected = sum(families.count(f) // 2 for f in set(families))

@@ -12,6 +12,10 @@ other angles resample.
 (`darswin_jax.level`): the crescent of the level view that a camera tilted by a random pitch (±20°) and roll (±12°)
 does not see, black in the image and out of the depth mask, so that a model reads levelled views
 (`predict.py --tilt`, `evaluate.py --level`) as it was trained.
+
+"flip-noise" is "flip" and then Gaussian noise of a standard deviation drawn uniformly in [0, NOISE_MAX] (of the
+[0, 1] RGB range, independent per pixel and channel) added inside the FOV circle and clipped to [0, 1]: the renders
+are noise-free and a camera's are not (the lens estimator's recipe, docs/results/lens_estimator).
 """
 
 from __future__ import annotations
@@ -23,9 +27,10 @@ from darswin_jax.data.common import valid_depth
 
 __all__ = ["AUGMENTATIONS", "augment_sample", "rotate_sample", "roll_polar"]
 
-AUGMENTATIONS = ("none", "flip", "published", "flip-crescent")
+AUGMENTATIONS = ("none", "flip", "published", "flip-crescent", "flip-noise")
 # flip-crescent's tilts: uniform in ±CRESCENT_PITCH_DEG, ±CRESCENT_ROLL_DEG (the randomised scenes' camera poses)
 CRESCENT_PITCH_DEG, CRESCENT_ROLL_DEG = 20.0, 12.0
+NOISE_MAX = 0.03  # flip-noise: up to about 8 grey levels of 255
 
 
 def rotate_sample(rgb: np.ndarray, depth: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -51,16 +56,22 @@ def augment_sample(
     """Randomly augment one fisheye: rgb (S, S, 3), depth (S, S) (0 where invalid) → (rgb, depth, mask).
 
     mode "none" | "flip" (a random left-right flip only) | "published" (the scheme of the module docstring) |
-    "flip-crescent" (needs the image's lens `curve` and `fov_deg`; the module docstring).
+    "flip-crescent" (needs the image's lens `curve` and `fov_deg`; the module docstring) | "flip-noise" (the
+    module docstring).
     The mask is recomputed from the augmented depth, like the published loader. `inside` (S, S) bool, the FOV
     circle (see `fisheye.fov_mask`), zeroes what a small rotation resamples into the pixels outside it (a rim
     of about one pixel).
     """
     if mode not in AUGMENTATIONS:
         raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, got {mode!r}")
-    if mode in ("flip", "flip-crescent"):
+    if mode in ("flip", "flip-crescent", "flip-noise"):
         if rng.random() < 0.5:
             rgb, depth = rgb[:, ::-1], depth[:, ::-1]
+        if mode == "flip-noise":
+            sigma = rng.uniform(0.0, NOISE_MAX)
+            noise = rng.normal(0.0, sigma, rgb.shape).astype(np.float32)
+            where = np.ones(rgb.shape[:2], bool) if inside is None else inside
+            rgb = np.clip(rgb + noise * where[..., None], 0.0, 1.0).astype(rgb.dtype)
         if mode == "flip-crescent":
             if curve is None:
                 raise ValueError("flip-crescent augmentation needs the image's lens (curve=...)")

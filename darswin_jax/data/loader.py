@@ -83,12 +83,12 @@ class Loader:
     `bands.LensFamily` or its text, such as "kb:-0.02..0.02,0,0,0", in place of a ξ range: each sample's lens is
     drawn from it as ξ would be; a `bands.LensMixture` or its `mix:` text draws from several families, and xi is then
     each sample's equivalent unified ξ (B,) float32, `lens_fit.equivalent_xi`); random_yaw
-    (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" | "flip-crescent"
-    (`data.augment`; default "published" for train); shuffle (default on for train); drop_last (default True);
-    epochs (None = endless); size / render_size / fov_deg of the fisheye; prefetch (batches queued ahead), workers
-    (threads rendering samples); shard (index, count) for data-parallel processes: every process gives the same
-    seed and takes its batch_size slice of each global batch of count · batch_size (the slices together are
-    exactly the batch of an unsharded loader with that batch size).
+    (uniform in [0°, 360°), default on for train); augment "none" | "flip" | "published" | "flip-crescent" |
+    "flip-noise" (`data.augment`; default "published" for train); shuffle (default on for train); drop_last
+    (default True); epochs (None = endless); size / render_size / fov_deg of the fisheye; prefetch (batches queued
+    ahead), workers (threads rendering samples); shard (index, count) for data-parallel processes: every process
+    gives the same seed and takes its batch_size slice of each global batch of count · batch_size (the slices
+    together are exactly the batch of an unsharded loader with that batch size).
     """
 
     def __init__(
@@ -144,6 +144,8 @@ class Loader:
             raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {augment!r}")
         if augment == "flip-crescent" and self.native:
             raise ValueError("augment flip-crescent: a fisheye folder's images are not rendered level; use flip")
+        if augment == "flip-noise" and self.native:
+            raise ValueError("augment flip-noise: a fisheye folder's photos carry their camera's own noise; use flip")
         if epochs is not None and (not isinstance(epochs, (int, np.integer)) or epochs < 1):
             raise ValueError(f"epochs must be None (endless) or a positive integer, got {epochs!r}")
         if prefetch < 1 or workers < 1:

@@ -36,7 +36,7 @@ __all__ = [
 
 BANDS = ("very-low", "low", "medium", "high")
 CONFIG_NAMES = ("default", "tiny", "small", "paper")
-AUGMENTS = ("published", "flip", "none", "flip-crescent")
+AUGMENTS = ("published", "flip", "none", "flip-crescent", "flip-noise")
 
 
 def _value(text: str) -> Any:
