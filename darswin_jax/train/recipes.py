@@ -104,7 +104,7 @@ ESTIMATOR_LENSES = (
 )
 LENS = LensRecipe(
     config="default", lenses=ESTIMATOR_LENSES, optimizer="adamw", lr=2e-3, warmup_steps=50, steps=400,
-    batch_size=32, augment="flip", render_size=512, val_images=64,
+    batch_size=32, augment="flip-noise", render_size=512, val_images=64,
 )  # fmt: skip
 LENS_QUICK = dataclasses.replace(LENS, steps=50)  # train.py --task lens --quick: a pipeline check
 
