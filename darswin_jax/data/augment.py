@@ -69,9 +69,8 @@ def augment_sample(
             rgb, depth = rgb[:, ::-1], depth[:, ::-1]
         if mode == "flip-noise":
             sigma = rng.uniform(0.0, NOISE_MAX)
-            noise = rng.normal(0.0, sigma, rgb.shape).astype(np.float32)
-            where = np.ones(rgb.shape[:2], bool) if inside is None else inside
-            rgb = np.clip(rgb + noise * where[..., None], 0.0, 1.0).astype(rgb.dtype)
+            noise = rng.normal(0.0, sigma, rgb.shape).astype(np.float32)  # outside `inside`, cleared below
+            rgb = np.clip(rgb + noise, 0.0, 1.0).astype(rgb.dtype)
         if mode == "flip-crescent":
             if curve is None:
                 raise ValueError("flip-crescent augmentation needs the image's lens (curve=...)")

@@ -86,7 +86,7 @@ ESTIMATOR_CONFIGS: dict[str, LensEstimatorConfig] = {
         rings=4,
         hidden=16,
         candidates=(0.0, 0.25, 0.5, 0.75, 1.0, 2.0, 3.0),
-    ),  # fmt: skip
+    ),
 }
 
 
