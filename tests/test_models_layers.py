@@ -39,7 +39,9 @@ def test_conv3x3_custom_gradient_equals_autodiff():
     ours = jax.grad(f(ops.conv3x3_nobias), argnums=(0, 1))(x, w)
     plain = jax.grad(f(ops._conv3x3_plain), argnums=(0, 1))(x, w)
     for a, b in zip(ours, plain, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+        # Each entry sums 72-1152 products of entries up to ~20 in float32: a near-zero sum keeps an absolute
+        # rounding error of ~1e-6 of the largest entry, which the two summation orders place differently.
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(np.abs(b).max()))
 
 
 def test_batchnorm_follows_pytorch_semantics():
