@@ -32,7 +32,7 @@ PARAMS = {
     "swin-undis-upernet": (742_752, 59_302_986),
     "dat-upernet": (745_792, 59_336_202),
 }
-STEPS = 15  # by then the four are at 0.30-0.54 of their first loss (test_short_fit_lowers_the_loss asks < 0.75)
+STEPS = 15  # by then the three are at 0.30-0.54 of their first loss (test_short_fit_lowers_the_loss asks < 0.75)
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +44,9 @@ def batch():
 
 
 # The plain Swin models are the undistorting ones without the undistortion (the same logits network, checked by
-# test_plain_swin_models_are_the_undistorting_ones_on_the_raw_image), so these four train every parameter kind.
-FITTED = ("cnn-unet", "swin-undis-unet", "swin-undis-upernet", "dat-upernet")
+# test_plain_swin_models_are_the_undistorting_ones_on_the_raw_image), and dat-upernet's first stage is Swin-UperNet's
+# (its deformable blocks start in stage 1), so these three train every parameter kind and both heads.
+FITTED = ("cnn-unet", "swin-undis-unet", "dat-upernet")
 
 
 @pytest.fixture(scope="module", params=FITTED)

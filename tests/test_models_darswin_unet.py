@@ -147,7 +147,9 @@ def test_fused_expansion_gradients_equal_full(expansion, golden):
 
 @pytest.fixture(scope="module")
 def tiny():
-    model = models.DarSwinUnet(models.get_config("tiny", drop_path_rate=0.5), rngs=nnx.Rngs(params=0, dropout=1))
+    """Two stages: tracing, lens inputs and determinism do not depend on the depth (a third of the compile)."""
+    config = models.get_config("tiny", drop_path_rate=0.5, **TWO_STAGES)
+    model = models.DarSwinUnet(config, rngs=nnx.Rngs(params=0, dropout=1))
     model.eval()
     return model
 
@@ -387,18 +389,18 @@ def test_pointwise_head_depends_only_on_each_pixels_knn_features():
         models.get_config("tiny", head_kernel=5)
 
 
-@pytest.mark.slow
-def test_from_polar_of_the_images_own_samples_is_the_forward():
+def test_from_polar_refuses_samples_of_another_grid(tiny):
+    """from_polar of the image's own samples is the forward: test_unequal_patch_kernels_embed_expand_and_unproject_
+    consistently checks it, compiled, for two kernel pairs; here its check of the samples' shape."""
     from darswin_jax import sampling
 
-    cfg = models.get_config("tiny", head_kernel=1, **TWO_STAGES)
-    model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
-    model.eval()
-    image, xi, table = _inputs(2, seed=4)
-    polar = jax.vmap(lambda im, x: sampling.sample_polar(im, x, impl="xla", **cfg.grid_options()))(image, xi)
-    np.testing.assert_array_equal(model.from_polar(polar, xi, table), model(image, xi, table))
-    with pytest.raises(ValueError, match="polar must have shape"):
-        model.from_polar(polar[:, :-1], xi, table)
+    cfg = tiny.config
+
+    rings, azimuths = sampling.grid_sizes(cfg.radius_cuts, cfg.azimuth_cuts, cfg.samples_per_patch)
+    _, xi, table = _inputs(2, seed=4)
+    want = rf"polar must have shape \(B, {rings}, {azimuths}, 3\), got \(2, {rings - 1},"
+    with pytest.raises(ValueError, match=want):
+        tiny.from_polar(jnp.zeros((2, rings - 1, azimuths, 3)), xi, table)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -24,10 +24,12 @@ def test_output_is_one_xi_per_image_and_ignores_the_lens():
     model = _model()
     model.eval()
     image = np.random.default_rng(0).normal(size=(3, 32, 32, 3)).astype(np.float32)
-    out = model(image, jnp.zeros(3))
+    # compiled: eager, the features dispatch a few hundred operations one by one
+    with_lens, without = nnx.jit(lambda m, x, l: m(x, l)), nnx.jit(lambda m, x: m(x))
+    out = with_lens(model, image, jnp.zeros(3))
     assert out.shape == (3,) and np.all(np.isfinite(out)) and np.all(out >= 0)
-    np.testing.assert_array_equal(out, model(image, jnp.full(3, 2.5)))
-    np.testing.assert_array_equal(out, model(image))
+    np.testing.assert_array_equal(out, with_lens(model, image, jnp.full(3, 2.5)))
+    np.testing.assert_array_equal(out, without(model, image))
     with pytest.raises(ValueError, match=r"image must be \(B, 32, 32, 3\)"):
         model(image[:, :8])
 
@@ -78,12 +80,18 @@ def test_registry_and_configs():
 def test_the_features_are_the_plumb_line_cost_and_the_ring_statistics():
     config = estimator_config("default", **SMALL)
     gray = jnp.asarray(np.random.default_rng(4).normal(size=(32, 32)), jnp.float32)
-    feats = np.asarray(lens_features(gray, config))
-    edges = plumb.edge_elements(gray, sigma=1.0, count=64)
-    cost = np.asarray(plumb.edge_curvature_cost(edges, config.candidates, fov_deg=config.fov_deg, tau=config.tau))
+    feats = np.asarray(jax.jit(lambda g: lens_features(g, config))(gray))
+
+    @jax.jit
+    def cost_of(gray):
+        edges = plumb.edge_elements(gray, sigma=1.0, count=64)
+        return plumb.edge_curvature_cost(edges, config.candidates, fov_deg=config.fov_deg, tau=config.tau)
+
+    cost = np.asarray(cost_of(gray))
     np.testing.assert_allclose(feats[:4], (cost - cost.min()) / (cost.max() - cost.min() + 1e-6), atol=1e-6)
     assert feats[:4].min() == 0 and feats[:4].max() == pytest.approx(1, abs=1e-4)
-    np.testing.assert_allclose(feats[4:], plumb.ring_orientation(gray, sigma=1.0, rings=3), rtol=1e-6)
+    rings = jax.jit(lambda g: plumb.ring_orientation(g, sigma=1.0, rings=3))(gray)
+    np.testing.assert_allclose(feats[4:], rings, rtol=1e-6)
 
 
 def test_gradients_are_finite():

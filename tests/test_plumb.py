@@ -2,6 +2,7 @@
 (the line projected point by point with the lens' own curve), the isophote curvature of a disc, the cost's minimum
 on rendered straight edges, and the ring orientations of radial and concentric stripes."""
 
+import functools
 import math
 
 import jax
@@ -80,18 +81,23 @@ def _render_planes(xi, size=256, normals=None, width=0.01):
     return np.where(np.hypot(x, y) <= 1.0, gray, 0.0).astype(np.float32)
 
 
+@functools.partial(jax.jit, static_argnames=("sigma", "count", "candidates"))
+def _cost(gray, sigma, count, candidates):
+    """The plumb-line cost of each candidate, compiled (eager, it dispatches a few hundred operations one by one)."""
+    edges = plumb.edge_elements(gray, sigma=sigma, count=count)
+    return plumb.edge_curvature_cost(edges, candidates, fov_deg=FOV)
+
+
 @pytest.mark.parametrize("xi", [0.1, 0.5, 0.9])
 def test_the_cost_is_least_at_the_lens_that_drew_the_straight_edges(xi):
-    candidates = np.round(np.arange(0.0, 1.51, 0.05), 2)
-    edges = plumb.edge_elements(jnp.asarray(_render_planes(xi)), sigma=1.5, count=4096)
-    cost = np.asarray(plumb.edge_curvature_cost(edges, candidates, fov_deg=FOV))
+    candidates = tuple(float(c) for c in np.round(np.arange(0.0, 1.51, 0.05), 2))
+    cost = np.asarray(_cost(jnp.asarray(_render_planes(xi)), 1.5, 4096, candidates))
     assert abs(candidates[cost.argmin()] - xi) <= 0.05 + 1e-9
     assert cost.max() - cost.min() > 0.005  # a minimum, not a flat curve's noise
 
 
 def test_the_cost_of_an_image_without_edges_is_zero_not_nan():
-    edges = plumb.edge_elements(jnp.zeros((64, 64)), sigma=1.0, count=100)
-    cost = np.asarray(plumb.edge_curvature_cost(edges, [0.0, 1.0], fov_deg=FOV))
+    cost = np.asarray(_cost(jnp.zeros((64, 64)), 1.0, 100, (0.0, 1.0)))
     np.testing.assert_array_equal(cost, 0.0)
 
 

@@ -8,6 +8,7 @@ from darswin_jax.models.io import build_model
 from darswin_jax.train import inference, loop
 
 OVERRIDES = {"depths": (2, 2), "num_heads": (1, 1)}
+CNN = {"widths": (8, 16, 32)}
 
 
 @pytest.mark.parametrize("release_memory,expected", [(None, False), (False, False), (True, True)])
@@ -25,8 +26,9 @@ def test_trainer_passes_release_memory_to_its_compile_and_optimiser_state(monkey
     calls = []
     monkeypatch.setattr(inference, "release_unused_memory", lambda **kw: calls.append(("init", kw)))
     monkeypatch.setattr(loop, "release_unused_memory", lambda **kw: calls.append(("loop", kw)))
-    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)
-    t = loop.Trainer(model, "darswin-unet", config, release_memory=False)
+    # The smallest CNN: where the Trainer releases memory does not depend on the model (a fifth of the compile).
+    model, config = build_model("cnn-unet", "tiny", CNN, seed=0)
+    t = loop.Trainer(model, "cnn-unet", config, release_memory=False)
     rng = np.random.default_rng(0)
     s = config.image_size
     batch = {
@@ -37,8 +39,8 @@ def test_trainer_passes_release_memory_to_its_compile_and_optimiser_state(monkey
     }
     assert np.isfinite(float(t.step(batch)))
     assert calls == []
-    model, config = build_model("darswin-unet", "tiny", OVERRIDES, seed=0)  # the first Trainer donated its arrays
-    t2 = loop.Trainer(model, "darswin-unet", config, release_memory=True)
+    model, config = build_model("cnn-unet", "tiny", CNN, seed=0)  # the first Trainer donated its arrays
+    t2 = loop.Trainer(model, "cnn-unet", config, release_memory=True)
     t2.step(batch)
     assert [where for where, _ in calls] == ["init", "loop", "loop"]  # after init, after compiling, after the state
 
