@@ -51,6 +51,13 @@ def runs(tmp_path_factory):
     }
 
 
+@pytest.fixture(scope="module")
+def baked(runs, tmp_path_factory):
+    """The default run exported to ONNX for ξ = 0.6 (export_run's metadata, the file): two tests read one export."""
+    out = tmp_path_factory.mktemp("baked") / "default.onnx"
+    return export.export_run(runs["default"], fmt="onnx", out=out, lens="unified:0.6"), out
+
+
 def _images(n, seed=0):
     return np.random.default_rng(seed).normal(size=(n, 64, 64, 3)).astype(np.float32)
 
@@ -68,9 +75,8 @@ def _ort(path, feeds):
 
 
 @pytest.mark.slow
-def test_onnx_with_a_baked_lens_gives_the_jax_depth_at_every_batch_size(runs, tmp_path):
-    out = tmp_path / "default.onnx"
-    meta = export.export_run(runs["default"], fmt="onnx", out=out, lens="unified:0.6")
+def test_onnx_with_a_baked_lens_gives_the_jax_depth_at_every_batch_size(runs, baked):
+    meta, out = baked
     images = _images(8)
     want = _jax_depth(runs["default"], images, np.full(8, 0.6, np.float32))
     for b in (1, 3, 8):  # one file, any batch
@@ -127,9 +133,8 @@ def test_stablehlo_reloads_in_plain_jax_without_this_package(runs, tmp_path):
 
 
 @pytest.mark.slow
-def test_predict_onnx_writes_what_predict_writes(runs, tmp_path, capsys):
-    out = tmp_path / "default.onnx"
-    export.export_run(runs["default"], fmt="onnx", out=out, lens="unified:0.6")
+def test_predict_onnx_writes_what_predict_writes(runs, baked, tmp_path, capsys):
+    out = baked[1]
     photo = tmp_path / "photo.png"
     rng = np.random.default_rng(4)
     cv2.imwrite(str(photo), rng.integers(0, 255, (90, 120, 3), dtype=np.uint8))
