@@ -15,10 +15,13 @@ python train.py --xi-band medium --scenes random-point --workdir "$R/default-ran
 python train.py --xi-band medium --scenes random-level --workdir "$R/default-random-level" --no-progress
 python train.py --xi-band medium --scenes random-level --seed 1 --workdir "$R/default-random-level-seed1" --no-progress
 python train.py --xi-band medium --augment flip-crescent --workdir "$R/default-classic-crescent" --no-progress
+python train.py --xi-band medium --seed 1 --workdir "$R/default-classic-seed1" --no-progress
+python train.py --xi-band medium --augment flip-crescent --seed 1 --workdir "$R/default-classic-crescent-seed1" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes classic --init-from none --workdir "$R/cnn-classic" --no-progress
 python train.py --model cnn-unet --xi-band medium --scenes random --init-from none --workdir "$R/cnn-random" --no-progress
 X="--xi 0 0.3 0.6 0.9 1.0 --no-progress"
-for run in default-random default-random-seed1 default-classic default-classic-crescent cnn-random cnn-classic; do
+for run in default-random default-random-seed1 default-classic default-classic-crescent default-classic-seed1 \
+    default-classic-crescent-seed1 cnn-random cnn-classic; do
   for style in random heldout heldout-level classic; do
     python evaluate.py --workdir "$R/$run" --scenes "$style" $X
   done
@@ -30,11 +33,12 @@ for run in default-random-point default-random-level default-random-level-seed1;
   done
 done
 # Levelled by each scene's recorded camera tilt (evaluate.py --level): into eval-<style>-levelled/
-for run in default-classic default-classic-crescent default-random-level default-random-level-seed1 cnn-classic \
-    default-random cnn-random; do
+for run in default-classic default-classic-crescent default-classic-seed1 default-classic-crescent-seed1 \
+    default-random-level default-random-level-seed1 cnn-classic default-random cnn-random; do
   python evaluate.py --workdir "$R/$run" --scenes heldout --level $X
 done
-for run in default-classic default-classic-crescent default-random-level; do
+for run in default-classic default-classic-crescent default-classic-seed1 default-classic-crescent-seed1 \
+    default-random-level; do
   python evaluate.py --workdir "$R/$run" --scenes random --level $X
 done
 python docs/results/scenes/table.py "$R" --out docs/results/scenes

@@ -25,6 +25,9 @@ RUNS = {  # folder → (model, trained on)
     "default-random-level-seed1": ("default (DarSwin-Unet), seed 1", "random-level"),
     # Trained with the levelled views' missing crescent (--augment flip-crescent), from the shipped pre-training.
     "default-classic-crescent": ("default (DarSwin-Unet), flip-crescent", "classic"),
+    # The same pair at seed 1 (its own pre-training, which both share).
+    "default-classic-seed1": ("default (DarSwin-Unet), seed 1", "classic"),
+    "default-classic-crescent-seed1": ("default (DarSwin-Unet), flip-crescent, seed 1", "classic"),
 }
 # heldout-level: the held-out scenes through a level camera (the held-out gap without the camera's tilt);
 # <style>-levelled: that style's tilted images levelled by each scene's recorded tilt (evaluate.py --level).
