@@ -170,6 +170,7 @@ def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     run = json.loads((wd / "run.json").read_text())
     assert run["model"] == "lens-estimator" and run["lens_family"] == ESTIMATOR_LENSES and run["xi_range"] is None
     assert run["loader_options"]["size"] == 48 and run["loader_options"]["render_size"] == 512
+    assert run["data_options"] == {"count": 12, "style": "random"}  # the recipe's scenes, not the depth runs' classic
     assert (wd / "metrics.csv").read_text().splitlines()[0].endswith("val_xi_mae,val_radius_px")
     assert resolve_lens_run(wd) == wd
     latest = tmp_path / "runs" / "latest-lens"  # a finished run under runs/ is the default estimator

@@ -385,7 +385,8 @@ def train_parser() -> argparse.ArgumentParser:
         help="depth (default): a depth model; lens: the lens estimator that reads the lens off the image (plumb-line "
         "and ring features of a 256-px fisheye and an MLP, "
         f"the recipe darswin_jax.train.recipes.LENS: {LENS.steps} steps (--quick: {LENS_QUICK.steps}) on built-in "
-        "scenes through unified lenses ξ 0-3, equidistant, equisolid and Kannala-Brandt ones; about 15 min on a "
+        f"{LENS.scenes} scenes through unified lenses ξ 0-3, equidistant, equisolid and Kannala-Brandt ones; about "
+        "10-15 min on a "
         "2-core CPU; runs/latest-lens points at it; predict.py --lens auto uses it; "
         "docs/lenses.md#without-a-calibration-the-lens-estimator)",
     )
@@ -426,7 +427,8 @@ def train_parser() -> argparse.ArgumentParser:
         "--scenes",
         choices=TRAIN_STYLES,
         default=None,
-        help=f"style of the built-in scenes (default {DEFAULT_STYLE}: one-box rooms; random: randomised rooms, "
+        help=f"style of the built-in scenes (default {DEFAULT_STYLE}, {LENS.scenes} for --task lens; classic: one-box "
+        "rooms; random: randomised rooms, "
         "textures, lighting and camera pose; random-point, random-level: random with one factor changed; "
         "docs/data.md#built-in-scenes)",
     )
@@ -642,7 +644,7 @@ def _train_lens(args: argparse.Namespace) -> int:
         data=_data_field(args.data),
         epochs=args.epochs,
         **_run_fields(args, recipe, epochs=args.epochs),
-        data_options=_scene_options(args),
+        data_options=_scene_options(args, recipe.scenes),
         loader_options={
             "render_size": args.render_size or recipe.render_size,
             "augment": _augment(args, recipe),
@@ -702,9 +704,9 @@ def _data_field(folders: list[str] | None):
     return paths[0] if len(paths) == 1 else paths
 
 
-def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The data options of the built-in scenes ({} for --data); the seed only when not 0, so that a seed-0 run's
-    run.json and its cached pre-training keep one name."""
+def _scene_options(args: argparse.Namespace, style: str = DEFAULT_STYLE) -> dict[str, Any]:
+    """The data options of the built-in scenes ({} for --data), of `style` unless --scenes says; the seed only when
+    not 0, so that a seed-0 run's run.json and its cached pre-training keep one name."""
     if args.data is not None:
         if args.scene_seed is not None or args.panoramas is not None or args.scenes is not None:
             raise ValueError(
@@ -712,7 +714,7 @@ def _scene_options(args: argparse.Namespace) -> dict[str, Any]:
             )
         return {}
     count = PANORAMAS if args.panoramas is None else args.panoramas
-    style = DEFAULT_STYLE if args.scenes is None else args.scenes
+    style = style if args.scenes is None else args.scenes
     return {"count": count, "style": style, **({"seed": args.scene_seed} if args.scene_seed else {})}
 
 

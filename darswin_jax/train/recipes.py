@@ -91,6 +91,7 @@ class LensRecipe:
     augment: str
     render_size: int  # the fisheye render before the resize to the estimator's input
     val_images: int
+    scenes: str  # the built-in scenes' style (data.procedural.SCENE_STYLES)
 
 
 # The lenses the estimator learns from: the unified lens over ξ ∈ [0, 3] (perspective-like through to beyond the
@@ -102,9 +103,11 @@ ESTIMATOR_LENSES = (
     "mix:0.4*unified:0.0..1.0|0.2*unified:1.0..3.0|0.1*equidistant|0.1*equisolid"
     "|0.2*kb:-0.05..0.05,-0.01..0.01,-0.002..0.002,0.0"
 )
+# The randomised scenes: trained on the classic ones, the estimator learned their style as well as the lens (its ξ
+# error on the held-out style 0.69 against 0.32 trained on random; docs/results/lens_estimator).
 LENS = LensRecipe(
     config="default", lenses=ESTIMATOR_LENSES, optimizer="adamw", lr=2e-3, warmup_steps=50, steps=400,
-    batch_size=32, augment="flip-noise", render_size=512, val_images=64,
+    batch_size=32, augment="flip-noise", render_size=512, val_images=64, scenes="random",
 )  # fmt: skip
 LENS_QUICK = dataclasses.replace(LENS, steps=50)  # train.py --task lens --quick: a pipeline check
 
