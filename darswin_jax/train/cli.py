@@ -386,8 +386,7 @@ def train_parser() -> argparse.ArgumentParser:
         "and ring features of a 256-px fisheye and an MLP, "
         f"the recipe darswin_jax.train.recipes.LENS: {LENS.steps} steps (--quick: {LENS_QUICK.steps}) on built-in "
         f"{LENS.scenes} scenes through unified lenses ξ 0-3, equidistant, equisolid and Kannala-Brandt ones; about "
-        "10-15 min on a "
-        "2-core CPU; runs/latest-lens points at it; predict.py --lens auto uses it; "
+        "9 min on a 2-core CPU; runs/latest-lens points at it; predict.py --lens auto uses it; "
         "docs/lenses.md#without-a-calibration-the-lens-estimator)",
     )
     p.add_argument(
