@@ -164,13 +164,15 @@ def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     monkeypatch.setenv("DARSWIN_CACHE", str(scene_cache(tmp_path / "cache")))
     monkeypatch.chdir(tmp_path)
     wd = tmp_path / "runs" / "lens"
+    # classic scenes: the 12 the other tests render (the recipe's own randomised ones: the next test)
     args = ["--task", "lens", "--config", "tiny", "--steps", "3", "--batch-size", "4", "--panoramas", "12",
-            "--workdir", str(wd), "--no-progress", "--val-images", "4", "--checkpoint-every", "2"]  # fmt: skip
+            "--scenes", "classic", "--workdir", str(wd), "--no-progress", "--val-images", "4",
+            "--checkpoint-every", "2"]  # fmt: skip
     assert train_main(args) == 0
     run = json.loads((wd / "run.json").read_text())
     assert run["model"] == "lens-estimator" and run["lens_family"] == ESTIMATOR_LENSES and run["xi_range"] is None
     assert run["loader_options"]["size"] == 48 and run["loader_options"]["render_size"] == 512
-    assert run["data_options"] == {"count": 12, "style": "random"}  # the recipe's scenes, not the depth runs' classic
+    assert run["data_options"] == {"count": 12, "style": "classic"}
     assert (wd / "metrics.csv").read_text().splitlines()[0].endswith("val_xi_mae,val_radius_px")
     assert resolve_lens_run(wd) == wd
     latest = tmp_path / "runs" / "latest-lens"  # a finished run under runs/ is the default estimator
@@ -179,6 +181,22 @@ def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     assert train_main(["--resume", "--workdir", str(wd), "--extend-to", "4", "--no-progress"]) == 0
     assert json.loads((wd / "run.json").read_text())["steps"] == 4
     assert latest.resolve() == wd.resolve()  # so is a resumed one
+
+
+def test_the_recipe_trains_on_the_randomised_scenes_unless_told(tmp_path, monkeypatch):
+    from darswin_jax.train import loop
+
+    runs = []
+
+    def record(run, workdir, **kw):
+        runs.append(run)
+        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
+
+    monkeypatch.setattr(loop, "train", record)
+    for argv in ([], ["--scenes", "classic"]):
+        assert train_main(["--task", "lens", *argv, "--workdir", str(tmp_path / "w"), "--no-progress"]) == 0
+    # not the depth runs' classic default: trained on those, the estimator learned their style
+    assert [r.data_options for r in runs] == [{"count": 300, "style": "random"}, {"count": 300, "style": "classic"}]
 
 
 def test_bad_input(tmp_path, run_cli, monkeypatch):
