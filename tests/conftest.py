@@ -144,6 +144,29 @@ def image_folder():
 
 
 @pytest.fixture
+def captured_run(monkeypatch, tmp_path):
+    """captured_run(argv) → the RunConfig `train.py argv` would train (the training itself replaced by a recorder;
+    the data cache a fresh folder, where --init-from auto would pre-train)."""
+    from darswin_jax.train import loop
+    from darswin_jax.train.cli import train_main
+
+    runs = []
+
+    def record(run, workdir, **kw):
+        runs.append(run)
+        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
+
+    monkeypatch.setattr(loop, "train", record)
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+
+    def capture(argv):
+        assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
+        return runs[-1]
+
+    return capture
+
+
+@pytest.fixture
 def run_cli(capsys):
     """run_cli(main, argv) → (exit code, stderr) of a command's main, argparse's own exits included."""
 

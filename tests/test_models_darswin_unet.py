@@ -395,7 +395,6 @@ def test_from_polar_refuses_samples_of_another_grid(tiny):
     from darswin_jax import sampling
 
     cfg = tiny.config
-
     rings, azimuths = sampling.grid_sizes(cfg.radius_cuts, cfg.azimuth_cuts, cfg.samples_per_patch)
     _, xi, table = _inputs(2, seed=4)
     want = rf"polar must have shape \(B, {rings}, {azimuths}, 3\), got \(2, {rings - 1},"

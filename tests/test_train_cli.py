@@ -5,25 +5,7 @@ import json
 import pytest
 
 from darswin_jax.rundir import RunConfig
-from darswin_jax.train import loop
 from darswin_jax.train.cli import evaluate_main, parse_overrides, predict_main, train_main
-
-
-def _captured_run(argv, monkeypatch, tmp_path):
-    """The RunConfig train.py would train (the training itself replaced by a recorder)."""
-    from darswin_jax.train import loop
-
-    seen = {}
-
-    def record(run, workdir, **kw):
-        seen.update(run=run, workdir=workdir)
-        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
-
-    monkeypatch.setattr(loop, "train", record)
-    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))  # where --init-from auto would pre-train
-    assert train_main([*argv, "--workdir", str(tmp_path / "w")]) == 0
-    return seen["run"]
-
 
 KB = "kb:-0.02..0.02,0.0..0.005,0.0,0.0"
 
@@ -114,12 +96,12 @@ def test_predict_bad_input(tmp_path, run_cli):
     assert code == 2 and "--xi" in err
 
 
-def test_the_named_recipes_reach_the_run_config(monkeypatch, tmp_path):
+def test_the_named_recipes_reach_the_run_config(captured_run, tmp_path):
     from darswin_jax.models import get_config
     from darswin_jax.train.recipes import DEFAULT, PAPER, QUICK
 
     # The shipped recipe: the `default` model (tiny's size, per-pixel head, polar cells, pos_conv), AdamW.
-    default = _captured_run(["--xi-band", "medium"], monkeypatch, tmp_path)
+    default = captured_run(["--xi-band", "medium"])
     got = (default.config, default.overrides, default.optimizer, default.base_lr, default.steps, default.batch_size)
     assert got == ("default", {}, DEFAULT.optimizer, DEFAULT.lr, DEFAULT.steps, DEFAULT.batch_size)
     assert default.warmup_steps == min(DEFAULT.warmup_steps, DEFAULT.steps // 10)
@@ -128,28 +110,25 @@ def test_the_named_recipes_reach_the_run_config(monkeypatch, tmp_path):
     assert (shipped.embed_dim, shipped.head_kernel, shipped.unproject, shipped.pos_conv) == (16, 1, "cell", True)
     assert shipped == get_config("tiny", head_kernel=1, unproject="cell", pos_conv=True)
     # --quick: the same model and optimiser, 400 steps, from scratch
-    quick = _captured_run(["--xi-band", "medium", "--quick"], monkeypatch, tmp_path)
+    quick = captured_run(["--xi-band", "medium", "--quick"])
     assert (quick.config, quick.steps, quick.init_from, quick.optimizer) == ("default", QUICK.steps, None, "adamw")
     # --config small: the plain small network with the default recipe; --set wins
-    small = _captured_run(["--xi-band", "medium", "--config", "small", "--set", "drop_path_rate=0.3"], monkeypatch,
-                          tmp_path)  # fmt: skip
+    small = captured_run(["--xi-band", "medium", "--config", "small", "--set", "drop_path_rate=0.3"])
     assert small.config == "small" and small.optimizer == DEFAULT.optimizer
     assert small.overrides == {"drop_path_rate": 0.3}
     # The published model and recipe exactly: SGD 0.01, no warm-up, 300 steps of batch 8, published augmentation,
     # no model override, the published SILog λ
-    paper = _captured_run(["--xi-band", "medium", "--config", "paper"], monkeypatch, tmp_path)
+    paper = captured_run(["--xi-band", "medium", "--config", "paper"])
     got = (paper.config, paper.overrides, paper.optimizer, paper.base_lr, paper.warmup_steps, paper.steps)
     assert got == ("paper", {}, "sgd", 0.01, 0, 300) == (PAPER.config, {}, PAPER.optimizer, PAPER.lr, 0, PAPER.steps)
     assert paper.batch_size == 8 and paper.loader_options["augment"] == "published" and paper.silog_lambda == 0.85
     assert paper.weight_decay == default.weight_decay == 1e-4
     # A baseline trains its tiny config with the default recipe, from scratch
-    cnn = _captured_run(["--xi-band", "medium", "--model", "cnn-unet"], monkeypatch, tmp_path)
+    cnn = captured_run(["--xi-band", "medium", "--model", "cnn-unet"])
     assert (cnn.config, cnn.optimizer, cnn.steps, cnn.init_from) == ("tiny", "adamw", DEFAULT.steps, None)
-    mine = _captured_run(
+    mine = captured_run(
         ["--xi-range", "0", "0.1", "--optimizer", "adamw", "--lr", "1e-3", "--warmup-steps", "0", "--augment", "none",
-         "--weight-decay", "0.05"],
-        monkeypatch,
-        tmp_path,
+         "--weight-decay", "0.05"]
     )  # fmt: skip
     got = (mine.optimizer, mine.base_lr, mine.warmup_steps, mine.loader_options["augment"], mine.weight_decay)
     assert got == ("adamw", 1e-3, 0, "none", 0.05)
@@ -203,11 +182,11 @@ def test_train_exit_status_says_whether_the_run_finished(summary, status, monkey
     assert train_main(["--resume", "--workdir", str(old), "--no-progress"]) == status
 
 
-def test_train_spacing_sets_the_model_config_field(monkeypatch, tmp_path, run_cli):
-    run = _captured_run(["--xi-band", "medium", "--spacing", "tan", "--steps", "2"], monkeypatch, tmp_path)
+def test_train_spacing_sets_the_model_config_field(captured_run, run_cli):
+    run = captured_run(["--xi-band", "medium", "--spacing", "tan", "--steps", "2"])
     assert run.overrides["spacing"] == "tan"  # recorded in run.json, so evaluate and predict build the same grid
     assert RunConfig.from_json(json.loads(json.dumps(run.to_json()))).overrides["spacing"] == "tan"
-    same = _captured_run(["--xi-band", "medium", "--spacing", "theta", "--set", "spacing=theta"], monkeypatch, tmp_path)
+    same = captured_run(["--xi-band", "medium", "--spacing", "theta", "--set", "spacing=theta"])
     assert same.overrides["spacing"] == "theta"
     code, err = run_cli(train_main, ["--xi-band", "medium", "--spacing", "cubic"])
     assert code == 2 and "invalid choice: 'cubic'" in err
@@ -217,7 +196,7 @@ def test_train_spacing_sets_the_model_config_field(monkeypatch, tmp_path, run_cl
     assert code == 2 and "ModelConfig.spacing must be one of ('g', 'theta', 'tan'), got 'cubic'" in err
 
 
-def test_train_lens_family_bad_input(tmp_path, run_cli, monkeypatch):
+def test_train_lens_family_bad_input(tmp_path, run_cli, monkeypatch, captured_run):
     monkeypatch.chdir(tmp_path)
     code, err = run_cli(train_main, ["--lens-family", "kb:-0.3..0,0,0,0"])
     assert code == 2 and "folds at theta" in err
@@ -226,14 +205,11 @@ def test_train_lens_family_bad_input(tmp_path, run_cli, monkeypatch):
     code, err = run_cli(train_main, ["--lens-family", KB, "--xi-band", "medium"])
     assert code == 2 and "not allowed with argument" in err
     # A unified family is the ξ path itself: the run trains on that ξ range.
-    seen = []
-    done = {"step": 1, "steps": 1, "interrupted": False}
-    monkeypatch.setattr(loop, "train", lambda run, workdir, **kw: seen.append(run) or done)
-    assert train_main(["--lens-family", "unified:0.5..0.7", "--workdir", str(tmp_path / "u")]) == 0
-    assert seen[0].xi_range == (0.5, 0.7) and seen[0].lens_family is None
+    run = captured_run(["--lens-family", "unified:0.5..0.7"])
+    assert run.xi_range == (0.5, 0.7) and run.lens_family is None
 
 
-def test_train_on_fisheye_folders_takes_no_xi_and_several_folders(monkeypatch, tmp_path, run_cli):
+def test_train_on_fisheye_folders_takes_no_xi_and_several_folders(captured_run, tmp_path, run_cli):
     """--data with native fisheye folders (repeatable): no ξ flag, data recorded as the folder or the list, no
     pre-training; a panorama folder beside them, or a ξ flag, is a one-line error."""
 
@@ -244,9 +220,9 @@ def test_train_on_fisheye_folders_takes_no_xi_and_several_folders(monkeypatch, t
         return root
 
     a, b = fisheye("a"), fisheye("b")
-    one = _captured_run(["--data", str(a)], monkeypatch, tmp_path)
+    one = captured_run(["--data", str(a)])
     assert one.data == str(a.resolve()) and one.xi_range is None and one.lens_family is None and one.init_from is None
-    two = _captured_run(["--data", str(a), "--data", str(b)], monkeypatch, tmp_path)
+    two = captured_run(["--data", str(a), "--data", str(b)])
     assert two.data == [str(a.resolve()), str(b.resolve())]
     (tmp_path / "pano" / "rgb").mkdir(parents=True)
     (tmp_path / "pano" / "depth").mkdir()

@@ -183,19 +183,9 @@ def test_train_task_lens_command_and_resume(scene_cache, tmp_path, monkeypatch):
     assert latest.resolve() == wd.resolve()  # so is a resumed one
 
 
-def test_the_recipe_trains_on_the_randomised_scenes_unless_told(tmp_path, monkeypatch):
-    from darswin_jax.train import loop
-
-    runs = []
-
-    def record(run, workdir, **kw):
-        runs.append(run)
-        return {"step": run.steps, "steps": run.steps, "interrupted": False, "signal": None}
-
-    monkeypatch.setattr(loop, "train", record)
-    for argv in ([], ["--scenes", "classic"]):
-        assert train_main(["--task", "lens", *argv, "--workdir", str(tmp_path / "w"), "--no-progress"]) == 0
+def test_the_recipe_trains_on_the_randomised_scenes_unless_told(captured_run):
     # not the depth runs' classic default: trained on those, the estimator learned their style
+    runs = [captured_run(["--task", "lens", *argv, "--no-progress"]) for argv in ([], ["--scenes", "classic"])]
     assert [r.data_options for r in runs] == [{"count": 300, "style": "random"}, {"count": 300, "style": "classic"}]
 
 
