@@ -140,7 +140,8 @@ _HELD: dict[pathlib.Path, int] = {}
 def run_lock(workdir: str | os.PathLike, *, enabled: bool = True) -> Iterator[None]:
     """Hold the run folder `workdir` (made if needed) as its one training process for the block: the lock file
     <workdir>/.train.lock, held with `flock`, dies with the process (no stale lock after a kill). RunFolderBusy,
-    naming the folder and the holder's PID, when another process holds it; re-entrant within one process.
+    naming the folder and the holder's PID, when another process holds it; re-entrant within one process. Folders
+    it made are removed again when the block leaves nothing in them but the lock.
     enabled=False (the other processes of a multi-host run, which train into process 0's folder): no lock."""
     path = pathlib.Path(os.path.abspath(workdir))
     if not enabled:
@@ -154,20 +155,40 @@ def run_lock(workdir: str | os.PathLike, *, enabled: bool = True) -> Iterator[No
             _HELD[path] -= 1
         return
     check_writable(path, "--workdir")
-    with file_lock(path / LOCK_FILE, blocking=False, record_pid=True) as held:
-        if not held:
-            pid = lock_holder(path / LOCK_FILE)
-            who = f"process {pid}" if pid is not None else "another process"
-            raise RunFolderBusy(
-                f"{path} is being trained by {who} (it holds {LOCK_FILE}): wait for it to finish or stop it"
-                + (f" (kill {pid})" if pid is not None else "")
-                + ", or train into another --workdir"
-            )
-        _HELD[path] = 1
-        try:
-            yield
-        finally:
-            del _HELD[path]
+    made = []  # the folders the lock makes, deepest first: removed again if the block leaves them empty
+    probe = path
+    while not probe.exists():
+        made.append(probe)
+        probe = probe.parent
+    try:
+        with file_lock(path / LOCK_FILE, blocking=False, record_pid=True) as held:
+            if not held:
+                pid = lock_holder(path / LOCK_FILE)
+                who = f"process {pid}" if pid is not None else "another process"
+                raise RunFolderBusy(
+                    f"{path} is being trained by {who} (it holds {LOCK_FILE}): wait for it to finish or stop it"
+                    + (f" (kill {pid})" if pid is not None else "")
+                    + ", or train into another --workdir"
+                )
+            _HELD[path] = 1
+            try:
+                yield
+            finally:
+                del _HELD[path]
+    finally:
+        _remove_if_empty(made, path / LOCK_FILE)
+
+
+def _remove_if_empty(folders: list[pathlib.Path], lock: pathlib.Path) -> None:
+    """Remove `folders` (deepest first) that hold nothing but `lock`: a command that stopped before writing
+    anything leaves no empty run folder behind."""
+    if not folders:
+        return
+    with contextlib.suppress(OSError):
+        if [p.name for p in folders[0].iterdir()] == [lock.name]:
+            lock.unlink()
+        for folder in folders:
+            folder.rmdir()  # OSError (not empty): the run folder holds a run, or runs/ holds others
 
 
 def train_state(workdir: pathlib.Path) -> str:

@@ -188,6 +188,25 @@ def test_the_lock_dies_with_its_holder_and_is_reentrant_in_one_process(tmp_path,
             pass
 
 
+def test_a_command_refused_inside_the_lock_leaves_no_run_folder(tmp_path, monkeypatch, run_cli):
+    """train.py refuses --pretrain-steps for a --config paper run after it has locked its default run folder: the
+    folders the lock made (runs/ and the run's) go again, while a folder that existed and one written in stay."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("DARSWIN_CACHE", str(tmp_path / "cache"))
+    argv = ["--xi-band", "medium", "--model", "cnn-unet", "--config", "paper", "--init-from", "auto",
+            "--pretrain-steps", "10"]  # fmt: skip
+    code, err = run_cli(train_main, argv)
+    assert code == 2 and "no --init-from auto pre-training here" in err
+    assert not (tmp_path / "runs").exists()
+    (tmp_path / "old").mkdir()
+    with pytest.raises(KeyError), run_lock(tmp_path / "old"):
+        raise KeyError
+    assert (tmp_path / "old" / LOCK_FILE).is_file()
+    with run_lock(tmp_path / "runs" / "new"):
+        (tmp_path / "runs" / "new" / "run.json").write_text("{}")
+    assert sorted(p.name for p in (tmp_path / "runs" / "new").iterdir()) == [LOCK_FILE, "run.json"]
+
+
 @pytest.mark.slow
 def test_resume_into_a_held_run_exits_2(trained, tmp_path, holder, run_cli):
     run = copy_run(trained, tmp_path)
