@@ -97,7 +97,8 @@ def _quiet_closed_loop() -> None:
 
 
 def _is_key(x: Any) -> bool:
-    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+    """A typed PRNG key array, or its abstract shape (`nnx.eval_shape`'s templates)."""
+    return isinstance(x, (jax.Array, jax.ShapeDtypeStruct)) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 def _to_storable(tree: Any) -> Any:
@@ -109,6 +110,9 @@ def _abstract(x: Any) -> Any:
     """The restore target of one leaf: shape, dtype and sharding of the template (so replicated state comes back
     replicated on the same devices)."""
     if isinstance(x, jax.ShapeDtypeStruct):
+        if _is_key(x):
+            data = jax.eval_shape(jax.random.key_data, x)
+            return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=x.sharding)
         return x
     if _is_key(x):
         x = jax.random.key_data(x)
@@ -120,7 +124,7 @@ def _abstract(x: Any) -> Any:
 
 def _from_storable(restored: Any, template: Any) -> Any:
     def back(r: Any, t: Any) -> Any:
-        return jax.random.wrap_key_data(r, impl=jax.random.key_impl(t)) if _is_key(t) else r
+        return jax.random.wrap_key_data(r, dtype=t.dtype) if _is_key(t) else r
 
     return jax.tree.map(back, restored, template)
 
@@ -245,7 +249,7 @@ class Checkpointer:
         """Restore ({name: pytree}, meta) of checkpoint `step` (default: the latest), only the items named.
 
         `templates` maps item names to pytrees with the structure, shapes, dtypes and shardings of the saved ones
-        (e.g. freshly initialised); a mismatch raises ValueError naming the checkpoint.
+        (freshly initialised, or abstract: `nnx.eval_shape`); a mismatch raises ValueError naming the checkpoint.
         """
         step = self.resolve(step)
         args = {name: ocp.args.StandardRestore(jax.tree.map(_abstract, t)) for name, t in templates.items()}

@@ -73,6 +73,12 @@ def test_round_trip_restores_everything_and_next_losses_are_identical(tmp_path):
         restored = restored["state"]
     assert meta == {"step": 3, "loader": {"epoch": 1, "position": 17}}
     assert leaves_equal(restored, state)  # params, BatchNorm stats, dropout key and count, momentum, step count
+    # Abstract templates (what models.load_run restores into): the typed dropout key comes back a key.
+    abstract = jax.eval_shape(lambda: make_state(7)[2])
+    with Checkpointer(tmp_path / "ckpt") as ck:
+        from_shapes = ck.restore({"state": abstract})[0]["state"]
+    assert jax.tree.map(lambda x: x.dtype, from_shapes) == jax.tree.map(lambda x: x.dtype, state)
+    assert leaves_equal(from_shapes, state)
     resumed = []
     for _ in range(3):
         restored, loss = step(restored, x)

@@ -219,7 +219,9 @@ def load_run(
                 raise CheckpointDamaged(
                     err.directory, step, f"{err.reason}; choose another step (the run has {others})"
                 ) from None
-        model, config = build_model(run.model, run.config, run.overrides, seed=run.seed)
+        config = model_config(run.model, run.config, run.overrides)
+        # Abstract: the checkpoint overwrites every array, so no random initialisation is run (or compiled).
+        model = nnx.eval_shape(lambda: build_model(run.model, run.config, run.overrides, seed=run.seed)[0])
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
         templates = {"model": {"params": params, "rest": rest}}
         if fallback and step is None:
