@@ -219,9 +219,15 @@ def load_run(
                 raise CheckpointDamaged(
                     err.directory, step, f"{err.reason}; choose another step (the run has {others})"
                 ) from None
-        config = model_config(run.model, run.config, run.overrides)
+        built = {}
+
+        def build() -> nnx.Module:
+            model, built["config"] = build_model(run.model, run.config, run.overrides, seed=run.seed)
+            return model
+
         # Abstract: the checkpoint overwrites every array, so no random initialisation is run (or compiled).
-        model = nnx.eval_shape(lambda: build_model(run.model, run.config, run.overrides, seed=run.seed)[0])
+        model = nnx.eval_shape(build)
+        config = built["config"]  # the object the model's modules hold (export swaps it on each by identity)
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
         templates = {"model": {"params": params, "rest": rest}}
         if fallback and step is None:
