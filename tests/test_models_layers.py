@@ -54,3 +54,30 @@ def test_batchnorm_follows_pytorch_semantics():
     np.testing.assert_allclose(bn.var[...], 0.9 + 0.1 * flat.var(0, ddof=1), rtol=1e-5)  # unbiased, as torch
     bn.use_running_average = True
     np.testing.assert_allclose(bn(jnp.asarray(x)), 2.0 * (x - bn.mean[...]) / np.sqrt(bn.var[...] + 0.5), atol=1e-5)
+
+
+@pytest.mark.parametrize("shape", [(1,), (7,), (24, 25), (2, 3, 100), (4, 4, 3, 16)])
+def test_initialisers_draw_exactly_the_per_shape_numbers(shape):
+    """Drawn at a power-of-two size and cut on the host, the initialisers give jax.random's own draw of the shape
+    to the bit (the published init's distributions: timm's trunc_normal, PyTorch's conv and kaiming defaults)."""
+    from darswin_jax.models.layers import conv_uniform, kaiming_normal, trunc_normal
+
+    key = jax.random.key(11)
+    normal = jax.random.normal(key, shape, jnp.float32)
+    want = {
+        "trunc_normal": jnp.clip(normal * 1.5, -2.0, 2.0),  # std 1.5: the ±2 bounds cut some
+        "kaiming_normal": normal * np.sqrt(2.0 / 9),
+        "conv_uniform": jax.random.uniform(key, shape, jnp.float32, -1 / 3, 1 / 3),
+    }
+    got = {
+        "trunc_normal": trunc_normal(key, shape, 1.5),
+        "kaiming_normal": kaiming_normal(key, shape, 9),
+        "conv_uniform": conv_uniform(key, shape, 9),
+    }
+    for name, value in got.items():
+        assert isinstance(value, jax.Array) and value.shape == shape and value.dtype == jnp.float32, name
+        np.testing.assert_array_equal(np.asarray(value), np.asarray(want[name]), err_msg=name)
+    if np.prod(shape) >= 600:  # 18 % beyond ±2 before the cut
+        assert float(jnp.max(jnp.abs(got["trunc_normal"]))) == 2.0
+    traced = jax.jit(lambda k: trunc_normal(k, shape, 1.5))(key)  # traced: jax.random's draw itself
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(want["trunc_normal"]), rtol=0, atol=1e-6)

@@ -11,6 +11,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from darswin_jax.models.ops import batch_norm_train, layer_norm
@@ -18,20 +19,42 @@ from darswin_jax.models.ops import batch_norm_train, layer_norm
 __all__ = ["BatchNorm", "Dense", "LayerNorm", "conv_uniform", "drop_path", "kaiming_normal", "trunc_normal"]
 
 
+def _drawn(draw, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """`draw(key, shape)` (float32), drawn eagerly at the next power of two of its size and cut on the host. With
+    partitionable threefry each number depends only on its flat index, so these are the same numbers, and a model's
+    many parameter shapes share a few compiled programs instead of compiling one each
+    (docs/performance.md#initialising-a-model). Traced (jit, eval_shape) or with the legacy threefry:
+    `draw(key, shape)` itself."""
+    n = math.prod(shape)
+    if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable or n == 0:
+        return draw(key, shape)
+    size = 1 << (n - 1).bit_length()
+    return np.asarray(draw(key, (size,)))[:n].reshape(shape)
+
+
 def trunc_normal(key: jax.Array, shape: tuple[int, ...], std: float = 0.02) -> jax.Array:
     """timm's trunc_normal_(std) as the published init uses it: truncated at ±2 absolute, i.e. ~ N(0, std²)."""
-    return jnp.clip(jax.random.normal(key, shape, jnp.float32) * std, -2.0, 2.0)
+    x = _drawn(_normal, key, shape)
+    if isinstance(x, np.ndarray):  # float32 products and bounds on the host: IEEE, the same as XLA's
+        return jnp.asarray(np.clip(x * np.float32(std), np.float32(-2.0), np.float32(2.0)))
+    return jnp.clip(x * std, -2.0, 2.0)
 
 
 def conv_uniform(key: jax.Array, shape: tuple[int, ...], fan_in: int) -> jax.Array:
     """PyTorch's default Conv/ConvTranspose init (kaiming_uniform(a=√5)): U(−1/√fan_in, 1/√fan_in)."""
     bound = 1.0 / math.sqrt(fan_in)
-    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+    return jnp.asarray(_drawn(lambda k, s: jax.random.uniform(k, s, jnp.float32, -bound, bound), key, shape))
 
 
 def kaiming_normal(key: jax.Array, shape: tuple[int, ...], fan_in: int) -> jax.Array:
     """PyTorch kaiming_normal_(nonlinearity="relu", mode="fan_in"): N(0, 2 / fan_in)."""
-    return jax.random.normal(key, shape, jnp.float32) * math.sqrt(2.0 / fan_in)
+    x = _drawn(_normal, key, shape)
+    scale = math.sqrt(2.0 / fan_in)
+    return jnp.asarray(x * np.float32(scale)) if isinstance(x, np.ndarray) else x * scale
+
+
+def _normal(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    return jax.random.normal(key, shape, jnp.float32)
 
 
 def drop_path(x: jax.Array, rate: jax.Array | float, key: jax.Array) -> jax.Array:
