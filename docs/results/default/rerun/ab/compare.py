@@ -1,11 +1,14 @@
-"""Column-by-column comparison of the base and main runs' logs and evaluations (timing columns left out)."""
+"""Column-by-column comparison of the base and main runs' logs and evaluations (timing columns left out).
+
+    python compare.py [OUT]      (run.sh's scratch folder, default /tmp/ab)
+"""
 
 import csv
 import glob
 import sys
 
 TIMING = {"images_per_s", "elapsed_s"}
-AB = "/tmp/ab"
+AB = sys.argv[1] if len(sys.argv) > 1 else "/tmp/ab"
 
 
 def rows(path):
