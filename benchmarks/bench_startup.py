@@ -62,20 +62,9 @@ print("SECONDS", time.perf_counter() - t)
 
 
 def _run_folder(root: pathlib.Path, config: str) -> pathlib.Path:
-    from flax import nnx
+    from darswin_jax.models.io import build_model, save_model
 
-    from darswin_jax.checkpoint import Checkpointer
-    from darswin_jax.models.io import build_model
-    from darswin_jax.rundir import RunConfig, checkpoint_dir
-
-    model, _ = build_model("darswin-unet", config, {}, seed=0)
-    root.mkdir(parents=True)
-    run = RunConfig(xi_range=(0.5, 0.7), model="darswin-unet", config=config, steps=1)
-    (root / "run.json").write_text(json.dumps(run.to_json()))
-    _, params, rest = nnx.split(model, nnx.Param, ...)
-    with Checkpointer(checkpoint_dir(root)) as ck:
-        ck.save(1, {"model": {"params": params, "rest": rest}}, {"step": 1})
-    return root
+    return save_model(build_model("darswin-unet", config, {}, seed=0)[0], root, base=config, step=1)
 
 
 def _load_seconds(mode: str, run: pathlib.Path) -> float:
