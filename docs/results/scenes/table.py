@@ -16,6 +16,7 @@ import shutil
 RUNS = {  # folder → (model, trained on)
     "default-random": ("default (DarSwin-Unet)", "random"),
     "default-random-seed1": ("default (DarSwin-Unet), seed 1", "random"),
+    "default-random-3000": ("default (DarSwin-Unet), 3000 steps", "random"),  # twice the recipe's depth steps
     "default-classic": ("default (DarSwin-Unet)", "classic"),
     "cnn-random": ("CNN U-Net", "random"),
     "cnn-classic": ("CNN U-Net", "classic"),
