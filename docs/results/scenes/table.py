@@ -17,6 +17,7 @@ RUNS = {  # folder → (model, trained on)
     "default-random": ("default (DarSwin-Unet)", "random"),
     "default-random-seed1": ("default (DarSwin-Unet), seed 1", "random"),
     "default-random-3000": ("default (DarSwin-Unet), 3000 steps", "random"),  # twice the recipe's depth steps
+    "default-random-3000-seed1": ("default (DarSwin-Unet), 3000 steps, seed 1", "random"),
     "default-classic": ("default (DarSwin-Unet)", "classic"),
     "cnn-random": ("CNN U-Net", "random"),
     "cnn-classic": ("CNN U-Net", "classic"),
