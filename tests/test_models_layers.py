@@ -79,5 +79,8 @@ def test_initialisers_draw_exactly_the_per_shape_numbers(shape):
         np.testing.assert_array_equal(np.asarray(value), np.asarray(want[name]), err_msg=name)
     if np.prod(shape) >= 600:  # 18 % beyond ±2 before the cut
         assert float(jnp.max(jnp.abs(got["trunc_normal"]))) == 2.0
+    rbg = jax.random.key(11, impl="rbg")  # another PRNG (whose numbers may depend on the shape drawn): its own draw
+    np.testing.assert_array_equal(np.asarray(conv_uniform(rbg, shape, 9)),
+                                  np.asarray(jax.random.uniform(rbg, shape, jnp.float32, -1 / 3, 1 / 3)))  # fmt: skip
     traced = jax.jit(lambda k: trunc_normal(k, shape, 1.5))(key)  # traced: jax.random's draw itself
     np.testing.assert_allclose(np.asarray(traced), np.asarray(want["trunc_normal"]), rtol=0, atol=1e-6)

@@ -23,13 +23,18 @@ def _drawn(draw, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     """`draw(key, shape)` (float32), drawn eagerly at the next power of two of its size and cut on the host. With
     partitionable threefry each number depends only on its flat index, so these are the same numbers, and a model's
     many parameter shapes share a few compiled programs instead of compiling one each
-    (docs/performance.md#initialising-a-model). Traced (jit, eval_shape) or with the legacy threefry:
-    `draw(key, shape)` itself."""
+    (docs/performance.md#initialising-a-model). Traced (jit, eval_shape), with the legacy threefry or another PRNG
+    (rbg's numbers may depend on the shape drawn): `draw(key, shape)` itself."""
     n = math.prod(shape)
-    if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable or n == 0:
+    if isinstance(key, jax.core.Tracer) or n == 0 or not _index_keyed(key):
         return draw(key, shape)
     size = 1 << (n - 1).bit_length()
     return np.asarray(draw(key, (size,)))[:n].reshape(shape)
+
+
+def _index_keyed(key: jax.Array) -> bool:
+    """Whether `key`'s numbers depend on their flat index only: partitionable threefry."""
+    return getattr(jax.config, "jax_threefry_partitionable", True) and str(jax.random.key_impl(key)) == "threefry2x32"
 
 
 def trunc_normal(key: jax.Array, shape: tuple[int, ...], std: float = 0.02) -> jax.Array:
