@@ -46,12 +46,10 @@ if mode in ("per_shape", "eager"):  # the initialisers as they were: one draw pe
 t = time.perf_counter()
 if mode == "abstract":
     model = load_run(path)[0]
-elif mode in ("bucketed", "per_shape"):
-    run = load_run_config(path)
-    model, _ = build_model(run.model, run.config, run.overrides, seed=run.seed)
 else:
     run = load_run_config(path)
     model, _ = build_model(run.model, run.config, run.overrides, seed=run.seed)
+if mode == "eager":  # the old load_run: the random model overwritten by the checkpoint
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     with Checkpointer(checkpoint_dir(path), read_only=True) as ck:
         restored, _ = ck.restore({"model": {"params": params, "rest": rest}})
@@ -67,7 +65,7 @@ def _run_folder(root: pathlib.Path, config: str) -> pathlib.Path:
     return save_model(build_model("darswin-unet", config, {}, seed=0)[0], root, base=config, step=1)
 
 
-def _load_seconds(mode: str, run: pathlib.Path) -> float:
+def _start_seconds(mode: str, run: pathlib.Path) -> float:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
     proc = subprocess.run([sys.executable, "-c", LOAD, mode, str(run)], env=env, capture_output=True, text=True)
@@ -87,7 +85,7 @@ def bench(config: str, repeats: int, work: pathlib.Path) -> dict:
     for i in range(repeats):
         for pair in PAIRS.values():
             for mode in pair if i % 2 == 0 else pair[::-1]:
-                times[mode].append(_load_seconds(mode, run))
+                times[mode].append(_start_seconds(mode, run))
                 print(f"  {config} {mode}: {times[mode][-1]:.2f} s", file=sys.stderr, flush=True)
     out = {"config": config, "repeats": repeats}
     for mode, values in times.items():
