@@ -1,11 +1,11 @@
 """The plain-autodiff switch: every hand-written backward rule against JAX's autodiff of the same forward.
 
-The whole model's gradients in train mode (drop path on, BatchNorm on batch statistics) must agree under both,
-on two-stage versions of the tiny config (the published 3x3 head over the k-NN mean) and of the default config (the
-per-pixel head over the polar cells, the token-grid convolutions), so that a defect in any rule (layers, the stage
-scan, the fused final expansion, the head's convolution, the k-NN mean) shows up here. The deeper stages' geometries
-(windows as large as their grid, the shift a no-op) are checked stage by stage in test_models_swin.py. The small
-config runs the same rules at other widths.
+The whole model's gradients in train mode (drop path on, BatchNorm on batch statistics) must agree under both, on a
+two-stage version of the default config (the per-pixel head over the polar cells, the token-grid convolutions), so
+that a defect in a rule (layers, the stage scan, the fused final expansion, the head's BatchNorm and ReLU) shows up
+here. The published head's 3x3 convolution is checked alone in test_models_layers.py, the k-NN mean's in test_knn.py;
+the deeper stages' geometries (windows as large as their grid, the shift a no-op) stage by stage in
+test_models_swin.py.
 """
 
 import jax
@@ -45,15 +45,14 @@ def _train_mode_grads(config):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name, options",
-    [("tiny", TWO_STAGES), ("default", TWO_STAGES)],
-    ids=["tiny", "default"],
-)
-def test_hand_written_rules_match_plain_autodiff_in_train_mode(name, options):
+def test_hand_written_rules_match_plain_autodiff_in_train_mode():
+    """The shipped model's whole gradient, drop path on, with and without the hand-written rules. It holds every rule
+    but the published head's 3x3 convolution, which test_models_layers.py checks against autodiff alone."""
     # drop_path_rate raised so that several blocks actually drop a sample of the batch of 2
-    loss_hand, hand = _train_mode_grads(models.get_config(name, drop_path_rate=0.5, **options))
-    loss_plain, plain = _train_mode_grads(models.get_config(name, drop_path_rate=0.5, hand_vjp=False, **options))
+    loss_hand, hand = _train_mode_grads(models.get_config("default", drop_path_rate=0.5, **TWO_STAGES))
+    loss_plain, plain = _train_mode_grads(
+        models.get_config("default", drop_path_rate=0.5, hand_vjp=False, **TWO_STAGES)
+    )
     assert loss_hand == pytest.approx(loss_plain, rel=1e-6)
     assert hand.keys() == plain.keys()
     scale = max(np.abs(g).max() for g in plain.values())

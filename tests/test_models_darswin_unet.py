@@ -461,6 +461,8 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     for a, b in zip(*(jax.tree.leaves(g) for g in grads), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
 
+    if kernels != ((4, 2), (2, 2)):
+        return  # the kernels change only the parts above; the whole model runs on one pair
     model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
     model.eval()
     image, _, _ = _inputs(2, seed=2)
