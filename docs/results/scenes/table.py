@@ -18,6 +18,7 @@ RUNS = {  # folder → (model, trained on)
     "default-random-seed1": ("default (DarSwin-Unet), seed 1", "random"),
     "default-random-3000": ("default (DarSwin-Unet), 3000 steps", "random"),  # twice the recipe's depth steps
     "default-random-3000-seed1": ("default (DarSwin-Unet), 3000 steps, seed 1", "random"),
+    "default-random-6000": ("default (DarSwin-Unet), 6000 steps", "random"),  # four times the recipe's
     "default-classic": ("default (DarSwin-Unet)", "classic"),
     "cnn-random": ("CNN U-Net", "random"),
     "cnn-classic": ("CNN U-Net", "classic"),
