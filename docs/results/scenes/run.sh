@@ -14,6 +14,8 @@ python train.py --xi-band medium --scenes random --seed 1 --workdir "$R/default-
 python train.py --xi-band medium --scenes random --steps 3000 --workdir "$R/default-random-3000" --no-progress
 python train.py --xi-band medium --scenes random --steps 3000 --seed 1 --workdir "$R/default-random-3000-seed1" --no-progress
 python train.py --xi-band medium --scenes random --steps 6000 --workdir "$R/default-random-6000" --no-progress
+python train.py --xi-band medium --scenes random --panoramas 600 --steps 3000 --workdir "$R/default-random-600pano-3000" \
+    --no-progress
 python train.py --xi-band medium --scenes random-point --workdir "$R/default-random-point" --no-progress
 python train.py --xi-band medium --scenes random-level --workdir "$R/default-random-level" --no-progress
 python train.py --xi-band medium --scenes random-level --seed 1 --workdir "$R/default-random-level-seed1" --no-progress
@@ -24,7 +26,8 @@ python train.py --model cnn-unet --xi-band medium --scenes classic --init-from n
 python train.py --model cnn-unet --xi-band medium --scenes random --init-from none --workdir "$R/cnn-random" --no-progress
 X="--xi 0 0.3 0.6 0.9 1.0 --no-progress"
 for run in default-random default-random-seed1 default-random-3000 default-random-3000-seed1 default-random-6000 \
-    default-classic default-classic-crescent default-classic-seed1 default-classic-crescent-seed1 cnn-random cnn-classic; do
+    default-random-600pano-3000 default-classic default-classic-crescent default-classic-seed1 \
+    default-classic-crescent-seed1 cnn-random cnn-classic; do
   for style in random heldout heldout-level classic; do
     python evaluate.py --workdir "$R/$run" --scenes "$style" $X
   done
@@ -38,7 +41,7 @@ done
 # Levelled by each scene's recorded camera tilt (evaluate.py --level): into eval-<style>-levelled/
 for run in default-classic default-classic-crescent default-classic-seed1 default-classic-crescent-seed1 \
     default-random-level default-random-level-seed1 cnn-classic default-random default-random-3000 default-random-3000-seed1 \
-    default-random-6000 cnn-random; do
+    default-random-6000 default-random-600pano-3000 cnn-random; do
   python evaluate.py --workdir "$R/$run" --scenes heldout --level $X
 done
 for run in default-classic default-classic-crescent default-classic-seed1 default-classic-crescent-seed1 \

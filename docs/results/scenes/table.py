@@ -19,6 +19,8 @@ RUNS = {  # folder → (model, trained on)
     "default-random-3000": ("default (DarSwin-Unet), 3000 steps", "random"),  # twice the recipe's depth steps
     "default-random-3000-seed1": ("default (DarSwin-Unet), 3000 steps, seed 1", "random"),
     "default-random-6000": ("default (DarSwin-Unet), 6000 steps", "random"),  # four times the recipe's
+    # twice the panoramas: scored on the test splits of 600 panoramas (90 scenes per style, not the others' 45)
+    "default-random-600pano-3000": ("default (DarSwin-Unet), 600 panoramas, 3000 steps", "random"),
     "default-classic": ("default (DarSwin-Unet)", "classic"),
     "cnn-random": ("CNN U-Net", "random"),
     "cnn-classic": ("CNN U-Net", "classic"),
