@@ -421,8 +421,11 @@ def test_samples_per_patch_is_the_product_of_the_two_kernels():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kernels", [((4, 2), (2, 2)), ((2, 1), (3, 4))])
-def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
+# The kernels change only the embedding, the expansion and the grid: the whole model runs on the first pair alone.
+@pytest.mark.parametrize(
+    "kernels, whole_model", [(((4, 2), (2, 2)), True), (((2, 1), (3, 4)), False)], ids=["kernels0", "kernels1"]
+)
+def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels, whole_model):
     k1, k2 = kernels
     # two stages: the kernels shape only the embedding, the final expansion and the k-NN grid
     cfg = models.get_config("tiny", patch_kernel=k1, patch_kernel2=k2, fused_tile=64, **TWO_STAGES)
@@ -461,8 +464,8 @@ def test_unequal_patch_kernels_embed_expand_and_unproject_consistently(kernels):
     for a, b in zip(*(jax.tree.leaves(g) for g in grads), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
 
-    if kernels != ((4, 2), (2, 2)):
-        return  # the kernels change only the parts above; the whole model runs on one pair
+    if not whole_model:
+        return
     model = models.DarSwinUnet(cfg, rngs=nnx.Rngs(params=0, dropout=1))
     model.eval()
     image, _, _ = _inputs(2, seed=2)
